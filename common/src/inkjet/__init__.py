@@ -1,0 +1,1 @@
+"""inkjet-dmpc: closed-loop ink-jet 3D printing by distributed MPC."""

@@ -1,0 +1,89 @@
+"""The printing grid and its graph: nodes, links and the incidence matrix D (paper eq. 2).
+
+Nodes are numbered row-major, ``i = iy * nx + ix``. Links join 4-neighbours and point in
+the +x or +y direction: horizontal links come first, then vertical ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class Grid:
+    """An ``nx × ny`` grid of nodes with spacing ``pitch`` (mm)."""
+
+    nx: int
+    ny: int
+    pitch: float = 0.125
+
+    def __post_init__(self) -> None:
+        if self.nx < 2 or self.ny < 2:
+            raise ValueError(f"grid must be at least 2 × 2 nodes, got {self.nx} × {self.ny}")
+        if self.pitch <= 0:
+            raise ValueError(f"pitch must be positive, got {self.pitch}")
+
+    @property
+    def n(self) -> int:
+        """Number of nodes."""
+        return self.nx * self.ny
+
+    @property
+    def cell_area(self) -> float:
+        """Area (mm²) one node stands for; height × cell_area is volume."""
+        return self.pitch * self.pitch
+
+    @property
+    def n_horizontal_links(self) -> int:
+        return self.ny * (self.nx - 1)
+
+    @property
+    def n_links(self) -> int:
+        return self.n_horizontal_links + (self.ny - 1) * self.nx
+
+    def node(self, ix: np.ndarray | int, iy: np.ndarray | int) -> np.ndarray | int:
+        return iy * self.nx + ix
+
+    def coords(self, node: np.ndarray | int) -> tuple[np.ndarray | int, np.ndarray | int]:
+        """(ix, iy) of a node index."""
+        return node % self.nx, node // self.nx
+
+    @cached_property
+    def link_ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """(start node, end node) of every link, in link order."""
+        ix, iy = np.meshgrid(np.arange(self.nx - 1), np.arange(self.ny), indexing="xy")
+        h_start = (iy * self.nx + ix).ravel()
+        ix, iy = np.meshgrid(np.arange(self.nx), np.arange(self.ny - 1), indexing="xy")
+        v_start = (iy * self.nx + ix).ravel()
+        start = np.concatenate([h_start, v_start])
+        end = np.concatenate([h_start + 1, v_start + self.nx])
+        return start, end
+
+    def incidence(self) -> sp.csc_matrix:
+        """Incidence matrix D (n × l), eq. 2: +1 where a link ends, −1 where it starts."""
+        start, end = self.link_ends
+        links = np.arange(self.n_links)
+        rows = np.concatenate([end, start])
+        cols = np.concatenate([links, links])
+        vals = np.concatenate([np.ones(self.n_links), -np.ones(self.n_links)])
+        return sp.csc_matrix((vals, (rows, cols)), shape=(self.n, self.n_links))
+
+    def links_in_box(self, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
+        """Ids of links whose both ends lie in the box [x0, x1] × [y0, y1] (inclusive)."""
+        hx, hy = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1 + 1), indexing="xy")
+        horizontal = (hy * (self.nx - 1) + hx).ravel()
+        vx, vy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1), indexing="xy")
+        vertical = (self.n_horizontal_links + vy * self.nx + vx).ravel()
+        return np.concatenate([horizontal, vertical])
+
+    def nodes_in_box(self, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
+        ix, iy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1), indexing="xy")
+        return (iy * self.nx + ix).ravel()
+
+    def to_map(self, values: np.ndarray) -> np.ndarray:
+        """A node vector as an (ny, nx) image, row iy = y."""
+        return np.asarray(values).reshape(self.ny, self.nx)

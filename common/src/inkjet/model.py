@@ -1,0 +1,222 @@
+"""The graph-based height evolution model (paper §III).
+
+* The *step model* (eqs. 3–4) advances the height map by one nozzle time step:
+  ``h_{k+1} = A_k h_k + B_k u_k`` with ``A_k = I − D K_k Dᵀ``. Only links near the nozzle
+  flow at step k (liquid that has just landed is mobile, cured material is not), so A_k
+  differs from the identity only on a small window, and a step costs O(window).
+* The *lifted model* (eqs. 5–6) maps one layer to the next: ``h_{L+1} = 𝒜 h_L + ℬ u_L``.
+  It is built as sparse matrices, never dense ``n × n`` ones; see :func:`lift`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from inkjet.droplet import Footprints
+from inkjet.grid import Grid
+
+
+class UnstableFlowError(ValueError):
+    """Raised when the flowability would make the step model unstable."""
+
+
+@dataclass(frozen=True)
+class StepWindow:
+    """The nodes whose height moves at one time step, and A_k restricted to them."""
+
+    nodes: np.ndarray
+    a_local: np.ndarray
+
+
+def max_stable_flowability(grid: Grid) -> float:
+    """Largest uniform K for which every A_k is non-negative and non-expansive.
+
+    A_k = I − L_K with L_K a weighted graph Laplacian. If every node's weighted degree is at
+    most 1, A_k has a non-negative diagonal (no node gives away more liquid than it has) and
+    by Gershgorin its eigenvalues lie in [−1, 1]. Interior nodes have 4 links, so K ≤ 1/4.
+    """
+    return 0.25 if min(grid.nx, grid.ny) >= 3 else 1.0 / 3.0 if max(grid.nx, grid.ny) >= 3 else 0.5
+
+
+@dataclass
+class FlowModel:
+    """Step model of one layer: grid, printing path, per-link flowability K and flow radius.
+
+    ``flow_radius`` (in nodes, Chebyshev distance) sets which links flow at step k: those with
+    both ends within that distance of the nozzle.
+    """
+
+    grid: Grid
+    path: np.ndarray
+    flowability: np.ndarray
+    flow_radius: int = 2
+    windows: list[StepWindow] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.path = np.asarray(self.path, dtype=np.int64)
+        if sorted(self.path.tolist()) != list(range(self.grid.n)):
+            raise ValueError("the printing path must visit every node exactly once")
+        self.flowability = np.broadcast_to(
+            np.asarray(self.flowability, dtype=float), (self.grid.n_links,)
+        ).copy()
+        if self.flow_radius < 0:
+            raise ValueError(f"flow_radius must be ≥ 0, got {self.flow_radius}")
+        self._check_stable()
+        self.windows = [self._window(int(p)) for p in self.path]
+
+    def _check_stable(self) -> None:
+        k = self.flowability
+        if np.any(k <= 0):
+            raise UnstableFlowError(f"flowability K must be > 0 on every link, got min {k.min():g}")
+        start, end = self.grid.link_ends
+        degree = np.bincount(start, k, self.grid.n) + np.bincount(end, k, self.grid.n)
+        if degree.max() > 1.0 + 1e-12:
+            raise UnstableFlowError(
+                "flowability K is outside the stable range: the links of a node may carry at "
+                f"most 1 in total (K ≤ {max_stable_flowability(self.grid):g} for a uniform K), "
+                f"got {degree.max():g}"
+            )
+
+    def _window(self, nozzle: int) -> StepWindow:
+        g, r = self.grid, self.flow_radius
+        cx, cy = g.coords(nozzle)
+        x0, x1 = max(cx - r, 0), min(cx + r, g.nx - 1)
+        y0, y1 = max(cy - r, 0), min(cy + r, g.ny - 1)
+        nodes = g.nodes_in_box(x0, x1, y0, y1)
+        links = g.links_in_box(x0, x1, y0, y1)
+        start, end = g.link_ends
+        width = x1 - x0 + 1
+
+        def local(node: np.ndarray) -> np.ndarray:
+            ix, iy = g.coords(node)
+            return (iy - y0) * width + (ix - x0)
+
+        s, e, k = local(start[links]), local(end[links]), self.flowability[links]
+        m = nodes.size
+        flat = np.concatenate([s * m + s, e * m + e, s * m + e, e * m + s])
+        weights = np.concatenate([k, k, -k, -k])
+        laplacian = np.bincount(flat, weights, m * m).reshape(m, m)
+        return StepWindow(nodes=nodes, a_local=np.eye(nodes.size) - laplacian)
+
+    def step_matrix(self, k: int) -> sp.csr_matrix:
+        """A_k = I − D K_k Dᵀ as a sparse n × n matrix (for tests and small grids)."""
+        w = self.windows[k]
+        delta = sp.coo_matrix(w.a_local - np.eye(w.nodes.size))
+        rows, cols = w.nodes[delta.row], w.nodes[delta.col]
+        return (sp.identity(self.grid.n, format="csr")
+                + sp.csr_matrix((delta.data, (rows, cols)), shape=(self.grid.n, self.grid.n)))
+
+    def print_layer(self, h: np.ndarray, footprints: Footprints, volumes: np.ndarray) -> np.ndarray:
+        """Run the step model (eq. 3) along the path: one droplet per time step.
+
+        ``footprints`` and ``volumes`` (pL) are in time-step order.
+        """
+        h = np.array(h, dtype=float)
+        for k, w in enumerate(self.windows):
+            h[w.nodes] = w.a_local @ h[w.nodes]
+            nodes, heights = footprints.column(k)
+            h[nodes] += heights * volumes[k]
+        return h
+
+
+@dataclass(frozen=True)
+class LiftedModel:
+    """The layer-to-layer model h_{L+1} = 𝒜 h_L + ℬ u_L (eq. 6), u_L indexed by node (pL).
+
+    ``tolerance`` is the truncation: in each column, entries below ``tolerance`` times the
+    column's largest entry were dropped and their sum moved onto that largest entry, so every
+    column keeps its mass.
+    """
+
+    A: sp.csr_matrix
+    B: sp.csr_matrix
+    tolerance: float
+
+    def predict(self, h: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.A @ h + self.B @ u
+
+
+def _truncate_columns(m: sp.spmatrix, tolerance: float) -> sp.csr_matrix:
+    """Drop small entries column by column, keeping each column's sum (mass) unchanged."""
+    m = sp.csc_matrix(m)
+    m.sum_duplicates()
+    if tolerance <= 0:
+        return m.tocsr()
+    col = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
+    magnitude = np.abs(m.data)
+    col_max = np.zeros(m.shape[1])
+    np.maximum.at(col_max, col, magnitude)
+    small = magnitude < tolerance * col_max[col]
+    dropped = np.bincount(col[small], m.data[small], m.shape[1])
+    # The first largest entry of each column receives the dropped mass.
+    candidates = np.flatnonzero(magnitude == col_max[col])
+    owner_cols, first = np.unique(col[candidates], return_index=True)
+    data = np.where(small, 0.0, m.data)
+    data[candidates[first]] += dropped[owner_cols]
+    out = sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape)
+    out.eliminate_zeros()
+    return out.tocsr()
+
+
+def lift(flow: FlowModel, footprints: Footprints, tolerance: float = 1e-9,
+         chunk: int | None = None) -> LiftedModel:
+    """Build 𝒜 = A_n ⋯ A_1 and ℬ = [A_n⋯A_2 B_1, …, A_n B_{n-1}, B_n] (eq. 5) sparsely.
+
+    The path is cut into chunks of consecutive steps. A chunk moves only the nodes U its
+    windows touch, so its product C_t = I + E_t and the propagated droplets G_t are dense
+    blocks on U, computed exactly by running the step model there. Then, walking the
+    chunks backwards with the suffix product S = C_T ⋯ C_{t+1} (sparse, starting at I),
+    ℬ's columns for chunk t are S G_t and S ← S C_t; finally 𝒜 = S. Work and memory grow
+    with n times the spread of one impulse, not with n².
+
+    ``footprints`` are the controller's droplets in time-step order.
+    """
+    grid, n = flow.grid, flow.grid.n
+    chunk = chunk or max(grid.nx, grid.ny)
+    inner_tol = tolerance * 1e-3
+    starts = range(0, n, chunk)
+    blocks: list[tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]] = []
+    for k0 in starts:
+        steps = range(k0, min(k0 + chunk, n))
+        touched = [flow.windows[k].nodes for k in steps]
+        touched += [footprints.column(k)[0] for k in steps]
+        u_nodes = np.unique(np.concatenate(touched))
+        size = u_nodes.size
+        # [M | G]: M accumulates the chunk's product, G the propagated droplets.
+        work = np.zeros((size, size + len(steps)))
+        work[:, :size] = np.eye(size)
+        for j, k in enumerate(steps):
+            w = flow.windows[k]
+            rows = np.searchsorted(u_nodes, w.nodes)
+            work[rows] = w.a_local @ work[rows]
+            nodes, heights = footprints.column(k)
+            work[np.searchsorted(u_nodes, nodes), size + j] += heights
+        e_block = work[:, :size] - np.eye(size)
+        e_block[np.abs(e_block) < inner_tol] = 0.0
+        g_block = work[:, size:]
+        g_block[np.abs(g_block) < inner_tol * np.abs(g_block).max()] = 0.0
+        embed = sp.csr_matrix(
+            (np.ones(size), (np.arange(size), u_nodes)), shape=(size, n)
+        )
+        blocks.append((u_nodes, sp.csr_matrix(e_block) @ embed, sp.csr_matrix(g_block)))
+
+    suffix = sp.identity(n, format="csc")
+    b_parts: list[sp.csc_matrix] = []
+    for u_nodes, e_full, g_block in reversed(blocks):
+        s_u = suffix[:, u_nodes]
+        b_parts.append(sp.csc_matrix(s_u @ g_block))
+        suffix = sp.csc_matrix(suffix + s_u @ e_full)
+        small = np.abs(suffix.data) < inner_tol
+        if small.any():
+            suffix.data[small] = 0.0
+            suffix.eliminate_zeros()
+    b_steps = sp.hstack(b_parts[::-1], format="csc")
+    b_nodes = b_steps[:, np.argsort(flow.path)]
+    return LiftedModel(
+        A=_truncate_columns(suffix, tolerance),
+        B=_truncate_columns(b_nodes, tolerance),
+        tolerance=tolerance,
+    )

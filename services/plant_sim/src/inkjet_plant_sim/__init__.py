@@ -1,0 +1,1 @@
+"""inkjet-dmpc plant_sim service."""

@@ -1,0 +1,1 @@
+"""inkjet-dmpc region_worker service."""
