@@ -1,0 +1,145 @@
+"""The printer emulation: the plant the controllers print on (paper §V).
+
+Every time step fires one droplet drawn at random from the droplet library, placed with a
+random error, with volume = commanded volume × that droplet's volume factor; the liquid then
+flows by the step model with a flowability ``flowability_factor`` times the model's.
+
+The random draws of layer L come from ``np.random.default_rng([seed, L])`` alone: they do not
+depend on the commanded volumes, on earlier layers or on the controller, so open-loop and
+MPC printing meet exactly the same droplets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, field_validator
+
+from inkjet.droplet import Footprints, place
+from inkjet.grid import Grid
+from inkjet.library import DropletLibrary
+from inkjet.model import FlowModel, UnstableFlowError
+
+
+class PrinterConfig(BaseModel):
+    """How the plant differs from the controller's model beyond the droplet library."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    flowability_factor: float = 1.2
+
+    @field_validator("flowability_factor")
+    @classmethod
+    def _factor(cls, v: float) -> float:
+        if not 0.0 < v <= 10.0:
+            raise ValueError(f"flowability_factor must be > 0 and ≤ 10, got {v}")
+        return v
+
+
+@dataclass(frozen=True)
+class LayerDraws:
+    """The random part of one printed layer, in time-step order."""
+
+    droplets: np.ndarray  # (n,) index into the library
+    offsets: np.ndarray  # (n, 2) placement error (x, y) in pitches
+
+
+@dataclass
+class Printer:
+    """The plant: prints a layer with random library droplets, placement error and true K.
+
+    ``flowability`` is the controller model's K (scalar or per link); the plant flows with
+    ``flowability × flowability_factor``. ``placement_sigma`` is in pitches.
+    """
+
+    grid: Grid
+    path: np.ndarray
+    flowability: float | np.ndarray
+    flow_radius: int
+    library: DropletLibrary
+    placement_sigma: float
+    seed: int
+    flowability_factor: float = 1.2
+    flow: FlowModel = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.path = np.asarray(self.path, dtype=np.int64)
+        if self.placement_sigma < 0:
+            raise ValueError(f"placement_sigma must be ≥ 0 pitches, got {self.placement_sigma}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be ≥ 0, got {self.seed}")
+        plant_k = np.asarray(self.flowability, dtype=float) * self.flowability_factor
+        try:
+            self.flow = FlowModel(self.grid, self.path, plant_k, self.flow_radius)
+        except UnstableFlowError as err:
+            raise UnstableFlowError(
+                f"the printer's flowability K × flowability_factor "
+                f"(factor {self.flowability_factor:g}) is unstable: {err}; lower "
+                "flowability_factor or the model flowability"
+            ) from err
+
+    @classmethod
+    def from_config(
+        cls,
+        config: PrinterConfig,
+        *,
+        grid: Grid,
+        path: np.ndarray,
+        flowability: float | np.ndarray,
+        flow_radius: int,
+        library: DropletLibrary,
+        placement_sigma: float,
+        seed: int,
+    ) -> Printer:
+        return cls(
+            grid,
+            path,
+            flowability,
+            flow_radius,
+            library,
+            placement_sigma,
+            seed,
+            flowability_factor=config.flowability_factor,
+        )
+
+    def draws(self, layer: int) -> LayerDraws:
+        """The droplets and placement errors of ``layer``: a function of (seed, layer) only."""
+        if layer < 0:
+            raise ValueError(f"layer must be ≥ 0, got {layer}")
+        rng = np.random.default_rng([self.seed, layer])
+        n = self.grid.n
+        droplets = rng.integers(self.library.count, size=n)
+        offsets = rng.normal(0.0, 1.0, size=(n, 2)) * self.placement_sigma
+        return LayerDraws(droplets=droplets, offsets=offsets)
+
+    def footprints(self, layer: int) -> tuple[Footprints, np.ndarray]:
+        """Placed droplets of ``layer`` and their volume factors, in time-step order.
+
+        The rounded placement error moves the centre node (clipped to the grid); the
+        remaining sub-pitch part shifts the stencil.
+        """
+        d = self.draws(layer)
+        whole = np.rint(d.offsets)
+        stencils = self.library.shifted_stencils(d.droplets, d.offsets - whole)
+        ix, iy = self.grid.coords(self.path)
+        cx = np.clip(ix + whole[:, 0].astype(np.int64), 0, self.grid.nx - 1)
+        cy = np.clip(iy + whole[:, 1].astype(np.int64), 0, self.grid.ny - 1)
+        centres = self.grid.node(cx, cy)
+        return place(self.grid, centres, stencils), self.library.volume_factors[d.droplets]
+
+    def print_layer(self, h: np.ndarray, u_by_node: np.ndarray, layer: int) -> np.ndarray:
+        """Print layer ``layer`` on height map ``h`` (mm, by node) with volumes ``u`` (pL, by node).
+
+        Negative commands are printed as no droplet (a nozzle cannot take liquid away).
+        """
+        n = self.grid.n
+        h = np.asarray(h, dtype=float)
+        u = np.asarray(u_by_node, dtype=float)
+        if h.shape != (n,) or u.shape != (n,):
+            raise ValueError(f"h and u_by_node must have shape ({n},), got {h.shape}, {u.shape}")
+        if not (np.isfinite(h).all() and np.isfinite(u).all()):
+            raise ValueError("h and u_by_node must be finite")
+        footprints, factors = self.footprints(layer)
+        volumes = np.clip(u[self.path], 0.0, None) * factors
+        return self.flow.print_layer(h, footprints, volumes)

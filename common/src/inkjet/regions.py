@@ -1,0 +1,39 @@
+"""Rectangular partition of the grid into ``px × py`` regions (paper Fig. 5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from inkjet.grid import Grid
+
+
+@dataclass(frozen=True)
+class Region:
+    """One region: its index and the grid nodes it owns (sorted)."""
+
+    index: int
+    nodes: np.ndarray
+    x_range: tuple[int, int]
+    y_range: tuple[int, int]
+
+
+def partition(grid: Grid, px: int, py: int) -> list[Region]:
+    """Split the grid into px columns × py rows of near-equal rectangles, numbered row-major."""
+    if px < 1 or py < 1:
+        raise ValueError(f"partition must have at least 1 × 1 regions, got {px} × {py}")
+    if px > grid.nx or py > grid.ny:
+        raise ValueError(
+            f"partition {px} × {py} does not fit the {grid.nx} × {grid.ny} grid: "
+            f"at most {grid.nx} regions across and {grid.ny} down"
+        )
+    x_cuts = np.array_split(np.arange(grid.nx), px)
+    y_cuts = np.array_split(np.arange(grid.ny), py)
+    regions = []
+    for ys in y_cuts:
+        for xs in x_cuts:
+            nodes = grid.nodes_in_box(int(xs[0]), int(xs[-1]), int(ys[0]), int(ys[-1]))
+            regions.append(Region(len(regions), np.sort(nodes),
+                                  (int(xs[0]), int(xs[-1])), (int(ys[0]), int(ys[-1]))))
+    return regions
