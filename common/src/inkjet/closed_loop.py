@@ -1,0 +1,87 @@
+"""Closed-loop printing in one process: plan a layer, print it, scan it, repeat.
+
+Every controller of a job prints on its own copy of the same plant (same seed), so open
+loop and MPC meet exactly the same droplets, placement errors and scanner noise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
+from inkjet.config import ControllerKind, JobConfig
+from inkjet.controllers import make_controller
+
+
+@dataclass(frozen=True)
+class LayerRecord:
+    """One printed layer: the pattern sent, the true heights after it, and the scan."""
+
+    layer: int
+    pattern: np.ndarray
+    heights: np.ndarray
+    scan: np.ndarray
+    seconds: float
+    iterations: int
+    converged: bool
+
+
+@dataclass
+class PrintRun:
+    """A whole part printed by one controller."""
+
+    controller: str
+    reference: np.ndarray  # final desired heights by node
+    layers: list[LayerRecord]
+
+    def tracking_error(self) -> float:
+        """‖e‖₂ (mm): 2-norm over the whole grid of final heights minus the reference."""
+        return float(np.linalg.norm(self.layers[-1].heights - self.reference))
+
+    def metrics(self) -> dict[str, object]:
+        error = self.layers[-1].heights - self.reference
+        seconds = [r.seconds for r in self.layers]
+        return {
+            "controller": self.controller,
+            "tracking_error_l2_mm": self.tracking_error(),
+            "rms_error_mm": float(np.sqrt(np.mean(error**2))),
+            "max_abs_error_mm": float(np.abs(error).max()),
+            "median_layer_seconds": float(np.median(seconds)),
+            "mean_layer_seconds": float(np.mean(seconds)),
+            "layers": [{"layer": r.layer, "seconds": r.seconds, "iterations": r.iterations,
+                        "converged": r.converged} for r in self.layers],
+        }
+
+
+LayerCallback = Callable[[str, LayerRecord], None]
+
+
+def print_part(model: ControlModel, plant: Plant, kind: ControllerKind,
+               on_layer: LayerCallback | None = None) -> PrintRun:
+    """Print all layers of the job with controller ``kind`` on ``plant``."""
+    controller = make_controller(kind, model)
+    measured = plant.heights.copy()  # the substrate is flat and known before the first layer
+    records = []
+    for layer in range(model.job.part.layers):
+        plan = controller.plan(measured, layer)
+        measured = plant.print_layer(plan.pattern, layer)
+        record = LayerRecord(layer, plan.pattern, plant.heights.copy(), measured, plan.seconds,
+                             plan.iterations, plan.converged)
+        records.append(record)
+        if on_layer:
+            on_layer(kind, record)
+    return PrintRun(kind, model.reference(model.job.part.layers), records)
+
+
+def run_job(job: JobConfig, on_layer: LayerCallback | None = None) -> dict[str, PrintRun]:
+    """Print the job with its controller and, if asked, open loop on the same plant draws."""
+    library = build_library(job)
+    model = build_control_model(job, library)
+    kinds: list[ControllerKind] = [job.controller.kind]
+    if job.compare_open_loop and job.controller.kind != "ol":
+        kinds.insert(0, "ol")
+    return {kind: print_part(model, Plant.from_job(job, library), kind, on_layer)
+            for kind in kinds}

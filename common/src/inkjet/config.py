@@ -1,0 +1,199 @@
+"""Job configuration: every setting of a print job, validated before anything runs.
+
+A job is a YAML (or JSON) document whose keys mirror :class:`JobConfig`. Unknown keys are
+errors, so a typo never silently falls back to a default. :func:`load_job` turns every
+problem into one :class:`ConfigError` whose lines name the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from inkjet.droplet import PICOLITRE_MM3
+from inkjet.library import DropletLibraryConfig
+from inkjet.path import PATHS
+from inkjet.printer import PrinterConfig
+from inkjet.scanner import ScannerConfig
+
+ControllerKind = Literal["ol", "cmpc", "dmpc"]
+BUILTIN_SHAPES = ("t-shape", "square")
+
+
+class ConfigError(ValueError):
+    """A job configuration that cannot be used; the message lists every problem, one per line."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class GridConfig(_Section):
+    """The ``nx × ny`` node grid and its pitch."""
+
+    nx: int = Field(60, ge=2, le=2000, description="nodes along x")
+    ny: int = Field(60, ge=2, le=2000, description="nodes along y")
+    pitch_mm: float = Field(0.125, gt=0, le=10, description="node spacing (mm)")
+
+
+class ModelConfig(_Section):
+    """The controller's height model (paper §III)."""
+
+    flowability: float = Field(0.1, gt=0, description="K on every link; stable range K ≤ 0.25")
+    flow_radius: int = Field(1, ge=0, le=10, description="links within this many nodes of the "
+                             "nozzle flow at a time step")
+    path: str = Field("raster", description=f"printing path, one of {sorted(PATHS)}")
+    lift_tolerance: float = Field(1e-5, ge=0, lt=1, description="relative truncation of the "
+                                  "lifted 𝒜, ℬ columns")
+
+    @model_validator(mode="after")
+    def _path_known(self) -> ModelConfig:
+        if self.path not in PATHS:
+            raise ValueError(f"path must be one of {sorted(PATHS)}, got {self.path!r}")
+        return self
+
+
+class PartConfig(_Section):
+    """What to print: a footprint shape, how many layers and how thick each is."""
+
+    shape: str = Field("t-shape", description="'t-shape', 'square' or the path of a PNG mask "
+                       "with one pixel per node (dark = print)")
+    layers: int = Field(5, ge=1, le=10_000)
+    layer_height_mm: float = Field(0.03, gt=0, le=10)
+
+
+class ControllerConfig(_Section):
+    """Which controller picks the droplet volumes, and its MPC settings (paper §IV)."""
+
+    kind: ControllerKind = "dmpc"
+    horizon: int = Field(5, ge=1, le=50, description="prediction horizon N (layers)")
+    q: float = Field(1.0, gt=0, description="tracking weight Q")
+    p: float = Field(1.0, gt=0, description="terminal weight P")
+    r: float = Field(0.1, gt=0, description="input weight R (> 0 keeps the dual smooth)")
+    v_min_pl: float = Field(0.0, ge=0, description="smallest droplet volume (pL)")
+    v_max_pl: float = Field(937.5, gt=0, description="largest droplet volume (pL)")
+    nominal_volume_pl: float | None = Field(
+        None, gt=0, description="open-loop droplet volume; default: one layer height per cell")
+    regions: tuple[int, int] = Field((3, 3), description="DMPC partition px × py")
+    tolerance: float = Field(1e-4, gt=0, lt=1, description="DMPC stop: relative price change Λ")
+    max_iterations: int = Field(500, ge=1, le=100_000, description="DMPC s_max")
+    local_solver: Literal["closed_form", "piqp"] = "closed_form"
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ControllerConfig:
+        if self.v_min_pl > self.v_max_pl:
+            raise ValueError(f"v_min_pl ({self.v_min_pl}) must not exceed v_max_pl "
+                             f"({self.v_max_pl})")
+        if min(self.regions) < 1:
+            raise ValueError(f"regions must be at least 1 × 1, got {self.regions}")
+        return self
+
+
+class PlantConfig(_Section):
+    """The emulated printer and scanner: how reality differs from the model."""
+
+    library: DropletLibraryConfig = DropletLibraryConfig()
+    printer: PrinterConfig = PrinterConfig()
+    scanner: ScannerConfig = ScannerConfig()
+
+
+class JobConfig(_Section):
+    """One print job: grid, model, part, controller and plant, and the seed of every draw."""
+
+    name: str = Field("t-shape", min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
+    seed: int = Field(0, ge=0, lt=2**63)
+    compare_open_loop: bool = Field(True, description="also print open loop on the same "
+                                    "printer draws, for comparison")
+    grid: GridConfig = GridConfig()
+    model: ModelConfig = ModelConfig()
+    part: PartConfig = PartConfig()
+    controller: ControllerConfig = ControllerConfig()
+    plant: PlantConfig = PlantConfig()
+
+    @model_validator(mode="after")
+    def _fits(self) -> JobConfig:
+        nx, ny = self.grid.nx, self.grid.ny
+        px, py = self.controller.regions
+        if px * py > nx * ny:
+            raise ValueError(f"controller.regions {px} × {py} asks for more regions than the "
+                             f"{nx * ny} nodes of the grid")
+        if px > nx or py > ny:
+            raise ValueError(f"controller.regions {px} × {py} does not fit the {nx} × {ny} grid: "
+                             f"at most {nx} across and {ny} down")
+        limit = stable_flowability(nx, ny)
+        k = self.model.flowability
+        if k > limit:
+            raise ValueError(f"model.flowability {k:g} is outside the stable range 0 < K ≤ "
+                             f"{limit:g}")
+        plant_k = k * self.plant.printer.flowability_factor
+        if plant_k > limit:
+            raise ValueError(f"plant.printer.flowability_factor makes the printer's K "
+                             f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}")
+        if self.part.shape not in BUILTIN_SHAPES:
+            from inkjet.parts import load_mask  # reads the file: a missing mask fails here
+
+            load_mask(Path(self.part.shape), nx, ny)
+        source = self.plant.library.source
+        if source != "synthetic" and not Path(source).is_file():
+            raise ValueError(f"plant.library.source: no droplet library file at {source}")
+        return self
+
+    @property
+    def nominal_volume_pl(self) -> float:
+        """Open-loop droplet volume: the configured one, or one layer height over a cell."""
+        if self.controller.nominal_volume_pl is not None:
+            return self.controller.nominal_volume_pl
+        return self.part.layer_height_mm * self.grid.pitch_mm**2 / PICOLITRE_MM3
+
+
+def stable_flowability(nx: int, ny: int) -> float:
+    """Largest uniform K for an nx × ny grid (see :func:`inkjet.model.max_stable_flowability`)."""
+    from inkjet.grid import Grid
+    from inkjet.model import max_stable_flowability
+
+    return max_stable_flowability(Grid(nx, ny))
+
+
+def describe(error: ValidationError) -> str:
+    """One line per problem: ``field.path: what is wrong``."""
+    lines = []
+    for item in error.errors():
+        where = ".".join(str(part) for part in item["loc"])
+        message = item["msg"].removeprefix("Value error, ")
+        lines.append(f"{where}: {message}" if where else message)
+    return "\n".join(lines)
+
+
+def parse_job(data: Any) -> JobConfig:
+    """Validate a decoded job document, raising :class:`ConfigError` with readable lines."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"job: expected a mapping of settings, got {type(data).__name__}")
+    try:
+        return JobConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(describe(err)) from None
+
+
+def load_job(path: str | Path) -> JobConfig:
+    """Read and validate a job file (YAML or JSON)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"job file {path}: cannot read it ({err.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"job file {path}: not valid YAML ({err})") from None
+    return parse_job(data)
+
+
+def dump_job(job: JobConfig) -> str:
+    """The job as YAML, every setting spelled out (for results and as a template)."""
+    return yaml.safe_dump(job.model_dump(mode="json"), sort_keys=False)
+

@@ -1,0 +1,74 @@
+"""The three ways of choosing a layer's droplet pattern, behind one interface (paper §IV).
+
+* ``ol`` — open loop: the pre-planned pattern, blind to the scans.
+* ``cmpc`` — centralized MPC: the whole QP by piqp.
+* ``dmpc`` — distributed MPC: Algorithm 1 over the regions, prices warm-started.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from inkjet.assembly import ControlModel
+from inkjet.config import ControllerKind
+from inkjet.mpc.cmpc import CentralizedMPC
+from inkjet.mpc.dmpc import DistributedMPC
+
+
+@dataclass(frozen=True)
+class LayerPlan:
+    """A controller's decision for one layer, and what it cost to reach it."""
+
+    pattern: np.ndarray  # droplet volumes, pL by node, within [v_min, v_max]
+    seconds: float
+    iterations: int
+    converged: bool
+
+
+class Controller(Protocol):
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan: ...
+
+
+@dataclass
+class OpenLoop:
+    model: ControlModel
+
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        return LayerPlan(self.model.open_loop_pattern(), 0.0, 0, True)
+
+
+@dataclass
+class Centralized:
+    model: ControlModel
+
+    def __post_init__(self) -> None:
+        self.mpc = CentralizedMPC(self.model.problem)
+
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        result = self.mpc.solve(self.model.layer_data(measured, layer))
+        return LayerPlan(result.u, result.seconds, result.iterations, True)
+
+
+@dataclass
+class Distributed:
+    model: ControlModel
+
+    def __post_init__(self) -> None:
+        c = self.model.job.controller
+        self.mpc = DistributedMPC(self.model.problem, self.model.regions, c.tolerance,
+                                  c.max_iterations, c.local_solver)
+
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        result = self.mpc.solve(self.model.layer_data(measured, layer))
+        return LayerPlan(result.u, result.seconds, result.iterations, result.converged)
+
+
+CONTROLLERS: dict[str, type[OpenLoop] | type[Centralized] | type[Distributed]] = {
+    "ol": OpenLoop, "cmpc": Centralized, "dmpc": Distributed}
+
+
+def make_controller(kind: ControllerKind, model: ControlModel) -> Controller:
+    return CONTROLLERS[kind](model)

@@ -1,0 +1,72 @@
+"""PNG figures: final height profiles against the reference (Fig. 6) and solve times (Fig. 7)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never needs a display
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from inkjet.closed_loop import PrintRun  # noqa: E402
+from inkjet.grid import Grid  # noqa: E402
+
+LABELS = {"ol": "open loop", "cmpc": "CMPC", "dmpc": "DMPC"}
+
+
+def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -> None:
+    """Final height maps next to the reference, and a cut along y through the middle column."""
+    reference = grid.to_map(next(iter(runs.values())).reference)
+    finals = {kind: grid.to_map(run.layers[-1].heights) for kind, run in runs.items()}
+    top = max([reference.max(), *(m.max() for m in finals.values())]) * 1e3
+    fig = plt.figure(figsize=(4 * (len(finals) + 1), 7.5), layout="constrained")
+    grid_spec = fig.add_gridspec(2, len(finals) + 1, height_ratios=[1.3, 1])
+    extent = (0, grid.nx * grid.pitch, grid.ny * grid.pitch, 0)
+    panels = {"reference": reference, **finals}
+    for column, (name, heights) in enumerate(panels.items()):
+        ax = fig.add_subplot(grid_spec[0, column])
+        image = ax.imshow(heights * 1e3, vmin=0, vmax=top, extent=extent, cmap="viridis")
+        title = LABELS.get(name, name)
+        if name in runs:
+            title += f"\n‖e‖₂ = {runs[name].tracking_error():.3f} mm"
+        ax.set_title(title)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+    fig.colorbar(image, ax=fig.axes, label="height (µm)", shrink=0.8)
+    cut = fig.add_subplot(grid_spec[1, :])
+    y = (np.arange(grid.ny) + 0.5) * grid.pitch
+    middle = grid.nx // 2
+    cut.plot(y, reference[:, middle] * 1e3, "k--", label="reference")
+    for kind, heights in finals.items():
+        cut.plot(y, heights[:, middle] * 1e3, label=LABELS.get(kind, kind))
+    cut.set_xlabel(f"y (mm) at x = {(middle + 0.5) * grid.pitch:.2f} mm")
+    cut.set_ylabel("height (µm)")
+    cut.legend()
+    cut.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def timing_figure(sizes: Sequence[int], seconds: Mapping[str, Mapping[int, Sequence[float | None]]],
+                  horizons: Sequence[int], path: Path) -> None:
+    """Per-layer solve time against grid size, one line per controller and horizon (Fig. 7).
+
+    ``seconds[kind][N]`` lists a time per size, ``None`` where the cell did not finish.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
+    for kind, by_horizon in seconds.items():
+        for horizon in horizons:
+            values = [np.nan if v is None else v for v in by_horizon[horizon]]
+            ax.plot(sizes, values, marker="o", linestyle="-" if kind == "dmpc" else "--",
+                    label=f"{LABELS.get(kind, kind)} N={horizon}")
+    ax.set_yscale("log")
+    ax.set_xlabel("grid size n (n × n nodes)")
+    ax.set_ylabel("mean solve time per layer (s)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(ncols=2)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,89 @@
+"""The result directory of a print job, the same whether printed in one process or a cluster.
+
+Layout::
+
+    job.yaml                      the validated job, every setting spelled out
+    metrics.json                  per controller: ‖e‖₂, RMS, max error, per-layer time/iterations
+    <controller>/layer_NNN.npz    heights (true), scan (measured), pattern (pL), reference;
+                                  each an (ny, nx) map; written as the layer completes
+    final_profile.png             final heights against the reference, OL and MPC (Fig. 6)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from inkjet.closed_loop import LayerRecord, PrintRun
+from inkjet.config import JobConfig, dump_job
+from inkjet.grid import Grid
+
+
+def layer_file(directory: Path, controller: str, layer: int) -> Path:
+    return directory / controller / f"layer_{layer:03d}.npz"
+
+
+def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Write to a temporary sibling and rename, so a crash never leaves a half file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)
+
+
+def write_layer(directory: Path, controller: str, record: LayerRecord, reference: np.ndarray,
+                grid: Grid) -> Path:
+    """Store one completed layer."""
+    path = layer_file(directory, controller, record.layer)
+    maps = {"heights": record.heights, "scan": record.scan, "pattern": record.pattern,
+            "reference": reference}
+    _atomic_write(path, lambda f: np.savez_compressed(
+        f, **{k: grid.to_map(v) for k, v in maps.items()},
+        seconds=record.seconds, iterations=record.iterations, converged=record.converged))
+    return path
+
+
+def read_layer(directory: Path, controller: str, layer: int) -> LayerRecord:
+    with np.load(layer_file(directory, controller, layer)) as data:
+        return LayerRecord(layer, data["pattern"].ravel(), data["heights"].ravel(),
+                           data["scan"].ravel(), float(data["seconds"]), int(data["iterations"]),
+                           bool(data["converged"]))
+
+
+def write_job(directory: Path, job: JobConfig) -> None:
+    _atomic_write(directory / "job.yaml", lambda f: f.write(dump_job(job).encode()))
+
+
+def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, object]:
+    metrics: dict[str, object] = {kind: run.metrics() for kind, run in runs.items()}
+    if "ol" in runs and len(runs) > 1:
+        ol = runs["ol"].tracking_error()
+        for kind, run in runs.items():
+            if kind != "ol":
+                metrics[kind]["improvement_over_ol"] = 1.0 - run.tracking_error() / ol  # type: ignore[index]
+    _atomic_write(directory / "metrics.json",
+                  lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+    return metrics
+
+
+def write_results(directory: Path, job: JobConfig, runs: dict[str, PrintRun],
+                  grid: Grid) -> dict[str, object]:
+    """Write everything: job, every layer of every controller, metrics and the profile plot."""
+    from inkjet.plots import final_profile_figure
+
+    directory.mkdir(parents=True, exist_ok=True)
+    write_job(directory, job)
+    for kind, run in runs.items():
+        reference_step = run.reference / len(run.layers)
+        for record in run.layers:
+            write_layer(directory, kind, record, reference_step * (record.layer + 1), grid)
+    final_profile_figure(runs, grid, directory / "final_profile.png")
+    return write_metrics(directory, runs)
