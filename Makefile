@@ -1,0 +1,33 @@
+# Everything runs through uv with the committed lock file; `make setup` installs uv if missing.
+UV ?= $(shell command -v uv 2>/dev/null || echo "$(HOME)/.local/bin/uv")
+PYTHON_VERSION ?= 3.11
+
+.PHONY: setup run print test bench reproduce-quick lint format clean
+
+setup:
+	@command -v uv >/dev/null 2>&1 || test -x "$(UV)" || python3 -m pip install --quiet --user uv
+	$(UV) sync --frozen --python $(PYTHON_VERSION)
+
+run: setup  ## the paper's T-shape job (60×60, 5 layers, N = 5, DMPC) with open loop beside it
+	$(UV) run inkjet print --out results/t-shape
+
+test: setup
+	$(UV) run pytest -q
+
+bench: setup
+	$(UV) run python benchmarks/bench_model.py
+	$(UV) run python benchmarks/bench_controllers.py
+
+reproduce-quick: setup
+	$(UV) run inkjet reproduce --quick --out results/reproduction-quick
+
+lint: setup
+	$(UV) run ruff check .
+	$(UV) run ruff format --check .
+
+format: setup
+	$(UV) run ruff format .
+	$(UV) run ruff check --fix .
+
+clean:
+	rm -rf results .pytest_cache .ruff_cache

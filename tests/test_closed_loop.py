@@ -1,0 +1,96 @@
+"""Closed-loop printing end to end in one process, and the ``inkjet`` command line."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from inkjet.assembly import job_grid
+from inkjet.cli import app
+from inkjet.closed_loop import run_job
+from inkjet.config import JobConfig, parse_job
+from inkjet.results import read_layer, write_results
+
+SMALL = {"grid": {"nx": 20, "ny": 20}, "part": {"layers": 3},
+         "controller": {"horizon": 2, "regions": [2, 2]}}
+
+
+@pytest.fixture(scope="module")
+def small_runs() -> dict:
+    runs = {}
+    for kind in ("cmpc", "dmpc"):
+        job = parse_job({**SMALL, "controller": {**SMALL["controller"], "kind": kind,
+                                                  "tolerance": 1e-6}})
+        runs.update(run_job(job))
+    return runs
+
+
+def test_closed_loop_tracks_better_than_open_loop(small_runs: dict) -> None:
+    ol = small_runs["ol"].tracking_error()
+    for kind in ("cmpc", "dmpc"):
+        assert small_runs[kind].tracking_error() < 0.95 * ol
+
+
+def test_dmpc_tracks_like_cmpc(small_runs: dict) -> None:
+    cmpc, dmpc = small_runs["cmpc"].tracking_error(), small_runs["dmpc"].tracking_error()
+    assert abs(dmpc - cmpc) <= 0.01 * cmpc
+
+
+def test_patterns_respect_the_droplet_bounds(small_runs: dict) -> None:
+    job = JobConfig()
+    for run in small_runs.values():
+        for record in run.layers:
+            assert record.pattern.min() >= job.controller.v_min_pl
+            assert record.pattern.max() <= job.controller.v_max_pl
+
+
+def test_printed_volume_matches_the_droplets_sent() -> None:
+    """The plant keeps mass: printed volume = Σ pattern × the drawn droplets' volume factors."""
+    from inkjet.assembly import Plant
+
+    job = parse_job(SMALL)
+    plant = Plant.from_job(job)
+    grid = job_grid(job)
+    pattern = np.random.default_rng(1).uniform(0, 900, grid.n)
+    plant.print_layer(pattern, 0)
+    factors = plant.printer.library.volume_factors[plant.printer.draws(0).droplets]
+    sent = pattern[plant.printer.path] @ factors * 1e-6
+    assert plant.heights.sum() * grid.cell_area == pytest.approx(sent, rel=1e-12)
+
+
+def test_results_directory(small_runs: dict, tmp_path: Path) -> None:
+    job = parse_job(SMALL)
+    metrics = write_results(tmp_path, job, small_runs, job_grid(job))
+    assert (tmp_path / "final_profile.png").stat().st_size > 10_000
+    stored = json.loads((tmp_path / "metrics.json").read_text())
+    assert stored["dmpc"]["tracking_error_l2_mm"] == pytest.approx(
+        small_runs["dmpc"].tracking_error())
+    assert metrics["dmpc"]["improvement_over_ol"] > 0
+    record = read_layer(tmp_path, "dmpc", 2)
+    np.testing.assert_array_equal(record.pattern, small_runs["dmpc"].layers[2].pattern)
+    assert parse_job(__import__("yaml").safe_load((tmp_path / "job.yaml").read_text())) == job
+
+
+def test_cli_print_writes_results(tmp_path: Path) -> None:
+    job_file = tmp_path / "job.yaml"
+    job_file.write_text(json.dumps(SMALL))
+    result = CliRunner().invoke(app, ["print", str(job_file), "--out", str(tmp_path / "out"),
+                                      "--layers", "2"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "out" / "dmpc" / "layer_001.npz").exists()
+    assert "below open loop" in result.output
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["print", "--nx", "1"], "grid.nx: Input should be greater than or equal to 2"),
+    (["print", "--shape", "missing.png"], "part.shape: no mask file at missing.png"),
+    (["validate", "nowhere.yaml"], "cannot read it"),
+    (["reproduce", "--size", "1"], "--size must be ≥ 2"),
+])
+def test_cli_bad_input_is_a_message_not_a_traceback(args: list[str], message: str) -> None:
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    assert message in " ".join(result.output.split())
+    assert "Traceback" not in result.output

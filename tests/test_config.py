@@ -1,0 +1,79 @@
+"""Bad job input gets one clear message naming the field and what is allowed."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib import image
+
+from inkjet.config import ConfigError, JobConfig, load_job, parse_job
+
+
+def error_of(data: dict) -> str:
+    with pytest.raises(ConfigError) as info:
+        parse_job(data)
+    return str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        ({"grid": {"nx": 1}}, "grid.nx: Input should be greater than or equal to 2"),
+        ({"controller": {"v_min_pl": 500, "v_max_pl": 100}}, "v_min_pl (500.0) must not exceed"),
+        ({"controller": {"v_min_pl": -1}}, "controller.v_min_pl: Input should be greater"),
+        ({"controller": {"horizon": 0}}, "controller.horizon: Input should be greater"),
+        ({"model": {"flowability": 0.3}}, "model.flowability 0.3 is outside the stable range"),
+        ({"model": {"flowability": -0.1}}, "model.flowability: Input should be greater than 0"),
+        ({"model": {"flowability": 0.24}}, "plant.printer.flowability_factor makes the printer"),
+        ({"grid": {"nx": 3, "ny": 3}, "controller": {"regions": [4, 3]}}, "more regions than"),
+        ({"grid": {"nx": 10, "ny": 3}, "controller": {"regions": [1, 4]}}, "does not fit the 10"),
+        ({"model": {"path": "spiral"}}, "path must be one of ['raster', 'serpentine']"),
+        ({"colour": "red"}, "colour: Extra inputs are not permitted"),
+        ({"plant": {"library": {"source": "/nonexistent.npz"}}}, "no droplet library file"),
+        ({"part": {"shape": "/nonexistent.png"}}, "part.shape: no mask file at /nonexistent.png"),
+        ({"plant": {"scanner": {"dropout_probability": 1.5}}}, "dropout_probability must be"),
+    ],
+)
+def test_bad_values_are_named(data: dict, expected: str) -> None:
+    assert expected in error_of(data)
+
+
+def test_every_problem_is_reported_at_once() -> None:
+    message = error_of({"grid": {"nx": 0, "ny": 0}, "part": {"layers": 0}})
+    assert {"grid.nx", "grid.ny", "part.layers"} <= {line.split(":")[0] for line in
+                                                      message.splitlines()}
+
+
+def test_mask_must_match_grid(tmp_path: Path) -> None:
+    mask = tmp_path / "part.png"
+    image.imsave(mask, np.zeros((8, 12)), cmap="gray")
+    assert "is 12 × 8 pixels but the grid is 10 × 10" in error_of(
+        {"grid": {"nx": 10, "ny": 10}, "part": {"shape": str(mask)}})
+    job = parse_job({"grid": {"nx": 12, "ny": 8}, "part": {"shape": str(mask)}})
+    assert job.part.shape == str(mask)
+
+
+def test_corrupt_mask(tmp_path: Path) -> None:
+    mask = tmp_path / "broken.png"
+    mask.write_bytes(b"not a png")
+    assert "is not a readable PNG image" in error_of({"part": {"shape": str(mask)}})
+
+
+def test_job_file_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read it"):
+        load_job(tmp_path / "missing.yaml")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("grid: {nx: [")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_job(broken)
+    listing = tmp_path / "list.yaml"
+    listing.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        load_job(listing)
+
+
+def test_default_job_is_the_papers_t_shape() -> None:
+    job = JobConfig()
+    assert (job.grid.nx, job.grid.ny, job.part.layers, job.part.layer_height_mm) == (60, 60, 5, 0.03)
+    assert (job.controller.kind, job.controller.horizon, job.part.shape) == ("dmpc", 5, "t-shape")
+    assert job.nominal_volume_pl == pytest.approx(0.03 * 0.125**2 / 1e-6)
