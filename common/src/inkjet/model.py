@@ -65,7 +65,7 @@ class FlowModel:
         if self.flow_radius < 0:
             raise ValueError(f"flow_radius must be ≥ 0, got {self.flow_radius}")
         self._check_stable()
-        self.windows = [self._window(int(p)) for p in self.path]
+        self.windows = self._windows()
 
     def _check_stable(self) -> None:
         k = self.flowability
@@ -80,26 +80,42 @@ class FlowModel:
                 f"got {degree.max():g}"
             )
 
-    def _window(self, nozzle: int) -> StepWindow:
+    def _windows(self) -> list[StepWindow]:
+        """A_k on every step's window, built in batches of equal window shape.
+
+        The window of step k is the box of nodes within ``flow_radius`` of the nozzle, cut
+        at the grid border; it holds the flowing links. All windows of one shape share the
+        local link pattern, so their Laplacians are assembled together.
+        """
         g, r = self.grid, self.flow_radius
-        cx, cy = g.coords(nozzle)
-        x0, x1 = max(cx - r, 0), min(cx + r, g.nx - 1)
-        y0, y1 = max(cy - r, 0), min(cy + r, g.ny - 1)
-        nodes = g.nodes_in_box(x0, x1, y0, y1)
-        links = g.links_in_box(x0, x1, y0, y1)
-        start, end = g.link_ends
-        width = x1 - x0 + 1
-
-        def local(node: np.ndarray) -> np.ndarray:
-            ix, iy = g.coords(node)
-            return (iy - y0) * width + (ix - x0)
-
-        s, e, k = local(start[links]), local(end[links]), self.flowability[links]
-        m = nodes.size
-        flat = np.concatenate([s * m + s, e * m + e, s * m + e, e * m + s])
-        weights = np.concatenate([k, k, -k, -k])
-        laplacian = np.bincount(flat, weights, m * m).reshape(m, m)
-        return StepWindow(nodes=nodes, a_local=np.eye(nodes.size) - laplacian)
+        cx, cy = g.coords(self.path)
+        x0, y0 = np.maximum(cx - r, 0), np.maximum(cy - r, 0)
+        widths = np.minimum(cx + r, g.nx - 1) - x0 + 1
+        heights = np.minimum(cy + r, g.ny - 1) - y0 + 1
+        windows: list[StepWindow | None] = [None] * g.n
+        for width, height in set(zip(widths.tolist(), heights.tolist(), strict=True)):
+            steps = np.flatnonzero((widths == width) & (heights == height))
+            lx, ly = np.meshgrid(np.arange(width), np.arange(height), indexing="xy")
+            lx, ly = lx.ravel(), ly.ravel()
+            gx, gy = x0[steps, None] + lx, y0[steps, None] + ly  # (steps, m) node coordinates
+            nodes = gy * g.nx + gx
+            m = width * height
+            a_local = np.broadcast_to(np.eye(m), (steps.size, m, m)).copy()
+            local = np.arange(m)
+            right = local[lx < width - 1]
+            down = local[ly < height - 1]
+            link_ids = [(right, right + 1, gy[:, right] * (g.nx - 1) + gx[:, right]),
+                        (down, down + width, g.n_horizontal_links + nodes[:, down])]
+            for starts, ends, links in link_ids:
+                for j, (a, b) in enumerate(zip(starts, ends, strict=True)):
+                    k = self.flowability[links[:, j]]
+                    a_local[:, a, a] -= k
+                    a_local[:, b, b] -= k
+                    a_local[:, a, b] += k
+                    a_local[:, b, a] += k
+            for i, step in enumerate(steps):
+                windows[step] = StepWindow(nodes=nodes[i], a_local=a_local[i])
+        return windows  # type: ignore[return-value]
 
     def step_matrix(self, k: int) -> sp.csr_matrix:
         """A_k = I − D K_k Dᵀ as a sparse n × n matrix (for tests and small grids)."""

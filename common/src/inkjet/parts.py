@@ -47,7 +47,7 @@ def load_mask(path: Path, nx: int, ny: int) -> np.ndarray:
         raise MaskError(f"part.shape: no mask file at {path} (or use one of {sorted(SHAPES)})")
     try:
         pixels = np.asarray(image.imread(path), dtype=float)
-    except Exception as err:  # noqa: BLE001 - any decoder failure means an unusable file
+    except Exception as err:
         raise MaskError(f"part.shape: {path} is not a readable PNG image ({err})") from None
     if pixels.ndim == 3:
         pixels = pixels[..., :3].mean(axis=2)

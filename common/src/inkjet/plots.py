@@ -9,11 +9,11 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only; never needs a display
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from inkjet.closed_loop import PrintRun  # noqa: E402
-from inkjet.grid import Grid  # noqa: E402
+from inkjet.closed_loop import PrintRun
+from inkjet.grid import Grid
 
 LABELS = {"ol": "open loop", "cmpc": "CMPC", "dmpc": "DMPC"}
 

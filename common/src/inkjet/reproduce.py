@@ -63,7 +63,7 @@ def _run_cell(job_data: dict, results: multiprocessing.Queue) -> None:
                      "mean_seconds": sum(r["seconds"] for r in layers) / len(layers),
                      "mean_iterations": sum(r["iterations"] for r in layers) / len(layers),
                      "status": "done"})
-    except Exception as err:  # noqa: BLE001 - reported in the table, not raised
+    except Exception as err:
         results.put({"status": f"failed: {err}"})
 
 
