@@ -1,0 +1,46 @@
+"""Shared helpers of the benchmarks: the default job at a size, and a run under a time budget."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import platform
+import queue
+from collections.abc import Callable
+from datetime import date
+from typing import Any
+
+from inkjet.config import JobConfig, parse_job
+
+NODES_PER_REGION_SIDE = 20
+
+
+def job_at(size: int, horizon: int = 5, **controller: Any) -> JobConfig:
+    """The paper's T-shape job on size × size nodes, about 20 × 20 nodes per DMPC region."""
+    side = max(1, round(size / NODES_PER_REGION_SIDE))
+    return parse_job({"grid": {"nx": size, "ny": size},
+                      "controller": {"horizon": horizon, "regions": [side, side], **controller}})
+
+
+def machine_line() -> str:
+    return (f"{date.today().isoformat()}, {platform.node()} ({platform.machine()}, "
+            f"{os.cpu_count()} cores), Python {platform.python_version()}")
+
+
+def _child(function: Callable[..., Any], args: tuple, results: multiprocessing.Queue) -> None:
+    results.put(function(*args))
+
+
+def within_budget(function: Callable[..., Any], args: tuple, seconds: float) -> Any | None:
+    """``function(*args)`` in a spawned process; None if it takes longer than ``seconds``."""
+    context = multiprocessing.get_context("spawn")
+    results: multiprocessing.Queue = context.Queue()
+    process = context.Process(target=_child, args=(function, args, results))
+    process.start()
+    try:
+        return results.get(timeout=seconds)
+    except queue.Empty:
+        process.terminate()
+        return None
+    finally:
+        process.join()
