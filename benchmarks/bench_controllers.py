@@ -47,9 +47,17 @@ def osqp_solve(size: int, horizon: int) -> tuple[float, float]:
     start = time.perf_counter()
     constraints = sp.vstack([p.F, sp.identity(p.n_variables)], format="csc")
     solver = osqp.OSQP()
-    solver.setup(sp.diags(2.0 * p.h_diag, format="csc"), data.c, constraints,
-                 np.concatenate([data.z, p.lower]), np.concatenate([data.z, p.upper]),
-                 eps_abs=1e-6, eps_rel=1e-6, max_iter=20000, verbose=False)
+    solver.setup(
+        sp.diags(2.0 * p.h_diag, format="csc"),
+        data.c,
+        constraints,
+        np.concatenate([data.z, p.lower]),
+        np.concatenate([data.z, p.upper]),
+        eps_abs=1e-6,
+        eps_rel=1e-6,
+        max_iter=20000,
+        verbose=False,
+    )
     x = solver.solve().x
     return time.perf_counter() - start, true_cost(model, x, data)
 
@@ -84,12 +92,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[40, 60, 80, 100])
     parser.add_argument("--horizon", type=int, default=5)
-    parser.add_argument("--budget", type=float, default=300.0,
-                        help="seconds allowed for one centralized solve (piqp or OSQP)")
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=300.0,
+        help="seconds allowed for one centralized solve (piqp or OSQP)",
+    )
     args = parser.parse_args()
     print(f"controllers, N = {args.horizon}, {machine_line()}")
-    print(f"{'size':>6} {'DMPC med s':>10} {'iters':>9} {'µs/node':>8} "
-          f"{'piqp s':>9} {'OSQP s':>9} {'piqp/DMPC':>9} {'OSQP/DMPC':>9} {'rel gap':>9}")
+    print(
+        f"{'size':>6} {'DMPC med s':>10} {'iters':>9} {'µs/node':>8} "
+        f"{'piqp s':>9} {'OSQP s':>9} {'piqp/DMPC':>9} {'OSQP/DMPC':>9} {'rel gap':>9}"
+    )
     per_node = {}
     for size in args.sizes:
         seconds, iterations, dmpc_objective = dmpc_closed_loop(size, args.horizon)
@@ -105,17 +119,24 @@ def main() -> None:
             return f"{result[0] / seconds[0]:9.1f}" if result else f"{'-':>9}"
 
         gap = (abs(dmpc_objective - piqp[1]) / abs(piqp[1])) if piqp else float("nan")
-        print(f"{size:>4}² {median:10.3f} {min(iterations):>4}-{max(iterations):<4} "
-              f"{per_node[size] * 1e6:8.1f} {show(piqp)} {show(osqp)} {ratio(piqp)} "
-              f"{ratio(osqp)} {gap:9.1e}", flush=True)
+        print(
+            f"{size:>4}² {median:10.3f} {min(iterations):>4}-{max(iterations):<4} "
+            f"{per_node[size] * 1e6:8.1f} {show(piqp)} {show(osqp)} {ratio(piqp)} "
+            f"{ratio(osqp)} {gap:9.1e}",
+            flush=True,
+        )
     first, last = args.sizes[0], args.sizes[-1]
     growth = per_node[last] / per_node[first]
-    print(f"time per node grows {growth:.2f}× from {first}² to {last}² "
-          f"({'linear or better' if growth <= 1.25 else 'faster than linear'})")
+    print(
+        f"time per node grows {growth:.2f}× from {first}² to {last}² "
+        f"({'linear or better' if growth <= 1.25 else 'faster than linear'})"
+    )
     if last == 100:
         verdict = "meets" if per_node[100] * 1e4 <= DMPC_TARGET_SECONDS else "MISSES"
-        print(f"DMPC 100×100 median {per_node[100] * 1e4:.2f} s/layer: {verdict} the "
-              f"≤ {DMPC_TARGET_SECONDS:g} s target")
+        print(
+            f"DMPC 100×100 median {per_node[100] * 1e4:.2f} s/layer: {verdict} the "
+            f"≤ {DMPC_TARGET_SECONDS:g} s target"
+        )
     print("ratios compare the first layer's solve (cold DMPC prices) with one centralized solve")
 
 

@@ -28,8 +28,10 @@ def main() -> None:
             times.append(time.perf_counter() - start)
         n = model.grid.n
         median = statistics.median(times)
-        print(f"{size:>4}²    {median:9.2f} {model.lifted.A.nnz / n:10.1f} "
-              f"{model.lifted.B.nnz / n:10.1f}")
+        print(
+            f"{size:>4}²    {median:9.2f} {model.lifted.A.nnz / n:10.1f} "
+            f"{model.lifted.B.nnz / n:10.1f}"
+        )
     verdict = "meets" if median <= TARGET_SECONDS else "MISSES"
     print(f"100×100 build {median:.2f} s: {verdict} the ≤ {TARGET_SECONDS:g} s target")
 

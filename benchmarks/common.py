@@ -18,13 +18,19 @@ NODES_PER_REGION_SIDE = 20
 def job_at(size: int, horizon: int = 5, **controller: Any) -> JobConfig:
     """The paper's T-shape job on size × size nodes, about 20 × 20 nodes per DMPC region."""
     side = max(1, round(size / NODES_PER_REGION_SIDE))
-    return parse_job({"grid": {"nx": size, "ny": size},
-                      "controller": {"horizon": horizon, "regions": [side, side], **controller}})
+    return parse_job(
+        {
+            "grid": {"nx": size, "ny": size},
+            "controller": {"horizon": horizon, "regions": [side, side], **controller},
+        }
+    )
 
 
 def machine_line() -> str:
-    return (f"{date.today().isoformat()}, {platform.node()} ({platform.machine()}, "
-            f"{os.cpu_count()} cores), Python {platform.python_version()}")
+    return (
+        f"{date.today().isoformat()}, {platform.node()} ({platform.machine()}, "
+        f"{os.cpu_count()} cores), Python {platform.python_version()}"
+    )
 
 
 def _child(function: Callable[..., Any], args: tuple, results: multiprocessing.Queue) -> None:

@@ -13,16 +13,20 @@ from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig, parse_job
 from inkjet.results import read_layer, write_results
 
-SMALL = {"grid": {"nx": 20, "ny": 20}, "part": {"layers": 3},
-         "controller": {"horizon": 2, "regions": [2, 2]}}
+SMALL = {
+    "grid": {"nx": 20, "ny": 20},
+    "part": {"layers": 3},
+    "controller": {"horizon": 2, "regions": [2, 2]},
+}
 
 
 @pytest.fixture(scope="module")
 def small_runs() -> dict:
     runs = {}
     for kind in ("cmpc", "dmpc"):
-        job = parse_job({**SMALL, "controller": {**SMALL["controller"], "kind": kind,
-                                                  "tolerance": 1e-6}})
+        job = parse_job(
+            {**SMALL, "controller": {**SMALL["controller"], "kind": kind, "tolerance": 1e-6}}
+        )
         runs.update(run_job(job))
     return runs
 
@@ -66,7 +70,8 @@ def test_results_directory(small_runs: dict, tmp_path: Path) -> None:
     assert (tmp_path / "final_profile.png").stat().st_size > 10_000
     stored = json.loads((tmp_path / "metrics.json").read_text())
     assert stored["dmpc"]["tracking_error_l2_mm"] == pytest.approx(
-        small_runs["dmpc"].tracking_error())
+        small_runs["dmpc"].tracking_error()
+    )
     assert metrics["dmpc"]["improvement_over_ol"] > 0
     record = read_layer(tmp_path, "dmpc", 2)
     np.testing.assert_array_equal(record.pattern, small_runs["dmpc"].layers[2].pattern)
@@ -76,19 +81,23 @@ def test_results_directory(small_runs: dict, tmp_path: Path) -> None:
 def test_cli_print_writes_results(tmp_path: Path) -> None:
     job_file = tmp_path / "job.yaml"
     job_file.write_text(json.dumps(SMALL))
-    result = CliRunner().invoke(app, ["print", str(job_file), "--out", str(tmp_path / "out"),
-                                      "--layers", "2"])
+    result = CliRunner().invoke(
+        app, ["print", str(job_file), "--out", str(tmp_path / "out"), "--layers", "2"]
+    )
     assert result.exit_code == 0, result.output
     assert (tmp_path / "out" / "dmpc" / "layer_001.npz").exists()
     assert "below open loop" in result.output
 
 
-@pytest.mark.parametrize(("args", "message"), [
-    (["print", "--nx", "1"], "grid.nx: Input should be greater than or equal to 2"),
-    (["print", "--shape", "missing.png"], "part.shape: no mask file at missing.png"),
-    (["validate", "nowhere.yaml"], "cannot read it"),
-    (["reproduce", "--size", "1"], "--size must be ≥ 2"),
-])
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["print", "--nx", "1"], "grid.nx: Input should be greater than or equal to 2"),
+        (["print", "--shape", "missing.png"], "part.shape: no mask file at missing.png"),
+        (["validate", "nowhere.yaml"], "cannot read it"),
+        (["reproduce", "--size", "1"], "--size must be ≥ 2"),
+    ],
+)
 def test_cli_bad_input_is_a_message_not_a_traceback(args: list[str], message: str) -> None:
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2

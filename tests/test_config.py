@@ -40,15 +40,17 @@ def test_bad_values_are_named(data: dict, expected: str) -> None:
 
 def test_every_problem_is_reported_at_once() -> None:
     message = error_of({"grid": {"nx": 0, "ny": 0}, "part": {"layers": 0}})
-    assert {"grid.nx", "grid.ny", "part.layers"} <= {line.split(":")[0] for line in
-                                                      message.splitlines()}
+    assert {"grid.nx", "grid.ny", "part.layers"} <= {
+        line.split(":")[0] for line in message.splitlines()
+    }
 
 
 def test_mask_must_match_grid(tmp_path: Path) -> None:
     mask = tmp_path / "part.png"
     image.imsave(mask, np.zeros((8, 12)), cmap="gray")
     assert "is 12 × 8 pixels but the grid is 10 × 10" in error_of(
-        {"grid": {"nx": 10, "ny": 10}, "part": {"shape": str(mask)}})
+        {"grid": {"nx": 10, "ny": 10}, "part": {"shape": str(mask)}}
+    )
     job = parse_job({"grid": {"nx": 12, "ny": 8}, "part": {"shape": str(mask)}})
     assert job.part.shape == str(mask)
 
@@ -74,6 +76,11 @@ def test_job_file_errors(tmp_path: Path) -> None:
 
 def test_default_job_is_the_papers_t_shape() -> None:
     job = JobConfig()
-    assert (job.grid.nx, job.grid.ny, job.part.layers, job.part.layer_height_mm) == (60, 60, 5, 0.03)
+    assert (job.grid.nx, job.grid.ny, job.part.layers, job.part.layer_height_mm) == (
+        60,
+        60,
+        5,
+        0.03,
+    )
     assert (job.controller.kind, job.controller.horizon, job.part.shape) == ("dmpc", 5, "t-shape")
     assert job.nominal_volume_pl == pytest.approx(0.03 * 0.125**2 / 1e-6)

@@ -27,8 +27,9 @@ def centroid(stencils: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (stencils.sum(axis=1) @ r) / mass, (stencils.sum(axis=2) @ r) / mass
 
 
-def gaussian_profile(sigma_mm: float, pitch: float, size: int, centre: tuple[float, float],
-                     peak: float = 0.02) -> np.ndarray:
+def gaussian_profile(
+    sigma_mm: float, pitch: float, size: int, centre: tuple[float, float], peak: float = 0.02
+) -> np.ndarray:
     """A sampled Gaussian bump (mm) as a measured profile would look, centre in mm."""
     pos = np.arange(size) * pitch
     gx = np.exp(-0.5 * ((pos - centre[0]) / sigma_mm) ** 2)
@@ -119,8 +120,9 @@ def test_shifted_gaussians_move_their_centroid() -> None:
     lib = synthetic(count=20)
     idx = np.arange(20)
     shifts = np.random.default_rng(3).uniform(-0.5, 0.5, (20, 2))
-    np.testing.assert_allclose(lib.shifted_stencils(idx, np.zeros((20, 2))), lib.stencils,
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        lib.shifted_stencils(idx, np.zeros((20, 2))), lib.stencils, atol=1e-15
+    )
     moved = lib.shifted_stencils(idx, shifts)
     assert moved.shape == (20, 5, 5)
     for m in (0, 7, 13):
@@ -158,8 +160,9 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     assert path.is_file()
     back = DropletLibrary.load(path, grid_pitch=PITCH, stencil_radius=2)
     np.testing.assert_allclose(back.stencils, lib.stencils, atol=1e-12)
-    np.testing.assert_allclose(back.volume_factors, lib.volume_factors / lib.mean_volume_factor(),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        back.volume_factors, lib.volume_factors / lib.mean_volume_factor(), rtol=1e-12
+    )
     assert back.volume_factors.mean() == pytest.approx(1.0)
     assert back.nominal_volume_pl == pytest.approx(80.0 * lib.mean_volume_factor())
     assert back.pitch_mm == PITCH
@@ -176,10 +179,12 @@ def test_saving_a_synthetic_library_needs_its_scale(tmp_path: Path) -> None:
 def test_load_resamples_fine_profiles_onto_the_grid(tmp_path: Path) -> None:
     fine = PITCH / 10
     sigma_mm = 0.45 * PITCH
-    heights = np.stack([
-        gaussian_profile(sigma_mm, fine, 61, (0.31, 0.42)),
-        2 * gaussian_profile(sigma_mm, fine, 61, (0.40, 0.37)),
-    ])
+    heights = np.stack(
+        [
+            gaussian_profile(sigma_mm, fine, 61, (0.31, 0.42)),
+            2 * gaussian_profile(sigma_mm, fine, 61, (0.40, 0.37)),
+        ]
+    )
     path = write(tmp_path / "measured.npz", heights=heights, pitch_mm=fine)
     lib = DropletLibrary.load(path, grid_pitch=PITCH, stencil_radius=2)
     volumes = heights.sum(axis=(1, 2)) * fine**2

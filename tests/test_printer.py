@@ -22,8 +22,14 @@ def library(seed: int = 0, **kwargs) -> DropletLibrary:
     return DropletLibrary.synthetic(DropletLibraryConfig(**kwargs), np.random.default_rng(seed))
 
 
-def printer(lib: DropletLibrary | None = None, *, sigma: float = 0.25, seed: int = 11,
-            factor: float = 1.2, grid: Grid = GRID) -> Printer:
+def printer(
+    lib: DropletLibrary | None = None,
+    *,
+    sigma: float = 0.25,
+    seed: int = 11,
+    factor: float = 1.2,
+    grid: Grid = GRID,
+) -> Printer:
     path = printing_path("serpentine", grid)
     return Printer(grid, path, K, 1, lib or library(), sigma, seed, flowability_factor=factor)
 
@@ -52,10 +58,12 @@ def test_layer_result_does_not_depend_on_the_command_pattern() -> None:
     mask = rng.random(GRID.n) < 0.5
     ua, ub = volumes(1) * mask, volumes(2) * ~mask
     both = p.print_layer(zero, ua + ub, 2)
-    np.testing.assert_allclose(both, p.print_layer(zero, ua, 2) + p.print_layer(zero, ub, 2),
-                               rtol=1e-12, atol=1e-18)
-    np.testing.assert_allclose(p.print_layer(zero, 3 * ua, 2), 3 * p.print_layer(zero, ua, 2),
-                               rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(
+        both, p.print_layer(zero, ua, 2) + p.print_layer(zero, ub, 2), rtol=1e-12, atol=1e-18
+    )
+    np.testing.assert_allclose(
+        p.print_layer(zero, 3 * ua, 2), 3 * p.print_layer(zero, ua, 2), rtol=1e-12, atol=1e-18
+    )
     np.testing.assert_array_equal(printer().print_layer(zero, ua + ub, 2), both)
     assert not np.allclose(p.print_layer(zero, ua + ub, 1), both)
 
@@ -140,7 +148,14 @@ def test_config() -> None:
         PrinterConfig(flowability_factor=0.0)
     with pytest.raises(ValidationError, match="extra"):
         PrinterConfig(seed=3)
-    p = Printer.from_config(PrinterConfig(flowability_factor=1.5), grid=GRID, path=PATH,
-                            flowability=K, flow_radius=1, library=library(count=3),
-                            placement_sigma=0.1, seed=2)
+    p = Printer.from_config(
+        PrinterConfig(flowability_factor=1.5),
+        grid=GRID,
+        path=PATH,
+        flowability=K,
+        flow_radius=1,
+        library=library(count=3),
+        placement_sigma=0.1,
+        seed=2,
+    )
     np.testing.assert_allclose(p.flow.flowability, K * 1.5)

@@ -151,8 +151,12 @@ def test_bad_inputs_and_config() -> None:
         scanner().scan(np.zeros(5), 0)
     with pytest.raises(ValueError, match="layer"):
         scanner().scan(np.zeros(GRID.n), -1)
-    for field, value in [("dropout_probability", 1.0), ("noise_sigma_um", -1.0),
-                         ("profile_spacing_mm", 0.0), ("points_per_profile", 0)]:
+    for field, value in [
+        ("dropout_probability", 1.0),
+        ("noise_sigma_um", -1.0),
+        ("profile_spacing_mm", 0.0),
+        ("points_per_profile", 0),
+    ]:
         with pytest.raises(ValidationError, match=field):
             ScannerConfig(**{field: value})
     with pytest.raises(ValidationError, match="extra"):

@@ -87,10 +87,24 @@ def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -
     stencil = library.mean_stencil() * library.mean_volume_factor()
     lifted = lift(flow, place(grid, path, stencil), job.model.lift_tolerance)
     c = job.controller
-    problem = MPCProblem(lifted, c.horizon, Weights(c.q, c.p, c.r), c.v_min_pl, c.v_max_pl,
-                         job.nominal_volume_pl, job.part.layer_height_mm)
-    return ControlModel(job=job, grid=grid, path=path, mask=part_mask(job.part.shape, grid),
-                        lifted=lifted, problem=problem, regions=partition(grid, *c.regions))
+    problem = MPCProblem(
+        lifted,
+        c.horizon,
+        Weights(c.q, c.p, c.r),
+        c.v_min_pl,
+        c.v_max_pl,
+        job.nominal_volume_pl,
+        job.part.layer_height_mm,
+    )
+    return ControlModel(
+        job=job,
+        grid=grid,
+        path=path,
+        mask=part_mask(job.part.shape, grid),
+        lifted=lifted,
+        problem=problem,
+        regions=partition(grid, *c.regions),
+    )
 
 
 @dataclass
@@ -106,12 +120,20 @@ class Plant:
         grid = job_grid(job)
         lib_config = job.plant.library
         printer = Printer.from_config(
-            job.plant.printer, grid=grid, path=printing_path(job.model.path, grid),
-            flowability=job.model.flowability, flow_radius=job.model.flow_radius,
-            library=library or build_library(job), placement_sigma=lib_config.placement_sigma,
-            seed=job.seed)
-        return cls(printer=printer, scanner=Scanner(grid, job.plant.scanner, job.seed),
-                   heights=np.zeros(grid.n))
+            job.plant.printer,
+            grid=grid,
+            path=printing_path(job.model.path, grid),
+            flowability=job.model.flowability,
+            flow_radius=job.model.flow_radius,
+            library=library or build_library(job),
+            placement_sigma=lib_config.placement_sigma,
+            seed=job.seed,
+        )
+        return cls(
+            printer=printer,
+            scanner=Scanner(grid, job.plant.scanner, job.seed),
+            heights=np.zeros(grid.n),
+        )
 
     def print_layer(self, pattern: np.ndarray, layer: int) -> np.ndarray:
         """Print layer ``layer`` with droplet volumes ``pattern`` (pL by node); return the scan."""

@@ -12,8 +12,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from inkjet.config import ConfigError, ControllerKind, JobConfig, dump_job, load_job, parse_job
 
-app = typer.Typer(help="Closed-loop ink-jet 3D printing by distributed model predictive control.",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
+app = typer.Typer(
+    help="Closed-loop ink-jet 3D printing by distributed model predictive control.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
 console = Console(stderr=True)
 
 USER_ERRORS = (ConfigError, ValueError, OSError)
@@ -40,31 +43,53 @@ def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobC
 
 
 def layer_progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
 
 
 @app.command("print")
 def print_command(
-    job_file: Annotated[Path | None, typer.Argument(
-        help="Job YAML file; without it the default job: the paper's T-shape on 60×60, "
-             "5 layers of 0.03 mm, N = 5, DMPC.")] = None,
-    out: Annotated[Path, typer.Option(help="Directory for height maps, droplet patterns, "
-                                           "metrics.json and final_profile.png.")] = Path(
-        "results/print"),
-    controller: Annotated[ControllerKind | None, typer.Option(
-        help="Override controller.kind: ol, cmpc or dmpc.")] = None,
-    shape: Annotated[str | None, typer.Option(
-        help="Override part.shape: 't-shape', 'square' or a PNG mask path (one pixel per "
-             "node, dark = print).")] = None,
+    job_file: Annotated[
+        Path | None,
+        typer.Argument(
+            help="Job YAML file; without it the default job: the paper's T-shape on 60×60, "
+            "5 layers of 0.03 mm, N = 5, DMPC."
+        ),
+    ] = None,
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Directory for height maps, droplet patterns, metrics.json and final_profile.png."
+        ),
+    ] = Path("results/print"),
+    controller: Annotated[
+        ControllerKind | None, typer.Option(help="Override controller.kind: ol, cmpc or dmpc.")
+    ] = None,
+    shape: Annotated[
+        str | None,
+        typer.Option(
+            help="Override part.shape: 't-shape', 'square' or a PNG mask path (one pixel per "
+            "node, dark = print)."
+        ),
+    ] = None,
     nx: Annotated[int | None, typer.Option(help="Override grid.nx (nodes along x).")] = None,
     ny: Annotated[int | None, typer.Option(help="Override grid.ny (nodes along y).")] = None,
     layers: Annotated[int | None, typer.Option(help="Override part.layers.")] = None,
     horizon: Annotated[int | None, typer.Option(help="Override controller.horizon N.")] = None,
     seed: Annotated[int | None, typer.Option(help="Override the job's random seed.")] = None,
-    compare_open_loop: Annotated[bool | None, typer.Option(
-        "--compare-open-loop/--no-compare-open-loop",
-        help="Also print open loop on the same printer draws (default: yes).")] = None,
+    compare_open_loop: Annotated[
+        bool | None,
+        typer.Option(
+            "--compare-open-loop/--no-compare-open-loop",
+            help="Also print open loop on the same printer draws (default: yes).",
+        ),
+    ] = None,
 ) -> None:
     """Print a part closed loop in this process and write the results to OUT."""
     from inkjet.assembly import job_grid
@@ -72,22 +97,32 @@ def print_command(
     from inkjet.results import write_results
 
     try:
-        job = job_with_overrides(job_file, {
-            "controller.kind": controller, "part.shape": shape, "grid.nx": nx, "grid.ny": ny,
-            "part.layers": layers, "controller.horizon": horizon, "seed": seed,
-            "compare_open_loop": compare_open_loop})
+        job = job_with_overrides(
+            job_file,
+            {
+                "controller.kind": controller,
+                "part.shape": shape,
+                "grid.nx": nx,
+                "grid.ny": ny,
+                "part.layers": layers,
+                "controller.horizon": horizon,
+                "seed": seed,
+                "compare_open_loop": compare_open_loop,
+            },
+        )
     except USER_ERRORS as err:
         raise fail(str(err)) from None
-    console.print(f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
-                  f"layers, {job.controller.kind.upper()} N={job.controller.horizon}")
+    console.print(
+        f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
+        f"layers, {job.controller.kind.upper()} N={job.controller.horizon}"
+    )
     with layer_progress() as progress:
         tasks: dict[str, Any] = {}
 
         def on_layer(kind: str, record: Any) -> None:
             if kind not in tasks:
                 tasks[kind] = progress.add_task(kind.upper(), total=job.part.layers, status="")
-            status = (f"{record.seconds:.2f} s/layer, {record.iterations} it"
-                      if kind != "ol" else "")
+            status = f"{record.seconds:.2f} s/layer, {record.iterations} it" if kind != "ol" else ""
             progress.update(tasks[kind], advance=1, status=status)
 
         progress.console.print("building the lifted model …")
@@ -111,8 +146,10 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
         job = load_job(job_file)
     except ConfigError as err:
         raise fail(f"{job_file} is not a valid job:\n{err}") from None
-    console.print(f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "
-                  f"{job.part.layers} layers, {job.controller.kind})")
+    console.print(
+        f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "
+        f"{job.part.layers} layers, {job.controller.kind})"
+    )
 
 
 @app.command("example-job")
@@ -123,26 +160,42 @@ def example_job() -> None:
 
 @app.command()
 def reproduce(
-    out: Annotated[Path, typer.Option(help="Directory for tables.md, cells.json and "
-                                           "timing.png.")] = Path("results/reproduction"),
-    quick: Annotated[bool, typer.Option(
-        help="A subset (sizes 40 and 60) that finishes within about 10 minutes.")] = False,
-    sizes: Annotated[list[int] | None, typer.Option(
-        "--size", help="Grid size n (n × n); repeat for several. Default 40 50 60 80 100.")] = None,
-    horizons: Annotated[list[int] | None, typer.Option(
-        "--horizon", help="Prediction horizon N; repeat for several. Default 1 3 5.")] = None,
-    budget: Annotated[float | None, typer.Option(
-        help="Seconds a single table cell (one controller, size and horizon, all layers) may "
-             "take; a cell over budget is stopped and marked instead of hanging. Default 600, "
-             "or 60 with --quick.")] = None,
+    out: Annotated[
+        Path, typer.Option(help="Directory for tables.md, cells.json and timing.png.")
+    ] = Path("results/reproduction"),
+    quick: Annotated[
+        bool, typer.Option(help="A subset (sizes 40 and 60) that finishes within about 10 minutes.")
+    ] = False,
+    sizes: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--size", help="Grid size n (n × n); repeat for several. Default 40 50 60 80 100."
+        ),
+    ] = None,
+    horizons: Annotated[
+        list[int] | None,
+        typer.Option("--horizon", help="Prediction horizon N; repeat for several. Default 1 3 5."),
+    ] = None,
+    budget: Annotated[
+        float | None,
+        typer.Option(
+            help="Seconds a single table cell (one controller, size and horizon, all layers) may "
+            "take; a cell over budget is stopped and marked instead of hanging. Default 600, "
+            "or 60 with --quick."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the printer and scanner draws.")] = 0,
 ) -> None:
     """Reproduce the paper's Tables I and II (tracking and time) and a Fig. 7 timing plot."""
     from inkjet.reproduce import QUICK, Reproduction
 
     base = QUICK if quick else Reproduction()
-    plan = Reproduction(sizes=sizes or base.sizes, horizons=horizons or base.horizons,
-                        budget_seconds=budget or base.budget_seconds, seed=seed)
+    plan = Reproduction(
+        sizes=sizes or base.sizes,
+        horizons=horizons or base.horizons,
+        budget_seconds=budget or base.budget_seconds,
+        seed=seed,
+    )
     try:
         plan.check()
     except ValueError as err:

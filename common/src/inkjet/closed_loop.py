@@ -51,16 +51,24 @@ class PrintRun:
             "max_abs_error_mm": float(np.abs(error).max()),
             "median_layer_seconds": float(np.median(seconds)),
             "mean_layer_seconds": float(np.mean(seconds)),
-            "layers": [{"layer": r.layer, "seconds": r.seconds, "iterations": r.iterations,
-                        "converged": r.converged} for r in self.layers],
+            "layers": [
+                {
+                    "layer": r.layer,
+                    "seconds": r.seconds,
+                    "iterations": r.iterations,
+                    "converged": r.converged,
+                }
+                for r in self.layers
+            ],
         }
 
 
 LayerCallback = Callable[[str, LayerRecord], None]
 
 
-def print_part(model: ControlModel, plant: Plant, kind: ControllerKind,
-               on_layer: LayerCallback | None = None) -> PrintRun:
+def print_part(
+    model: ControlModel, plant: Plant, kind: ControllerKind, on_layer: LayerCallback | None = None
+) -> PrintRun:
     """Print all layers of the job with controller ``kind`` on ``plant``."""
     controller = make_controller(kind, model)
     measured = plant.heights.copy()  # the substrate is flat and known before the first layer
@@ -68,8 +76,15 @@ def print_part(model: ControlModel, plant: Plant, kind: ControllerKind,
     for layer in range(model.job.part.layers):
         plan = controller.plan(measured, layer)
         measured = plant.print_layer(plan.pattern, layer)
-        record = LayerRecord(layer, plan.pattern, plant.heights.copy(), measured, plan.seconds,
-                             plan.iterations, plan.converged)
+        record = LayerRecord(
+            layer,
+            plan.pattern,
+            plant.heights.copy(),
+            measured,
+            plan.seconds,
+            plan.iterations,
+            plan.converged,
+        )
         records.append(record)
         if on_layer:
             on_layer(kind, record)
@@ -83,5 +98,4 @@ def run_job(job: JobConfig, on_layer: LayerCallback | None = None) -> dict[str, 
     kinds: list[ControllerKind] = [job.controller.kind]
     if job.compare_open_loop and job.controller.kind != "ol":
         kinds.insert(0, "ol")
-    return {kind: print_part(model, Plant.from_job(job, library), kind, on_layer)
-            for kind in kinds}
+    return {kind: print_part(model, Plant.from_job(job, library), kind, on_layer) for kind in kinds}

@@ -43,11 +43,13 @@ class ModelConfig(_Section):
     """The controller's height model (paper §III)."""
 
     flowability: float = Field(0.1, gt=0, description="K on every link; stable range K ≤ 0.25")
-    flow_radius: int = Field(1, ge=0, le=10, description="links within this many nodes of the "
-                             "nozzle flow at a time step")
+    flow_radius: int = Field(
+        1, ge=0, le=10, description="links within this many nodes of the nozzle flow at a time step"
+    )
     path: str = Field("raster", description=f"printing path, one of {sorted(PATHS)}")
-    lift_tolerance: float = Field(1e-5, ge=0, lt=1, description="relative truncation of the "
-                                  "lifted 𝒜, ℬ columns")
+    lift_tolerance: float = Field(
+        1e-5, ge=0, lt=1, description="relative truncation of the lifted 𝒜, ℬ columns"
+    )
 
     @model_validator(mode="after")
     def _path_known(self) -> ModelConfig:
@@ -59,8 +61,11 @@ class ModelConfig(_Section):
 class PartConfig(_Section):
     """What to print: a footprint shape, how many layers and how thick each is."""
 
-    shape: str = Field("t-shape", description="'t-shape', 'square' or the path of a PNG mask "
-                       "with one pixel per node (dark = print)")
+    shape: str = Field(
+        "t-shape",
+        description="'t-shape', 'square' or the path of a PNG mask "
+        "with one pixel per node (dark = print)",
+    )
     layers: int = Field(5, ge=1, le=10_000)
     layer_height_mm: float = Field(0.03, gt=0, le=10)
 
@@ -76,7 +81,8 @@ class ControllerConfig(_Section):
     v_min_pl: float = Field(0.0, ge=0, description="smallest droplet volume (pL)")
     v_max_pl: float = Field(937.5, gt=0, description="largest droplet volume (pL)")
     nominal_volume_pl: float | None = Field(
-        None, gt=0, description="open-loop droplet volume; default: one layer height per cell")
+        None, gt=0, description="open-loop droplet volume; default: one layer height per cell"
+    )
     regions: tuple[int, int] = Field((3, 3), description="DMPC partition px × py")
     tolerance: float = Field(1e-4, gt=0, lt=1, description="DMPC stop: relative price change Λ")
     max_iterations: int = Field(500, ge=1, le=100_000, description="DMPC s_max")
@@ -85,8 +91,9 @@ class ControllerConfig(_Section):
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:
         if self.v_min_pl > self.v_max_pl:
-            raise ValueError(f"v_min_pl ({self.v_min_pl}) must not exceed v_max_pl "
-                             f"({self.v_max_pl})")
+            raise ValueError(
+                f"v_min_pl ({self.v_min_pl}) must not exceed v_max_pl ({self.v_max_pl})"
+            )
         if min(self.regions) < 1:
             raise ValueError(f"regions must be at least 1 × 1, got {self.regions}")
         return self
@@ -105,8 +112,9 @@ class JobConfig(_Section):
 
     name: str = Field("t-shape", min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
     seed: int = Field(0, ge=0, lt=2**63)
-    compare_open_loop: bool = Field(True, description="also print open loop on the same "
-                                    "printer draws, for comparison")
+    compare_open_loop: bool = Field(
+        True, description="also print open loop on the same printer draws, for comparison"
+    )
     grid: GridConfig = GridConfig()
     model: ModelConfig = ModelConfig()
     part: PartConfig = PartConfig()
@@ -118,20 +126,27 @@ class JobConfig(_Section):
         nx, ny = self.grid.nx, self.grid.ny
         px, py = self.controller.regions
         if px * py > nx * ny:
-            raise ValueError(f"controller.regions {px} × {py} asks for more regions than the "
-                             f"{nx * ny} nodes of the grid")
+            raise ValueError(
+                f"controller.regions {px} × {py} asks for more regions than the "
+                f"{nx * ny} nodes of the grid"
+            )
         if px > nx or py > ny:
-            raise ValueError(f"controller.regions {px} × {py} does not fit the {nx} × {ny} grid: "
-                             f"at most {nx} across and {ny} down")
+            raise ValueError(
+                f"controller.regions {px} × {py} does not fit the {nx} × {ny} grid: "
+                f"at most {nx} across and {ny} down"
+            )
         limit = stable_flowability(nx, ny)
         k = self.model.flowability
         if k > limit:
-            raise ValueError(f"model.flowability {k:g} is outside the stable range 0 < K ≤ "
-                             f"{limit:g}")
+            raise ValueError(
+                f"model.flowability {k:g} is outside the stable range 0 < K ≤ {limit:g}"
+            )
         plant_k = k * self.plant.printer.flowability_factor
         if plant_k > limit:
-            raise ValueError(f"plant.printer.flowability_factor makes the printer's K "
-                             f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}")
+            raise ValueError(
+                f"plant.printer.flowability_factor makes the printer's K "
+                f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}"
+            )
         if self.part.shape not in BUILTIN_SHAPES:
             from inkjet.parts import load_mask  # reads the file: a missing mask fails here
 
@@ -196,4 +211,3 @@ def load_job(path: str | Path) -> JobConfig:
 def dump_job(job: JobConfig) -> str:
     """The job as YAML, every setting spelled out (for results and as a template)."""
     return yaml.safe_dump(job.model_dump(mode="json"), sort_keys=False)
-

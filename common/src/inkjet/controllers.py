@@ -58,8 +58,9 @@ class Distributed:
 
     def __post_init__(self) -> None:
         c = self.model.job.controller
-        self.mpc = DistributedMPC(self.model.problem, self.model.regions, c.tolerance,
-                                  c.max_iterations, c.local_solver)
+        self.mpc = DistributedMPC(
+            self.model.problem, self.model.regions, c.tolerance, c.max_iterations, c.local_solver
+        )
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
         result = self.mpc.solve(self.model.layer_data(measured, layer))
@@ -67,7 +68,10 @@ class Distributed:
 
 
 CONTROLLERS: dict[str, type[OpenLoop] | type[Centralized] | type[Distributed]] = {
-    "ol": OpenLoop, "cmpc": Centralized, "dmpc": Distributed}
+    "ol": OpenLoop,
+    "cmpc": Centralized,
+    "dmpc": Distributed,
+}
 
 
 def make_controller(kind: ControllerKind, model: ControlModel) -> Controller:

@@ -18,7 +18,9 @@ PICOLITRE_MM3 = 1e-6
 """Droplet volumes are in picolitres; heights are in mm; 1 pL = 1e-6 mm³."""
 
 
-def gaussian_stencil(sigma: float, radius: int, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def gaussian_stencil(
+    sigma: float, radius: int, offset: tuple[float, float] = (0.0, 0.0)
+) -> np.ndarray:
     """A (2r+1)² stencil of a Gaussian spot of width ``sigma`` (in pitches), centred at ``offset``.
 
     Each cell gets the Gaussian's integral over the cell (via erf), so narrow spots stay exact.
@@ -60,7 +62,9 @@ def place(grid: Grid, centres: np.ndarray, stencils: np.ndarray) -> Footprints:
         stencils = np.broadcast_to(stencils, (m, *stencils.shape))
     size = stencils.shape[-1]
     radius = size // 2
-    dy, dx = np.meshgrid(np.arange(-radius, radius + 1), np.arange(-radius, radius + 1), indexing="ij")
+    dy, dx = np.meshgrid(
+        np.arange(-radius, radius + 1), np.arange(-radius, radius + 1), indexing="ij"
+    )
     cx, cy = grid.coords(centres)
     x = cx[:, None] + dx.ravel()[None, :]
     y = cy[:, None] + dy.ravel()[None, :]

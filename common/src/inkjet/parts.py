@@ -52,8 +52,10 @@ def load_mask(path: Path, nx: int, ny: int) -> np.ndarray:
     if pixels.ndim == 3:
         pixels = pixels[..., :3].mean(axis=2)
     if pixels.shape != (ny, nx):
-        raise MaskError(f"part.shape: mask {path} is {pixels.shape[1]} × {pixels.shape[0]} pixels "
-                        f"but the grid is {nx} × {ny} nodes; they must match")
+        raise MaskError(
+            f"part.shape: mask {path} is {pixels.shape[1]} × {pixels.shape[0]} pixels "
+            f"but the grid is {nx} × {ny} nodes; they must match"
+        )
     mask = pixels < 0.5
     if not mask.any():
         raise MaskError(f"part.shape: mask {path} has no dark pixel, so nothing would be printed")

@@ -51,8 +51,12 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     plt.close(fig)
 
 
-def timing_figure(sizes: Sequence[int], seconds: Mapping[str, Mapping[int, Sequence[float | None]]],
-                  horizons: Sequence[int], path: Path) -> None:
+def timing_figure(
+    sizes: Sequence[int],
+    seconds: Mapping[str, Mapping[int, Sequence[float | None]]],
+    horizons: Sequence[int],
+    path: Path,
+) -> None:
     """Per-layer solve time against grid size, one line per controller and horizon (Fig. 7).
 
     ``seconds[kind][N]`` lists a time per size, ``None`` where the cell did not finish.
@@ -61,8 +65,13 @@ def timing_figure(sizes: Sequence[int], seconds: Mapping[str, Mapping[int, Seque
     for kind, by_horizon in seconds.items():
         for horizon in horizons:
             values = [np.nan if v is None else v for v in by_horizon[horizon]]
-            ax.plot(sizes, values, marker="o", linestyle="-" if kind == "dmpc" else "--",
-                    label=f"{LABELS.get(kind, kind)} N={horizon}")
+            ax.plot(
+                sizes,
+                values,
+                marker="o",
+                linestyle="-" if kind == "dmpc" else "--",
+                label=f"{LABELS.get(kind, kind)} N={horizon}",
+            )
     ax.set_yscale("log")
     ax.set_xlabel("grid size n (n × n nodes)")
     ax.set_ylabel("mean solve time per layer (s)")

@@ -34,6 +34,12 @@ def partition(grid: Grid, px: int, py: int) -> list[Region]:
     for ys in y_cuts:
         for xs in x_cuts:
             nodes = grid.nodes_in_box(int(xs[0]), int(xs[-1]), int(ys[0]), int(ys[-1]))
-            regions.append(Region(len(regions), np.sort(nodes),
-                                  (int(xs[0]), int(xs[-1])), (int(ys[0]), int(ys[-1]))))
+            regions.append(
+                Region(
+                    len(regions),
+                    np.sort(nodes),
+                    (int(xs[0]), int(xs[-1])),
+                    (int(ys[0]), int(ys[-1])),
+                )
+            )
     return regions

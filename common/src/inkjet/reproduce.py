@@ -45,11 +45,15 @@ class Cell:
 
 def cell_job(size: int, kind: str, horizon: int | None, seed: int) -> JobConfig:
     side = max(1, round(size / NODES_PER_REGION_SIDE))
-    return JobConfig.model_validate({
-        "name": f"table-{kind}-{size}-{horizon}", "seed": seed, "compare_open_loop": False,
-        "grid": {"nx": size, "ny": size},
-        "controller": {"kind": kind, "horizon": horizon or 1, "regions": [side, side]},
-    })
+    return JobConfig.model_validate(
+        {
+            "name": f"table-{kind}-{size}-{horizon}",
+            "seed": seed,
+            "compare_open_loop": False,
+            "grid": {"nx": size, "ny": size},
+            "controller": {"kind": kind, "horizon": horizon or 1, "regions": [side, side]},
+        }
+    )
 
 
 def _run_cell(job_data: dict, results: multiprocessing.Queue) -> None:
@@ -59,10 +63,14 @@ def _run_cell(job_data: dict, results: multiprocessing.Queue) -> None:
     try:
         run = run_job(JobConfig.model_validate(job_data))[job_data["controller"]["kind"]]
         layers = run.metrics()["layers"]
-        results.put({"error_l2_mm": run.tracking_error(),
-                     "mean_seconds": sum(r["seconds"] for r in layers) / len(layers),
-                     "mean_iterations": sum(r["iterations"] for r in layers) / len(layers),
-                     "status": "done"})
+        results.put(
+            {
+                "error_l2_mm": run.tracking_error(),
+                "mean_seconds": sum(r["seconds"] for r in layers) / len(layers),
+                "mean_iterations": sum(r["iterations"] for r in layers) / len(layers),
+                "status": "done",
+            }
+        )
     except Exception as err:
         results.put({"status": f"failed: {err}"})
 
@@ -123,8 +131,13 @@ class Reproduction:
         tables = self.markdown(cells, time.perf_counter() - started)
         (out / "tables.md").write_text(tables)
         (out / "cells.json").write_text(json.dumps([asdict(c) for c in cells], indent=2))
-        times = {kind: {h: [self._find(cells, s, kind, h).mean_seconds for s in self.sizes]
-                        for h in self.horizons} for kind in ("cmpc", "dmpc")}
+        times = {
+            kind: {
+                h: [self._find(cells, s, kind, h).mean_seconds for s in self.sizes]
+                for h in self.horizons
+            }
+            for kind in ("cmpc", "dmpc")
+        }
         timing_figure(self.sizes, times, self.horizons, out / "timing.png")
         return tables
 
@@ -158,17 +171,27 @@ class Reproduction:
         ]
         for s in self.sizes:
             row = [self._value(self._find(cells, s, "ol", None), "error_l2_mm", 3)]
-            row += [self._value(self._find(cells, s, k, h), "error_l2_mm", 3)
-                    for k in ("cmpc", "dmpc") for h in hs]
+            row += [
+                self._value(self._find(cells, s, k, h), "error_l2_mm", 3)
+                for k in ("cmpc", "dmpc")
+                for h in hs
+            ]
             lines.append(f"| {s} | " + " | ".join(row) + " |")
         for title, attribute, digits in (
-                ("Table II — mean solve time per layer (s)", "mean_seconds", 2),
-                ("Iterations per layer (CMPC: interior-point, DMPC: price updates)",
-                 "mean_iterations", 1)):
+            ("Table II — mean solve time per layer (s)", "mean_seconds", 2),
+            (
+                "Iterations per layer (CMPC: interior-point, DMPC: price updates)",
+                "mean_iterations",
+                1,
+            ),
+        ):
             lines += ["", f"## {title}", "", f"| n | {head} |", "|---" * (1 + 2 * len(hs)) + "|"]
             for s in self.sizes:
-                row = [self._value(self._find(cells, s, k, h), attribute, digits)
-                       for k in ("cmpc", "dmpc") for h in hs]
+                row = [
+                    self._value(self._find(cells, s, k, h), attribute, digits)
+                    for k in ("cmpc", "dmpc")
+                    for h in hs
+                ]
                 lines.append(f"| {s} | " + " | ".join(row) + " |")
         return "\n".join(lines) + "\n"
 

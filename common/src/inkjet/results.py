@@ -39,23 +39,41 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     os.replace(temporary, path)
 
 
-def write_layer(directory: Path, controller: str, record: LayerRecord, reference: np.ndarray,
-                grid: Grid) -> Path:
+def write_layer(
+    directory: Path, controller: str, record: LayerRecord, reference: np.ndarray, grid: Grid
+) -> Path:
     """Store one completed layer."""
     path = layer_file(directory, controller, record.layer)
-    maps = {"heights": record.heights, "scan": record.scan, "pattern": record.pattern,
-            "reference": reference}
-    _atomic_write(path, lambda f: np.savez_compressed(
-        f, **{k: grid.to_map(v) for k, v in maps.items()},
-        seconds=record.seconds, iterations=record.iterations, converged=record.converged))
+    maps = {
+        "heights": record.heights,
+        "scan": record.scan,
+        "pattern": record.pattern,
+        "reference": reference,
+    }
+    _atomic_write(
+        path,
+        lambda f: np.savez_compressed(
+            f,
+            **{k: grid.to_map(v) for k, v in maps.items()},
+            seconds=record.seconds,
+            iterations=record.iterations,
+            converged=record.converged,
+        ),
+    )
     return path
 
 
 def read_layer(directory: Path, controller: str, layer: int) -> LayerRecord:
     with np.load(layer_file(directory, controller, layer)) as data:
-        return LayerRecord(layer, data["pattern"].ravel(), data["heights"].ravel(),
-                           data["scan"].ravel(), float(data["seconds"]), int(data["iterations"]),
-                           bool(data["converged"]))
+        return LayerRecord(
+            layer,
+            data["pattern"].ravel(),
+            data["heights"].ravel(),
+            data["scan"].ravel(),
+            float(data["seconds"]),
+            int(data["iterations"]),
+            bool(data["converged"]),
+        )
 
 
 def write_job(directory: Path, job: JobConfig) -> None:
@@ -69,13 +87,15 @@ def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, objec
         for kind, run in runs.items():
             if kind != "ol":
                 metrics[kind]["improvement_over_ol"] = 1.0 - run.tracking_error() / ol  # type: ignore[index]
-    _atomic_write(directory / "metrics.json",
-                  lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+    _atomic_write(
+        directory / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode())
+    )
     return metrics
 
 
-def write_results(directory: Path, job: JobConfig, runs: dict[str, PrintRun],
-                  grid: Grid) -> dict[str, object]:
+def write_results(
+    directory: Path, job: JobConfig, runs: dict[str, PrintRun], grid: Grid
+) -> dict[str, object]:
     """Write everything: job, every layer of every controller, metrics and the profile plot."""
     from inkjet.plots import final_profile_figure
 

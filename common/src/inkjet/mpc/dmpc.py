@@ -38,8 +38,12 @@ class PartialSums:
     price_sq: float  # ‖λ_j^s‖²
 
     def __add__(self, other: PartialSums) -> PartialSums:
-        return PartialSums(self.dg_dlam + other.dg_dlam, self.dg_dg + other.dg_dg,
-                           self.grad_sq + other.grad_sq, self.price_sq + other.price_sq)
+        return PartialSums(
+            self.dg_dlam + other.dg_dlam,
+            self.dg_dg + other.dg_dg,
+            self.grad_sq + other.grad_sq,
+            self.price_sq + other.price_sq,
+        )
 
     def as_array(self) -> np.ndarray:
         return np.array([self.dg_dlam, self.dg_dg, self.grad_sq, self.price_sq])
@@ -77,8 +81,9 @@ class RegionStep:
     _previous: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     @classmethod
-    def build(cls, problem: MPCProblem, region: Region,
-              solver: LocalSolver = "closed_form") -> RegionStep:
+    def build(
+        cls, problem: MPCProblem, region: Region, solver: LocalSolver = "closed_form"
+    ) -> RegionStep:
         n, big_n = problem.n, problem.horizon
         blocks = np.arange(2 * big_n)[:, None] * n
         columns = (blocks + region.nodes[None, :]).ravel()
@@ -87,12 +92,19 @@ class RegionStep:
         price_halo = np.unique(f_cols.indices)
         f_rows = sp.csr_matrix(problem.F[rows, :])
         primal_halo = np.unique(f_rows.indices)
-        return cls(region=region, columns=columns, rows=rows, price_halo=price_halo,
-                   primal_halo=primal_halo,
-                   f_columns_t=sp.csr_matrix(f_cols[price_halo, :].T),
-                   f_rows=sp.csr_matrix(f_rows[:, primal_halo]),
-                   h_diag=problem.h_diag[columns], lower=problem.lower[columns],
-                   upper=problem.upper[columns], solver=solver)
+        return cls(
+            region=region,
+            columns=columns,
+            rows=rows,
+            price_halo=price_halo,
+            primal_halo=primal_halo,
+            f_columns_t=sp.csr_matrix(f_cols[price_halo, :].T),
+            f_rows=sp.csr_matrix(f_rows[:, primal_halo]),
+            h_diag=problem.h_diag[columns],
+            lower=problem.lower[columns],
+            upper=problem.upper[columns],
+            solver=solver,
+        )
 
     def start_layer(self, data: LayerData) -> None:
         """Take this layer's z_j and c_j and forget the previous layer's iterates."""
@@ -106,8 +118,9 @@ class RegionStep:
         if self.solver == "closed_form":
             # H_j diagonal and a box: the minimiser is the clipped stationary point.
             return np.clip(-linear / (2.0 * self.h_diag), self.lower, self.upper)
-        return solve_box_qp(sp.diags(2.0 * self.h_diag, format="csc"), linear,
-                            self.lower, self.upper)
+        return solve_box_qp(
+            sp.diags(2.0 * self.h_diag, format="csc"), linear, self.lower, self.upper
+        )
 
     def gradient(self, halo_primal: np.ndarray) -> np.ndarray:
         """∇g_j = Σ_p F_jp x_p − z_j, region j's block of the dual gradient."""
@@ -131,8 +144,9 @@ class RegionStep:
         return col_norm, row_norm, float(self.h_diag.min())
 
 
-def solve_box_qp(hessian: sp.csc_matrix, linear: np.ndarray, lower: np.ndarray,
-                 upper: np.ndarray) -> np.ndarray:
+def solve_box_qp(
+    hessian: sp.csc_matrix, linear: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
     """min ½ xᵀ Hessian x + linearᵀ x over a box, by piqp (for non-diagonal local Hessians)."""
     solver = piqp.SparseSolver()
     solver.settings.verbose = False
@@ -168,8 +182,9 @@ class PriceStep:
         if not first and sums.dg_dg > 0 and sums.dg_dlam < 0:
             bb = -sums.dg_dlam / sums.dg_dg
             if np.isfinite(bb):
-                self.step = float(np.clip(bb, self.safe_step * self.min_factor,
-                                          self.safe_step * self.max_factor))
+                self.step = float(
+                    np.clip(bb, self.safe_step * self.min_factor, self.safe_step * self.max_factor)
+                )
         return self.step
 
     def converged(self, step: float, sums: PartialSums) -> bool:
@@ -200,8 +215,14 @@ class DMPCResult:
 class DistributedMPC:
     """Algorithm 1 over all regions in one process, prices warm-started layer to layer."""
 
-    def __init__(self, problem: MPCProblem, regions: list[Region], tolerance: float = 1e-4,
-                 max_iterations: int = 500, solver: LocalSolver = "closed_form") -> None:
+    def __init__(
+        self,
+        problem: MPCProblem,
+        regions: list[Region],
+        tolerance: float = 1e-4,
+        max_iterations: int = 500,
+        solver: LocalSolver = "closed_form",
+    ) -> None:
         self.problem = problem
         self.steps = [RegionStep.build(problem, r, solver) for r in regions]
         self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.steps])
@@ -234,7 +255,12 @@ class DistributedMPC:
                 converged = True
                 break
         self.prices = prices
-        return DMPCResult(x=x.copy(), u=np.clip(self.problem.first_input(x), self.problem.v_min,
-                                                self.problem.v_max),
-                          prices=prices.copy(), iterations=iteration, converged=converged,
-                          seconds=time.perf_counter() - start, residuals=residuals)
+        return DMPCResult(
+            x=x.copy(),
+            u=np.clip(self.problem.first_input(x), self.problem.v_min, self.problem.v_max),
+            prices=prices.copy(),
+            iterations=iteration,
+            converged=converged,
+            seconds=time.perf_counter() - start,
+            residuals=residuals,
+        )

@@ -50,8 +50,16 @@ class LayerData:
 class MPCProblem:
     """Eqs. (12)–(15) for a lifted model, horizon N and input box [v_min, v_max] (pL)."""
 
-    def __init__(self, lifted: LiftedModel, horizon: int, weights: Weights, v_min: float,
-                 v_max: float, v_nominal: float, layer_height: float) -> None:
+    def __init__(
+        self,
+        lifted: LiftedModel,
+        horizon: int,
+        weights: Weights,
+        v_min: float,
+        v_max: float,
+        v_nominal: float,
+        layer_height: float,
+    ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be ≥ 1, got {horizon}")
         if weights.q <= 0 or weights.p <= 0 or weights.r <= 0:
@@ -66,13 +74,19 @@ class MPCProblem:
         self.B = (lifted.B * (v_nominal / layer_height)).tocsr()
         n, big_n = self.n, horizon
         self.F = self._dynamics_matrix()
-        self.h_diag = np.concatenate([
-            np.full((big_n - 1) * n, weights.q), np.full(n, weights.p),
-            np.full(big_n * n, weights.r)])
-        self.lower = np.concatenate([np.full(big_n * n, -np.inf),
-                                     np.full(big_n * n, v_min / v_nominal)])
-        self.upper = np.concatenate([np.full(big_n * n, np.inf),
-                                     np.full(big_n * n, v_max / v_nominal)])
+        self.h_diag = np.concatenate(
+            [
+                np.full((big_n - 1) * n, weights.q),
+                np.full(n, weights.p),
+                np.full(big_n * n, weights.r),
+            ]
+        )
+        self.lower = np.concatenate(
+            [np.full(big_n * n, -np.inf), np.full(big_n * n, v_min / v_nominal)]
+        )
+        self.upper = np.concatenate(
+            [np.full(big_n * n, np.inf), np.full(big_n * n, v_max / v_nominal)]
+        )
 
     @property
     def n_variables(self) -> int:
@@ -105,9 +119,8 @@ class MPCProblem:
         z = np.empty(self.horizon * self.n)
         z[: self.n] = self.A @ (np.asarray(h, dtype=float) / ell) - r[1]
         for i in range(1, self.horizon):
-            z[i * self.n:(i + 1) * self.n] = self.A @ r[i] - r[i + 1]
-        c = np.concatenate([np.zeros(self.horizon * self.n),
-                            -2.0 * self.weights.r * u_bar.ravel()])
+            z[i * self.n : (i + 1) * self.n] = self.A @ r[i] - r[i + 1]
+        c = np.concatenate([np.zeros(self.horizon * self.n), -2.0 * self.weights.r * u_bar.ravel()])
         return LayerData(z=z, c=c, constant=self.weights.r * float(u_bar.ravel() @ u_bar.ravel()))
 
     def objective(self, x: np.ndarray, data: LayerData) -> float:
@@ -117,11 +130,13 @@ class MPCProblem:
     def states_from_inputs(self, inputs: np.ndarray, data: LayerData) -> np.ndarray:
         """The x whose tracking errors follow the model exactly from scaled inputs (N, n)."""
         x = np.empty(self.n_variables)
-        x[self.horizon * self.n:] = np.asarray(inputs).ravel()
+        x[self.horizon * self.n :] = np.asarray(inputs).ravel()
         e_prev = np.zeros(self.n)
         for i in range(self.horizon):
             u = x[self.u_index(i)]
-            e_prev = (self.A @ e_prev if i else 0.0) + self.B @ u + data.z[i * self.n:(i + 1) * self.n]
+            e_prev = (
+                (self.A @ e_prev if i else 0.0) + self.B @ u + data.z[i * self.n : (i + 1) * self.n]
+            )
             x[self.e_index(i + 1)] = e_prev
         return x
 
@@ -134,4 +149,4 @@ class MPCProblem:
         return x[self.u_index(0)] * self.v_nominal
 
     def inputs(self, x: np.ndarray) -> np.ndarray:
-        return x[self.horizon * self.n:].reshape(self.horizon, self.n)
+        return x[self.horizon * self.n :].reshape(self.horizon, self.n)
