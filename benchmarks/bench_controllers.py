@@ -17,12 +17,12 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-from common import job_at, machine_line, within_budget
-
 from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.problem import LayerData
+
+from common import job_at, machine_line, within_budget
 
 DMPC_TARGET_SECONDS = 3.0
 
@@ -88,6 +88,14 @@ def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], f
     return seconds, iterations, costs[0]
 
 
+def show(result: tuple[float, float] | None, budget: float) -> str:
+    return f"{result[0]:9.2f}" if result else f"{'>' + format(budget, 'g'):>9}"
+
+
+def ratio(result: tuple[float, float] | None, dmpc_seconds: float) -> str:
+    return f"{result[0] / dmpc_seconds:9.1f}" if result else f"{'-':>9}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[40, 60, 80, 100])
@@ -112,17 +120,12 @@ def main() -> None:
         piqp = within_budget(piqp_solve, (size, args.horizon), args.budget)
         osqp = within_budget(osqp_solve, (size, args.horizon), args.budget)
 
-        def show(result: tuple[float, float] | None) -> str:
-            return f"{result[0]:9.2f}" if result else f"{'>' + format(args.budget, 'g'):>9}"
-
-        def ratio(result: tuple[float, float] | None) -> str:
-            return f"{result[0] / seconds[0]:9.1f}" if result else f"{'-':>9}"
-
         gap = (abs(dmpc_objective - piqp[1]) / abs(piqp[1])) if piqp else float("nan")
         print(
             f"{size:>4}² {median:10.3f} {min(iterations):>4}-{max(iterations):<4} "
-            f"{per_node[size] * 1e6:8.1f} {show(piqp)} {show(osqp)} {ratio(piqp)} "
-            f"{ratio(osqp)} {gap:9.1e}",
+            f"{per_node[size] * 1e6:8.1f} {show(piqp, args.budget)} "
+            f"{show(osqp, args.budget)} {ratio(piqp, seconds[0])} {ratio(osqp, seconds[0])} "
+            f"{gap:9.1e}",
             flush=True,
         )
     first, last = args.sizes[0], args.sizes[-1]

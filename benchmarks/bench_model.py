@@ -8,9 +8,9 @@ from __future__ import annotations
 import statistics
 import time
 
-from common import job_at, machine_line
-
 from inkjet.assembly import build_control_model, build_library
+
+from common import job_at, machine_line
 
 TARGET_SECONDS = 5.0
 

@@ -5,13 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from inkjet.assembly import job_grid
 from inkjet.cli import app
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig, parse_job
 from inkjet.results import read_layer, write_results
+from typer.testing import CliRunner
 
 SMALL = {
     "grid": {"nx": 20, "ny": 20},

@@ -4,9 +4,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from matplotlib import image
-
 from inkjet.config import ConfigError, JobConfig, load_job, parse_job
+from matplotlib import image
 
 
 def error_of(data: dict) -> str:

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pydantic import ValidationError
-
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
 from inkjet.library import DropletLibrary, DropletLibraryConfig, DropletLibraryError
+from pydantic import ValidationError
 
 PITCH = 0.125
 
@@ -258,7 +257,7 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_not_an_npz(tmp_path: Path) -> None:
     text = tmp_path / "drops.npz"
     text.write_text("heights,pitch\n1,2\n")
-    with pytest.raises(DropletLibraryError, match="not a valid .npz"):
+    with pytest.raises(DropletLibraryError, match=r"not a valid \.npz"):
         DropletLibrary.load(text, PITCH)
     single = tmp_path / "drops.npy"
     np.save(single, GOOD)
@@ -271,7 +270,7 @@ def test_corrupt_npz(tmp_path: Path) -> None:
     data = good.read_bytes()
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(data[: len(data) // 2])
-    with pytest.raises(DropletLibraryError, match="not a valid .npz"):
+    with pytest.raises(DropletLibraryError, match=r"not a valid \.npz"):
         DropletLibrary.load(truncated, PITCH)
     assert zipfile.is_zipfile(good)
 

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pydantic import ValidationError
-
 from inkjet.droplet import PICOLITRE_MM3, place
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary, DropletLibraryConfig
 from inkjet.model import FlowModel, UnstableFlowError
 from inkjet.path import printing_path
 from inkjet.printer import Printer, PrinterConfig
+from pydantic import ValidationError
 
 GRID = Grid(9, 7)
 PATH = printing_path("serpentine", GRID)
@@ -86,7 +85,7 @@ def test_mass_is_conserved(measured: bool) -> None:
     u = volumes(3)
     u[::5] = 0.0
     h1 = p.print_layer(h0, u, 1)
-    footprints, factors = p.footprints(1)
+    _, factors = p.footprints(1)
     deposited = (h1 - h0).sum() * GRID.cell_area
     expected = (u[PATH] * factors).sum() * PICOLITRE_MM3
     assert deposited == pytest.approx(expected, rel=1e-9)

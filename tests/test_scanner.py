@@ -6,10 +6,9 @@ import time
 
 import numpy as np
 import pytest
-from pydantic import ValidationError
-
 from inkjet.grid import Grid
 from inkjet.scanner import Scanner, ScannerConfig, _fill
+from pydantic import ValidationError
 
 GRID = Grid(40, 30)
 IDEAL = {"noise_sigma_um": 0.0, "quantisation_um": 0.0, "dropout_probability": 0.0}
@@ -67,7 +66,7 @@ def test_ideal_scanner_recovers_a_smooth_surface() -> None:
 
 
 def test_sparse_profiles_are_interpolated_between_rows() -> None:
-    x, y = node_xy(GRID)
+    _, y = node_xy(GRID)
     h = 0.01 + 0.002 * y
     s = scanner(profile_spacing_mm=2 * GRID.pitch, **IDEAL)
     _, lines = s.point_positions()

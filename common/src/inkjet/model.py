@@ -104,8 +104,10 @@ class FlowModel:
             local = np.arange(m)
             right = local[lx < width - 1]
             down = local[ly < height - 1]
-            link_ids = [(right, right + 1, gy[:, right] * (g.nx - 1) + gx[:, right]),
-                        (down, down + width, g.n_horizontal_links + nodes[:, down])]
+            link_ids = [
+                (right, right + 1, gy[:, right] * (g.nx - 1) + gx[:, right]),
+                (down, down + width, g.n_horizontal_links + nodes[:, down]),
+            ]
             for starts, ends, links in link_ids:
                 for j, (a, b) in enumerate(zip(starts, ends, strict=True)):
                     k = self.flowability[links[:, j]]
@@ -122,8 +124,9 @@ class FlowModel:
         w = self.windows[k]
         delta = sp.coo_matrix(w.a_local - np.eye(w.nodes.size))
         rows, cols = w.nodes[delta.row], w.nodes[delta.col]
-        return (sp.identity(self.grid.n, format="csr")
-                + sp.csr_matrix((delta.data, (rows, cols)), shape=(self.grid.n, self.grid.n)))
+        return sp.identity(self.grid.n, format="csr") + sp.csr_matrix(
+            (delta.data, (rows, cols)), shape=(self.grid.n, self.grid.n)
+        )
 
     def print_layer(self, h: np.ndarray, footprints: Footprints, volumes: np.ndarray) -> np.ndarray:
         """Run the step model (eq. 3) along the path: one droplet per time step.
@@ -177,8 +180,9 @@ def _truncate_columns(m: sp.spmatrix, tolerance: float) -> sp.csr_matrix:
     return out.tocsr()
 
 
-def lift(flow: FlowModel, footprints: Footprints, tolerance: float = 1e-9,
-         chunk: int | None = None) -> LiftedModel:
+def lift(
+    flow: FlowModel, footprints: Footprints, tolerance: float = 1e-9, chunk: int | None = None
+) -> LiftedModel:
     """Build 𝒜 = A_n ⋯ A_1 and ℬ = [A_n⋯A_2 B_1, …, A_n B_{n-1}, B_n] (eq. 5) sparsely.
 
     The path is cut into chunks of consecutive steps. A chunk moves only the nodes U its
@@ -214,9 +218,7 @@ def lift(flow: FlowModel, footprints: Footprints, tolerance: float = 1e-9,
         e_block[np.abs(e_block) < inner_tol] = 0.0
         g_block = work[:, size:]
         g_block[np.abs(g_block) < inner_tol * np.abs(g_block).max()] = 0.0
-        embed = sp.csr_matrix(
-            (np.ones(size), (np.arange(size), u_nodes)), shape=(size, n)
-        )
+        embed = sp.csr_matrix((np.ones(size), (np.arange(size), u_nodes)), shape=(size, n))
         blocks.append((u_nodes, sp.csr_matrix(e_block) @ embed, sp.csr_matrix(g_block)))
 
     suffix = sp.identity(n, format="csc")
