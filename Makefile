@@ -31,3 +31,12 @@ format: setup
 
 clean:
 	rm -rf results .pytest_cache .ruff_cache
+
+# --- containers (docs/containers.md) ---------------------------------------------------------
+.PHONY: images e2e
+
+images: setup  ## base image (mmdebstrap), wheelhouse and app image; reuses what is up to date
+	PATH="$(dir $(UV)):$$PATH" bash docker/build-images.sh
+
+e2e: setup  ## builds the images if needed, then the compose end-to-end tests
+	$(UV) run pytest -q -m docker tests/test_compose_e2e.py

@@ -28,13 +28,6 @@ while [ $# -gt 0 ]; do
 done
 
 need docker
-if [ "$force" = 0 ] && image_exists "$BASE_IMAGE"; then
-    reused "base image $BASE_IMAGE ($(docker image inspect -f '{{.Id}}' "$BASE_IMAGE" | cut -c8-19), pass --force to rebuild)"
-    exit 0
-fi
-old_id=$(docker image inspect -f '{{.Id}}' "$BASE_IMAGE" 2>/dev/null || true)
-[ "$(id -u)" = 0 ] || die "must run as root (mmdebstrap/debootstrap need it here)"
-
 PACKAGES="python3,python3-venv,ca-certificates,tini"
 BASE_DIR="$BUILD_DIR/base"
 mkdir -p "$BASE_DIR"
@@ -46,9 +39,28 @@ else
     python3 "$DOCKER_DIR/host-apt-sources.py" "$SUITE" >"$BASE_DIR/sources.list" \
         || die "no active Debian $SUITE entry in the host's apt sources; set INKJET_APT_SOURCES"
 fi
+
+# --- reuse -------------------------------------------------------------------
+# The recipe key covers this script, the tweaks, the package list and the apt sources;
+# the image carries it as a label. Security updates alone never trigger a rebuild: use
+# --force for that.
+recipe=$( { echo "base v1 $SUITE $PACKAGES ${tool:-auto}"; cat "${BASH_SOURCE[0]}" "$DOCKER_DIR/rootfs-tweaks.sh" \
+    "$BASE_DIR/sources.list"; } | sha256sum | cut -c1-16)
+old_id=$(docker image inspect -f '{{.Id}}' "$BASE_IMAGE" 2>/dev/null || true)
+old_recipe=$(docker image inspect -f '{{index .Config.Labels "org.inkjet.recipe"}}' \
+    "$BASE_IMAGE" 2>/dev/null || true)
+if [ "$force" = 0 ] && [ -n "$old_id" ]; then
+    if [ "$old_recipe" = "$recipe" ]; then
+        reused "base image $BASE_IMAGE (${old_id:7:12}, recipe $recipe unchanged; --force rebuilds)"
+        exit 0
+    fi
+    log "base image $BASE_IMAGE was built from another recipe (${old_recipe:-none} → $recipe): rebuilding"
+fi
+[ "$(id -u)" = 0 ] || die "must run as root (mmdebstrap/debootstrap need it here)"
+
 log "apt sources for the image:"
-sed 's/^/    /' "$BASE_DIR/sources.list" >&2
-mapfile -t SOURCES <"$BASE_DIR/sources.list"
+sed '/^\s*$/d; s/^/    /' "$BASE_DIR/sources.list" >&2
+mapfile -t SOURCES < <(sed '/^\s*$/d' "$BASE_DIR/sources.list")
 
 # --- tool ------------------------------------------------------------------
 apt_install() {
@@ -70,6 +82,8 @@ case "$tool" in
 esac
 
 TAR="$BASE_DIR/rootfs.tar"
+TOOL_LOG="$BUILD_DIR/logs/base-$tool.log"
+mkdir -p "$BUILD_DIR/logs"
 ROOTFS="$BASE_DIR/rootfs"
 cleanup() {
     if [ -d "$ROOTFS" ]; then rm -rf --one-file-system "$ROOTFS"; fi
@@ -101,18 +115,22 @@ if [ "$tool" = mmdebstrap ]; then
     fi
     for opt in "${DPKG_EXCLUDES[@]}"; do args+=(--dpkgopt="$opt"); done
     args+=(--customize-hook="sh $DOCKER_DIR/rootfs-tweaks.sh \"\$1\"")
-    log "running mmdebstrap $SUITE (variant minbase, +$PACKAGES)"
-    mmdebstrap "${args[@]}" "$SUITE" "$TAR" "${SOURCES[@]}" >&2
+    log "running mmdebstrap $SUITE (variant minbase, +$PACKAGES; log $TOOL_LOG)"
+    mmdebstrap "${args[@]}" "$SUITE" "$TAR" "${SOURCES[@]}" >"$TOOL_LOG" 2>&1 \
+        || { tail -30 "$TOOL_LOG" >&2; die "mmdebstrap failed (last lines above, full log $TOOL_LOG)"; }
 else
     rm -rf --one-file-system "$ROOTFS"; mkdir -p "$ROOTFS/etc/dpkg/dpkg.cfg.d"
     printf '%s\n' "${DPKG_EXCLUDES[@]}" >"$ROOTFS/etc/dpkg/dpkg.cfg.d/90inkjet-excludes"
     first_uri=$(awk '{for (i=2;i<=NF;i++) if ($i ~ /:\/\//) {print $i; exit}}' "$BASE_DIR/sources.list")
-    log "running debootstrap $SUITE from $first_uri (variant minbase, +$PACKAGES)"
-    debootstrap --variant=minbase --include="$PACKAGES" "$SUITE" "$ROOTFS" "$first_uri" >&2
+    log "running debootstrap $SUITE from $first_uri (variant minbase, +$PACKAGES; log $TOOL_LOG)"
+    debootstrap --variant=minbase --include="$PACKAGES" "$SUITE" "$ROOTFS" "$first_uri" \
+        >"$TOOL_LOG" 2>&1 \
+        || { tail -30 "$TOOL_LOG" >&2; die "debootstrap failed (last lines above, full log $TOOL_LOG)"; }
     cp "$BASE_DIR/sources.list" "$ROOTFS/etc/apt/sources.list"
     cp /etc/resolv.conf "$ROOTFS/etc/resolv.conf"
     # Bring in bookworm-updates and bookworm-security, like mmdebstrap does.
-    chroot "$ROOTFS" sh -c 'apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get dist-upgrade -y -q && apt-get clean' >&2
+    chroot "$ROOTFS" sh -c 'apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get dist-upgrade -y -q && apt-get clean' \
+        >>"$TOOL_LOG" 2>&1 || { tail -30 "$TOOL_LOG" >&2; die "apt-get dist-upgrade in the chroot failed"; }
     # debootstrap installs before our dpkg excludes apply: drop those files now.
     find "$ROOTFS/usr/share/doc" -mindepth 1 ! -name copyright ! -type d -delete 2>/dev/null || true
     find "$ROOTFS/usr/share/doc" -mindepth 1 -type d -empty -delete 2>/dev/null || true
@@ -127,7 +145,7 @@ docker import \
     --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
     --change 'ENV LANG=C.UTF-8' \
     --change 'CMD ["/bin/bash"]' \
-    --change "LABEL org.opencontainers.image.title=inkjet-dmpc-base org.opencontainers.image.description=\"Debian $SUITE minbase with python3, python3-venv, ca-certificates, tini\" org.opencontainers.image.created=$(date -u +%Y-%m-%dT%H:%M:%SZ) org.inkjet.bootstrap-tool=$tool" \
+    --change "LABEL org.opencontainers.image.title=inkjet-dmpc-base org.opencontainers.image.description=\"Debian $SUITE minbase with python3, python3-venv, ca-certificates, tini\" org.opencontainers.image.created=$(date -u +%Y-%m-%dT%H:%M:%SZ) org.inkjet.bootstrap-tool=$tool org.inkjet.recipe=$recipe" \
     --message "debian $SUITE minbase + $PACKAGES ($tool)" \
     "$TAR" "$BASE_IMAGE" >/dev/null
 built "base image $BASE_IMAGE ($(docker image inspect -f '{{.Size}}' "$BASE_IMAGE" | awk '{printf "%.1f MB", $1/1e6}')) with $tool"

@@ -43,7 +43,7 @@ else
     uv export --frozen --no-dev --no-emit-workspace --all-packages --no-header \
         --format requirements-txt -o "$staging/requirements.txt" >/dev/null
     platform_args=(); for p in "${TARGET_PLATFORMS[@]}"; do platform_args+=(--platform "$p"); done
-    log "downloading $(grep -c '^[a-zA-Z]' "$staging/requirements.txt") locked requirements for $TARGET_ABI/$TARGET_PLATFORM"
+    log "downloading the wheels of $(grep -c '^[a-zA-Z]' "$staging/requirements.txt") locked requirements for $TARGET_ABI/$TARGET_PLATFORM (those whose markers exclude Linux/CPython $TARGET_PY_VERSION are skipped)"
     # Markers (python_full_version, sys_platform) are evaluated by the
     # downloading interpreter, so it must be CPython $TARGET_PY_VERSION on Linux,
     # like the image. --no-deps: the export already is the full locked set.

@@ -147,7 +147,8 @@ class LiftedModel:
 
     ``tolerance`` is the truncation: in each column, entries below ``tolerance`` times the
     column's largest entry were dropped and their sum moved onto that largest entry, so every
-    column keeps its mass.
+    column keeps its mass (together with the far smaller pruning while lifting, see
+    :func:`lift`).
     """
 
     A: sp.csr_matrix
@@ -158,26 +159,28 @@ class LiftedModel:
         return self.A @ h + self.B @ u
 
 
-def _truncate_columns(m: sp.spmatrix, tolerance: float) -> sp.csr_matrix:
-    """Drop small entries column by column, keeping each column's sum (mass) unchanged."""
-    m = sp.csc_matrix(m)
+def _truncate_columns(m: sp.spmatrix, tolerance: float, mass: np.ndarray) -> sp.csr_matrix:
+    """Drop entries below ``tolerance`` × their column's largest; restore each column's mass.
+
+    ``mass`` is the exact column sum (1 for 𝒜, the droplet's volume for ℬ). The first
+    largest entry of each column takes up the difference, which covers both what this
+    truncation drops and what the pruning inside :func:`lift` dropped before.
+    """
+    m = sp.csc_matrix(m, copy=True)
     m.sum_duplicates()
-    if tolerance <= 0:
-        return m.tocsr()
     col = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
     magnitude = np.abs(m.data)
     col_max = np.zeros(m.shape[1])
-    np.maximum.at(col_max, col, magnitude)
-    small = magnitude < tolerance * col_max[col]
-    dropped = np.bincount(col[small], m.data[small], m.shape[1])
-    # The first largest entry of each column receives the dropped mass.
+    filled = np.diff(m.indptr) > 0
+    col_max[filled] = np.maximum.reduceat(magnitude, m.indptr[:-1][filled])
+    if tolerance > 0:
+        m.data[magnitude < tolerance * col_max[col]] = 0.0
+    deficit = mass - np.bincount(col, m.data, m.shape[1])
     candidates = np.flatnonzero(magnitude == col_max[col])
     owner_cols, first = np.unique(col[candidates], return_index=True)
-    data = np.where(small, 0.0, m.data)
-    data[candidates[first]] += dropped[owner_cols]
-    out = sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape)
-    out.eliminate_zeros()
-    return out.tocsr()
+    m.data[candidates[first]] += deficit[owner_cols]
+    m.eliminate_zeros()
+    return m.tocsr()
 
 
 def lift(
@@ -191,6 +194,11 @@ def lift(
     chunks backwards with the suffix product S = C_T ⋯ C_{t+1} (sparse, starting at I),
     ℬ's columns for chunk t are S G_t and S ← S C_t; finally 𝒜 = S. Work and memory grow
     with n times the spread of one impulse, not with n².
+
+    To stay sparse, E_t, G_t and S drop entries below ``tolerance`` · 1e-3 (absolute, or
+    relative to G_t's largest entry) as they are built. The final truncation (see
+    :class:`LiftedModel`) then gives every column its exact mass back, so 1ᵀ𝒜 = 1ᵀ and each
+    ℬ column sums to its droplet's height per pL (volume / cell area) to rounding.
 
     ``footprints`` are the controller's droplets in time-step order.
     """
@@ -232,9 +240,10 @@ def lift(
             suffix.data[small] = 0.0
             suffix.eliminate_zeros()
     b_steps = sp.hstack(b_parts[::-1], format="csc")
-    b_nodes = b_steps[:, np.argsort(flow.path)]
+    by_node = np.argsort(flow.path)
+    droplet_mass = footprints.heights.sum(axis=1)[by_node]
     return LiftedModel(
-        A=_truncate_columns(suffix, tolerance),
-        B=_truncate_columns(b_nodes, tolerance),
+        A=_truncate_columns(suffix, tolerance, np.ones(n)),
+        B=_truncate_columns(b_steps[:, by_node], tolerance, droplet_mass),
         tolerance=tolerance,
     )

@@ -1,0 +1,142 @@
+"""Distributed runtime benchmark on loopback: messaging cost per DMPC iteration, and the
+per-layer solve time of a 100 × 100, N = 5 job on 4 workers next to the in-process DMPC.
+
+The coordinator's solver and a router run in this process; the workers are spawned
+processes. Both sides solve the same layer data, so their iteration counts are equal and
+the times compare like for like::
+
+    uv run python benchmarks/bench_runtime.py            # 4 workers, 100 × 100, N = 5
+    uv run python benchmarks/bench_runtime.py --size 60  # quicker
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from inkjet.assembly import ControlModel, build_control_model
+from inkjet.config import JobConfig
+from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.runtime.local import free_port, spawn
+from inkjet.runtime.membership import Membership
+from inkjet.runtime.router import RouterSettings, open_router
+from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.solve import DistributedSolver, Event
+
+
+def job(size: int, horizon: int, regions: tuple[int, int], tolerance: float) -> JobConfig:
+    return JobConfig.model_validate({
+        "name": f"bench{size}", "grid": {"nx": size, "ny": size}, "part": {"layers": 10},
+        "controller": {"regions": list(regions), "horizon": horizon, "tolerance": tolerance,
+                       "max_iterations": 2000}})
+
+
+def layers(model: ControlModel, count: int) -> list:
+    """Layer data on noisy 'scans' around the reference, the same for both solvers."""
+    rng = np.random.default_rng(0)
+    return [model.layer_data(model.reference(i) + rng.normal(0, 0.003, model.grid.n), i)
+            for i in range(count)]
+
+
+class Bench:
+    def __init__(self, workers: int) -> None:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_router(RouterSettings(listen=[endpoint]))
+        self.settings = SessionSettings(connect=[endpoint], namespace="bench")
+        self.session = open_session(self.settings, "bench")
+        self.events: queue.Queue[Event] = queue.Queue()
+        self.membership = Membership(self.session, self.settings.keys, self.events.put)
+        logs = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
+        env = {"INKJET_CONNECT": endpoint, "INKJET_NAMESPACE": "bench",
+               "INKJET_LOG_LEVEL": "WARNING"}
+        self.procs = [spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
+                      for i in range(workers)]
+        while len(self.membership.live()) < workers:
+            time.sleep(0.1)
+        self.jobs = 0
+
+    def close(self) -> None:
+        for proc in self.procs:
+            proc.terminate()
+        for proc in self.procs:
+            proc.wait()
+        self.membership.close()
+        close(self.session, "bench")
+        close(self.router, "router")
+
+    def run(self, config: JobConfig, count: int) -> list[tuple]:
+        """(distributed, in-process) results per layer; the first layer also warms up."""
+        model = build_control_model(config)
+        self.jobs += 1
+        solver = DistributedSolver(self.session, self.settings.keys, f"bench{self.jobs}",
+                                   config.model_dump(mode="json"), model, self.membership.live,
+                                   self.events, lambda: False)
+        c = config.controller
+        reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
+        results = []
+        try:
+            for layer, data in enumerate(layers(model, count)):
+                ours = solver.solve(data, layer)
+                theirs = reference.solve(data)
+                assert ours.iterations == theirs.iterations
+                assert np.abs(ours.u - theirs.u).max() <= 1e-9
+                results.append((ours, theirs))
+        finally:
+            solver.close()
+        return results
+
+
+def overhead(bench: Bench, workers: int) -> None:
+    """A grid so small the arithmetic is negligible: what is left is messaging."""
+    config = job(12, 2, (2, 2), 1e-7)
+    rows = bench.run(config, 4)[1:]
+    ours = sum(r[0].seconds for r in rows) / sum(r[0].iterations for r in rows)
+    theirs = sum(r[1].seconds for r in rows) / sum(r[1].iterations for r in rows)
+    print(f"\nmessaging overhead per DMPC iteration ({workers} workers, 2 × 2 regions, 12 × 12 "
+          f"grid, N = 2, {sum(r[0].iterations for r in rows)} iterations)")
+    print(f"  distributed, per iteration     {ours * 1e3:8.3f} ms")
+    print(f"  in-process arithmetic          {theirs * 1e3:8.3f} ms")
+    print(f"  overhead (difference)          {(ours - theirs) * 1e3:8.3f} ms")
+    print("  per iteration: 4 price + 4 primal + 4 sums messages from the workers, 1 step "
+          "from the coordinator")
+
+
+def large(bench: Bench, size: int, horizon: int, count: int, workers: int) -> None:
+    start = time.perf_counter()
+    config = job(size, horizon, (2, 2), 1e-4)
+    rows = bench.run(config, count)
+    print(f"\n{size} × {size}, N = {horizon}, 2 × 2 regions on {workers} workers vs "
+          f"in-process DMPC (setup and {count} layers took {time.perf_counter() - start:.0f} s)")
+    print(f"  {'layer':>5} {'iterations':>10} {'distributed s':>14} {'in-process s':>13} "
+          f"{'ratio':>6}")
+    for layer, (ours, theirs) in enumerate(rows):
+        print(f"  {layer:>5} {ours.iterations:>10} {ours.seconds:>14.3f} {theirs.seconds:>13.3f} "
+              f"{ours.seconds / theirs.seconds:>6.2f}")
+    ours = sum(r[0].seconds for r in rows) / len(rows)
+    theirs = sum(r[1].seconds for r in rows) / len(rows)
+    print(f"  {'mean':>5} {'':>10} {ours:>14.3f} {theirs:>13.3f} {ours / theirs:>6.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=4)
+    parser.add_argument("--size", type=int, default=100)
+    parser.add_argument("--horizon", type=int, default=5)
+    parser.add_argument("--layers", type=int, default=3)
+    args = parser.parse_args()
+    print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
+    bench = Bench(args.workers)
+    try:
+        overhead(bench, args.workers)
+        large(bench, args.size, args.horizon, args.layers, args.workers)
+    finally:
+        bench.close()
+
+
+if __name__ == "__main__":
+    main()

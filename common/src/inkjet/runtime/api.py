@@ -1,0 +1,125 @@
+"""The coordinator's request/reply API: submit, jobs, status, result, cancel, workers.
+
+Each action is a Zenoh query on ``{ns}/coordinator/api/{action}`` carrying a REQUEST
+message; the answer is one REPLY message (``ok``, a ``reason`` when not, ``data``, and for
+``result`` the job's files as byte arrays). Submitted jobs are validated again here: the
+client's check is a convenience, this one is the rule.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import zenoh
+
+from inkjet.config import ConfigError, parse_job
+from inkjet.runtime.assign import regions_of
+from inkjet.runtime.jobstore import TERMINAL, JobStore
+from inkjet.runtime.protocol import (
+    Kind,
+    Message,
+    ProtocolError,
+    ReplyBody,
+    RequestBody,
+    decode,
+    encode,
+)
+from inkjet.runtime.session import SessionSettings
+from inkjet.runtime.solve import COORDINATOR
+
+if TYPE_CHECKING:
+    from inkjet.runtime.coordinator import JobRunner
+
+log = logging.getLogger("inkjet.coordinator.api")
+CLUSTER_CONTROLLERS = ("dmpc", "ol")
+
+
+def reply(ok: bool, reason: str = "", arrays: dict[str, np.ndarray] | None = None,
+          **data: Any) -> Message:
+    return Message(Kind.REPLY, sender=COORDINATOR, body=ReplyBody(ok=ok, reason=reason,
+                                                                    data=data),
+                   arrays=arrays or {})
+
+
+class CoordinatorApi:
+    """Answers API queries from Zenoh threads; the job store does the locking."""
+
+    def __init__(self, session: zenoh.Session, settings: SessionSettings, store: JobStore,
+                 runner: JobRunner) -> None:
+        self.keys, self.limits, self.store, self.runner = (settings.keys, settings.limits,
+                                                           store, runner)
+        self._queryable = session.declare_queryable(self.keys.coordinator_api("*"),
+                                                    self._on_query)
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            request = decode(query.payload.to_bytes() if query.payload else b"", self.limits)
+            body = request.body
+            if request.kind is not Kind.REQUEST or not isinstance(body, RequestBody):
+                raise ProtocolError(f"{request.kind} is not a request")
+            if key != self.keys.coordinator_api(body.action):
+                raise ProtocolError(f"action {body.action!r} asked on {key}")
+            answer = self.handle(body)
+        except ProtocolError as err:
+            log.warning("refused a request on %s: %s", key, err)
+            answer = reply(False, f"malformed request: {err}")
+        except Exception as err:  # an API bug must answer, not leave the client waiting
+            log.exception("request on %s failed", key)
+            answer = reply(False, f"coordinator error: {err}")
+        query.reply(key, encode(answer))
+
+    def handle(self, body: RequestBody) -> Message:
+        if body.action == "submit":
+            return self._submit(body.config)
+        if body.action == "jobs":
+            return reply(True, jobs=[s.model_dump() for s in self.store.all()])
+        if body.action == "workers":
+            assignment = self.runner.assignment()
+            live = self.runner.membership.live()
+            return reply(True, job=self.runner.current,
+                         workers={w: regions_of(assignment, w) for w in live})
+        if body.job_id is None:
+            return reply(False, f"{body.action} needs a job id")
+        state = self.store.get(body.job_id)
+        if state is None:
+            return reply(False, f"no job {body.job_id!r} (see `inkjet jobs`)")
+        if body.action == "status":
+            done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
+            return reply(True, job=state.model_dump(), layers_done=done)
+        if body.action == "result":
+            files = {path: np.frombuffer(data, dtype=np.uint8)
+                     for path, data in self.store.files(state.id).items()}
+            return reply(True, arrays=files, status=state.status)
+        return self._cancel(state.id, state.status)
+
+    def _submit(self, config: dict | None) -> Message:
+        try:
+            job = parse_job(config)
+        except ConfigError as err:
+            return reply(False, f"invalid job:\n{err}")
+        if job.controller.kind not in CLUSTER_CONTROLLERS:
+            return reply(False, f"controller.kind {job.controller.kind!r}: the cluster runs "
+                         f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
+                         "with `inkjet print`")
+        state = self.store.create(job)
+        log.info("job %s queued (%s, %d×%d, %d layers)", state.id, job.controller.kind,
+                 job.grid.nx, job.grid.ny, job.part.layers)
+        self.runner.wakeup.set()
+        return reply(True, job_id=state.id, layers=state.layers * len(state.controllers))
+
+    def _cancel(self, job_id: str, status: str) -> Message:
+        if status in TERMINAL:
+            return reply(False, f"job {job_id} is already {status}")
+        if status == "queued":
+            self.store.update(job_id, status="cancelled", reason="cancelled on request")
+            log.info("job %s cancelled before it started", job_id)
+            return reply(True, status="cancelled")
+        if self.runner.cancel(job_id):
+            return reply(True, status="cancelling")
+        return reply(False, f"job {job_id} is {status} but not the one running")

@@ -1,0 +1,63 @@
+"""The client side of the coordinator API, for the command line and the tests."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from inkjet.runtime.protocol import (
+    DEFAULT_LIMITS,
+    Action,
+    Keys,
+    Kind,
+    Limits,
+    Message,
+    ProtocolError,
+    ReplyBody,
+    RequestBody,
+    decode,
+    encode,
+)
+
+
+class NoCoordinator(ConnectionError):
+    """Nothing answered on the coordinator's API key."""
+
+
+class Refused(RuntimeError):
+    """The coordinator answered, but declined; the message is its reason."""
+
+
+class Client:
+    """Blocking API calls: one query, one reply."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0,
+                 limits: Limits = DEFAULT_LIMITS) -> None:
+        self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
+
+    def coordinator_alive(self) -> bool:
+        replies = self.session.liveliness().get(self.keys.coordinator_alive, timeout=5.0)
+        return any(reply.ok is not None for reply in replies)
+
+    def call(self, action: Action, job_id: str | None = None,
+             config: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(data, arrays) of a successful reply; :class:`Refused` with the reason otherwise."""
+        request = Message(Kind.REQUEST, sender="cli",
+                          body=RequestBody(action=action, job_id=job_id, config=config))
+        key = self.keys.coordinator_api(action)
+        for reply in self.session.get(key, payload=encode(request), timeout=self.timeout):
+            if reply.ok is None:
+                continue
+            try:
+                answer = decode(reply.ok.payload.to_bytes(), self.limits)
+            except ProtocolError as err:
+                raise NoCoordinator(f"unreadable reply on {key}: {err}") from None
+            body = answer.body
+            if answer.kind is not Kind.REPLY or not isinstance(body, ReplyBody):
+                raise NoCoordinator(f"a {answer.kind} message answered on {key}")
+            if not body.ok:
+                raise Refused(body.reason)
+            return body.data, answer.arrays
+        raise NoCoordinator(f"no coordinator answered on {key} within {self.timeout:g} s")

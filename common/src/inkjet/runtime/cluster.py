@@ -1,0 +1,125 @@
+"""A whole cluster on this machine, on loopback: router, coordinator, plant-sim, workers.
+
+``inkjet cluster up`` starts them as detached processes and records their ids in
+``.inkjet/cluster.json``; ``inkjet cluster down`` stops exactly those processes (after
+checking each id still runs the service it was started as) with SIGTERM, so every service
+closes its Zenoh session on the way out. Logs go to ``.inkjet/logs/<service>.log``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import time
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
+
+
+class ClusterState(BaseModel):
+    """What ``cluster.json`` records."""
+
+    endpoint: str
+    namespace: str
+    state_dir: str
+    processes: dict[str, int]  # name (router, coordinator, plant, worker-1 …) → pid
+
+
+def state_file(root: Path) -> Path:
+    return root / "cluster.json"
+
+
+def read_state(root: Path) -> ClusterState | None:
+    path = state_file(root)
+    return ClusterState.model_validate_json(path.read_text()) if path.is_file() else None
+
+
+def running(state: ClusterState) -> dict[str, int]:
+    """The recorded processes that still run their service."""
+    return {name: pid for name, pid in state.processes.items() if _is_service(pid, name)}
+
+
+def _service(name: str) -> str:
+    return "worker" if name.startswith("worker-") else name
+
+
+def _is_service(pid: int, name: str) -> bool:
+    """True if ``pid`` is alive and (where /proc tells) still runs service ``name``."""
+    if not alive(pid):
+        return False
+    cmdline = Path(f"/proc/{pid}/cmdline")
+    if not cmdline.exists():
+        return True
+    try:
+        return SERVICES[_service(name)] in cmdline.read_bytes().decode(errors="replace")
+    except OSError:
+        return False
+
+
+def up(root: Path, workers: int, port: int | None, namespace: str,
+       lease_ms: int) -> ClusterState:
+    """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1."""
+    existing = read_state(root)
+    if existing is not None and running(existing):
+        raise RuntimeError(f"a cluster is already up at {existing.endpoint} (processes "
+                           f"{sorted(running(existing))}); run `inkjet cluster down` first")
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    state_dir = root / "coordinator"
+    env = {"INKJET_CONNECT": endpoint, "INKJET_NAMESPACE": namespace,
+           "INKJET_LEASE_MS": str(lease_ms), "INKJET_ROUTER_LISTEN": endpoint,
+           "INKJET_ROUTER_LEASE_MS": str(lease_ms), "INKJET_STATE_DIR": str(state_dir)}
+    logs = root / "logs"
+    names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
+    processes = {}
+    for name in names:
+        extra = {"INKJET_WORKER_ID": name} if name.startswith("worker-") else {}
+        processes[name] = spawn(_service(name), {**env, **extra}, logs / f"{name}.log",
+                                detach=True).pid  # the others retry until the router is up
+    state = ClusterState(endpoint=endpoint, namespace=namespace, state_dir=str(state_dir),
+                         processes=processes)
+    root.mkdir(parents=True, exist_ok=True)
+    state_file(root).write_text(state.model_dump_json(indent=2))
+    return state
+
+
+def down(root: Path, grace: float = 20.0) -> list[str]:
+    """Stop the recorded processes (workers first, router last); the names stopped."""
+    state = read_state(root)
+    if state is None:
+        return []
+    order = sorted(running(state).items(), key=lambda item: _stop_rank(item[0]))
+    for name, pid in order:
+        if name != "router":
+            terminate(pid)
+    _wait_gone([pid for name, pid in order if name != "router"], grace)
+    for name, pid in order:
+        if name == "router":
+            terminate(pid)
+            _wait_gone([pid], grace)
+    for name, pid in order:
+        if _is_service(pid, name):
+            os.kill(pid, signal.SIGKILL)
+    state_file(root).unlink(missing_ok=True)
+    return [name for name, _ in order]
+
+
+def _stop_rank(name: str) -> int:
+    return {"coordinator": 1, "plant": 2, "router": 3}.get(name, 0)
+
+
+def _wait_gone(pids: list[int], grace: float) -> None:
+    deadline = time.monotonic() + grace
+    while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
+        _reap(pids)
+        time.sleep(0.1)
+    _reap(pids)
+
+
+def _reap(pids: list[int]) -> None:
+    """Collect exited children of this process (detached ones are not, which is fine)."""
+    for pid in pids:
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, os.WNOHANG)

@@ -1,0 +1,198 @@
+"""The coordinator service: a queue of jobs, each printed layer by layer on the cluster.
+
+For every layer of a job: build the QP data from the last scan, solve it on the region
+workers (:class:`DistributedSolver`), send the droplet pattern to the plant-sim, store what
+came back, publish progress. Jobs run one at a time in submission order; everything is on
+disk (:mod:`inkjet.runtime.jobstore`) before the next step, so a restarted coordinator picks
+up queued jobs and resumes a running one at its first missing layer.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from pydantic import Field
+
+from inkjet.assembly import ControlModel, build_control_model
+from inkjet.closed_loop import LayerRecord, PrintRun
+from inkjet.runtime.api import CoordinatorApi
+from inkjet.runtime.jobstore import JobState, JobStore, now
+from inkjet.runtime.membership import Membership
+from inkjet.runtime.plant import PlantClient, PlantError
+from inkjet.runtime.protocol import Keys, Kind, Message, ProgressBody
+from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from inkjet.runtime.solve import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
+
+log = logging.getLogger("inkjet.coordinator")
+
+
+class CoordinatorSettings(SessionSettings):
+    """Coordinator settings (flags or INKJET_* variables)."""
+
+    state_dir: Path = Field(Path(".inkjet/coordinator"), description="Where jobs, their "
+                            "layers and results are stored (env INKJET_STATE_DIR)")
+    stall_seconds: float = Field(120.0, gt=0, description="Restart a layer's solve when no "
+                                 "worker message arrives for this long")
+    plant_timeout: float = Field(600.0, gt=0, description="Seconds to wait for the plant-sim "
+                                 "to print one layer before asking again")
+
+
+class JobRunner:
+    """Runs queued jobs one at a time, in the calling thread."""
+
+    def __init__(self, session: zenoh.Session, settings: CoordinatorSettings,
+                 store: JobStore) -> None:
+        self.session, self.settings, self.store = session, settings, store
+        self.keys: Keys = settings.keys
+        self.events: queue.Queue[Event] = queue.Queue()
+        self.membership = Membership(session, self.keys, self.events.put)
+        self.plant = PlantClient(session, self.keys, settings.plant_timeout, settings.limits)
+        self.stopping = threading.Event()
+        self.wakeup = threading.Event()
+        self.current: str | None = None
+        self.solver: DistributedSolver | None = None
+        self._cancel = threading.Event()
+
+    def stop(self) -> None:
+        """Leave the running job as running (it resumes on restart) and return soon."""
+        self.stopping.set()
+        self.wakeup.set()
+        self.plant.cancel()
+
+    def cancel(self, job_id: str) -> bool:
+        """Cancel the running job if it is ``job_id``."""
+        if self.current != job_id:
+            return False
+        self._cancel.set()
+        self.plant.cancel()
+        return True
+
+    def assignment(self) -> dict[int, str]:
+        solver = self.solver
+        return dict(solver.assignment) if solver else {}
+
+    def aborted(self) -> bool:
+        return self.stopping.is_set() or self._cancel.is_set()
+
+    def run(self) -> None:
+        while not self.stopping.is_set():
+            state = self.store.next_job()
+            if state is None:
+                self.wakeup.wait(1.0)
+                self.wakeup.clear()
+                continue
+            self.run_job(state)
+        self.membership.close()
+
+    def run_job(self, state: JobState) -> None:
+        """Print every controller of the job; set its final status unless stopping."""
+        resumed = state.status == "running"
+        self.current, self._cancel = state.id, threading.Event()
+        latest = self.store.get(state.id)
+        if latest is None or latest.status != state.status:  # cancelled just now
+            self.current = None
+            return
+        state = self.store.update(state.id, status="running", started=state.started or now())
+        log.info("job %s: %s", state.id, "resuming" if resumed else "starting")
+        try:
+            config = self.store.config(state.id)
+            model = build_control_model(config)
+            runs = {c: self._print(state, config.model_dump(mode="json"), model, c)
+                    for c in state.controllers}
+            self.store.finish(state.id, runs, model.grid)
+            self._finish(state, "done", "")
+        except (JobCancelled, InterruptedError):
+            if self.stopping.is_set():
+                log.info("job %s: stopping; it resumes when the coordinator restarts", state.id)
+            else:
+                self._finish(state, "cancelled", "cancelled on request")
+        except (JobFailed, PlantError, ValueError, OSError) as err:
+            log.error("job %s failed: %s", state.id, err)
+            self._finish(state, "failed", str(err))
+        except Exception as err:  # a bug fails this job, not the service and the queue
+            log.exception("job %s failed unexpectedly", state.id)
+            self._finish(state, "failed", f"internal error: {err!r}")
+        finally:
+            self.current = None
+
+    def _finish(self, state: JobState, status: str, reason: str) -> None:
+        state = self.store.update(state.id, status=status, finished=now(), reason=reason)
+        log.info("job %s %s%s", state.id, status, f": {reason}" if reason else "")
+        self._progress(state, status, reason)
+
+    def _print(self, state: JobState, config: dict, model: ControlModel,
+               controller: str) -> PrintRun:
+        """All layers of one controller, from the first one not on disk."""
+        layers, n = state.layers, model.grid.n
+        done = self.store.layers_done(state.id, controller)
+        records = [self.store.load_layer(state.id, controller, i) for i in range(done)]
+        heights = records[-1].heights if records else np.zeros(n)
+        measured = records[-1].scan if records else heights.copy()
+        self.solver = None
+        if controller == "dmpc":
+            prices = self.store.load_prices(state.id, done - 1) if done else None
+            self.solver = DistributedSolver(
+                self.session, self.keys, state.id, config, model, self.membership.live,
+                self.events, self.aborted, prices, self.settings.stall_seconds,
+                self.settings.limits)
+        reference_step = model.reference(layers) / layers
+        try:
+            for layer in range(done, layers):
+                pattern, seconds, iterations, converged = self._plan(model, measured, layer)
+                heights, measured = self.plant.print_layer(
+                    state.id, config, controller, layer, pattern, heights, self.aborted)
+                if heights.shape != (n,) or measured.shape != (n,):
+                    raise PlantError(f"the plant replied with maps of shape {heights.shape}")
+                record = LayerRecord(layer, pattern, heights, measured, seconds, iterations,
+                                     converged)
+                self.store.save_layer(state.id, controller, record,
+                                      reference_step * (layer + 1), model.grid,
+                                      self.solver.prices if self.solver else None)
+                records.append(record)
+                self._progress(state, "running", f"{controller} layer {layer + 1}/{layers}: "
+                               f"{iterations} iterations, {seconds:.2f} s", iterations, seconds)
+        finally:
+            if self.solver is not None:
+                self.solver.close()
+                self.solver = None
+        return PrintRun(controller, model.reference(layers), records)
+
+    def _plan(self, model: ControlModel, measured: np.ndarray,
+              layer: int) -> tuple[np.ndarray, float, int, bool]:
+        """(pattern, seconds, iterations, converged): DMPC on the workers, or open loop."""
+        if self.solver is None:
+            return model.open_loop_pattern(), 0.0, 0, True
+        solution = self.solver.solve(model.layer_data(measured, layer), layer)
+        return solution.u, solution.seconds, solution.iterations, solution.converged
+
+    def _progress(self, state: JobState, status: str, message: str, iterations: int = 0,
+                  seconds: float = 0.0) -> None:
+        done = sum(self.store.layers_done(state.id, c) for c in state.controllers)
+        publish(self.session, self.keys.progress(state.id), Message(
+            Kind.PROGRESS, job=state.id, sender=COORDINATOR, body=ProgressBody(
+                status=status, layers_done=done, layers=state.layers * len(state.controllers),
+                iterations=iterations, seconds=seconds, message=message)))
+
+
+def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:
+    """Run the coordinator until ``stop``: API, liveliness token, job loop; then close."""
+    session = open_session(settings, COORDINATOR)
+    try:
+        store = JobStore(settings.state_dir)
+        runner = JobRunner(session, settings, store)
+        api = CoordinatorApi(session, settings, store, runner)
+        token = session.liveliness().declare_token(settings.keys.coordinator_alive)
+        threading.Thread(target=lambda: (stop.wait(), runner.stop()), daemon=True).start()
+        log.info("coordinator ready: %d jobs on disk in %s", len(store.all()), store.root)
+        try:
+            runner.run()
+        finally:
+            token.undeclare()
+            api.close()
+    finally:
+        close(session, COORDINATOR)

@@ -1,0 +1,184 @@
+"""The coordinator's jobs on disk, written as they happen, so a restart loses nothing.
+
+Layout under the state directory (one directory per job, the same result layout as
+``inkjet print`` plus the coordinator's bookkeeping)::
+
+    jobs/<job-id>/state.json              status (queued, running, done, failed, cancelled),
+                                          queue position, timestamps, failure reason
+    jobs/<job-id>/job.yaml                the validated job (inkjet.results.write_job)
+    jobs/<job-id>/<controller>/layer_NNN.npz
+                                          heights (true), scan, pattern (pL), reference,
+                                          seconds, iterations, converged — one per layer,
+                                          written when the layer is printed
+    jobs/<job-id>/dmpc/prices_NNN.npy     λ after layer NNN: the warm start of the next
+    jobs/<job-id>/metrics.json            when done (inkjet.results.write_metrics)
+    jobs/<job-id>/final_profile.png       when done
+
+A layer counts as done once its layer file exists; a job that was running when the
+coordinator stopped resumes at its first missing layer, from the stored scan, heights and
+prices, so the resumed print is the one the uninterrupted print would have been.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import os
+import threading
+import uuid
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel
+
+from inkjet.closed_loop import LayerRecord, PrintRun
+from inkjet.config import JobConfig, load_job
+from inkjet.grid import Grid
+from inkjet.results import layer_file, read_layer, write_job, write_layer, write_metrics
+
+Status = Literal["queued", "running", "done", "failed", "cancelled"]
+TERMINAL: frozenset[str] = frozenset({"done", "failed", "cancelled"})
+EXIT_CODES = {"done": 0, "failed": 1, "cancelled": 3}
+"""Exit code of ``inkjet submit`` per final job status."""
+
+
+class JobState(BaseModel):
+    """What state.json holds."""
+
+    id: str
+    name: str
+    status: Status = "queued"
+    seq: int
+    layers: int
+    controllers: list[str]
+    submitted: str
+    started: str | None = None
+    finished: str | None = None
+    reason: str = ""
+
+
+def now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)
+
+
+def controllers_of(job: JobConfig) -> list[str]:
+    """What the cluster prints for a job: its controller, after open loop if compared."""
+    kind = job.controller.kind
+    return ["ol", kind] if job.compare_open_loop and kind != "ol" else [kind]
+
+
+class JobStore:
+    """All jobs under ``root``; every method is safe to call from any thread."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root / "jobs"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+
+    def directory(self, job_id: str) -> Path:
+        return self.root / job_id
+
+    def create(self, job: JobConfig) -> JobState:
+        """Queue a validated job under a new id."""
+        with self._lock:
+            seq = max((s.seq for s in self._all()), default=0) + 1
+            name = job.name[:40] if job.name[0].isalnum() else f"job{job.name[:40]}"
+            job_id = f"{name}-{seq:04d}-{uuid.uuid4().hex[:4]}"
+            state = JobState(id=job_id, name=job.name, seq=seq, layers=job.part.layers,
+                             controllers=controllers_of(job), submitted=now())
+            write_job(self.directory(job_id), job)
+            self._write(state)
+        return state
+
+    def get(self, job_id: str) -> JobState | None:
+        path = self.directory(job_id) / "state.json"
+        with self._lock:
+            return JobState.model_validate_json(path.read_bytes()) if path.is_file() else None
+
+    def all(self) -> list[JobState]:
+        with self._lock:
+            return self._all()
+
+    def _all(self) -> list[JobState]:
+        states = [JobState.model_validate_json(p.read_bytes())
+                  for p in self.root.glob("*/state.json")]
+        return sorted(states, key=lambda s: s.seq)
+
+    def update(self, job_id: str, **changes: object) -> JobState:
+        with self._lock:
+            path = self.directory(job_id) / "state.json"
+            state = JobState.model_validate_json(path.read_bytes()).model_copy(update=changes)
+            self._write(state)
+        return state
+
+    def _write(self, state: JobState) -> None:
+        _atomic_write(self.directory(state.id) / "state.json",
+                      state.model_dump_json(indent=2).encode())
+
+    def next_job(self) -> JobState | None:
+        """A job to resume (one that was running) first, else the oldest queued one."""
+        states = self.all()
+        for status in ("running", "queued"):
+            for state in states:
+                if state.status == status:
+                    return state
+        return None
+
+    def config(self, job_id: str) -> JobConfig:
+        return load_job(self.directory(job_id) / "job.yaml")
+
+    def layers_done(self, job_id: str, controller: str) -> int:
+        directory = self.directory(job_id)
+        return next(i for i in itertools.count() if not layer_file(directory, controller,
+                                                                    i).is_file())
+
+    def save_layer(self, job_id: str, controller: str, record: LayerRecord,
+                   reference: np.ndarray, grid: Grid, prices: np.ndarray | None) -> None:
+        """Prices first: a layer file is the mark that the layer, warm start included, is done."""
+        directory = self.directory(job_id)
+        if prices is not None:
+            _atomic_write(self.prices_file(job_id, record.layer), _npy(prices))
+        write_layer(directory, controller, record, reference, grid)
+
+    def prices_file(self, job_id: str, layer: int) -> Path:
+        return self.directory(job_id) / "dmpc" / f"prices_{layer:03d}.npy"
+
+    def load_layer(self, job_id: str, controller: str, layer: int) -> LayerRecord:
+        return read_layer(self.directory(job_id), controller, layer)
+
+    def load_prices(self, job_id: str, layer: int) -> np.ndarray:
+        return np.load(self.prices_file(job_id, layer))
+
+    def finish(self, job_id: str, runs: dict[str, PrintRun], grid: Grid) -> dict[str, object]:
+        """Metrics and the final profile plot, as ``inkjet print`` writes them."""
+        from inkjet.plots import final_profile_figure
+
+        directory = self.directory(job_id)
+        final_profile_figure(runs, grid, directory / "final_profile.png")
+        return write_metrics(directory, runs)
+
+    def files(self, job_id: str) -> dict[str, bytes]:
+        """Every file of the job's directory by relative path (what ``inkjet result`` gets)."""
+        directory = self.directory(job_id)
+        with self._lock:
+            return {str(p.relative_to(directory)): p.read_bytes()
+                    for p in sorted(directory.rglob("*")) if p.is_file()
+                    and not p.name.endswith(".tmp")}
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()

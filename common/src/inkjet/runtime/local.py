@@ -1,0 +1,58 @@
+"""Starting service processes on this machine: for ``inkjet cluster up`` and the tests.
+
+Every service is started as a fresh interpreter (``python -m <module>``), never forked from
+a process with an open Zenoh session, and gets its settings through INKJET_* variables.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+SERVICES = {
+    "router": "inkjet.runtime.router",
+    "coordinator": "inkjet_coordinator.main",
+    "plant": "inkjet_plant_sim.main",
+    "worker": "inkjet_region_worker.main",
+}
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def spawn(service: str, env: dict[str, str], log_file: Path, *args: str,
+          detach: bool = False) -> subprocess.Popen:
+    """Start ``service`` with INKJET_* settings in ``env``, output appended to ``log_file``.
+
+    ``detach`` puts it in its own session, so it outlives the command that started it.
+    """
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_file, "ab") as out:
+        return subprocess.Popen([sys.executable, "-m", SERVICES[service], *args],
+                                env={**os.environ, **env}, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=detach)
+
+
+def terminate(pid: int) -> None:
+    """Ask one process to stop (SIGTERM: it closes its session); no error if it is gone."""
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGTERM)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

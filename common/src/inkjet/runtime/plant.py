@@ -1,0 +1,169 @@
+"""The plant simulator service and the coordinator's client for it.
+
+One query per layer: the coordinator sends the droplet pattern and the true heights the
+layer is printed on; the plant-sim prints (seeded printer draws), scans and replies with
+the new true heights and the scan. Carrying the heights makes the simulator stateless, so
+a repeated request (after a coordinator restart) prints exactly the same layer again, and
+the plant-sim itself can be restarted at any time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+from pydantic import Field
+
+from inkjet.assembly import Plant
+from inkjet.config import ConfigError, parse_job
+from inkjet.runtime.protocol import (
+    DEFAULT_LIMITS,
+    Keys,
+    Kind,
+    Limits,
+    Message,
+    PlantPrintBody,
+    ProtocolError,
+    ReplyBody,
+    decode,
+    encode,
+)
+from inkjet.runtime.session import SessionSettings, close, open_session
+
+log = logging.getLogger("inkjet.plant")
+PLANT = "plant-sim"
+
+
+class PlantSettings(SessionSettings):
+    """Plant simulator settings (flags or INKJET_* variables)."""
+
+    cached_jobs: int = Field(2, ge=1, le=100, description="Plants (printer + scanner models) "
+                             "kept built, one per job")
+
+
+class PlantError(RuntimeError):
+    """The plant-sim refused a print request; the reason is the message."""
+
+
+class PlantSim:
+    """Answers print queries one at a time, in its own thread, never in a Zenoh callback."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, cached_jobs: int = 2,
+                 limits: Limits = DEFAULT_LIMITS) -> None:
+        self.session, self.keys, self.limits = session, keys, limits
+        self.cached_jobs = cached_jobs
+        self.plants: OrderedDict[tuple[str, str], Plant] = OrderedDict()
+        self.queries: queue.Queue[zenoh.Query] = queue.Queue()
+
+    def run(self, stop: threading.Event) -> None:
+        queryable = self.session.declare_queryable(self.keys.plant_print, self.queries.put)
+        token = self.session.liveliness().declare_token(self.keys.plant_alive)
+        log.info("plant-sim ready on %s", self.keys.plant_print)
+        try:
+            while not stop.is_set():
+                try:
+                    query = self.queries.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                reply = self.answer(query.payload.to_bytes() if query.payload else b"")
+                query.reply(str(query.key_expr), encode(reply))
+                query.drop()
+        finally:
+            token.undeclare()
+            queryable.undeclare()
+
+    def answer(self, frame: bytes) -> Message:
+        """Print one layer, or say why not."""
+        try:
+            request = decode(frame, self.limits)
+            if request.kind is not Kind.PLANT_PRINT:
+                raise ProtocolError(f"{request.kind} sent to the plant")
+            body = request.body
+            assert isinstance(body, PlantPrintBody)
+            plant = self._plant(request.job, body.config)
+            n = plant.heights.size
+            pattern, heights = request.arrays["pattern"], request.arrays["heights"]
+            if pattern.shape != (n,) or heights.shape != (n,):
+                raise ProtocolError(f"pattern and heights must have shape ({n},), got "
+                                    f"{pattern.shape} and {heights.shape}")
+            plant.heights = heights.astype(float)
+            scan = plant.print_layer(pattern, request.layer)
+        except (ProtocolError, ConfigError, ValueError) as err:
+            log.warning("refused a print request: %s", err)
+            return Message(Kind.REPLY, sender=PLANT, body=ReplyBody(ok=False, reason=str(err)))
+        log.info("job %s %s layer %d printed and scanned", request.job, body.controller,
+                 request.layer)
+        return Message(Kind.REPLY, job=request.job, layer=request.layer, sender=PLANT,
+                       body=ReplyBody(ok=True), arrays={"heights": plant.heights, "scan": scan})
+
+    def _plant(self, job: str, config: dict) -> Plant:
+        key = (job, json.dumps(config, sort_keys=True))
+        if key not in self.plants:
+            log.info("building the plant of job %s", job)
+            self.plants[key] = Plant.from_job(parse_job(config))
+            while len(self.plants) > self.cached_jobs:
+                self.plants.popitem(last=False)
+        self.plants.move_to_end(key)
+        return self.plants[key]
+
+
+def serve(settings: PlantSettings, stop: threading.Event) -> None:
+    session = open_session(settings, PLANT)
+    try:
+        PlantSim(session, settings.keys, settings.cached_jobs, settings.limits).run(stop)
+    finally:
+        close(session, PLANT)
+
+
+class PlantClient:
+    """The coordinator's side: one blocking query per layer, retried until a plant answers."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float,
+                 limits: Limits = DEFAULT_LIMITS) -> None:
+        self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
+        self._token = zenoh.CancellationToken()
+
+    def cancel(self) -> None:
+        """Interrupt the query in flight (shutdown or job cancel)."""
+        self._token.cancel()
+
+    def print_layer(self, job: str, config: dict, controller: str, layer: int,
+                    pattern: np.ndarray, heights: np.ndarray,
+                    aborted: Callable[[], bool]) -> tuple[np.ndarray, np.ndarray]:
+        """(true heights, scan) after printing ``pattern`` on ``heights``."""
+        frame = encode(Message(Kind.PLANT_PRINT, job=job, layer=layer, sender="coordinator",
+                               body=PlantPrintBody(config=config, controller=controller),
+                               arrays={"pattern": pattern, "heights": heights}))
+        while not aborted():
+            if self._token.is_cancelled:
+                self._token = zenoh.CancellationToken()
+            replies = self.session.get(self.keys.plant_print, payload=frame,
+                                       timeout=self.timeout, cancellation_token=self._token)
+            for reply in replies:
+                if reply.ok is None:
+                    log.warning("plant-sim error reply: %s", reply.err)
+                    continue
+                try:
+                    answer = decode(reply.ok.payload.to_bytes(), self.limits)
+                except ProtocolError as err:
+                    log.warning("dropped a plant reply: %s", err)
+                    continue
+                body = answer.body
+                if answer.kind is not Kind.REPLY or not isinstance(body, ReplyBody):
+                    log.warning("dropped a plant reply of kind %s", answer.kind)
+                    continue
+                if not body.ok:
+                    raise PlantError(body.reason)
+                return answer.arrays["heights"], answer.arrays["scan"]
+            if not aborted():
+                log.warning("no plant-sim answered on %s for job %s layer %d; retrying in 1 s",
+                            self.keys.plant_print, job, layer)
+                time.sleep(1.0)
+        raise InterruptedError(f"job {job}: printing layer {layer} interrupted")

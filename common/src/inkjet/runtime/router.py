@@ -1,0 +1,61 @@
+"""A Zenoh router in a Python process, so a cluster needs no separate zenohd binary.
+
+Run it with ``python -m inkjet.runtime.router --listen tcp/127.0.0.1:7447``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from inkjet.runtime.lifecycle import install_stop_handlers, setup_logging
+from inkjet.runtime.session import DEFAULT_ENDPOINT, LEASE_FIELD, Endpoints, close, zenoh_config
+
+log = logging.getLogger("inkjet.router")
+
+
+class RouterSettings(BaseSettings):
+    """Where the router listens (flags or INKJET_ROUTER_* variables)."""
+
+    model_config = SettingsConfigDict(env_prefix="INKJET_ROUTER_", extra="ignore",
+                                      cli_kebab_case=True)
+
+    listen: Endpoints = Field([DEFAULT_ENDPOINT], description="Endpoints the router listens "
+                              "on, comma-separated (env INKJET_ROUTER_LISTEN)")
+    lease_ms: int = LEASE_FIELD
+
+
+def open_router(settings: RouterSettings) -> zenoh.Session:
+    """A router session; refuses to start if an endpoint is taken or invalid."""
+    config = zenoh_config("router", [], settings.listen, settings.lease_ms)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as err:
+        raise ConnectionError(f"router: cannot listen on {', '.join(settings.listen)} ({err}); "
+                              "is another router already running there?") from None
+    log.info("router %s listening on %s", session.zid(), ", ".join(settings.listen))
+    return session
+
+
+def run_router(settings: RouterSettings, stop: threading.Event) -> None:
+    """Route until ``stop`` is set."""
+    session = open_router(settings)
+    try:
+        stop.wait()
+    finally:
+        close(session, "router")
+
+
+def main(argv: list[str] | None = None) -> None:
+    setup_logging()
+    settings = RouterSettings(_cli_parse_args=argv if argv is not None else True,
+                              _cli_prog_name="inkjet-router")
+    run_router(settings, install_stop_handlers())
+
+
+if __name__ == "__main__":
+    main()

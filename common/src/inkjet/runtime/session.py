@@ -1,0 +1,135 @@
+"""Opening Zenoh sessions the same way in every role, and publishing what must arrive.
+
+Settings come from flags or ``INKJET_*`` environment variables (pydantic-settings).
+Multicast scouting is always off: a session only talks to the endpoints it is given, so a
+cluster on loopback never sends a packet anywhere else. A wrong or missing router is
+reported with the endpoint and retried, instead of failing with a bare Zenoh error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from typing import Annotated, Any, Literal
+
+import zenoh
+from pydantic import AfterValidator, BeforeValidator, Field
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from inkjet.runtime.protocol import Keys, Limits, Message, encode
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+
+
+def _split(value: Any) -> Any:
+    if isinstance(value, str):
+        return [part.strip() for part in value.split(",") if part.strip()]
+    return value
+
+
+def _check_endpoints(value: list[str]) -> list[str]:
+    for endpoint in value:
+        if not _ENDPOINT.match(endpoint):
+            raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like {DEFAULT_ENDPOINT} "
+                             "(protocol/host:port)")
+    return value
+
+
+Endpoints = Annotated[list[str], NoDecode, BeforeValidator(_split),
+                      AfterValidator(_check_endpoints)]
+"""Endpoints from a flag or env variable: a comma-separated list or repeated flags."""
+
+
+LEASE_FIELD = Field(3000, ge=500, le=600_000, description="Zenoh link lease (ms): a silent "
+                    "process is declared gone, and its regions reassigned, after about this "
+                    "long")
+
+
+class SessionSettings(BaseSettings):
+    """How a service reaches the Zenoh network (shared by every service's settings)."""
+
+    model_config = SettingsConfigDict(env_prefix="INKJET_", extra="ignore", cli_kebab_case=True,
+                                      cli_implicit_flags=True)
+
+    mode: Literal["client", "peer"] = Field(
+        "client", description="Zenoh mode: 'client' routes everything through the router; "
+        "'peer' also links peers directly (they listen on --listen)")
+    connect: Endpoints = Field(
+        [DEFAULT_ENDPOINT], description="Router endpoint(s), comma-separated, e.g. "
+        "tcp/127.0.0.1:7447 (env INKJET_CONNECT)")
+    listen: Endpoints = Field(
+        [], description="Endpoints this session listens on, comma-separated; peer mode "
+        "defaults to tcp/127.0.0.1:0")
+    namespace: Annotated[str, AfterValidator(lambda ns: Keys(ns).ns)] = Field(
+        "inkjet", description="Key-expression prefix of every message, so clusters can share "
+        "a router (env INKJET_NAMESPACE)")
+    lease_ms: int = LEASE_FIELD
+    open_attempts: int = Field(30, ge=1, description="How often to try reaching the router "
+                               "before giving up")
+    retry_seconds: float = Field(1.0, gt=0, description="Pause between attempts to reach "
+                                 "the router")
+    max_message_mb: float = Field(256.0, gt=0, description="Larger received messages are "
+                                  "dropped unread")
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.namespace)
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(max_bytes=int(self.max_message_mb * 2**20))
+
+
+def zenoh_config(mode: str, connect: list[str], listen: list[str], lease_ms: int) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    return config
+
+
+def open_session(settings: SessionSettings, role: str) -> zenoh.Session:
+    """Open a session, retrying with a clear log line while the router cannot be reached."""
+    listen = settings.listen or (["tcp/127.0.0.1:0"] if settings.mode == "peer" else [])
+    config = zenoh_config(settings.mode, settings.connect, listen, settings.lease_ms)
+    where = ", ".join(settings.connect) or "(no endpoint)"
+    for attempt in range(1, settings.open_attempts + 1):
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as err:
+            if attempt == settings.open_attempts:
+                raise ConnectionError(
+                    f"{role}: no Zenoh router at {where} after {attempt} attempts ({err}). "
+                    "Start one (inkjet cluster up) or point INKJET_CONNECT / --connect at "
+                    "it.") from None
+            log.warning("%s: cannot reach a Zenoh router at %s (%s); retrying in %.1f s "
+                        "(attempt %d of %d)", role, where, err, settings.retry_seconds,
+                        attempt, settings.open_attempts)
+            time.sleep(settings.retry_seconds)
+            continue
+        log.info("%s: Zenoh session %s open (%s mode, connected to %s)", role, session.zid(),
+                 settings.mode, where)
+        return session
+    raise AssertionError("unreachable")
+
+
+def publish(session: zenoh.Session, key: str, message: Message) -> None:
+    """Put a message that must arrive: reliable, and blocking rather than dropping when congested.
+
+    Not ``express``: on loopback it costs ~85 µs more per put and saves no latency.
+    """
+    session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def close(session: zenoh.Session, role: str) -> None:
+    """Close explicitly, so peers see tokens vanish now rather than after the lease."""
+    if not session.is_closed():
+        session.close()
+        log.info("%s: Zenoh session closed", role)

@@ -1,0 +1,124 @@
+# inkjet-dmpc as containers: a Zenoh router, the coordinator, the plant-sim and any number
+# of region workers, all from the one image inkjet-dmpc:latest (`make images`).
+#
+#   docker compose up -d --scale region_worker=6      # or docker-compose (v1.29+)
+#   uv run inkjet submit --endpoint tcp/127.0.0.1:7447  # from the host, see docs/containers.md
+#
+# The services share the private network `cluster`, which is internal (no route out of the
+# machine). Multicast scouting is off in every session (inkjet.runtime.session), and every
+# service connects to the router by its name, tcp/router:7447. The router alone is also on
+# the network `edge`, through which its endpoint is published on the host:
+# ${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}. That endpoint is the only way
+# in: the host's CLI, or workers of another machine or another compose project, connect to it.
+#
+# Settings (environment or an .env file next to this one):
+#   INKJET_IMAGE         image of every service (default inkjet-dmpc:latest)
+#   INKJET_ROUTER_BIND   host address the router's port is published on (default 127.0.0.1;
+#                        0.0.0.0 or a LAN address to let other machines' workers join)
+#   INKJET_ROUTER_PORT   host port of the router (default 7447)
+#   INKJET_NAMESPACE     key-expression prefix, so clusters can share a router (default inkjet)
+#   INKJET_LOG_LEVEL     DEBUG, INFO (default), WARNING
+#   INKJET_LEASE_MS      Zenoh link lease: a vanished worker is noticed after about this long
+
+x-common-env: &common-env
+  INKJET_CONNECT: tcp/router:7447
+  INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
+  INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
+  INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}
+  # Keep retrying while the router is away (with the restart policy, for good).
+  INKJET_OPEN_ATTEMPTS: "60"
+
+x-service: &service
+  image: ${INKJET_IMAGE:-inkjet-dmpc:latest}
+  # tini is the image's ENTRYPOINT (PID 1): SIGTERM reaches the service, which closes its
+  # Zenoh session and exits; zombies are reaped.
+  restart: unless-stopped
+  stop_signal: SIGTERM
+  stop_grace_period: 15s
+  read_only: true
+  tmpfs:
+    - /tmp
+  cap_drop:
+    - ALL
+  security_opt:
+    - no-new-privileges:true
+  networks:
+    - cluster
+  logging:
+    driver: json-file
+    options:
+      max-size: 10m
+      max-file: "3"
+
+x-client-healthcheck: &client-healthcheck
+  # An established TCP link to the router's port, read from /proc/net/tcp: nothing is sent.
+  test: ["CMD", "inkjet-healthcheck", "connected"]
+  interval: 5s
+  timeout: 3s
+  retries: 3
+  start_period: 30s
+
+services:
+  router:
+    <<: *service
+    command: ["python", "-m", "inkjet.runtime.router"]
+    environment:
+      INKJET_ROUTER_LISTEN: tcp/0.0.0.0:7447
+      INKJET_ROUTER_LEASE_MS: ${INKJET_LEASE_MS:-3000}
+      INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
+    ports:
+      - "${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}:7447"
+    networks:
+      - cluster
+      - edge
+    healthcheck:
+      test: ["CMD", "inkjet-healthcheck", "listening", "7447"]
+      interval: 3s
+      timeout: 3s
+      retries: 5
+      start_period: 20s
+
+  coordinator:
+    <<: *service
+    command: ["inkjet-coordinator"]
+    environment:
+      <<: *common-env
+      INKJET_STATE_DIR: /var/lib/inkjet/state
+    volumes:
+      - jobs:/var/lib/inkjet/state
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck: *client-healthcheck
+
+  plant_sim:
+    <<: *service
+    command: ["inkjet-plant-sim"]
+    environment:
+      <<: *common-env
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck: *client-healthcheck
+
+  region_worker:
+    <<: *service
+    command: ["inkjet-region-worker"]
+    environment:
+      <<: *common-env
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck: *client-healthcheck
+
+networks:
+  # The services' own network: internal, so nothing in it can reach beyond the machine.
+  cluster:
+    internal: true
+  # The router's second network, only for its published port.
+  edge: {}
+
+volumes:
+  # The coordinator's job store (jobs, layers, prices, results): survives restarts and
+  # `docker compose down`; `down -v` deletes it.
+  jobs: {}

@@ -1,0 +1,44 @@
+# Region workers that join an inkjet-dmpc cluster from outside its compose project: another
+# machine, or another project on this one. They have a network of their own and reach the
+# cluster only through the router's published endpoint (docs/containers.md).
+#
+#   INKJET_CONNECT=tcp/printer-host.example:7447 \
+#       docker compose -f docker/compose.remote.yaml -p inkjet-remote up -d --scale region_worker=4
+#
+# On the same machine, point them at the host: tcp/host.docker.internal:PORT, with the main
+# project's INKJET_ROUTER_BIND set to an address containers can reach (the docker0 address,
+# e.g. 172.17.0.1, or 0.0.0.0), since a port published on 127.0.0.1 is only the host's.
+
+services:
+  region_worker:
+    image: ${INKJET_IMAGE:-inkjet-dmpc:latest}
+    command: ["inkjet-region-worker"]
+    environment:
+      INKJET_CONNECT: ${INKJET_CONNECT:-tcp/host.docker.internal:7447}
+      INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
+      INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
+      INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}
+      INKJET_OPEN_ATTEMPTS: "60"
+    extra_hosts:
+      - "host.docker.internal:host-gateway"
+    restart: unless-stopped
+    stop_grace_period: 15s
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop:
+      - ALL
+    security_opt:
+      - no-new-privileges:true
+    networks:
+      - remote
+    healthcheck:
+      test: ["CMD", "inkjet-healthcheck", "connected"]
+      interval: 5s
+      timeout: 3s
+      retries: 3
+      start_period: 30s
+
+networks:
+  # Not the cluster's network: this project's own bridge, with a route to the host only.
+  remote: {}

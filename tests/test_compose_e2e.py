@@ -1,0 +1,661 @@
+"""The compose project end to end: images built from nothing, services in containers.
+
+A session fixture runs ``make images`` (which reuses whatever is up to date) and brings up
+``compose.yaml`` under a unique project name with three region workers; everything it made
+(containers, networks, the job-store volume, a second project) is removed at the end.
+The host talks to the cluster only through the router's published port, exactly as a
+user's ``inkjet submit --endpoint`` does. Each print is compared, layer by layer, with the
+same job printed in this process by :func:`inkjet.closed_loop.run_job`.
+
+Needs a Docker engine, a compose tool (``docker compose`` or ``docker-compose``) and, for
+the first run, network access to Debian's mirror and PyPI (for the images). Every test is
+marked ``docker`` and skipped, with the reason, when the engine is unavailable; deselect
+them with ``-m "not docker"``. INKJET_E2E_KEEP=1 leaves the project running afterwards.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from inkjet.closed_loop import PrintRun, run_job
+from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.runtime.client import Client, Refused
+from inkjet.runtime.local import free_port
+from inkjet.runtime.protocol import DEFAULT_LIMITS, Kind, ProgressBody, ProtocolError, decode
+from inkjet.runtime.session import SessionSettings, close, open_session
+
+pytestmark = pytest.mark.docker
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE_FILE = REPO / "compose.yaml"
+REMOTE_FILE = REPO / "docker" / "compose.remote.yaml"
+LOG_DIR = REPO / "build" / "logs"
+INKJET = str(Path(sys.executable).with_name("inkjet"))
+NAMESPACE = "inkjet"
+WORKERS = 3
+ATOL = 1e-6  # containers run their own BLAS build: equal to rounding, not to the last bit
+FAULT_LAYERS = 12
+
+
+# --- environment ------------------------------------------------------------------------------
+
+
+def run(
+    *args: str,
+    check: bool = True,
+    timeout: float = 180,
+    env: dict[str, str] | None = None,
+) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run(
+        args,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "COLUMNS": "200", **(env or {})},  # rich wraps at 80 otherwise
+        stdin=subprocess.DEVNULL,
+    )
+    if check and result.returncode != 0:
+        raise AssertionError(
+            f"{' '.join(args)} exited {result.returncode}:\n"
+            f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+        )
+    return result
+
+
+@cache
+def compose_tool() -> tuple[str, ...] | None:
+    """``docker compose`` (v2) if the CLI has it, else the standalone ``docker-compose``."""
+    for tool in (("docker", "compose"), ("docker-compose",)):
+        if shutil.which(tool[0]) is None:
+            continue
+        probe = subprocess.run(
+            [*tool, "version"], capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL
+        )
+        if probe.returncode == 0:
+            return tool
+    return None
+
+
+@cache
+def docker_unavailable() -> str | None:
+    """Why the compose tests cannot run here, or None if they can."""
+    if shutil.which("docker") is None:
+        return "the docker CLI is not installed"
+    try:
+        info = subprocess.run(
+            ["docker", "info", "--format", "{{.ServerVersion}}"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            stdin=subprocess.DEVNULL,
+        )
+    except subprocess.TimeoutExpired:
+        return "the Docker engine did not answer `docker info` within 30 s"
+    if info.returncode != 0 or not info.stdout.strip():
+        detail = (info.stderr.strip().splitlines() or ["no output"])[-1]
+        return f"the Docker engine is unavailable ({detail})"
+    if compose_tool() is None:
+        return "neither `docker compose` nor `docker-compose` is installed"
+    if shutil.which("make") is None:
+        return "make is not installed (the images are built by `make images`)"
+    return None
+
+
+def host_gateway() -> str | None:
+    """The host's address on the default bridge (what containers' host-gateway resolves to)."""
+    out = run(
+        "docker",
+        "network",
+        "inspect",
+        "bridge",
+        "-f",
+        "{{range .IPAM.Config}}{{.Gateway}} {{end}}",
+        check=False,
+    ).stdout.split()
+    if out:
+        return out[0]
+    if shutil.which("ip"):
+        found = re.search(
+            r"inet (\d+\.\d+\.\d+\.\d+)/",
+            run("ip", "-4", "-o", "addr", "show", "dev", "docker0", check=False).stdout,
+        )
+        if found:
+            return found.group(1)
+    return None
+
+
+def docker_logs(container: str) -> str:
+    result = run("docker", "logs", container, check=False)
+    return result.stdout + result.stderr
+
+
+def wait_until(
+    condition: Callable[[], Any], what: str, limit: float = 120.0, pause: float = 0.5
+) -> Any:
+    """Poll until ``condition()`` is truthy and return it; the limit turns a hang into a failure."""
+    deadline = time.monotonic() + limit
+    while True:
+        value = condition()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"gave up after {limit:g} s waiting for {what}"
+        time.sleep(pause)
+
+
+# --- the project ------------------------------------------------------------------------------
+
+
+@dataclass
+class Project:
+    """One compose project, its published router endpoint and an API client on the host."""
+
+    name: str
+    files: list[Path]
+    env: dict[str, str]
+    endpoint: str = ""
+    session: Any = None
+    client: Client | None = None
+    progress: list[tuple[float, str, ProgressBody]] = field(default_factory=list)
+
+    def compose(
+        self,
+        *args: str,
+        check: bool = True,
+        timeout: float = 300,
+    ) -> subprocess.CompletedProcess[str]:
+        tool = compose_tool()
+        assert tool is not None
+        files = [arg for f in self.files for arg in ("-f", str(f))]
+        return run(
+            *tool, *files, "-p", self.name, *args, check=check, timeout=timeout, env=self.env
+        )
+
+    def containers(self, service: str) -> list[str]:
+        return self.compose("ps", "-q", service).stdout.split()
+
+    def network(self, name: str) -> str:
+        out = run(
+            "docker",
+            "network",
+            "ls",
+            "-q",
+            "--filter",
+            f"label=com.docker.compose.project={self.name}",
+            "--filter",
+            f"label=com.docker.compose.network={name}",
+        ).stdout.split()
+        assert len(out) == 1, f"network {name} of {self.name}: {out}"
+        return out[0]
+
+    def volume(self, name: str) -> str:
+        out = run(
+            "docker",
+            "volume",
+            "ls",
+            "-q",
+            "--filter",
+            f"label=com.docker.compose.project={self.name}",
+            "--filter",
+            f"label=com.docker.compose.volume={name}",
+        ).stdout.split()
+        assert len(out) == 1, f"volume {name} of {self.name}: {out}"
+        return out[0]
+
+    def logs(self, service: str) -> str:
+        result = self.compose("logs", "--no-color", service, check=False)
+        return result.stdout + result.stderr
+
+    def save_logs(self) -> Path:
+        LOG_DIR.mkdir(parents=True, exist_ok=True)
+        path = LOG_DIR / f"e2e-{self.name}.log"
+        result = self.compose("logs", "--no-color", "--timestamps", check=False)
+        path.write_text(result.stdout + result.stderr)
+        return path
+
+    def down(self) -> None:
+        self.compose("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
+        leftovers = run(
+            "docker",
+            "ps",
+            "-aq",
+            "--filter",
+            f"label=com.docker.compose.project={self.name}",
+            check=False,
+        )
+        for container in leftovers.stdout.split():
+            run("docker", "rm", "-f", "-v", container, check=False)
+
+    # -- API ---------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        settings = SessionSettings(
+            connect=[self.endpoint], namespace=NAMESPACE, open_attempts=60, retry_seconds=1.0
+        )
+        self.session = open_session(settings, "e2e client")
+        self.client = Client(self.session, settings.keys, timeout=30)
+        self.session.declare_subscriber(settings.keys.progress(), self._on_progress)
+
+    def _on_progress(self, sample: Any) -> None:
+        try:
+            message = decode(sample.payload.to_bytes(), DEFAULT_LIMITS)
+        except ProtocolError:
+            return
+        if message.kind is Kind.PROGRESS and isinstance(message.body, ProgressBody):
+            self.progress.append((time.monotonic(), message.job or "", message.body))
+
+    def api(self) -> Client:
+        assert self.client is not None
+        return self.client
+
+    def live_workers(self) -> dict[str, list[int]]:
+        try:
+            return self.api().call("workers")[0]["workers"]
+        except (Refused, ConnectionError):
+            return {}
+
+    def coordinator_alive(self) -> bool:
+        return self.api().coordinator_alive()
+
+    def status(self, job_id: str) -> dict[str, Any]:
+        return self.api().call("status", job_id=job_id)[0]
+
+    def submit(self, config: dict[str, Any]) -> str:
+        return str(self.api().call("submit", config=config)[0]["job_id"])
+
+    def wait_done(self, job_id: str, limit: float = 300.0) -> dict[str, Any]:
+        def finished() -> dict[str, Any] | None:
+            data = self.status(job_id)
+            return data if data["job"]["status"] in ("done", "failed", "cancelled") else None
+
+        data = wait_until(finished, f"job {job_id} to finish", limit, pause=1.0)
+        assert data["job"]["status"] == "done", data
+        return data
+
+    def wait_layers(self, job_id: str, controller: str, layers: int) -> int:
+        return wait_until(
+            lambda: (n := self.status(job_id)["layers_done"][controller]) >= layers and n,
+            f"{layers} {controller} layers of {job_id}",
+            limit=180,
+            pause=0.3,
+        )
+
+    def result_files(self, job_id: str) -> dict[str, bytes]:
+        data, arrays = self.api().call("result", job_id=job_id)
+        assert data["status"] == "done"
+        return {name: array.tobytes() for name, array in arrays.items()}
+
+    def ensure_workers(self, count: int = WORKERS) -> None:
+        """Exactly ``count`` worker containers, all running, all live at the coordinator."""
+        self.compose(
+            "up", "-d", "--no-recreate", "--scale", f"region_worker={count}", "region_worker"
+        )
+        for container in self.containers("region_worker"):
+            run("docker", "start", container)
+        wait_until(lambda: len(self.live_workers()) == count, f"{count} live workers", 90)
+
+
+@pytest.fixture(scope="session")
+def images() -> None:
+    """`make images`: from nothing the first time, REUSED afterwards."""
+    reason = docker_unavailable()
+    if reason:
+        pytest.skip(f"Docker end-to-end tests skipped: {reason}")
+    LOG_DIR.mkdir(parents=True, exist_ok=True)
+    start = time.monotonic()
+    result = subprocess.run(
+        ["make", "images"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=1500,
+        stdin=subprocess.DEVNULL,
+    )
+    (LOG_DIR / "e2e-make-images.log").write_text(result.stdout + result.stderr)
+    if result.returncode != 0:
+        pytest.fail(
+            f"`make images` failed (log build/logs/e2e-make-images.log):\n{result.stderr[-4000:]}"
+        )
+    print(f"\nmake images: {time.monotonic() - start:.0f} s", file=sys.stderr)
+
+
+@pytest.fixture(scope="session")
+def cluster(images: None) -> Iterator[Project]:
+    """compose.yaml up under a unique name, three workers, the router on a free host port."""
+    gateway = host_gateway() or "127.0.0.1"
+    port = free_port()
+    project = Project(
+        name=f"inkjete2e{uuid.uuid4().hex[:8]}",
+        files=[COMPOSE_FILE],
+        env={
+            "INKJET_ROUTER_BIND": gateway,
+            "INKJET_ROUTER_PORT": str(port),
+            "INKJET_LEASE_MS": "3000",
+        },
+        endpoint=f"tcp/{gateway}:{port}",
+    )
+    try:
+        project.compose("up", "-d", "--scale", f"region_worker={WORKERS}")
+        project.connect()
+        wait_until(project.coordinator_alive, "the coordinator", 120)
+        wait_until(lambda: len(project.live_workers()) == WORKERS, f"{WORKERS} workers", 120)
+        yield project
+    finally:
+        if project.session is not None:
+            close(project.session, "e2e client")
+        saved = project.save_logs()
+        print(f"\ncompose logs of {project.name}: {saved}", file=sys.stderr)
+        if os.environ.get("INKJET_E2E_KEEP") != "1":
+            project.down()
+
+
+@pytest.fixture
+def steady(cluster: Project) -> Project:
+    """The cluster as the tests expect it: three live workers."""
+    cluster.ensure_workers(WORKERS)
+    return cluster
+
+
+# --- the jobs and their in-process prints -------------------------------------------------------
+
+
+def default_job() -> dict[str, Any]:
+    return JobConfig().model_dump(mode="json")
+
+
+def fault_job(name: str) -> dict[str, Any]:
+    """The T-shape with more layers and DMPC alone: long enough to interrupt mid-job."""
+    data = default_job()
+    data.update(name=name, compare_open_loop=False)
+    data["part"]["layers"] = FAULT_LAYERS
+    return data
+
+
+@cache
+def printed_here(job_yaml: str) -> dict[str, PrintRun]:
+    return run_job(parse_job(yaml.safe_load(job_yaml)))
+
+
+def in_process(config: dict[str, Any]) -> dict[str, PrintRun]:
+    """The same job printed in this process (the name does not enter the print)."""
+    return printed_here(yaml.safe_dump({**config, "name": "reference"}))
+
+
+def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> None:
+    for controller, run_ in runs.items():
+        names = sorted(n for n in files if re.fullmatch(rf"{controller}/layer_\d+\.npz", n))
+        assert len(names) == len(run_.layers), (controller, names)
+        for name, record in zip(names, run_.layers, strict=True):
+            with np.load(io.BytesIO(files[name])) as layer:
+                for what in ("pattern", "heights", "scan"):
+                    np.testing.assert_allclose(
+                        layer[what].ravel(),
+                        getattr(record, what),
+                        rtol=0,
+                        atol=ATOL,
+                        err_msg=f"{name}: {what} differs from the in-process print",
+                    )
+
+
+def progress_of(project: Project, job_id: str, since: float) -> list[ProgressBody]:
+    return [body for t, job, body in list(project.progress) if job == job_id and t >= since]
+
+
+# --- the tests ----------------------------------------------------------------------------------
+
+
+def test_default_t_shape_submitted_from_the_host_matches_the_in_process_print(
+    steady: Project, tmp_path: Path
+) -> None:
+    job_file = tmp_path / "job.yaml"
+    job_file.write_text(run(INKJET, "example-job").stdout)
+    cli_env = {"INKJET_CONNECT": steady.endpoint, "INKJET_NAMESPACE": NAMESPACE}
+    submitted = run(INKJET, "submit", str(job_file), timeout=600, env=cli_env)
+    job_id = submitted.stdout.strip().splitlines()[-1]
+    assert f"job {job_id} done" in submitted.stderr, submitted.stderr[-2000:]
+    status = run(INKJET, "status", job_id, "--endpoint", steady.endpoint, "--namespace", NAMESPACE)
+    assert "done (ol 5/5, dmpc 5/5)" in status.stdout
+    out = tmp_path / "result"
+    run(
+        INKJET,
+        "result",
+        job_id,
+        "--out",
+        str(out),
+        "--endpoint",
+        steady.endpoint,
+        "--namespace",
+        NAMESPACE,
+        timeout=300,
+    )
+    assert (out / "metrics.json").is_file() and (out / "final_profile.png").is_file()
+    files = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert_same_print(files, in_process(default_job()))
+
+
+def test_a_worker_killed_mid_job_is_replaced_and_the_print_is_unchanged(steady: Project) -> None:
+    config = fault_job("kill-worker")
+    reference = in_process(config)
+    job_id = steady.submit(config)
+    steady.wait_layers(job_id, "dmpc", 2)
+    holders = [w for w, regions in steady.live_workers().items() if regions]
+    assert holders, "no worker holds a region mid-job"
+    victim = steady.containers("region_worker")[0]
+    run("docker", "kill", victim)
+    assert steady.status(job_id)["layers_done"]["dmpc"] < FAULT_LAYERS, "job ended too soon"
+    steady.wait_done(job_id)
+    assert re.search(r"worker \S+ is gone", steady.logs("coordinator"))
+    assert_same_print(steady.result_files(job_id), reference)
+
+
+def test_a_coordinator_stopped_mid_job_resumes_from_its_last_completed_layer(
+    steady: Project,
+) -> None:
+    config = fault_job("restart-coordinator")
+    reference = in_process(config)
+    job_id = steady.submit(config)
+    steady.wait_layers(job_id, "dmpc", 2)
+    steady.compose("stop", "--timeout", "20", "coordinator")
+    assert "it resumes when the coordinator restarts" in steady.logs("coordinator")
+    # The job store is on the named volume: count the layers it holds while nothing runs.
+    listing = run(
+        "docker",
+        "run",
+        "--rm",
+        "--network",
+        "none",
+        "-v",
+        f"{steady.volume('jobs')}:/state:ro",
+        "inkjet-dmpc:latest",
+        "ls",
+        f"/state/jobs/{job_id}/dmpc",
+    ).stdout.split()
+    stored = sum(1 for name in listing if re.fullmatch(r"layer_\d{3}\.npz", name))
+    assert 2 <= stored < FAULT_LAYERS, listing
+    restarted = time.monotonic()
+    steady.compose("start", "coordinator")
+    wait_until(steady.coordinator_alive, "the restarted coordinator", 120)
+    steady.wait_done(job_id)
+    assert f"job {job_id}: resuming" in steady.logs("coordinator")
+    resumed = [b for b in progress_of(steady, job_id, restarted) if b.message.startswith("dmpc")]
+    assert resumed, "no progress after the restart"
+    first = int(re.match(r"dmpc layer (\d+)/", resumed[0].message).group(1))
+    assert first == stored + 1, f"resumed at layer {first}, {stored} were stored"
+    assert_same_print(steady.result_files(job_id), reference)
+
+
+def test_workers_scaled_up_mid_job_take_regions_and_the_print_is_unchanged(steady: Project) -> None:
+    config = fault_job("scale-up")
+    reference = in_process(config)
+    before = set(steady.live_workers())
+    job_id = steady.submit(config)
+    steady.wait_layers(job_id, "dmpc", 2)
+    steady.compose("up", "-d", "--no-recreate", "--scale", "region_worker=6", "region_worker")
+    newcomers_with_regions: set[str] = set()
+
+    def finished() -> bool:
+        for worker, regions in steady.live_workers().items():
+            if worker not in before and regions:
+                newcomers_with_regions.add(worker)
+        return steady.status(job_id)["job"]["status"] in ("done", "failed", "cancelled")
+
+    wait_until(finished, f"job {job_id} to finish", 300, pause=0.5)
+    steady.wait_done(job_id)
+    assert len(steady.live_workers()) == 6
+    assert newcomers_with_regions, "no worker that joined mid-job was given a region"
+    assert_same_print(steady.result_files(job_id), reference)
+
+
+def test_a_worker_cut_off_the_network_and_reconnected_rejoins_and_the_print_is_unchanged(
+    steady: Project,
+) -> None:
+    config = fault_job("disconnect")
+    reference = in_process(config)
+    job_id = steady.submit(config)
+    steady.wait_layers(job_id, "dmpc", 2)
+    network, victim = steady.network("cluster"), steady.containers("region_worker")[0]
+    run("docker", "network", "disconnect", network, victim)
+    try:
+        wait_until(
+            lambda: len(steady.live_workers()) == WORKERS - 1,
+            "the coordinator to notice the cut-off worker",
+            60,
+        )
+        assert steady.status(job_id)["layers_done"]["dmpc"] < FAULT_LAYERS, "job ended too soon"
+    finally:
+        run("docker", "network", "connect", network, victim)
+    steady.wait_done(job_id)
+    assert_same_print(steady.result_files(job_id), reference)
+    wait_until(lambda: len(steady.live_workers()) == WORKERS, "the worker to rejoin", 90)
+
+
+def test_a_job_with_bad_fields_is_refused_with_the_local_message(
+    steady: Project, tmp_path: Path
+) -> None:
+    bad = default_job()
+    bad["grid"]["nx"] = 1
+    bad["controller"]["horizon"] = 0
+    with pytest.raises(ConfigError) as local:
+        parse_job(bad)
+    with pytest.raises(Refused) as remote:  # past the CLI's own check, to the coordinator
+        steady.api().call("submit", config=bad)
+    assert str(remote.value) == f"invalid job:\n{local.value}"
+    job_file = tmp_path / "bad.yaml"
+    job_file.write_text(yaml.safe_dump(bad))
+    validated = run(INKJET, "validate", str(job_file), check=False)
+    submitted = run(
+        INKJET,
+        "submit",
+        str(job_file),
+        "--endpoint",
+        steady.endpoint,
+        "--namespace",
+        NAMESPACE,
+        check=False,
+    )
+    assert validated.returncode == submitted.returncode == 2
+    for line in str(local.value).splitlines():
+        assert line.strip() in validated.stderr and line.strip() in submitted.stderr, line
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/router:7999", "tcp/no-such-router:7447"])
+def test_a_service_given_a_wrong_router_endpoint_says_so_and_retries(
+    steady: Project, endpoint: str
+) -> None:
+    started = steady.compose(
+        "run",
+        "-d",
+        "--no-deps",
+        "-e",
+        f"INKJET_CONNECT={endpoint}",
+        "-e",
+        "INKJET_OPEN_ATTEMPTS=3",
+        "-e",
+        "INKJET_RETRY_SECONDS=0.5",
+        "region_worker",
+        "inkjet-region-worker",
+    ).stdout.split()
+    container = started[-1]
+    try:
+        run("docker", "wait", container, timeout=120)
+        logs = docker_logs(container)
+    finally:
+        run("docker", "rm", "-f", container, check=False)
+    retries = re.findall(
+        rf"cannot reach a Zenoh router at {re.escape(endpoint)} .*retrying "
+        r"in 0\.5 s \(attempt (\d) of 3\)",
+        logs,
+    )
+    assert retries == ["1", "2"], logs[-3000:]
+    assert f"no Zenoh router at {endpoint} after 3 attempts" in logs, logs[-3000:]
+
+
+def test_workers_of_a_second_project_join_only_through_the_published_endpoint(
+    steady: Project,
+) -> None:
+    host, _, port = steady.endpoint.removeprefix("tcp/").rpartition(":")
+    if host.startswith("127."):
+        pytest.skip("the router is published on loopback only: containers cannot reach it")
+    remote = Project(
+        name=f"{steady.name}remote",
+        files=[REMOTE_FILE],
+        env={"INKJET_CONNECT": f"tcp/host.docker.internal:{port}"},
+    )
+    try:
+        remote.compose("up", "-d", "--scale", "region_worker=2")
+        wait_until(lambda: len(steady.live_workers()) == WORKERS + 2, "the remote workers", 90)
+        outsider = remote.containers("region_worker")[0]
+        # Not on the cluster's network: its names do not resolve there.
+        lookup = run("docker", "exec", outsider, "getent", "hosts", "router", check=False)
+        assert lookup.returncode != 0, lookup.stdout
+        networks = run(
+            "docker",
+            "inspect",
+            "-f",
+            "{{range $n, $_ := .NetworkSettings.Networks}}{{$n}} {{end}}",
+            outsider,
+        ).stdout.split()
+        assert networks and all(n.startswith(remote.name) for n in networks), networks
+        config = fault_job("remote-workers")
+        config["part"]["layers"] = 4
+        before = set(steady.live_workers())
+        job_id = steady.submit(config)
+        holders: set[str] = set()
+
+        def finished() -> bool:
+            holders.update(w for w, regions in steady.live_workers().items() if regions)
+            return steady.status(job_id)["job"]["status"] in ("done", "failed", "cancelled")
+
+        wait_until(finished, f"job {job_id}", 300)
+        steady.wait_done(job_id)
+        assert len(holders) == len(before) == WORKERS + 2
+        assert_same_print(steady.result_files(job_id), in_process(config))
+    finally:
+        remote.save_logs()
+        remote.down()
+    wait_until(lambda: len(steady.live_workers()) == WORKERS, "the remote workers to leave", 60)
+
+
+def test_services_stop_cleanly_on_sigterm(steady: Project) -> None:
+    victim = steady.containers("region_worker")[-1]
+    started = time.monotonic()
+    run("docker", "stop", "--time", "15", victim)
+    assert time.monotonic() - started < 10, "the worker ignored SIGTERM until SIGKILL"
+    state = run("docker", "inspect", "-f", "{{.State.ExitCode}}", victim).stdout.strip()
+    assert state == "0", f"exit code {state}"
+    logs = docker_logs(victim)
+    assert "received SIGTERM, shutting down" in logs and "Zenoh session closed" in logs

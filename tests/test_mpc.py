@@ -1,0 +1,289 @@
+"""The layer QP (eqs. 12–15), its centralized solve and Algorithm 1 (paper §IV).
+
+* CMPC's x is optimal: it satisfies the KKT conditions (with multipliers recovered from the
+  free tracking errors) and matches an independent bounded least-squares solve.
+* DMPC reaches CMPC's cost for several partitions and horizons; its local step's closed form
+  is the piqp solve; its pattern stays in the box even when stopped early; the BB step's
+  safeguards hold; and warm-started prices make an identical second layer cheaper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
+from inkjet.grid import Grid
+from inkjet.model import FlowModel, lift
+from inkjet.mpc.cmpc import CentralizedMPC
+from inkjet.mpc.dmpc import DistributedMPC, PartialSums, PriceStep, RegionStep
+from inkjet.mpc.problem import LayerData, MPCProblem, Weights
+from inkjet.path import printing_path
+from inkjet.regions import partition
+from scipy.optimize import lsq_linear
+
+LAYER = 0.03  # mm
+V0 = LAYER * 0.125**2 / PICOLITRE_MM3  # 468.75 pL: one layer height on one cell
+NX, NY = 8, 6
+
+
+@dataclass(frozen=True)
+class Case:
+    grid: Grid
+    problem: MPCProblem
+    data: LayerData
+    h: np.ndarray
+
+
+@cache
+def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
+    """A layer whose scan has a dip too deep and a bump too high for one layer to fix.
+
+    So the optimum presses against both bounds of the box, which is what the tests need.
+    """
+    grid = Grid(nx, ny)
+    path = printing_path("raster", grid)
+    flow = FlowModel(grid, path, 0.1, 1)
+    lifted = lift(flow, place(grid, path, gaussian_stencil(0.45, 2)), 1e-5)
+    problem = MPCProblem(lifted, horizon, Weights(), v_min, 2 * V0, V0, LAYER)
+    rng = np.random.default_rng(7)
+    layer = 4
+    h = LAYER * (layer + 0.2 * rng.standard_normal(grid.n))
+    ix, iy = grid.coords(np.arange(grid.n))
+    h[(ix < 3) & (iy < 3)] -= 2.5 * LAYER
+    h[(ix >= nx - 2) & (iy >= ny - 2)] += 2.0 * LAYER
+    references = LAYER * (layer + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
+    data = problem.layer_data(h, references, np.full((horizon, grid.n), V0))
+    return Case(grid, problem, data, h)
+
+
+@cache
+def cmpc(horizon: int, v_min: float = 0.0):
+    c = case(horizon, v_min)
+    return CentralizedMPC(c.problem).solve(c.data)
+
+
+def condensed(problem: MPCProblem, data: LayerData) -> tuple[np.ndarray, np.ndarray]:
+    """(Γ, ζ) with stacked errors e = Γ U + ζ, built independently from dense 𝒜 and ℬ."""
+    n, big_n = problem.n, problem.horizon
+    a, b = problem.A.toarray(), problem.B.toarray()
+    gamma = np.zeros((big_n * n, big_n * n))
+    zeta = np.zeros(big_n * n)
+    e = np.zeros(n)
+    for i in range(big_n):
+        rows = slice(i * n, (i + 1) * n)
+        e = (a @ e if i else 0.0) + data.z[rows]
+        zeta[rows] = e
+        for j in range(i + 1):
+            gamma[rows, j * n : (j + 1) * n] = np.linalg.matrix_power(a, i - j) @ b
+    return gamma, zeta
+
+
+def bvls_inputs(problem: MPCProblem, data: LayerData) -> np.ndarray:
+    """The optimal scaled inputs by bounded-variable least squares (an exact active set).
+
+    J = Σ w_i ‖e_i‖² + r ‖U − Ū‖² = ‖[√W Γ; √r I] U − [−√W ζ; √r Ū]‖².
+    """
+    n, big_n = problem.n, problem.horizon
+    gamma, zeta = condensed(problem, data)
+    sqrt_w = np.sqrt(problem.h_diag[: big_n * n])
+    sqrt_r = np.sqrt(problem.weights.r)
+    u_bar = -data.c[big_n * n :] / (2.0 * problem.weights.r)
+    matrix = np.vstack([sqrt_w[:, None] * gamma, sqrt_r * np.eye(big_n * n)])
+    target = np.concatenate([-sqrt_w * zeta, sqrt_r * u_bar])
+    bounds = (problem.lower[big_n * n :], problem.upper[big_n * n :])
+    return lsq_linear(matrix, target, bounds, method="bvls", tol=1e-12).x
+
+
+# --- the QP itself ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_dynamics_rows_are_the_lifted_model_in_scaled_units(horizon: int) -> None:
+    c = case(horizon)
+    p = c.problem
+    rng = np.random.default_rng(1)
+    u = rng.uniform(p.v_min, p.v_max, (horizon, p.n)) / V0
+    x = p.states_from_inputs(u, c.data)
+    np.testing.assert_allclose(p.F @ x, c.data.z, rtol=0, atol=1e-12)
+    # e_1 = h_1 / ℓ − r_1 with h_1 what the lifted model predicts from the scan (mm, pL).
+    r1 = LAYER * (4 + 1)
+    lifted_prediction = p.A @ c.h + p.B @ u[0] * LAYER  # B is already scaled by v0 / ℓ
+    np.testing.assert_allclose(x[p.e_index(1)], lifted_prediction / LAYER - r1 / LAYER)
+    assert p.objective(x, c.data) == pytest.approx(p.cost_of_inputs(u, c.data), rel=1e-12)
+
+
+# --- centralized MPC --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_cmpc_satisfies_the_kkt_conditions(horizon: int) -> None:
+    c, result = case(horizon), cmpc(horizon)
+    p, x, big_n = c.problem, result.x, horizon
+    m = big_n * p.n
+    # Primal feasibility: F x = z and the box.
+    assert np.abs(p.F @ x - c.data.z).max() < 1e-7
+    assert np.all(x[m:] >= p.lower[m:] - 1e-9) and np.all(x[m:] <= p.upper[m:] + 1e-9)
+    # Stationarity in the free errors e gives the equality multipliers: F_eᵀ y = −(2 H x + c)_e.
+    gradient = 2.0 * p.h_diag * x + c.data.c
+    f = sp.csc_matrix(p.F)
+    y = sp.linalg.spsolve(f[:, :m].T.tocsc(), -gradient[:m])
+    # Then the inputs' reduced gradient g is the bound multiplier: ≥ 0 at the lower bound,
+    # ≤ 0 at the upper one and 0 in between — i.e. x is a fixed point of x ↦ clip(x − g).
+    reduced = gradient[m:] + f[:, m:].T @ y
+    lower, upper = p.lower[m:], p.upper[m:]
+    natural_residual = x[m:] - np.clip(x[m:] - reduced, lower, upper)
+    assert np.abs(natural_residual).max() <= 1e-6
+    at_lower, at_upper = x[m:] <= lower + 1e-6, x[m:] >= upper - 1e-6
+    assert at_lower.any() and at_upper.any() and (~at_lower & ~at_upper).any(), "use the box"
+    assert np.all(reduced[at_lower] >= -1e-6) and np.all(reduced[at_upper] <= 1e-6)
+    assert reduced[at_lower].max() > 1e-3 and reduced[at_upper].min() < -1e-3, "bounds bind"
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int) -> None:
+    c, result = case(horizon), cmpc(horizon)
+    inputs = bvls_inputs(c.problem, c.data)
+    reference = c.problem.cost_of_inputs(inputs, c.data)
+    assert result.objective == pytest.approx(reference, rel=1e-8)
+    np.testing.assert_allclose(c.problem.inputs(result.x), inputs.reshape(horizon, -1), atol=1e-5)
+    assert np.all((result.u >= 0.0) & (result.u <= 2 * V0))
+    np.testing.assert_allclose(result.u, inputs[: c.problem.n] * V0, atol=1e-5 * V0)
+
+
+def test_cmpc_matches_osqp() -> None:
+    osqp = pytest.importorskip("osqp")
+    c, result = case(3), cmpc(3)
+    p = c.problem
+    solver = osqp.OSQP()
+    solver.setup(
+        sp.diags(2.0 * p.h_diag, format="csc"),
+        c.data.c,
+        sp.vstack([p.F, sp.identity(p.n_variables)], format="csc"),
+        np.concatenate([c.data.z, p.lower]),
+        np.concatenate([c.data.z, p.upper]),
+        eps_abs=1e-10,
+        eps_rel=1e-10,
+        max_iter=200_000,
+        polishing=True,
+        verbose=False,
+    )
+    x = solver.solve().x
+    inputs = np.clip(p.inputs(x), p.lower[-1], p.upper[-1])
+    assert result.objective == pytest.approx(p.cost_of_inputs(inputs, c.data), rel=1e-6)
+
+
+# --- distributed MPC --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+@pytest.mark.parametrize("regions", [(1, 1), (2, 2), (3, 2)])
+def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> None:
+    c = case(horizon)
+    p = c.problem
+    dmpc = DistributedMPC(p, partition(c.grid, *regions), tolerance=1e-7, max_iterations=5000)
+    result = dmpc.solve(c.data)
+    assert result.converged
+    # DMPC's inputs, with the errors the model predicts from them: a feasible point.
+    cost = p.cost_of_inputs(p.inputs(result.x), c.data)
+    optimum = cmpc(horizon).objective
+    assert cost >= optimum * (1 - 1e-9), "nothing feasible beats the optimum"
+    assert cost == pytest.approx(optimum, rel=1e-3)
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
+    c = case(horizon)
+    rng = np.random.default_rng(3)
+    for region in partition(c.grid, 3, 2):
+        closed = RegionStep.build(c.problem, region, "closed_form")
+        qp = RegionStep.build(c.problem, region, "piqp")
+        for step in (closed, qp):
+            step.start_layer(c.data)
+        for scale in (0.0, 0.1, 10.0):
+            prices = scale * rng.standard_normal(closed.price_halo.size)
+            x_closed = closed.local_minimum(prices)
+            # piqp is an interior-point solve: equal to its accuracy on this scale.
+            atol = 1e-6 * max(1.0, np.abs(x_closed).max())
+            np.testing.assert_allclose(qp.local_minimum(prices), x_closed, rtol=0, atol=atol)
+            assert np.all((x_closed >= closed.lower) & (x_closed <= closed.upper))
+
+
+@pytest.mark.parametrize("solver", ["closed_form", "piqp"])
+def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
+    c = case(3, v_min=0.2 * V0)
+    p = c.problem
+    dmpc = DistributedMPC(p, partition(c.grid, 2, 2), max_iterations=2, solver=solver)
+    rng = np.random.default_rng(5)
+    for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.size)):
+        if prices is not None:
+            dmpc.prices = prices  # a bad warm start drives the local minima into the bounds
+        result = dmpc.solve(c.data)
+        assert result.iterations == 2 and not result.converged
+        assert np.all((result.u >= p.v_min) & (result.u <= p.v_max))
+    assert np.isclose(result.u, p.v_min).any() and np.isclose(result.u, p.v_max).any()
+
+
+def test_first_price_step_is_the_safe_step() -> None:
+    step = PriceStep(safe_step=0.5, tolerance=1e-4)
+    assert step.next_step(PartialSums(-1.0, 1.0, 1.0, 1.0), first=True) == 0.5
+
+
+@pytest.mark.parametrize(
+    "sums",
+    [
+        PartialSums(1.0, 2.0, 1.0, 1.0),  # positive ratio ⇒ negative BB step
+        PartialSums(0.0, 2.0, 1.0, 1.0),  # zero BB step
+        PartialSums(-1.0, 0.0, 1.0, 1.0),  # no change of the gradient
+        PartialSums(-1.0, 1e-320, 1.0, 1.0),  # overflows to inf
+        PartialSums(float("nan"), 1.0, 1.0, 1.0),
+    ],
+)
+def test_unusable_bb_ratio_keeps_the_previous_step(sums: PartialSums) -> None:
+    step = PriceStep(safe_step=0.5, tolerance=1e-4)
+    assert step.next_step(PartialSums(-3.0, 2.0, 1.0, 1.0), first=False) == 1.5
+    assert step.next_step(sums, first=False) == 1.5
+
+
+@settings(max_examples=50, deadline=None)
+@given(ratio=st.floats(1e-9, 1e12), dg_dg=st.floats(1e-6, 1e6))
+def test_bb_step_is_the_ratio_clamped_to_the_safe_range(ratio: float, dg_dg: float) -> None:
+    step = PriceStep(safe_step=0.25, tolerance=1e-4)
+    gamma = step.next_step(PartialSums(-ratio * dg_dg, dg_dg, 1.0, 1.0), first=False)
+    low, high = 0.25 * step.min_factor, 0.25 * step.max_factor
+    assert low <= gamma <= high
+    assert gamma == pytest.approx(min(max(ratio, low), high), rel=1e-9)
+
+
+def test_stopping_test_on_zero_prices() -> None:
+    step = PriceStep(safe_step=1.0, tolerance=1e-3)
+    assert step.converged(1.0, PartialSums(0.0, 0.0, 0.0, 0.0))
+    assert not step.converged(1.0, PartialSums(0.0, 0.0, 1e-30, 0.0))
+    assert step.converged(1.0, PartialSums(0.0, 0.0, 1e-8, 1.0))
+    assert not step.converged(1.0, PartialSums(0.0, 0.0, 1e-4, 1.0))
+
+
+@pytest.mark.parametrize("regions", [(1, 1), (3, 2)])
+def test_safe_step_is_below_one_over_the_dual_lipschitz_constant(regions: tuple[int, int]) -> None:
+    """∇g has Lipschitz constant ‖F‖₂² / (2 min H); the safe step must not exceed its inverse."""
+    c = case(3)
+    dmpc = DistributedMPC(c.problem, partition(c.grid, *regions))
+    spectral = np.linalg.norm(c.problem.F.toarray(), 2)
+    assert 0 < dmpc.safe_step <= 2.0 * c.problem.h_diag.min() / spectral**2
+
+
+def test_warm_start_needs_fewer_iterations_on_an_identical_layer() -> None:
+    c = case(3)
+    dmpc = DistributedMPC(c.problem, partition(c.grid, 2, 2), tolerance=1e-5, max_iterations=3000)
+    cold = dmpc.solve(c.data)
+    warm = dmpc.solve(c.data)
+    assert cold.converged and warm.converged
+    assert warm.iterations < cold.iterations / 2
+    cold_cost = c.problem.cost_of_inputs(c.problem.inputs(cold.x), c.data)
+    warm_cost = c.problem.cost_of_inputs(c.problem.inputs(warm.x), c.data)
+    assert warm_cost == pytest.approx(cold_cost, rel=1e-3)

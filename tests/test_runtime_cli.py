@@ -1,0 +1,93 @@
+"""The cluster commands of the ``inkjet`` CLI against a cluster it starts itself."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+from inkjet.cli import app
+from inkjet.runtime.local import free_port
+from typer.core import TyperGroup, TyperOption
+from typer.main import get_command
+from typer.testing import CliRunner
+
+pytestmark = pytest.mark.cluster
+runner = CliRunner()
+JOB = {"name": "clijob", "grid": {"nx": 10, "ny": 10}, "part": {"shape": "square", "layers": 2},
+       "controller": {"regions": [2, 1], "horizon": 2}}
+
+
+def invoke(*args: str):
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A directory with a job file and a cluster brought up by `inkjet cluster up`."""
+    directory = tmp_path_factory.mktemp("cli")
+    previous = os.getcwd()
+    os.chdir(directory)
+    (directory / "job.yaml").write_text(yaml.safe_dump(JOB))
+    try:
+        result = invoke("cluster", "up", "--workers", "2", "--namespace", "clitest")
+        assert result.exit_code == 0, result.output
+        assert Path(".inkjet/cluster.json").is_file()
+        yield directory
+    finally:
+        invoke("cluster", "down")
+        os.chdir(previous)
+
+
+def test_every_runtime_command_documents_every_option() -> None:
+    root = get_command(app)
+    assert isinstance(root, TyperGroup)
+    group = root.commands["cluster"]
+    assert isinstance(group, TyperGroup)
+    commands = [root.commands[n] for n in ("submit", "jobs", "status", "result", "workers",
+                                           "cancel")] + list(group.commands.values())
+    for command in commands:
+        assert command.help, command.name
+        for param in command.params:
+            if isinstance(param, TyperOption):
+                assert param.help, f"{command.name} {param.name}"
+        names = {p.name for p in command.params}
+        if command.name not in ("up", "down"):
+            assert {"endpoint", "namespace"} <= names, command.name
+
+
+def test_submit_follows_the_job_and_the_other_commands_see_it(workdir: Path) -> None:
+    result = invoke("submit", "job.yaml")
+    assert result.exit_code == 0, result.output
+    job_id = re.search(r"(clijob-\S+)", result.output).group(1)
+    assert f"job {job_id} done" in result.output
+    listing = invoke("jobs")
+    assert listing.exit_code == 0 and job_id in listing.output and "done" in listing.output
+    status = invoke("status", job_id)
+    assert status.exit_code == 0 and "done (ol 2/2, dmpc 2/2)" in status.output
+    fetched = invoke("result", job_id, "--out", "out")
+    assert fetched.exit_code == 0, fetched.output
+    assert (workdir / "out" / "metrics.json").is_file()
+    assert (workdir / "out" / "dmpc" / "layer_001.npz").is_file()
+    workers = invoke("workers")
+    assert workers.exit_code == 0 and "worker-1" in workers.output
+    again = invoke("cancel", job_id)
+    assert again.exit_code == 2 and "already done" in again.output
+
+
+def test_submit_checks_the_job_locally_first(workdir: Path) -> None:
+    (workdir / "bad.yaml").write_text(yaml.safe_dump({**JOB, "grid": {"nx": 1, "ny": 10}}))
+    result = invoke("submit", "bad.yaml")
+    assert result.exit_code == 2
+    assert "grid.nx" in result.output and "not a valid job" in result.output
+
+
+def test_unknown_jobs_and_missing_routers_are_clear_errors(workdir: Path) -> None:
+    result = invoke("status", "no-such-job")
+    assert result.exit_code == 2 and "no job 'no-such-job'" in result.output
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    result = invoke("jobs", "--endpoint", nowhere)
+    assert result.exit_code == 2
+    assert f"no Zenoh router at {nowhere}" in result.output

@@ -1,0 +1,238 @@
+"""Runtime wire format, key expressions, the inbox's drop rules, halo plan and assignment."""
+
+from __future__ import annotations
+
+import json
+import logging
+import struct
+
+import numpy as np
+import pytest
+from inkjet.droplet import gaussian_stencil, place
+from inkjet.grid import Grid
+from inkjet.model import FlowModel, lift
+from inkjet.mpc.dmpc import RegionStep
+from inkjet.mpc.problem import MPCProblem, Weights
+from inkjet.path import printing_path
+from inkjet.regions import partition
+from inkjet.runtime.assign import balance, regions_of
+from inkjet.runtime.halo import HaloPlan
+from inkjet.runtime.inbox import Inbox, SolveId
+from inkjet.runtime.protocol import (
+    MAGIC,
+    Empty,
+    Keys,
+    Kind,
+    Limits,
+    Message,
+    ProtocolError,
+    StartBody,
+    StepBody,
+    check_name,
+    decode,
+    decode_job_sample,
+    encode,
+)
+from inkjet.runtime.session import SessionSettings
+
+KEYS = Keys("inkjet")
+
+
+def price(iteration: int = 1, region: int = 0, values: np.ndarray | None = None,
+          job: str = "j1", layer: int = 0, attempt: int = 1) -> Message:
+    return Message(Kind.PRICE, job=job, layer=layer, attempt=attempt, iteration=iteration,
+                   region=region, sender="w0",
+                   arrays={"values": np.arange(3.0) if values is None else values})
+
+
+def test_round_trip_keeps_ids_body_and_exact_bits() -> None:
+    awkward = np.array([0.1, 1 / 3, np.nextafter(1.0, 2.0), -0.0, 1e-308, np.pi * 1e300])
+    step = Message(Kind.STEP, job="j1", layer=3, attempt=7, iteration=12, sender="coordinator",
+                   body=StepBody(gamma=float(awkward[1] * 1e-7), stop=True))
+    back = decode(encode(step))
+    assert back.body == step.body and back.describe() == step.describe()
+    start = Message(Kind.START, job="j1", layer=0, attempt=1, region=2,
+                    body=StartBody(epoch=5),
+                    arrays={"z": awkward, "c": awkward[::-1], "prices": awkward.reshape(2, 3)})
+    decoded = decode(encode(start))
+    for name, array in start.arrays.items():
+        np.testing.assert_array_equal(decoded.arrays[name], array)
+        assert decoded.arrays[name].tobytes() == np.ascontiguousarray(array).tobytes()
+        assert decoded.arrays[name].flags.writeable
+
+
+def test_big_endian_arrays_travel_as_little_endian_values() -> None:
+    values = np.arange(4.0).astype(">f8")
+    assert decode(encode(price(values=values))).arrays["values"].tolist() == [0, 1, 2, 3]
+
+
+def test_floats_in_bodies_round_trip_exactly() -> None:
+    for gamma in (0.1, 1 / 3, 2.0**-1074, 1.7976931348623157e308, 123456.789e-12):
+        body = decode(encode(Message(Kind.STEP, body=StepBody(gamma=gamma, stop=False)))).body
+        assert body.gamma == gamma  # type: ignore[attr-defined]
+
+
+def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
+    head = json.dumps(header).encode()
+    return MAGIC + struct.pack("<I", len(head)) + head + payload
+
+
+@pytest.mark.parametrize(("frame", "complaint"), [
+    (b"", "shorter than the prefix"),
+    (b"XXXX" + bytes(8), "bad magic"),
+    (MAGIC + struct.pack("<I", 10**6) + b"{}", "past the frame end"),
+    (MAGIC + struct.pack("<I", 2) + b"{]", "invalid header"),
+    (frame_with_header({"version": 99, "kind": "price"}), "protocol version 99"),
+    (frame_with_header({"version": 1, "kind": "bogus"}), "invalid header"),
+    (frame_with_header({"version": 1, "kind": "price", "extra": 1}), "invalid header"),
+    (frame_with_header({"version": 1, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
+     "invalid step body"),
+    (frame_with_header({"version": 1, "kind": "price", "arrays": []}), "expected ['values']"),
+    (frame_with_header({"version": 1, "kind": "price", "arrays": [
+        {"name": "values", "dtype": "object", "shape": [1]}]}), "invalid header"),
+    (frame_with_header({"version": 1, "kind": "price", "arrays": [
+        {"name": "values", "dtype": "float64", "shape": [3]}]}, bytes(16)), "declare 24 bytes"),
+    (frame_with_header({"version": 1, "kind": "price", "arrays": [
+        {"name": "values", "dtype": "float64", "shape": [-1]}]}), "negative dimension"),
+    (frame_with_header({"version": 1, "kind": "price", "arrays": [
+        {"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}]}), "declare"),
+])
+def test_malformed_frames_are_rejected_with_a_reason(frame: bytes, complaint: str) -> None:
+    with pytest.raises(ProtocolError, match=complaint.replace("[", r"\[").replace("]", r"\]")):
+        decode(frame)
+
+
+def test_oversized_frames_and_headers_are_rejected_unread() -> None:
+    frame = encode(price(values=np.zeros(1000)))
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode(frame, Limits(max_bytes=1000))
+    with pytest.raises(ProtocolError, match="over the limit"):
+        decode(frame, Limits(max_header_bytes=10))
+
+
+def test_encode_refuses_unsupported_arrays_and_wrong_bodies() -> None:
+    with pytest.raises(ProtocolError, match="dtype"):
+        encode(price(values=np.array(["a"])))
+    with pytest.raises(ProtocolError, match="StepBody"):
+        encode(Message(Kind.STEP, body=Empty()))
+
+
+def test_keys_parse_back_and_headers_must_match_their_key() -> None:
+    keys = Keys("lab/inkjet")
+    key = keys.layer_key(Kind.PRICE, "j1", 4, 2)
+    assert key == "lab/inkjet/job/j1/layer/4/price/2"
+    info = keys.parse(key)
+    assert (info.kind, info.job, info.layer, info.region) == (Kind.PRICE, "j1", 4, 2)
+    assert keys.parse(keys.layer_key(Kind.STEP, "j1", 4)).kind is Kind.STEP
+    assert keys.parse(keys.ready("j1", 3)).region == 3
+    assert keys.parse(keys.progress("j1")).kind is Kind.PROGRESS
+    good = encode(price(layer=4, region=2))
+    assert decode_job_sample(keys, key, good).region == 2
+    with pytest.raises(ProtocolError, match="does not match key"):
+        decode_job_sample(keys, keys.layer_key(Kind.PRICE, "j1", 4, 3), good)
+    with pytest.raises(ProtocolError, match="does not match key"):
+        decode_job_sample(keys, keys.layer_key(Kind.PRIMAL, "j1", 4, 2), good)
+    for bad in ("other/job/j1/layer/0/price/1", "lab/inkjet/job/j1/layer/x/price/1",
+                "lab/inkjet/job/j1/layer/0/sums", "lab/inkjet/job/j1/layer/0/nope/1"):
+        with pytest.raises(ProtocolError):
+            keys.parse(bad)
+    assert keys.worker_of(keys.worker_alive("w-1")) == "w-1"
+    with pytest.raises(ValueError, match="namespace"):
+        Keys("bad namespace/*")
+    with pytest.raises(ValueError, match="job id"):
+        check_name("a/b", "job id")
+
+
+def inbox(check=lambda m: None) -> Inbox:
+    box = Inbox("j1", check, lookahead=2)
+    box.begin(SolveId(0, 1))
+    return box
+
+
+def test_inbox_keeps_early_messages_and_drops_late_duplicate_foreign(caplog) -> None:
+    caplog.set_level(logging.WARNING)
+    box = inbox()
+    assert box.offer(price(iteration=2))  # a fast neighbour, one iteration ahead
+    assert box.offer(price(iteration=1, attempt=2))  # first prices of the next attempt
+    assert not box.offer(price(iteration=5))  # implausibly far ahead
+    assert not box.offer(price(iteration=2, attempt=2))  # a solve not begun is at iteration 1
+    assert not box.offer(price(job="other"))
+    assert box.offer(price(iteration=1))
+    assert not box.offer(price(iteration=1))  # duplicate
+    assert box.get(Kind.PRICE, 0, 1) is not None and box.get(Kind.PRICE, 0, 2) is not None
+    box.advance(2)
+    assert box.get(Kind.PRICE, 0, 1) is None
+    assert not box.offer(price(iteration=1))  # late
+    box.begin(SolveId(0, 2))
+    assert box.get(Kind.PRICE, 0, 1) is not None  # the early one was kept
+    assert box.get(Kind.PRICE, 0, 2) is None  # the old attempt's are gone
+    assert not box.offer(price(iteration=3, attempt=1))  # late: an older attempt
+    assert not box.offer(price(iteration=1, attempt=0))  # late: older still
+    reasons = " ".join(r.getMessage() for r in caplog.records)
+    for word in ("too far ahead", "foreign", "duplicate", "late"):
+        assert word in reasons
+
+
+def test_inbox_applies_the_receivers_size_check() -> None:
+    box = inbox(lambda m: None if m.arrays["values"].shape == (3,) else "wrong length")
+    assert not box.offer(price(values=np.zeros(4)))
+    assert box.offer(price(values=np.zeros(3)))  # the real one still fits the slot
+
+
+def small_problem(px: int, py: int, nx: int = 9, horizon: int = 2):
+    grid = Grid(nx, nx)
+    path = printing_path("raster", grid)
+    flow = FlowModel(grid, path, 0.1, 1)
+    lifted = lift(flow, place(grid, path, gaussian_stencil(0.45, 2)), 1e-5)
+    problem = MPCProblem(lifted, horizon, Weights(), 0.0, 937.5, 468.75, 0.03)
+    return problem, partition(grid, px, py)
+
+
+@pytest.mark.parametrize(("px", "py"), [(1, 1), (2, 2), (3, 3), (3, 1)])
+def test_halo_plan_matches_region_steps_and_gathers_the_right_entries(px: int, py: int) -> None:
+    problem, regions = small_problem(px, py)
+    plan = HaloPlan.build(problem, regions)
+    steps = [RegionStep.build(problem, r) for r in regions]
+    rng = np.random.default_rng(1)
+    prices, x = rng.normal(size=problem.horizon * problem.n), rng.normal(size=problem.n_variables)
+    sent_prices = {p: plan.price_values(p, prices[s.rows]) for p, s in enumerate(steps)}
+    sent_x = {p: plan.primal_values(p, x[s.columns]) for p, s in enumerate(steps)}
+    for j, step in enumerate(steps):
+        index = plan.regions[j]
+        for ours, theirs in ((index.columns, step.columns), (index.rows, step.rows),
+                             (index.price_halo, step.price_halo),
+                             (index.primal_halo, step.primal_halo)):
+            np.testing.assert_array_equal(ours, theirs)
+        assert j not in plan.price_sources(j)
+        got = plan.price_gather[j].fill(len(step.price_halo),
+                                        {**sent_prices, j: prices[step.rows]})
+        np.testing.assert_array_equal(got, prices[step.price_halo])
+        got = plan.primal_gather[j].fill(len(step.primal_halo), {**sent_x, j: x[step.columns]})
+        np.testing.assert_array_equal(got, x[step.primal_halo])
+    if len(regions) == 1:
+        assert plan.price_export[0].size == 0
+
+
+def test_balance_is_even_and_moves_few_regions() -> None:
+    regions = list(range(9))
+    first = balance(regions, ["a", "b", "c", "d"])
+    assert sorted(len(regions_of(first, w)) for w in "abcd") == [2, 2, 2, 3]
+    after = balance(regions, ["a", "c", "d"], first)
+    assert all(after[r] == first[r] for r in regions if first[r] != "b")
+    assert sorted(len(regions_of(after, w)) for w in "acd") == [3, 3, 3]
+    assert balance(regions, ["a", "c", "d"], after) == after
+    assert set(balance([0, 1], ["a", "b", "c"]).values()) <= {"a", "b", "c"}
+    with pytest.raises(ValueError, match="without a live worker"):
+        balance(regions, [])
+
+
+def test_session_settings_read_flags_lists_and_reject_bad_endpoints(monkeypatch) -> None:
+    monkeypatch.setenv("INKJET_CONNECT", "tcp/127.0.0.1:1,tcp/127.0.0.1:2")
+    monkeypatch.setenv("INKJET_NAMESPACE", "lab")
+    settings = SessionSettings()
+    assert settings.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    assert settings.keys.ns == "lab"
+    with pytest.raises(ValueError, match="not a Zenoh endpoint"):
+        SessionSettings(connect=["127.0.0.1:7447"])
+    with pytest.raises(ValueError, match="namespace"):
+        SessionSettings(namespace="a b")

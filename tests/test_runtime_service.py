@@ -1,0 +1,150 @@
+"""The services end to end on loopback: router, coordinator, plant-sim and workers as processes.
+
+A job printed by the cluster gives the same files as ``inkjet print`` in one process; bad
+jobs are refused with a reason; jobs queue; a coordinator stopped mid-job resumes it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from inkjet.closed_loop import run_job
+from inkjet.config import JobConfig
+from inkjet.runtime import cluster
+from inkjet.runtime.client import Client, Refused
+from inkjet.runtime.local import spawn
+from inkjet.runtime.session import SessionSettings, close, open_session
+
+pytestmark = pytest.mark.cluster
+
+
+def wait_until(condition, what: str, limit: float = 90.0) -> None:
+    """Poll until ``condition()``; the limit only turns a hang into a failure."""
+    deadline = time.monotonic() + limit
+    while not condition():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}"
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cluster") / ".inkjet"
+    state = cluster.up(root, workers=2, port=None, namespace="servicetest", lease_ms=2000)
+    settings = SessionSettings(connect=[state.endpoint], namespace=state.namespace)
+    session = open_session(settings, "test client")
+    client = Client(session, settings.keys, timeout=30)
+    try:
+        wait_until(client.coordinator_alive, "the coordinator")
+        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 2, "two workers")
+        yield root, state, client
+    finally:
+        close(session, "test client")
+        cluster.down(root)
+
+
+def job(**changes) -> dict:
+    base = {"name": "svc", "seed": 3, "grid": {"nx": 12, "ny": 12},
+            "part": {"shape": "square", "layers": 3},
+            "controller": {"regions": [2, 2], "horizon": 2}}
+    return JobConfig.model_validate({**base, **changes}).model_dump(mode="json")
+
+
+def finished(client: Client, job_id: str) -> dict:
+    state: dict = {}
+
+    def done() -> bool:
+        state.update(client.call("status", job_id=job_id)[0]["job"])
+        return state["status"] in ("done", "failed", "cancelled")
+
+    wait_until(done, f"job {job_id} to finish")
+    return state
+
+
+def layers_of(files: dict, controller: str) -> list[dict]:
+    names = sorted(n for n in files if n.startswith(f"{controller}/layer_"))
+    return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
+
+
+def test_a_cluster_print_equals_the_in_process_print(running) -> None:
+    _, _, client = running
+    config = job()
+    job_id = client.call("submit", config=config)[0]["job_id"]
+    assert finished(client, job_id)["status"] == "done"
+    data, files = client.call("result", job_id=job_id)
+    assert data["status"] == "done"
+    assert {"job.yaml", "metrics.json", "final_profile.png", "state.json"} <= set(files)
+    expected = run_job(JobConfig.model_validate(config))
+    for controller, run in expected.items():
+        stored = layers_of(files, controller)
+        assert len(stored) == len(run.layers)
+        for record, layer in zip(run.layers, stored, strict=True):
+            for name in ("pattern", "heights", "scan"):
+                np.testing.assert_allclose(layer[name].ravel(), getattr(record, name),
+                                           rtol=0, atol=1e-9)
+            assert int(layer["iterations"]) == record.iterations
+
+
+def test_jobs_are_validated_again_and_refused_with_a_reason(running) -> None:
+    _, _, client = running
+    with pytest.raises(Refused, match=r"grid\.nx"):
+        client.call("submit", config={**job(), "grid": {"nx": 1, "ny": 12}})
+    with pytest.raises(Refused, match="typo"):
+        client.call("submit", config={**job(), "typo": 1})
+    with pytest.raises(Refused, match="cmpc"):
+        client.call("submit", config=job(controller={"kind": "cmpc"}))
+    with pytest.raises(Refused, match="no job"):
+        client.call("status", job_id="nope")
+
+
+def coordinator_pid(state: cluster.ClusterState) -> int:
+    return state.processes["coordinator"]
+
+
+def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(running) -> None:
+    root, state, client = running
+    long = job(name="long", compare_open_loop=False, part={"shape": "square", "layers": 6})
+    first = client.call("submit", config=long)[0]["job_id"]
+    second = client.call("submit", config=job(name="next", compare_open_loop=False))[0]["job_id"]
+    wait_until(lambda: client.call("status", job_id=first)[0]["layers_done"]["dmpc"] >= 2,
+               "two layers of the first job")
+    pid = coordinator_pid(state)
+    os.kill(pid, signal.SIGTERM)
+    wait_until(lambda: not cluster._is_service(pid, "coordinator"), "the coordinator to stop")
+    jobs_dir = root / "coordinator" / "jobs"
+    assert '"status": "running"' in (jobs_dir / first / "state.json").read_text()
+    assert '"status": "queued"' in (jobs_dir / second / "state.json").read_text()
+    env = {"INKJET_CONNECT": state.endpoint, "INKJET_NAMESPACE": state.namespace,
+           "INKJET_STATE_DIR": state.state_dir}
+    restarted = spawn("coordinator", env, root / "logs" / "coordinator.log", detach=True)
+    state.processes["coordinator"] = restarted.pid
+    cluster.state_file(root).write_text(state.model_dump_json())
+    wait_until(client.coordinator_alive, "the restarted coordinator")
+    assert finished(client, first)["status"] == "done"
+    assert finished(client, second)["status"] == "done"
+    _, files = client.call("result", job_id=first)
+    expected = run_job(JobConfig.model_validate(long))["dmpc"]
+    for record, layer in zip(expected.layers, layers_of(files, "dmpc"), strict=True):
+        np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(layer["scan"].ravel(), record.scan, rtol=0, atol=1e-9)
+    log = (root / "logs" / "coordinator.log").read_text()
+    assert f"job {first}: resuming" in log
+
+
+def test_cancel_a_queued_and_a_running_job(running) -> None:
+    _, _, client = running
+    slow = job(name="slow", part={"shape": "square", "layers": 40})
+    running_id = client.call("submit", config=slow)[0]["job_id"]
+    queued_id = client.call("submit", config=job(name="waits"))[0]["job_id"]
+    assert client.call("cancel", job_id=queued_id)[0]["status"] == "cancelled"
+    wait_until(lambda: client.call("status", job_id=running_id)[0]["job"]["status"] == "running",
+               "the slow job to start")
+    assert client.call("cancel", job_id=running_id)[0]["status"] == "cancelling"
+    assert finished(client, running_id)["status"] == "cancelled"
+    assert finished(client, queued_id)["status"] == "cancelled"
+    with pytest.raises(Refused, match="already cancelled"):
+        client.call("cancel", job_id=queued_id)

@@ -1,0 +1,179 @@
+"""The distributed solve over real worker processes equals the in-process DMPC.
+
+A router and the coordinator's solver run in the test process; workers are spawned
+interpreters. Worker failure is injected at a fixed iteration (not after a delay), so the
+tests do not depend on timing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import queue
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+from inkjet.assembly import build_control_model
+from inkjet.config import JobConfig
+from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.runtime.local import free_port, spawn
+from inkjet.runtime.membership import Membership
+from inkjet.runtime.protocol import Kind, Message
+from inkjet.runtime.router import RouterSettings, open_router
+from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.solve import DistributedSolver, Event
+
+pytestmark = pytest.mark.cluster
+LEASE_MS = 1000
+_jobs = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(RouterSettings(listen=[endpoint], lease_ms=LEASE_MS))
+    settings = SessionSettings(connect=[endpoint], namespace="solvetest", lease_ms=LEASE_MS)
+    session = open_session(settings, "test coordinator")
+    events: queue.Queue[Event] = queue.Queue()
+    membership = Membership(session, settings.keys, lambda change: events.put(change))
+    yield settings, session, membership, events, tmp_path_factory.mktemp("logs")
+    membership.close()
+    close(session, "test coordinator")
+    close(router, "test router")
+
+
+def wait_until(condition, what: str, limit: float = 60.0) -> None:
+    """Poll until ``condition()``; the limit only turns a hang into a failure."""
+    deadline = time.monotonic() + limit
+    while not condition():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}"
+        time.sleep(0.05)
+
+
+@contextmanager
+def workers(network, names: list[str],
+            mode: str = "client") -> Iterator[dict[str, subprocess.Popen]]:
+    settings, _, membership, _, logs = network
+    env = {"INKJET_CONNECT": settings.connect[0], "INKJET_NAMESPACE": settings.namespace,
+           "INKJET_LEASE_MS": str(LEASE_MS), "INKJET_MODE": mode}
+    procs = {n: spawn("worker", {**env, "INKJET_WORKER_ID": n}, logs / f"{n}.log")
+             for n in names}
+    try:
+        wait_until(lambda: set(names) <= set(membership.live()), f"workers {names}")
+        yield procs
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+                proc.terminate()
+        for proc in procs.values():
+            proc.wait(timeout=30)
+        wait_until(lambda: not set(names) & set(membership.live()), "workers to leave")
+
+
+@pytest.fixture(scope="module")
+def pool(network):
+    with workers(network, ["w0", "w1", "w2", "w3"]) as procs:
+        yield procs
+
+
+def job(px: int, py: int) -> JobConfig:
+    return JobConfig.model_validate({
+        "grid": {"nx": 12, "ny": 12}, "part": {"shape": "square", "layers": 3},
+        "controller": {"regions": [px, py], "horizon": 3, "tolerance": 1e-5}})
+
+
+def solve_layers(network, config: JobConfig, use: list[str], events=None, layers: int = 2):
+    """Distributed and in-process solutions of ``layers`` layers on the same measurements."""
+    settings, session, membership, shared, _ = network
+    model = build_control_model(config)
+    solver = DistributedSolver(
+        session, settings.keys, f"job{next(_jobs)}", config.model_dump(mode="json"), model,
+        lambda: [w for w in membership.live() if w in use], events or shared,
+        lambda: False, stall_seconds=60)
+    c = config.controller
+    reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
+    rng = np.random.default_rng(7)
+    results = []
+    try:
+        for layer in range(layers):
+            measured = model.reference(layer) + rng.normal(0.0, 0.003, model.grid.n)
+            data = model.layer_data(measured, layer)
+            results.append((solver.solve(data, layer), reference.solve(data)))
+    finally:
+        solver.close()
+    return results
+
+
+@pytest.mark.parametrize(("count", "regions"), [(1, (2, 2)), (2, (2, 2)), (4, (2, 2)),
+                                                (1, (3, 3)), (2, (3, 3)), (4, (3, 3))])
+def test_workers_reproduce_in_process_dmpc(network, pool, count, regions) -> None:
+    use = list(pool)[:count]
+    for ours, theirs in solve_layers(network, job(*regions), use):
+        assert ours.iterations == theirs.iterations and ours.converged == theirs.converged
+        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=1e-9)
+        assert ours.residuals == theirs.residuals
+        assert ours.restarts == 0
+
+
+def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
+    with workers(network, ["p0", "p1"], mode="peer"):
+        for ours, theirs in solve_layers(network, job(2, 2), ["p0", "p1"]):
+            np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
+
+
+class FailAt(queue.Queue):
+    """Delivers events, but first does ``act(sender)`` when iteration ``at`` sums arrive."""
+
+    def __init__(self, at: int, layer: int, sender: str, act) -> None:
+        super().__init__()
+        self.at, self.layer, self.sender, self.act, self.done = at, layer, sender, act, False
+
+    def put(self, item, block=True, timeout=None) -> None:
+        if (not self.done and isinstance(item, Message) and item.kind is Kind.SUMS
+                and item.iteration == self.at and item.layer == self.layer
+                and item.sender == self.sender):
+            self.done = True
+            self.act()
+        super().put(item, block, timeout)
+
+
+def failing_run(network, names, act_on, victim: str):
+    membership = network[2]
+    with workers(network, names) as procs:
+        events = FailAt(3, 1, victim, lambda: act_on(procs[victim]))
+        membership.notify = events.put
+        try:
+            results = solve_layers(network, job(3, 3), names, events, layers=3)
+        finally:
+            membership.notify = network[3].put
+        assert events.done
+        return results, procs
+
+
+def check_after_failure(results) -> None:
+    for layer, (ours, theirs) in enumerate(results):
+        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=1e-6)
+        assert ours.restarts == (1 if layer == 1 else 0)
+
+
+def test_a_killed_worker_mid_solve_is_replaced_and_the_layer_still_matches(network) -> None:
+    def kill(proc: subprocess.Popen) -> None:
+        proc.kill()
+        proc.wait()
+
+    results, _ = failing_run(network, ["k0", "k1", "k2"], kill, "k1")
+    check_after_failure(results)
+
+
+def test_a_hung_worker_is_dropped_after_its_lease(network) -> None:
+    results, _ = failing_run(network, ["h0", "h1"],
+                             lambda proc: os.kill(proc.pid, signal.SIGSTOP), "h0")
+    check_after_failure(results)
