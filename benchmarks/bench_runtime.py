@@ -30,17 +30,28 @@ from inkjet.runtime.solve import DistributedSolver, Event
 
 
 def job(size: int, horizon: int, regions: tuple[int, int], tolerance: float) -> JobConfig:
-    return JobConfig.model_validate({
-        "name": f"bench{size}", "grid": {"nx": size, "ny": size}, "part": {"layers": 10},
-        "controller": {"regions": list(regions), "horizon": horizon, "tolerance": tolerance,
-                       "max_iterations": 2000}})
+    return JobConfig.model_validate(
+        {
+            "name": f"bench{size}",
+            "grid": {"nx": size, "ny": size},
+            "part": {"layers": 10},
+            "controller": {
+                "regions": list(regions),
+                "horizon": horizon,
+                "tolerance": tolerance,
+                "max_iterations": 2000,
+            },
+        }
+    )
 
 
 def layers(model: ControlModel, count: int) -> list:
     """Layer data on noisy 'scans' around the reference, the same for both solvers."""
     rng = np.random.default_rng(0)
-    return [model.layer_data(model.reference(i) + rng.normal(0, 0.003, model.grid.n), i)
-            for i in range(count)]
+    return [
+        model.layer_data(model.reference(i) + rng.normal(0, 0.003, model.grid.n), i)
+        for i in range(count)
+    ]
 
 
 class Bench:
@@ -52,10 +63,15 @@ class Bench:
         self.events: queue.Queue[Event] = queue.Queue()
         self.membership = Membership(self.session, self.settings.keys, self.events.put)
         logs = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
-        env = {"INKJET_CONNECT": endpoint, "INKJET_NAMESPACE": "bench",
-               "INKJET_LOG_LEVEL": "WARNING"}
-        self.procs = [spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
-                      for i in range(workers)]
+        env = {
+            "INKJET_CONNECT": endpoint,
+            "INKJET_NAMESPACE": "bench",
+            "INKJET_LOG_LEVEL": "WARNING",
+        }
+        self.procs = [
+            spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
+            for i in range(workers)
+        ]
         while len(self.membership.live()) < workers:
             time.sleep(0.1)
         self.jobs = 0
@@ -73,9 +89,16 @@ class Bench:
         """(distributed, in-process) results per layer; the first layer also warms up."""
         model = build_control_model(config)
         self.jobs += 1
-        solver = DistributedSolver(self.session, self.settings.keys, f"bench{self.jobs}",
-                                   config.model_dump(mode="json"), model, self.membership.live,
-                                   self.events, lambda: False)
+        solver = DistributedSolver(
+            self.session,
+            self.settings.keys,
+            f"bench{self.jobs}",
+            config.model_dump(mode="json"),
+            model,
+            self.membership.live,
+            self.events,
+            lambda: False,
+        )
         c = config.controller
         reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
         results = []
@@ -97,26 +120,35 @@ def overhead(bench: Bench, workers: int) -> None:
     rows = bench.run(config, 4)[1:]
     ours = sum(r[0].seconds for r in rows) / sum(r[0].iterations for r in rows)
     theirs = sum(r[1].seconds for r in rows) / sum(r[1].iterations for r in rows)
-    print(f"\nmessaging overhead per DMPC iteration ({workers} workers, 2 × 2 regions, 12 × 12 "
-          f"grid, N = 2, {sum(r[0].iterations for r in rows)} iterations)")
+    print(
+        f"\nmessaging overhead per DMPC iteration ({workers} workers, 2 × 2 regions, 12 × 12 "
+        f"grid, N = 2, {sum(r[0].iterations for r in rows)} iterations)"
+    )
     print(f"  distributed, per iteration     {ours * 1e3:8.3f} ms")
     print(f"  in-process arithmetic          {theirs * 1e3:8.3f} ms")
     print(f"  overhead (difference)          {(ours - theirs) * 1e3:8.3f} ms")
-    print("  per iteration: 4 price + 4 primal + 4 sums messages from the workers, 1 step "
-          "from the coordinator")
+    print(
+        "  per iteration: 4 price + 4 primal + 4 sums messages from the workers, 1 step "
+        "from the coordinator"
+    )
 
 
 def large(bench: Bench, size: int, horizon: int, count: int, workers: int) -> None:
     start = time.perf_counter()
     config = job(size, horizon, (2, 2), 1e-4)
     rows = bench.run(config, count)
-    print(f"\n{size} × {size}, N = {horizon}, 2 × 2 regions on {workers} workers vs "
-          f"in-process DMPC (setup and {count} layers took {time.perf_counter() - start:.0f} s)")
-    print(f"  {'layer':>5} {'iterations':>10} {'distributed s':>14} {'in-process s':>13} "
-          f"{'ratio':>6}")
+    print(
+        f"\n{size} × {size}, N = {horizon}, 2 × 2 regions on {workers} workers vs "
+        f"in-process DMPC (setup and {count} layers took {time.perf_counter() - start:.0f} s)"
+    )
+    print(
+        f"  {'layer':>5} {'iterations':>10} {'distributed s':>14} {'in-process s':>13} {'ratio':>6}"
+    )
     for layer, (ours, theirs) in enumerate(rows):
-        print(f"  {layer:>5} {ours.iterations:>10} {ours.seconds:>14.3f} {theirs.seconds:>13.3f} "
-              f"{ours.seconds / theirs.seconds:>6.2f}")
+        print(
+            f"  {layer:>5} {ours.iterations:>10} {ours.seconds:>14.3f} {theirs.seconds:>13.3f} "
+            f"{ours.seconds / theirs.seconds:>6.2f}"
+        )
     ours = sum(r[0].seconds for r in rows) / len(rows)
     theirs = sum(r[1].seconds for r in rows) / len(rows)
     print(f"  {'mean':>5} {'':>10} {ours:>14.3f} {theirs:>13.3f} {ours / theirs:>6.2f}")

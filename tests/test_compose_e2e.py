@@ -401,13 +401,14 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
         assert len(names) == len(run_.layers), (controller, names)
         for name, record in zip(names, run_.layers, strict=True):
             with np.load(io.BytesIO(files[name])) as layer:
+                iterations = f"{int(layer['iterations'])} iterations, here {record.iterations}"
                 for what in ("pattern", "heights", "scan"):
                     np.testing.assert_allclose(
                         layer[what].ravel(),
                         getattr(record, what),
                         rtol=0,
                         atol=ATOL,
-                        err_msg=f"{name}: {what} differs from the in-process print",
+                        err_msg=f"{name} ({iterations}): {what} differs from the in-process print",
                     )
 
 

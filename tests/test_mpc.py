@@ -138,14 +138,14 @@ def test_cmpc_satisfies_the_kkt_conditions(horizon: int) -> None:
     reduced = gradient[m:] + f[:, m:].T @ y
     lower, upper = p.lower[m:], p.upper[m:]
     natural_residual = x[m:] - np.clip(x[m:] - reduced, lower, upper)
-    assert np.abs(natural_residual).max() <= 1e-6
-    at_lower, at_upper = x[m:] <= lower + 1e-6, x[m:] >= upper - 1e-6
+    assert np.abs(natural_residual).max() <= 1e-5  # an interior point stops inside
+    at_lower, at_upper = x[m:] <= lower + 1e-5, x[m:] >= upper - 1e-5
     assert at_lower.any() and at_upper.any() and (~at_lower & ~at_upper).any(), "use the box"
-    assert np.all(reduced[at_lower] >= -1e-6) and np.all(reduced[at_upper] <= 1e-6)
+    assert np.all(reduced[at_lower] >= -1e-5) and np.all(reduced[at_upper] <= 1e-5)
     assert reduced[at_lower].max() > 1e-3 and reduced[at_upper].min() < -1e-3, "bounds bind"
 
 
-@pytest.mark.parametrize("horizon", [1, 3])
+@pytest.mark.parametrize("horizon", [1, 2, 3])
 def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int) -> None:
     c, result = case(horizon), cmpc(horizon)
     inputs = bvls_inputs(c.problem, c.data)
@@ -154,6 +154,22 @@ def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int) -
     np.testing.assert_allclose(c.problem.inputs(result.x), inputs.reshape(horizon, -1), atol=1e-5)
     assert np.all((result.u >= 0.0) & (result.u <= 2 * V0))
     np.testing.assert_allclose(result.u, inputs[: c.problem.n] * V0, atol=1e-5 * V0)
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_cmpc_keeps_its_setup_across_layers(horizon: int) -> None:
+    """One CentralizedMPC over several layers answers each as a fresh one would."""
+    c = case(horizon)
+    p, grid = c.problem, c.grid
+    mpc = CentralizedMPC(p)
+    for shift in (0.0, 0.5, -0.3):
+        references = LAYER * (4 + shift + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
+        data = p.layer_data(c.h, references, np.full((horizon, grid.n), V0))
+        result, fresh = mpc.solve(data), CentralizedMPC(p).solve(data)
+        assert result.objective == pytest.approx(fresh.objective, rel=1e-9)
+        np.testing.assert_allclose(result.u, fresh.u, rtol=0, atol=1e-4 * V0)
+        inputs = bvls_inputs(p, data)
+        assert result.objective == pytest.approx(p.cost_of_inputs(inputs, data), rel=1e-8)
 
 
 def test_cmpc_matches_osqp() -> None:
@@ -173,7 +189,7 @@ def test_cmpc_matches_osqp() -> None:
         polishing=True,
         verbose=False,
     )
-    x = solver.solve().x
+    x = solver.solve(raise_error=True).x
     inputs = np.clip(p.inputs(x), p.lower[-1], p.upper[-1])
     assert result.objective == pytest.approx(p.cost_of_inputs(inputs, c.data), rel=1e-6)
 
@@ -192,8 +208,25 @@ def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> N
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
     optimum = cmpc(horizon).objective
-    assert cost >= optimum * (1 - 1e-9), "nothing feasible beats the optimum"
+    assert cost >= optimum * (1 - 1e-8), "nothing feasible beats the optimum (to solver accuracy)"
     assert cost == pytest.approx(optimum, rel=1e-3)
+
+
+def local_cost(step: RegionStep, prices: np.ndarray, x: np.ndarray) -> float:
+    """L_j without its constant: x_jᵀ H_j x_j + x_jᵀ (c_j + Σ_p F_pjᵀ λ_p)."""
+    return float(x @ (step.h_diag * x) + (step.c + step.f_columns_t @ prices) @ x)
+
+
+def test_dmpc_iterates_do_not_depend_on_the_partition() -> None:
+    """Splitting into regions only distributes Algorithm 1; the iterates stay the same."""
+    c = case(3)
+    results = [
+        DistributedMPC(c.problem, partition(c.grid, *regions), tolerance=1e-6).solve(c.data)
+        for regions in [(1, 1), (2, 2), (3, 2), (NX, NY)]
+    ]
+    for result in results[1:]:
+        assert result.iterations == results[0].iterations
+        np.testing.assert_allclose(result.x, results[0].x, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("horizon", [1, 3])
@@ -207,10 +240,13 @@ def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
             step.start_layer(c.data)
         for scale in (0.0, 0.1, 10.0):
             prices = scale * rng.standard_normal(closed.price_halo.size)
-            x_closed = closed.local_minimum(prices)
-            # piqp is an interior-point solve: equal to its accuracy on this scale.
-            atol = 1e-6 * max(1.0, np.abs(x_closed).max())
-            np.testing.assert_allclose(qp.local_minimum(prices), x_closed, rtol=0, atol=atol)
+            x_closed, x_qp = closed.local_minimum(prices), qp.local_minimum(prices)
+            best, found = local_cost(closed, prices, x_closed), local_cost(closed, prices, x_qp)
+            # The clipped stationary point is the exact minimum; piqp's interior-point answer
+            # matches it to its duality-gap tolerance, and so (strong convexity) in x.
+            assert best <= found + 1e-12
+            assert found - best <= 1e-7 * (1 + abs(found))
+            np.testing.assert_allclose(x_qp, x_closed, rtol=0, atol=1e-4)
             assert np.all((x_closed >= closed.lower) & (x_closed <= closed.upper))
 
 

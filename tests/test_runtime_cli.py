@@ -16,8 +16,12 @@ from typer.testing import CliRunner
 
 pytestmark = pytest.mark.cluster
 runner = CliRunner()
-JOB = {"name": "clijob", "grid": {"nx": 10, "ny": 10}, "part": {"shape": "square", "layers": 2},
-       "controller": {"regions": [2, 1], "horizon": 2}}
+JOB = {
+    "name": "clijob",
+    "grid": {"nx": 10, "ny": 10},
+    "part": {"shape": "square", "layers": 2},
+    "controller": {"regions": [2, 1], "horizon": 2},
+}
 
 
 def invoke(*args: str):
@@ -46,8 +50,9 @@ def test_every_runtime_command_documents_every_option() -> None:
     assert isinstance(root, TyperGroup)
     group = root.commands["cluster"]
     assert isinstance(group, TyperGroup)
-    commands = [root.commands[n] for n in ("submit", "jobs", "status", "result", "workers",
-                                           "cancel")] + list(group.commands.values())
+    commands = [
+        root.commands[n] for n in ("submit", "jobs", "status", "result", "workers", "cancel")
+    ] + list(group.commands.values())
     for command in commands:
         assert command.help, command.name
         for param in command.params:

@@ -28,7 +28,6 @@ from inkjet.runtime.protocol import (
     ProtocolError,
     StartBody,
     StepBody,
-    check_name,
     decode,
     decode_job_sample,
     encode,
@@ -38,22 +37,48 @@ from inkjet.runtime.session import SessionSettings
 KEYS = Keys("inkjet")
 
 
-def price(iteration: int = 1, region: int = 0, values: np.ndarray | None = None,
-          job: str = "j1", layer: int = 0, attempt: int = 1) -> Message:
-    return Message(Kind.PRICE, job=job, layer=layer, attempt=attempt, iteration=iteration,
-                   region=region, sender="w0",
-                   arrays={"values": np.arange(3.0) if values is None else values})
+def price(
+    iteration: int = 1,
+    region: int = 0,
+    values: np.ndarray | None = None,
+    job: str = "j1",
+    layer: int = 0,
+    attempt: int = 1,
+) -> Message:
+    return Message(
+        Kind.PRICE,
+        job=job,
+        layer=layer,
+        attempt=attempt,
+        iteration=iteration,
+        region=region,
+        sender="w0",
+        arrays={"values": np.arange(3.0) if values is None else values},
+    )
 
 
 def test_round_trip_keeps_ids_body_and_exact_bits() -> None:
     awkward = np.array([0.1, 1 / 3, np.nextafter(1.0, 2.0), -0.0, 1e-308, np.pi * 1e300])
-    step = Message(Kind.STEP, job="j1", layer=3, attempt=7, iteration=12, sender="coordinator",
-                   body=StepBody(gamma=float(awkward[1] * 1e-7), stop=True))
+    step = Message(
+        Kind.STEP,
+        job="j1",
+        layer=3,
+        attempt=7,
+        iteration=12,
+        sender="coordinator",
+        body=StepBody(gamma=float(awkward[1] * 1e-7), stop=True),
+    )
     back = decode(encode(step))
     assert back.body == step.body and back.describe() == step.describe()
-    start = Message(Kind.START, job="j1", layer=0, attempt=1, region=2,
-                    body=StartBody(epoch=5),
-                    arrays={"z": awkward, "c": awkward[::-1], "prices": awkward.reshape(2, 3)})
+    start = Message(
+        Kind.START,
+        job="j1",
+        layer=0,
+        attempt=1,
+        region=2,
+        body=StartBody(epoch=5),
+        arrays={"z": awkward, "c": awkward[::-1], "prices": awkward.reshape(2, 3)},
+    )
     decoded = decode(encode(start))
     for name, array in start.arrays.items():
         np.testing.assert_array_equal(decoded.arrays[name], array)
@@ -77,26 +102,64 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
     return MAGIC + struct.pack("<I", len(head)) + head + payload
 
 
-@pytest.mark.parametrize(("frame", "complaint"), [
-    (b"", "shorter than the prefix"),
-    (b"XXXX" + bytes(8), "bad magic"),
-    (MAGIC + struct.pack("<I", 10**6) + b"{}", "past the frame end"),
-    (MAGIC + struct.pack("<I", 2) + b"{]", "invalid header"),
-    (frame_with_header({"version": 99, "kind": "price"}), "protocol version 99"),
-    (frame_with_header({"version": 1, "kind": "bogus"}), "invalid header"),
-    (frame_with_header({"version": 1, "kind": "price", "extra": 1}), "invalid header"),
-    (frame_with_header({"version": 1, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
-     "invalid step body"),
-    (frame_with_header({"version": 1, "kind": "price", "arrays": []}), "expected ['values']"),
-    (frame_with_header({"version": 1, "kind": "price", "arrays": [
-        {"name": "values", "dtype": "object", "shape": [1]}]}), "invalid header"),
-    (frame_with_header({"version": 1, "kind": "price", "arrays": [
-        {"name": "values", "dtype": "float64", "shape": [3]}]}, bytes(16)), "declare 24 bytes"),
-    (frame_with_header({"version": 1, "kind": "price", "arrays": [
-        {"name": "values", "dtype": "float64", "shape": [-1]}]}), "negative dimension"),
-    (frame_with_header({"version": 1, "kind": "price", "arrays": [
-        {"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}]}), "declare"),
-])
+@pytest.mark.parametrize(
+    ("frame", "complaint"),
+    [
+        (b"", "shorter than the prefix"),
+        (b"XXXX" + bytes(8), "bad magic"),
+        (MAGIC + struct.pack("<I", 10**6) + b"{}", "past the frame end"),
+        (MAGIC + struct.pack("<I", 2) + b"{]", "invalid header"),
+        (frame_with_header({"version": 99, "kind": "price"}), "protocol version 99"),
+        (frame_with_header({"version": 1, "kind": "bogus"}), "invalid header"),
+        (frame_with_header({"version": 1, "kind": "price", "extra": 1}), "invalid header"),
+        (
+            frame_with_header({"version": 1, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
+            "invalid step body",
+        ),
+        (frame_with_header({"version": 1, "kind": "price", "arrays": []}), "expected ['values']"),
+        (
+            frame_with_header(
+                {
+                    "version": 1,
+                    "kind": "price",
+                    "arrays": [{"name": "values", "dtype": "object", "shape": [1]}],
+                }
+            ),
+            "invalid header",
+        ),
+        (
+            frame_with_header(
+                {
+                    "version": 1,
+                    "kind": "price",
+                    "arrays": [{"name": "values", "dtype": "float64", "shape": [3]}],
+                },
+                bytes(16),
+            ),
+            "declare 24 bytes",
+        ),
+        (
+            frame_with_header(
+                {
+                    "version": 1,
+                    "kind": "price",
+                    "arrays": [{"name": "values", "dtype": "float64", "shape": [-1]}],
+                }
+            ),
+            "negative dimension",
+        ),
+        (
+            frame_with_header(
+                {
+                    "version": 1,
+                    "kind": "price",
+                    "arrays": [{"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}],
+                }
+            ),
+            "declare",
+        ),
+    ],
+)
 def test_malformed_frames_are_rejected_with_a_reason(frame: bytes, complaint: str) -> None:
     with pytest.raises(ProtocolError, match=complaint.replace("[", r"\[").replace("]", r"\]")):
         decode(frame)
@@ -132,15 +195,17 @@ def test_keys_parse_back_and_headers_must_match_their_key() -> None:
         decode_job_sample(keys, keys.layer_key(Kind.PRICE, "j1", 4, 3), good)
     with pytest.raises(ProtocolError, match="does not match key"):
         decode_job_sample(keys, keys.layer_key(Kind.PRIMAL, "j1", 4, 2), good)
-    for bad in ("other/job/j1/layer/0/price/1", "lab/inkjet/job/j1/layer/x/price/1",
-                "lab/inkjet/job/j1/layer/0/sums", "lab/inkjet/job/j1/layer/0/nope/1"):
+    for bad in (
+        "other/job/j1/layer/0/price/1",
+        "lab/inkjet/job/j1/layer/x/price/1",
+        "lab/inkjet/job/j1/layer/0/sums",
+        "lab/inkjet/job/j1/layer/0/nope/1",
+    ):
         with pytest.raises(ProtocolError):
             keys.parse(bad)
     assert keys.worker_of(keys.worker_alive("w-1")) == "w-1"
     with pytest.raises(ValueError, match="namespace"):
         Keys("bad namespace/*")
-    with pytest.raises(ValueError, match="job id"):
-        check_name("a/b", "job id")
 
 
 def inbox(check=lambda m: None) -> Inbox:
@@ -199,13 +264,15 @@ def test_halo_plan_matches_region_steps_and_gathers_the_right_entries(px: int, p
     sent_x = {p: plan.primal_values(p, x[s.columns]) for p, s in enumerate(steps)}
     for j, step in enumerate(steps):
         index = plan.regions[j]
-        for ours, theirs in ((index.columns, step.columns), (index.rows, step.rows),
-                             (index.price_halo, step.price_halo),
-                             (index.primal_halo, step.primal_halo)):
+        for ours, theirs in (
+            (index.columns, step.columns),
+            (index.rows, step.rows),
+            (index.price_halo, step.price_halo),
+            (index.primal_halo, step.primal_halo),
+        ):
             np.testing.assert_array_equal(ours, theirs)
         assert j not in plan.price_sources(j)
-        got = plan.price_gather[j].fill(len(step.price_halo),
-                                        {**sent_prices, j: prices[step.rows]})
+        got = plan.price_gather[j].fill(len(step.price_halo), {**sent_prices, j: prices[step.rows]})
         np.testing.assert_array_equal(got, prices[step.price_halo])
         got = plan.primal_gather[j].fill(len(step.primal_halo), {**sent_x, j: x[step.columns]})
         np.testing.assert_array_equal(got, x[step.primal_halo])

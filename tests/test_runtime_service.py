@@ -48,9 +48,13 @@ def running(tmp_path_factory):
 
 
 def job(**changes) -> dict:
-    base = {"name": "svc", "seed": 3, "grid": {"nx": 12, "ny": 12},
-            "part": {"shape": "square", "layers": 3},
-            "controller": {"regions": [2, 2], "horizon": 2}}
+    base = {
+        "name": "svc",
+        "seed": 3,
+        "grid": {"nx": 12, "ny": 12},
+        "part": {"shape": "square", "layers": 3},
+        "controller": {"regions": [2, 2], "horizon": 2},
+    }
     return JobConfig.model_validate({**base, **changes}).model_dump(mode="json")
 
 
@@ -84,8 +88,9 @@ def test_a_cluster_print_equals_the_in_process_print(running) -> None:
         assert len(stored) == len(run.layers)
         for record, layer in zip(run.layers, stored, strict=True):
             for name in ("pattern", "heights", "scan"):
-                np.testing.assert_allclose(layer[name].ravel(), getattr(record, name),
-                                           rtol=0, atol=1e-9)
+                np.testing.assert_allclose(
+                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
+                )
             assert int(layer["iterations"]) == record.iterations
 
 
@@ -107,19 +112,24 @@ def coordinator_pid(state: cluster.ClusterState) -> int:
 
 def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(running) -> None:
     root, state, client = running
-    long = job(name="long", compare_open_loop=False, part={"shape": "square", "layers": 6})
+    long = job(name="long", compare_open_loop=False, part={"shape": "square", "layers": 10})
     first = client.call("submit", config=long)[0]["job_id"]
     second = client.call("submit", config=job(name="next", compare_open_loop=False))[0]["job_id"]
-    wait_until(lambda: client.call("status", job_id=first)[0]["layers_done"]["dmpc"] >= 2,
-               "two layers of the first job")
+    wait_until(
+        lambda: client.call("status", job_id=first)[0]["layers_done"]["dmpc"] >= 2,
+        "two layers of the first job",
+    )
     pid = coordinator_pid(state)
     os.kill(pid, signal.SIGTERM)
     wait_until(lambda: not cluster._is_service(pid, "coordinator"), "the coordinator to stop")
     jobs_dir = root / "coordinator" / "jobs"
     assert '"status": "running"' in (jobs_dir / first / "state.json").read_text()
     assert '"status": "queued"' in (jobs_dir / second / "state.json").read_text()
-    env = {"INKJET_CONNECT": state.endpoint, "INKJET_NAMESPACE": state.namespace,
-           "INKJET_STATE_DIR": state.state_dir}
+    env = {
+        "INKJET_CONNECT": state.endpoint,
+        "INKJET_NAMESPACE": state.namespace,
+        "INKJET_STATE_DIR": state.state_dir,
+    }
     restarted = spawn("coordinator", env, root / "logs" / "coordinator.log", detach=True)
     state.processes["coordinator"] = restarted.pid
     cluster.state_file(root).write_text(state.model_dump_json())
@@ -141,8 +151,10 @@ def test_cancel_a_queued_and_a_running_job(running) -> None:
     running_id = client.call("submit", config=slow)[0]["job_id"]
     queued_id = client.call("submit", config=job(name="waits"))[0]["job_id"]
     assert client.call("cancel", job_id=queued_id)[0]["status"] == "cancelled"
-    wait_until(lambda: client.call("status", job_id=running_id)[0]["job"]["status"] == "running",
-               "the slow job to start")
+    wait_until(
+        lambda: client.call("status", job_id=running_id)[0]["job"]["status"] == "running",
+        "the slow job to start",
+    )
     assert client.call("cancel", job_id=running_id)[0]["status"] == "cancelling"
     assert finished(client, running_id)["status"] == "cancelled"
     assert finished(client, queued_id)["status"] == "cancelled"

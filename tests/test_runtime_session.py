@@ -31,8 +31,9 @@ def test_a_session_retries_until_the_router_comes_up(caplog) -> None:
     opened: list[zenoh.Session] = []
     thread = threading.Thread(target=lambda: opened.append(open_session(settings, "late")))
     thread.start()
-    wait_until(lambda: any("cannot reach" in r.getMessage() for r in caplog.records),
-               "a retry log line")
+    wait_until(
+        lambda: any("cannot reach" in r.getMessage() for r in caplog.records), "a retry log line"
+    )
     assert endpoint in caplog.records[0].getMessage()
     router = open_router(RouterSettings(listen=[endpoint]))
     thread.join(timeout=60)
@@ -64,8 +65,16 @@ def test_sigterm_closes_a_service_session_and_drops_its_token(tmp_path, mode: st
     session = open_session(settings, "watcher")
     membership = Membership(session, settings.keys)
     log = tmp_path / "worker.log"
-    worker = spawn("worker", {"INKJET_CONNECT": endpoint, "INKJET_NAMESPACE": "sigterm",
-                              "INKJET_WORKER_ID": "w-term", "INKJET_MODE": mode}, log)
+    worker = spawn(
+        "worker",
+        {
+            "INKJET_CONNECT": endpoint,
+            "INKJET_NAMESPACE": "sigterm",
+            "INKJET_WORKER_ID": "w-term",
+            "INKJET_MODE": mode,
+        },
+        log,
+    )
     try:
         wait_until(lambda: membership.live() == ["w-term"], "the worker's token")
         worker.terminate()

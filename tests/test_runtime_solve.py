@@ -8,6 +8,7 @@ tests do not depend on timing.
 from __future__ import annotations
 
 import itertools
+import logging
 import os
 import queue
 import signal
@@ -23,7 +24,7 @@ from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.membership import Membership
-from inkjet.runtime.protocol import Kind, Message
+from inkjet.runtime.protocol import Kind, Message, StepBody, encode
 from inkjet.runtime.router import RouterSettings, open_router
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.solve import DistributedSolver, Event
@@ -56,13 +57,17 @@ def wait_until(condition, what: str, limit: float = 60.0) -> None:
 
 
 @contextmanager
-def workers(network, names: list[str],
-            mode: str = "client") -> Iterator[dict[str, subprocess.Popen]]:
+def workers(
+    network, names: list[str], mode: str = "client"
+) -> Iterator[dict[str, subprocess.Popen]]:
     settings, _, membership, _, logs = network
-    env = {"INKJET_CONNECT": settings.connect[0], "INKJET_NAMESPACE": settings.namespace,
-           "INKJET_LEASE_MS": str(LEASE_MS), "INKJET_MODE": mode}
-    procs = {n: spawn("worker", {**env, "INKJET_WORKER_ID": n}, logs / f"{n}.log")
-             for n in names}
+    env = {
+        "INKJET_CONNECT": settings.connect[0],
+        "INKJET_NAMESPACE": settings.namespace,
+        "INKJET_LEASE_MS": str(LEASE_MS),
+        "INKJET_MODE": mode,
+    }
+    procs = {n: spawn("worker", {**env, "INKJET_WORKER_ID": n}, logs / f"{n}.log") for n in names}
     try:
         wait_until(lambda: set(names) <= set(membership.live()), f"workers {names}")
         yield procs
@@ -83,9 +88,13 @@ def pool(network):
 
 
 def job(px: int, py: int) -> JobConfig:
-    return JobConfig.model_validate({
-        "grid": {"nx": 12, "ny": 12}, "part": {"shape": "square", "layers": 3},
-        "controller": {"regions": [px, py], "horizon": 3, "tolerance": 1e-5}})
+    return JobConfig.model_validate(
+        {
+            "grid": {"nx": 12, "ny": 12},
+            "part": {"shape": "square", "layers": 3},
+            "controller": {"regions": [px, py], "horizon": 3, "tolerance": 1e-5},
+        }
+    )
 
 
 def solve_layers(network, config: JobConfig, use: list[str], events=None, layers: int = 2):
@@ -93,9 +102,16 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     settings, session, membership, shared, _ = network
     model = build_control_model(config)
     solver = DistributedSolver(
-        session, settings.keys, f"job{next(_jobs)}", config.model_dump(mode="json"), model,
-        lambda: [w for w in membership.live() if w in use], events or shared,
-        lambda: False, stall_seconds=60)
+        session,
+        settings.keys,
+        f"job{next(_jobs)}",
+        config.model_dump(mode="json"),
+        model,
+        lambda: [w for w in membership.live() if w in use],
+        events or shared,
+        lambda: False,
+        stall_seconds=60,
+    )
     c = config.controller
     reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
     rng = np.random.default_rng(7)
@@ -110,8 +126,10 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     return results
 
 
-@pytest.mark.parametrize(("count", "regions"), [(1, (2, 2)), (2, (2, 2)), (4, (2, 2)),
-                                                (1, (3, 3)), (2, (3, 3)), (4, (3, 3))])
+@pytest.mark.parametrize(
+    ("count", "regions"),
+    [(1, (2, 2)), (2, (2, 2)), (4, (2, 2)), (1, (3, 3)), (2, (3, 3)), (4, (3, 3))],
+)
 def test_workers_reproduce_in_process_dmpc(network, pool, count, regions) -> None:
     use = list(pool)[:count]
     for ours, theirs in solve_layers(network, job(*regions), use):
@@ -129,25 +147,110 @@ def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
 
 
 class FailAt(queue.Queue):
-    """Delivers events, but first does ``act(sender)`` when iteration ``at`` sums arrive."""
+    """Delivers events, but first calls ``act(message)`` on the sums of iteration ``at``."""
 
-    def __init__(self, at: int, layer: int, sender: str, act) -> None:
+    def __init__(self, at: int, layer: int, sender: str | None, act) -> None:
         super().__init__()
         self.at, self.layer, self.sender, self.act, self.done = at, layer, sender, act, False
 
     def put(self, item, block=True, timeout=None) -> None:
-        if (not self.done and isinstance(item, Message) and item.kind is Kind.SUMS
-                and item.iteration == self.at and item.layer == self.layer
-                and item.sender == self.sender):
+        if (
+            not self.done
+            and isinstance(item, Message)
+            and item.kind is Kind.SUMS
+            and item.iteration == self.at
+            and item.layer == self.layer
+            and self.sender in (None, item.sender)
+        ):
             self.done = True
-            self.act()
+            self.act(item)
         super().put(item, block, timeout)
+
+
+def test_bad_messages_injected_mid_solve_are_dropped_and_change_nothing(
+    network, pool, caplog
+) -> None:
+    """Before any step 2 exists: garbage, wrong sizes, foreign, late, far-ahead, duplicate."""
+    caplog.set_level(logging.WARNING)
+    settings, session, membership, shared, logs = network
+    keys = settings.keys
+
+    def inject(sums: Message) -> None:
+        job_id, attempt = sums.job, sums.attempt
+        price = keys.layer_key(Kind.PRICE, job_id, 0, 0)
+        step = keys.layer_key(Kind.STEP, job_id, 0)
+
+        def put(key: str, message: Message) -> None:
+            session.put(key, encode(message))
+
+        session.put(price, b"not a frame")
+        put(
+            price,
+            Message(
+                Kind.PRICE,
+                job=job_id,
+                layer=0,
+                attempt=attempt,
+                iteration=3,
+                region=0,
+                sender="intruder",
+                arrays={"values": np.zeros(3)},
+            ),
+        )
+        put(
+            price,
+            Message(
+                Kind.PRICE,
+                job="other",
+                layer=0,
+                attempt=attempt,
+                iteration=3,
+                region=0,
+                sender="intruder",
+                arrays={"values": np.zeros(3)},
+            ),
+        )
+        for late_or_ahead in ((attempt - 1, 2), (attempt, 9)):
+            put(
+                step,
+                Message(
+                    Kind.STEP,
+                    job=job_id,
+                    layer=0,
+                    attempt=late_or_ahead[0],
+                    iteration=late_or_ahead[1],
+                    sender="intruder",
+                    body=StepBody(gamma=1e9, stop=True),
+                ),
+            )
+        put(keys.layer_key(Kind.SUMS, job_id, 0, sums.region), sums)  # a duplicate
+
+    events = FailAt(2, 0, None, inject)
+    membership.notify = events.put
+    try:
+        rows = solve_layers(network, job(2, 2), ["w0", "w1"], events, layers=1)
+    finally:
+        membership.notify = shared.put
+    assert events.done
+    for ours, theirs in rows:
+        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
+        assert ours.restarts == 0
+    assert "duplicate" in caplog.text
+    worker_logs = (logs / "w0.log").read_text() + (logs / "w1.log").read_text()
+    for reason in (
+        "bad magic",
+        "values of shape (3,)",
+        "does not match key",
+        "late: from",
+        "too far ahead",
+    ):
+        assert reason in worker_logs, reason
 
 
 def failing_run(network, names, act_on, victim: str):
     membership = network[2]
     with workers(network, names) as procs:
-        events = FailAt(3, 1, victim, lambda: act_on(procs[victim]))
+        events = FailAt(3, 1, victim, lambda _: act_on(procs[victim]))
         membership.notify = events.put
         try:
             results = solve_layers(network, job(3, 3), names, events, layers=3)
@@ -174,6 +277,7 @@ def test_a_killed_worker_mid_solve_is_replaced_and_the_layer_still_matches(netwo
 
 
 def test_a_hung_worker_is_dropped_after_its_lease(network) -> None:
-    results, _ = failing_run(network, ["h0", "h1"],
-                             lambda proc: os.kill(proc.pid, signal.SIGSTOP), "h0")
+    results, _ = failing_run(
+        network, ["h0", "h1"], lambda proc: os.kill(proc.pid, signal.SIGSTOP), "h0"
+    )
     check_after_failure(results)

@@ -1,4 +1,20 @@
-"""Centralized MPC: the whole QP of eqs. (7)–(9) in its sparse form, solved by piqp."""
+"""Centralized MPC: the whole QP of eqs. (7)–(9), solved by piqp's interior-point method.
+
+Why not piqp's defaults: its ``sparse_ldlt`` backend (AMD ordering, scalar LDLᵀ) is slow on
+this QP. Every column of 𝒜 and ℬ reaches about 12 grid rows, so the KKT factor is nearly
+dense and one factorization takes about a minute at 40 × 40, N = 5; eliminating the
+equalities (``sparse_ldlt_eq_cond``, ``sparse_ldlt_cond``) is about 5× slower still. The
+``sparse_multistage`` backend factors block-banded KKT systems with dense BLASFEO kernels,
+so the QP is given to it in the shape it exploits:
+
+* N = 1: e_1 = ℬ u_0 + z_1 is substituted. What is left is the box QP in u_0 alone with the
+  Hessian 2 (p ℬᵀℬ + r I), which is banded in node order (≈ 15× faster at 60 × 60).
+* N > 1: the sparse QP of eqs. (12)–(15) as it is, with x reordered by stage,
+  u_0, e_1, u_1, e_2, …, e_N, so that the KKT system is block-tridiagonal over the horizon
+  (≈ 2–3× faster at 40 × 40).
+
+Both are the same QP: the objective agrees with the default solve to solver accuracy.
+"""
 
 from __future__ import annotations
 
@@ -25,28 +41,79 @@ class CMPCResult:
     seconds: float
 
 
+def stage_order(problem: MPCProblem) -> np.ndarray:
+    """Positions in x of u_0, e_1, u_1, e_2, …, u_{N−1}, e_N: the horizon's stage order."""
+    index = np.arange(problem.n_variables)
+    stages = [
+        index[block]
+        for i in range(problem.horizon)
+        for block in (problem.u_index(i), problem.e_index(i + 1))
+    ]
+    return np.concatenate(stages)
+
+
 class CentralizedMPC:
-    """Solves the full sparse QP with piqp's interior-point method each layer."""
+    """Solves the layer QP with piqp each layer; the matrices are set up on the first solve."""
 
     def __init__(self, problem: MPCProblem, tolerance: float = 1e-8, max_iter: int = 250) -> None:
         self.problem = problem
         self.tolerance = tolerance
         self.max_iter = max_iter
+        self._solver: piqp.SparseSolver | None = None
+        p = problem
+        if p.horizon == 1:
+            u = p.u_index(0)
+            self._order = np.arange(u.start, u.stop)
+            b = p.B.tocsc()
+            self._hessian = sp.triu(2.0 * (p.weights.p * (b.T @ b) + sp.diags(p.h_diag[u])))
+        else:
+            self._order = stage_order(p)
+            self._hessian = sp.diags(2.0 * p.h_diag[self._order])
+            self._dynamics = sp.csc_matrix(p.F[:, self._order])
 
-    def solve(self, data: LayerData) -> CMPCResult:
+    def _qp_vectors(self, data: LayerData) -> tuple[np.ndarray, np.ndarray | None]:
+        """Linear cost and equality right-hand side of the QP piqp solves."""
         p = self.problem
-        start = time.perf_counter()
+        if p.horizon == 1:  # e_1 = ℬ u + z_1: p ‖e_1‖² contributes 2 p ℬᵀ z_1 to the linear cost
+            return 2.0 * p.weights.p * (p.B.T @ data.z) + data.c[self._order], None
+        return data.c[self._order], data.z
+
+    def _setup(self, c: np.ndarray, b: np.ndarray | None) -> piqp.SparseSolver:
+        p = self.problem
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.eps_abs = self.tolerance
         solver.settings.eps_rel = self.tolerance
         solver.settings.max_iter = self.max_iter
-        solver.setup(sp.diags(2.0 * p.h_diag, format="csc"), data.c, sp.csc_matrix(p.F), data.z,
-                     None, None, None, p.lower, p.upper)
-        status = solver.solve()
+        solver.settings.kkt_solver = piqp.KKTSolver.sparse_multistage
+        # The scaling depends on the matrices only, which stay; c and z change per layer.
+        solver.settings.preconditioner_reuse_on_update = True
+        dynamics = None if p.horizon == 1 else self._dynamics
+        lower, upper = p.lower[self._order], p.upper[self._order]
+        solver.setup(sp.csc_matrix(self._hessian), c, dynamics, b, None, None, None, lower, upper)
+        return solver
+
+    def solve(self, data: LayerData) -> CMPCResult:
+        p = self.problem
+        start = time.perf_counter()
+        c, b = self._qp_vectors(data)
+        if self._solver is None:
+            self._solver = self._setup(c, b)
+        else:
+            self._solver.update(c=c, b=b)
+        status = self._solver.solve()
         if status != piqp.PIQP_SOLVED:
             raise SolverError(f"piqp did not solve the centralized QP: {status}")
-        x = np.asarray(solver.result.x)
-        return CMPCResult(x=x, u=np.clip(p.first_input(x), p.v_min, p.v_max),
-                          objective=p.objective(x, data), iterations=int(solver.result.info.iter),
-                          seconds=time.perf_counter() - start)
+        solution = np.asarray(self._solver.result.x)
+        if p.horizon == 1:
+            x = p.states_from_inputs(solution[None, :], data)
+        else:
+            x = np.empty(p.n_variables)
+            x[self._order] = solution
+        return CMPCResult(
+            x=x,
+            u=np.clip(p.first_input(x), p.v_min, p.v_max),
+            objective=p.objective(x, data),
+            iterations=int(self._solver.result.info.iter),
+            seconds=time.perf_counter() - start,
+        )

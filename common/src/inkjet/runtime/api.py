@@ -36,22 +36,30 @@ log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
 
 
-def reply(ok: bool, reason: str = "", arrays: dict[str, np.ndarray] | None = None,
-          **data: Any) -> Message:
-    return Message(Kind.REPLY, sender=COORDINATOR, body=ReplyBody(ok=ok, reason=reason,
-                                                                    data=data),
-                   arrays=arrays or {})
+def reply(
+    ok: bool, reason: str = "", arrays: dict[str, np.ndarray] | None = None, **data: Any
+) -> Message:
+    return Message(
+        Kind.REPLY,
+        sender=COORDINATOR,
+        body=ReplyBody(ok=ok, reason=reason, data=data),
+        arrays=arrays or {},
+    )
 
 
 class CoordinatorApi:
     """Answers API queries from Zenoh threads; the job store does the locking."""
 
-    def __init__(self, session: zenoh.Session, settings: SessionSettings, store: JobStore,
-                 runner: JobRunner) -> None:
-        self.keys, self.limits, self.store, self.runner = (settings.keys, settings.limits,
-                                                           store, runner)
-        self._queryable = session.declare_queryable(self.keys.coordinator_api("*"),
-                                                    self._on_query)
+    def __init__(
+        self, session: zenoh.Session, settings: SessionSettings, store: JobStore, runner: JobRunner
+    ) -> None:
+        self.keys, self.limits, self.store, self.runner = (
+            settings.keys,
+            settings.limits,
+            store,
+            runner,
+        )
+        self._queryable = session.declare_queryable(self.keys.coordinator_api("*"), self._on_query)
 
     def close(self) -> None:
         self._queryable.undeclare()
@@ -82,8 +90,9 @@ class CoordinatorApi:
         if body.action == "workers":
             assignment = self.runner.assignment()
             live = self.runner.membership.live()
-            return reply(True, job=self.runner.current,
-                         workers={w: regions_of(assignment, w) for w in live})
+            return reply(
+                True, job=self.runner.current, workers={w: regions_of(assignment, w) for w in live}
+            )
         if body.job_id is None:
             return reply(False, f"{body.action} needs a job id")
         state = self.store.get(body.job_id)
@@ -93,8 +102,10 @@ class CoordinatorApi:
             done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
             return reply(True, job=state.model_dump(), layers_done=done)
         if body.action == "result":
-            files = {path: np.frombuffer(data, dtype=np.uint8)
-                     for path, data in self.store.files(state.id).items()}
+            files = {
+                path: np.frombuffer(data, dtype=np.uint8)
+                for path, data in self.store.files(state.id).items()
+            }
             return reply(True, arrays=files, status=state.status)
         return self._cancel(state.id, state.status)
 
@@ -104,12 +115,21 @@ class CoordinatorApi:
         except ConfigError as err:
             return reply(False, f"invalid job:\n{err}")
         if job.controller.kind not in CLUSTER_CONTROLLERS:
-            return reply(False, f"controller.kind {job.controller.kind!r}: the cluster runs "
-                         f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
-                         "with `inkjet print`")
+            return reply(
+                False,
+                f"controller.kind {job.controller.kind!r}: the cluster runs "
+                f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
+                "with `inkjet print`",
+            )
         state = self.store.create(job)
-        log.info("job %s queued (%s, %d×%d, %d layers)", state.id, job.controller.kind,
-                 job.grid.nx, job.grid.ny, job.part.layers)
+        log.info(
+            "job %s queued (%s, %d×%d, %d layers)",
+            state.id,
+            job.controller.kind,
+            job.grid.nx,
+            job.grid.ny,
+            job.part.layers,
+        )
         self.runner.wakeup.set()
         return reply(True, job_id=state.id, layers=state.layers * len(state.controllers))
 

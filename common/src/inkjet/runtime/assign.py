@@ -8,8 +8,9 @@ they are, since a moved region has to be built again by its new worker.
 from __future__ import annotations
 
 
-def balance(regions: list[int], workers: list[str],
-            previous: dict[int, str] | None = None) -> dict[int, str]:
+def balance(
+    regions: list[int], workers: list[str], previous: dict[int, str] | None = None
+) -> dict[int, str]:
     """Region → worker over ``workers`` (non-empty), keeping ``previous`` owners when fair."""
     if not workers:
         raise ValueError("cannot assign regions without a live worker")

@@ -31,15 +31,26 @@ from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings, close, ope
 console = Console(stderr=True)
 ROOT = Path(".inkjet")
 
-Endpoint = Annotated[str | None, typer.Option(
-    envvar="INKJET_CONNECT", help="Zenoh router endpoint(s) of the cluster, comma-separated "
-    "(default: the cluster in .inkjet/cluster.json, else tcp/127.0.0.1:7447).")]
-Namespace = Annotated[str | None, typer.Option(
-    envvar="INKJET_NAMESPACE", help="Key-expression namespace of the cluster (default: the "
-    "one in .inkjet/cluster.json, else 'inkjet').")]
+Endpoint = Annotated[
+    str | None,
+    typer.Option(
+        envvar="INKJET_CONNECT",
+        help="Zenoh router endpoint(s) of the cluster, comma-separated "
+        "(default: the cluster in .inkjet/cluster.json, else tcp/127.0.0.1:7447).",
+    ),
+]
+Namespace = Annotated[
+    str | None,
+    typer.Option(
+        envvar="INKJET_NAMESPACE",
+        help="Key-expression namespace of the cluster (default: the "
+        "one in .inkjet/cluster.json, else 'inkjet').",
+    ),
+]
 Timeout = Annotated[float, typer.Option(help="Seconds to wait for the coordinator to answer.")]
-JobId = Annotated[str, typer.Argument(help="Job id, as printed by `inkjet submit` or "
-                                           "`inkjet jobs`.")]
+JobId = Annotated[
+    str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
+]
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -54,14 +65,17 @@ def connection(endpoint: str | None, namespace: str | None) -> SessionSettings:
         return SessionSettings(
             connect=endpoint or (recorded.endpoint if recorded else DEFAULT_ENDPOINT),
             namespace=namespace or (recorded.namespace if recorded else "inkjet"),
-            open_attempts=3, retry_seconds=1.0)
+            open_attempts=3,
+            retry_seconds=1.0,
+        )
     except ValueError as err:
         raise fail(str(err)) from None
 
 
 @contextmanager
-def api(endpoint: str | None, namespace: str | None,
-        timeout: float) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
+def api(
+    endpoint: str | None, namespace: str | None, timeout: float
+) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
     """A session and API client; a clear error if no router or coordinator is there."""
     settings = connection(endpoint, namespace)
     try:
@@ -71,8 +85,10 @@ def api(endpoint: str | None, namespace: str | None,
     try:
         client = Client(session, settings.keys, timeout, settings.limits)
         if not client.coordinator_alive():
-            raise fail(f"no coordinator is running on {', '.join(settings.connect)} (namespace "
-                       f"{settings.namespace!r}); start a cluster with `inkjet cluster up`")
+            raise fail(
+                f"no coordinator is running on {', '.join(settings.connect)} (namespace "
+                f"{settings.namespace!r}); start a cluster with `inkjet cluster up`"
+            )
         yield session, client, settings
     finally:
         close(session, "inkjet cli")
@@ -89,8 +105,9 @@ def call(client: Client, action: Any, **kwargs: Any) -> tuple[dict, dict]:
 
 def register(app: typer.Typer) -> None:
     """Add the cluster commands to the ``inkjet`` app."""
-    group = typer.Typer(help="Start or stop a local cluster on loopback (state in .inkjet/).",
-                        no_args_is_help=True)
+    group = typer.Typer(
+        help="Start or stop a local cluster on loopback (state in .inkjet/).", no_args_is_help=True
+    )
     app.add_typer(group, name="cluster")
     group.command("up")(cluster_up)
     group.command("down")(cluster_down)
@@ -100,22 +117,36 @@ def register(app: typer.Typer) -> None:
 
 def cluster_up(
     workers: Annotated[int, typer.Option(min=1, max=64, help="Region workers to start.")] = 4,
-    port: Annotated[int, typer.Option(min=0, max=65535, help="Router TCP port on 127.0.0.1; "
-                                      "0 picks a free one.")] = 0,
-    namespace: Annotated[str, typer.Option(help="Key-expression namespace of this "
-                                           "cluster.")] = "inkjet",
-    lease_ms: Annotated[int, typer.Option(min=500, help="Zenoh lease (ms): how soon a dead "
-                                          "or hung worker is noticed.")] = 3000,
-    wait: Annotated[float, typer.Option(help="Seconds to wait for every service to "
-                                        "report in.")] = 120.0,
+    port: Annotated[
+        int,
+        typer.Option(min=0, max=65535, help="Router TCP port on 127.0.0.1; 0 picks a free one."),
+    ] = 0,
+    namespace: Annotated[
+        str, typer.Option(help="Key-expression namespace of this cluster.")
+    ] = "inkjet",
+    lease_ms: Annotated[
+        int,
+        typer.Option(min=500, help="Zenoh lease (ms): how soon a dead or hung worker is noticed."),
+    ] = 3000,
+    wait: Annotated[
+        float, typer.Option(help="Seconds to wait for every service to report in.")
+    ] = 120.0,
 ) -> None:
     """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1."""
     try:
         state = cluster.up(ROOT, workers, port or None, namespace, lease_ms)
     except (RuntimeError, ValueError) as err:
         raise fail(str(err)) from None
-    console.print(f"starting a cluster on {state.endpoint}: {', '.join(state.processes)} "
-                  f"(logs in {ROOT / 'logs'})")
+    console.print(
+        f"starting a cluster on {state.endpoint}: {', '.join(state.processes)} "
+        f"(logs in {ROOT / 'logs'})"
+    )
+    if not cluster.wait_listening(int(state.endpoint.rsplit(":", 1)[1]), wait):
+        raise fail(
+            f"the router did not start listening on {state.endpoint}; see "
+            f"{ROOT / 'logs' / 'router.log'}",
+            1,
+        )
     settings = SessionSettings(connect=[state.endpoint], namespace=namespace, open_attempts=30)
     try:
         session = open_session(settings, "inkjet cli")
@@ -126,21 +157,24 @@ def cluster_up(
     finally:
         close(session, "inkjet cli")
     if missing:
-        raise fail(f"not ready after {wait:g} s: {', '.join(missing)}; see the logs in "
-                   f"{ROOT / 'logs'}", 1)
-    console.print(f"cluster up: coordinator, plant-sim and {workers} workers on "
-                  f"{state.endpoint}, namespace {namespace!r}")
+        raise fail(
+            f"not ready after {wait:g} s: {', '.join(missing)}; see the logs in {ROOT / 'logs'}", 1
+        )
+    console.print(
+        f"cluster up: coordinator, plant-sim and {workers} workers on "
+        f"{state.endpoint}, namespace {namespace!r}"
+    )
 
 
-def _wait_ready(session: zenoh.Session, settings: SessionSettings, workers: int,
-                wait: float) -> list[str]:
+def _wait_ready(
+    session: zenoh.Session, settings: SessionSettings, workers: int, wait: float
+) -> list[str]:
     """What has not reported in (liveliness tokens) when ready or after ``wait`` seconds."""
     keys = settings.keys
     deadline = time.monotonic() + wait
     while True:
         missing = []
-        for what, key in (("coordinator", keys.coordinator_alive),
-                          ("plant-sim", keys.plant_alive)):
+        for what, key in (("coordinator", keys.coordinator_alive), ("plant-sim", keys.plant_alive)):
             if not any(r.ok for r in session.liveliness().get(key, timeout=2.0)):
                 missing.append(what)
         live = sum(1 for r in session.liveliness().get(keys.workers_alive, timeout=2.0) if r.ok)
@@ -152,8 +186,10 @@ def _wait_ready(session: zenoh.Session, settings: SessionSettings, workers: int,
 
 
 def cluster_down(
-    grace: Annotated[float, typer.Option(help="Seconds each service gets to close its "
-                                         "session before it is killed.")] = 20.0,
+    grace: Annotated[
+        float,
+        typer.Option(help="Seconds each service gets to close its session before it is killed."),
+    ] = 20.0,
 ) -> None:
     """Stop the processes `inkjet cluster up` started (recorded in .inkjet/cluster.json)."""
     stopped = cluster.down(ROOT, grace)
@@ -164,9 +200,14 @@ def submit(
     job_file: Annotated[Path, typer.Argument(help="Job YAML file (see `inkjet example-job`).")],
     endpoint: Endpoint = None,
     namespace: Namespace = None,
-    wait: Annotated[bool, typer.Option(help="Follow the job to its end with a progress bar; "
-                                       "the exit code is then the job's (0 done, 1 failed, "
-                                       "3 cancelled).")] = True,
+    wait: Annotated[
+        bool,
+        typer.Option(
+            help="Follow the job to its end with a progress bar; "
+            "the exit code is then the job's (0 done, 1 failed, "
+            "3 cancelled)."
+        ),
+    ] = True,
     timeout: Timeout = 30.0,
 ) -> None:
     """Validate JOB_FILE here, queue it on the cluster and follow its progress."""
@@ -183,8 +224,12 @@ def submit(
                 message = decode(sample.payload.to_bytes(), DEFAULT_LIMITS)
             except ProtocolError:
                 return
-            if (message.kind is Kind.PROGRESS and job_id and message.job == job_id[0]
-                    and isinstance(message.body, ProgressBody)):
+            if (
+                message.kind is Kind.PROGRESS
+                and job_id
+                and message.job == job_id[0]
+                and isinstance(message.body, ProgressBody)
+            ):
                 updates.put(message.body)
 
         subscriber = session.declare_subscriber(settings.keys.progress(), on_progress)
@@ -201,17 +246,23 @@ def submit(
             raise typer.Exit(130) from None
         finally:
             subscriber.undeclare()
-    console.print(f"job {job_id[0]} {final['status']}"
-                  + (f": {final['reason']}" if final.get("reason") else ""))
+    console.print(
+        f"job {job_id[0]} {final['status']}"
+        + (f": {final['reason']}" if final.get("reason") else "")
+    )
     raise typer.Exit(EXIT_CODES.get(final["status"], 1))
 
 
-def _follow(client: Client, job_id: str, layers: int,
-            updates: queue.Queue[ProgressBody]) -> dict:
+def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[ProgressBody]) -> dict:
     """Progress bar from PROGRESS messages, and a status poll now and then as a backstop."""
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
-                        console=console)
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
     with progress:
         task = progress.add_task(job_id, total=layers, status="queued")
         while True:
@@ -229,34 +280,45 @@ def _follow(client: Client, job_id: str, layers: int,
                 return state
 
 
-def jobs(endpoint: Endpoint = None, namespace: Namespace = None,
-         timeout: Timeout = 30.0) -> None:
+def jobs(endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0) -> None:
     """List the cluster's jobs, oldest first."""
     with api(endpoint, namespace, timeout) as (_, client, _settings):
         data, _ = call(client, "jobs")
     table = Table("job", "name", "status", "layers", "submitted")
     for state in data["jobs"]:
-        table.add_row(state["id"], state["name"], state["status"],
-                      f"{state['layers']} × {len(state['controllers'])}", state["submitted"])
+        table.add_row(
+            state["id"],
+            state["name"],
+            state["status"],
+            f"{state['layers']} × {len(state['controllers'])}",
+            state["submitted"],
+        )
     Console().print(table)
 
 
-def status(job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None,
-           timeout: Timeout = 30.0) -> None:
+def status(
+    job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+) -> None:
     """Show a job's status and how many layers of each controller are printed."""
     with api(endpoint, namespace, timeout) as (_, client, _settings):
         data, _ = call(client, "status", job_id=job_id)
     state = data["job"]
     done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
-    typer.echo(f"{state['id']}: {state['status']} ({done})"
-               + (f" — {state['reason']}" if state["reason"] else ""))
+    typer.echo(
+        f"{state['id']}: {state['status']} ({done})"
+        + (f" — {state['reason']}" if state["reason"] else "")
+    )
 
 
-def result(job_id: JobId,
-           out: Annotated[Path, typer.Option(help="Directory to write the job's files to "
-                                                  "(created if missing).")],
-           endpoint: Endpoint = None, namespace: Namespace = None,
-           timeout: Timeout = 120.0) -> None:
+def result(
+    job_id: JobId,
+    out: Annotated[
+        Path, typer.Option(help="Directory to write the job's files to (created if missing).")
+    ],
+    endpoint: Endpoint = None,
+    namespace: Namespace = None,
+    timeout: Timeout = 120.0,
+) -> None:
     """Download a job's files: job.yaml, per-layer scans and patterns, metrics.json …"""
     with api(endpoint, namespace, timeout) as (_, client, _settings):
         data, files = call(client, "result", job_id=job_id)
@@ -269,12 +331,14 @@ def result(job_id: JobId,
         target.write_bytes(content.tobytes())
     console.print(f"{len(files)} files of {job_id} ({data['status']}) in {out}/")
     if data["status"] != "done":
-        console.print(f"[yellow]note:[/yellow] the job is {data['status']}; the files are "
-                      "what it has so far")
+        console.print(
+            f"[yellow]note:[/yellow] the job is {data['status']}; the files are what it has so far"
+        )
 
 
-def workers(endpoint: Endpoint = None, namespace: Namespace = None,
-            timeout: Timeout = 30.0) -> None:
+def workers(
+    endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+) -> None:
     """List live region workers and the regions each holds."""
     with api(endpoint, namespace, timeout) as (_, client, _settings):
         data, _ = call(client, "workers")
@@ -284,8 +348,9 @@ def workers(endpoint: Endpoint = None, namespace: Namespace = None,
     Console().print(table)
 
 
-def cancel(job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None,
-           timeout: Timeout = 30.0) -> None:
+def cancel(
+    job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+) -> None:
     """Cancel a queued or running job."""
     with api(endpoint, namespace, timeout) as (_, client, _settings):
         data, _ = call(client, "cancel", job_id=job_id)

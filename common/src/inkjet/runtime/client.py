@@ -33,19 +33,28 @@ class Refused(RuntimeError):
 class Client:
     """Blocking API calls: one query, one reply."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        timeout: float = 30.0,
+        limits: Limits = DEFAULT_LIMITS,
+    ) -> None:
         self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
 
     def coordinator_alive(self) -> bool:
         replies = self.session.liveliness().get(self.keys.coordinator_alive, timeout=5.0)
         return any(reply.ok is not None for reply in replies)
 
-    def call(self, action: Action, job_id: str | None = None,
-             config: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    def call(
+        self, action: Action, job_id: str | None = None, config: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """(data, arrays) of a successful reply; :class:`Refused` with the reason otherwise."""
-        request = Message(Kind.REQUEST, sender="cli",
-                          body=RequestBody(action=action, job_id=job_id, config=config))
+        request = Message(
+            Kind.REQUEST,
+            sender="cli",
+            body=RequestBody(action=action, job_id=job_id, config=config),
+        )
         key = self.keys.coordinator_api(action)
         for reply in self.session.get(key, payload=encode(request), timeout=self.timeout):
             if reply.ok is None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -59,30 +60,61 @@ def _is_service(pid: int, name: str) -> bool:
         return False
 
 
-def up(root: Path, workers: int, port: int | None, namespace: str,
-       lease_ms: int) -> ClusterState:
+def up(root: Path, workers: int, port: int | None, namespace: str, lease_ms: int) -> ClusterState:
     """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1."""
     existing = read_state(root)
     if existing is not None and running(existing):
-        raise RuntimeError(f"a cluster is already up at {existing.endpoint} (processes "
-                           f"{sorted(running(existing))}); run `inkjet cluster down` first")
-    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+        raise RuntimeError(
+            f"a cluster is already up at {existing.endpoint} (processes "
+            f"{sorted(running(existing))}); run `inkjet cluster down` first"
+        )
+    port = port or free_port()
+    if not port_free(port):
+        raise RuntimeError(f"port {port} on 127.0.0.1 is in use; pick another with --port")
+    endpoint = f"tcp/127.0.0.1:{port}"
     state_dir = root / "coordinator"
-    env = {"INKJET_CONNECT": endpoint, "INKJET_NAMESPACE": namespace,
-           "INKJET_LEASE_MS": str(lease_ms), "INKJET_ROUTER_LISTEN": endpoint,
-           "INKJET_ROUTER_LEASE_MS": str(lease_ms), "INKJET_STATE_DIR": str(state_dir)}
+    env = {
+        "INKJET_CONNECT": endpoint,
+        "INKJET_NAMESPACE": namespace,
+        "INKJET_LEASE_MS": str(lease_ms),
+        "INKJET_ROUTER_LISTEN": endpoint,
+        "INKJET_ROUTER_LEASE_MS": str(lease_ms),
+        "INKJET_STATE_DIR": str(state_dir),
+    }
     logs = root / "logs"
     names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
     processes = {}
     for name in names:
         extra = {"INKJET_WORKER_ID": name} if name.startswith("worker-") else {}
-        processes[name] = spawn(_service(name), {**env, **extra}, logs / f"{name}.log",
-                                detach=True).pid  # the others retry until the router is up
-    state = ClusterState(endpoint=endpoint, namespace=namespace, state_dir=str(state_dir),
-                         processes=processes)
+        processes[name] = spawn(
+            _service(name), {**env, **extra}, logs / f"{name}.log", detach=True
+        ).pid  # the others retry until the router is up
+    state = ClusterState(
+        endpoint=endpoint, namespace=namespace, state_dir=str(state_dir), processes=processes
+    )
     root.mkdir(parents=True, exist_ok=True)
     state_file(root).write_text(state.model_dump_json(indent=2))
     return state
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def wait_listening(port: int, limit: float) -> bool:
+    """True once something accepts TCP connections on 127.0.0.1:``port`` (our router)."""
+    deadline = time.monotonic() + limit
+    while time.monotonic() < deadline:
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
 
 
 def down(root: Path, grace: float = 20.0) -> list[str]:

@@ -34,19 +34,28 @@ log = logging.getLogger("inkjet.coordinator")
 class CoordinatorSettings(SessionSettings):
     """Coordinator settings (flags or INKJET_* variables)."""
 
-    state_dir: Path = Field(Path(".inkjet/coordinator"), description="Where jobs, their "
-                            "layers and results are stored (env INKJET_STATE_DIR)")
-    stall_seconds: float = Field(120.0, gt=0, description="Restart a layer's solve when no "
-                                 "worker message arrives for this long")
-    plant_timeout: float = Field(600.0, gt=0, description="Seconds to wait for the plant-sim "
-                                 "to print one layer before asking again")
+    state_dir: Path = Field(
+        Path(".inkjet/coordinator"),
+        description="Where jobs, their layers and results are stored (env INKJET_STATE_DIR)",
+    )
+    stall_seconds: float = Field(
+        120.0,
+        gt=0,
+        description="Restart a layer's solve when no worker message arrives for this long",
+    )
+    plant_timeout: float = Field(
+        600.0,
+        gt=0,
+        description="Seconds to wait for the plant-sim to print one layer before asking again",
+    )
 
 
 class JobRunner:
     """Runs queued jobs one at a time, in the calling thread."""
 
-    def __init__(self, session: zenoh.Session, settings: CoordinatorSettings,
-                 store: JobStore) -> None:
+    def __init__(
+        self, session: zenoh.Session, settings: CoordinatorSettings, store: JobStore
+    ) -> None:
         self.session, self.settings, self.store = session, settings, store
         self.keys: Keys = settings.keys
         self.events: queue.Queue[Event] = queue.Queue()
@@ -102,8 +111,10 @@ class JobRunner:
         try:
             config = self.store.config(state.id)
             model = build_control_model(config)
-            runs = {c: self._print(state, config.model_dump(mode="json"), model, c)
-                    for c in state.controllers}
+            runs = {
+                c: self._print(state, config.model_dump(mode="json"), model, c)
+                for c in state.controllers
+            }
             self.store.finish(state.id, runs, model.grid)
             self._finish(state, "done", "")
         except (JobCancelled, InterruptedError):
@@ -125,8 +136,9 @@ class JobRunner:
         log.info("job %s %s%s", state.id, status, f": {reason}" if reason else "")
         self._progress(state, status, reason)
 
-    def _print(self, state: JobState, config: dict, model: ControlModel,
-               controller: str) -> PrintRun:
+    def _print(
+        self, state: JobState, config: dict, model: ControlModel, controller: str
+    ) -> PrintRun:
         """All layers of one controller, from the first one not on disk."""
         layers, n = state.layers, model.grid.n
         done = self.store.layers_done(state.id, controller)
@@ -137,46 +149,83 @@ class JobRunner:
         if controller == "dmpc":
             prices = self.store.load_prices(state.id, done - 1) if done else None
             self.solver = DistributedSolver(
-                self.session, self.keys, state.id, config, model, self.membership.live,
-                self.events, self.aborted, prices, self.settings.stall_seconds,
-                self.settings.limits)
+                self.session,
+                self.keys,
+                state.id,
+                config,
+                model,
+                self.membership.live,
+                self.events,
+                self.aborted,
+                prices,
+                self.settings.stall_seconds,
+                self.settings.limits,
+            )
         reference_step = model.reference(layers) / layers
         try:
             for layer in range(done, layers):
                 pattern, seconds, iterations, converged = self._plan(model, measured, layer)
                 heights, measured = self.plant.print_layer(
-                    state.id, config, controller, layer, pattern, heights, self.aborted)
+                    state.id, config, controller, layer, pattern, heights, self.aborted
+                )
                 if heights.shape != (n,) or measured.shape != (n,):
                     raise PlantError(f"the plant replied with maps of shape {heights.shape}")
-                record = LayerRecord(layer, pattern, heights, measured, seconds, iterations,
-                                     converged)
-                self.store.save_layer(state.id, controller, record,
-                                      reference_step * (layer + 1), model.grid,
-                                      self.solver.prices if self.solver else None)
+                record = LayerRecord(
+                    layer, pattern, heights, measured, seconds, iterations, converged
+                )
+                self.store.save_layer(
+                    state.id,
+                    controller,
+                    record,
+                    reference_step * (layer + 1),
+                    model.grid,
+                    self.solver.prices if self.solver else None,
+                )
                 records.append(record)
-                self._progress(state, "running", f"{controller} layer {layer + 1}/{layers}: "
-                               f"{iterations} iterations, {seconds:.2f} s", iterations, seconds)
+                self._progress(
+                    state,
+                    "running",
+                    f"{controller} layer {layer + 1}/{layers}: "
+                    f"{iterations} iterations, {seconds:.2f} s",
+                    iterations,
+                    seconds,
+                )
         finally:
             if self.solver is not None:
                 self.solver.close()
                 self.solver = None
         return PrintRun(controller, model.reference(layers), records)
 
-    def _plan(self, model: ControlModel, measured: np.ndarray,
-              layer: int) -> tuple[np.ndarray, float, int, bool]:
+    def _plan(
+        self, model: ControlModel, measured: np.ndarray, layer: int
+    ) -> tuple[np.ndarray, float, int, bool]:
         """(pattern, seconds, iterations, converged): DMPC on the workers, or open loop."""
         if self.solver is None:
             return model.open_loop_pattern(), 0.0, 0, True
         solution = self.solver.solve(model.layer_data(measured, layer), layer)
         return solution.u, solution.seconds, solution.iterations, solution.converged
 
-    def _progress(self, state: JobState, status: str, message: str, iterations: int = 0,
-                  seconds: float = 0.0) -> None:
+    def _progress(
+        self, state: JobState, status: str, message: str, iterations: int = 0, seconds: float = 0.0
+    ) -> None:
         done = sum(self.store.layers_done(state.id, c) for c in state.controllers)
-        publish(self.session, self.keys.progress(state.id), Message(
-            Kind.PROGRESS, job=state.id, sender=COORDINATOR, body=ProgressBody(
-                status=status, layers_done=done, layers=state.layers * len(state.controllers),
-                iterations=iterations, seconds=seconds, message=message)))
+        publish(
+            self.session,
+            self.keys.progress(state.id),
+            Message(
+                Kind.PROGRESS,
+                job=state.id,
+                sender=COORDINATOR,
+                body=ProgressBody(
+                    status=status,
+                    layers_done=done,
+                    layers=state.layers * len(state.controllers),
+                    iterations=iterations,
+                    seconds=seconds,
+                    message=message,
+                ),
+            ),
+        )
 
 
 def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:

@@ -53,6 +53,10 @@ class HaloPlan:
     primal_export: list[np.ndarray]  # per region p: x indices of columns_p others read
     price_gather: list[Gather]  # per region j: how to assemble λ[price_halo_j]
     primal_gather: list[Gather]  # per region j: how to assemble x[primal_halo_j]
+    price_picks: list[np.ndarray]  # per region p: price_export[p] as positions in rows_p
+    primal_picks: list[np.ndarray]  # per region p: primal_export[p] as positions in columns_p
+    price_readers: list[set[int]]  # per region p: the other regions that read its prices
+    primal_readers: list[set[int]]
 
     @classmethod
     def build(cls, problem: MPCProblem, regions: list[Region]) -> HaloPlan:
@@ -64,15 +68,35 @@ class HaloPlan:
         index = []
         for region in regions:
             columns, rows = region_columns(problem, region), region_rows(problem, region)
-            index.append(RegionIndex(columns, rows, np.unique(f_csc[:, columns].indices),
-                                     np.unique(f_csr[rows, :].indices)))
+            index.append(
+                RegionIndex(
+                    columns,
+                    rows,
+                    np.unique(f_csc[:, columns].indices),
+                    np.unique(f_csr[rows, :].indices),
+                )
+            )
         price_export = _exports([r.rows for r in index], [r.price_halo for r in index])
         primal_export = _exports([r.columns for r in index], [r.primal_halo for r in index])
-        price_gather = [_gather(j, r.price_halo, owner[r.price_halo % n], r.rows, price_export)
-                        for j, r in enumerate(index)]
-        primal_gather = [_gather(j, r.primal_halo, owner[r.primal_halo % n], r.columns,
-                                 primal_export) for j, r in enumerate(index)]
-        return cls(index, price_export, primal_export, price_gather, primal_gather)
+        price_gather = [
+            _gather(j, r.price_halo, owner[r.price_halo % n], r.rows, price_export)
+            for j, r in enumerate(index)
+        ]
+        primal_gather = [
+            _gather(j, r.primal_halo, owner[r.primal_halo % n], r.columns, primal_export)
+            for j, r in enumerate(index)
+        ]
+        return cls(
+            index,
+            price_export,
+            primal_export,
+            price_gather,
+            primal_gather,
+            [np.searchsorted(r.rows, e) for r, e in zip(index, price_export, strict=True)],
+            [np.searchsorted(r.columns, e) for r, e in zip(index, primal_export, strict=True)],
+            _readers(price_gather),
+            _readers(primal_gather),
+        )
 
     def price_sources(self, region: int) -> list[int]:
         """Other regions whose price messages region ``region`` waits for."""
@@ -81,19 +105,12 @@ class HaloPlan:
     def primal_sources(self, region: int) -> list[int]:
         return [p for p in self.primal_gather[region].regions if p != region]
 
-    def price_readers(self, region: int) -> set[int]:
-        """Other regions that read region ``region``'s price message."""
-        return {j for j in range(len(self.regions)) if region in self.price_sources(j)}
-
-    def primal_readers(self, region: int) -> set[int]:
-        return {j for j in range(len(self.regions)) if region in self.primal_sources(j)}
-
     def price_values(self, region: int, own_prices: np.ndarray) -> np.ndarray:
         """What region ``region`` publishes from its λ (indexed like its rows)."""
-        return own_prices[np.searchsorted(self.regions[region].rows, self.price_export[region])]
+        return own_prices[self.price_picks[region]]
 
     def primal_values(self, region: int, own_x: np.ndarray) -> np.ndarray:
-        return own_x[np.searchsorted(self.regions[region].columns, self.primal_export[region])]
+        return own_x[self.primal_picks[region]]
 
 
 def region_rows(problem: MPCProblem, region: Region) -> np.ndarray:
@@ -116,8 +133,18 @@ def _exports(owned: list[np.ndarray], reads: list[np.ndarray]) -> list[np.ndarra
     return exports
 
 
-def _gather(j: int, halo: np.ndarray, owners: np.ndarray, own: np.ndarray,
-            exports: list[np.ndarray]) -> Gather:
+def _readers(gathers: list[Gather]) -> list[set[int]]:
+    readers: list[set[int]] = [set() for _ in gathers]
+    for j, gather in enumerate(gathers):
+        for p in gather.regions:
+            if p != j:
+                readers[p].add(j)
+    return readers
+
+
+def _gather(
+    j: int, halo: np.ndarray, owners: np.ndarray, own: np.ndarray, exports: list[np.ndarray]
+) -> Gather:
     """Sources of region j's halo: its own vector for its entries, exports for the rest."""
     sources = []
     for p in np.unique(owners).tolist():

@@ -62,8 +62,9 @@ class Inbox:
     def advance(self, floor: int) -> None:
         """Iterations below ``floor`` of the current solve are done: free them."""
         self.floor = max(self.floor, floor)
-        self._held = {k: m for k, m in self._held.items()
-                      if k[0] != self.solve or k[3] >= self.floor}
+        self._held = {
+            k: m for k, m in self._held.items() if k[0] != self.solve or k[3] >= self.floor
+        }
 
     def offer(self, message: Message) -> bool:
         """Keep ``message`` if it can still be used; log why not otherwise."""
@@ -71,8 +72,7 @@ class Inbox:
         if reason:
             log.warning("dropped %s: %s", message.describe(), reason)
             return False
-        self._held[(SolveId.of(message), message.kind, message.region, message.iteration)] = (
-            message)
+        self._held[(SolveId.of(message), message.kind, message.region, message.iteration)] = message
         return True
 
     def get(self, kind: Kind, region: int, iteration: int) -> Message | None:
@@ -97,8 +97,10 @@ class Inbox:
         elif message.iteration < self.floor:
             return f"late: iteration {message.iteration} is done (now at {self.floor})"
         elif message.iteration > self.floor + self.lookahead:
-            return (f"too far ahead: iteration {message.iteration}, now at {self.floor} "
-                    f"(at most {self.lookahead} ahead)")
+            return (
+                f"too far ahead: iteration {message.iteration}, now at {self.floor} "
+                f"(at most {self.lookahead} ahead)"
+            )
         if (solve, message.kind, message.region, message.iteration) in self._held:
             return "duplicate"
         return self.check(message)

@@ -96,8 +96,14 @@ class JobStore:
             seq = max((s.seq for s in self._all()), default=0) + 1
             name = job.name[:40] if job.name[0].isalnum() else f"job{job.name[:40]}"
             job_id = f"{name}-{seq:04d}-{uuid.uuid4().hex[:4]}"
-            state = JobState(id=job_id, name=job.name, seq=seq, layers=job.part.layers,
-                             controllers=controllers_of(job), submitted=now())
+            state = JobState(
+                id=job_id,
+                name=job.name,
+                seq=seq,
+                layers=job.part.layers,
+                controllers=controllers_of(job),
+                submitted=now(),
+            )
             write_job(self.directory(job_id), job)
             self._write(state)
         return state
@@ -112,8 +118,9 @@ class JobStore:
             return self._all()
 
     def _all(self) -> list[JobState]:
-        states = [JobState.model_validate_json(p.read_bytes())
-                  for p in self.root.glob("*/state.json")]
+        states = [
+            JobState.model_validate_json(p.read_bytes()) for p in self.root.glob("*/state.json")
+        ]
         return sorted(states, key=lambda s: s.seq)
 
     def update(self, job_id: str, **changes: object) -> JobState:
@@ -124,8 +131,9 @@ class JobStore:
         return state
 
     def _write(self, state: JobState) -> None:
-        _atomic_write(self.directory(state.id) / "state.json",
-                      state.model_dump_json(indent=2).encode())
+        _atomic_write(
+            self.directory(state.id) / "state.json", state.model_dump_json(indent=2).encode()
+        )
 
     def next_job(self) -> JobState | None:
         """A job to resume (one that was running) first, else the oldest queued one."""
@@ -141,11 +149,19 @@ class JobStore:
 
     def layers_done(self, job_id: str, controller: str) -> int:
         directory = self.directory(job_id)
-        return next(i for i in itertools.count() if not layer_file(directory, controller,
-                                                                    i).is_file())
+        return next(
+            i for i in itertools.count() if not layer_file(directory, controller, i).is_file()
+        )
 
-    def save_layer(self, job_id: str, controller: str, record: LayerRecord,
-                   reference: np.ndarray, grid: Grid, prices: np.ndarray | None) -> None:
+    def save_layer(
+        self,
+        job_id: str,
+        controller: str,
+        record: LayerRecord,
+        reference: np.ndarray,
+        grid: Grid,
+        prices: np.ndarray | None,
+    ) -> None:
         """Prices first: a layer file is the mark that the layer, warm start included, is done."""
         directory = self.directory(job_id)
         if prices is not None:
@@ -173,9 +189,11 @@ class JobStore:
         """Every file of the job's directory by relative path (what ``inkjet result`` gets)."""
         directory = self.directory(job_id)
         with self._lock:
-            return {str(p.relative_to(directory)): p.read_bytes()
-                    for p in sorted(directory.rglob("*")) if p.is_file()
-                    and not p.name.endswith(".tmp")}
+            return {
+                str(p.relative_to(directory)): p.read_bytes()
+                for p in sorted(directory.rglob("*"))
+                if p.is_file() and not p.name.endswith(".tmp")
+            }
 
 
 def _npy(array: np.ndarray) -> bytes:

@@ -10,8 +10,10 @@ import threading
 
 def setup_logging() -> None:
     """One line per event on stderr, with the service name; level from INKJET_LOG_LEVEL."""
-    logging.basicConfig(level=os.environ.get("INKJET_LOG_LEVEL", "INFO").upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=os.environ.get("INKJET_LOG_LEVEL", "INFO").upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
 
 
 def install_stop_handlers() -> threading.Event:
@@ -19,8 +21,9 @@ def install_stop_handlers() -> threading.Event:
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
-        logging.getLogger("inkjet.runtime").info("received %s, shutting down",
-                                                  signal.Signals(signum).name)
+        logging.getLogger("inkjet.runtime").info(
+            "received %s, shutting down", signal.Signals(signum).name
+        )
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)

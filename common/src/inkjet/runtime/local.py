@@ -29,17 +29,23 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def spawn(service: str, env: dict[str, str], log_file: Path, *args: str,
-          detach: bool = False) -> subprocess.Popen:
+def spawn(
+    service: str, env: dict[str, str], log_file: Path, *args: str, detach: bool = False
+) -> subprocess.Popen:
     """Start ``service`` with INKJET_* settings in ``env``, output appended to ``log_file``.
 
     ``detach`` puts it in its own session, so it outlives the command that started it.
     """
     log_file.parent.mkdir(parents=True, exist_ok=True)
     with open(log_file, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", SERVICES[service], *args],
-                                env={**os.environ, **env}, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=detach)
+        return subprocess.Popen(
+            [sys.executable, "-m", SERVICES[service], *args],
+            env={**os.environ, **env},
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=detach,
+        )
 
 
 def terminate(pid: int) -> None:

@@ -30,14 +30,19 @@ class WorkerChange:
 class Membership:
     """The live worker set, kept current by a liveliness subscriber with history."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys,
-                 notify: Callable[[WorkerChange], None] | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        notify: Callable[[WorkerChange], None] | None = None,
+    ) -> None:
         self._keys = keys
         self._lock = threading.Lock()
         self._live: set[str] = set()
         self.notify = notify  # called (from a Zenoh thread) on every change
         self._subscriber = session.liveliness().declare_subscriber(
-            keys.workers_alive, self._on_sample, history=True)
+            keys.workers_alive, self._on_sample, history=True
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:

@@ -44,8 +44,9 @@ PLANT = "plant-sim"
 class PlantSettings(SessionSettings):
     """Plant simulator settings (flags or INKJET_* variables)."""
 
-    cached_jobs: int = Field(2, ge=1, le=100, description="Plants (printer + scanner models) "
-                             "kept built, one per job")
+    cached_jobs: int = Field(
+        2, ge=1, le=100, description="Plants (printer + scanner models) kept built, one per job"
+    )
 
 
 class PlantError(RuntimeError):
@@ -55,8 +56,13 @@ class PlantError(RuntimeError):
 class PlantSim:
     """Answers print queries one at a time, in its own thread, never in a Zenoh callback."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, cached_jobs: int = 2,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        cached_jobs: int = 2,
+        limits: Limits = DEFAULT_LIMITS,
+    ) -> None:
         self.session, self.keys, self.limits = session, keys, limits
         self.cached_jobs = cached_jobs
         self.plants: OrderedDict[tuple[str, str], Plant] = OrderedDict()
@@ -91,17 +97,26 @@ class PlantSim:
             n = plant.heights.size
             pattern, heights = request.arrays["pattern"], request.arrays["heights"]
             if pattern.shape != (n,) or heights.shape != (n,):
-                raise ProtocolError(f"pattern and heights must have shape ({n},), got "
-                                    f"{pattern.shape} and {heights.shape}")
+                raise ProtocolError(
+                    f"pattern and heights must have shape ({n},), got "
+                    f"{pattern.shape} and {heights.shape}"
+                )
             plant.heights = heights.astype(float)
             scan = plant.print_layer(pattern, request.layer)
         except (ProtocolError, ConfigError, ValueError) as err:
             log.warning("refused a print request: %s", err)
             return Message(Kind.REPLY, sender=PLANT, body=ReplyBody(ok=False, reason=str(err)))
-        log.info("job %s %s layer %d printed and scanned", request.job, body.controller,
-                 request.layer)
-        return Message(Kind.REPLY, job=request.job, layer=request.layer, sender=PLANT,
-                       body=ReplyBody(ok=True), arrays={"heights": plant.heights, "scan": scan})
+        log.info(
+            "job %s %s layer %d printed and scanned", request.job, body.controller, request.layer
+        )
+        return Message(
+            Kind.REPLY,
+            job=request.job,
+            layer=request.layer,
+            sender=PLANT,
+            body=ReplyBody(ok=True),
+            arrays={"heights": plant.heights, "scan": scan},
+        )
 
     def _plant(self, job: str, config: dict) -> Plant:
         key = (job, json.dumps(config, sort_keys=True))
@@ -125,8 +140,9 @@ def serve(settings: PlantSettings, stop: threading.Event) -> None:
 class PlantClient:
     """The coordinator's side: one blocking query per layer, retried until a plant answers."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, timeout: float, limits: Limits = DEFAULT_LIMITS
+    ) -> None:
         self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
         self._token = zenoh.CancellationToken()
 
@@ -134,18 +150,36 @@ class PlantClient:
         """Interrupt the query in flight (shutdown or job cancel)."""
         self._token.cancel()
 
-    def print_layer(self, job: str, config: dict, controller: str, layer: int,
-                    pattern: np.ndarray, heights: np.ndarray,
-                    aborted: Callable[[], bool]) -> tuple[np.ndarray, np.ndarray]:
+    def print_layer(
+        self,
+        job: str,
+        config: dict,
+        controller: str,
+        layer: int,
+        pattern: np.ndarray,
+        heights: np.ndarray,
+        aborted: Callable[[], bool],
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(true heights, scan) after printing ``pattern`` on ``heights``."""
-        frame = encode(Message(Kind.PLANT_PRINT, job=job, layer=layer, sender="coordinator",
-                               body=PlantPrintBody(config=config, controller=controller),
-                               arrays={"pattern": pattern, "heights": heights}))
+        frame = encode(
+            Message(
+                Kind.PLANT_PRINT,
+                job=job,
+                layer=layer,
+                sender="coordinator",
+                body=PlantPrintBody(config=config, controller=controller),
+                arrays={"pattern": pattern, "heights": heights},
+            )
+        )
         while not aborted():
             if self._token.is_cancelled:
                 self._token = zenoh.CancellationToken()
-            replies = self.session.get(self.keys.plant_print, payload=frame,
-                                       timeout=self.timeout, cancellation_token=self._token)
+            replies = self.session.get(
+                self.keys.plant_print,
+                payload=frame,
+                timeout=self.timeout,
+                cancellation_token=self._token,
+            )
             for reply in replies:
                 if reply.ok is None:
                     log.warning("plant-sim error reply: %s", reply.err)
@@ -163,7 +197,11 @@ class PlantClient:
                     raise PlantError(body.reason)
                 return answer.arrays["heights"], answer.arrays["scan"]
             if not aborted():
-                log.warning("no plant-sim answered on %s for job %s layer %d; retrying in 1 s",
-                            self.keys.plant_print, job, layer)
+                log.warning(
+                    "no plant-sim answered on %s for job %s layer %d; retrying in 1 s",
+                    self.keys.plant_print,
+                    job,
+                    layer,
+                )
                 time.sleep(1.0)
         raise InterruptedError(f"job {job}: printing layer {layer} interrupted")

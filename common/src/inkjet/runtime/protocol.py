@@ -52,8 +52,12 @@ class Kind(StrEnum):
 
 
 DTYPES: dict[str, np.dtype] = {
-    "float64": np.dtype("<f8"), "int64": np.dtype("<i8"), "int32": np.dtype("<i4"),
-    "uint8": np.dtype("u1"), "bool": np.dtype("?")}
+    "float64": np.dtype("<f8"),
+    "int64": np.dtype("<i8"),
+    "int32": np.dtype("<i4"),
+    "uint8": np.dtype("u1"),
+    "bool": np.dtype("?"),
+}
 
 
 class _Model(BaseModel):
@@ -115,18 +119,34 @@ class PlantPrintBody(_Model):
 
 
 BODIES: dict[Kind, type[_Model]] = {
-    Kind.ASSIGN: AssignBody, Kind.READY: ReadyBody, Kind.START: StartBody,
-    Kind.PRICE: Empty, Kind.PRIMAL: Empty, Kind.SUMS: Empty, Kind.STEP: StepBody,
-    Kind.FINAL: Empty, Kind.REQUEST: RequestBody, Kind.REPLY: ReplyBody,
-    Kind.PROGRESS: ProgressBody, Kind.PLANT_PRINT: PlantPrintBody}
+    Kind.ASSIGN: AssignBody,
+    Kind.READY: ReadyBody,
+    Kind.START: StartBody,
+    Kind.PRICE: Empty,
+    Kind.PRIMAL: Empty,
+    Kind.SUMS: Empty,
+    Kind.STEP: StepBody,
+    Kind.FINAL: Empty,
+    Kind.REQUEST: RequestBody,
+    Kind.REPLY: ReplyBody,
+    Kind.PROGRESS: ProgressBody,
+    Kind.PLANT_PRINT: PlantPrintBody,
+}
 
 ARRAYS: dict[Kind, frozenset[str] | None] = {
-    Kind.ASSIGN: frozenset(), Kind.READY: frozenset(),
-    Kind.START: frozenset({"z", "c", "prices"}), Kind.PRICE: frozenset({"values"}),
-    Kind.PRIMAL: frozenset({"values"}), Kind.SUMS: frozenset({"sums"}),
-    Kind.STEP: frozenset(), Kind.FINAL: frozenset({"u0", "prices"}),
-    Kind.REQUEST: frozenset(), Kind.REPLY: None, Kind.PROGRESS: frozenset(),
-    Kind.PLANT_PRINT: frozenset({"pattern", "heights"})}
+    Kind.ASSIGN: frozenset(),
+    Kind.READY: frozenset(),
+    Kind.START: frozenset({"z", "c", "prices"}),
+    Kind.PRICE: frozenset({"values"}),
+    Kind.PRIMAL: frozenset({"values"}),
+    Kind.SUMS: frozenset({"sums"}),
+    Kind.STEP: frozenset(),
+    Kind.FINAL: frozenset({"u0", "prices"}),
+    Kind.REQUEST: frozenset(),
+    Kind.REPLY: None,
+    Kind.PROGRESS: frozenset(),
+    Kind.PLANT_PRINT: frozenset({"pattern", "heights"}),
+}
 """Array names each kind carries exactly; None: any names (replies carry files, maps …)."""
 
 
@@ -176,8 +196,10 @@ class Message:
 
     def describe(self) -> str:
         """Short ids for log lines."""
-        return (f"{self.kind} job={self.job or '-'} layer={self.layer} attempt={self.attempt} "
-                f"iteration={self.iteration} region={self.region} from {self.sender or '?'}")
+        return (
+            f"{self.kind} job={self.job or '-'} layer={self.layer} attempt={self.attempt} "
+            f"iteration={self.iteration} region={self.region} from {self.sender or '?'}"
+        )
 
 
 def encode(message: Message) -> bytes:
@@ -190,14 +212,23 @@ def encode(message: Message) -> bytes:
         little = array.dtype.newbyteorder("<")
         dtype_name = next((k for k, d in DTYPES.items() if d == little), None)
         if dtype_name is None:
-            raise ProtocolError(f"array {name!r}: dtype {array.dtype} is not one of "
-                                f"{sorted(DTYPES)}")
+            raise ProtocolError(
+                f"array {name!r}: dtype {array.dtype} is not one of {sorted(DTYPES)}"
+            )
         chunks.append(np.ascontiguousarray(array, dtype=DTYPES[dtype_name]).tobytes())
         specs.append(ArraySpec(name=name, dtype=dtype_name, shape=array.shape))  # type: ignore[arg-type]
-    header = Header(version=PROTOCOL_VERSION, kind=message.kind, job=message.job,
-                    layer=message.layer, attempt=message.attempt, iteration=message.iteration,
-                    region=message.region, sender=message.sender,
-                    body=message.body.model_dump(mode="json"), arrays=specs)
+    header = Header(
+        version=PROTOCOL_VERSION,
+        kind=message.kind,
+        job=message.job,
+        layer=message.layer,
+        attempt=message.attempt,
+        iteration=message.iteration,
+        region=message.region,
+        sender=message.sender,
+        body=message.body.model_dump(mode="json"),
+        arrays=specs,
+    )
     head = header.model_dump_json().encode()
     return b"".join([_PREFIX.pack(MAGIC, len(head)), head, *chunks])
 
@@ -215,20 +246,29 @@ def decode(frame: bytes | bytearray | memoryview, limits: Limits = DEFAULT_LIMIT
     if head_len > limits.max_header_bytes or _PREFIX.size + head_len > len(view):
         raise ProtocolError(f"header length {head_len} is over the limit or past the frame end")
     try:
-        header = Header.model_validate_json(bytes(view[_PREFIX.size:_PREFIX.size + head_len]))
+        header = Header.model_validate_json(bytes(view[_PREFIX.size : _PREFIX.size + head_len]))
     except ValidationError as err:
         raise ProtocolError(f"invalid header: {_first_error(err)}") from None
     if header.version != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {header.version}, this side speaks "
-                            f"{PROTOCOL_VERSION}")
+        raise ProtocolError(
+            f"protocol version {header.version}, this side speaks {PROTOCOL_VERSION}"
+        )
     try:
         body = BODIES[header.kind].model_validate(header.body)
     except ValidationError as err:
         raise ProtocolError(f"invalid {header.kind} body: {_first_error(err)}") from None
-    arrays = _read_arrays(header, view[_PREFIX.size + head_len:])
-    return Message(kind=header.kind, job=header.job, layer=header.layer,
-                   attempt=header.attempt, iteration=header.iteration, region=header.region,
-                   sender=header.sender, body=body, arrays=arrays)
+    arrays = _read_arrays(header, view[_PREFIX.size + head_len :])
+    return Message(
+        kind=header.kind,
+        job=header.job,
+        layer=header.layer,
+        attempt=header.attempt,
+        iteration=header.iteration,
+        region=header.region,
+        sender=header.sender,
+        body=body,
+        arrays=arrays,
+    )
 
 
 def _read_arrays(header: Header, data: memoryview) -> dict[str, np.ndarray]:
@@ -237,8 +277,9 @@ def _read_arrays(header: Header, data: memoryview) -> dict[str, np.ndarray]:
     if len(set(names)) != len(names):
         raise ProtocolError(f"{header.kind}: duplicate array names")
     if expected is not None and set(names) != expected:
-        raise ProtocolError(f"{header.kind} carries arrays {sorted(names)}, expected "
-                            f"{sorted(expected)}")
+        raise ProtocolError(
+            f"{header.kind} carries arrays {sorted(names)}, expected {sorted(expected)}"
+        )
     sizes = []
     for spec in header.arrays:
         if any(d < 0 for d in spec.shape):
@@ -248,9 +289,10 @@ def _read_arrays(header: Header, data: memoryview) -> dict[str, np.ndarray]:
         raise ProtocolError(f"arrays declare {sum(sizes)} bytes, the frame carries {len(data)}")
     arrays, offset = {}, 0
     for spec, size in zip(header.arrays, sizes, strict=True):
-        chunk = data[offset:offset + size]
-        arrays[spec.name] = np.frombuffer(chunk, dtype=DTYPES[spec.dtype]).reshape(
-            spec.shape).copy()
+        chunk = data[offset : offset + size]
+        arrays[spec.name] = (
+            np.frombuffer(chunk, dtype=DTYPES[spec.dtype]).reshape(spec.shape).copy()
+        )
         offset += size
     return arrays
 
@@ -271,21 +313,15 @@ class KeyInfo:
     region: int = -1
 
 
-def check_name(name: str, what: str) -> str:
-    """Job and worker ids become key chunks: no '/', '*', '$', '?', '#' or spaces."""
-    if not _NAME.match(name):
-        raise ValueError(f"{what} {name!r} must match {NAME_PATTERN} (letters, digits, '_', "
-                         f"'.', '-'; at most 64)")
-    return name
-
-
 class Keys:
     """Every key expression of one namespace (see docs/protocol.md)."""
 
     def __init__(self, namespace: str = "inkjet") -> None:
         if not _NAMESPACE.match(namespace):
-            raise ValueError(f"namespace {namespace!r} must be '/'-separated chunks of "
-                             "letters, digits, '_' and '-'")
+            raise ValueError(
+                f"namespace {namespace!r} must be '/'-separated chunks of "
+                "letters, digits, '_' and '-'"
+            )
         self.ns = namespace
 
     def coordinator_api(self, action: str) -> str:
@@ -305,9 +341,9 @@ class Keys:
     def worker_of(self, key: str) -> str:
         """Worker id of a liveliness key."""
         prefix = f"{self.ns}/workers/"
-        if not key.startswith(prefix) or not _NAME.match(key[len(prefix):]):
+        if not key.startswith(prefix) or not _NAME.match(key[len(prefix) :]):
             raise ProtocolError(f"{key!r} is not a worker liveliness key")
-        return key[len(prefix):]
+        return key[len(prefix) :]
 
     @property
     def plant_alive(self) -> str:
@@ -323,8 +359,9 @@ class Keys:
     def ready(self, job: str, region: int | str = "*") -> str:
         return f"{self.ns}/job/{job}/ready/{region}"
 
-    def layer_key(self, kind: Kind, job: str, layer: int | str = "*",
-                  region: int | str = "*") -> str:
+    def layer_key(
+        self, kind: Kind, job: str, layer: int | str = "*", region: int | str = "*"
+    ) -> str:
         """Per-layer keys: start, price, primal, sums and final carry a region, step none."""
         if kind is Kind.STEP:
             return f"{self.ns}/job/{job}/layer/{layer}/step"
@@ -338,7 +375,7 @@ class Keys:
         prefix = f"{self.ns}/job/"
         if not key.startswith(prefix):
             raise ProtocolError(f"{key!r} is not under {prefix}")
-        parts = key[len(prefix):].split("/")
+        parts = key[len(prefix) :].split("/")
         try:
             if len(parts) == 2 and parts[1] == "progress":
                 return KeyInfo(Kind.PROGRESS, parts[0])
@@ -362,8 +399,9 @@ def _index(text: str) -> int:
     return int(text)
 
 
-def decode_job_sample(keys: Keys, key: str, frame: bytes,
-                      limits: Limits = DEFAULT_LIMITS) -> Message:
+def decode_job_sample(
+    keys: Keys, key: str, frame: bytes, limits: Limits = DEFAULT_LIMITS
+) -> Message:
     """Decode a message received on a job key and check that key and header agree.
 
     A header that names another job, layer, region or kind than its key is foreign — a
@@ -372,6 +410,10 @@ def decode_job_sample(keys: Keys, key: str, frame: bytes,
     info = keys.parse(key)
     message = decode(frame, limits)
     if (message.kind, message.job, message.layer, message.region) != (
-            info.kind, info.job, info.layer, info.region):
+        info.kind,
+        info.job,
+        info.layer,
+        info.region,
+    ):
         raise ProtocolError(f"header ({message.describe()}) does not match key {key!r}")
     return message

@@ -21,11 +21,14 @@ log = logging.getLogger("inkjet.router")
 class RouterSettings(BaseSettings):
     """Where the router listens (flags or INKJET_ROUTER_* variables)."""
 
-    model_config = SettingsConfigDict(env_prefix="INKJET_ROUTER_", extra="ignore",
-                                      cli_kebab_case=True)
+    model_config = SettingsConfigDict(
+        env_prefix="INKJET_ROUTER_", extra="ignore", cli_kebab_case=True
+    )
 
-    listen: Endpoints = Field([DEFAULT_ENDPOINT], description="Endpoints the router listens "
-                              "on, comma-separated (env INKJET_ROUTER_LISTEN)")
+    listen: Endpoints = Field(
+        [DEFAULT_ENDPOINT],
+        description="Endpoints the router listens on, comma-separated (env INKJET_ROUTER_LISTEN)",
+    )
     lease_ms: int = LEASE_FIELD
 
 
@@ -35,8 +38,10 @@ def open_router(settings: RouterSettings) -> zenoh.Session:
     try:
         session = zenoh.open(config)
     except zenoh.ZError as err:
-        raise ConnectionError(f"router: cannot listen on {', '.join(settings.listen)} ({err}); "
-                              "is another router already running there?") from None
+        raise ConnectionError(
+            f"router: cannot listen on {', '.join(settings.listen)} ({err}); "
+            "is another router already running there?"
+        ) from None
     log.info("router %s listening on %s", session.zid(), ", ".join(settings.listen))
     return session
 
@@ -52,8 +57,9 @@ def run_router(settings: RouterSettings, stop: threading.Event) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     setup_logging()
-    settings = RouterSettings(_cli_parse_args=argv if argv is not None else True,
-                              _cli_prog_name="inkjet-router")
+    settings = RouterSettings(
+        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-router"
+    )
     run_router(settings, install_stop_handlers())
 
 

@@ -35,46 +35,65 @@ def _split(value: Any) -> Any:
 def _check_endpoints(value: list[str]) -> list[str]:
     for endpoint in value:
         if not _ENDPOINT.match(endpoint):
-            raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like {DEFAULT_ENDPOINT} "
-                             "(protocol/host:port)")
+            raise ValueError(
+                f"{endpoint!r} is not a Zenoh endpoint like {DEFAULT_ENDPOINT} (protocol/host:port)"
+            )
     return value
 
 
-Endpoints = Annotated[list[str], NoDecode, BeforeValidator(_split),
-                      AfterValidator(_check_endpoints)]
+Endpoints = Annotated[
+    list[str], NoDecode, BeforeValidator(_split), AfterValidator(_check_endpoints)
+]
 """Endpoints from a flag or env variable: a comma-separated list or repeated flags."""
 
 
-LEASE_FIELD = Field(3000, ge=500, le=600_000, description="Zenoh link lease (ms): a silent "
-                    "process is declared gone, and its regions reassigned, after about this "
-                    "long")
+LEASE_FIELD = Field(
+    3000,
+    ge=500,
+    le=600_000,
+    description="Zenoh link lease (ms): a silent "
+    "process is declared gone, and its regions reassigned, after about this "
+    "long",
+)
 
 
 class SessionSettings(BaseSettings):
     """How a service reaches the Zenoh network (shared by every service's settings)."""
 
-    model_config = SettingsConfigDict(env_prefix="INKJET_", extra="ignore", cli_kebab_case=True,
-                                      cli_implicit_flags=True)
+    model_config = SettingsConfigDict(
+        env_prefix="INKJET_", extra="ignore", cli_kebab_case=True, cli_implicit_flags=True
+    )
 
     mode: Literal["client", "peer"] = Field(
-        "client", description="Zenoh mode: 'client' routes everything through the router; "
-        "'peer' also links peers directly (they listen on --listen)")
+        "client",
+        description="Zenoh mode: 'client' routes everything through the router; "
+        "'peer' also links peers directly (they listen on --listen)",
+    )
     connect: Endpoints = Field(
-        [DEFAULT_ENDPOINT], description="Router endpoint(s), comma-separated, e.g. "
-        "tcp/127.0.0.1:7447 (env INKJET_CONNECT)")
+        [DEFAULT_ENDPOINT],
+        description="Router endpoint(s), comma-separated, e.g. "
+        "tcp/127.0.0.1:7447 (env INKJET_CONNECT)",
+    )
     listen: Endpoints = Field(
-        [], description="Endpoints this session listens on, comma-separated; peer mode "
-        "defaults to tcp/127.0.0.1:0")
+        [],
+        description="Endpoints this session listens on, comma-separated; peer mode "
+        "defaults to tcp/127.0.0.1:0",
+    )
     namespace: Annotated[str, AfterValidator(lambda ns: Keys(ns).ns)] = Field(
-        "inkjet", description="Key-expression prefix of every message, so clusters can share "
-        "a router (env INKJET_NAMESPACE)")
+        "inkjet",
+        description="Key-expression prefix of every message, so clusters can share "
+        "a router (env INKJET_NAMESPACE)",
+    )
     lease_ms: int = LEASE_FIELD
-    open_attempts: int = Field(30, ge=1, description="How often to try reaching the router "
-                               "before giving up")
-    retry_seconds: float = Field(1.0, gt=0, description="Pause between attempts to reach "
-                                 "the router")
-    max_message_mb: float = Field(256.0, gt=0, description="Larger received messages are "
-                                  "dropped unread")
+    open_attempts: int = Field(
+        30, ge=1, description="How often to try reaching the router before giving up"
+    )
+    retry_seconds: float = Field(
+        1.0, gt=0, description="Pause between attempts to reach the router"
+    )
+    max_message_mb: float = Field(
+        256.0, gt=0, description="Larger received messages are dropped unread"
+    )
 
     @property
     def keys(self) -> Keys:
@@ -108,14 +127,26 @@ def open_session(settings: SessionSettings, role: str) -> zenoh.Session:
                 raise ConnectionError(
                     f"{role}: no Zenoh router at {where} after {attempt} attempts ({err}). "
                     "Start one (inkjet cluster up) or point INKJET_CONNECT / --connect at "
-                    "it.") from None
-            log.warning("%s: cannot reach a Zenoh router at %s (%s); retrying in %.1f s "
-                        "(attempt %d of %d)", role, where, err, settings.retry_seconds,
-                        attempt, settings.open_attempts)
+                    "it."
+                ) from None
+            log.warning(
+                "%s: cannot reach a Zenoh router at %s (%s); retrying in %.1f s (attempt %d of %d)",
+                role,
+                where,
+                err,
+                settings.retry_seconds,
+                attempt,
+                settings.open_attempts,
+            )
             time.sleep(settings.retry_seconds)
             continue
-        log.info("%s: Zenoh session %s open (%s mode, connected to %s)", role, session.zid(),
-                 settings.mode, where)
+        log.info(
+            "%s: Zenoh session %s open (%s mode, connected to %s)",
+            role,
+            session.zid(),
+            settings.mode,
+            where,
+        )
         return session
     raise AssertionError("unreachable")
 

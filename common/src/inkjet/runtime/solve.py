@@ -95,11 +95,20 @@ Event = Message | WorkerChange
 class DistributedSolver:
     """Solves the layers of one job on the live workers."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, job: str, config: dict,
-                 model: ControlModel, live: Callable[[], list[str]],
-                 events: queue.Queue[Event], cancelled: Callable[[], bool],
-                 prices: np.ndarray | None = None, stall_seconds: float = 120.0,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        job: str,
+        config: dict,
+        model: ControlModel,
+        live: Callable[[], list[str]],
+        events: queue.Queue[Event],
+        cancelled: Callable[[], bool],
+        prices: np.ndarray | None = None,
+        stall_seconds: float = 120.0,
+        limits: Limits = DEFAULT_LIMITS,
+    ) -> None:
         self.session, self.keys, self.job, self.config = session, keys, job, config
         self.model, self.live, self.events, self.cancelled = model, live, events, cancelled
         self.stall_seconds, self.limits = stall_seconds, limits
@@ -114,8 +123,12 @@ class DistributedSolver:
         self.inbox = Inbox(job, self._check, lookahead=1)
         self._subscribers = [
             session.declare_subscriber(key, self._on_sample)
-            for key in (keys.ready(job), keys.layer_key(Kind.SUMS, job),
-                        keys.layer_key(Kind.FINAL, job))]
+            for key in (
+                keys.ready(job),
+                keys.layer_key(Kind.SUMS, job),
+                keys.layer_key(Kind.FINAL, job),
+            )
+        ]
 
     def close(self) -> None:
         for subscriber in self._subscribers:
@@ -126,8 +139,9 @@ class DistributedSolver:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            self.events.put(decode_job_sample(self.keys, key, sample.payload.to_bytes(),
-                                              self.limits))
+            self.events.put(
+                decode_job_sample(self.keys, key, sample.payload.to_bytes(), self.limits)
+            )
         except ProtocolError as err:
             log.warning("dropped a message on %s: %s", key, err)
 
@@ -144,28 +158,53 @@ class DistributedSolver:
                 break
             except Reassign as why:
                 restarts += 1
-                log.warning("job %s layer %d: %s; reassigning its regions and restarting the "
-                            "solve from the layer's start prices (restart %d)", self.job,
-                            layer, why, restarts)
+                log.warning(
+                    "job %s layer %d: %s; reassigning its regions and restarting the "
+                    "solve from the layer's start prices (restart %d)",
+                    self.job,
+                    layer,
+                    why,
+                    restarts,
+                )
                 self.factors = {}
         u, prices = self._collect_final(iterations)
         self.prices = prices
-        return LayerSolution(u=u, prices=prices.copy(), iterations=iterations,
-                             converged=converged, seconds=time.perf_counter() - start,
-                             residuals=residuals, restarts=restarts)
+        return LayerSolution(
+            u=u,
+            prices=prices.copy(),
+            iterations=iterations,
+            converged=converged,
+            seconds=time.perf_counter() - start,
+            residuals=residuals,
+            restarts=restarts,
+        )
 
     def _attempt(self, data: LayerData, layer: int) -> tuple[int, bool, list[float]]:
         c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
         for j in range(len(self.rows)):
-            publish(self.session, self.keys.layer_key(Kind.START, self.job, layer, j), Message(
-                Kind.START, job=self.job, layer=layer, attempt=solve.attempt, region=j,
-                sender=COORDINATOR, body=StartBody(epoch=self.epoch),
-                arrays={"z": data.z[self.rows[j]], "c": data.c[self.columns[j]],
-                        "prices": self.prices[self.rows[j]]}))
-        price_step = PriceStep(PriceStep.safe_step_from(
-            [self.factors[j] for j in range(len(self.rows))]), c.tolerance)
+            publish(
+                self.session,
+                self.keys.layer_key(Kind.START, self.job, layer, j),
+                Message(
+                    Kind.START,
+                    job=self.job,
+                    layer=layer,
+                    attempt=solve.attempt,
+                    region=j,
+                    sender=COORDINATOR,
+                    body=StartBody(epoch=self.epoch),
+                    arrays={
+                        "z": data.z[self.rows[j]],
+                        "c": data.c[self.columns[j]],
+                        "prices": self.prices[self.rows[j]],
+                    },
+                ),
+            )
+        price_step = PriceStep(
+            PriceStep.safe_step_from([self.factors[j] for j in range(len(self.rows))]), c.tolerance
+        )
         residuals: list[float] = []
         for s in range(1, c.max_iterations + 1):
             self._wait(lambda s=s: self._all_here(Kind.SUMS, s), f"the sums of iteration {s}")
@@ -176,9 +215,19 @@ class DistributedSolver:
             residuals.append(float(np.sqrt(sums.grad_sq)))
             converged = s > 1 and bool(price_step.converged(gamma, sums))
             stop = converged or s == c.max_iterations
-            publish(self.session, self.keys.layer_key(Kind.STEP, self.job, layer), Message(
-                Kind.STEP, job=self.job, layer=layer, attempt=solve.attempt, iteration=s,
-                sender=COORDINATOR, body=StepBody(gamma=gamma, stop=stop)))
+            publish(
+                self.session,
+                self.keys.layer_key(Kind.STEP, self.job, layer),
+                Message(
+                    Kind.STEP,
+                    job=self.job,
+                    layer=layer,
+                    attempt=solve.attempt,
+                    iteration=s,
+                    sender=COORDINATOR,
+                    body=StepBody(gamma=gamma, stop=stop),
+                ),
+            )
             self.inbox.advance(s)
             if stop:
                 self._wait(lambda s=s: self._all_here(Kind.FINAL, s), "the final values")
@@ -218,14 +267,25 @@ class DistributedSolver:
         self.assignment, self.factors = wanted, {}
         for worker in live:  # workers left without regions are told to release the job
             self._assign(worker, regions_of(wanted, worker), self.epoch)
-        log.info("job %s epoch %d: regions %s", self.job, self.epoch,
-                 {w: regions_of(wanted, w) for w in sorted(set(wanted.values()))})
+        log.info(
+            "job %s epoch %d: regions %s",
+            self.job,
+            self.epoch,
+            {w: regions_of(wanted, w) for w in sorted(set(wanted.values()))},
+        )
         self._wait(lambda: len(self.factors) == len(self.rows), "the workers to build regions")
 
     def _assign(self, worker: str, regions: list[int], epoch: int) -> None:
-        publish(self.session, self.keys.assign(worker), Message(
-            Kind.ASSIGN, job=self.job, sender=COORDINATOR,
-            body=AssignBody(epoch=epoch, regions=regions, config=self.config)))
+        publish(
+            self.session,
+            self.keys.assign(worker),
+            Message(
+                Kind.ASSIGN,
+                job=self.job,
+                sender=COORDINATOR,
+                body=AssignBody(epoch=epoch, regions=regions, config=self.config),
+            ),
+        )
 
     # -- events -----------------------------------------------------------------------------
 
@@ -239,8 +299,10 @@ class DistributedSolver:
                 event = self.events.get(timeout=0.25)
             except queue.Empty:
                 if stall and time.monotonic() - quiet_since > self.stall_seconds:
-                    raise Reassign(f"nothing useful arrived for {self.stall_seconds:.0f} s "
-                                   f"while waiting for {what}") from None
+                    raise Reassign(
+                        f"nothing useful arrived for {self.stall_seconds:.0f} s "
+                        f"while waiting for {what}"
+                    ) from None
                 continue
             if self._handle(event):
                 quiet_since = time.monotonic()
@@ -249,8 +311,10 @@ class DistributedSolver:
         """Apply one event; True if it moved the solve on."""
         if isinstance(event, WorkerChange):
             if not event.alive and event.worker in self.assignment.values():
-                raise Reassign(f"worker {event.worker} holding regions "
-                               f"{regions_of(self.assignment, event.worker)} is gone")
+                raise Reassign(
+                    f"worker {event.worker} holding regions "
+                    f"{regions_of(self.assignment, event.worker)} is gone"
+                )
             return event.alive
         if event.job != self.job:
             log.warning("dropped %s: foreign, solving job %s", event.describe(), self.job)
@@ -263,12 +327,14 @@ class DistributedSolver:
         body = message.body
         assert isinstance(body, ReadyBody)
         if body.epoch != self.epoch or self.assignment.get(message.region) != message.sender:
-            log.warning("dropped %s: not from the owner of epoch %d", message.describe(),
-                        self.epoch)
+            log.warning(
+                "dropped %s: not from the owner of epoch %d", message.describe(), self.epoch
+            )
             return False
         if body.error:
-            raise JobFailed(f"worker {message.sender} cannot build region {message.region}: "
-                            f"{body.error}")
+            raise JobFailed(
+                f"worker {message.sender} cannot build region {message.region}: {body.error}"
+            )
         self.factors[message.region] = body.factors
         return True
 

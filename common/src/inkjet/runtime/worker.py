@@ -55,9 +55,11 @@ log = logging.getLogger("inkjet.worker")
 class WorkerSettings(SessionSettings):
     """Region worker settings (flags or INKJET_* variables)."""
 
-    worker_id: str = Field(default_factory=lambda: f"worker-{uuid.uuid4().hex[:8]}",
-                           pattern=NAME_PATTERN, description="Unique id of this worker "
-                           "(env INKJET_WORKER_ID; default: random)")
+    worker_id: str = Field(
+        default_factory=lambda: f"worker-{uuid.uuid4().hex[:8]}",
+        pattern=NAME_PATTERN,
+        description="Unique id of this worker (env INKJET_WORKER_ID; default: random)",
+    )
 
 
 class Phase(Enum):
@@ -91,6 +93,7 @@ class HeldJob:
     epoch: int = -1
     steps: dict[int, RegionStep] = field(default_factory=dict)
     subscribers: list = field(default_factory=list)
+    subscribed: list[str] = field(default_factory=list)  # their keys
     solve: SolveId | None = None
     solves: dict[int, RegionSolve] = field(default_factory=dict)
     inbox: Inbox = field(init=False)
@@ -99,8 +102,9 @@ class HeldJob:
 class RegionWorker:
     """Event loop of one worker process."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, worker_id: str,
-                 limits: Limits = DEFAULT_LIMITS) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, worker_id: str, limits: Limits = DEFAULT_LIMITS
+    ) -> None:
         self.session, self.keys, self.id, self.limits = session, keys, worker_id, limits
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.held: HeldJob | None = None
@@ -140,8 +144,11 @@ class RegionWorker:
             return
         held = self.held
         if held is None or message.job != held.job:
-            log.warning("dropped %s: foreign, this worker holds %s", message.describe(),
-                        held.job if held else "no job")
+            log.warning(
+                "dropped %s: foreign, this worker holds %s",
+                message.describe(),
+                held.job if held else "no job",
+            )
             return
         if message.kind is Kind.START:
             self._on_start(held, message)
@@ -159,8 +166,12 @@ class RegionWorker:
         assert isinstance(body, AssignBody)
         held = self.held
         if held is not None and held.job == message.job and body.epoch <= held.epoch:
-            log.warning("dropped %s: epoch %d is not newer than %d", message.describe(),
-                        body.epoch, held.epoch)
+            log.warning(
+                "dropped %s: epoch %d is not newer than %d",
+                message.describe(),
+                body.epoch,
+                held.epoch,
+            )
             return
         if held is not None and (held.job != message.job or held.raw != body.config):
             self._release()
@@ -186,12 +197,19 @@ class RegionWorker:
         except (ConfigError, ValueError) as err:
             log.error("cannot build job %s: %s", job, err)
             for region in body.regions:
-                self._send(Message(Kind.READY, job=job, region=region, sender=self.id,
-                                   body=ReadyBody(epoch=body.epoch, factors=(0.0, 0.0, 0.0),
-                                                  error=str(err))))
+                self._send(
+                    Message(
+                        Kind.READY,
+                        job=job,
+                        region=region,
+                        sender=self.id,
+                        body=ReadyBody(epoch=body.epoch, factors=(0.0, 0.0, 0.0), error=str(err)),
+                    )
+                )
             return None
-        held = HeldJob(job, body.config, config, model,
-                       HaloPlan.build(model.problem, model.regions))
+        held = HeldJob(
+            job, body.config, config, model, HaloPlan.build(model.problem, model.regions)
+        )
         held.inbox = Inbox(job, lambda m: _check_values(held, m))
         self.held = held
         return held
@@ -201,32 +219,40 @@ class RegionWorker:
         count = len(held.model.regions)
         bad = [r for r in regions if not 0 <= r < count]
         if bad:
-            log.error("assignment of job %s names regions %s outside 0…%d", held.job, bad,
-                      count - 1)
+            log.error(
+                "assignment of job %s names regions %s outside 0…%d", held.job, bad, count - 1
+            )
             return
         held.steps = {r: held.steps.get(r) or self._build_step(held, r) for r in regions}
         held.solve, held.solves = None, {}
         self._subscribe(held)
         for region, step in held.steps.items():
-            self._send(Message(Kind.READY, job=held.job, region=region, sender=self.id,
-                               body=ReadyBody(epoch=held.epoch,
-                                              factors=step.lipschitz_factors())))
+            self._send(
+                Message(
+                    Kind.READY,
+                    job=held.job,
+                    region=region,
+                    sender=self.id,
+                    body=ReadyBody(epoch=held.epoch, factors=step.lipschitz_factors()),
+                )
+            )
         log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, regions)
 
     @staticmethod
     def _build_step(held: HeldJob, region: int) -> RegionStep:
-        step = RegionStep.build(held.model.problem, held.model.regions[region],
-                                held.config.controller.local_solver)
+        step = RegionStep.build(
+            held.model.problem, held.model.regions[region], held.config.controller.local_solver
+        )
         index = held.plan.regions[region]
-        if not (np.array_equal(step.price_halo, index.price_halo)
-                and np.array_equal(step.primal_halo, index.primal_halo)):
+        if not (
+            np.array_equal(step.price_halo, index.price_halo)
+            and np.array_equal(step.primal_halo, index.primal_halo)
+        ):
             raise RuntimeError(f"region {region}: halo plan and RegionStep disagree")
         return step
 
     def _subscribe(self, held: HeldJob) -> None:
         """Listen to the starts of our regions, the steps, and the neighbours we read."""
-        for subscriber in held.subscribers:
-            subscriber.undeclare()
         mine = set(held.steps)
         prices = {p for j in mine for p in held.plan.price_sources(j)} - mine
         primals = {p for j in mine for p in held.plan.primal_sources(j)} - mine
@@ -234,7 +260,12 @@ class RegionWorker:
         keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine)]
         keys += [self.keys.layer_key(Kind.PRICE, held.job, "*", p) for p in sorted(prices)]
         keys += [self.keys.layer_key(Kind.PRIMAL, held.job, "*", p) for p in sorted(primals)]
+        if keys == held.subscribed:
+            return
+        for subscriber in held.subscribers:
+            subscriber.undeclare()
         held.subscribers = [self.session.declare_subscriber(k, self._enqueue) for k in keys]
+        held.subscribed = keys
 
     def _release(self) -> None:
         if self.held is not None:
@@ -249,8 +280,14 @@ class RegionWorker:
         assert isinstance(body, StartBody)
         j, solve = message.region, SolveId.of(message)
         if j not in held.steps or body.epoch != held.epoch:
-            log.warning("dropped %s: region %d epoch %d is not held here (epoch %d, regions "
-                        "%s)", message.describe(), j, body.epoch, held.epoch, sorted(held.steps))
+            log.warning(
+                "dropped %s: region %d epoch %d is not held here (epoch %d, regions %s)",
+                message.describe(),
+                j,
+                body.epoch,
+                held.epoch,
+                sorted(held.steps),
+            )
             return
         if held.solve is not None and solve < held.solve:
             log.warning("dropped %s: late, now in %s", message.describe(), held.solve)
@@ -263,8 +300,11 @@ class RegionWorker:
             return
         step, index = held.steps[j], held.plan.regions[j]
         z, c, prices = (message.arrays[k] for k in ("z", "c", "prices"))
-        if z.shape != index.rows.shape or c.shape != index.columns.shape or (
-                prices.shape != index.rows.shape):
+        if (
+            z.shape != index.rows.shape
+            or c.shape != index.columns.shape
+            or (prices.shape != index.rows.shape)
+        ):
             log.warning("dropped %s: arrays of the wrong size", message.describe())
             return
         problem = held.model.problem
@@ -282,8 +322,7 @@ class RegionWorker:
             for j, solve in held.solves.items():
                 moved |= self._advance_region(held, j, solve)
         if held.solves:
-            floor = min((held.solves[j].iteration if j in held.solves else 1)
-                        for j in held.steps)
+            floor = min((held.solves[j].iteration if j in held.solves else 1) for j in held.steps)
             held.inbox.advance(floor)
 
     def _advance_region(self, held: HeldJob, j: int, rs: RegionSolve) -> bool:
@@ -304,7 +343,8 @@ class RegionWorker:
                 return False
             values[j] = rs.x
             rs.gradient = rs.step.gradient(
-                plan.primal_gather[j].fill(len(plan.regions[j].primal_halo), values))
+                plan.primal_gather[j].fill(len(plan.regions[j].primal_halo), values)
+            )
             sums = rs.step.partial_sums(rs.gradient, rs.prices)
             rs.phase = Phase.STEP
             self._send(self._solve_message(held, Kind.SUMS, j, s, {"sums": sums.as_array()}))
@@ -319,10 +359,12 @@ class RegionWorker:
             if body.stop:
                 rs.phase = Phase.DONE
                 u0 = rs.x.reshape(2 * held.model.problem.horizon, -1)[held.model.problem.horizon]
-                self._send(self._solve_message(held, Kind.FINAL, j, s,
-                                               {"u0": u0, "prices": rs.prices}))
-                log.info("job %s %s region %d: done after %d iterations", held.job,
-                         held.solve, j, s)
+                self._send(
+                    self._solve_message(held, Kind.FINAL, j, s, {"u0": u0, "prices": rs.prices})
+                )
+                log.info(
+                    "job %s %s region %d: done after %d iterations", held.job, held.solve, j, s
+                )
             else:
                 rs.iteration, rs.phase = s + 1, Phase.PRICES
                 self._send_values(held, Kind.PRICE, j, s + 1, plan.price_values(j, rs.prices))
@@ -330,8 +372,9 @@ class RegionWorker:
         return False
 
     @staticmethod
-    def _gathered(held: HeldJob, kind: Kind, sources: list[int],
-                  s: int) -> dict[int, np.ndarray] | None:
+    def _gathered(
+        held: HeldJob, kind: Kind, sources: list[int], s: int
+    ) -> dict[int, np.ndarray] | None:
         values = {}
         for p in sources:
             message = held.inbox.get(kind, p, s)
@@ -340,19 +383,29 @@ class RegionWorker:
             values[p] = message.arrays["values"]
         return values
 
-    def _solve_message(self, held: HeldJob, kind: Kind, region: int, iteration: int,
-                       arrays: dict[str, np.ndarray]) -> Message:
+    def _solve_message(
+        self, held: HeldJob, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]
+    ) -> Message:
         assert held.solve is not None
-        return Message(kind, job=held.job, layer=held.solve.layer, attempt=held.solve.attempt,
-                       iteration=iteration, region=region, sender=self.id, arrays=arrays)
+        return Message(
+            kind,
+            job=held.job,
+            layer=held.solve.layer,
+            attempt=held.solve.attempt,
+            iteration=iteration,
+            region=region,
+            sender=self.id,
+            arrays=arrays,
+        )
 
-    def _send_values(self, held: HeldJob, kind: Kind, region: int, iteration: int,
-                     values: np.ndarray) -> None:
+    def _send_values(
+        self, held: HeldJob, kind: Kind, region: int, iteration: int, values: np.ndarray
+    ) -> None:
         """Publish a price or primal message (if another worker reads it) and keep it for our
         own regions."""
         message = self._solve_message(held, kind, region, iteration, {"values": values})
-        readers = (held.plan.price_readers if kind is Kind.PRICE else held.plan.primal_readers)
-        if not readers(region) <= set(held.steps):
+        readers = held.plan.price_readers if kind is Kind.PRICE else held.plan.primal_readers
+        if not readers[region] <= held.steps.keys():
             self._send(message)
         held.inbox.offer(message)
 

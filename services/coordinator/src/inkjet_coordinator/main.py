@@ -9,8 +9,9 @@ from inkjet.runtime.lifecycle import install_stop_handlers, setup_logging
 def main(argv: list[str] | None = None) -> None:
     """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
     setup_logging()
-    settings = CoordinatorSettings(_cli_parse_args=argv if argv is not None else True,
-                                   _cli_prog_name="inkjet-coordinator")
+    settings = CoordinatorSettings(
+        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-coordinator"
+    )
     serve(settings, install_stop_handlers())
 
 

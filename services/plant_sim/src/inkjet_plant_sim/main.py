@@ -9,8 +9,9 @@ from inkjet.runtime.plant import PlantSettings, serve
 def main(argv: list[str] | None = None) -> None:
     """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
     setup_logging()
-    settings = PlantSettings(_cli_parse_args=argv if argv is not None else True,
-                             _cli_prog_name="inkjet-plant-sim")
+    settings = PlantSettings(
+        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-plant-sim"
+    )
     serve(settings, install_stop_handlers())
 
 

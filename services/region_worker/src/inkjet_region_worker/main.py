@@ -9,8 +9,9 @@ from inkjet.runtime.worker import WorkerSettings, serve
 def main(argv: list[str] | None = None) -> None:
     """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
     setup_logging()
-    settings = WorkerSettings(_cli_parse_args=argv if argv is not None else True,
-                              _cli_prog_name="inkjet-region-worker")
+    settings = WorkerSettings(
+        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-region-worker"
+    )
     serve(settings, install_stop_handlers())
 
 
