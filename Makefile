@@ -8,8 +8,16 @@ setup:
 	@command -v uv >/dev/null 2>&1 || test -x "$(UV)" || python3 -m pip install --quiet --user uv
 	$(UV) sync --frozen --python $(PYTHON_VERSION)
 
-run: setup  ## the paper's T-shape job (60×60, 5 layers, N = 5, DMPC) with open loop beside it
-	$(UV) run inkjet print --out results/t-shape
+run: setup  ## the paper's T-shape job (60×60, 5 layers, N = 5, DMPC, open loop beside it) on a local cluster
+	@mkdir -p results
+	$(UV) run inkjet example-job > results/t-shape.yaml
+	$(UV) run inkjet cluster up --workers 4
+	@trap '$(UV) run inkjet cluster down' EXIT; \
+	  job=$$($(UV) run inkjet submit results/t-shape.yaml) && \
+	  $(UV) run inkjet result $$job --out results/t-shape
+
+print: setup  ## the same job in this one process, no cluster
+	$(UV) run inkjet print --out results/t-shape-local
 
 test: setup
 	$(UV) run pytest -q

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from inkjet.config import ConfigError, ControllerKind, JobConfig, dump_job, load_job, parse_job
+from inkjet.runtime.cli import register
 
 app = typer.Typer(
     help="Closed-loop ink-jet 3D printing by distributed model predictive control.",
@@ -212,13 +213,9 @@ def reproduce(
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    """Console entry point: warnings and errors of the libraries as plain log lines."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     app()
 
 
-try:  # the distributed runtime adds cluster, submit, jobs, status, result, workers, cancel
-    from inkjet.runtime.cli import register
-except ImportError:  # pragma: no cover - only while the runtime package is absent
-    pass
-else:
-    register(app)
+register(app)
