@@ -5,7 +5,14 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
+from collections.abc import Callable
+from typing import TypeVar
+
+from pydantic import ValidationError
+
+Settings = TypeVar("Settings")
 
 
 def setup_logging() -> None:
@@ -29,3 +36,35 @@ def install_stop_handlers() -> threading.Event:
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     return stop
+
+
+def run_service(
+    name: str,
+    settings_type: type[Settings],
+    serve: Callable[[Settings, threading.Event], None],
+    argv: list[str] | None = None,
+) -> None:
+    """Read flags / INKJET_* variables into ``settings_type`` and serve until SIGTERM or SIGINT.
+
+    Bad settings or an unreachable router end in one log line, never a traceback.
+
+    Exit codes: 0 after SIGTERM/SIGINT, 2 for bad flags or variables, 1 when the router
+    cannot be reached (a container restart policy then tries again).
+    """
+    setup_logging()
+    log = logging.getLogger(f"inkjet.{name}")
+    try:
+        settings = settings_type(  # type: ignore[call-arg]
+            _cli_parse_args=argv if argv is not None else True, _cli_prog_name=name
+        )
+    except ValidationError as err:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()
+        )
+        log.error("%s: bad settings: %s", name, problems)
+        sys.exit(2)
+    try:
+        serve(settings, install_stop_handlers())
+    except ConnectionError as err:
+        log.error("%s", err)
+        sys.exit(1)

@@ -12,7 +12,7 @@ import zenoh
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from inkjet.runtime.lifecycle import install_stop_handlers, setup_logging
+from inkjet.runtime.lifecycle import run_service
 from inkjet.runtime.session import DEFAULT_ENDPOINT, LEASE_FIELD, Endpoints, close, zenoh_config
 
 log = logging.getLogger("inkjet.router")
@@ -56,11 +56,8 @@ def run_router(settings: RouterSettings, stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    setup_logging()
-    settings = RouterSettings(
-        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-router"
-    )
-    run_router(settings, install_stop_handlers())
+    """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
+    run_service("inkjet-router", RouterSettings, run_router, argv)
 
 
 if __name__ == "__main__":

@@ -126,8 +126,8 @@ def open_session(settings: SessionSettings, role: str) -> zenoh.Session:
             if attempt == settings.open_attempts:
                 raise ConnectionError(
                     f"{role}: no Zenoh router at {where} after {attempt} attempts ({err}). "
-                    "Start one (inkjet cluster up) or point INKJET_CONNECT / --connect at "
-                    "it."
+                    "Check that the router runs and that INKJET_CONNECT / --connect names "
+                    "its endpoint."
                 ) from None
             log.warning(
                 "%s: cannot reach a Zenoh router at %s (%s); retrying in %.1f s (attempt %d of %d)",

@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 from inkjet.runtime.coordinator import CoordinatorSettings, serve
-from inkjet.runtime.lifecycle import install_stop_handlers, setup_logging
+from inkjet.runtime.lifecycle import run_service
 
 
 def main(argv: list[str] | None = None) -> None:
     """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
-    setup_logging()
-    settings = CoordinatorSettings(
-        _cli_parse_args=argv if argv is not None else True, _cli_prog_name="inkjet-coordinator"
-    )
-    serve(settings, install_stop_handlers())
+    run_service("inkjet-coordinator", CoordinatorSettings, serve, argv)
 
 
 if __name__ == "__main__":
