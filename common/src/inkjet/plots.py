@@ -55,27 +55,40 @@ def timing_figure(
     sizes: Sequence[int],
     seconds: Mapping[str, Mapping[int, Sequence[float | None]]],
     horizons: Sequence[int],
+    over_budget_at: float,
     path: Path,
 ) -> None:
     """Per-layer solve time against grid size, one line per controller and horizon (Fig. 7).
 
-    ``seconds[kind][N]`` lists a time per size, ``None`` where the cell did not finish.
+    ``seconds[kind][N]`` lists a time per size, ``None`` where the cell did not finish within
+    its budget; those are drawn as × at ``over_budget_at``, the per-layer time the budget
+    allows (a lower bound of the true time).
     """
     fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
     for kind, by_horizon in seconds.items():
         for horizon in horizons:
             values = [np.nan if v is None else v for v in by_horizon[horizon]]
-            ax.plot(
+            (line,) = ax.plot(
                 sizes,
                 values,
                 marker="o",
                 linestyle="-" if kind == "dmpc" else "--",
                 label=f"{LABELS.get(kind, kind)} N={horizon}",
             )
+            over = [s for s, v in zip(sizes, by_horizon[horizon], strict=True) if v is None]
+            ax.plot(over, [over_budget_at] * len(over), "x", color=line.get_color(), markersize=9)
+    ax.axhline(over_budget_at, color="grey", linewidth=0.8, linestyle=":")
+    ax.annotate(
+        "× over budget",
+        (sizes[0], over_budget_at),
+        textcoords="offset points",
+        xytext=(2, 4),
+        color="grey",
+    )
     ax.set_yscale("log")
     ax.set_xlabel("grid size n (n × n nodes)")
     ax.set_ylabel("mean solve time per layer (s)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(ncols=2)
+    ax.legend(ncols=2, loc="lower right")
     fig.savefig(path, dpi=110)
     plt.close(fig)

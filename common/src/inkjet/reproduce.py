@@ -23,6 +23,7 @@ from pathlib import Path
 from inkjet.config import JobConfig
 
 NODES_PER_REGION_SIDE = 20
+LAYERS = JobConfig().part.layers
 
 
 @dataclass
@@ -138,7 +139,9 @@ class Reproduction:
             }
             for kind in ("cmpc", "dmpc")
         }
-        timing_figure(self.sizes, times, self.horizons, out / "timing.png")
+        timing_figure(
+            self.sizes, times, self.horizons, self.budget_seconds / LAYERS, out / "timing.png"
+        )
         return tables
 
     @staticmethod
