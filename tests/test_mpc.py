@@ -1,10 +1,12 @@
 """The layer QP (eqs. 12–15), its centralized solve and Algorithm 1 (paper §IV).
 
 * CMPC's x is optimal: it satisfies the KKT conditions (with multipliers recovered from the
-  free tracking errors) and matches an independent bounded least-squares solve.
-* DMPC reaches CMPC's cost for several partitions and horizons; its local step's closed form
-  is the piqp solve; its pattern stays in the box even when stopped early; the BB step's
-  safeguards hold; and warm-started prices make an identical second layer cheaper.
+  free tracking errors) and matches independent bounded least-squares and OSQP solves, for
+  every variable order it may hand to piqp and across layers that reuse its setup.
+* DMPC reaches CMPC's cost for several partitions and horizons, with the same iterates for
+  any partition; its local step's closed form is the piqp solve; its pattern stays in the
+  box even when stopped early; the BB step's safeguards hold; and warm-started prices make
+  an identical second layer cheaper.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from hypothesis import strategies as st
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.model import FlowModel, lift
-from inkjet.mpc.cmpc import CentralizedMPC
+from inkjet.mpc import cmpc as cmpc_module
+from inkjet.mpc.cmpc import CentralizedMPC, CMPCResult
 from inkjet.mpc.dmpc import DistributedMPC, PartialSums, PriceStep, RegionStep
 from inkjet.mpc.problem import LayerData, MPCProblem, Weights
 from inkjet.path import printing_path
@@ -63,7 +66,7 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
 
 
 @cache
-def cmpc(horizon: int, v_min: float = 0.0):
+def cmpc(horizon: int, v_min: float = 0.0) -> CMPCResult:
     c = case(horizon, v_min)
     return CentralizedMPC(c.problem).solve(c.data)
 
@@ -170,6 +173,19 @@ def test_cmpc_keeps_its_setup_across_layers(horizon: int) -> None:
         np.testing.assert_allclose(result.u, fresh.u, rtol=0, atol=1e-4 * V0)
         inputs = bvls_inputs(p, data)
         assert result.objective == pytest.approx(p.cost_of_inputs(inputs, data), rel=1e-8)
+
+
+@pytest.mark.parametrize("order", ["stage_order", "node_order"])
+def test_cmpc_variable_orders_are_permutations_with_the_same_optimum(
+    order: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    c = case(3)
+    p = c.problem
+    permutation = getattr(cmpc_module, order)(p)
+    assert sorted(permutation.tolist()) == list(range(p.n_variables))
+    monkeypatch.setattr(cmpc_module, "multistage_order", getattr(cmpc_module, order))
+    result = CentralizedMPC(p).solve(c.data)
+    assert result.objective == pytest.approx(cmpc(3).objective, rel=1e-9)
 
 
 def test_cmpc_matches_osqp() -> None:

@@ -197,8 +197,9 @@ def lift(
 
     To stay sparse, E_t, G_t and S drop entries below ``tolerance`` · 1e-3 (absolute, or
     relative to G_t's largest entry) as they are built. The final truncation (see
-    :class:`LiftedModel`) then gives every column its exact mass back, so 1ᵀ𝒜 = 1ᵀ and each
-    ℬ column sums to its droplet's height per pL (volume / cell area) to rounding.
+    :class:`LiftedModel`) then gives every column its exact mass back, so 1ᵀ𝒜 = 1ᵀ and
+    every ℬ column holds its droplet's volume (column sum × cell area = 1 pL per pL) to
+    rounding.
 
     ``footprints`` are the controller's droplets in time-step order.
     """

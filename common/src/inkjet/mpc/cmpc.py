@@ -2,18 +2,20 @@
 
 Why not piqp's defaults: its ``sparse_ldlt`` backend (AMD ordering, scalar LDLᵀ) is slow on
 this QP. Every column of 𝒜 and ℬ reaches about 12 grid rows, so the KKT factor is nearly
-dense and one factorization takes about a minute at 40 × 40, N = 5; eliminating the
-equalities (``sparse_ldlt_eq_cond``, ``sparse_ldlt_cond``) is about 5× slower still. The
-``sparse_multistage`` backend factors block-banded KKT systems with dense BLASFEO kernels,
-so the QP is given to it in the shape it exploits:
+dense: ~15 s per factorization at 40 × 40, N = 3, ~90 s at 60 × 60. Eliminating the
+equalities (``sparse_ldlt_eq_cond``, ``sparse_ldlt_cond``) is ~5× slower still. The
+``sparse_multistage`` backend factors a block-tridiagonal KKT system with dense BLASFEO
+kernels, so the QP is handed to it in a shape it can split into narrow blocks:
 
-* N = 1: e_1 = ℬ u_0 + z_1 is substituted. What is left is the box QP in u_0 alone with the
-  Hessian 2 (p ℬᵀℬ + r I), which is banded in node order (≈ 15× faster at 60 × 60).
-* N > 1: the sparse QP of eqs. (12)–(15) as it is, with x reordered by stage,
-  u_0, e_1, u_1, e_2, …, e_N, so that the KKT system is block-tridiagonal over the horizon
-  (≈ 2–3× faster at 40 × 40).
+* N = 1: e_1 = ℬ u_0 + z_1 is substituted, which leaves a box QP in u_0 alone with the
+  Hessian 2 (p ℬᵀℬ + r I), banded in node order (~15× faster at 40² and 60²).
+* N > 1: the sparse QP of eqs. (12)–(15) itself, its variables ordered either by horizon
+  step (u_0, e_1, u_1, …, e_N: blocks of about 2n) or by node (all steps of node 0, then
+  node 1, …: blocks of about 2N times the node span of a column of 𝒜), whichever the
+  flop estimate of the block factorization favours (~2× faster at 40² and 60², N = 3).
 
-Both are the same QP: the objective agrees with the default solve to solver accuracy.
+Both are the same QP, so the objective agrees with the default solve to solver accuracy.
+The factorization still costs O(n³) per iteration, so large N and n stay slow (minutes).
 """
 
 from __future__ import annotations
@@ -52,6 +54,26 @@ def stage_order(problem: MPCProblem) -> np.ndarray:
     return np.concatenate(stages)
 
 
+def node_order(problem: MPCProblem) -> np.ndarray:
+    """Stage order per node: u_0, e_1, …, e_N of node 0, then of node 1, and so on."""
+    return stage_order(problem).reshape(2 * problem.horizon, problem.n).T.ravel()
+
+
+def multistage_order(problem: MPCProblem) -> np.ndarray:
+    """The cheaper of stage and node order for ``sparse_multistage`` (N > 1).
+
+    Dense blocks of width b over a dimension d cost about d b² flops. Stage order has N
+    blocks of ~2n; node order has blocks of ~2N s, with s the node span of 𝒜's and ℬ's
+    columns (how far apart in node index an input and the errors it moves lie).
+    """
+    n, big_n = problem.n, problem.horizon
+    coupled = (abs(problem.A) + abs(problem.B)).tocoo()
+    span = int(np.ptp(coupled.row - coupled.col)) + 1
+    stage_flops = (8 * big_n - 6) * n**3  # blocks n, 2n, …, 2n, n
+    node_flops = 2 * big_n * n * (2 * big_n * span) ** 2
+    return node_order(problem) if node_flops < stage_flops else stage_order(problem)
+
+
 class CentralizedMPC:
     """Solves the layer QP with piqp each layer; the matrices are set up on the first solve."""
 
@@ -67,7 +89,7 @@ class CentralizedMPC:
             b = p.B.tocsc()
             self._hessian = sp.triu(2.0 * (p.weights.p * (b.T @ b) + sp.diags(p.h_diag[u])))
         else:
-            self._order = stage_order(p)
+            self._order = multistage_order(p)
             self._hessian = sp.diags(2.0 * p.h_diag[self._order])
             self._dynamics = sp.csc_matrix(p.F[:, self._order])
 
