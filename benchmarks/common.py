@@ -10,20 +10,13 @@ from collections.abc import Callable
 from datetime import date
 from typing import Any
 
-from inkjet.config import JobConfig, parse_job
+from inkjet.config import JobConfig
+from inkjet.reproduce import cell_job
 
-NODES_PER_REGION_SIDE = 20
 
-
-def job_at(size: int, horizon: int = 5, **controller: Any) -> JobConfig:
-    """The paper's T-shape job on size × size nodes, about 20 × 20 nodes per DMPC region."""
-    side = max(1, round(size / NODES_PER_REGION_SIDE))
-    return parse_job(
-        {
-            "grid": {"nx": size, "ny": size},
-            "controller": {"horizon": horizon, "regions": [side, side], **controller},
-        }
-    )
+def job_at(size: int, horizon: int = 5) -> JobConfig:
+    """The paper's T-shape job on size × size nodes with DMPC, as the reproduction runs it."""
+    return cell_job(size, "dmpc", horizon, seed=0)
 
 
 def machine_line() -> str:
