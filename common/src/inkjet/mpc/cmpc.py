@@ -8,14 +8,15 @@ equalities (``sparse_ldlt_eq_cond``, ``sparse_ldlt_cond``) is ~5× slower still.
 kernels, so the QP is handed to it in a shape it can split into narrow blocks:
 
 * N = 1: e_1 = ℬ u_0 + z_1 is substituted, which leaves a box QP in u_0 alone with the
-  Hessian 2 (p ℬᵀℬ + r I), banded in node order (~15× faster at 40² and 60²).
+  Hessian 2 (p ℬᵀℬ + r I), banded in node order (11–14× faster at 40² and 60²).
 * N > 1: the sparse QP of eqs. (12)–(15) itself, its variables ordered either by horizon
   step (u_0, e_1, u_1, …, e_N: blocks of about 2n) or by node (all steps of node 0, then
   node 1, …: blocks of about 2N times the node span of a column of 𝒜), whichever the
-  flop estimate of the block factorization favours (~2× faster at 40² and 60², N = 3).
+  flop estimate of the block factorization favours (2–5× faster at 40² and 60²).
 
 Both are the same QP, so the objective agrees with the default solve to solver accuracy.
-The factorization still costs O(n³) per iteration, so large N and n stay slow (minutes).
+Dense blocks still cost O(n³) time per iteration and O(n²) memory, so large N and n stay
+slow: ~1 min at 40², N = 3 and ~20 min with ~10 GB at 60², N = 5.
 """
 
 from __future__ import annotations
@@ -62,9 +63,11 @@ def node_order(problem: MPCProblem) -> np.ndarray:
 def multistage_order(problem: MPCProblem) -> np.ndarray:
     """The cheaper of stage and node order for ``sparse_multistage`` (N > 1).
 
-    Dense blocks of width b over a dimension d cost about d b² flops. Stage order has N
-    blocks of ~2n; node order has blocks of ~2N s, with s the node span of 𝒜's and ℬ's
-    columns (how far apart in node index an input and the errors it moves lie).
+    Factoring dense blocks of width b costs about b³ flops each. Stage order gives blocks of
+    n, 2n, …, 2n, n; node order gives 2Nn / b blocks of b ≈ 2N s, with s the node span of
+    𝒜's and ℬ's columns (how far apart in node index an input and the errors it moves lie).
+    At 40², N = 3 stage order wins (50 s against 95 s), at 60², N = 3 node order (460 s
+    against 800 s).
     """
     n, big_n = problem.n, problem.horizon
     coupled = (abs(problem.A) + abs(problem.B)).tocoo()
@@ -75,7 +78,11 @@ def multistage_order(problem: MPCProblem) -> np.ndarray:
 
 
 class CentralizedMPC:
-    """Solves the layer QP with piqp each layer; the matrices are set up on the first solve."""
+    """Solves the layer QP with piqp each layer.
+
+    piqp is set up on the first solve (settings are read then); later layers only update
+    the linear cost and the right-hand side, since the matrices stay the same.
+    """
 
     def __init__(self, problem: MPCProblem, tolerance: float = 1e-8, max_iter: int = 250) -> None:
         self.problem = problem
