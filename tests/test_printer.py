@@ -85,7 +85,7 @@ def test_mass_is_conserved(measured: bool) -> None:
     u = volumes(3)
     u[::5] = 0.0
     h1 = p.print_layer(h0, u, 1)
-    _, factors = p.footprints(1)
+    factors = p.droplets(1).factors
     deposited = (h1 - h0).sum() * GRID.cell_area
     expected = (u[PATH] * factors).sum() * PICOLITRE_MM3
     assert deposited == pytest.approx(expected, rel=1e-9)
@@ -105,7 +105,8 @@ def test_noise_free_printer_is_the_model() -> None:
 def test_placement_errors_move_the_droplets() -> None:
     grid = Grid(20, 20)
     p = printer(library(count=30), sigma=0.4, grid=grid)
-    footprints, _ = p.footprints(0)
+    droplets = p.droplets(0)
+    footprints = place(grid, droplets.centres, droplets.stencils[droplets.stencil_of])
     d = p.draws(0)
     ix, iy = grid.coords(p.path)
     # Footprint centroids follow node + offset (up to the cell-integration bias) inside.
@@ -157,4 +158,4 @@ def test_config() -> None:
         placement_sigma=0.1,
         seed=2,
     )
-    np.testing.assert_allclose(p.flow.flowability, K * 1.5)
+    np.testing.assert_allclose(p.plant_flowability, K * 1.5)

@@ -2,26 +2,28 @@
 
 Both sides are built from the same config and the same seeded droplet library, so every
 process that builds them — one process, or a coordinator, workers and a plant-sim on
-different hosts — gets bit-identical matrices and random draws.
+different hosts — gets bit-identical models and random draws.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from inkjet.config import JobConfig
-from inkjet.droplet import place
+from inkjet.droplet import PICOLITRE_MM3, Footprints, place
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift
-from inkjet.mpc.problem import LayerData, MPCProblem, Weights
+from inkjet.mpc.problem import LayerData, LayerQP, MPCProblem, Weights
 from inkjet.parts import part_mask
 from inkjet.path import printing_path
 from inkjet.printer import Printer
 from inkjet.regions import Region, partition
 from inkjet.scanner import Scanner
+from inkjet.sweep import Band, Droplets, Sweep, halo_rows
 
 LIBRARY_STREAM = 0x11B
 """Seed word of the synthetic droplet library's draws, apart from the per-layer streams."""
@@ -39,7 +41,11 @@ def build_library(job: JobConfig) -> DropletLibrary:
 
 @dataclass
 class ControlModel:
-    """The controller's view of a job: lifted model, MPC problem, regions and references.
+    """The controller's view of a job: grid, path, part, regions, QP settings and the model.
+
+    Building it is cheap at any grid size: the model is the step model itself, applied by
+    sweeps (:meth:`operator`) on whatever band of rows a process holds. Only the
+    centralized controller needs 𝒜 and ℬ as matrices (:attr:`lifted`), built on first use.
 
     The model droplet is the library's mean droplet (paper §V): its mean shape, scaled by the
     mean volume factor, so ℬ predicts what an average droplet does.
@@ -49,9 +55,10 @@ class ControlModel:
     grid: Grid
     path: np.ndarray
     mask: np.ndarray
-    lifted: LiftedModel
-    problem: MPCProblem
     regions: list[Region]
+    qp: LayerQP
+    stencil: np.ndarray
+    volume_factor: float
 
     @property
     def layer_height(self) -> float:
@@ -61,49 +68,87 @@ class ControlModel:
         """Desired heights (mm, by node) after ``layers`` layers: h_d = L · layer height."""
         return layers * self.layer_height * self.mask
 
+    def references(self, layer: int) -> np.ndarray:
+        """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
+
+        The prediction runs past the last layer as if printing went on, which keeps r and ū
+        consistent.
+        """
+        return np.stack([self.reference(layer + i) for i in range(self.qp.horizon + 1)])
+
     def open_loop_pattern(self) -> np.ndarray:
         """The pre-planned pattern: the nominal volume on the part's footprint (pL, by node)."""
         c = self.job.controller
         return np.clip(self.mask * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
 
-    def layer_data(self, measured: np.ndarray, layer: int) -> LayerData:
-        """The QP data for printing layer ``layer`` (0-based) on the measured heights.
+    def input_references(self) -> np.ndarray:
+        """ū_0 … ū_{N−1}: the open-loop pattern at every horizon step (N, n)."""
+        return np.broadcast_to(self.open_loop_pattern(), (self.qp.horizon, self.grid.n))
 
-        References r_i = h_d after ``layer + i`` layers for i = 0…N; the prediction runs past
-        the last layer as if printing went on, which keeps r and ū consistent.
-        """
-        big_n = self.problem.horizon
-        references = np.stack([self.reference(layer + i) for i in range(big_n + 1)])
-        u_ref = np.broadcast_to(self.open_loop_pattern(), (big_n, self.grid.n))
-        return self.problem.layer_data(measured, references, u_ref)
+    def droplets(self) -> Droplets:
+        return Droplets.uniform(self.stencil, self.path, self.volume_factor)
+
+    def operator(self, band: Band) -> Sweep:
+        """𝒜 and ℬ on ``band`` in the QP's scaled units (layer heights, nominal volumes)."""
+        m = self.job.model
+        scale = PICOLITRE_MM3 / self.grid.cell_area * self.qp.volume_scale
+        return Sweep(band, self.path, m.flowability, m.flow_radius, self.droplets(), scale)
+
+    @cached_property
+    def halo(self) -> int:
+        """Rows a band reaches past the rows it answers for (see :func:`inkjet.sweep.halo_rows`)."""
+        m = self.job.model
+
+        def probe(grid: Grid, band: Band) -> Sweep:
+            path = printing_path(m.path, grid)
+            droplets = Droplets.uniform(self.stencil, path, self.volume_factor)
+            return Sweep(band, path, m.flowability, m.flow_radius, droplets, 1.0)
+
+        return halo_rows(probe, self.grid)
+
+    @cached_property
+    def lifted(self) -> LiftedModel:
+        """𝒜 and ℬ as sparse matrices (eq. 6), for the centralized controller."""
+        m = self.job.model
+        flow = FlowModel(self.grid, self.path, m.flowability, m.flow_radius)
+        footprints = place(self.grid, self.path, self.stencil)
+        footprints = Footprints(footprints.nodes, footprints.heights * self.volume_factor)
+        return lift(flow, footprints, m.lift_tolerance)
+
+    @cached_property
+    def problem(self) -> MPCProblem:
+        """The layer QP with explicit matrices (eqs. 12–15), for the centralized controller."""
+        qp = self.qp
+        return MPCProblem(
+            self.lifted, qp.horizon, qp.weights, qp.v_min, qp.v_max, qp.v_nominal, qp.layer_height
+        )
+
+    def layer_data(self, measured: np.ndarray, layer: int) -> LayerData:
+        """The QP data for printing layer ``layer`` (0-based) on the measured heights."""
+        return self.problem.layer_data(measured, self.references(layer), self.input_references())
 
 
 def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -> ControlModel:
-    """Lift the step model along the path and set up the MPC problem and the partition."""
+    """The job's grid, path, part, partition and model droplet; no operator is built here."""
     grid = job_grid(job)
-    path = printing_path(job.model.path, grid)
     library = library or build_library(job)
-    flow = FlowModel(grid, path, job.model.flowability, job.model.flow_radius)
-    stencil = library.mean_stencil() * library.mean_volume_factor()
-    lifted = lift(flow, place(grid, path, stencil), job.model.lift_tolerance)
     c = job.controller
-    problem = MPCProblem(
-        lifted,
-        c.horizon,
-        Weights(c.q, c.p, c.r),
-        c.v_min_pl,
-        c.v_max_pl,
-        job.nominal_volume_pl,
-        job.part.layer_height_mm,
-    )
     return ControlModel(
         job=job,
         grid=grid,
-        path=path,
+        path=printing_path(job.model.path, grid),
         mask=part_mask(job.part.shape, grid),
-        lifted=lifted,
-        problem=problem,
         regions=partition(grid, *c.regions),
+        qp=LayerQP(
+            c.horizon,
+            Weights(c.q, c.p, c.r),
+            c.v_min_pl,
+            c.v_max_pl,
+            job.nominal_volume_pl,
+            job.part.layer_height_mm,
+        ),
+        stencil=library.mean_stencil(),
+        volume_factor=library.mean_volume_factor(),
     )
 
 

@@ -57,13 +57,16 @@ class Distributed:
     model: ControlModel
 
     def __post_init__(self) -> None:
-        c = self.model.job.controller
+        m, c = self.model, self.model.job.controller
         self.mpc = DistributedMPC(
-            self.model.problem, self.model.regions, c.tolerance, c.max_iterations, c.local_solver
-        )
+            m.qp, m.grid, m.regions, m.operator, m.halo, c.tolerance, c.max_iterations,
+            c.local_solver,
+        )  # fmt: skip
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
-        result = self.mpc.solve(self.model.layer_data(measured, layer))
+        m = self.model
+        data = self.mpc.layer_data(measured, m.references(layer), m.input_references())
+        result = self.mpc.solve(data)
         return LayerPlan(result.u, result.seconds, result.iterations, result.converged)
 
 

@@ -41,6 +41,21 @@ def max_stable_flowability(grid: Grid) -> float:
     return 0.25 if min(grid.nx, grid.ny) >= 3 else 1.0 / 3.0 if max(grid.nx, grid.ny) >= 3 else 0.5
 
 
+def check_stable(grid: Grid, flowability: float | np.ndarray) -> None:
+    """Refuse a K that makes some A_k unstable (see :func:`max_stable_flowability`)."""
+    k = np.broadcast_to(np.asarray(flowability, dtype=float), (grid.n_links,))
+    if np.any(k <= 0):
+        raise UnstableFlowError(f"flowability K must be > 0 on every link, got min {k.min():g}")
+    start, end = grid.link_ends
+    degree = np.bincount(start, k, grid.n) + np.bincount(end, k, grid.n)
+    if degree.max() > 1.0 + 1e-12:
+        raise UnstableFlowError(
+            "flowability K is outside the stable range: the links of a node may carry at "
+            f"most 1 in total (K ≤ {max_stable_flowability(grid):g} for a uniform K), "
+            f"got {degree.max():g}"
+        )
+
+
 @dataclass
 class FlowModel:
     """Step model of one layer: grid, printing path, per-link flowability K and flow radius.
@@ -64,21 +79,8 @@ class FlowModel:
         ).copy()
         if self.flow_radius < 0:
             raise ValueError(f"flow_radius must be ≥ 0, got {self.flow_radius}")
-        self._check_stable()
+        check_stable(self.grid, self.flowability)
         self.windows = self._windows()
-
-    def _check_stable(self) -> None:
-        k = self.flowability
-        if np.any(k <= 0):
-            raise UnstableFlowError(f"flowability K must be > 0 on every link, got min {k.min():g}")
-        start, end = self.grid.link_ends
-        degree = np.bincount(start, k, self.grid.n) + np.bincount(end, k, self.grid.n)
-        if degree.max() > 1.0 + 1e-12:
-            raise UnstableFlowError(
-                "flowability K is outside the stable range: the links of a node may carry at "
-                f"most 1 in total (K ≤ {max_stable_flowability(self.grid):g} for a uniform K), "
-                f"got {degree.max():g}"
-            )
 
     def _windows(self) -> list[StepWindow]:
         """A_k on every step's window, built in batches of equal window shape.

@@ -16,10 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
-from inkjet.droplet import Footprints, place
+from inkjet.droplet import PICOLITRE_MM3
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
-from inkjet.model import FlowModel, UnstableFlowError
+from inkjet.model import UnstableFlowError, check_stable
+from inkjet.sweep import Band, Droplets, Sweep
 
 
 class PrinterConfig(BaseModel):
@@ -61,7 +62,7 @@ class Printer:
     placement_sigma: float
     seed: int
     flowability_factor: float = 1.2
-    flow: FlowModel = field(init=False, repr=False)
+    plant_flowability: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.path = np.asarray(self.path, dtype=np.int64)
@@ -69,9 +70,11 @@ class Printer:
             raise ValueError(f"placement_sigma must be ≥ 0 pitches, got {self.placement_sigma}")
         if self.seed < 0:
             raise ValueError(f"seed must be ≥ 0, got {self.seed}")
-        plant_k = np.asarray(self.flowability, dtype=float) * self.flowability_factor
+        if self.flow_radius < 0:
+            raise ValueError(f"flow_radius must be ≥ 0, got {self.flow_radius}")
+        self.plant_flowability = np.asarray(self.flowability, dtype=float) * self.flowability_factor
         try:
-            self.flow = FlowModel(self.grid, self.path, plant_k, self.flow_radius)
+            check_stable(self.grid, self.plant_flowability)
         except UnstableFlowError as err:
             raise UnstableFlowError(
                 f"the printer's flowability K × flowability_factor "
@@ -113,8 +116,8 @@ class Printer:
         offsets = rng.normal(0.0, 1.0, size=(n, 2)) * self.placement_sigma
         return LayerDraws(droplets=droplets, offsets=offsets)
 
-    def footprints(self, layer: int) -> tuple[Footprints, np.ndarray]:
-        """Placed droplets of ``layer`` and their volume factors, in time-step order.
+    def droplets(self, layer: int) -> Droplets:
+        """The droplets of ``layer`` in time-step order: stencil, landing node, volume factor.
 
         The rounded placement error moves the centre node (clipped to the grid); the
         remaining sub-pitch part shifts the stencil.
@@ -125,8 +128,12 @@ class Printer:
         ix, iy = self.grid.coords(self.path)
         cx = np.clip(ix + whole[:, 0].astype(np.int64), 0, self.grid.nx - 1)
         cy = np.clip(iy + whole[:, 1].astype(np.int64), 0, self.grid.ny - 1)
-        centres = self.grid.node(cx, cy)
-        return place(self.grid, centres, stencils), self.library.volume_factors[d.droplets]
+        return Droplets(
+            stencils=stencils,
+            stencil_of=np.arange(self.grid.n),
+            centres=self.grid.node(cx, cy),
+            factors=self.library.volume_factors[d.droplets],
+        )
 
     def print_layer(self, h: np.ndarray, u_by_node: np.ndarray, layer: int) -> np.ndarray:
         """Print layer ``layer`` on height map ``h`` (mm, by node) with volumes ``u`` (pL, by node).
@@ -140,6 +147,12 @@ class Printer:
             raise ValueError(f"h and u_by_node must have shape ({n},), got {h.shape}, {u.shape}")
         if not (np.isfinite(h).all() and np.isfinite(u).all()):
             raise ValueError("h and u_by_node must be finite")
-        footprints, factors = self.footprints(layer)
-        volumes = np.clip(u[self.path], 0.0, None) * factors
-        return self.flow.print_layer(h, footprints, volumes)
+        sweep = Sweep(
+            Band(self.grid, 0, self.grid.ny),
+            self.path,
+            self.plant_flowability,
+            self.flow_radius,
+            self.droplets(layer),
+            PICOLITRE_MM3 / self.grid.cell_area,
+        )
+        return sweep.forward(h[:, None], np.clip(u, 0.0, None)[:, None])[:, 0]

@@ -1,36 +1,44 @@
 """Distributed MPC by dual decomposition with Barzilai–Borwein price steps (paper §IV-C, Alg. 1).
 
-The work is split so that a region's step needs only its own data, its neighbours' halo
+The work is split so that a process's step needs only its own data, its neighbours' halo
 values and a few global scalars — the same code runs in one process here and across
 processes in the distributed runtime:
 
-* :class:`RegionStep` — region j's share of one layer: the local minimisation of L_j (Alg. 1
-  line 6), its block of the dual gradient ∇g = F x − z (line 8), its price update (line 10)
-  and the partial sums the global step size and stopping test need.
+* :class:`Share` — the regions one process holds: the local minimisation of L_j (Alg. 1
+  line 6), their block of the dual gradient ∇g = F x − z (line 8), the price update
+  (line 10) and the partial sums the global step size and stopping test need. F is never
+  stored: 𝒜 and ℬ are applied once per iteration for all N horizon steps by sweeps of the
+  step model over the share's rows and a halo (:mod:`inkjet.sweep`).
 * :class:`PriceStep` — the coordinator's share: the Barzilai–Borwein step size (eq. 19),
-  safeguarded, and the relative price change test (line 11), from the regions' partial sums.
-* :class:`DistributedMPC` — the in-process driver that runs Algorithm 1 over all regions.
+  safeguarded, and the relative price change test (line 11), from the shares' partial sums.
+* :class:`DistributedMPC` — the in-process driver that runs Algorithm 1 over the shares.
+
+H is diagonal and the box acts node by node, so the local minima, and with them every
+iterate, do not depend on how the grid is split: shares only distribute the work.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import piqp
 import scipy.sparse as sp
 
-from inkjet.mpc.problem import LayerData, MPCProblem
+from inkjet.grid import Grid
+from inkjet.mpc.problem import LayerData, LayerQP
 from inkjet.regions import Region
+from inkjet.sweep import Band
 
 LocalSolver = Literal["closed_form", "piqp"]
 
 
 @dataclass(frozen=True)
 class PartialSums:
-    """Region j's contribution to the global scalars of one iteration."""
+    """A share's contribution to the global scalars of one iteration."""
 
     dg_dlam: float  # (∇g_j^s − ∇g_j^{s−1})ᵀ (λ_j^s − λ_j^{s−1})
     dg_dg: float  # ‖∇g_j^s − ∇g_j^{s−1}‖²
@@ -56,92 +64,138 @@ class PartialSums:
 ZERO_SUMS = PartialSums(0.0, 0.0, 0.0, 0.0)
 
 
-@dataclass
-class RegionStep:
-    """Region j's data for Algorithm 1 and its three local operations.
+class LayerOperator(Protocol):
+    """𝒜 and ℬ on one band of rows, in the QP's scaled units, for lanes stacked as columns.
 
-    Index sets are global positions: ``columns`` in x and ``rows`` in λ are the region's own;
-    ``price_halo`` are the λ entries its local problem reads (its own and its neighbours'),
-    ``primal_halo`` the x entries its block of the gradient reads.
+    :class:`inkjet.sweep.Sweep` is the one the controllers use; a band of all rows is exact.
     """
 
-    region: Region
-    columns: np.ndarray
-    rows: np.ndarray
-    price_halo: np.ndarray
-    primal_halo: np.ndarray
-    f_columns_t: sp.csr_matrix  # F[price_halo, columns]ᵀ
-    f_rows: sp.csr_matrix  # F[rows, primal_halo]
-    h_diag: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    solver: LocalSolver = "closed_form"
-    c: np.ndarray = field(init=False, repr=False)
-    z: np.ndarray = field(init=False, repr=False)
-    _previous: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
+    band: Band
 
-    @classmethod
-    def build(
-        cls, problem: MPCProblem, region: Region, solver: LocalSolver = "closed_form"
-    ) -> RegionStep:
-        n, big_n = problem.n, problem.horizon
-        blocks = np.arange(2 * big_n)[:, None] * n
-        columns = (blocks + region.nodes[None, :]).ravel()
-        rows = (np.arange(big_n)[:, None] * n + region.nodes[None, :]).ravel()
-        f_cols = sp.csc_matrix(problem.F[:, columns])
-        price_halo = np.unique(f_cols.indices)
-        f_rows = sp.csr_matrix(problem.F[rows, :])
-        primal_halo = np.unique(f_rows.indices)
-        return cls(
-            region=region,
-            columns=columns,
-            rows=rows,
-            price_halo=price_halo,
-            primal_halo=primal_halo,
-            f_columns_t=sp.csr_matrix(f_cols[price_halo, :].T),
-            f_rows=sp.csr_matrix(f_rows[:, primal_halo]),
-            h_diag=problem.h_diag[columns],
-            lower=problem.lower[columns],
-            upper=problem.upper[columns],
-            solver=solver,
-        )
+    def forward(self, heights: np.ndarray, volumes: np.ndarray) -> np.ndarray: ...
 
-    def start_layer(self, data: LayerData) -> None:
+    def adjoint(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class Share:
+    """The regions one process holds, and their part of Algorithm 1 (lines 6, 8 and 10).
+
+    The share owns the nodes of its regions; every vector it keeps is (own nodes, N), one
+    lane per horizon step. Its operator covers the rows of those nodes widened by a halo,
+    so the rows and columns of 𝒜 and ℬ it needs are there, and it reads the neighbours'
+    prices and primal values on the halo only. Per lane i (eq. 12, e_0 measured)::
+
+        (F x)_i  = e_i − 𝒜 e_{i−1} − ℬ u_{i−1}           one forward sweep, N lanes
+        Fᵀ λ     = (λ_i − 𝒜ᵀ λ_{i+1}  for e_i,  −ℬᵀ λ_{i+1} for u_i)   one adjoint sweep
+    """
+
+    def __init__(
+        self,
+        qp: LayerQP,
+        regions: list[Region],
+        operator: LayerOperator,
+        solver: LocalSolver = "closed_form",
+    ) -> None:
+        if not regions:
+            raise ValueError("a share holds at least one region")
+        self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
+        band = operator.band
+        self.band = band
+        self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
+        if not band.contains(self.nodes).all():
+            raise ValueError("the operator's band does not cover the share's nodes")
+        self.own = band.local(self.nodes)
+        big_n = qp.horizon
+        self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
+        self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
+        self.z = np.zeros((self.nodes.size, big_n))
+        self.c_u = np.zeros((self.nodes.size, big_n))
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def size(self) -> int:
+        return int(self.nodes.size)
+
+    def layer_data(
+        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(z, c_u) on the own nodes from the band's scan and references (mm) and ū (pL).
+
+        ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
+        ū_0 … ū_{N−1} (N, own nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
+        all in one forward sweep; c_u = −2 R ū.
+        """
+        qp, big_n = self.qp, self.qp.horizon
+        ell = qp.layer_height
+        r = np.asarray(references, dtype=float) / ell
+        lanes = np.column_stack([np.asarray(heights, dtype=float) / ell, *r[1:big_n]])
+        moved = self.operator.forward(lanes, np.zeros_like(lanes))
+        z = moved[self.own] - r[1:].T[self.own]
+        c_u = -2.0 * qp.weights.r * np.asarray(u_ref, dtype=float).T / qp.v_nominal
+        return z, c_u
+
+    def start_layer(self, z: np.ndarray, c_u: np.ndarray) -> None:
         """Take this layer's z_j and c_j and forget the previous layer's iterates."""
-        self.c = data.c[self.columns]
-        self.z = data.z[self.rows]
+        self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
         self._previous = None
 
-    def local_minimum(self, halo_prices: np.ndarray) -> np.ndarray:
-        """x_j = argmin x_jᵀ H_j x_j + x_jᵀ (c_j + Σ_p F_pjᵀ λ_p) s.t. lower ≤ x_j ≤ upper."""
-        linear = self.c + self.f_columns_t @ halo_prices
+    def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6."""
+        a, b = self.operator.adjoint(prices)
+        dual_e = prices[self.own].copy()
+        dual_e[:, :-1] -= a[self.own, 1:]
+        linear_u = self.c_u - b[self.own]
         if self.solver == "closed_form":
             # H_j diagonal and a box: the minimiser is the clipped stationary point.
-            return np.clip(-linear / (2.0 * self.h_diag), self.lower, self.upper)
-        return solve_box_qp(
-            sp.diags(2.0 * self.h_diag, format="csc"), linear, self.lower, self.upper
+            e = -dual_e / (2.0 * self.error_weight)
+            u = np.clip(-linear_u / (2.0 * self.qp.weights.r), self.lower, self.upper)
+            return e, u
+        m, big_n = self.size, self.qp.horizon
+        hessian = np.concatenate(
+            [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
         )
+        x = solve_box_qp(
+            sp.diags(hessian, format="csc"),
+            np.concatenate([dual_e.ravel(), linear_u.ravel()]),
+            np.concatenate([np.full(m * big_n, -np.inf), np.full(m * big_n, self.lower)]),
+            np.concatenate([np.full(m * big_n, np.inf), np.full(m * big_n, self.upper)]),
+        )
+        return x[: m * big_n].reshape(m, big_n), x[m * big_n :].reshape(m, big_n)
 
-    def gradient(self, halo_primal: np.ndarray) -> np.ndarray:
-        """∇g_j = Σ_p F_jp x_p − z_j, region j's block of the dual gradient."""
-        return self.f_rows @ halo_primal - self.z
+    def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8."""
+        previous = np.zeros_like(errors)
+        previous[:, 1:] = errors[:, :-1]
+        predicted = self.operator.forward(previous, inputs)
+        return errors[self.own] - predicted[self.own] - self.z
 
     def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> PartialSums:
-        """The region's share of the BB step (eq. 19) and the stopping test, then remember."""
-        grad_sq, price_sq = float(gradient @ gradient), float(prices @ prices)
+        """The share's part of the BB step (eq. 19) and the stopping test, then remember."""
+        grad_sq, price_sq = float(np.vdot(gradient, gradient)), float(np.vdot(prices, prices))
         if self._previous is None:
             sums = PartialSums(0.0, 0.0, grad_sq, price_sq)
         else:
             d_grad, d_price = gradient - self._previous[0], prices - self._previous[1]
-            sums = PartialSums(float(d_grad @ d_price), float(d_grad @ d_grad), grad_sq, price_sq)
+            sums = PartialSums(
+                float(np.vdot(d_grad, d_price)), float(np.vdot(d_grad, d_grad)), grad_sq, price_sq
+            )
         self._previous = (gradient, prices)
         return sums
 
     def lipschitz_factors(self) -> tuple[float, float, float]:
-        """(max column 1-norm, max row 1-norm of F, min of H) over this region's blocks."""
-        col_norm = float(abs(self.f_columns_t).sum(axis=1).max())
-        row_norm = float(abs(self.f_rows).sum(axis=1).max())
-        return col_norm, row_norm, float(self.h_diag.min())
+        """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
+
+        𝒜 and ℬ are non-negative (a stable A_k is), so 1-norms are sums: ℬᵀ1 for the u
+        columns, 1 + 𝒜ᵀ1 for e_1 … e_{N−1} (1 for e_N), and 1 + 𝒜1 + ℬ1 for the rows.
+        """
+        ones, coupled = np.ones((self.band.n, 1)), self.qp.horizon > 1
+        a_cols, b_cols = self.operator.adjoint(ones)
+        rows = self.operator.forward(ones if coupled else np.zeros_like(ones), ones)
+        own = self.own
+        e_cols = 1.0 + (float(a_cols[own].max()) if coupled else 0.0)
+        col = max(e_cols, float(b_cols[own].max()))
+        row = 1.0 + float(rows[own].max())
+        return col, row, min(float(self.error_weight.min()), self.qp.weights.r)
 
 
 def solve_box_qp(
@@ -203,64 +257,118 @@ class PriceStep:
 
 @dataclass(frozen=True)
 class DMPCResult:
-    x: np.ndarray
+    x: np.ndarray  # stacked [e_1 … e_N, u_0 … u_{N−1}] as in MPCProblem (scaled units)
     u: np.ndarray  # droplet pattern to apply, pL by node
-    prices: np.ndarray
+    prices: np.ndarray  # λ stacked by horizon step, the next layer's warm start
     iterations: int
     converged: bool
     seconds: float
     residuals: list[float]
 
 
+def stacked(by_node: np.ndarray) -> np.ndarray:
+    """(n, N) lanes → one vector stacked by horizon step, the layout of MPCProblem."""
+    return np.ascontiguousarray(by_node.T).ravel()
+
+
+def by_node(stack: np.ndarray, horizon: int) -> np.ndarray:
+    """The inverse of :func:`stacked`."""
+    return np.ascontiguousarray(np.asarray(stack, dtype=float).reshape(horizon, -1).T)
+
+
 class DistributedMPC:
-    """Algorithm 1 over all regions in one process, prices warm-started layer to layer."""
+    """Algorithm 1 over shares in one process, prices warm-started layer to layer.
+
+    ``shares`` lists the regions of each share (default: one share of all regions, whose
+    operator covers the whole grid and is exact); each share's operator is made for its
+    rows widened by ``halo`` rows, exactly as a region worker makes its own.
+    """
 
     def __init__(
         self,
-        problem: MPCProblem,
+        qp: LayerQP,
+        grid: Grid,
         regions: list[Region],
+        operator_for: Callable[[Band], LayerOperator],
+        halo: int,
         tolerance: float = 1e-4,
         max_iterations: int = 500,
         solver: LocalSolver = "closed_form",
+        shares: list[list[int]] | None = None,
     ) -> None:
-        self.problem = problem
-        self.steps = [RegionStep.build(problem, r, solver) for r in regions]
-        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.steps])
+        self.qp = qp
+        self.n = grid.n
+        groups = shares or [[r.index for r in regions]]
+        self.shares = [
+            Share(qp, held, operator_for(share_band(grid, held, halo)), solver)
+            for held in ([regions[j] for j in group] for group in groups)
+        ]
+        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
         self.tolerance = tolerance
         self.max_iterations = max_iterations
-        self.prices = np.zeros(problem.horizon * problem.n)
+        self.prices = np.zeros(qp.horizon * self.n)
+
+    def layer_data(
+        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
+    ) -> LayerData:
+        """z and c for the scan ``heights`` (mm), r_0 … r_N (mm) and ū (pL), share by share."""
+        big_n = self.qp.horizon
+        z, c_u = np.empty((self.n, big_n)), np.empty((self.n, big_n))
+        for share in self.shares:
+            rows = share.band.span
+            z[share.nodes], c_u[share.nodes] = share.layer_data(
+                heights[rows], references[:, rows], u_ref[:, share.nodes]
+            )
+        c = np.concatenate([np.zeros(big_n * self.n), stacked(c_u)])
+        u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
+        return LayerData(
+            z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
+        )
 
     def solve(self, data: LayerData) -> DMPCResult:
         start = time.perf_counter()
-        prices = self.prices.copy()
-        x = np.zeros(self.problem.n_variables)
+        big_n, qp = self.qp.horizon, self.qp
+        prices = by_node(self.prices, big_n)
+        z, c_u = by_node(data.z, big_n), by_node(data.c[big_n * self.n :], big_n)
+        errors, inputs = np.zeros((self.n, big_n)), np.zeros((self.n, big_n))
         price_step = PriceStep(self.safe_step, self.tolerance)
-        for step in self.steps:
-            step.start_layer(data)
+        for share in self.shares:
+            share.start_layer(z[share.nodes], c_u[share.nodes])
         residuals: list[float] = []
         converged = False
         iteration = 0
         for iteration in range(1, self.max_iterations + 1):
-            for step in self.steps:
-                x[step.columns] = step.local_minimum(prices[step.price_halo])
-            gradients = [step.gradient(x[step.primal_halo]) for step in self.steps]
+            for share in self.shares:
+                local = share.local_minimum(prices[share.band.span])
+                errors[share.nodes], inputs[share.nodes] = local
+            gradients = [
+                share.gradient(errors[share.band.span], inputs[share.band.span])
+                for share in self.shares
+            ]
             sums = ZERO_SUMS
-            for step, grad in zip(self.steps, gradients, strict=True):
-                sums = sums + step.partial_sums(grad, prices[step.rows])
+            for share, grad in zip(self.shares, gradients, strict=True):
+                sums = sums + share.partial_sums(grad, prices[share.nodes])
             gamma = price_step.next_step(sums, first=iteration == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
-            for step, grad in zip(self.steps, gradients, strict=True):
-                prices[step.rows] += gamma * grad
+            for share, grad in zip(self.shares, gradients, strict=True):
+                prices[share.nodes] += gamma * grad
             if iteration > 1 and price_step.converged(gamma, sums):
                 converged = True
                 break
-        self.prices = prices
+        self.prices = stacked(prices)
         return DMPCResult(
-            x=x.copy(),
-            u=np.clip(self.problem.first_input(x), self.problem.v_min, self.problem.v_max),
-            prices=prices.copy(),
+            x=np.concatenate([stacked(errors), stacked(inputs)]),
+            u=np.clip(inputs[:, 0] * qp.v_nominal, qp.v_min, qp.v_max),
+            prices=self.prices.copy(),
             iterations=iteration,
             converged=converged,
             seconds=time.perf_counter() - start,
             residuals=residuals,
         )
+
+
+def share_band(grid: Grid, regions: list[Region], halo: int) -> Band:
+    """The rows a share's operator covers: its regions' rows widened by ``halo`` rows."""
+    first = min(r.y_range[0] for r in regions)
+    last = max(r.y_range[1] for r in regions)
+    return Band.around(grid, first, last, halo)

@@ -39,6 +39,34 @@ class Weights:
 
 
 @dataclass(frozen=True)
+class LayerQP:
+    """What defines the layer QP besides 𝒜 and ℬ: horizon N, weights, box (pL) and units.
+
+    Internally heights are in units of ``layer_height`` and volumes in units of
+    ``v_nominal``, so every block of the QP is O(1).
+    """
+
+    horizon: int
+    weights: Weights
+    v_min: float
+    v_max: float
+    v_nominal: float
+    layer_height: float
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be ≥ 1, got {self.horizon}")
+        w = self.weights
+        if w.q <= 0 or w.p <= 0 or w.r <= 0:
+            raise ValueError("weights Q, P and R must be > 0")
+
+    @property
+    def volume_scale(self) -> float:
+        """ℬ's factor from mm per pL to layer heights per nominal volume."""
+        return self.v_nominal / self.layer_height
+
+
+@dataclass(frozen=True)
 class LayerData:
     """What changes from layer to layer: the right-hand side z and the linear cost c."""
 
@@ -60,10 +88,7 @@ class MPCProblem:
         v_nominal: float,
         layer_height: float,
     ) -> None:
-        if horizon < 1:
-            raise ValueError(f"horizon must be ≥ 1, got {horizon}")
-        if weights.q <= 0 or weights.p <= 0 or weights.r <= 0:
-            raise ValueError("weights Q, P and R must be > 0")
+        self.qp = LayerQP(horizon, weights, v_min, v_max, v_nominal, layer_height)
         self.n = lifted.A.shape[0]
         self.horizon = horizon
         self.weights = weights
@@ -71,7 +96,7 @@ class MPCProblem:
         self.v_min, self.v_max = v_min, v_max
         self.layer_height = layer_height
         self.A = lifted.A.tocsr()
-        self.B = (lifted.B * (v_nominal / layer_height)).tocsr()
+        self.B = (lifted.B * self.qp.volume_scale).tocsr()
         n, big_n = self.n, horizon
         self.F = self._dynamics_matrix()
         self.h_diag = np.concatenate(

@@ -1,0 +1,355 @@
+"""Matrix-free layer operators: 𝒜, ℬ and their transposes applied by running the step model.
+
+A *forward sweep* runs eq. (3) along the printing path, ``h ← A_k h + B_k u_k`` for every
+step k, so one sweep computes ``𝒜 h + ℬ u`` exactly (eq. 6) with nothing stored but the
+heights. A_k = I − D K_k Dᵀ is symmetric, so the *adjoint sweep* runs the path backwards:
+at step k it first reads ``(ℬᵀ λ)_k = B_kᵀ μ`` and then moves ``μ ← A_k μ``; at the end
+``μ = 𝒜ᵀ λ``. Several right-hand sides (*lanes*, e.g. the N horizon steps) share one sweep.
+
+A sweep may cover a *band* of grid rows only: the steps whose nozzle lies in the band, with
+every link that leaves the band closed and every droplet share that lands outside it
+dropped. A band's rows then equal the whole grid's up to what crosses its edges, which
+decays geometrically with the distance (see :func:`halo_rows`); a band of all rows is exact.
+
+The kernels are compiled by numba, release the GIL and are cached on disk.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from inkjet.grid import Grid
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@numba.njit(**_JIT)
+def _flow(state, flux, x0, x1, y0, y1, row0, nx, kh, kv):  # pragma: no cover - compiled
+    """state ← A_k state on the window [x0, x1] × [y0, y1] (global rows, band-local storage)."""
+    lanes = state.shape[1]
+    m = 0
+    for y in range(y0, y1 + 1):
+        base = (y - row0) * nx
+        for x in range(x0, x1):
+            a = base + x
+            k = kh[y - row0, x]
+            for lane in range(lanes):
+                flux[m, lane] = k * (state[a, lane] - state[a + 1, lane])
+            m += 1
+    for y in range(y0, y1):
+        base = (y - row0) * nx
+        for x in range(x0, x1 + 1):
+            a = base + x
+            k = kv[y - row0, x]
+            for lane in range(lanes):
+                flux[m, lane] = k * (state[a, lane] - state[a + nx, lane])
+            m += 1
+    m = 0
+    for y in range(y0, y1 + 1):
+        base = (y - row0) * nx
+        for x in range(x0, x1):
+            a = base + x
+            for lane in range(lanes):
+                state[a, lane] -= flux[m, lane]
+                state[a + 1, lane] += flux[m, lane]
+            m += 1
+    for y in range(y0, y1):
+        base = (y - row0) * nx
+        for x in range(x0, x1 + 1):
+            a = base + x
+            for lane in range(lanes):
+                state[a, lane] -= flux[m, lane]
+                state[a + nx, lane] += flux[m, lane]
+            m += 1
+
+
+@numba.njit(**_JIT)
+def _flow_3x3(state, r, x0, nx, kh, kv):  # pragma: no cover - compiled
+    """state ← A_k state on an interior 3 × 3 window (flow radius 1), unrolled: ~5× faster.
+
+    ``r`` is the window's first band row, ``x0`` its first column.
+    """
+    a0 = r * nx + x0
+    a1, a2 = a0 + nx, a0 + 2 * nx
+    h00, h01 = kh[r, x0], kh[r, x0 + 1]
+    h10, h11 = kh[r + 1, x0], kh[r + 1, x0 + 1]
+    h20, h21 = kh[r + 2, x0], kh[r + 2, x0 + 1]
+    v00, v01, v02 = kv[r, x0], kv[r, x0 + 1], kv[r, x0 + 2]
+    v10, v11, v12 = kv[r + 1, x0], kv[r + 1, x0 + 1], kv[r + 1, x0 + 2]
+    for lane in range(state.shape[1]):
+        s00, s01, s02 = state[a0, lane], state[a0 + 1, lane], state[a0 + 2, lane]
+        s10, s11, s12 = state[a1, lane], state[a1 + 1, lane], state[a1 + 2, lane]
+        s20, s21, s22 = state[a2, lane], state[a2 + 1, lane], state[a2 + 2, lane]
+        f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
+        f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
+        f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
+        g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
+        g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
+        state[a0, lane] = s00 - f0 - g0
+        state[a0 + 1, lane] = s01 + f0 - f1 - g1
+        state[a0 + 2, lane] = s02 + f1 - g2
+        state[a1, lane] = s10 - f2 + g0 - g3
+        state[a1 + 1, lane] = s11 + f2 - f3 + g1 - g4
+        state[a1 + 2, lane] = s12 + f3 + g2 - g5
+        state[a2, lane] = s20 - f4 + g3
+        state[a2 + 1, lane] = s21 + f4 - f5 + g4
+        state[a2 + 2, lane] = s22 + f5 + g5
+
+
+@numba.njit(**_JIT)
+def _droplet_weights(
+    centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale
+):  # pragma: no cover
+    """Height units per volume unit of each step's stencil, renormalised on the grid.
+
+    Near the grid's edge a stencil is cut and renormalised, so every droplet keeps all of
+    its volume on the grid (the column sums of ℬ equal the droplet volume).
+    """
+    weights = np.empty(centre_x.size)
+    half = stencils.shape[1] // 2
+    for k in range(centre_x.size):
+        stencil = stencils[stencil_of[k]]
+        total = 0.0
+        for dy in range(stencil.shape[0]):
+            y = centre_y[k] + dy - half
+            if 0 <= y < ny:
+                for dx in range(stencil.shape[1]):
+                    x = centre_x[k] + dx - half
+                    if 0 <= x < nx:
+                        total += stencil[dy, dx]
+        weights[k] = scale * factors[k] / total
+    return weights
+
+
+@numba.njit(**_JIT)
+def _sweep(
+    state, out, volumes, backward, nx, row0, rows, radius, nozzle_x, nozzle_y, commanded,
+    centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
+
+    One body for both directions keeps them each other's exact transpose.
+    """
+    lanes = state.shape[1]
+    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1, lanes))
+    buffer = np.empty(lanes)
+    row1 = row0 + rows - 1
+    size = stencils.shape[1]
+    half = size // 2
+    steps = nozzle_x.size
+    for i in range(steps):
+        k = steps - 1 - i if backward else i
+        st, px, py = stencil_of[k], centre_x[k], centre_y[k]
+        whole = half <= px < nx - half and row0 + half <= py <= row1 - half
+        if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
+            buffer[:] = 0.0
+            for dy in range(size):
+                y = py + dy - half
+                if row0 <= y <= row1:
+                    for dx in range(size):
+                        x = px + dx - half
+                        if whole or 0 <= x < nx:
+                            w = stencils[st, dy, dx]
+                            a = (y - row0) * nx + x
+                            for lane in range(lanes):
+                                buffer[lane] += w * state[a, lane]
+            for lane in range(lanes):
+                out[commanded[k], lane] += weights[k] * buffer[lane]
+        cx, cy = nozzle_x[k], nozzle_y[k]
+        x0, x1 = max(cx - radius, 0), min(cx + radius, nx - 1)
+        y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
+        if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2:
+            _flow_3x3(state, y0 - row0, x0, nx, kh, kv)
+        else:
+            _flow(state, flux, x0, x1, y0, y1, row0, nx, kh, kv)
+        if not backward:  # h ← A_k h + B_k u_k
+            for lane in range(lanes):
+                buffer[lane] = weights[k] * volumes[commanded[k], lane]
+            for dy in range(size):
+                y = py + dy - half
+                if row0 <= y <= row1:
+                    for dx in range(size):
+                        x = px + dx - half
+                        if whole or 0 <= x < nx:
+                            w = stencils[st, dy, dx]
+                            a = (y - row0) * nx + x
+                            for lane in range(lanes):
+                                state[a, lane] += w * buffer[lane]
+
+
+@dataclass(frozen=True)
+class Droplets:
+    """The droplet fired at each step: its stencil, where it lands, its volume factor.
+
+    ``stencils`` is (m, S, S), ``stencil_of`` picks one per step; ``centres`` are global
+    node indices (the nozzle's node, or where a placement error moved the droplet).
+    """
+
+    stencils: np.ndarray
+    stencil_of: np.ndarray
+    centres: np.ndarray
+    factors: np.ndarray
+
+    @classmethod
+    def uniform(cls, stencil: np.ndarray, path: np.ndarray, factor: float = 1.0) -> Droplets:
+        """One stencil for every step, centred on the nozzle (the controller's model)."""
+        steps = np.asarray(path).size
+        return cls(
+            np.ascontiguousarray(stencil, dtype=float)[None],
+            np.zeros(steps, dtype=np.int64),
+            np.asarray(path, dtype=np.int64),
+            np.full(steps, float(factor)),
+        )
+
+
+@dataclass(frozen=True)
+class Band:
+    """Grid rows ``[row0, row0 + rows)``: the nodes a sweep holds, numbered band-locally."""
+
+    grid: Grid
+    row0: int
+    rows: int
+
+    @classmethod
+    def around(cls, grid: Grid, first: int, last: int, halo: int) -> Band:
+        """Rows ``first … last`` widened by ``halo`` rows on each side, cut at the grid."""
+        row0 = max(first - halo, 0)
+        return cls(grid, row0, min(last + halo, grid.ny - 1) - row0 + 1)
+
+    @property
+    def n(self) -> int:
+        return self.rows * self.grid.nx
+
+    @property
+    def offset(self) -> int:
+        """Global index of the band's first node."""
+        return self.row0 * self.grid.nx
+
+    def local(self, nodes: np.ndarray) -> np.ndarray:
+        """Band-local indices of global nodes that lie in the band."""
+        return np.asarray(nodes) - self.offset
+
+    def contains(self, nodes: np.ndarray) -> np.ndarray:
+        return (nodes >= self.offset) & (nodes < self.offset + self.n)
+
+    @property
+    def span(self) -> slice:
+        """The band's nodes as a slice of a whole-grid vector (its rows are contiguous)."""
+        return slice(self.offset, self.offset + self.n)
+
+
+class Sweep:
+    """𝒜, ℬ and their transposes on one band, by sweeps of the step model.
+
+    ``flowability`` is K, a scalar or one value per link of the whole grid; ``scale``
+    turns the droplets' volume units into the state's height units (mm per pL by default).
+    """
+
+    def __init__(
+        self,
+        band: Band,
+        path: np.ndarray,
+        flowability: float | np.ndarray,
+        flow_radius: int,
+        droplets: Droplets,
+        scale: float,
+    ) -> None:
+        grid = band.grid
+        self.band, self.radius, self.scale = band, int(flow_radius), float(scale)
+        path = np.asarray(path, dtype=np.int64)
+        steps = np.flatnonzero(band.contains(path))  # in path order
+        nodes = path[steps]
+        self.nozzle_x, self.nozzle_y = (np.ascontiguousarray(c) for c in grid.coords(nodes))
+        self.commanded = band.local(nodes)
+        centres = droplets.centres[steps]
+        self.centre_x, self.centre_y = (np.ascontiguousarray(c) for c in grid.coords(centres))
+        self.stencil_of = np.ascontiguousarray(droplets.stencil_of[steps])
+        self.stencils = np.ascontiguousarray(droplets.stencils, dtype=float)
+        self.weights = _droplet_weights(
+            self.centre_x, self.centre_y, self.stencil_of, self.stencils,
+            np.ascontiguousarray(droplets.factors[steps], dtype=float), grid.nx, grid.ny,
+            self.scale,
+        )  # fmt: skip
+        self.kh, self.kv = _band_links(band, flowability)
+
+    def _args(self) -> tuple:
+        b = self.band
+        return (
+            b.grid.nx, b.row0, b.rows, self.radius, self.nozzle_x, self.nozzle_y,
+            self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
+            self.weights, self.kh, self.kv,
+        )  # fmt: skip
+
+    def forward(self, heights: np.ndarray, volumes: np.ndarray) -> np.ndarray:
+        """𝒜 h + ℬ u for lanes stacked as columns: (band nodes, lanes) each."""
+        state = np.array(heights, dtype=float, order="C", ndmin=2)
+        volumes = np.ascontiguousarray(volumes, dtype=float)
+        _sweep(state, state[:0], volumes, False, *self._args())
+        return state
+
+    def adjoint(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns."""
+        state = np.array(prices, dtype=float, order="C", ndmin=2)
+        out = np.zeros_like(state)
+        _sweep(state, out, state[:0], True, *self._args())
+        return state, out
+
+
+def _band_links(band: Band, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K of the band's horizontal (rows, nx−1) and vertical (rows−1, nx) links."""
+    g = band.grid
+    k = np.broadcast_to(np.asarray(flowability, dtype=float), (g.n_links,))
+    horizontal = k[: g.n_horizontal_links].reshape(g.ny, g.nx - 1)
+    vertical = k[g.n_horizontal_links :].reshape(g.ny - 1, g.nx)
+    last = band.row0 + band.rows
+    return (
+        np.ascontiguousarray(horizontal[band.row0 : last]),
+        np.ascontiguousarray(vertical[band.row0 : last - 1]),
+    )
+
+
+HALO_TOLERANCE = 1e-13
+"""What a band may miss at the rows it answers for, relative to the largest value."""
+
+
+def halo_rows(
+    sweep_on: Callable[[Grid, Band], Sweep], grid: Grid, tolerance: float = HALO_TOLERANCE
+) -> int:
+    """The fewest rows a band must reach past its own so they match the whole grid's.
+
+    Liquid crosses a band's edge only along the path's flow windows, and what crosses
+    shrinks geometrically with every row (by about 0.35 per row at K = 0.1, 0.55 at
+    K = 0.25). This measures it on a strip of the job's settings: the grid is cut in
+    two, each half swept alone with all heights and volumes 1, and the rows up to where
+    the forward and the adjoint sweep of either half differ from the whole by more than
+    ``tolerance`` (relative) are the halo. ``sweep_on(grid, band)`` builds the job's
+    sweep for another grid. A grid too short to show the decay gets all its rows.
+    """
+    probe = Grid(min(grid.nx, 64), min(grid.ny, 256))
+    rows = probe.ny
+    cut = rows // 2
+    whole = sweep_on(probe, Band(probe, 0, rows))
+    ones = np.ones((probe.n, 1))
+    lanes = np.hstack([ones, 0 * ones]), np.hstack([0 * ones, ones])
+    reference = [whole.forward(*lanes), np.hstack(whole.adjoint(ones))]
+    worst = np.zeros(rows)  # by distance from the cut
+    for band in (Band(probe, 0, cut), Band(probe, cut, rows - cut)):
+        part = sweep_on(probe, band)
+        inside = band.span
+        results = [
+            part.forward(lanes[0][inside], lanes[1][inside]),
+            np.hstack(part.adjoint(ones[inside])),
+        ]
+        for mine, full in zip(results, reference, strict=True):
+            # each lane (𝒜 or ℬ, either way) relative to its own largest value
+            error = np.abs(mine - full[inside]) / np.abs(full).max(axis=0)
+            by_row = error.max(axis=1).reshape(band.rows, probe.nx).max(axis=1)
+            distance = np.arange(band.rows) if band.row0 else np.arange(band.rows)[::-1]
+            np.maximum.at(worst, distance, by_row)
+    far = np.flatnonzero(worst > tolerance)
+    needed = int(far.max()) + 1 if far.size else 0
+    return grid.ny if needed >= cut else needed

@@ -1,0 +1,138 @@
+"""Matrix-free layer operators (:mod:`inkjet.sweep`): what the controllers' speed rests on.
+
+* A forward sweep is 𝒜 h + ℬ u of the exactly lifted model, the adjoint sweep is
+  (𝒜ᵀ λ, ℬᵀ λ), on non-square grids, both path types and several flow radii.
+* The adjoint is the forward sweep's exact transpose, on any band (dot-product test).
+* A sweep conserves mass: what the heights gain is the droplets' volume.
+* A band widened by :func:`halo_rows` answers for its own rows as the whole grid does, to
+  the documented tolerance; a narrower one does not (the probe measures something real).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
+from inkjet.grid import Grid
+from inkjet.model import FlowModel, LiftedModel, lift
+from inkjet.path import printing_path
+from inkjet.sweep import HALO_TOLERANCE, Band, Droplets, Sweep, halo_rows
+
+K = 0.1
+STENCIL = gaussian_stencil(0.45, 2)
+SCALE = PICOLITRE_MM3 / 0.125**2
+SHAPES = [(9, 6), (6, 11), (13, 13)]
+PATHS = ["raster", "serpentine"]
+
+
+def sweep_on(kind: str, k: float = K, radius: int = 1, factor: float = 1.0):
+    def make(grid: Grid, band: Band) -> Sweep:
+        path = printing_path(kind, grid)
+        return Sweep(band, path, k, radius, Droplets.uniform(STENCIL, path, factor), SCALE)
+
+    return make
+
+
+@cache
+def exact(nx: int, ny: int, kind: str, radius: int) -> LiftedModel:
+    grid = Grid(nx, ny)
+    path = printing_path(kind, grid)
+    return lift(FlowModel(grid, path, K, radius), place(grid, path, STENCIL), 0.0)
+
+
+def lanes(grid: Grid, seed: int, count: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.0, 0.1, (grid.n, count)), rng.uniform(0.0, 900.0, (grid.n, count))
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2])
+@pytest.mark.parametrize("kind", PATHS)
+@pytest.mark.parametrize("shape", SHAPES)
+def test_sweeps_are_the_exact_lifted_model(shape: tuple[int, int], kind: str, radius: int) -> None:
+    grid = Grid(*shape)
+    sweep = sweep_on(kind, radius=radius)(grid, Band(grid, 0, grid.ny))
+    model = exact(*shape, kind, radius)
+    h, u = lanes(grid, 1)
+    forward = sweep.forward(h, u)
+    expected = model.A @ h + model.B @ u
+    np.testing.assert_allclose(forward, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+    a, b = sweep.adjoint(h)
+    np.testing.assert_allclose(a, model.A.T @ h, rtol=0, atol=1e-12 * np.abs(h).max())
+    bt = model.B.T @ h
+    np.testing.assert_allclose(b, bt, rtol=0, atol=1e-12 * np.abs(bt).max())
+
+
+@pytest.mark.parametrize("kind", PATHS)
+@pytest.mark.parametrize("rows", [(0, 13), (3, 6), (9, 4)])
+def test_adjoint_is_the_transpose_on_any_band(kind: str, rows: tuple[int, int]) -> None:
+    grid = Grid(11, 13)
+    band = Band(grid, *rows)
+    sweep = sweep_on(kind, radius=1, factor=1.07)(grid, band)
+    rng = np.random.default_rng(4)
+    h, u, prices = (rng.standard_normal((band.n, 2)) for _ in range(3))
+    a, b = sweep.adjoint(prices)
+    left = np.sum(sweep.forward(h, u) * prices, axis=0)
+    right = np.sum(h * a, axis=0) + np.sum(u * b, axis=0)
+    np.testing.assert_allclose(left, right, rtol=1e-12)
+
+
+@pytest.mark.parametrize("kind", PATHS)
+def test_a_sweep_conserves_mass(kind: str) -> None:
+    grid = Grid(10, 7)
+    factor = 0.93
+    sweep = sweep_on(kind, factor=factor)(grid, Band(grid, 0, grid.ny))
+    h, u = lanes(grid, 2)
+    after = sweep.forward(h, u)
+    gained = (after - h).sum(axis=0) * grid.cell_area
+    np.testing.assert_allclose(gained, u.sum(axis=0) * factor * PICOLITRE_MM3, rtol=1e-12)
+
+
+def test_droplets_follow_their_centres_and_stencils() -> None:
+    """Per-droplet stencils and moved centres print as place() puts them on the grid."""
+    grid = Grid(8, 9)
+    path = printing_path("serpentine", grid)
+    rng = np.random.default_rng(3)
+    stencils = rng.uniform(0.1, 1.0, (grid.n, 5, 5))
+    centres = np.clip(path + rng.integers(-2, 3, grid.n), 0, grid.n - 1)
+    factors = rng.uniform(0.8, 1.2, grid.n)
+    droplets = Droplets(stencils, np.arange(grid.n), centres, factors)
+    sweep = Sweep(Band(grid, 0, grid.ny), path, K, 1, droplets, SCALE)
+    footprints = place(grid, centres, stencils)
+    footprints = Footprints(footprints.nodes, footprints.heights * factors[:, None])
+    h, u = lanes(grid, 5, 1)
+    expected = FlowModel(grid, path, K, 1).print_layer(h[:, 0], footprints, u[path, 0])
+    np.testing.assert_allclose(sweep.forward(h, u)[:, 0], expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize(("kind", "k"), [("raster", 0.1), ("serpentine", 0.1), ("raster", 0.25)])
+def test_a_band_with_the_halo_answers_for_its_rows(kind: str, k: float) -> None:
+    grid = Grid(37, 150)
+    make = sweep_on(kind, k)
+    halo = halo_rows(make, grid)
+    assert 10 < halo < 60
+    whole = make(grid, Band(grid, 0, grid.ny))
+    h, u = lanes(grid, 6, 2)
+    forward, (a, b) = whole.forward(h, u), whole.adjoint(h)
+    first, last = 60, 89
+    for width, close in ((halo, True), (halo // 3, False)):
+        band = Band.around(grid, first, last, width)
+        part = make(grid, band)
+        own = slice((first - band.row0) * grid.nx, (last + 1 - band.row0) * grid.nx)
+        rows = slice(first * grid.nx, (last + 1) * grid.nx)
+        mine = band.span
+        errors = [
+            np.abs(part.forward(h[mine], u[mine])[own] - forward[rows]).max()
+            / np.abs(forward).max(),
+            *(
+                np.abs(p[own] - w[rows]).max() / np.abs(w).max()
+                for p, w in zip(part.adjoint(h[mine]), (a, b), strict=True)
+            ),
+        ]
+        assert bool(max(errors) <= 10 * HALO_TOLERANCE) is close, errors
+
+
+def test_a_short_grid_gets_every_row_as_halo() -> None:
+    grid = Grid(20, 12)
+    assert halo_rows(sweep_on("raster"), grid) == grid.ny
