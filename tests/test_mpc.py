@@ -4,9 +4,10 @@
   free tracking errors) and matches independent bounded least-squares and OSQP solves, for
   every variable order it may hand to piqp and across layers that reuse its setup.
 * DMPC reaches CMPC's cost for several partitions and horizons, with the same iterates for
-  any partition; its local step's closed form is the piqp solve; its pattern stays in the
-  box even when stopped early; the BB step's safeguards hold; and warm-started prices make
-  an identical second layer cheaper.
+  any split into shares (also when each share sees only its rows and the halo); its local
+  step's closed form is the piqp solve and the KKT point of its local Lagrangian; its
+  pattern stays in the box even when stopped early; the BB step's safeguards hold; and
+  warm-started prices make an identical second layer cheaper.
 """
 
 from __future__ import annotations
@@ -24,15 +25,17 @@ from inkjet.grid import Grid
 from inkjet.model import FlowModel, lift
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC, CMPCResult
-from inkjet.mpc.dmpc import DistributedMPC, PartialSums, PriceStep, RegionStep
+from inkjet.mpc.dmpc import DistributedMPC, PartialSums, PriceStep, Share, by_node
 from inkjet.mpc.problem import LayerData, MPCProblem, Weights
 from inkjet.path import printing_path
 from inkjet.regions import partition
+from inkjet.sweep import Band, Droplets, Sweep, halo_rows
 from scipy.optimize import lsq_linear
 
 LAYER = 0.03  # mm
 V0 = LAYER * 0.125**2 / PICOLITRE_MM3  # 468.75 pL: one layer height on one cell
 NX, NY = 8, 6
+STENCIL = gaussian_stencil(0.45, 2)
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,22 @@ class Case:
     problem: MPCProblem
     data: LayerData
     h: np.ndarray
+
+    def operator(self, band: Band) -> Sweep:
+        """The sweeps of the same model, in the QP's units."""
+        path = printing_path("raster", self.grid)
+        droplets = Droplets.uniform(STENCIL, path)
+        scale = PICOLITRE_MM3 / self.grid.cell_area * V0 / LAYER
+        return Sweep(band, path, 0.1, 1, droplets, scale)
+
+    def dmpc(self, regions: tuple[int, int], split: bool = True, **options) -> DistributedMPC:
+        """DMPC with one share per region (or one share), each seeing the whole grid."""
+        parts = partition(self.grid, *regions)
+        shares = [[r.index] for r in parts] if split else None
+        qp = self.problem.qp
+        return DistributedMPC(
+            qp, self.grid, parts, self.operator, self.grid.ny, shares=shares, **options
+        )
 
 
 @cache
@@ -52,7 +71,7 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
     grid = Grid(nx, ny)
     path = printing_path("raster", grid)
     flow = FlowModel(grid, path, 0.1, 1)
-    lifted = lift(flow, place(grid, path, gaussian_stencil(0.45, 2)), 1e-5)
+    lifted = lift(flow, place(grid, path, STENCIL), 0.0)  # exact, as the sweeps are
     problem = MPCProblem(lifted, horizon, Weights(), v_min, 2 * V0, V0, LAYER)
     rng = np.random.default_rng(7)
     layer = 4
@@ -218,8 +237,7 @@ def test_cmpc_matches_osqp() -> None:
 def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> None:
     c = case(horizon)
     p = c.problem
-    dmpc = DistributedMPC(p, partition(c.grid, *regions), tolerance=1e-7, max_iterations=5000)
-    result = dmpc.solve(c.data)
+    result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(c.data)
     assert result.converged
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
@@ -228,49 +246,94 @@ def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> N
     assert cost == pytest.approx(optimum, rel=1e-3)
 
 
-def local_cost(step: RegionStep, prices: np.ndarray, x: np.ndarray) -> float:
-    """L_j without its constant: x_jᵀ H_j x_j + x_jᵀ (c_j + Σ_p F_pjᵀ λ_p)."""
-    return float(x @ (step.h_diag * x) + (step.c + step.f_columns_t @ prices) @ x)
+def test_dmpc_layer_data_is_the_problem_s() -> None:
+    """z and c from the shares' sweeps equal those of the explicit F (eq. 12)."""
+    c = case(3)
+    references = LAYER * (4 + np.arange(4))[:, None] * np.ones((1, c.grid.n))
+    u_ref = np.full((3, c.grid.n), V0)
+    mine = c.dmpc((3, 2)).layer_data(c.h, references, u_ref)
+    np.testing.assert_allclose(mine.z, c.data.z, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mine.c, c.data.c, rtol=0, atol=1e-12)
+    assert mine.constant == pytest.approx(c.data.constant, rel=1e-12)
 
 
-def test_dmpc_iterates_do_not_depend_on_the_partition() -> None:
-    """Splitting into regions only distributes Algorithm 1; the iterates stay the same."""
+def local_cost(share: Share, prices: np.ndarray, x: np.ndarray, problem: MPCProblem) -> float:
+    """L_j without its constant: x_jᵀ H_j x_j + x_jᵀ (c_j + Σ_p F_pjᵀ λ_p), from explicit F."""
+    big_n, n = problem.horizon, problem.n
+    columns = np.concatenate([np.arange(2 * big_n)[:, None] * n + share.nodes[None, :]]).ravel()
+    linear = np.concatenate([np.zeros(big_n * share.size), (share.c_u.T).ravel()])
+    linear += (problem.F.T @ prices)[columns]
+    return float(x @ (problem.h_diag[columns] * x) + linear @ x)
+
+
+def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
+    """Splitting into shares only distributes Algorithm 1; the iterates stay the same."""
     c = case(3)
     results = [
-        DistributedMPC(c.problem, partition(c.grid, *regions), tolerance=1e-6).solve(c.data)
-        for regions in [(1, 1), (2, 2), (3, 2), (NX, NY)]
+        c.dmpc(regions, split, tolerance=1e-6).solve(c.data)
+        for regions, split in [((1, 1), False), ((2, 2), True), ((3, 2), True), ((NX, NY), True)]
     ]
     for result in results[1:]:
         assert result.iterations == results[0].iterations
         np.testing.assert_allclose(result.x, results[0].x, rtol=0, atol=1e-9)
 
 
+def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> None:
+    """Bands of a taller grid, widened by the halo, are the whole grid to rounding."""
+    grid = Grid(12, 90)
+    path = printing_path("raster", grid)
+    flow = FlowModel(grid, path, 0.1, 1)
+    problem = MPCProblem(
+        lift(flow, place(grid, path, STENCIL), 0.0), 3, Weights(), 0, 2 * V0, V0, LAYER
+    )
+    h = LAYER * (2 + 0.3 * np.random.default_rng(2).standard_normal(grid.n))
+    references = LAYER * (2 + np.arange(4))[:, None] * np.ones((1, grid.n))
+    data = problem.layer_data(h, references, np.full((3, grid.n), V0))
+    c = Case(grid, problem, data, h)
+    halo = halo_rows(lambda g, band: Case(g, problem, data, h).operator(band), grid)
+    assert halo < 40
+    parts = partition(grid, 2, 3)
+    runs = [
+        DistributedMPC(problem.qp, grid, parts, c.operator, halo, tolerance=1e-6, shares=shares)
+        for shares in (None, [[0, 1], [2, 3], [4, 5]])
+    ]
+    assert [s.band.rows for s in runs[1].shares] == [30 + halo, 30 + 2 * halo, 30 + halo]
+    one, split = (run.solve(data) for run in runs)
+    assert split.iterations == one.iterations
+    np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("horizon", [1, 3])
 def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
     c = case(horizon)
+    p = c.problem
     rng = np.random.default_rng(3)
-    for region in partition(c.grid, 3, 2):
-        closed = RegionStep.build(c.problem, region, "closed_form")
-        qp = RegionStep.build(c.problem, region, "piqp")
-        for step in (closed, qp):
-            step.start_layer(c.data)
+    closed_run, qp_run = c.dmpc((3, 2)), c.dmpc((3, 2), solver="piqp")
+    for closed, qp in zip(closed_run.shares, qp_run.shares, strict=True):
+        z, c_u = by_node(c.data.z, horizon), by_node(c.data.c[horizon * p.n :], horizon)
+        for share in (closed, qp):
+            share.start_layer(z[share.nodes], c_u[share.nodes])
         for scale in (0.0, 0.1, 10.0):
-            prices = scale * rng.standard_normal(closed.price_halo.size)
-            x_closed, x_qp = closed.local_minimum(prices), qp.local_minimum(prices)
-            best, found = local_cost(closed, prices, x_closed), local_cost(closed, prices, x_qp)
+            prices = scale * rng.standard_normal((p.n, horizon))
+            stack = np.ascontiguousarray(prices.T).ravel()
+            x_closed = np.concatenate([v.T.ravel() for v in closed.local_minimum(prices)])
+            x_qp = np.concatenate([v.T.ravel() for v in qp.local_minimum(prices)])
+            best = local_cost(closed, stack, x_closed, p)
+            found = local_cost(closed, stack, x_qp, p)
             # The clipped stationary point is the exact minimum; piqp's interior-point answer
             # matches it to its duality-gap tolerance, and so (strong convexity) in x.
             assert best <= found + 1e-12
             assert found - best <= 1e-7 * (1 + abs(found))
             np.testing.assert_allclose(x_qp, x_closed, rtol=0, atol=1e-4)
-            assert np.all((x_closed >= closed.lower) & (x_closed <= closed.upper))
+            u = x_closed[horizon * closed.size :]
+            assert np.all((u >= closed.lower) & (u <= closed.upper))
 
 
 @pytest.mark.parametrize("solver", ["closed_form", "piqp"])
 def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
     c = case(3, v_min=0.2 * V0)
     p = c.problem
-    dmpc = DistributedMPC(p, partition(c.grid, 2, 2), max_iterations=2, solver=solver)
+    dmpc = c.dmpc((2, 2), max_iterations=2, solver=solver)
     rng = np.random.default_rng(5)
     for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.size)):
         if prices is not None:
@@ -321,17 +384,20 @@ def test_stopping_test_on_zero_prices() -> None:
 
 
 @pytest.mark.parametrize("regions", [(1, 1), (3, 2)])
-def test_safe_step_is_below_one_over_the_dual_lipschitz_constant(regions: tuple[int, int]) -> None:
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_safe_step_is_below_one_over_the_dual_lipschitz_constant(
+    regions: tuple[int, int], horizon: int
+) -> None:
     """∇g has Lipschitz constant ‖F‖₂² / (2 min H); the safe step must not exceed its inverse."""
-    c = case(3)
-    dmpc = DistributedMPC(c.problem, partition(c.grid, *regions))
+    c = case(horizon)
+    dmpc = c.dmpc(regions)
     spectral = np.linalg.norm(c.problem.F.toarray(), 2)
     assert 0 < dmpc.safe_step <= 2.0 * c.problem.h_diag.min() / spectral**2
 
 
 def test_warm_start_needs_fewer_iterations_on_an_identical_layer() -> None:
     c = case(3)
-    dmpc = DistributedMPC(c.problem, partition(c.grid, 2, 2), tolerance=1e-5, max_iterations=3000)
+    dmpc = c.dmpc((2, 2), tolerance=1e-5, max_iterations=3000)
     cold = dmpc.solve(c.data)
     warm = dmpc.solve(c.data)
     assert cold.converged and warm.converged
