@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.dmpc import DistributedMPC, by_node
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.membership import Membership
 from inkjet.runtime.protocol import Kind, Message, StepBody, encode
@@ -87,10 +87,10 @@ def pool(network):
         yield procs
 
 
-def job(px: int, py: int) -> JobConfig:
+def job(px: int, py: int, nx: int = 12, ny: int = 12) -> JobConfig:
     return JobConfig.model_validate(
         {
-            "grid": {"nx": 12, "ny": 12},
+            "grid": {"nx": nx, "ny": ny},
             "part": {"shape": "square", "layers": 3},
             "controller": {"regions": [px, py], "horizon": 3, "tolerance": 1e-5},
         }
@@ -113,17 +113,27 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
         stall_seconds=60,
     )
     c = config.controller
-    reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
+    reference = DistributedMPC(
+        model.qp, model.grid, model.regions, model.operator, model.halo, c.tolerance,
+        c.max_iterations,
+    )  # fmt: skip
     rng = np.random.default_rng(7)
     results = []
     try:
         for layer in range(layers):
             measured = model.reference(layer) + rng.normal(0.0, 0.003, model.grid.n)
-            data = model.layer_data(measured, layer)
-            results.append((solver.solve(data, layer), reference.solve(data)))
+            data = reference.layer_data(measured, model.references(layer), model.input_references())
+            results.append((solver.solve(measured, layer), reference.solve(data)))
     finally:
         solver.close()
     return results
+
+
+def assert_same(ours, theirs, atol: float = 1e-9) -> None:
+    np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=atol)
+    np.testing.assert_allclose(
+        ours.prices, by_node(theirs.prices, ours.prices.shape[1]), rtol=0, atol=atol
+    )
 
 
 @pytest.mark.parametrize(
@@ -134,16 +144,25 @@ def test_workers_reproduce_in_process_dmpc(network, pool, count, regions) -> Non
     use = list(pool)[:count]
     for ours, theirs in solve_layers(network, job(*regions), use):
         assert ours.iterations == theirs.iterations and ours.converged == theirs.converged
-        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=1e-9)
-        assert ours.residuals == theirs.residuals
+        assert_same(ours, theirs)
+        np.testing.assert_allclose(ours.residuals, theirs.residuals, rtol=1e-6)
         assert ours.restarts == 0
+
+
+def test_workers_on_bands_of_a_tall_grid_reproduce_in_process_dmpc(network, pool) -> None:
+    """Each share sees only its rows and the halo; the solve is the whole grid's."""
+    config = job(2, 4, nx=10, ny=120)
+    model = build_control_model(config)
+    assert model.halo < 40, "the bands are narrower than the grid"
+    for ours, theirs in solve_layers(network, config, list(pool)[:2], layers=1):
+        assert ours.iterations == theirs.iterations
+        assert_same(ours, theirs)
 
 
 def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
     with workers(network, ["p0", "p1"], mode="peer"):
         for ours, theirs in solve_layers(network, job(2, 2), ["p0", "p1"]):
-            np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
+            assert_same(ours, theirs)
 
 
 class FailAt(queue.Queue):
@@ -233,7 +252,7 @@ def test_bad_messages_injected_mid_solve_are_dropped_and_change_nothing(
         membership.notify = shared.put
     assert events.done
     for ours, theirs in rows:
-        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-9)
+        assert_same(ours, theirs)
         assert ours.restarts == 0
     assert "duplicate" in caplog.text
     worker_logs = (logs / "w0.log").read_text() + (logs / "w1.log").read_text()
@@ -262,8 +281,7 @@ def failing_run(network, names, act_on, victim: str):
 
 def check_after_failure(results) -> None:
     for layer, (ours, theirs) in enumerate(results):
-        np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=1e-6)
+        assert_same(ours, theirs, atol=1e-6)
         assert ours.restarts == (1 if layer == 1 else 0)
 
 

@@ -68,22 +68,26 @@ class ControlModel:
         """Desired heights (mm, by node) after ``layers`` layers: h_d = L · layer height."""
         return layers * self.layer_height * self.mask
 
-    def references(self, layer: int) -> np.ndarray:
+    def references(self, layer: int, band: Band | None = None) -> np.ndarray:
         """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
 
-        The prediction runs past the last layer as if printing went on, which keeps r and ū
-        consistent.
+        On ``band``'s nodes only, if given. The prediction runs past the last layer as if
+        printing went on, which keeps r and ū consistent.
         """
-        return np.stack([self.reference(layer + i) for i in range(self.qp.horizon + 1)])
+        mask = self.mask if band is None else self.mask[band.span]
+        layers = layer + np.arange(self.qp.horizon + 1)
+        return layers[:, None] * self.layer_height * mask[None, :]
 
     def open_loop_pattern(self) -> np.ndarray:
         """The pre-planned pattern: the nominal volume on the part's footprint (pL, by node)."""
         c = self.job.controller
         return np.clip(self.mask * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
 
-    def input_references(self) -> np.ndarray:
-        """ū_0 … ū_{N−1}: the open-loop pattern at every horizon step (N, n)."""
-        return np.broadcast_to(self.open_loop_pattern(), (self.qp.horizon, self.grid.n))
+    def input_references(self, nodes: np.ndarray | None = None) -> np.ndarray:
+        """ū_0 … ū_{N−1}: the open-loop pattern at every horizon step (N, nodes)."""
+        pattern = self.open_loop_pattern()
+        pattern = pattern if nodes is None else pattern[nodes]
+        return np.broadcast_to(pattern, (self.qp.horizon, pattern.size))
 
     def droplets(self) -> Droplets:
         return Droplets.uniform(self.stencil, self.path, self.volume_factor)

@@ -202,7 +202,7 @@ class JobRunner:
         """(pattern, seconds, iterations, converged): DMPC on the workers, or open loop."""
         if self.solver is None:
             return model.open_loop_pattern(), 0.0, 0, True
-        solution = self.solver.solve(model.layer_data(measured, layer), layer)
+        solution = self.solver.solve(measured, layer)
         return solution.u, solution.seconds, solution.iterations, solution.converged
 
     def _progress(

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAGIC = b"INKJ"
 _PREFIX = struct.Struct("<4sI")
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
@@ -37,14 +37,14 @@ class ProtocolError(ValueError):
 class Kind(StrEnum):
     """What a message is; each kind has one body model and a fixed set of arrays."""
 
-    ASSIGN = "assign"  # coordinator → worker: the regions of a job it holds now
-    READY = "ready"  # worker → coordinator: a region is built (Lipschitz factors)
-    START = "start"  # coordinator → region: z_j, c_j and warm-start λ_j of a solve attempt
-    PRICE = "price"  # region → neighbours: λ_j^s entries other regions read
-    PRIMAL = "primal"  # region → neighbours: x_j^s entries other regions' gradients read
-    SUMS = "sums"  # region → coordinator: PartialSums of iteration s
-    STEP = "step"  # coordinator → regions: γ^s and whether to stop
-    FINAL = "final"  # region → coordinator: u_0 part of x_j and the final λ_j
+    ASSIGN = "assign"  # coordinator → worker: the regions of a job it holds now (its share)
+    READY = "ready"  # worker → coordinator: a share is built (Lipschitz factors)
+    START = "start"  # coordinator → region: its scan and warm-start λ_j of a solve attempt
+    PRICE = "price"  # region → neighbours: λ_j^s on the nodes other shares' bands hold
+    PRIMAL = "primal"  # region → neighbours: e_j^s and u_j^s on those nodes
+    SUMS = "sums"  # share → coordinator: PartialSums of iteration s
+    STEP = "step"  # coordinator → shares: γ^s and whether to stop
+    FINAL = "final"  # share → coordinator: u_0 on its nodes and the final λ
     REQUEST = "request"  # client → coordinator API
     REPLY = "reply"  # coordinator/plant → client, answer to a query
     PROGRESS = "progress"  # coordinator → anyone: a job's state changed
@@ -71,13 +71,18 @@ class Empty(_Model):
 class AssignBody(_Model):
     epoch: int = Field(ge=0, description="bumped by every reassignment of the job")
     regions: list[int] = Field(description="regions this worker holds; empty releases the job")
+    shares: list[list[int]] = Field(
+        default_factory=list,
+        max_length=100_000,
+        description="the regions of every worker's share, to derive the exchange plan",
+    )
     config: dict[str, Any] = Field(description="the JobConfig, model_dump(mode='json')")
 
 
 class ReadyBody(_Model):
     epoch: int = Field(ge=0)
-    factors: tuple[float, float, float] = Field(description="RegionStep.lipschitz_factors()")
-    error: str = Field("", description="why the worker cannot build the region, if it cannot")
+    factors: tuple[float, float, float] = Field(description="Share.lipschitz_factors()")
+    error: str = Field("", description="why the worker cannot build its share, if it cannot")
 
 
 class StartBody(_Model):
@@ -136,7 +141,7 @@ BODIES: dict[Kind, type[_Model]] = {
 ARRAYS: dict[Kind, frozenset[str] | None] = {
     Kind.ASSIGN: frozenset(),
     Kind.READY: frozenset(),
-    Kind.START: frozenset({"z", "c", "prices"}),
+    Kind.START: frozenset({"scan", "prices"}),
     Kind.PRICE: frozenset({"values"}),
     Kind.PRIMAL: frozenset({"values"}),
     Kind.SUMS: frozenset({"sums"}),

@@ -1,9 +1,11 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
-Per iteration the coordinator receives four numbers per region (their
-:class:`PartialSums`), adds them in region order exactly as :meth:`DistributedMPC.solve`
-does, and broadcasts γ^s with the stop decision — O(regions) traffic whatever the grid size.
-It also assigns regions to live workers and warm-starts the prices layer to layer.
+Per iteration the coordinator receives four numbers per share (their
+:class:`PartialSums`), adds them in share order as :meth:`DistributedMPC.solve` does, and
+broadcasts γ^s with the stop decision — O(workers) traffic whatever the grid size. It
+never builds a model: it assigns regions to live workers (a worker's regions are its
+share), sends each region its scan and warm-start prices, and keeps the prices from layer
+to layer.
 
 If a worker holding a region disappears mid-solve, its regions are reassigned and the
 layer's solve restarts from the prices the layer started with. Regions keep state between
@@ -23,10 +25,8 @@ import numpy as np
 import zenoh
 
 from inkjet.assembly import ControlModel
-from inkjet.mpc.dmpc import ZERO_SUMS, PartialSums, PriceStep
-from inkjet.mpc.problem import LayerData
+from inkjet.mpc.dmpc import ZERO_SUMS, PartialSums, PriceStep, by_node
 from inkjet.runtime.assign import balance, regions_of
-from inkjet.runtime.halo import region_columns, region_rows
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.membership import WorkerChange
 from inkjet.runtime.protocol import (
@@ -112,12 +112,14 @@ class DistributedSolver:
         self.session, self.keys, self.job, self.config = session, keys, job, config
         self.model, self.live, self.events, self.cancelled = model, live, events, cancelled
         self.stall_seconds, self.limits = stall_seconds, limits
-        problem = model.problem
-        self.rows = [region_rows(problem, r) for r in model.regions]
-        self.columns = [region_columns(problem, r) for r in model.regions]
-        self.prices = np.zeros(problem.horizon * problem.n) if prices is None else prices.copy()
+        big_n, n = model.qp.horizon, model.grid.n
+        if prices is None:
+            self.prices = np.zeros((n, big_n))
+        else:  # λ by node and horizon step; older jobs stored it stacked by step
+            self.prices = by_node(prices, big_n) if prices.ndim == 1 else prices.copy()
         self.assignment: dict[int, str] = {}
-        self.factors: dict[int, tuple[float, float, float]] = {}
+        self.shares: list[list[int]] = []  # each worker's regions, ordered by first region
+        self.factors: dict[int, tuple[float, float, float]] = {}  # by a share's first region
         self.ids = Ids()
         self.epoch = 0
         self.inbox = Inbox(job, self._check, lookahead=1)
@@ -147,14 +149,14 @@ class DistributedSolver:
 
     # -- one layer --------------------------------------------------------------------------
 
-    def solve(self, data: LayerData, layer: int) -> LayerSolution:
+    def solve(self, scan: np.ndarray, layer: int) -> LayerSolution:
         """Algorithm 1 for one layer; restarts (from the same prices) until a solve finishes."""
         restarts = 0
         while True:
             try:
                 self._ensure_assignment()
                 start = time.perf_counter()  # like DMPCResult.seconds: the solve, not the setup
-                iterations, converged, residuals = self._attempt(data, layer)
+                iterations, converged, residuals = self._attempt(scan, layer)
                 break
             except Reassign as why:
                 restarts += 1
@@ -179,37 +181,34 @@ class DistributedSolver:
             restarts=restarts,
         )
 
-    def _attempt(self, data: LayerData, layer: int) -> tuple[int, bool, list[float]]:
+    def _attempt(self, scan: np.ndarray, layer: int) -> tuple[int, bool, list[float]]:
         c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
-        for j in range(len(self.rows)):
+        for region in self.model.regions:
             publish(
                 self.session,
-                self.keys.layer_key(Kind.START, self.job, layer, j),
+                self.keys.layer_key(Kind.START, self.job, layer, region.index),
                 Message(
                     Kind.START,
                     job=self.job,
                     layer=layer,
                     attempt=solve.attempt,
-                    region=j,
+                    region=region.index,
                     sender=COORDINATOR,
                     body=StartBody(epoch=self.epoch),
-                    arrays={
-                        "z": data.z[self.rows[j]],
-                        "c": data.c[self.columns[j]],
-                        "prices": self.prices[self.rows[j]],
-                    },
+                    arrays={"scan": scan[region.nodes], "prices": self.prices[region.nodes]},
                 ),
             )
+        leads = self.leads
         price_step = PriceStep(
-            PriceStep.safe_step_from([self.factors[j] for j in range(len(self.rows))]), c.tolerance
+            PriceStep.safe_step_from([self.factors[j] for j in leads]), c.tolerance
         )
         residuals: list[float] = []
         for s in range(1, c.max_iterations + 1):
             self._wait(lambda s=s: self._all_here(Kind.SUMS, s), f"the sums of iteration {s}")
             sums = ZERO_SUMS
-            for j in range(len(self.rows)):
+            for j in leads:
                 sums = sums + PartialSums.from_array(self._here(Kind.SUMS, j, s).arrays["sums"])
             gamma = price_step.next_step(sums, first=s == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
@@ -234,15 +233,25 @@ class DistributedSolver:
                 return s, converged, residuals
         raise AssertionError("unreachable: the last iteration always stops")
 
+    @property
+    def leads(self) -> list[int]:
+        """The first region of each share, which names it in ready, sums and final messages."""
+        return [share[0] for share in self.shares]
+
+    def _share_nodes(self, lead: int) -> np.ndarray:
+        share = next(s for s in self.shares if s[0] == lead)
+        return np.sort(np.concatenate([self.model.regions[j].nodes for j in share]))
+
     def _collect_final(self, s: int) -> tuple[np.ndarray, np.ndarray]:
         """u = clip(u_0 · v_nominal), exactly as DMPCResult.u; λ for the next warm start."""
-        problem = self.model.problem
-        u0, prices = np.empty(problem.n), self.prices.copy()
-        for j, region in enumerate(self.model.regions):
-            final = self._here(Kind.FINAL, j, s)
-            u0[region.nodes] = final.arrays["u0"]
-            prices[self.rows[j]] = final.arrays["prices"]
-        return np.clip(u0 * problem.v_nominal, problem.v_min, problem.v_max), prices
+        qp = self.model.qp
+        u0, prices = np.empty(self.model.grid.n), self.prices.copy()
+        for lead in self.leads:
+            final = self._here(Kind.FINAL, lead, s)
+            nodes = self._share_nodes(lead)
+            u0[nodes] = final.arrays["u0"]
+            prices[nodes] = final.arrays["prices"]
+        return np.clip(u0 * qp.v_nominal, qp.v_min, qp.v_max), prices
 
     def _here(self, kind: Kind, region: int, s: int) -> Message:
         message = self.inbox.get(kind, region, s)
@@ -250,21 +259,22 @@ class DistributedSolver:
         return message
 
     def _all_here(self, kind: Kind, s: int) -> bool:
-        return all(self.inbox.get(kind, j, s) is not None for j in range(len(self.rows)))
+        return all(self.inbox.get(kind, j, s) is not None for j in self.leads)
 
     # -- assignment -------------------------------------------------------------------------
 
     def _ensure_assignment(self) -> None:
-        """Balance the regions over the live workers and wait until every region is built."""
+        """Balance the regions over the live workers and wait until every share is built."""
         while not self.live():
             log.info("job %s: waiting for a region worker to join", self.job)
             self._wait(lambda: bool(self.live()), "a worker to join", stall=False)
         live = self.live()
-        wanted = balance(list(range(len(self.rows))), live, self.assignment)
-        if wanted == self.assignment and len(self.factors) == len(self.rows):
+        wanted = balance([r.index for r in self.model.regions], live, self.assignment)
+        if wanted == self.assignment and len(self.factors) == len(self.shares):
             return
         self.epoch = self.ids.next()
         self.assignment, self.factors = wanted, {}
+        self.shares = sorted(regions_of(wanted, w) for w in set(wanted.values()))
         for worker in live:  # workers left without regions are told to release the job
             self._assign(worker, regions_of(wanted, worker), self.epoch)
         log.info(
@@ -273,7 +283,7 @@ class DistributedSolver:
             self.epoch,
             {w: regions_of(wanted, w) for w in sorted(set(wanted.values()))},
         )
-        self._wait(lambda: len(self.factors) == len(self.rows), "the workers to build regions")
+        self._wait(lambda: len(self.factors) == len(self.shares), "the workers to build shares")
 
     def _assign(self, worker: str, regions: list[int], epoch: int) -> None:
         publish(
@@ -283,7 +293,9 @@ class DistributedSolver:
                 Kind.ASSIGN,
                 job=self.job,
                 sender=COORDINATOR,
-                body=AssignBody(epoch=epoch, regions=regions, config=self.config),
+                body=AssignBody(
+                    epoch=epoch, regions=regions, shares=self.shares, config=self.config
+                ),
             ),
         )
 
@@ -326,29 +338,32 @@ class DistributedSolver:
     def _on_ready(self, message: Message) -> bool:
         body = message.body
         assert isinstance(body, ReadyBody)
-        if body.epoch != self.epoch or self.assignment.get(message.region) != message.sender:
+        if (
+            body.epoch != self.epoch
+            or message.region not in self.leads
+            or self.assignment.get(message.region) != message.sender
+        ):
             log.warning(
                 "dropped %s: not from the owner of epoch %d", message.describe(), self.epoch
             )
             return False
         if body.error:
-            raise JobFailed(
-                f"worker {message.sender} cannot build region {message.region}: {body.error}"
-            )
+            raise JobFailed(f"worker {message.sender} cannot build its share: {body.error}")
         self.factors[message.region] = body.factors
         return True
 
     def _check(self, message: Message) -> str | None:
-        """Sums and finals must come from the region's owner, with the right sizes."""
+        """Sums and finals must come from the owner of the share they name, sized to it."""
         j = message.region
-        if not 0 <= j < len(self.rows):
-            return f"region {j} does not exist"
+        if j not in self.leads:
+            return f"region {j} does not name a share"
         if self.assignment.get(j) != message.sender:
             return f"sender {message.sender} does not hold region {j}"
         if message.kind is Kind.SUMS:
             shapes = {"sums": (4,)}
         elif message.kind is Kind.FINAL:
-            shapes = {"u0": self.model.regions[j].nodes.shape, "prices": self.rows[j].shape}
+            m = self._share_nodes(j).size
+            shapes = {"u0": (m,), "prices": (m, self.model.qp.horizon)}
         else:
             return f"the coordinator does not take {message.kind} here"
         for name, shape in shapes.items():

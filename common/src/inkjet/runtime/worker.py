@@ -1,16 +1,19 @@
-"""The region worker: holds some regions of a job and runs their share of Algorithm 1.
+"""The region worker: holds a share of a job (some of its regions) and runs its part of Alg. 1.
 
-Per iteration s and held region j (all arithmetic is :class:`RegionStep`'s, in the order
-:meth:`DistributedMPC.solve` uses, so the results are the same to the last bit):
+A worker builds only its share: the sweeps over the share's rows and the halo, never the
+whole grid's model. Per iteration s (all arithmetic is :class:`Share`'s, the same as in
+:meth:`DistributedMPC.solve`):
 
-1. with λ^s of every region in j's price halo (own, and neighbours' price messages),
-   x_j = local minimum; publish the x_j entries neighbours' gradients read;
-2. with x^s of j's primal halo, ∇g_j and the partial sums; publish the sums;
-3. on the coordinator's step γ^s: λ_j ← λ_j + γ^s ∇g_j; publish the λ_j entries neighbours
-   read (iteration s+1), or, if told to stop, the final u_0 part of x_j and λ_j.
+0. on the starts of its regions and of the regions its band reaches (each region's scan
+   and warm-start λ): z and c from the band's scan; publish the λ exports (iteration 1);
+1. with λ^s on the band (own, and the neighbours' price messages): e, u = local minimum;
+   publish the exports of e and u;
+2. with e^s and u^s on the band: ∇g and the partial sums; publish the sums;
+3. on the coordinator's step γ^s: λ ← λ + γ^s ∇g; publish the λ exports (iteration s+1),
+   or, if told to stop, u_0 and λ of the share.
 
-A worker is event driven: one thread takes decoded messages off a queue and advances every
-held region as far as the messages allow, so a worker can hold any number of regions.
+A worker is event driven: one thread takes decoded messages off a queue and advances the
+share as far as the messages allow.
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from pydantic import Field
 
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
-from inkjet.mpc.dmpc import RegionStep
-from inkjet.mpc.problem import LayerData
-from inkjet.runtime.halo import HaloPlan
+from inkjet.library import DropletLibraryError
+from inkjet.mpc.dmpc import Share
+from inkjet.runtime.halo import ExchangePlan
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -63,6 +66,7 @@ class WorkerSettings(SessionSettings):
 
 
 class Phase(Enum):
+    STARTS = "waiting for the starts of the band's regions"
     PRICES = "waiting for halo prices"
     PRIMAL = "waiting for halo primal values"
     STEP = "waiting for the step size"
@@ -70,33 +74,41 @@ class Phase(Enum):
 
 
 @dataclass
-class RegionSolve:
-    """Where one held region is in the current solve attempt."""
+class ShareSolve:
+    """Where the held share is in the current solve attempt; arrays are (nodes, N)."""
 
-    step: RegionStep
-    prices: np.ndarray  # λ_j, indexed like step.rows
+    starts: dict[int, Message] = field(default_factory=dict)
+    prices: np.ndarray = field(default_factory=lambda: np.empty(0))  # λ on the own nodes
     iteration: int = 1
-    phase: Phase = Phase.PRICES
-    x: np.ndarray = field(default_factory=lambda: np.empty(0))
+    phase: Phase = Phase.STARTS
+    errors: np.ndarray = field(default_factory=lambda: np.empty(0))
+    inputs: np.ndarray = field(default_factory=lambda: np.empty(0))
     gradient: np.ndarray = field(default_factory=lambda: np.empty(0))
 
 
 @dataclass
 class HeldJob:
-    """One job's model and the regions of it this worker holds."""
+    """One job's cheap model, this worker's share of it and the exchange plan."""
 
     job: str
     raw: dict  # the config as assigned, to notice a different job under the same id
     config: JobConfig
     model: ControlModel
-    plan: HaloPlan
     epoch: int = -1
-    steps: dict[int, RegionStep] = field(default_factory=dict)
+    plan: ExchangePlan | None = None
+    index: int = -1  # of our share in plan.shares
+    share: Share | None = None
     subscribers: list = field(default_factory=list)
     subscribed: list[str] = field(default_factory=list)  # their keys
     solve: SolveId | None = None
-    solves: dict[int, RegionSolve] = field(default_factory=dict)
+    state: ShareSolve | None = None
     inbox: Inbox = field(init=False)
+
+    @property
+    def lead(self) -> int:
+        """The region that names our share in ready, sums and final messages."""
+        assert self.plan is not None
+        return self.plan.lead(self.index)
 
 
 class RegionWorker:
@@ -143,7 +155,7 @@ class RegionWorker:
             log.warning("dropped a message on %s: %s", key, err)
             return
         held = self.held
-        if held is None or message.job != held.job:
+        if held is None or message.job != held.job or held.share is None:
             log.warning(
                 "dropped %s: foreign, this worker holds %s",
                 message.describe(),
@@ -186,80 +198,86 @@ class RegionWorker:
             if held is None:
                 return
         held.epoch = body.epoch
-        self._hold(held, body.regions)
+        self._hold(held, body)
+
+    def _refuse(self, job: str, body: AssignBody, reason: str) -> None:
+        log.error("cannot hold regions %s of job %s: %s", body.regions, job, reason)
+        self._send(
+            Message(
+                Kind.READY,
+                job=job,
+                region=min(body.regions),
+                sender=self.id,
+                body=ReadyBody(epoch=body.epoch, factors=(0.0, 0.0, 0.0), error=reason),
+            )
+        )
 
     def _load(self, job: str, body: AssignBody) -> HeldJob | None:
-        """Build the job's model (the same one every process builds from the config)."""
-        log.info("building the model of job %s", job)
+        """Read the job: grid, path, part, regions and model droplet (cheap at any size)."""
         try:
             config = parse_job(body.config)
             model = build_control_model(config)
-        except (ConfigError, ValueError) as err:
-            log.error("cannot build job %s: %s", job, err)
-            for region in body.regions:
-                self._send(
-                    Message(
-                        Kind.READY,
-                        job=job,
-                        region=region,
-                        sender=self.id,
-                        body=ReadyBody(epoch=body.epoch, factors=(0.0, 0.0, 0.0), error=str(err)),
-                    )
-                )
+        except (ConfigError, DropletLibraryError, ValueError) as err:
+            self._refuse(job, body, str(err))
             return None
-        held = HeldJob(
-            job, body.config, config, model, HaloPlan.build(model.problem, model.regions)
-        )
+        held = HeldJob(job, body.config, config, model)
         held.inbox = Inbox(job, lambda m: _check_values(held, m))
         self.held = held
         return held
 
-    def _hold(self, held: HeldJob, regions: list[int]) -> None:
-        """Hold exactly ``regions`` from now on, and tell the coordinator they are ready."""
-        count = len(held.model.regions)
-        bad = [r for r in regions if not 0 <= r < count]
-        if bad:
-            log.error(
-                "assignment of job %s names regions %s outside 0…%d", held.job, bad, count - 1
+    def _hold(self, held: HeldJob, body: AssignBody) -> None:
+        """Hold exactly ``body.regions`` from now on, and tell the coordinator they are ready."""
+        model = held.model
+        try:
+            plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo)
+            index = next(k for k, s in enumerate(plan.shares) if s == sorted(body.regions))
+        except (ValueError, StopIteration):
+            self._refuse(
+                held.job, body, f"regions {body.regions} are not one of the shares {body.shares}"
             )
             return
-        held.steps = {r: held.steps.get(r) or self._build_step(held, r) for r in regions}
-        held.solve, held.solves = None, {}
-        self._subscribe(held)
-        for region, step in held.steps.items():
-            self._send(
-                Message(
-                    Kind.READY,
-                    job=held.job,
-                    region=region,
-                    sender=self.id,
-                    body=ReadyBody(epoch=held.epoch, factors=step.lipschitz_factors()),
-                )
-            )
-        log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, regions)
-
-    @staticmethod
-    def _build_step(held: HeldJob, region: int) -> RegionStep:
-        step = RegionStep.build(
-            held.model.problem, held.model.regions[region], held.config.controller.local_solver
-        )
-        index = held.plan.regions[region]
-        if not (
-            np.array_equal(step.price_halo, index.price_halo)
-            and np.array_equal(step.primal_halo, index.primal_halo)
+        if (
+            held.plan is None
+            or held.plan.shares[held.index] != plan.shares[index]
+            or (held.plan.bands[held.index] != plan.bands[index])
         ):
-            raise RuntimeError(f"region {region}: halo plan and RegionStep disagree")
-        return step
+            regions = [model.regions[j] for j in plan.shares[index]]
+            band = plan.bands[index]
+            log.info(
+                "job %s: building the share of regions %s, rows %d–%d (%d nodes)",
+                held.job,
+                plan.shares[index],
+                band.row0,
+                band.row0 + band.rows - 1,
+                band.n,
+            )
+            held.share = Share(
+                model.qp, regions, model.operator(band), held.config.controller.local_solver
+            )
+        held.plan, held.index = plan, index
+        held.solve, held.state = None, None
+        self._subscribe(held)
+        assert held.share is not None
+        self._send(
+            Message(
+                Kind.READY,
+                job=held.job,
+                region=held.lead,
+                sender=self.id,
+                body=ReadyBody(epoch=held.epoch, factors=held.share.lipschitz_factors()),
+            )
+        )
+        log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, body.regions)
 
     def _subscribe(self, held: HeldJob) -> None:
-        """Listen to the starts of our regions, the steps, and the neighbours we read."""
-        mine = set(held.steps)
-        prices = {p for j in mine for p in held.plan.price_sources(j)} - mine
-        primals = {p for j in mine for p in held.plan.primal_sources(j)} - mine
+        """Listen to the steps and to the starts and exports of every region the band reaches."""
+        assert held.plan is not None
+        mine = held.plan.shares[held.index]
+        sources = held.plan.sources(held.index)
         keys = [self.keys.layer_key(Kind.STEP, held.job)]
-        keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine)]
-        keys += [self.keys.layer_key(Kind.PRICE, held.job, "*", p) for p in sorted(prices)]
-        keys += [self.keys.layer_key(Kind.PRIMAL, held.job, "*", p) for p in sorted(primals)]
+        keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine + sources)]
+        for kind in (Kind.PRICE, Kind.PRIMAL):
+            keys += [self.keys.layer_key(kind, held.job, "*", p) for p in sources]
         if keys == held.subscribed:
             return
         for subscriber in held.subscribers:
@@ -277,111 +295,135 @@ class RegionWorker:
 
     def _on_start(self, held: HeldJob, message: Message) -> None:
         body = message.body
-        assert isinstance(body, StartBody)
+        assert isinstance(body, StartBody) and held.plan is not None
         j, solve = message.region, SolveId.of(message)
-        if j not in held.steps or body.epoch != held.epoch:
+        wanted = set(held.plan.shares[held.index]) | set(held.plan.sources(held.index))
+        if j not in wanted or body.epoch != held.epoch:
             log.warning(
-                "dropped %s: region %d epoch %d is not held here (epoch %d, regions %s)",
+                "dropped %s: region %d epoch %d is not read here (epoch %d)",
                 message.describe(),
                 j,
                 body.epoch,
                 held.epoch,
-                sorted(held.steps),
             )
             return
         if held.solve is not None and solve < held.solve:
             log.warning("dropped %s: late, now in %s", message.describe(), held.solve)
             return
-        if held.solve is None or solve > held.solve:
-            held.solve, held.solves = solve, {}
+        if held.solve is None or solve > held.solve or held.state is None:
+            held.solve, held.state = solve, ShareSolve()
             held.inbox.begin(solve)
-        if j in held.solves:
+        if j in held.state.starts:
             log.warning("dropped %s: duplicate start", message.describe())
             return
-        step, index = held.steps[j], held.plan.regions[j]
-        z, c, prices = (message.arrays[k] for k in ("z", "c", "prices"))
-        if (
-            z.shape != index.rows.shape
-            or c.shape != index.columns.shape
-            or (prices.shape != index.rows.shape)
-        ):
+        nodes = held.model.regions[j].nodes.size
+        scan, prices = message.arrays["scan"], message.arrays["prices"]
+        if scan.shape != (nodes,) or prices.shape != (nodes, held.model.qp.horizon):
             log.warning("dropped %s: arrays of the wrong size", message.describe())
             return
-        problem = held.model.problem
-        full_z, full_c = np.zeros(problem.horizon * problem.n), np.zeros(problem.n_variables)
-        full_z[index.rows], full_c[index.columns] = z, c
-        step.start_layer(LayerData(z=full_z, c=full_c, constant=0.0))
-        held.solves[j] = RegionSolve(step, prices)
-        self._send_values(held, Kind.PRICE, j, 1, held.plan.price_values(j, prices))
+        held.state.starts[j] = message
+
+    def _begin(self, held: HeldJob, state: ShareSolve) -> bool:
+        """With every start here: this layer's z and c, then the first price exports."""
+        plan, share = held.plan, held.share
+        assert plan is not None and share is not None and held.solve is not None
+        needed = plan.shares[held.index] + plan.sources(held.index)
+        if any(j not in state.starts for j in needed):
+            return False
+        band, model = share.band, held.model
+        big_n = model.qp.horizon
+        scan, prices = np.zeros(band.n), np.zeros((band.n, big_n))
+        for j in needed:
+            place = plan.region_placement(held.index, j)
+            start = state.starts[j]
+            scan[place.positions] = start.arrays["scan"][place.picks]
+            prices[place.positions] = start.arrays["prices"][place.picks]
+        layer = held.solve.layer
+        references = model.references(layer, band)
+        u_ref = model.input_references(share.nodes)
+        share.start_layer(*share.layer_data(scan, references, u_ref))
+        state.prices = prices[share.own]
+        state.starts = {}
+        state.phase = Phase.PRICES
+        self._send_exports(held, Kind.PRICE, 1, state.prices)
+        return True
 
     def _advance(self, held: HeldJob) -> None:
-        """Move every region on as far as the messages that are here allow."""
-        moved = True
-        while moved:
-            moved = False
-            for j, solve in held.solves.items():
-                moved |= self._advance_region(held, j, solve)
-        if held.solves:
-            floor = min((held.solves[j].iteration if j in held.solves else 1) for j in held.steps)
-            held.inbox.advance(floor)
+        """Move the share on as far as the messages that are here allow."""
+        state = held.state
+        if state is None:
+            return
+        while self._advance_share(held, state):
+            pass
+        held.inbox.advance(state.iteration)
 
-    def _advance_region(self, held: HeldJob, j: int, rs: RegionSolve) -> bool:
-        s, plan = rs.iteration, held.plan
-        if rs.phase is Phase.PRICES:
-            values = self._gathered(held, Kind.PRICE, plan.price_sources(j), s)
-            if values is None:
+    def _advance_share(self, held: HeldJob, state: ShareSolve) -> bool:
+        s, plan, share = state.iteration, held.plan, held.share
+        assert plan is not None and share is not None
+        if state.phase is Phase.STARTS:
+            return self._begin(held, state)
+        if state.phase is Phase.PRICES:
+            prices = self._gathered(held, Kind.PRICE, s, state.prices)
+            if prices is None:
                 return False
-            values[j] = rs.prices
-            halo = plan.price_gather[j].fill(len(plan.regions[j].price_halo), values)
-            rs.x = rs.step.local_minimum(halo)
-            rs.phase = Phase.PRIMAL
-            self._send_values(held, Kind.PRIMAL, j, s, plan.primal_values(j, rs.x))
+            state.errors, state.inputs = share.local_minimum(prices)
+            state.phase = Phase.PRIMAL
+            self._send_exports(held, Kind.PRIMAL, s, np.hstack([state.errors, state.inputs]))
             return True
-        if rs.phase is Phase.PRIMAL:
-            values = self._gathered(held, Kind.PRIMAL, plan.primal_sources(j), s)
-            if values is None:
+        if state.phase is Phase.PRIMAL:
+            primal = self._gathered(held, Kind.PRIMAL, s, np.hstack([state.errors, state.inputs]))
+            if primal is None:
                 return False
-            values[j] = rs.x
-            rs.gradient = rs.step.gradient(
-                plan.primal_gather[j].fill(len(plan.regions[j].primal_halo), values)
+            big_n = held.model.qp.horizon
+            state.gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])
+            sums = share.partial_sums(state.gradient, state.prices)
+            state.phase = Phase.STEP
+            self._send(
+                self._solve_message(held, Kind.SUMS, held.lead, s, {"sums": sums.as_array()})
             )
-            sums = rs.step.partial_sums(rs.gradient, rs.prices)
-            rs.phase = Phase.STEP
-            self._send(self._solve_message(held, Kind.SUMS, j, s, {"sums": sums.as_array()}))
             return True
-        if rs.phase is Phase.STEP:
+        if state.phase is Phase.STEP:
             step = held.inbox.get(Kind.STEP, -1, s)
             if step is None:
                 return False
             body = step.body
             assert isinstance(body, StepBody)
-            rs.prices = rs.prices + body.gamma * rs.gradient  # a new array: the step keeps the old
+            state.prices = state.prices + body.gamma * state.gradient  # the sums keep the old
             if body.stop:
-                rs.phase = Phase.DONE
-                u0 = rs.x.reshape(2 * held.model.problem.horizon, -1)[held.model.problem.horizon]
-                self._send(
-                    self._solve_message(held, Kind.FINAL, j, s, {"u0": u0, "prices": rs.prices})
-                )
-                log.info(
-                    "job %s %s region %d: done after %d iterations", held.job, held.solve, j, s
-                )
+                state.phase = Phase.DONE
+                arrays = {"u0": state.inputs[:, 0].copy(), "prices": state.prices}
+                self._send(self._solve_message(held, Kind.FINAL, held.lead, s, arrays))
+                log.info("job %s %s: share done after %d iterations", held.job, held.solve, s)
             else:
-                rs.iteration, rs.phase = s + 1, Phase.PRICES
-                self._send_values(held, Kind.PRICE, j, s + 1, plan.price_values(j, rs.prices))
+                state.iteration, state.phase = s + 1, Phase.PRICES
+                self._send_exports(held, Kind.PRICE, s + 1, state.prices)
             return True
         return False
 
-    @staticmethod
-    def _gathered(
-        held: HeldJob, kind: Kind, sources: list[int], s: int
-    ) -> dict[int, np.ndarray] | None:
-        values = {}
-        for p in sources:
-            message = held.inbox.get(kind, p, s)
-            if message is None:
-                return None
-            values[p] = message.arrays["values"]
-        return values
+    def _gathered(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> np.ndarray | None:
+        """The band's values of iteration s: ``own`` on our nodes, the exports of the rest."""
+        plan, share = held.plan, held.share
+        assert plan is not None and share is not None
+        sources = plan.sources(held.index)
+        messages = [held.inbox.get(kind, p, s) for p in sources]
+        if any(m is None for m in messages):
+            return None
+        band = np.zeros((share.band.n, own.shape[1]))
+        band[share.own] = own
+        for p, message in zip(sources, messages, strict=True):
+            assert message is not None
+            place = plan.export_placement(held.index, p)
+            band[place.positions] = message.arrays["values"][place.picks]
+        return band
+
+    def _send_exports(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> None:
+        """Publish each held region's exports that another share reads."""
+        plan, share = held.plan, held.share
+        assert plan is not None and share is not None
+        for region in plan.shares[held.index]:
+            if plan.readers[region]:
+                values = own[np.searchsorted(share.nodes, plan.exports[region])]
+                self._send(self._solve_message(held, kind, region, s, {"values": values}))
 
     def _solve_message(
         self, held: HeldJob, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]
@@ -398,17 +440,6 @@ class RegionWorker:
             arrays=arrays,
         )
 
-    def _send_values(
-        self, held: HeldJob, kind: Kind, region: int, iteration: int, values: np.ndarray
-    ) -> None:
-        """Publish a price or primal message (if another worker reads it) and keep it for our
-        own regions."""
-        message = self._solve_message(held, kind, region, iteration, {"values": values})
-        readers = held.plan.price_readers if kind is Kind.PRICE else held.plan.primal_readers
-        if not readers[region] <= held.steps.keys():
-            self._send(message)
-        held.inbox.offer(message)
-
     def _send(self, message: Message) -> None:
         if message.kind is Kind.READY:
             key = self.keys.ready(message.job, message.region)
@@ -418,15 +449,15 @@ class RegionWorker:
 
 
 def _check_values(held: HeldJob, message: Message) -> str | None:
-    """A price or primal message must have exactly the length of its region's export."""
+    """A price or primal message must have exactly the shape of its region's exports."""
     if message.kind is Kind.STEP:
         return None
-    count = len(held.plan.regions)
-    if not 0 <= message.region < count:
-        return f"region {message.region} does not exist (job has {count})"
-    exports = held.plan.price_export if message.kind is Kind.PRICE else held.plan.primal_export
+    plan = held.plan
+    if plan is None or not 0 <= message.region < len(plan.regions):
+        return f"region {message.region} does not exist"
+    lanes = held.model.qp.horizon * (1 if message.kind is Kind.PRICE else 2)
+    expected = (plan.exports[message.region].size, lanes)
     values = message.arrays["values"]
-    expected = exports[message.region].shape
     if values.shape != expected or values.dtype != np.float64:
         return f"values of shape {values.shape} {values.dtype}, expected {expected} float64"
     return None
