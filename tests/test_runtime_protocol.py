@@ -8,15 +8,10 @@ import struct
 
 import numpy as np
 import pytest
-from inkjet.droplet import gaussian_stencil, place
 from inkjet.grid import Grid
-from inkjet.model import FlowModel, lift
-from inkjet.mpc.dmpc import RegionStep
-from inkjet.mpc.problem import MPCProblem, Weights
-from inkjet.path import printing_path
 from inkjet.regions import partition
 from inkjet.runtime.assign import balance, regions_of
-from inkjet.runtime.halo import HaloPlan
+from inkjet.runtime.halo import ExchangePlan
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     MAGIC,
@@ -77,7 +72,7 @@ def test_round_trip_keeps_ids_body_and_exact_bits() -> None:
         attempt=1,
         region=2,
         body=StartBody(epoch=5),
-        arrays={"z": awkward, "c": awkward[::-1], "prices": awkward.reshape(2, 3)},
+        arrays={"scan": awkward[::-1], "prices": awkward.reshape(2, 3)},
     )
     decoded = decode(encode(start))
     for name, array in start.arrays.items():
@@ -110,17 +105,17 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (MAGIC + struct.pack("<I", 10**6) + b"{}", "past the frame end"),
         (MAGIC + struct.pack("<I", 2) + b"{]", "invalid header"),
         (frame_with_header({"version": 99, "kind": "price"}), "protocol version 99"),
-        (frame_with_header({"version": 1, "kind": "bogus"}), "invalid header"),
-        (frame_with_header({"version": 1, "kind": "price", "extra": 1}), "invalid header"),
+        (frame_with_header({"version": 2, "kind": "bogus"}), "invalid header"),
+        (frame_with_header({"version": 2, "kind": "price", "extra": 1}), "invalid header"),
         (
-            frame_with_header({"version": 1, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
+            frame_with_header({"version": 2, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
             "invalid step body",
         ),
-        (frame_with_header({"version": 1, "kind": "price", "arrays": []}), "expected ['values']"),
+        (frame_with_header({"version": 2, "kind": "price", "arrays": []}), "expected ['values']"),
         (
             frame_with_header(
                 {
-                    "version": 1,
+                    "version": 2,
                     "kind": "price",
                     "arrays": [{"name": "values", "dtype": "object", "shape": [1]}],
                 }
@@ -130,7 +125,7 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 1,
+                    "version": 2,
                     "kind": "price",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [3]}],
                 },
@@ -141,7 +136,7 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 1,
+                    "version": 2,
                     "kind": "price",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [-1]}],
                 }
@@ -151,7 +146,7 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 1,
+                    "version": 2,
                     "kind": "price",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}],
                 }
@@ -244,40 +239,50 @@ def test_inbox_applies_the_receivers_size_check() -> None:
     assert box.offer(price(values=np.zeros(3)))  # the real one still fits the slot
 
 
-def small_problem(px: int, py: int, nx: int = 9, horizon: int = 2):
-    grid = Grid(nx, nx)
-    path = printing_path("raster", grid)
-    flow = FlowModel(grid, path, 0.1, 1)
-    lifted = lift(flow, place(grid, path, gaussian_stencil(0.45, 2)), 1e-5)
-    problem = MPCProblem(lifted, horizon, Weights(), 0.0, 937.5, 468.75, 0.03)
-    return problem, partition(grid, px, py)
+@pytest.mark.parametrize(
+    ("regions", "shares", "halo"),
+    [
+        ((1, 1), [[0]], 3),
+        ((2, 2), [[0, 1], [2, 3]], 3),
+        ((3, 4), [[0, 1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11]], 2),
+        ((3, 4), [[0], [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]], 20),
+        ((2, 3), [[0, 5], [1, 2, 3, 4]], 1),
+    ],
+)
+def test_exchange_plan_fills_every_band_with_the_right_values(
+    regions: tuple[int, int], shares: list[list[int]], halo: int
+) -> None:
+    """Own values plus the sources' exports give exactly the band of a global vector."""
+    grid = Grid(7, 16)
+    parts = partition(grid, *regions)
+    plan = ExchangePlan.build(grid, parts, shares, halo)
+    values = np.random.default_rng(1).normal(size=(grid.n, 3))
+    for k, held in enumerate(plan.shares):
+        band = plan.bands[k]
+        nodes = np.sort(np.concatenate([parts[j].nodes for j in held]))
+        filled = np.full((band.n, 3), np.nan)
+        filled[band.local(nodes)] = values[nodes]
+        for p in plan.sources(k):
+            assert plan.share_of(p) != k and k in plan.readers[p]
+            place = plan.export_placement(k, p)
+            filled[place.positions] = values[plan.exports[p]][place.picks]
+        np.testing.assert_array_equal(filled, values[band.span])
+    for p, region in enumerate(parts):  # nothing is sent that no other band holds
+        held_elsewhere = [
+            band.contains(region.nodes)
+            for k, band in enumerate(plan.bands)
+            if k != plan.share_of(p)
+        ]
+        wanted = np.any(held_elsewhere, axis=0) if held_elsewhere else np.zeros(0, bool)
+        np.testing.assert_array_equal(plan.exports[p], region.nodes[wanted] if wanted.size else [])
 
 
-@pytest.mark.parametrize(("px", "py"), [(1, 1), (2, 2), (3, 3), (3, 1)])
-def test_halo_plan_matches_region_steps_and_gathers_the_right_entries(px: int, py: int) -> None:
-    problem, regions = small_problem(px, py)
-    plan = HaloPlan.build(problem, regions)
-    steps = [RegionStep.build(problem, r) for r in regions]
-    rng = np.random.default_rng(1)
-    prices, x = rng.normal(size=problem.horizon * problem.n), rng.normal(size=problem.n_variables)
-    sent_prices = {p: plan.price_values(p, prices[s.rows]) for p, s in enumerate(steps)}
-    sent_x = {p: plan.primal_values(p, x[s.columns]) for p, s in enumerate(steps)}
-    for j, step in enumerate(steps):
-        index = plan.regions[j]
-        for ours, theirs in (
-            (index.columns, step.columns),
-            (index.rows, step.rows),
-            (index.price_halo, step.price_halo),
-            (index.primal_halo, step.primal_halo),
-        ):
-            np.testing.assert_array_equal(ours, theirs)
-        assert j not in plan.price_sources(j)
-        got = plan.price_gather[j].fill(len(step.price_halo), {**sent_prices, j: prices[step.rows]})
-        np.testing.assert_array_equal(got, prices[step.price_halo])
-        got = plan.primal_gather[j].fill(len(step.primal_halo), {**sent_x, j: x[step.columns]})
-        np.testing.assert_array_equal(got, x[step.primal_halo])
-    if len(regions) == 1:
-        assert plan.price_export[0].size == 0
+def test_exchange_plan_refuses_shares_that_do_not_cover_the_regions() -> None:
+    grid = Grid(6, 6)
+    parts = partition(grid, 2, 2)
+    for shares in ([[0, 1], [2]], [[0, 1], [1, 2, 3]]):
+        with pytest.raises(ValueError, match="exactly once"):
+            ExchangePlan.build(grid, parts, shares, 1)
 
 
 def test_balance_is_even_and_moves_few_regions() -> None:
