@@ -344,6 +344,15 @@ def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
     assert np.isclose(result.u, p.v_min).any() and np.isclose(result.u, p.v_max).any()
 
 
+def test_a_passed_deadline_stops_the_solve_with_a_pattern_in_the_box() -> None:
+    c = case(3, v_min=0.2 * V0)
+    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(c.data)
+    assert result.iterations == 1 and not result.converged
+    assert np.all((result.u >= c.problem.v_min) & (result.u <= c.problem.v_max))
+    unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.data)
+    assert unhurried.iterations == 40
+
+
 def test_first_price_step_is_the_safe_step() -> None:
     step = PriceStep(safe_step=0.5, tolerance=1e-4)
     assert step.next_step(PartialSums(-1.0, 1.0, 1.0, 1.0), first=True) == 0.5

@@ -86,6 +86,12 @@ class ControllerConfig(_Section):
     regions: tuple[int, int] = Field((3, 3), description="DMPC partition px × py")
     tolerance: float = Field(1e-4, gt=0, lt=1, description="DMPC stop: relative price change Λ")
     max_iterations: int = Field(500, ge=1, le=100_000, description="DMPC s_max")
+    max_seconds: float | None = Field(
+        None,
+        gt=0,
+        description="DMPC layer deadline (s): past it the solve stops with the last local "
+        "minima, marked not converged; a printer does not wait for the controller",
+    )
     local_solver: Literal["closed_form", "piqp"] = "closed_form"
 
     @model_validator(mode="after")

@@ -60,7 +60,7 @@ class Distributed:
         m, c = self.model, self.model.job.controller
         self.mpc = DistributedMPC(
             m.qp, m.grid, m.regions, m.operator, m.halo, c.tolerance, c.max_iterations,
-            c.local_solver,
+            c.local_solver, max_seconds=c.max_seconds,
         )  # fmt: skip
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:

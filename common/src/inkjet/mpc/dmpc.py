@@ -295,6 +295,7 @@ class DistributedMPC:
         max_iterations: int = 500,
         solver: LocalSolver = "closed_form",
         shares: list[list[int]] | None = None,
+        max_seconds: float | None = None,
     ) -> None:
         self.qp = qp
         self.n = grid.n
@@ -306,6 +307,7 @@ class DistributedMPC:
         self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
         self.tolerance = tolerance
         self.max_iterations = max_iterations
+        self.max_seconds = max_seconds
         self.prices = np.zeros(qp.horizon * self.n)
 
     def layer_data(
@@ -355,6 +357,8 @@ class DistributedMPC:
             if iteration > 1 and price_step.converged(gamma, sums):
                 converged = True
                 break
+            if past_deadline(start, self.max_seconds):
+                break
         self.prices = stacked(prices)
         return DMPCResult(
             x=np.concatenate([stacked(errors), stacked(inputs)]),
@@ -365,6 +369,11 @@ class DistributedMPC:
             seconds=time.perf_counter() - start,
             residuals=residuals,
         )
+
+
+def past_deadline(start: float, max_seconds: float | None) -> bool:
+    """True once ``max_seconds`` have passed since ``start`` (perf_counter), if set."""
+    return max_seconds is not None and time.perf_counter() - start > max_seconds
 
 
 def share_band(grid: Grid, regions: list[Region], halo: int) -> Band:

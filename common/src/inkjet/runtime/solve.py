@@ -25,7 +25,7 @@ import numpy as np
 import zenoh
 
 from inkjet.assembly import ControlModel
-from inkjet.mpc.dmpc import ZERO_SUMS, PartialSums, PriceStep, by_node
+from inkjet.mpc.dmpc import ZERO_SUMS, PartialSums, PriceStep, by_node, past_deadline
 from inkjet.runtime.assign import balance, regions_of
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.membership import WorkerChange
@@ -151,12 +151,13 @@ class DistributedSolver:
 
     def solve(self, scan: np.ndarray, layer: int) -> LayerSolution:
         """Algorithm 1 for one layer; restarts (from the same prices) until a solve finishes."""
-        restarts = 0
+        restarts, begun = 0, None
         while True:
             try:
                 self._ensure_assignment()
                 start = time.perf_counter()  # like DMPCResult.seconds: the solve, not the setup
-                iterations, converged, residuals = self._attempt(scan, layer)
+                begun = begun or start  # the layer deadline runs from the first attempt
+                iterations, converged, residuals = self._attempt(scan, layer, begun)
                 break
             except Reassign as why:
                 restarts += 1
@@ -181,7 +182,8 @@ class DistributedSolver:
             restarts=restarts,
         )
 
-    def _attempt(self, scan: np.ndarray, layer: int) -> tuple[int, bool, list[float]]:
+    def _attempt(self, scan: np.ndarray, layer: int, begun: float) -> tuple[int, bool, list[float]]:
+        """One solve attempt; ``begun`` is when the layer's first attempt began (deadline)."""
         c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
@@ -213,7 +215,7 @@ class DistributedSolver:
             gamma = price_step.next_step(sums, first=s == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
             converged = s > 1 and bool(price_step.converged(gamma, sums))
-            stop = converged or s == c.max_iterations
+            stop = converged or s == c.max_iterations or past_deadline(begun, c.max_seconds)
             publish(
                 self.session,
                 self.keys.layer_key(Kind.STEP, self.job, layer),
