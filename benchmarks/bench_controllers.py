@@ -18,8 +18,8 @@ import time
 import numpy as np
 import scipy.sparse as sp
 from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
+from inkjet.controllers import Distributed
 from inkjet.mpc.cmpc import CentralizedMPC
-from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.problem import LayerData
 
 from common import job_at, machine_line, within_budget
@@ -73,19 +73,19 @@ def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], f
     job = job_at(size, horizon)
     library = build_library(job)
     model = build_control_model(job, library)
-    c = job.controller
-    dmpc = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
+    dmpc = Distributed(model).mpc
     plant = Plant.from_job(job, library)
     measured = plant.heights.copy()
-    seconds, iterations, costs = [], [], []
+    seconds, iterations, cost = [], [], float("nan")
     for layer in range(job.part.layers):
-        data = model.layer_data(measured, layer)
+        data = dmpc.layer_data(measured, model.references(layer), model.input_references())
         result = dmpc.solve(data)
         seconds.append(result.seconds)
         iterations.append(result.iterations)
-        costs.append(true_cost(model, result.x, data))
+        if layer == 0:
+            cost = true_cost(model, result.x, model.layer_data(measured, layer))
         measured = plant.print_layer(result.u, layer)
-    return seconds, iterations, costs[0]
+    return seconds, iterations, cost
 
 
 def show(result: tuple[float, float] | None, budget: float) -> str:

@@ -1,6 +1,7 @@
-"""Time to build the controller's model (step windows + lifted 𝒜, ℬ + MPC problem).
+"""Time to build the centralized controller's model (step windows + lifted 𝒜, ℬ).
 
-Target: ≤ 5 s for 100 × 100. Run: ``uv run python benchmarks/bench_model.py``.
+DMPC needs none of it: it applies the step model by sweeps (``bench_kernel.py``). Target:
+≤ 5 s for 100 × 100. Run: ``uv run python benchmarks/bench_model.py``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
         for _ in range(3):
             start = time.perf_counter()
             model = build_control_model(job, library)
+            model.lifted  # noqa: B018 - built on first use; this is the build timed
             times.append(time.perf_counter() - start)
         n = model.grid.n
         median = statistics.median(times)

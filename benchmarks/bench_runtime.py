@@ -1,12 +1,13 @@
 """Distributed runtime benchmark on loopback: messaging cost per DMPC iteration, and the
-per-layer solve time of a 100 × 100, N = 5 job on 4 workers next to the in-process DMPC.
+per-layer solve time of a 200 × 200, N = 5 job on 2 workers next to the in-process DMPC.
 
 The coordinator's solver and a router run in this process; the workers are spawned
-processes. Both sides solve the same layer data, so their iteration counts are equal and
-the times compare like for like::
+processes. Both sides solve the same scans, so their iteration counts are equal and the
+times compare like for like::
 
-    uv run python benchmarks/bench_runtime.py            # 4 workers, 100 × 100, N = 5
-    uv run python benchmarks/bench_runtime.py --size 60  # quicker
+    uv run python benchmarks/bench_runtime.py                        # 2 workers, 200², 4 × 4
+    uv run python benchmarks/bench_runtime.py --workers 4 --size 100 --regions 2
+    INKJET_MODE=peer uv run python benchmarks/bench_runtime.py       # workers as Zenoh peers
 """
 
 from __future__ import annotations
@@ -45,13 +46,10 @@ def job(size: int, horizon: int, regions: tuple[int, int], tolerance: float) -> 
     )
 
 
-def layers(model: ControlModel, count: int) -> list:
-    """Layer data on noisy 'scans' around the reference, the same for both solvers."""
+def scans(model: ControlModel, count: int) -> list[np.ndarray]:
+    """Noisy 'scans' around the reference, the same for both solvers."""
     rng = np.random.default_rng(0)
-    return [
-        model.layer_data(model.reference(i) + rng.normal(0, 0.003, model.grid.n), i)
-        for i in range(count)
-    ]
+    return [model.reference(i) + rng.normal(0, 0.003, model.grid.n) for i in range(count)]
 
 
 class Bench:
@@ -67,6 +65,7 @@ class Bench:
             "INKJET_CONNECT": endpoint,
             "INKJET_NAMESPACE": "bench",
             "INKJET_LOG_LEVEL": "WARNING",
+            "INKJET_MODE": os.environ.get("INKJET_MODE", "client"),
         }
         self.procs = [
             spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
@@ -100,11 +99,15 @@ class Bench:
             lambda: False,
         )
         c = config.controller
-        reference = DistributedMPC(model.problem, model.regions, c.tolerance, c.max_iterations)
+        reference = DistributedMPC(
+            model.qp, model.grid, model.regions, model.operator, model.halo, c.tolerance,
+            c.max_iterations,
+        )  # fmt: skip
         results = []
         try:
-            for layer, data in enumerate(layers(model, count)):
-                ours = solver.solve(data, layer)
+            for layer, scan in enumerate(scans(model, count)):
+                ours = solver.solve(scan, layer)
+                data = reference.layer_data(scan, model.references(layer), model.input_references())
                 theirs = reference.solve(data)
                 assert ours.iterations == theirs.iterations
                 assert np.abs(ours.u - theirs.u).max() <= 1e-9
@@ -128,18 +131,19 @@ def overhead(bench: Bench, workers: int) -> None:
     print(f"  in-process arithmetic          {theirs * 1e3:8.3f} ms")
     print(f"  overhead (difference)          {(ours - theirs) * 1e3:8.3f} ms")
     print(
-        "  per iteration: 4 price + 4 primal + 4 sums messages from the workers, 1 step "
-        "from the coordinator"
+        "  per iteration and share: price and primal exports of its regions that another "
+        "share reads, one sums message; one step from the coordinator"
     )
 
 
-def large(bench: Bench, size: int, horizon: int, count: int, workers: int) -> None:
+def large(bench: Bench, size: int, horizon: int, regions: int, count: int, workers: int) -> None:
     start = time.perf_counter()
-    config = job(size, horizon, (2, 2), 1e-4)
+    config = job(size, horizon, (regions, regions), 1e-4)
     rows = bench.run(config, count)
     print(
-        f"\n{size} × {size}, N = {horizon}, 2 × 2 regions on {workers} workers vs "
-        f"in-process DMPC (setup and {count} layers took {time.perf_counter() - start:.0f} s)"
+        f"\n{size} × {size}, N = {horizon}, {regions} × {regions} regions on {workers} workers "
+        f"vs in-process DMPC (one share of the whole grid; set-up and {count} layers took "
+        f"{time.perf_counter() - start:.0f} s)"
     )
     print(
         f"  {'layer':>5} {'iterations':>10} {'distributed s':>14} {'in-process s':>13} {'ratio':>6}"
@@ -149,23 +153,24 @@ def large(bench: Bench, size: int, horizon: int, count: int, workers: int) -> No
             f"  {layer:>5} {ours.iterations:>10} {ours.seconds:>14.3f} {theirs.seconds:>13.3f} "
             f"{ours.seconds / theirs.seconds:>6.2f}"
         )
-    ours = sum(r[0].seconds for r in rows) / len(rows)
-    theirs = sum(r[1].seconds for r in rows) / len(rows)
-    print(f"  {'mean':>5} {'':>10} {ours:>14.3f} {theirs:>13.3f} {ours / theirs:>6.2f}")
+    ours = float(np.median([r[0].seconds for r in rows]))
+    theirs = float(np.median([r[1].seconds for r in rows]))
+    print(f"  {'median':>5} {'':>10} {ours:>14.3f} {theirs:>13.3f} {ours / theirs:>6.2f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--workers", type=int, default=4)
-    parser.add_argument("--size", type=int, default=100)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--size", type=int, default=200)
+    parser.add_argument("--regions", type=int, default=4, help="regions along x and y")
     parser.add_argument("--horizon", type=int, default=5)
-    parser.add_argument("--layers", type=int, default=3)
+    parser.add_argument("--layers", type=int, default=4)
     args = parser.parse_args()
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
     bench = Bench(args.workers)
     try:
         overhead(bench, args.workers)
-        large(bench, args.size, args.horizon, args.layers, args.workers)
+        large(bench, args.size, args.horizon, args.regions, args.layers, args.workers)
     finally:
         bench.close()
 

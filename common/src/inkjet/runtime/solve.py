@@ -285,7 +285,15 @@ class DistributedSolver:
             self.epoch,
             {w: regions_of(wanted, w) for w in sorted(set(wanted.values()))},
         )
+        begun = time.perf_counter()
         self._wait(lambda: len(self.factors) == len(self.shares), "the workers to build shares")
+        log.info(
+            "job %s epoch %d: %d shares ready in %.1f s",
+            self.job,
+            self.epoch,
+            len(self.shares),
+            time.perf_counter() - begun,
+        )
 
     def _assign(self, worker: str, regions: list[int], epoch: int) -> None:
         publish(

@@ -1,0 +1,119 @@
+"""A large bed end to end on a local cluster: set-up, solve per layer, each process's memory.
+
+The job is the T-shape scaled to the bed, DMPC with N = 5 on 10 × 10 regions. The script
+starts ``inkjet cluster up`` in a scratch directory, submits the job with ``inkjet submit``,
+fetches the result with ``inkjet result``, reads each service's VmHWM from
+/proc/PID/status before ``inkjet cluster down``, and prints the figures::
+
+    uv run python benchmarks/bench_bed.py                       # 1000 × 1000 on 2 workers
+    uv run python benchmarks/bench_bed.py --cold                # with an empty compile cache
+    uv run python benchmarks/bench_bed.py --size 200 --workers 4 --regions 4
+
+Set-up is the coordinator's measure from assigning the regions to every share's ready
+message: the workers build their sweeps (and, with ``--cold``, compile the kernels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+INKJET = str(Path(sys.executable).with_name("inkjet"))
+
+
+def job(size: int, regions: int, horizon: int, layers: int, open_loop: bool) -> dict:
+    return {
+        "name": f"bed-{size}",
+        "grid": {"nx": size, "ny": size},
+        "part": {"shape": "t-shape", "layers": layers},
+        "compare_open_loop": open_loop,
+        "controller": {"kind": "dmpc", "horizon": horizon, "regions": [regions, regions]},
+    }
+
+
+def peak_rss_gb(pid: int) -> float:
+    """VmHWM of a process: its peak resident memory."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    kb = int(re.search(r"^VmHWM:\s+(\d+) kB", status, re.MULTILINE).group(1))
+    return kb / 2**20
+
+
+def run(args: argparse.Namespace, where: Path) -> dict:
+    env = dict(os.environ, INKJET_LOG_LEVEL="INFO")
+    if args.cold:  # numba compiles the sweeps again, into an empty cache
+        env["NUMBA_CACHE_DIR"] = str(where / "numba-cache")
+
+    def inkjet(*words: str, capture: bool = False) -> str:
+        done = subprocess.run(
+            [INKJET, *words], cwd=where, env=env, check=True, text=True,
+            stdout=subprocess.PIPE if capture else None,
+        )  # fmt: skip
+        return done.stdout if capture else ""
+
+    spec = where / "job.yaml"
+    spec.write_text(
+        yaml.safe_dump(job(args.size, args.regions, args.horizon, args.layers, args.open_loop))
+    )
+    inkjet("cluster", "up", "--workers", str(args.workers))
+    state = json.loads((where / ".inkjet" / "cluster.json").read_text())
+    try:
+        start = time.perf_counter()
+        job_id = inkjet("submit", str(spec), capture=True).split()[0]
+        inkjet("result", job_id, "--out", str(where / "result"))
+        wall = time.perf_counter() - start
+        memory = {name: peak_rss_gb(pid) for name, pid in state["processes"].items()}
+    finally:
+        inkjet("cluster", "down")
+    coordinator_log = (where / ".inkjet" / "logs" / "coordinator.log").read_text()
+    setups = [float(s) for s in re.findall(r"shares ready in ([\d.]+) s", coordinator_log)]
+    metrics = json.loads((where / "result" / "metrics.json").read_text())
+    return {"wall": wall, "memory": memory, "setup": setups, "metrics": metrics}
+
+
+def report(args: argparse.Namespace, figures: dict) -> None:
+    print(
+        f"{args.size} × {args.size} ({args.size**2:,} nodes), N = {args.horizon}, "
+        f"{args.regions} × {args.regions} regions, {args.workers} workers, {args.layers} layers, "
+        f"{'cold' if args.cold else 'warm'} compile cache; {os.cpu_count()} cores"
+    )
+    print(f"  end to end (submit → result files)  {figures['wall']:8.1f} s")
+    print(f"  set-up (assign → every share ready) {figures['setup'][0]:8.1f} s")
+    dmpc = figures["metrics"]["dmpc"]
+    print(f"  {'layer':>5} {'iterations':>10} {'solve s':>9} {'converged':>9}")
+    for layer in dmpc["layers"]:
+        print(
+            f"  {layer['layer']:>5} {layer['iterations']:>10} {layer['seconds']:>9.2f} "
+            f"{layer['converged']!s:>9}"
+        )
+    print(f"  median solve per layer              {dmpc['median_layer_seconds']:8.2f} s")
+    print("  peak RSS (VmHWM) per process:")
+    for name, gb in sorted(figures["memory"].items()):
+        print(f"    {name:<12} {gb:6.2f} GB")
+    print(f"    {'all':<12} {sum(figures['memory'].values()):6.2f} GB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=1000, help="nodes along x and y")
+    parser.add_argument("--workers", type=int, default=2, help="region workers to start")
+    parser.add_argument("--regions", type=int, default=10, help="regions along x and y")
+    parser.add_argument("--horizon", type=int, default=5, help="prediction horizon N")
+    parser.add_argument("--layers", type=int, default=3, help="layers to print")
+    parser.add_argument("--cold", action="store_true", help="start with an empty compile cache")
+    parser.add_argument("--open-loop", action="store_true", help="also print open loop beside DMPC")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-bed-") as where:
+        report(args, run(args, Path(where)))
+
+
+if __name__ == "__main__":
+    main()
