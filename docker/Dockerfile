@@ -35,6 +35,7 @@ ENV PATH=/opt/inkjet/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin
     PYTHONDONTWRITEBYTECODE=1 \
     MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
     OPENBLAS_NUM_THREADS=1 \
     OMP_NUM_THREADS=1 \
     HOME=/var/lib/inkjet \

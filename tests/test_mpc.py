@@ -280,7 +280,7 @@ def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
 
 def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> None:
     """Bands of a taller grid, widened by the halo, are the whole grid to rounding."""
-    grid = Grid(12, 90)
+    grid = Grid(12, 150)
     path = printing_path("raster", grid)
     flow = FlowModel(grid, path, 0.1, 1)
     problem = MPCProblem(
@@ -291,13 +291,13 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
     data = problem.layer_data(h, references, np.full((3, grid.n), V0))
     c = Case(grid, problem, data, h)
     halo = halo_rows(lambda g, band: Case(g, problem, data, h).operator(band), grid)
-    assert halo < 40
+    assert halo < 50
     parts = partition(grid, 2, 3)
     runs = [
         DistributedMPC(problem.qp, grid, parts, c.operator, halo, tolerance=1e-6, shares=shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]])
     ]
-    assert [s.band.rows for s in runs[1].shares] == [30 + halo, 30 + 2 * halo, 30 + halo]
+    assert [s.band.rows for s in runs[1].shares] == [50 + halo, 50 + 2 * halo, 50 + halo]
     one, split = (run.solve(data) for run in runs)
     assert split.iterations == one.iterations
     np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)

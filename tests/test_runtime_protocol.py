@@ -285,14 +285,14 @@ def test_exchange_plan_refuses_shares_that_do_not_cover_the_regions() -> None:
             ExchangePlan.build(grid, parts, shares, 1)
 
 
-def test_balance_is_even_and_moves_few_regions() -> None:
+def test_balance_is_even_deals_runs_and_keeps_owners() -> None:
     regions = list(range(9))
     first = balance(regions, ["a", "b", "c", "d"])
-    assert sorted(len(regions_of(first, w)) for w in "abcd") == [2, 2, 2, 3]
+    assert [regions_of(first, w) for w in "abcd"] == [[0, 1, 2], [3, 4], [5, 6], [7, 8]]
     after = balance(regions, ["a", "c", "d"], first)
-    assert all(after[r] == first[r] for r in regions if first[r] != "b")
-    assert sorted(len(regions_of(after, w)) for w in "acd") == [3, 3, 3]
+    assert [regions_of(after, w) for w in "acd"] == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
     assert balance(regions, ["a", "c", "d"], after) == after
+    assert balance(regions, ["d", "c", "a"], after) == after  # the order of the list is no input
     assert set(balance([0, 1], ["a", "b", "c"]).values()) <= {"a", "b", "c"}
     with pytest.raises(ValueError, match="without a live worker"):
         balance(regions, [])

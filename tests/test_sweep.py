@@ -108,14 +108,14 @@ def test_droplets_follow_their_centres_and_stencils() -> None:
 
 @pytest.mark.parametrize(("kind", "k"), [("raster", 0.1), ("serpentine", 0.1), ("raster", 0.25)])
 def test_a_band_with_the_halo_answers_for_its_rows(kind: str, k: float) -> None:
-    grid = Grid(37, 150)
+    grid = Grid(37, 320)
     make = sweep_on(kind, k)
     halo = halo_rows(make, grid)
-    assert 10 < halo < 60
+    assert 10 < halo < 120
     whole = make(grid, Band(grid, 0, grid.ny))
     h, u = lanes(grid, 6, 2)
     forward, (a, b) = whole.forward(h, u), whole.adjoint(h)
-    first, last = 60, 89
+    first, last = 140, 169
     for width, close in ((halo, True), (halo // 3, False)):
         band = Band.around(grid, first, last, width)
         part = make(grid, band)

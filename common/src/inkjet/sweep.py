@@ -312,8 +312,13 @@ def _band_links(band: Band, flowability: float | np.ndarray) -> tuple[np.ndarray
     )
 
 
-HALO_TOLERANCE = 1e-13
-"""What a band may miss at the rows it answers for, relative to the largest value."""
+HALO_TOLERANCE = 1e-15
+"""What a band may miss at the rows it answers for, relative to the largest value.
+
+A few units in the last place: what crosses a band's edge has then shrunk into the
+rounding noise, so a solve does not depend, beyond rounding, on how the regions are dealt
+out to workers.
+"""
 
 
 def halo_rows(
@@ -324,7 +329,7 @@ def halo_rows(
     Liquid crosses a band's edge only along the path's flow windows, and what crosses
     shrinks geometrically with every row (by about 0.35 per row at K = 0.1, 0.55 at
     K = 0.25). This measures it on a strip of the job's settings: the grid is cut in
-    two, each half swept alone with all heights and volumes 1, and the rows up to where
+    two, each half swept alone with fixed uneven inputs, and the rows up to where
     the forward and the adjoint sweep of either half differ from the whole by more than
     ``tolerance`` (relative) are the halo. ``sweep_on(grid, band)`` builds the job's
     sweep for another grid. A grid too short to show the decay gets all its rows.
@@ -333,16 +338,19 @@ def halo_rows(
     rows = probe.ny
     cut = rows // 2
     whole = sweep_on(probe, Band(probe, 0, rows))
-    ones = np.ones((probe.n, 1))
-    lanes = np.hstack([ones, 0 * ones]), np.hstack([0 * ones, ones])
-    reference = [whole.forward(*lanes), np.hstack(whole.adjoint(ones))]
+    # Fixed uneven inputs (a constant λ would hide the adjoint's errors: 𝒜's columns sum
+    # to one with or without the band's edge).
+    wave = 1.0 + 0.5 * np.cos(np.arange(probe.n) * 2.399963)[:, None]
+    zero = np.zeros_like(wave)
+    lanes = np.hstack([wave, zero]), np.hstack([zero, wave[::-1]])
+    reference = [whole.forward(*lanes), np.hstack(whole.adjoint(wave))]
     worst = np.zeros(rows)  # by distance from the cut
     for band in (Band(probe, 0, cut), Band(probe, cut, rows - cut)):
         part = sweep_on(probe, band)
         inside = band.span
         results = [
             part.forward(lanes[0][inside], lanes[1][inside]),
-            np.hstack(part.adjoint(ones[inside])),
+            np.hstack(part.adjoint(wave[inside])),
         ]
         for mine, full in zip(results, reference, strict=True):
             # each lane (𝒜 or ℬ, either way) relative to its own largest value
