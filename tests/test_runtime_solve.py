@@ -304,7 +304,7 @@ def test_a_hung_worker_is_dropped_after_its_lease(network) -> None:
 def test_a_passed_layer_deadline_stops_the_distributed_solve(network, pool) -> None:
     config = job(2, 2).model_copy(deep=True)
     config.controller.max_seconds = 1e-6
-    (ours, theirs), *_ = solve_layers(network, config, list(pool)[:2], layers=1)
+    (ours, _), *_ = solve_layers(network, config, list(pool)[:2], layers=1)
     assert ours.iterations == 1 and not ours.converged
     qp = build_control_model(config).qp
     assert np.all((ours.u >= qp.v_min) & (ours.u <= qp.v_max))
