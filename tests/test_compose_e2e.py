@@ -48,7 +48,11 @@ LOG_DIR = REPO / "build" / "logs"
 INKJET = str(Path(sys.executable).with_name("inkjet"))
 NAMESPACE = "inkjet"
 WORKERS = 3
-ATOL = 1e-6  # containers run their own BLAS build: equal to rounding, not to the last bit
+# Containers run their own BLAS build, and a worker's sweeps cover its band, which changes
+# with the assignment: equal to rounding, not to the last bit. The DMPC's Barzilai–Borwein
+# step ratios amplify rounding in the pattern to ~1e-8 relative, which moves heights by
+# ~1e-10 mm: heights and scans are held to 1e-9 mm, patterns (pL) to 1e-8 of their scale.
+ATOL = {"heights": 1e-9, "scan": 1e-9, "pattern": 1e-8 * 1000.0}
 FAULT_LAYERS = 12
 
 
@@ -407,7 +411,7 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
                         layer[what].ravel(),
                         getattr(record, what),
                         rtol=0,
-                        atol=ATOL,
+                        atol=ATOL[what],
                         err_msg=f"{name} ({iterations}): {what} differs from the in-process print",
                     )
 

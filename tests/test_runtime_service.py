@@ -104,6 +104,10 @@ def test_jobs_are_validated_again_and_refused_with_a_reason(running) -> None:
         client.call("submit", config=job(controller={"kind": "cmpc"}))
     with pytest.raises(Refused, match="no job"):
         client.call("status", job_id="nope")
+    huge = job(name="huge", grid={"nx": 2000, "ny": 2000}, controller={"horizon": 50})
+    with pytest.raises(Refused, match=r"2 workers would need about [\d.]+ GB .* limit of 6 GB"):
+        client.call("submit", config=huge)
+    assert not [j for j in client.call("jobs")[0]["jobs"] if j["name"] == "huge"]
 
 
 def coordinator_pid(state: cluster.ClusterState) -> int:

@@ -371,6 +371,18 @@ class DistributedMPC:
         )
 
 
+SHARE_BYTES_PER_NODE = 120
+SHARE_BYTES_PER_NODE_AND_STEP = 160
+"""Peak memory of a share per node of its band, fixed and per horizon step: the sweep's
+per-step arrays, the iterates kept between iterations and one iteration's temporaries.
+Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
+
+
+def share_bytes(band_nodes: int, horizon: int) -> int:
+    """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
+    return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+
+
 def past_deadline(start: float, max_seconds: float | None) -> bool:
     """True once ``max_seconds`` have passed since ``start`` (perf_counter), if set."""
     return max_seconds is not None and time.perf_counter() - start > max_seconds

@@ -14,7 +14,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
-from inkjet.config import ConfigError, parse_job
+from inkjet.assembly import build_control_model
+from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.mpc.dmpc import share_bytes
 from inkjet.runtime.assign import regions_of
 from inkjet.runtime.jobstore import TERMINAL, JobStore
 from inkjet.runtime.protocol import (
@@ -34,6 +36,16 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
+PROCESS_BASE_GB = 0.35
+"""A worker's memory before any job: interpreter, numpy, scipy, numba, Zenoh."""
+
+
+def worker_memory_gb(job: JobConfig, workers: int) -> float:
+    """Estimated peak memory of one of ``workers`` workers holding an even share of ``job``."""
+    model = build_control_model(job)
+    rows = -(-job.grid.ny // workers) + 2 * model.halo
+    band = min(rows, job.grid.ny) * job.grid.nx
+    return PROCESS_BASE_GB + share_bytes(band, job.controller.horizon) / 2**30
 
 
 def reply(
@@ -51,7 +63,12 @@ class CoordinatorApi:
     """Answers API queries from Zenoh threads; the job store does the locking."""
 
     def __init__(
-        self, session: zenoh.Session, settings: SessionSettings, store: JobStore, runner: JobRunner
+        self,
+        session: zenoh.Session,
+        settings: SessionSettings,
+        store: JobStore,
+        runner: JobRunner,
+        worker_memory_gb: float = 6.0,
     ) -> None:
         self.keys, self.limits, self.store, self.runner = (
             settings.keys,
@@ -59,6 +76,7 @@ class CoordinatorApi:
             store,
             runner,
         )
+        self.worker_memory_gb = worker_memory_gb
         self._queryable = session.declare_queryable(self.keys.coordinator_api("*"), self._on_query)
 
     def close(self) -> None:
@@ -121,6 +139,9 @@ class CoordinatorApi:
                 f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
                 "with `inkjet print`",
             )
+        too_big = self._too_big(job)
+        if too_big:
+            return reply(False, too_big)
         state = self.store.create(job)
         log.info(
             "job %s queued (%s, %d×%d, %d layers)",
@@ -132,6 +153,21 @@ class CoordinatorApi:
         )
         self.runner.wakeup.set()
         return reply(True, job_id=state.id, layers=state.layers * len(state.controllers))
+
+    def _too_big(self, job: JobConfig) -> str:
+        """Why the job would not fit the workers' memory, or "" if it fits."""
+        if job.controller.kind != "dmpc":
+            return ""
+        workers = max(1, len(self.runner.membership.live()))
+        need = worker_memory_gb(job, workers)
+        if need <= self.worker_memory_gb:
+            return ""
+        return (
+            f"job too large for this cluster: each of its {workers} workers would need about "
+            f"{need:.1f} GB for grid {job.grid.nx} × {job.grid.ny} with horizon N = "
+            f"{job.controller.horizon}, above the limit of {self.worker_memory_gb:g} GB per "
+            "worker (coordinator setting worker_memory_gb); add workers or shrink the job"
+        )
 
     def _cancel(self, job_id: str, status: str) -> Message:
         if status in TERMINAL:

@@ -48,6 +48,12 @@ class CoordinatorSettings(SessionSettings):
         gt=0,
         description="Seconds to wait for the plant-sim to print one layer before asking again",
     )
+    worker_memory_gb: float = Field(
+        6.0,
+        gt=0,
+        description="Memory each region worker may use (GB); a job whose estimate per worker "
+        "exceeds it is refused at submit",
+    )
 
 
 class JobRunner:
@@ -234,7 +240,7 @@ def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:
     try:
         store = JobStore(settings.state_dir)
         runner = JobRunner(session, settings, store)
-        api = CoordinatorApi(session, settings, store, runner)
+        api = CoordinatorApi(session, settings, store, runner, settings.worker_memory_gb)
         token = session.liveliness().declare_token(settings.keys.coordinator_alive)
         threading.Thread(target=lambda: (stop.wait(), runner.stop()), daemon=True).start()
         log.info("coordinator ready: %d jobs on disk in %s", len(store.all()), store.root)
