@@ -284,9 +284,14 @@ class Sweep:
             self.weights, self.kh, self.kv,
         )  # fmt: skip
 
-    def forward(self, heights: np.ndarray, volumes: np.ndarray) -> np.ndarray:
-        """𝒜 h + ℬ u for lanes stacked as columns: (band nodes, lanes) each."""
-        state = np.array(heights, dtype=float, order="C", ndmin=2)
+    def forward(
+        self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
+    ) -> np.ndarray:
+        """𝒜 h + ℬ u for lanes stacked as columns: (band nodes, lanes) each.
+
+        ``overwrite`` lets the sweep run in ``heights`` itself (a float64 C array).
+        """
+        state = heights if overwrite else np.array(heights, dtype=float, order="C", ndmin=2)
         volumes = np.ascontiguousarray(volumes, dtype=float)
         _sweep(state, state[:0], volumes, False, *self._args())
         return state

@@ -72,7 +72,9 @@ class LayerOperator(Protocol):
 
     band: Band
 
-    def forward(self, heights: np.ndarray, volumes: np.ndarray) -> np.ndarray: ...
+    def forward(
+        self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
+    ) -> np.ndarray: ...
 
     def adjoint(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -104,7 +106,8 @@ class Share:
         self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
         if not band.contains(self.nodes).all():
             raise ValueError("the operator's band does not cover the share's nodes")
-        self.own = band.local(self.nodes)
+        self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
+        self.where = as_slice(self.nodes)  # and of whole-grid vectors
         big_n = qp.horizon
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
@@ -142,14 +145,17 @@ class Share:
     def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6."""
         a, b = self.operator.adjoint(prices)
-        dual_e = prices[self.own].copy()
-        dual_e[:, :-1] -= a[self.own, 1:]
-        linear_u = self.c_u - b[self.own]
+        own = self.own
+        # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
+        dual_e = prices[own].copy()
+        dual_e[:, :-1] -= a[own, 1:]
+        linear_u = b[own]
+        np.subtract(self.c_u, linear_u, out=linear_u)
         if self.solver == "closed_form":
             # H_j diagonal and a box: the minimiser is the clipped stationary point.
-            e = -dual_e / (2.0 * self.error_weight)
-            u = np.clip(-linear_u / (2.0 * self.qp.weights.r), self.lower, self.upper)
-            return e, u
+            dual_e /= -2.0 * self.error_weight
+            linear_u /= -2.0 * self.qp.weights.r
+            return dual_e, np.clip(linear_u, self.lower, self.upper, out=linear_u)
         m, big_n = self.size, self.qp.horizon
         hessian = np.concatenate(
             [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
@@ -164,10 +170,13 @@ class Share:
 
     def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8."""
-        previous = np.zeros_like(errors)
+        previous = np.empty_like(errors)
+        previous[:, 0] = 0.0
         previous[:, 1:] = errors[:, :-1]
-        predicted = self.operator.forward(previous, inputs)
-        return errors[self.own] - predicted[self.own] - self.z
+        predicted = self.operator.forward(previous, inputs, overwrite=True)[self.own]
+        np.subtract(errors[self.own], predicted, out=predicted)
+        predicted -= self.z
+        return predicted
 
     def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> PartialSums:
         """The share's part of the BB step (eq. 19) and the stopping test, then remember."""
@@ -179,7 +188,7 @@ class Share:
             sums = PartialSums(
                 float(np.vdot(d_grad, d_price)), float(np.vdot(d_grad, d_grad)), grad_sq, price_sq
             )
-        self._previous = (gradient, prices)
+        self._previous = (gradient, prices.copy())  # the caller updates its prices in place
         return sums
 
     def lipschitz_factors(self) -> tuple[float, float, float]:
@@ -318,8 +327,8 @@ class DistributedMPC:
         z, c_u = np.empty((self.n, big_n)), np.empty((self.n, big_n))
         for share in self.shares:
             rows = share.band.span
-            z[share.nodes], c_u[share.nodes] = share.layer_data(
-                heights[rows], references[:, rows], u_ref[:, share.nodes]
+            z[share.where], c_u[share.where] = share.layer_data(
+                heights[rows], references[:, rows], u_ref[:, share.where]
             )
         c = np.concatenate([np.zeros(big_n * self.n), stacked(c_u)])
         u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
@@ -335,25 +344,25 @@ class DistributedMPC:
         errors, inputs = np.zeros((self.n, big_n)), np.zeros((self.n, big_n))
         price_step = PriceStep(self.safe_step, self.tolerance)
         for share in self.shares:
-            share.start_layer(z[share.nodes], c_u[share.nodes])
+            share.start_layer(z[share.where], c_u[share.where])
         residuals: list[float] = []
         converged = False
         iteration = 0
         for iteration in range(1, self.max_iterations + 1):
             for share in self.shares:
                 local = share.local_minimum(prices[share.band.span])
-                errors[share.nodes], inputs[share.nodes] = local
+                errors[share.where], inputs[share.where] = local
             gradients = [
                 share.gradient(errors[share.band.span], inputs[share.band.span])
                 for share in self.shares
             ]
             sums = ZERO_SUMS
             for share, grad in zip(self.shares, gradients, strict=True):
-                sums = sums + share.partial_sums(grad, prices[share.nodes])
+                sums = sums + share.partial_sums(grad, prices[share.where])
             gamma = price_step.next_step(sums, first=iteration == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
             for share, grad in zip(self.shares, gradients, strict=True):
-                prices[share.nodes] += gamma * grad
+                prices[share.where] += gamma * grad
             if iteration > 1 and price_step.converged(gamma, sums):
                 converged = True
                 break
@@ -381,6 +390,13 @@ Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
 def share_bytes(band_nodes: int, horizon: int) -> int:
     """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
     return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+
+
+def as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """Sorted indices as a slice when they are a contiguous run (views instead of copies)."""
+    if indices.size and indices[-1] - indices[0] + 1 == indices.size:
+        return slice(int(indices[0]), int(indices[-1]) + 1)
+    return indices
 
 
 def past_deadline(start: float, max_seconds: float | None) -> bool:
