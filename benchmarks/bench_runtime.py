@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from delay_relay import DelayRelay
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
@@ -53,16 +54,23 @@ def scans(model: ControlModel, count: int) -> list[np.ndarray]:
 
 
 class Bench:
-    def __init__(self, workers: int) -> None:
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+    def __init__(self, workers: int, latency_ms: float = 0.0) -> None:
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
         self.router = open_router(RouterSettings(listen=[endpoint]))
+        self.relay = None
+        worker_endpoint = endpoint
+        if latency_ms > 0:  # the workers' link to the router, as if they were on other hosts
+            self.relay = DelayRelay(port, latency_ms / 1000)
+            self.relay.start()
+            worker_endpoint = f"tcp/127.0.0.1:{self.relay.port}"
         self.settings = SessionSettings(connect=[endpoint], namespace="bench")
         self.session = open_session(self.settings, "bench")
         self.events: queue.Queue[Event] = queue.Queue()
         self.membership = Membership(self.session, self.settings.keys, self.events.put)
         logs = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
         env = {
-            "INKJET_CONNECT": endpoint,
+            "INKJET_CONNECT": worker_endpoint,
             "INKJET_NAMESPACE": "bench",
             "INKJET_LOG_LEVEL": "WARNING",
             "INKJET_MODE": os.environ.get("INKJET_MODE", "client"),
@@ -83,6 +91,8 @@ class Bench:
         self.membership.close()
         close(self.session, "bench")
         close(self.router, "router")
+        if self.relay is not None:
+            self.relay.stop()
 
     def run(self, config: JobConfig, count: int) -> list[tuple]:
         """(distributed, in-process) results per layer; the first layer also warms up."""
@@ -165,9 +175,17 @@ def main() -> None:
     parser.add_argument("--regions", type=int, default=4, help="regions along x and y")
     parser.add_argument("--horizon", type=int, default=5)
     parser.add_argument("--layers", type=int, default=4)
+    parser.add_argument(
+        "--latency-ms",
+        type=float,
+        default=0.0,
+        help="delay added each way on the workers' link to the router (a TCP relay)",
+    )
     args = parser.parse_args()
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
-    bench = Bench(args.workers)
+    bench = Bench(args.workers, args.latency_ms)
+    if args.latency_ms:
+        print(f"workers reach the router through a relay adding {args.latency_ms:g} ms each way")
     try:
         overhead(bench, args.workers)
         large(bench, args.size, args.horizon, args.regions, args.layers, args.workers)

@@ -81,8 +81,7 @@ class ShareSolve:
     prices: np.ndarray = field(default_factory=lambda: np.empty(0))  # λ on the own nodes
     iteration: int = 1
     phase: Phase = Phase.STARTS
-    errors: np.ndarray = field(default_factory=lambda: np.empty(0))
-    inputs: np.ndarray = field(default_factory=lambda: np.empty(0))
+    primal: np.ndarray = field(default_factory=lambda: np.empty(0))  # [e | u], (nodes, 2N)
     gradient: np.ndarray = field(default_factory=lambda: np.empty(0))
 
 
@@ -366,12 +365,12 @@ class RegionWorker:
             prices = self._gathered(held, Kind.PRICE, s, state.prices)
             if prices is None:
                 return False
-            state.errors, state.inputs = share.local_minimum(prices)
+            state.primal = np.hstack(share.local_minimum(prices))  # [e | u] on our nodes
             state.phase = Phase.PRIMAL
-            self._send_exports(held, Kind.PRIMAL, s, np.hstack([state.errors, state.inputs]))
+            self._send_exports(held, Kind.PRIMAL, s, state.primal)
             return True
         if state.phase is Phase.PRIMAL:
-            primal = self._gathered(held, Kind.PRIMAL, s, np.hstack([state.errors, state.inputs]))
+            primal = self._gathered(held, Kind.PRIMAL, s, state.primal)
             if primal is None:
                 return False
             big_n = held.model.qp.horizon
@@ -391,7 +390,8 @@ class RegionWorker:
             state.prices = state.prices + body.gamma * state.gradient  # the sums keep the old
             if body.stop:
                 state.phase = Phase.DONE
-                arrays = {"u0": state.inputs[:, 0].copy(), "prices": state.prices}
+                u0 = state.primal[:, held.model.qp.horizon].copy()
+                arrays = {"u0": u0, "prices": state.prices}
                 self._send(self._solve_message(held, Kind.FINAL, held.lead, s, arrays))
                 log.info("job %s %s: share done after %d iterations", held.job, held.solve, s)
             else:
