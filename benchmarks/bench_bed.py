@@ -8,6 +8,7 @@ fetches the result with ``inkjet result``, reads each service's VmHWM from
     uv run python benchmarks/bench_bed.py                       # 1000 × 1000 on 2 workers
     uv run python benchmarks/bench_bed.py --cold                # with an empty compile cache
     uv run python benchmarks/bench_bed.py --size 200 --workers 4 --regions 4
+    uv run python benchmarks/bench_bed.py --size 200 --regions 4 --in-process
 
 Set-up is the coordinator's measure from assigning the regions to every share's ready
 message: the workers build their sweeps (and, with ``--cold``, compile the kernels).
@@ -19,6 +20,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace, where: Path) -> dict:
     spec.write_text(
         yaml.safe_dump(job(args.size, args.regions, args.horizon, args.layers, args.open_loop))
     )
-    inkjet("cluster", "up", "--workers", str(args.workers))
+    inkjet("cluster", "up", "--workers", str(args.workers), "--worker-mode", args.mode)
     state = json.loads((where / ".inkjet" / "cluster.json").read_text())
     try:
         start = time.perf_counter()
@@ -79,14 +81,31 @@ def run(args: argparse.Namespace, where: Path) -> dict:
     return {"wall": wall, "memory": memory, "setup": setups, "metrics": metrics}
 
 
+def run_in_process(args: argparse.Namespace, where: Path) -> dict:
+    """The same job by ``inkjet print`` in one process; its peak RSS from the kernel."""
+    spec = where / "job.yaml"
+    spec.write_text(
+        yaml.safe_dump(job(args.size, args.regions, args.horizon, args.layers, args.open_loop))
+    )
+    start = time.perf_counter()
+    subprocess.run([INKJET, "print", str(spec), "--out", str(where / "result")], check=True)
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # kB → GB
+    metrics = json.loads((where / "result" / "metrics.json").read_text())
+    return {"wall": wall, "memory": {"inkjet print": peak}, "setup": [0.0], "metrics": metrics}
+
+
 def report(args: argparse.Namespace, figures: dict) -> None:
+    where = "in one process" if args.in_process else f"{args.workers} workers"
     print(
         f"{args.size} × {args.size} ({args.size**2:,} nodes), N = {args.horizon}, "
-        f"{args.regions} × {args.regions} regions, {args.workers} workers, {args.layers} layers, "
-        f"{'cold' if args.cold else 'warm'} compile cache; {os.cpu_count()} cores"
+        f"{args.regions} × {args.regions} regions, {where}, {args.layers} layers, "
+        f"{'cold' if args.cold else 'warm'} compile cache, {args.mode} mode; "
+        f"{os.cpu_count()} cores"
     )
     print(f"  end to end (submit → result files)  {figures['wall']:8.1f} s")
-    print(f"  set-up (assign → every share ready) {figures['setup'][0]:8.1f} s")
+    if not args.in_process:
+        print(f"  set-up (assign → every share ready) {figures['setup'][0]:8.1f} s")
     dmpc = figures["metrics"]["dmpc"]
     print(f"  {'layer':>5} {'iterations':>10} {'solve s':>9} {'converged':>9}")
     for layer in dmpc["layers"]:
@@ -109,6 +128,13 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=5, help="prediction horizon N")
     parser.add_argument("--layers", type=int, default=3, help="layers to print")
     parser.add_argument("--cold", action="store_true", help="start with an empty compile cache")
+    parser.add_argument(
+        "--mode",
+        choices=["client", "peer"],
+        default="client",
+        help="Zenoh mode of the workers: client (all traffic through the router) or peer "
+        "(workers exchange halos directly, the router introduces them)",
+    )
     parser.add_argument("--open-loop", action="store_true", help="also print open loop beside DMPC")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-bed-") as where:

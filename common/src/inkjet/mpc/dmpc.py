@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
+import numba
 import numpy as np
 import piqp
 import scipy.sparse as sp
@@ -180,14 +181,11 @@ class Share:
 
     def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> PartialSums:
         """The share's part of the BB step (eq. 19) and the stopping test, then remember."""
-        grad_sq, price_sq = float(np.vdot(gradient, gradient)), float(np.vdot(prices, prices))
         if self._previous is None:
+            _, _, grad_sq, price_sq = _sums(gradient, prices, gradient, prices)
             sums = PartialSums(0.0, 0.0, grad_sq, price_sq)
         else:
-            d_grad, d_price = gradient - self._previous[0], prices - self._previous[1]
-            sums = PartialSums(
-                float(np.vdot(d_grad, d_price)), float(np.vdot(d_grad, d_grad)), grad_sq, price_sq
-            )
+            sums = PartialSums(*_sums(gradient, prices, *self._previous))
         self._previous = (gradient, prices.copy())  # the caller updates its prices in place
         return sums
 
@@ -390,6 +388,21 @@ Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
 def share_bytes(band_nodes: int, horizon: int) -> int:
     """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
     return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sums(gradient, prices, previous_gradient, previous_prices):  # pragma: no cover - compiled
+    """(Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) in one pass over the four (nodes, N) arrays."""
+    dg_dlam = dg_dg = grad_sq = price_sq = 0.0
+    for i in range(gradient.shape[0]):
+        for j in range(gradient.shape[1]):
+            g, lam = gradient[i, j], prices[i, j]
+            dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
+            dg_dlam += dg * dlam
+            dg_dg += dg * dg
+            grad_sq += g * g
+            price_sq += lam * lam
+    return dg_dlam, dg_dg, grad_sq, price_sq
 
 
 def as_slice(indices: np.ndarray) -> slice | np.ndarray:

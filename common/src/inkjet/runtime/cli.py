@@ -12,6 +12,7 @@ import queue
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from enum import StrEnum
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Any
 
@@ -51,6 +52,11 @@ Timeout = Annotated[float, typer.Option(help="Seconds to wait for the coordinato
 JobId = Annotated[
     str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
 ]
+
+
+class WorkerMode(StrEnum):
+    client = "client"
+    peer = "peer"
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -131,10 +137,17 @@ def cluster_up(
     wait: Annotated[
         float, typer.Option(help="Seconds to wait for every service to report in.")
     ] = 120.0,
+    worker_mode: Annotated[
+        WorkerMode,
+        typer.Option(
+            help="Zenoh mode of the workers: client (all traffic through the router) or peer "
+            "(halos go directly between workers; the router introduces them).",
+        ),
+    ] = WorkerMode.client,
 ) -> None:
     """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1."""
     try:
-        state = cluster.up(ROOT, workers, port or None, namespace, lease_ms)
+        state = cluster.up(ROOT, workers, port or None, namespace, lease_ms, worker_mode.value)
     except (RuntimeError, ValueError) as err:
         raise fail(str(err)) from None
     console.print(

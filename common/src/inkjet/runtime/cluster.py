@@ -60,8 +60,19 @@ def _is_service(pid: int, name: str) -> bool:
         return False
 
 
-def up(root: Path, workers: int, port: int | None, namespace: str, lease_ms: int) -> ClusterState:
-    """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1."""
+def up(
+    root: Path,
+    workers: int,
+    port: int | None,
+    namespace: str,
+    lease_ms: int,
+    worker_mode: str = "client",
+) -> ClusterState:
+    """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1.
+
+    ``worker_mode`` "peer" lets the workers exchange halos directly (the router still
+    introduces them); the other services stay clients of the router.
+    """
     existing = read_state(root)
     if existing is not None and running(existing):
         raise RuntimeError(
@@ -85,7 +96,11 @@ def up(root: Path, workers: int, port: int | None, namespace: str, lease_ms: int
     names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
     processes = {}
     for name in names:
-        extra = {"INKJET_WORKER_ID": name} if name.startswith("worker-") else {}
+        extra = (
+            {"INKJET_WORKER_ID": name, "INKJET_MODE": worker_mode}
+            if name.startswith("worker-")
+            else {}
+        )
         processes[name] = spawn(
             _service(name), {**env, **extra}, logs / f"{name}.log", detach=True
         ).pid  # the others retry until the router is up
