@@ -136,9 +136,13 @@ def main() -> None:
         "(workers exchange halos directly, the router introduces them)",
     )
     parser.add_argument("--open-loop", action="store_true", help="also print open loop beside DMPC")
+    parser.add_argument(
+        "--in-process", action="store_true", help="run the job by `inkjet print`, no cluster"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-bed-") as where:
-        report(args, run(args, Path(where)))
+        runner = run_in_process if args.in_process else run
+        report(args, runner(args, Path(where)))
 
 
 if __name__ == "__main__":
