@@ -278,6 +278,20 @@ def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
         np.testing.assert_allclose(result.x, results[0].x, rtol=0, atol=1e-9)
 
 
+def test_the_split_into_shares_does_not_change_a_bit() -> None:
+    """Regions' partial sums are added in region order, whichever share computed them."""
+    c = case(3)
+    parts = partition(c.grid, 3, 2)
+    runs = [
+        DistributedMPC(c.problem.qp, c.grid, parts, c.operator, c.grid.ny, shares=shares)
+        for shares in (None, [[0, 1], [2, 3], [4, 5]], [[0], [1, 2, 3, 4], [5]])
+    ]
+    results = [run.solve(c.data) for run in runs]
+    for result in results[1:]:
+        np.testing.assert_array_equal(result.x, results[0].x)
+        np.testing.assert_array_equal(result.prices, results[0].prices)
+
+
 def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> None:
     """Bands of a taller grid, widened by the halo, are the whole grid to rounding."""
     grid = Grid(12, 150)

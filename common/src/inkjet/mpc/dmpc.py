@@ -54,15 +54,25 @@ class PartialSums:
             self.price_sq + other.price_sq,
         )
 
-    def as_array(self) -> np.ndarray:
-        return np.array([self.dg_dlam, self.dg_dg, self.grad_sq, self.price_sq])
-
     @classmethod
     def from_array(cls, values: np.ndarray) -> PartialSums:
         return cls(*(float(v) for v in values))
 
 
 ZERO_SUMS = PartialSums(0.0, 0.0, 0.0, 0.0)
+
+
+def add_by_region(by_region: np.ndarray) -> PartialSums:
+    """The global sums from each region's, added in region order.
+
+    Every region's own sums are computed the same way whichever share holds it, and this
+    order does not depend on the shares either, so γ and the stopping test are the same
+    for every assignment (to the last bit, where the regions' values are).
+    """
+    total = ZERO_SUMS
+    for row in by_region:
+        total = total + PartialSums.from_array(row)
+    return total
 
 
 class LayerOperator(Protocol):
@@ -101,6 +111,7 @@ class Share:
     ) -> None:
         if not regions:
             raise ValueError("a share holds at least one region")
+        regions = sorted(regions, key=lambda r: r.index)
         self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
         band = operator.band
         self.band = band
@@ -109,6 +120,9 @@ class Share:
             raise ValueError("the operator's band does not cover the share's nodes")
         self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
         self.where = as_slice(self.nodes)  # and of whole-grid vectors
+        # Each region's rows of the share's vectors, in node order, for its partial sums.
+        self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
+        self._region_starts = np.cumsum([0] + [r.nodes.size for r in regions])
         big_n = qp.horizon
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
@@ -179,13 +193,14 @@ class Share:
         predicted -= self.z
         return predicted
 
-    def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> PartialSums:
-        """The share's part of the BB step (eq. 19) and the stopping test, then remember."""
-        if self._previous is None:
-            _, _, grad_sq, price_sq = _sums(gradient, prices, gradient, prices)
-            sums = PartialSums(0.0, 0.0, grad_sq, price_sq)
-        else:
-            sums = PartialSums(*_sums(gradient, prices, *self._previous))
+    def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> np.ndarray:
+        """Each held region's part of the BB step (eq. 19) and the stopping test, then remember.
+
+        One row (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) per region, in region order; the first
+        iteration has no differences yet.
+        """
+        previous = self._previous or (gradient, prices)
+        sums = _region_sums(gradient, prices, *previous, self._region_rows, self._region_starts)
         self._previous = (gradient, prices.copy())  # the caller updates its prices in place
         return sums
 
@@ -305,7 +320,7 @@ class DistributedMPC:
         max_seconds: float | None = None,
     ) -> None:
         self.qp = qp
-        self.n = grid.n
+        self.n, self.regions = grid.n, len(regions)
         groups = shares or [[r.index for r in regions]]
         self.shares = [
             Share(qp, held, operator_for(share_band(grid, held, halo)), solver)
@@ -354,9 +369,11 @@ class DistributedMPC:
                 share.gradient(errors[share.band.span], inputs[share.band.span])
                 for share in self.shares
             ]
-            sums = ZERO_SUMS
+            by_region = np.empty((self.regions, 4))
             for share, grad in zip(self.shares, gradients, strict=True):
-                sums = sums + share.partial_sums(grad, prices[share.where])
+                held = [r.index for r in share.regions]
+                by_region[held] = share.partial_sums(grad, prices[share.where])
+            sums = add_by_region(by_region)
             gamma = price_step.next_step(sums, first=iteration == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
             for share, grad in zip(self.shares, gradients, strict=True):
@@ -391,18 +408,23 @@ def share_bytes(band_nodes: int, horizon: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def _sums(gradient, prices, previous_gradient, previous_prices):  # pragma: no cover - compiled
-    """(Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) in one pass over the four (nodes, N) arrays."""
-    dg_dlam = dg_dg = grad_sq = price_sq = 0.0
-    for i in range(gradient.shape[0]):
-        for j in range(gradient.shape[1]):
-            g, lam = gradient[i, j], prices[i, j]
-            dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
-            dg_dlam += dg * dlam
-            dg_dg += dg * dg
-            grad_sq += g * g
-            price_sq += lam * lam
-    return dg_dlam, dg_dg, grad_sq, price_sq
+def _region_sums(
+    gradient, prices, previous_gradient, previous_prices, rows, starts
+):  # pragma: no cover - compiled
+    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays."""
+    sums = np.zeros((starts.size - 1, 4))
+    for region in range(starts.size - 1):
+        dg_dlam = dg_dg = grad_sq = price_sq = 0.0
+        for i in rows[starts[region] : starts[region + 1]]:
+            for j in range(gradient.shape[1]):
+                g, lam = gradient[i, j], prices[i, j]
+                dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
+                dg_dlam += dg * dlam
+                dg_dg += dg * dg
+                grad_sq += g * g
+                price_sq += lam * lam
+        sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
+    return sums
 
 
 def as_slice(indices: np.ndarray) -> slice | np.ndarray:

@@ -10,7 +10,8 @@ Layout under the state directory (one directory per job, the same result layout 
                                           heights (true), scan, pattern (pL), reference,
                                           seconds, iterations, converged — one per layer,
                                           written when the layer is printed
-    jobs/<job-id>/dmpc/prices_NNN.npy     λ after layer NNN: the warm start of the next
+    jobs/<job-id>/dmpc/prices_NNN.npy     λ after the newest layer NNN (nodes × N): the warm
+                                          start of the next; not part of the result
     jobs/<job-id>/metrics.json            when done (inkjet.results.write_metrics)
     jobs/<job-id>/final_profile.png       when done
 
@@ -162,11 +163,17 @@ class JobStore:
         grid: Grid,
         prices: np.ndarray | None,
     ) -> None:
-        """Prices first: a layer file is the mark that the layer, warm start included, is done."""
+        """Prices first: a layer file is the mark that the layer, warm start included, is done.
+
+        Only the newest prices are kept (N values per node): once layer L's file is written,
+        the warm start of layer L is no longer needed for a resume.
+        """
         directory = self.directory(job_id)
         if prices is not None:
             _atomic_write(self.prices_file(job_id, record.layer), _npy(prices))
         write_layer(directory, controller, record, reference, grid)
+        if prices is not None and record.layer > 0:
+            self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)
 
     def prices_file(self, job_id: str, layer: int) -> Path:
         return self.directory(job_id) / "dmpc" / f"prices_{layer:03d}.npy"
@@ -186,13 +193,14 @@ class JobStore:
         return write_metrics(directory, runs)
 
     def files(self, job_id: str) -> dict[str, bytes]:
-        """Every file of the job's directory by relative path (what ``inkjet result`` gets)."""
+        """The job's files by relative path (what ``inkjet result`` gets): everything but
+        temporary files and the warm-start prices, which are the coordinator's own state."""
         directory = self.directory(job_id)
         with self._lock:
             return {
                 str(p.relative_to(directory)): p.read_bytes()
                 for p in sorted(directory.rglob("*"))
-                if p.is_file() and not p.name.endswith(".tmp")
+                if p.is_file() and not p.name.endswith(".tmp") and not p.name.startswith("prices_")
             }
 
 

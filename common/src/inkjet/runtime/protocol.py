@@ -42,7 +42,7 @@ class Kind(StrEnum):
     START = "start"  # coordinator → region: its scan and warm-start λ_j of a solve attempt
     PRICE = "price"  # region → neighbours: λ_j^s on the nodes other shares' bands hold
     PRIMAL = "primal"  # region → neighbours: e_j^s and u_j^s on those nodes
-    SUMS = "sums"  # share → coordinator: PartialSums of iteration s
+    SUMS = "sums"  # share → coordinator: PartialSums of its regions at iteration s
     STEP = "step"  # coordinator → shares: γ^s and whether to stop
     FINAL = "final"  # share → coordinator: u_0 on its nodes and the final λ
     REQUEST = "request"  # client → coordinator API

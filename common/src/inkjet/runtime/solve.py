@@ -1,8 +1,9 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
-Per iteration the coordinator receives four numbers per share (their
-:class:`PartialSums`), adds them in share order as :meth:`DistributedMPC.solve` does, and
-broadcasts γ^s with the stop decision — O(workers) traffic whatever the grid size. It
+Per iteration the coordinator receives four numbers per region (their
+:class:`PartialSums`, one message per share), adds them in region order as
+:meth:`DistributedMPC.solve` does, and broadcasts γ^s with the stop decision —
+O(regions) traffic whatever the grid size. It
 never builds a model: it assigns regions to live workers (a worker's regions are its
 share), sends each region its scan and warm-start prices, and keeps the prices from layer
 to layer.
@@ -25,7 +26,7 @@ import numpy as np
 import zenoh
 
 from inkjet.assembly import ControlModel
-from inkjet.mpc.dmpc import ZERO_SUMS, PartialSums, PriceStep, by_node, past_deadline
+from inkjet.mpc.dmpc import PriceStep, add_by_region, by_node, past_deadline
 from inkjet.runtime.assign import balance, regions_of
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.membership import WorkerChange
@@ -209,9 +210,10 @@ class DistributedSolver:
         residuals: list[float] = []
         for s in range(1, c.max_iterations + 1):
             self._wait(lambda s=s: self._all_here(Kind.SUMS, s), f"the sums of iteration {s}")
-            sums = ZERO_SUMS
-            for j in leads:
-                sums = sums + PartialSums.from_array(self._here(Kind.SUMS, j, s).arrays["sums"])
+            by_region = np.empty((len(self.model.regions), 4))
+            for share in self.shares:
+                by_region[share] = self._here(Kind.SUMS, share[0], s).arrays["sums"]
+            sums = add_by_region(by_region)
             gamma = price_step.next_step(sums, first=s == 1)
             residuals.append(float(np.sqrt(sums.grad_sq)))
             converged = s > 1 and bool(price_step.converged(gamma, sums))
@@ -370,7 +372,8 @@ class DistributedSolver:
         if self.assignment.get(j) != message.sender:
             return f"sender {message.sender} does not hold region {j}"
         if message.kind is Kind.SUMS:
-            shapes = {"sums": (4,)}
+            share = next(s for s in self.shares if s[0] == j)
+            shapes = {"sums": (len(share), 4)}
         elif message.kind is Kind.FINAL:
             m = self._share_nodes(j).size
             shapes = {"u0": (m,), "prices": (m, self.model.qp.horizon)}

@@ -377,9 +377,7 @@ class RegionWorker:
             state.gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])
             sums = share.partial_sums(state.gradient, state.prices)
             state.phase = Phase.STEP
-            self._send(
-                self._solve_message(held, Kind.SUMS, held.lead, s, {"sums": sums.as_array()})
-            )
+            self._send(self._solve_message(held, Kind.SUMS, held.lead, s, {"sums": sums}))
             return True
         if state.phase is Phase.STEP:
             step = held.inbox.get(Kind.STEP, -1, s)
