@@ -2,7 +2,7 @@
 UV ?= $(shell command -v uv 2>/dev/null || echo "$(HOME)/.local/bin/uv")
 PYTHON_VERSION ?= 3.11
 
-.PHONY: setup run print test bench reproduce-quick lint format clean
+.PHONY: setup run print test bench bed reproduce-quick lint format clean
 
 setup:
 	@command -v uv >/dev/null 2>&1 || test -x "$(UV)" || python3 -m pip install --quiet --user uv
@@ -23,8 +23,13 @@ test: setup
 	$(UV) run pytest -q
 
 bench: setup
+	$(UV) run python benchmarks/bench_kernel.py
+	$(UV) run python benchmarks/bench_runtime.py
 	$(UV) run python benchmarks/bench_model.py
 	$(UV) run python benchmarks/bench_controllers.py
+
+bed: setup  ## a 1000 × 1000 bed (T-shape, N = 5, 10 × 10 regions) end to end on a local cluster of 2 workers
+	$(UV) run python benchmarks/bench_bed.py --size 1000 --workers 2 --mode peer
 
 reproduce-quick: setup
 	$(UV) run inkjet reproduce --quick --out results/reproduction-quick

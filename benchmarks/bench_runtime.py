@@ -168,6 +168,8 @@ def large(bench: Bench, size: int, horizon: int, regions: int, count: int, worke
     theirs = float(np.median([r[1].seconds for r in rows]))
     print(f"  {'median':>5} {'':>10} {ours:>14.3f} {theirs:>13.3f} {ours / theirs:>6.2f}")
     print(f"  largest |Δu| between the two sides: {bench.worst:.1e} pL")
+    per_iteration = [r[0].seconds / r[0].iterations for r in rows]
+    print(f"  distributed, median per iteration: {np.median(per_iteration) * 1e3:.1f} ms")
 
 
 def main() -> None:
