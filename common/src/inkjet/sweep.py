@@ -296,9 +296,12 @@ class Sweep:
         _sweep(state, state[:0], volumes, False, *self._args())
         return state
 
-    def adjoint(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns."""
-        state = np.array(prices, dtype=float, order="C", ndmin=2)
+    def adjoint(self, prices: np.ndarray, overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns.
+
+        ``overwrite`` lets the sweep run in ``prices`` itself (a float64 C array).
+        """
+        state = prices if overwrite else np.array(prices, dtype=float, order="C", ndmin=2)
         out = np.zeros_like(state)
         _sweep(state, out, state[:0], True, *self._args())
         return state, out

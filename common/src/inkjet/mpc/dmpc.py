@@ -87,7 +87,9 @@ class LayerOperator(Protocol):
         self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
     ) -> np.ndarray: ...
 
-    def adjoint(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+    def adjoint(
+        self, prices: np.ndarray, overwrite: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 class Share:
@@ -157,12 +159,17 @@ class Share:
         self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
         self._previous = None
 
-    def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6."""
-        a, b = self.operator.adjoint(prices)
+    def local_minimum(
+        self, prices: np.ndarray, scratch: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
+
+        ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
+        """
         own = self.own
         # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
         dual_e = prices[own].copy()
+        a, b = self.operator.adjoint(prices, overwrite=scratch)
         dual_e[:, :-1] -= a[own, 1:]
         linear_u = b[own]
         np.subtract(self.c_u, linear_u, out=linear_u)

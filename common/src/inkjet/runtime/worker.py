@@ -99,6 +99,7 @@ class HeldJob:
     share: Share | None = None
     subscribers: list = field(default_factory=list)
     subscribed: list[str] = field(default_factory=list)  # their keys
+    buffers: dict[Kind, np.ndarray] = field(default_factory=dict)  # band values, reused
     solve: SolveId | None = None
     state: ShareSolve | None = None
     inbox: Inbox = field(init=False)
@@ -365,7 +366,7 @@ class RegionWorker:
             prices = self._gathered(held, Kind.PRICE, s, state.prices)
             if prices is None:
                 return False
-            state.primal = np.hstack(share.local_minimum(prices))  # [e | u] on our nodes
+            state.primal = np.hstack(share.local_minimum(prices, scratch=True))  # [e | u]
             state.phase = Phase.PRIMAL
             self._send_exports(held, Kind.PRIMAL, s, state.primal)
             return True
@@ -385,7 +386,7 @@ class RegionWorker:
                 return False
             body = step.body
             assert isinstance(body, StepBody)
-            state.prices = state.prices + body.gamma * state.gradient  # the sums keep the old
+            state.prices += body.gamma * state.gradient  # the sums keep a copy of the old
             if body.stop:
                 state.phase = Phase.DONE
                 u0 = state.primal[:, held.model.qp.horizon].copy()
@@ -406,8 +407,10 @@ class RegionWorker:
         messages = [held.inbox.get(kind, p, s) for p in sources]
         if any(m is None for m in messages):
             return None
-        band = np.zeros((share.band.n, own.shape[1]))
-        band[share.own] = own
+        band = held.buffers.get(kind)
+        if band is None or band.shape != (share.band.n, own.shape[1]):
+            band = held.buffers[kind] = np.zeros((share.band.n, own.shape[1]))
+        band[share.own] = own  # with the sources below, every node of the band is written
         for p, message in zip(sources, messages, strict=True):
             assert message is not None
             place = plan.export_placement(held.index, p)
