@@ -9,6 +9,7 @@ client's check is a convenience, this one is the rule.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -91,7 +92,10 @@ class CoordinatorApi:
                 raise ProtocolError(f"{request.kind} is not a request")
             if key != self.keys.coordinator_api(body.action):
                 raise ProtocolError(f"action {body.action!r} asked on {key}")
-            answer = self.handle(body)
+            answers = self.handle(body)
+            for answer in answers:  # one reply, or one per file of a result
+                query.reply(key, encode(answer))
+            return
         except ProtocolError as err:
             log.warning("refused a request on %s: %s", key, err)
             answer = reply(False, f"malformed request: {err}")
@@ -100,7 +104,22 @@ class CoordinatorApi:
             answer = reply(False, f"coordinator error: {err}")
         query.reply(key, encode(answer))
 
-    def handle(self, body: RequestBody) -> Message:
+    def handle(self, body: RequestBody) -> Iterator[Message]:
+        """The replies to one request: one, except for ``result``, which sends one per file
+        so no reply holds the whole job (a 1000 × 1000 job's layers are ~100 MB)."""
+        if body.action == "result" and body.job_id is not None:
+            state = self.store.get(body.job_id)
+            if state is not None:
+                paths = self.store.result_files(state.id)
+                if not paths:
+                    yield reply(True, status=state.status, files=0)
+                for path in paths:
+                    content = np.frombuffer(self.store.read(state.id, path), dtype=np.uint8)
+                    yield reply(True, arrays={path: content}, status=state.status, files=len(paths))
+                return
+        yield self._answer(body)
+
+    def _answer(self, body: RequestBody) -> Message:
         if body.action == "submit":
             return self._submit(body.config)
         if body.action == "jobs":
@@ -119,12 +138,6 @@ class CoordinatorApi:
         if body.action == "status":
             done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
             return reply(True, job=state.model_dump(), layers_done=done)
-        if body.action == "result":
-            files = {
-                path: np.frombuffer(data, dtype=np.uint8)
-                for path, data in self.store.files(state.id).items()
-            }
-            return reply(True, arrays=files, status=state.status)
         return self._cancel(state.id, state.status)
 
     def _submit(self, config: dict | None) -> Message:

@@ -31,7 +31,7 @@ class Refused(RuntimeError):
 
 
 class Client:
-    """Blocking API calls: one query, one reply."""
+    """Blocking API calls: one query, its replies (one, or one per file of a result)."""
 
     def __init__(
         self,
@@ -56,7 +56,15 @@ class Client:
             body=RequestBody(action=action, job_id=job_id, config=config),
         )
         key = self.keys.coordinator_api(action)
-        for reply in self.session.get(key, payload=encode(request), timeout=self.timeout):
+        data: dict[str, Any] | None = None
+        arrays: dict[str, np.ndarray] = {}
+        replies = self.session.get(
+            key,
+            payload=encode(request),
+            timeout=self.timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,  # keep every reply of a result
+        )
+        for reply in replies:
             if reply.ok is None:
                 continue
             try:
@@ -68,5 +76,13 @@ class Client:
                 raise NoCoordinator(f"a {answer.kind} message answered on {key}")
             if not body.ok:
                 raise Refused(body.reason)
-            return body.data, answer.arrays
-        raise NoCoordinator(f"no coordinator answered on {key} within {self.timeout:g} s")
+            data = body.data if data is None else data
+            arrays.update(answer.arrays)  # a result comes as one reply per file
+        if data is None:
+            raise NoCoordinator(f"no coordinator answered on {key} within {self.timeout:g} s")
+        if "files" in data and len(arrays) != data["files"]:
+            raise NoCoordinator(
+                f"{len(arrays)} of the {data['files']} files of the result arrived within "
+                f"{self.timeout:g} s"
+            )
+        return data, arrays

@@ -192,16 +192,21 @@ class JobStore:
         final_profile_figure(runs, grid, directory / "final_profile.png")
         return write_metrics(directory, runs)
 
-    def files(self, job_id: str) -> dict[str, bytes]:
+    def result_files(self, job_id: str) -> list[str]:
         """The job's files by relative path (what ``inkjet result`` gets): everything but
         temporary files and the warm-start prices, which are the coordinator's own state."""
         directory = self.directory(job_id)
         with self._lock:
-            return {
-                str(p.relative_to(directory)): p.read_bytes()
+            return [
+                str(p.relative_to(directory))
                 for p in sorted(directory.rglob("*"))
                 if p.is_file() and not p.name.endswith(".tmp") and not p.name.startswith("prices_")
-            }
+            ]
+
+    def read(self, job_id: str, path: str) -> bytes:
+        """One of :meth:`result_files`."""
+        with self._lock:
+            return (self.directory(job_id) / path).read_bytes()
 
 
 def _npy(array: np.ndarray) -> bytes:
