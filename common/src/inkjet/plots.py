@@ -16,6 +16,8 @@ from inkjet.closed_loop import PrintRun
 from inkjet.grid import Grid
 
 LABELS = {"ol": "open loop", "cmpc": "CMPC", "dmpc": "DMPC"}
+MAP_PIXELS = 400
+"""Largest number of nodes shown along a height map's side."""
 
 
 def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -> None:
@@ -27,9 +29,13 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     grid_spec = fig.add_gridspec(2, len(finals) + 1, height_ratios=[1.3, 1])
     extent = (0, grid.nx * grid.pitch, grid.ny * grid.pitch, 0)
     panels = {"reference": reference, **finals}
+    # A panel is a few hundred pixels wide: larger maps are shown every step-th node
+    # (a 1000 × 1000 map would otherwise cost matplotlib hundreds of MB to resample).
+    step = max(1, -(-max(grid.nx, grid.ny) // MAP_PIXELS))
     for column, (name, heights) in enumerate(panels.items()):
         ax = fig.add_subplot(grid_spec[0, column])
-        image = ax.imshow(heights * 1e3, vmin=0, vmax=top, extent=extent, cmap="viridis")
+        shown = heights[::step, ::step] * 1e3
+        image = ax.imshow(shown, vmin=0, vmax=top, extent=extent, cmap="viridis")
         title = LABELS.get(name, name)
         if name in runs:
             title += f"\n‖e‖₂ = {runs[name].tracking_error():.3f} mm"

@@ -22,7 +22,6 @@ prices, so the resumed print is the one the uninterrupted print would have been.
 
 from __future__ import annotations
 
-import io
 import itertools
 import os
 import threading
@@ -170,7 +169,7 @@ class JobStore:
         """
         directory = self.directory(job_id)
         if prices is not None:
-            _atomic_write(self.prices_file(job_id, record.layer), _npy(prices))
+            _atomic_save(self.prices_file(job_id, record.layer), prices)
         write_layer(directory, controller, record, reference, grid)
         if prices is not None and record.layer > 0:
             self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)
@@ -209,7 +208,12 @@ class JobStore:
             return (self.directory(job_id) / path).read_bytes()
 
 
-def _npy(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, array)
-    return buffer.getvalue()
+def _atomic_save(path: Path, array: np.ndarray) -> None:
+    """:func:`_atomic_write` of an .npy file, written straight from the array (no copy)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "wb") as f:
+        np.save(f, array)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)

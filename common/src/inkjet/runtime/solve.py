@@ -175,7 +175,7 @@ class DistributedSolver:
         self.prices = prices
         return LayerSolution(
             u=u,
-            prices=prices.copy(),
+            prices=prices,  # the warm start, read-only from here on
             iterations=iterations,
             converged=converged,
             seconds=time.perf_counter() - start,
@@ -249,7 +249,8 @@ class DistributedSolver:
     def _collect_final(self, s: int) -> tuple[np.ndarray, np.ndarray]:
         """u = clip(u_0 · v_nominal), exactly as DMPCResult.u; λ for the next warm start."""
         qp = self.model.qp
-        u0, prices = np.empty(self.model.grid.n), self.prices.copy()
+        # Every share answers for its nodes, and the shares cover the grid: no copy needed.
+        u0, prices = np.empty(self.model.grid.n), np.empty_like(self.prices)
         for lead in self.leads:
             final = self._here(Kind.FINAL, lead, s)
             nodes = self._share_nodes(lead)
