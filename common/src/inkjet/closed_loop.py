@@ -7,7 +7,7 @@ loop and MPC meet exactly the same droplets, placement errors and scanner noise.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,6 +27,15 @@ class LayerRecord:
     seconds: float
     iterations: int
     converged: bool
+
+    def without_maps(self) -> LayerRecord:
+        """The record without its maps, for a layer whose maps are on disk already.
+
+        A run's metrics and plot read the maps of its last layer only; keeping the earlier
+        ones' would grow with layers × nodes.
+        """
+        empty = np.empty(0)
+        return replace(self, pattern=empty, heights=empty, scan=empty)
 
 
 @dataclass

@@ -151,6 +151,7 @@ class JobRunner:
         records = [self.store.load_layer(state.id, controller, i) for i in range(done)]
         heights = records[-1].heights if records else np.zeros(n)
         measured = records[-1].scan if records else heights.copy()
+        records = [r.without_maps() for r in records[:-1]] + records[-1:]
         self.solver = None
         if controller == "dmpc":
             prices = self.store.load_prices(state.id, done - 1) if done else None
@@ -187,6 +188,8 @@ class JobRunner:
                     model.grid,
                     self.solver.prices if self.solver else None,
                 )
+                if records:  # its maps are on disk: keep the newest layer's only
+                    records[-1] = records[-1].without_maps()
                 records.append(record)
                 self._progress(
                     state,
