@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
+from bench_kernel import closed_loop
+from inkjet.assembly import ControlModel, build_control_model, build_library
 from inkjet.controllers import Distributed
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.problem import LayerData
@@ -70,22 +71,11 @@ def true_cost(model: ControlModel, x: np.ndarray, data: LayerData) -> float:
 
 def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], float]:
     """Per-layer seconds and iterations over the job, and the cost DMPC reaches on layer 0."""
-    job = job_at(size, horizon)
-    library = build_library(job)
-    model = build_control_model(job, library)
+    seconds, iterations = closed_loop(size, horizon, job_at(size, horizon).part.layers)
+    model, measured = first_layer(size, horizon)
     dmpc = Distributed(model).mpc
-    plant = Plant.from_job(job, library)
-    measured = plant.heights.copy()
-    seconds, iterations, cost = [], [], float("nan")
-    for layer in range(job.part.layers):
-        data = dmpc.layer_data(measured, model.references(layer), model.input_references())
-        result = dmpc.solve(data)
-        seconds.append(result.seconds)
-        iterations.append(result.iterations)
-        if layer == 0:
-            cost = true_cost(model, result.x, model.layer_data(measured, layer))
-        measured = plant.print_layer(result.u, layer)
-    return seconds, iterations, cost
+    data = dmpc.layer_data(measured, model.references(0), model.input_references())
+    return seconds, iterations, true_cost(model, dmpc.solve(data).x, model.layer_data(measured, 0))
 
 
 def show(result: tuple[float, float] | None, budget: float) -> str:
