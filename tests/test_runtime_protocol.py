@@ -262,11 +262,14 @@ def test_exchange_plan_fills_every_band_with_the_right_values(
         nodes = np.sort(np.concatenate([parts[j].nodes for j in held]))
         filled = np.full((band.n, 3), np.nan)
         filled[band.local(nodes)] = values[nodes]
-        for p in plan.sources(k):
+        view = plan.view(k, nodes)
+        for p in view.sources:
             assert plan.share_of(p) != k and k in plan.readers[p]
-            place = plan.export_placement(k, p)
+            place = view.imports[p]
             filled[place.positions] = values[plan.exports[p]][place.picks]
         np.testing.assert_array_equal(filled, values[band.span])
+        for j, rows in view.exports.items():  # what the share sends from its own vectors
+            np.testing.assert_array_equal(values[nodes][rows], values[plan.exports[j]])
     for p, region in enumerate(parts):  # nothing is sent that no other band holds
         held_elsewhere = [
             band.contains(region.nodes)

@@ -83,10 +83,24 @@ class ExchangePlan:
         """Regions of other shares its band reaches: their starts and exports it reads."""
         return [p for p, r in enumerate(self.readers) if share in r]
 
-    def export_placement(self, share: int, region: int) -> Placement:
-        """Where a source region's exported values land in the share's band."""
-        return Placement.of(self.bands[share], self.exports[region])
+    def view(self, share: int, nodes: np.ndarray) -> ShareExchange:
+        """Share ``share``'s part of the plan, whose own nodes are ``nodes`` (sorted)."""
+        band, sources = self.bands[share], self.sources(share)
+        held = self.shares[share]
+        return ShareExchange(
+            sources=sources,
+            starts={j: Placement.of(band, self.regions[j].nodes) for j in held + sources},
+            imports={p: Placement.of(band, self.exports[p]) for p in sources},
+            exports={j: np.searchsorted(nodes, self.exports[j]) for j in held if self.readers[j]},
+        )
 
-    def region_placement(self, share: int, region: int) -> Placement:
-        """Where values over a region's whole node set land in the share's band."""
-        return Placement.of(self.bands[share], self.regions[region].nodes)
+
+@dataclass(frozen=True)
+class ShareExchange:
+    """What one share sends and receives, worked out once per assignment so that an
+    iteration only copies values."""
+
+    sources: list[int]  # regions of other shares its band reaches
+    starts: dict[int, Placement]  # own and source regions: where their start values land
+    imports: dict[int, Placement]  # source regions: where their exports land in the band
+    exports: dict[int, np.ndarray]  # own regions others read: their exports' rows in ours

@@ -33,7 +33,7 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
 from inkjet.mpc.dmpc import Share
-from inkjet.runtime.halo import ExchangePlan
+from inkjet.runtime.halo import ExchangePlan, ShareExchange
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -97,6 +97,7 @@ class HeldJob:
     plan: ExchangePlan | None = None
     index: int = -1  # of our share in plan.shares
     share: Share | None = None
+    exchange: ShareExchange | None = None  # our part of the plan
     subscribers: list = field(default_factory=list)
     subscribed: list[str] = field(default_factory=list)  # their keys
     buffers: dict[Kind, np.ndarray] = field(default_factory=dict)  # band values, reused
@@ -255,6 +256,8 @@ class RegionWorker:
                 model.qp, regions, model.operator(band), held.config.controller.local_solver
             )
         held.plan, held.index = plan, index
+        assert held.share is not None
+        held.exchange = plan.view(index, held.share.nodes)
         held.solve, held.state = None, None
         self._subscribe(held)
         assert held.share is not None
@@ -273,7 +276,8 @@ class RegionWorker:
         """Listen to the steps and to the starts and exports of every region the band reaches."""
         assert held.plan is not None
         mine = held.plan.shares[held.index]
-        sources = held.plan.sources(held.index)
+        assert held.exchange is not None
+        sources = held.exchange.sources
         keys = [self.keys.layer_key(Kind.STEP, held.job)]
         keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine + sources)]
         for kind in (Kind.PRICE, Kind.PRIMAL):
@@ -295,10 +299,9 @@ class RegionWorker:
 
     def _on_start(self, held: HeldJob, message: Message) -> None:
         body = message.body
-        assert isinstance(body, StartBody) and held.plan is not None
+        assert isinstance(body, StartBody) and held.exchange is not None
         j, solve = message.region, SolveId.of(message)
-        wanted = set(held.plan.shares[held.index]) | set(held.plan.sources(held.index))
-        if j not in wanted or body.epoch != held.epoch:
+        if j not in held.exchange.starts or body.epoch != held.epoch:
             log.warning(
                 "dropped %s: region %d epoch %d is not read here (epoch %d)",
                 message.describe(),
@@ -325,16 +328,14 @@ class RegionWorker:
 
     def _begin(self, held: HeldJob, state: ShareSolve) -> bool:
         """With every start here: this layer's z and c, then the first price exports."""
-        plan, share = held.plan, held.share
-        assert plan is not None and share is not None and held.solve is not None
-        needed = plan.shares[held.index] + plan.sources(held.index)
-        if any(j not in state.starts for j in needed):
+        exchange, share = held.exchange, held.share
+        assert exchange is not None and share is not None and held.solve is not None
+        if any(j not in state.starts for j in exchange.starts):
             return False
         band, model = share.band, held.model
         big_n = model.qp.horizon
         scan, prices = np.zeros(band.n), np.zeros((band.n, big_n))
-        for j in needed:
-            place = plan.region_placement(held.index, j)
+        for j, place in exchange.starts.items():
             start = state.starts[j]
             scan[place.positions] = start.arrays["scan"][place.picks]
             prices[place.positions] = start.arrays["prices"][place.picks]
@@ -401,9 +402,9 @@ class RegionWorker:
 
     def _gathered(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> np.ndarray | None:
         """The band's values of iteration s: ``own`` on our nodes, the exports of the rest."""
-        plan, share = held.plan, held.share
-        assert plan is not None and share is not None
-        sources = plan.sources(held.index)
+        exchange, share = held.exchange, held.share
+        assert exchange is not None and share is not None
+        sources = exchange.sources
         messages = [held.inbox.get(kind, p, s) for p in sources]
         if any(m is None for m in messages):
             return None
@@ -413,18 +414,15 @@ class RegionWorker:
         band[share.own] = own  # with the sources below, every node of the band is written
         for p, message in zip(sources, messages, strict=True):
             assert message is not None
-            place = plan.export_placement(held.index, p)
+            place = exchange.imports[p]
             band[place.positions] = message.arrays["values"][place.picks]
         return band
 
     def _send_exports(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> None:
         """Publish each held region's exports that another share reads."""
-        plan, share = held.plan, held.share
-        assert plan is not None and share is not None
-        for region in plan.shares[held.index]:
-            if plan.readers[region]:
-                values = own[np.searchsorted(share.nodes, plan.exports[region])]
-                self._send(self._solve_message(held, kind, region, s, {"values": values}))
+        assert held.exchange is not None
+        for region, rows in held.exchange.exports.items():
+            self._send(self._solve_message(held, kind, region, s, {"values": own[rows]}))
 
     def _solve_message(
         self, held: HeldJob, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]
