@@ -74,8 +74,8 @@ def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], f
     seconds, iterations = closed_loop(size, horizon, job_at(size, horizon).part.layers)
     model, measured = first_layer(size, horizon)
     dmpc = Distributed(model).mpc
-    data = dmpc.layer_data(measured, model.references(0), model.input_references())
-    return seconds, iterations, true_cost(model, dmpc.solve(data).x, model.layer_data(measured, 0))
+    x = dmpc.solve(measured, model.references(0), model.input_references()).x
+    return seconds, iterations, true_cost(model, x, model.layer_data(measured, 0))
 
 
 def show(result: tuple[float, float] | None, budget: float) -> str:

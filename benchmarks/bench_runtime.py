@@ -23,7 +23,7 @@ import numpy as np
 from delay_relay import DelayRelay
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.driver import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.membership import Membership
 from inkjet.runtime.router import RouterSettings, open_router
@@ -118,8 +118,7 @@ class Bench:
         try:
             for layer, scan in enumerate(scans(model, count)):
                 ours = solver.solve(scan, layer)
-                data = reference.layer_data(scan, model.references(layer), model.input_references())
-                theirs = reference.solve(data)
+                theirs = reference.solve(scan, model.references(layer), model.input_references())
                 assert ours.iterations == theirs.iterations
                 self.worst = max(self.worst, float(np.abs(ours.u - theirs.u).max()))
                 results.append((ours, theirs))

@@ -12,7 +12,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
@@ -25,7 +25,8 @@ from inkjet.grid import Grid
 from inkjet.model import FlowModel, lift
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC, CMPCResult
-from inkjet.mpc.dmpc import DistributedMPC, PartialSums, PriceStep, Share, by_node
+from inkjet.mpc.dmpc import PartialSums, PriceStep, Share, by_node
+from inkjet.mpc.driver import DistributedMPC
 from inkjet.mpc.problem import LayerData, MPCProblem, Weights
 from inkjet.path import printing_path
 from inkjet.regions import partition
@@ -44,6 +45,13 @@ class Case:
     problem: MPCProblem
     data: LayerData
     h: np.ndarray
+    references: np.ndarray
+    u_ref: np.ndarray
+
+    @property
+    def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a DMPC solve takes: the scan, r_0 … r_N and ū (the data's source)."""
+        return self.h, self.references, self.u_ref
 
     def operator(self, band: Band) -> Sweep:
         """The sweeps of the same model, in the QP's units."""
@@ -80,8 +88,8 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
     h[(ix < 3) & (iy < 3)] -= 2.5 * LAYER
     h[(ix >= nx - 2) & (iy >= ny - 2)] += 2.0 * LAYER
     references = LAYER * (layer + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
-    data = problem.layer_data(h, references, np.full((horizon, grid.n), V0))
-    return Case(grid, problem, data, h)
+    u_ref = np.full((horizon, grid.n), V0)
+    return Case(grid, problem, problem.layer_data(h, references, u_ref), h, references, u_ref)
 
 
 @cache
@@ -237,7 +245,7 @@ def test_cmpc_matches_osqp() -> None:
 def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> None:
     c = case(horizon)
     p = c.problem
-    result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(c.data)
+    result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(*c.inputs)
     assert result.converged
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
@@ -270,7 +278,7 @@ def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
     """Splitting into shares only distributes Algorithm 1; the iterates stay the same."""
     c = case(3)
     results = [
-        c.dmpc(regions, split, tolerance=1e-6).solve(c.data)
+        c.dmpc(regions, split, tolerance=1e-6).solve(*c.inputs)
         for regions, split in [((1, 1), False), ((2, 2), True), ((3, 2), True), ((NX, NY), True)]
     ]
     for result in results[1:]:
@@ -286,7 +294,7 @@ def test_the_split_into_shares_does_not_change_a_bit() -> None:
         DistributedMPC(c.problem.qp, c.grid, parts, c.operator, c.grid.ny, shares=shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]], [[0], [1, 2, 3, 4], [5]])
     ]
-    results = [run.solve(c.data) for run in runs]
+    results = [run.solve(*c.inputs) for run in runs]
     for result in results[1:]:
         np.testing.assert_array_equal(result.x, results[0].x)
         np.testing.assert_array_equal(result.prices, results[0].prices)
@@ -302,9 +310,9 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
     )
     h = LAYER * (2 + 0.3 * np.random.default_rng(2).standard_normal(grid.n))
     references = LAYER * (2 + np.arange(4))[:, None] * np.ones((1, grid.n))
-    data = problem.layer_data(h, references, np.full((3, grid.n), V0))
-    c = Case(grid, problem, data, h)
-    halo = halo_rows(lambda g, band: Case(g, problem, data, h).operator(band), grid)
+    u_ref = np.full((3, grid.n), V0)
+    c = Case(grid, problem, problem.layer_data(h, references, u_ref), h, references, u_ref)
+    halo = halo_rows(lambda g, band: replace(c, grid=g).operator(band), grid)
     assert halo < 50
     parts = partition(grid, 2, 3)
     runs = [
@@ -312,7 +320,7 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
         for shares in (None, [[0, 1], [2, 3], [4, 5]])
     ]
     assert [s.band.rows for s in runs[1].shares] == [50 + halo, 50 + 2 * halo, 50 + halo]
-    one, split = (run.solve(data) for run in runs)
+    one, split = (run.solve(*c.inputs) for run in runs)
     assert split.iterations == one.iterations
     np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
 
@@ -349,10 +357,10 @@ def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
     p = c.problem
     dmpc = c.dmpc((2, 2), max_iterations=2, solver=solver)
     rng = np.random.default_rng(5)
-    for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.size)):
+    for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.shape)):
         if prices is not None:
             dmpc.prices = prices  # a bad warm start drives the local minima into the bounds
-        result = dmpc.solve(c.data)
+        result = dmpc.solve(*c.inputs)
         assert result.iterations == 2 and not result.converged
         assert np.all((result.u >= p.v_min) & (result.u <= p.v_max))
     assert np.isclose(result.u, p.v_min).any() and np.isclose(result.u, p.v_max).any()
@@ -360,10 +368,10 @@ def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
 
 def test_a_passed_deadline_stops_the_solve_with_a_pattern_in_the_box() -> None:
     c = case(3, v_min=0.2 * V0)
-    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(c.data)
+    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(*c.inputs)
     assert result.iterations == 1 and not result.converged
     assert np.all((result.u >= c.problem.v_min) & (result.u <= c.problem.v_max))
-    unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.data)
+    unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(*c.inputs)
     assert unhurried.iterations == 40
 
 
@@ -421,8 +429,8 @@ def test_safe_step_is_below_one_over_the_dual_lipschitz_constant(
 def test_warm_start_needs_fewer_iterations_on_an_identical_layer() -> None:
     c = case(3)
     dmpc = c.dmpc((2, 2), tolerance=1e-5, max_iterations=3000)
-    cold = dmpc.solve(c.data)
-    warm = dmpc.solve(c.data)
+    cold = dmpc.solve(*c.inputs)
+    warm = dmpc.solve(*c.inputs)
     assert cold.converged and warm.converged
     assert warm.iterations < cold.iterations / 2
     cold_cost = c.problem.cost_of_inputs(c.problem.inputs(cold.x), c.data)

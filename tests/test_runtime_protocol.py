@@ -9,9 +9,9 @@ import struct
 import numpy as np
 import pytest
 from inkjet.grid import Grid
+from inkjet.mpc.exchange import ExchangePlan
 from inkjet.regions import partition
 from inkjet.runtime.assign import balance, regions_of
-from inkjet.runtime.halo import ExchangePlan
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     MAGIC,

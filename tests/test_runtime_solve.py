@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.dmpc import DistributedMPC, by_node
+from inkjet.mpc.driver import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.membership import Membership
 from inkjet.runtime.protocol import Kind, Message, StepBody, encode
@@ -122,8 +122,8 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     try:
         for layer in range(layers):
             measured = model.reference(layer) + rng.normal(0.0, 0.003, model.grid.n)
-            data = reference.layer_data(measured, model.references(layer), model.input_references())
-            results.append((solver.solve(measured, layer), reference.solve(data)))
+            inputs = (measured, model.references(layer), model.input_references())
+            results.append((solver.solve(measured, layer), reference.solve(*inputs)))
     finally:
         solver.close()
     return results
@@ -131,9 +131,7 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
 
 def assert_same(ours, theirs, atol: float = 1e-9) -> None:
     np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=atol)
-    np.testing.assert_allclose(
-        ours.prices, by_node(theirs.prices, ours.prices.shape[1]), rtol=0, atol=atol
-    )
+    np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,7 @@ import numpy as np
 from inkjet.assembly import ControlModel
 from inkjet.config import ControllerKind
 from inkjet.mpc.cmpc import CentralizedMPC
-from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.driver import DistributedMPC, DMPCResult
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,10 @@ class LayerPlan:
     seconds: float
     iterations: int
     converged: bool
+
+    @classmethod
+    def of(cls, result: DMPCResult) -> LayerPlan:
+        return cls(result.u, result.seconds, result.iterations, result.converged)
 
 
 class Controller(Protocol):
@@ -65,9 +69,7 @@ class Distributed:
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
         m = self.model
-        data = self.mpc.layer_data(measured, m.references(layer), m.input_references())
-        result = self.mpc.solve(data)
-        return LayerPlan(result.u, result.seconds, result.iterations, result.converged)
+        return LayerPlan.of(self.mpc.solve(measured, m.references(layer), m.input_references()))
 
 
 CONTROLLERS: dict[str, type[OpenLoop] | type[Centralized] | type[Distributed]] = {

@@ -11,7 +11,8 @@ processes in the distributed runtime:
   step model over the share's rows and a halo (:mod:`inkjet.sweep`).
 * :class:`PriceStep` — the coordinator's share: the Barzilai–Borwein step size (eq. 19),
   safeguarded, and the relative price change test (line 11), from the shares' partial sums.
-* :class:`DistributedMPC` — the in-process driver that runs Algorithm 1 over the shares.
+
+:mod:`inkjet.mpc.driver` runs these pieces as Algorithm 1, in one process or on a cluster.
 
 H is diagonal and the box acts node by node, so the local minima, and with them every
 iterate, do not depend on how the grid is split: shares only distribute the work.
@@ -19,8 +20,6 @@ iterate, do not depend on how the grid is split: shares only distribute the work
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -29,8 +28,7 @@ import numpy as np
 import piqp
 import scipy.sparse as sp
 
-from inkjet.grid import Grid
-from inkjet.mpc.problem import LayerData, LayerQP
+from inkjet.mpc.problem import LayerQP
 from inkjet.regions import Region
 from inkjet.sweep import Band
 
@@ -284,17 +282,6 @@ class PriceStep:
         return 2.0 * h_min / (col * row)
 
 
-@dataclass(frozen=True)
-class DMPCResult:
-    x: np.ndarray  # stacked [e_1 … e_N, u_0 … u_{N−1}] as in MPCProblem (scaled units)
-    u: np.ndarray  # droplet pattern to apply, pL by node
-    prices: np.ndarray  # λ stacked by horizon step, the next layer's warm start
-    iterations: int
-    converged: bool
-    seconds: float
-    residuals: list[float]
-
-
 def stacked(by_node: np.ndarray) -> np.ndarray:
     """(n, N) lanes → one vector stacked by horizon step, the layout of MPCProblem."""
     return np.ascontiguousarray(by_node.T).ravel()
@@ -303,103 +290,6 @@ def stacked(by_node: np.ndarray) -> np.ndarray:
 def by_node(stack: np.ndarray, horizon: int) -> np.ndarray:
     """The inverse of :func:`stacked`."""
     return np.ascontiguousarray(np.asarray(stack, dtype=float).reshape(horizon, -1).T)
-
-
-class DistributedMPC:
-    """Algorithm 1 over shares in one process, prices warm-started layer to layer.
-
-    ``shares`` lists the regions of each share (default: one share of all regions, whose
-    operator covers the whole grid and is exact); each share's operator is made for its
-    rows widened by ``halo`` rows, exactly as a region worker makes its own.
-    """
-
-    def __init__(
-        self,
-        qp: LayerQP,
-        grid: Grid,
-        regions: list[Region],
-        operator_for: Callable[[Band], LayerOperator],
-        halo: int,
-        tolerance: float = 1e-4,
-        max_iterations: int = 500,
-        solver: LocalSolver = "closed_form",
-        shares: list[list[int]] | None = None,
-        max_seconds: float | None = None,
-    ) -> None:
-        self.qp = qp
-        self.n, self.regions = grid.n, len(regions)
-        groups = shares or [[r.index for r in regions]]
-        self.shares = [
-            Share(qp, held, operator_for(share_band(grid, held, halo)), solver)
-            for held in ([regions[j] for j in group] for group in groups)
-        ]
-        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
-        self.tolerance = tolerance
-        self.max_iterations = max_iterations
-        self.max_seconds = max_seconds
-        self.prices = np.zeros(qp.horizon * self.n)
-
-    def layer_data(
-        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
-    ) -> LayerData:
-        """z and c for the scan ``heights`` (mm), r_0 … r_N (mm) and ū (pL), share by share."""
-        big_n = self.qp.horizon
-        z, c_u = np.empty((self.n, big_n)), np.empty((self.n, big_n))
-        for share in self.shares:
-            rows = share.band.span
-            z[share.where], c_u[share.where] = share.layer_data(
-                heights[rows], references[:, rows], u_ref[:, share.where]
-            )
-        c = np.concatenate([np.zeros(big_n * self.n), stacked(c_u)])
-        u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
-        return LayerData(
-            z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
-        )
-
-    def solve(self, data: LayerData) -> DMPCResult:
-        start = time.perf_counter()
-        big_n, qp = self.qp.horizon, self.qp
-        prices = by_node(self.prices, big_n)
-        z, c_u = by_node(data.z, big_n), by_node(data.c[big_n * self.n :], big_n)
-        errors, inputs = np.zeros((self.n, big_n)), np.zeros((self.n, big_n))
-        price_step = PriceStep(self.safe_step, self.tolerance)
-        for share in self.shares:
-            share.start_layer(z[share.where], c_u[share.where])
-        residuals: list[float] = []
-        converged = False
-        iteration = 0
-        for iteration in range(1, self.max_iterations + 1):
-            for share in self.shares:
-                local = share.local_minimum(prices[share.band.span])
-                errors[share.where], inputs[share.where] = local
-            gradients = [
-                share.gradient(errors[share.band.span], inputs[share.band.span])
-                for share in self.shares
-            ]
-            by_region = np.empty((self.regions, 4))
-            for share, grad in zip(self.shares, gradients, strict=True):
-                held = [r.index for r in share.regions]
-                by_region[held] = share.partial_sums(grad, prices[share.where])
-            sums = add_by_region(by_region)
-            gamma = price_step.next_step(sums, first=iteration == 1)
-            residuals.append(float(np.sqrt(sums.grad_sq)))
-            for share, grad in zip(self.shares, gradients, strict=True):
-                prices[share.where] += gamma * grad
-            if iteration > 1 and price_step.converged(gamma, sums):
-                converged = True
-                break
-            if past_deadline(start, self.max_seconds):
-                break
-        self.prices = stacked(prices)
-        return DMPCResult(
-            x=np.concatenate([stacked(errors), stacked(inputs)]),
-            u=np.clip(inputs[:, 0] * qp.v_nominal, qp.v_min, qp.v_max),
-            prices=self.prices.copy(),
-            iterations=iteration,
-            converged=converged,
-            seconds=time.perf_counter() - start,
-            residuals=residuals,
-        )
 
 
 SHARE_BYTES_PER_NODE = 120
@@ -439,15 +329,3 @@ def as_slice(indices: np.ndarray) -> slice | np.ndarray:
     if indices.size and indices[-1] - indices[0] + 1 == indices.size:
         return slice(int(indices[0]), int(indices[-1]) + 1)
     return indices
-
-
-def past_deadline(start: float, max_seconds: float | None) -> bool:
-    """True once ``max_seconds`` have passed since ``start`` (perf_counter), if set."""
-    return max_seconds is not None and time.perf_counter() - start > max_seconds
-
-
-def share_band(grid: Grid, regions: list[Region], halo: int) -> Band:
-    """The rows a share's operator covers: its regions' rows widened by ``halo`` rows."""
-    first = min(r.y_range[0] for r in regions)
-    last = max(r.y_range[1] for r in regions)
-    return Band.around(grid, first, last, halo)

@@ -20,6 +20,7 @@ from pydantic import Field
 
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.closed_loop import LayerRecord, PrintRun
+from inkjet.controllers import OpenLoop
 from inkjet.runtime.api import CoordinatorApi
 from inkjet.runtime.jobstore import JobState, JobStore, now
 from inkjet.runtime.membership import Membership
@@ -171,14 +172,20 @@ class JobRunner:
         reference_step = model.reference(layers) / layers
         try:
             for layer in range(done, layers):
-                pattern, seconds, iterations, converged = self._plan(model, measured, layer)
+                plan = (self.solver or OpenLoop(model)).plan(measured, layer)
                 heights, measured = self.plant.print_layer(
-                    state.id, config, controller, layer, pattern, heights, self.aborted
+                    state.id, config, controller, layer, plan.pattern, heights, self.aborted
                 )
                 if heights.shape != (n,) or measured.shape != (n,):
                     raise PlantError(f"the plant replied with maps of shape {heights.shape}")
                 record = LayerRecord(
-                    layer, pattern, heights, measured, seconds, iterations, converged
+                    layer,
+                    plan.pattern,
+                    heights,
+                    measured,
+                    plan.seconds,
+                    plan.iterations,
+                    plan.converged,
                 )
                 self.store.save_layer(
                     state.id,
@@ -195,24 +202,15 @@ class JobRunner:
                     state,
                     "running",
                     f"{controller} layer {layer + 1}/{layers}: "
-                    f"{iterations} iterations, {seconds:.2f} s",
-                    iterations,
-                    seconds,
+                    f"{plan.iterations} iterations, {plan.seconds:.2f} s",
+                    plan.iterations,
+                    plan.seconds,
                 )
         finally:
             if self.solver is not None:
                 self.solver.close()
                 self.solver = None
         return PrintRun(controller, model.reference(layers), records)
-
-    def _plan(
-        self, model: ControlModel, measured: np.ndarray, layer: int
-    ) -> tuple[np.ndarray, float, int, bool]:
-        """(pattern, seconds, iterations, converged): DMPC on the workers, or open loop."""
-        if self.solver is None:
-            return model.open_loop_pattern(), 0.0, 0, True
-        solution = self.solver.solve(measured, layer)
-        return solution.u, solution.seconds, solution.iterations, solution.converged
 
     def _progress(
         self, state: JobState, status: str, message: str, iterations: int = 0, seconds: float = 0.0

@@ -20,13 +20,15 @@ import logging
 import queue
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import replace
 
 import numpy as np
 import zenoh
 
 from inkjet.assembly import ControlModel
-from inkjet.mpc.dmpc import PriceStep, add_by_region, by_node, past_deadline
+from inkjet.controllers import LayerPlan
+from inkjet.mpc.dmpc import PriceStep, by_node
+from inkjet.mpc.driver import DMPCResult, PriceRun
 from inkjet.runtime.assign import balance, regions_of
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.membership import WorkerChange
@@ -60,19 +62,6 @@ class JobCancelled(Exception):
 
 class JobFailed(Exception):
     """A worker cannot build the job; the reason is the message."""
-
-
-@dataclass(frozen=True)
-class LayerSolution:
-    """What :class:`inkjet.mpc.dmpc.DMPCResult` says, for the distributed solve."""
-
-    u: np.ndarray
-    prices: np.ndarray
-    iterations: int
-    converged: bool
-    seconds: float  # the attempt that finished, from its start messages to the last final
-    residuals: list[float]
-    restarts: int
 
 
 class Ids:
@@ -150,15 +139,14 @@ class DistributedSolver:
 
     # -- one layer --------------------------------------------------------------------------
 
-    def solve(self, scan: np.ndarray, layer: int) -> LayerSolution:
+    def solve(self, scan: np.ndarray, layer: int) -> DMPCResult:
         """Algorithm 1 for one layer; restarts (from the same prices) until a solve finishes."""
-        restarts, begun = 0, None
+        restarts, c = 0, self.model.job.controller
+        deadline = None if c.max_seconds is None else time.perf_counter() + c.max_seconds
         while True:
             try:
                 self._ensure_assignment()
-                start = time.perf_counter()  # like DMPCResult.seconds: the solve, not the setup
-                begun = begun or start  # the layer deadline runs from the first attempt
-                iterations, converged, residuals = self._attempt(scan, layer, begun)
+                result = self._attempt(scan, layer, deadline)
                 break
             except Reassign as why:
                 restarts += 1
@@ -171,71 +159,39 @@ class DistributedSolver:
                     restarts,
                 )
                 self.factors = {}
-        u, prices = self._collect_final(iterations)
-        self.prices = prices
-        return LayerSolution(
-            u=u,
-            prices=prices,  # the warm start, read-only from here on
-            iterations=iterations,
-            converged=converged,
-            seconds=time.perf_counter() - start,
-            residuals=residuals,
-            restarts=restarts,
-        )
+        self.prices = result.prices  # the warm start, read-only from here on
+        return replace(result, restarts=restarts)
 
-    def _attempt(self, scan: np.ndarray, layer: int, begun: float) -> tuple[int, bool, list[float]]:
-        """One solve attempt; ``begun`` is when the layer's first attempt began (deadline)."""
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        """The controller interface of :mod:`inkjet.controllers`, on the cluster."""
+        return LayerPlan.of(self.solve(measured, layer))
+
+    def _attempt(self, scan: np.ndarray, layer: int, deadline: float | None) -> DMPCResult:
+        """One solve attempt; the layer's deadline runs from its first attempt."""
         c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
-        for region in self.model.regions:
-            publish(
-                self.session,
-                self.keys.layer_key(Kind.START, self.job, layer, region.index),
-                Message(
-                    Kind.START,
-                    job=self.job,
-                    layer=layer,
-                    attempt=solve.attempt,
-                    region=region.index,
-                    sender=COORDINATOR,
-                    body=StartBody(epoch=self.epoch),
-                    arrays={"scan": scan[region.nodes], "prices": self.prices[region.nodes]},
-                ),
-            )
-        leads = self.leads
-        price_step = PriceStep(
-            PriceStep.safe_step_from([self.factors[j] for j in leads]), c.tolerance
+        run = PriceRun(
+            self.model.qp,
+            self.model.regions,
+            self.shares,
+            PriceStep.safe_step_from([self.factors[share[0]] for share in self.shares]),
+            c.tolerance,
+            c.max_iterations,
+            scan,
+            self.prices,
+            deadline,
         )
-        residuals: list[float] = []
-        for s in range(1, c.max_iterations + 1):
-            self._wait(lambda s=s: self._all_here(Kind.SUMS, s), f"the sums of iteration {s}")
-            by_region = np.empty((len(self.model.regions), 4))
-            for share in self.shares:
-                by_region[share] = self._here(Kind.SUMS, share[0], s).arrays["sums"]
-            sums = add_by_region(by_region)
-            gamma = price_step.next_step(sums, first=s == 1)
-            residuals.append(float(np.sqrt(sums.grad_sq)))
-            converged = s > 1 and bool(price_step.converged(gamma, sums))
-            stop = converged or s == c.max_iterations or past_deadline(begun, c.max_seconds)
-            publish(
-                self.session,
-                self.keys.layer_key(Kind.STEP, self.job, layer),
-                Message(
-                    Kind.STEP,
-                    job=self.job,
-                    layer=layer,
-                    attempt=solve.attempt,
-                    iteration=s,
-                    sender=COORDINATOR,
-                    body=StepBody(gamma=gamma, stop=stop),
-                ),
-            )
-            self.inbox.advance(s)
-            if stop:
-                self._wait(lambda s=s: self._all_here(Kind.FINAL, s), "the final values")
-                return s, converged, residuals
-        raise AssertionError("unreachable: the last iteration always stops")
+        link = CoordinatorLink(self, solve)
+
+        def moved_on() -> bool:
+            while run.advance(link):
+                pass
+            return run.done
+
+        self._wait(moved_on, "the shares' sums and final values")
+        assert run.result is not None
+        return run.result
 
     @property
     def leads(self) -> list[int]:
@@ -245,26 +201,6 @@ class DistributedSolver:
     def _share_nodes(self, lead: int) -> np.ndarray:
         share = next(s for s in self.shares if s[0] == lead)
         return np.sort(np.concatenate([self.model.regions[j].nodes for j in share]))
-
-    def _collect_final(self, s: int) -> tuple[np.ndarray, np.ndarray]:
-        """u = clip(u_0 · v_nominal), exactly as DMPCResult.u; λ for the next warm start."""
-        qp = self.model.qp
-        # Every share answers for its nodes, and the shares cover the grid: no copy needed.
-        u0, prices = np.empty(self.model.grid.n), np.empty_like(self.prices)
-        for lead in self.leads:
-            final = self._here(Kind.FINAL, lead, s)
-            nodes = self._share_nodes(lead)
-            u0[nodes] = final.arrays["u0"]
-            prices[nodes] = final.arrays["prices"]
-        return np.clip(u0 * qp.v_nominal, qp.v_min, qp.v_max), prices
-
-    def _here(self, kind: Kind, region: int, s: int) -> Message:
-        message = self.inbox.get(kind, region, s)
-        assert message is not None
-        return message
-
-    def _all_here(self, kind: Kind, s: int) -> bool:
-        return all(self.inbox.get(kind, j, s) is not None for j in self.leads)
 
     # -- assignment -------------------------------------------------------------------------
 
@@ -385,3 +321,52 @@ class DistributedSolver:
             if array.shape != shape or array.dtype != np.float64:
                 return f"{name} of shape {array.shape} {array.dtype}, expected {shape} float64"
         return None
+
+
+class CoordinatorLink:
+    """A :class:`PriceLink` over Zenoh: the solver's inbox, and publishing."""
+
+    def __init__(self, solver: DistributedSolver, solve: SolveId) -> None:
+        self.solver, self.solve = solver, solve
+
+    def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None:
+        body = StartBody(epoch=self.solver.epoch)
+        self._send(Kind.START, region, 0, body, {"scan": scan, "prices": prices})
+
+    def sums(self, lead: int, iteration: int) -> np.ndarray | None:
+        message = self.solver.inbox.get(Kind.SUMS, lead, iteration)
+        return None if message is None else message.arrays["sums"]
+
+    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
+        self._send(Kind.STEP, -1, iteration, StepBody(gamma=gamma, stop=stop), {})
+        self.solver.inbox.advance(iteration)
+
+    def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
+        message = self.solver.inbox.get(Kind.FINAL, lead, iteration)
+        return None if message is None else (message.arrays["u0"], message.arrays["prices"])
+
+    def _send(
+        self,
+        kind: Kind,
+        region: int,
+        iteration: int,
+        body: StartBody | StepBody,
+        arrays: dict[str, np.ndarray],
+    ) -> None:
+        solver = self.solver
+        layer = self.solve.layer
+        publish(
+            solver.session,
+            solver.keys.layer_key(kind, solver.job, layer, region),
+            Message(
+                kind,
+                job=solver.job,
+                layer=layer,
+                attempt=self.solve.attempt,
+                iteration=iteration,
+                region=region,
+                sender=COORDINATOR,
+                body=body,
+                arrays=arrays,
+            ),
+        )

@@ -1,16 +1,10 @@
 """The region worker: holds a share of a job (some of its regions) and runs its part of Alg. 1.
 
 A worker builds only its share: the sweeps over the share's rows and the halo, never the
-whole grid's model. Per iteration s (all arithmetic is :class:`Share`'s, the same as in
-:meth:`DistributedMPC.solve`):
-
-0. on the starts of its regions and of the regions its band reaches (each region's scan
-   and warm-start λ): z and c from the band's scan; publish the λ exports (iteration 1);
-1. with λ^s on the band (own, and the neighbours' price messages): e, u = local minimum;
-   publish the exports of e and u;
-2. with e^s and u^s on the band: ∇g and the partial sums; publish the sums;
-3. on the coordinator's step γ^s: λ ← λ + γ^s ∇g; publish the λ exports (iteration s+1),
-   or, if told to stop, u_0 and λ of the share.
+whole grid's model. The algorithm is :class:`inkjet.mpc.driver.ShareRun`, the same one
+``inkjet print`` runs in one process; the worker only carries its messages: a
+:class:`WorkerLink` reads the starts, halo values and steps that have arrived and
+publishes what the run sends.
 
 A worker is event driven: one thread takes decoded messages off a queue and advances the
 share as far as the messages allow.
@@ -23,7 +17,6 @@ import queue
 import threading
 import uuid
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 import zenoh
@@ -33,7 +26,8 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
 from inkjet.mpc.dmpc import Share
-from inkjet.runtime.halo import ExchangePlan, ShareExchange
+from inkjet.mpc.driver import Halo, Phase, ShareRun
+from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -65,26 +59,6 @@ class WorkerSettings(SessionSettings):
     )
 
 
-class Phase(Enum):
-    STARTS = "waiting for the starts of the band's regions"
-    PRICES = "waiting for halo prices"
-    PRIMAL = "waiting for halo primal values"
-    STEP = "waiting for the step size"
-    DONE = "done"
-
-
-@dataclass
-class ShareSolve:
-    """Where the held share is in the current solve attempt; arrays are (nodes, N)."""
-
-    starts: dict[int, Message] = field(default_factory=dict)
-    prices: np.ndarray = field(default_factory=lambda: np.empty(0))  # λ on the own nodes
-    iteration: int = 1
-    phase: Phase = Phase.STARTS
-    primal: np.ndarray = field(default_factory=lambda: np.empty(0))  # [e | u], (nodes, 2N)
-    gradient: np.ndarray = field(default_factory=lambda: np.empty(0))
-
-
 @dataclass
 class HeldJob:
     """One job's cheap model, this worker's share of it and the exchange plan."""
@@ -100,9 +74,9 @@ class HeldJob:
     exchange: ShareExchange | None = None  # our part of the plan
     subscribers: list = field(default_factory=list)
     subscribed: list[str] = field(default_factory=list)  # their keys
-    buffers: dict[Kind, np.ndarray] = field(default_factory=dict)  # band values, reused
     solve: SolveId | None = None
-    state: ShareSolve | None = None
+    starts: dict[int, Message] = field(default_factory=dict)  # of the current solve
+    run: ShareRun | None = None  # the current solve, once its first start is here
     inbox: Inbox = field(init=False)
 
     @property
@@ -258,7 +232,7 @@ class RegionWorker:
         held.plan, held.index = plan, index
         assert held.share is not None
         held.exchange = plan.view(index, held.share.nodes)
-        held.solve, held.state = None, None
+        held.solve, held.run, held.starts = None, None, {}
         self._subscribe(held)
         assert held.share is not None
         self._send(
@@ -300,6 +274,7 @@ class RegionWorker:
     def _on_start(self, held: HeldJob, message: Message) -> None:
         body = message.body
         assert isinstance(body, StartBody) and held.exchange is not None
+        assert held.share is not None
         j, solve = message.region, SolveId.of(message)
         if j not in held.exchange.starts or body.epoch != held.epoch:
             log.warning(
@@ -313,10 +288,17 @@ class RegionWorker:
         if held.solve is not None and solve < held.solve:
             log.warning("dropped %s: late, now in %s", message.describe(), held.solve)
             return
-        if held.solve is None or solve > held.solve or held.state is None:
-            held.solve, held.state = solve, ShareSolve()
+        if held.solve is None or solve > held.solve or held.run is None:
+            share, model = held.share, held.model
+            held.solve, held.starts = solve, {}
+            held.run = ShareRun(
+                share,
+                held.exchange,
+                model.references(solve.layer, share.band),
+                model.input_references(share.nodes),
+            )
             held.inbox.begin(solve)
-        if j in held.state.starts:
+        if j in held.starts:
             log.warning("dropped %s: duplicate start", message.describe())
             return
         nodes = held.model.regions[j].nodes.size
@@ -324,120 +306,23 @@ class RegionWorker:
         if scan.shape != (nodes,) or prices.shape != (nodes, held.model.qp.horizon):
             log.warning("dropped %s: arrays of the wrong size", message.describe())
             return
-        held.state.starts[j] = message
-
-    def _begin(self, held: HeldJob, state: ShareSolve) -> bool:
-        """With every start here: this layer's z and c, then the first price exports."""
-        exchange, share = held.exchange, held.share
-        assert exchange is not None and share is not None and held.solve is not None
-        if any(j not in state.starts for j in exchange.starts):
-            return False
-        band, model = share.band, held.model
-        big_n = model.qp.horizon
-        scan, prices = np.zeros(band.n), np.zeros((band.n, big_n))
-        for j, place in exchange.starts.items():
-            start = state.starts[j]
-            scan[place.positions] = start.arrays["scan"][place.picks]
-            prices[place.positions] = start.arrays["prices"][place.picks]
-        layer = held.solve.layer
-        references = model.references(layer, band)
-        u_ref = model.input_references(share.nodes)
-        share.start_layer(*share.layer_data(scan, references, u_ref))
-        state.prices = prices[share.own]
-        state.starts = {}
-        state.phase = Phase.PRICES
-        self._send_exports(held, Kind.PRICE, 1, state.prices)
-        return True
+        held.starts[j] = message
 
     def _advance(self, held: HeldJob) -> None:
         """Move the share on as far as the messages that are here allow."""
-        state = held.state
-        if state is None:
+        run = held.run
+        if run is None:
             return
-        while self._advance_share(held, state):
+        link, was_done = WorkerLink(self, held), run.done
+        while run.advance(link):
             pass
-        held.inbox.advance(state.iteration)
-
-    def _advance_share(self, held: HeldJob, state: ShareSolve) -> bool:
-        s, plan, share = state.iteration, held.plan, held.share
-        assert plan is not None and share is not None
-        if state.phase is Phase.STARTS:
-            return self._begin(held, state)
-        if state.phase is Phase.PRICES:
-            prices = self._gathered(held, Kind.PRICE, s, state.prices)
-            if prices is None:
-                return False
-            state.primal = np.hstack(share.local_minimum(prices, scratch=True))  # [e | u]
-            state.phase = Phase.PRIMAL
-            self._send_exports(held, Kind.PRIMAL, s, state.primal)
-            return True
-        if state.phase is Phase.PRIMAL:
-            primal = self._gathered(held, Kind.PRIMAL, s, state.primal)
-            if primal is None:
-                return False
-            big_n = held.model.qp.horizon
-            state.gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])
-            sums = share.partial_sums(state.gradient, state.prices)
-            state.phase = Phase.STEP
-            self._send(self._solve_message(held, Kind.SUMS, held.lead, s, {"sums": sums}))
-            return True
-        if state.phase is Phase.STEP:
-            step = held.inbox.get(Kind.STEP, -1, s)
-            if step is None:
-                return False
-            body = step.body
-            assert isinstance(body, StepBody)
-            state.prices += body.gamma * state.gradient  # the sums keep a copy of the old
-            if body.stop:
-                state.phase = Phase.DONE
-                u0 = state.primal[:, held.model.qp.horizon].copy()
-                arrays = {"u0": u0, "prices": state.prices}
-                self._send(self._solve_message(held, Kind.FINAL, held.lead, s, arrays))
-                log.info("job %s %s: share done after %d iterations", held.job, held.solve, s)
-            else:
-                state.iteration, state.phase = s + 1, Phase.PRICES
-                self._send_exports(held, Kind.PRICE, s + 1, state.prices)
-            return True
-        return False
-
-    def _gathered(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> np.ndarray | None:
-        """The band's values of iteration s: ``own`` on our nodes, the exports of the rest."""
-        exchange, share = held.exchange, held.share
-        assert exchange is not None and share is not None
-        sources = exchange.sources
-        messages = [held.inbox.get(kind, p, s) for p in sources]
-        if any(m is None for m in messages):
-            return None
-        band = held.buffers.get(kind)
-        if band is None or band.shape != (share.band.n, own.shape[1]):
-            band = held.buffers[kind] = np.zeros((share.band.n, own.shape[1]))
-        band[share.own] = own  # with the sources below, every node of the band is written
-        for p, message in zip(sources, messages, strict=True):
-            assert message is not None
-            place = exchange.imports[p]
-            band[place.positions] = message.arrays["values"][place.picks]
-        return band
-
-    def _send_exports(self, held: HeldJob, kind: Kind, s: int, own: np.ndarray) -> None:
-        """Publish each held region's exports that another share reads."""
-        assert held.exchange is not None
-        for region, rows in held.exchange.exports.items():
-            self._send(self._solve_message(held, kind, region, s, {"values": own[rows]}))
-
-    def _solve_message(
-        self, held: HeldJob, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]
-    ) -> Message:
-        assert held.solve is not None
-        return Message(
-            kind,
-            job=held.job,
-            layer=held.solve.layer,
-            attempt=held.solve.attempt,
-            iteration=iteration,
-            region=region,
-            sender=self.id,
-            arrays=arrays,
-        )
+        if run.phase is not Phase.STARTS:
+            held.starts = {}
+        if run.done and not was_done:
+            log.info(
+                "job %s %s: share done after %d iterations", held.job, held.solve, run.iteration
+            )
+        held.inbox.advance(run.iteration)
 
     def _send(self, message: Message) -> None:
         if message.kind is Kind.READY:
@@ -445,6 +330,54 @@ class RegionWorker:
         else:
             key = self.keys.layer_key(message.kind, message.job, message.layer, message.region)
         publish(self.session, key, message)
+
+
+class WorkerLink:
+    """A :class:`ShareLink` over Zenoh: the held job's starts and inbox, and publishing."""
+
+    def __init__(self, worker: RegionWorker, held: HeldJob) -> None:
+        self.worker, self.held = worker, held
+
+    def start(self, region: int) -> tuple[np.ndarray, np.ndarray] | None:
+        message = self.held.starts.get(region)
+        return None if message is None else (message.arrays["scan"], message.arrays["prices"])
+
+    def values(self, kind: Halo, region: int, iteration: int) -> np.ndarray | None:
+        message = self.held.inbox.get(Kind(kind), region, iteration)
+        return None if message is None else message.arrays["values"]
+
+    def step(self, iteration: int) -> tuple[float, bool] | None:
+        message = self.held.inbox.get(Kind.STEP, -1, iteration)
+        if message is None:
+            return None
+        body = message.body
+        assert isinstance(body, StepBody)
+        return body.gamma, body.stop
+
+    def send_values(self, kind: Halo, region: int, iteration: int, values: np.ndarray) -> None:
+        self._send(Kind(kind), region, iteration, {"values": values})
+
+    def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
+        self._send(Kind.SUMS, lead, iteration, {"sums": sums})
+
+    def send_final(self, lead: int, iteration: int, u0: np.ndarray, prices: np.ndarray) -> None:
+        self._send(Kind.FINAL, lead, iteration, {"u0": u0, "prices": prices})
+
+    def _send(self, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]) -> None:
+        held = self.held
+        assert held.solve is not None
+        self.worker._send(
+            Message(
+                kind,
+                job=held.job,
+                layer=held.solve.layer,
+                attempt=held.solve.attempt,
+                iteration=iteration,
+                region=region,
+                sender=self.worker.id,
+                arrays=arrays,
+            )
+        )
 
 
 def _check_values(held: HeldJob, message: Message) -> str | None:

@@ -1,10 +1,10 @@
 """Which nodes each region sends its neighbours, and where each receiver puts them.
 
-Every worker holds one *share* (a set of regions) whose operator covers the share's rows
-widened by the halo (:func:`inkjet.mpc.dmpc.share_band`). Per iteration, region p
+Every share (a set of regions, held by one process) has an operator that covers the
+share's rows widened by the halo (:func:`share_band`). Per iteration, region p
 publishes its prices, and then its primal values, on ``exports[p]``: the nodes of p that
 lie in some other share's band. A share reads the exports of every region its band
-reaches. Only values travel; every worker derives the same plan from the job, the
+reaches. Only values travel; every process derives the same plan from the job, the
 assignment (all shares, sent with it) and the halo, so a message is checked by its shape.
 """
 
@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.mpc.dmpc import share_band
 from inkjet.regions import Region
 from inkjet.sweep import Band
 
@@ -104,3 +103,10 @@ class ShareExchange:
     starts: dict[int, Placement]  # own and source regions: where their start values land
     imports: dict[int, Placement]  # source regions: where their exports land in the band
     exports: dict[int, np.ndarray]  # own regions others read: their exports' rows in ours
+
+
+def share_band(grid: Grid, regions: list[Region], halo: int) -> Band:
+    """The rows a share's operator covers: its regions' rows widened by ``halo`` rows."""
+    first = min(r.y_range[0] for r in regions)
+    last = max(r.y_range[1] for r in regions)
+    return Band.around(grid, first, last, halo)
