@@ -61,7 +61,7 @@ x-client-healthcheck: &client-healthcheck
 services:
   router:
     <<: *service
-    command: ["python", "-m", "inkjet.runtime.router"]
+    command: ["inkjet-router"]
     environment:
       INKJET_ROUTER_LISTEN: tcp/0.0.0.0:7447
       INKJET_ROUTER_LEASE_MS: ${INKJET_LEASE_MS:-3000}

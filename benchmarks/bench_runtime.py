@@ -25,10 +25,10 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.driver import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
-from inkjet.runtime.membership import Membership
-from inkjet.runtime.router import RouterSettings, open_router
 from inkjet.runtime.session import SessionSettings, close, open_session
-from inkjet.runtime.solve import DistributedSolver, Event
+from inkjet_coordinator.dmpc import DistributedSolver, Event
+from inkjet_coordinator.membership import Membership
+from inkjet_router.router import RouterSettings, open_router
 
 
 def job(size: int, horizon: int, regions: tuple[int, int], tolerance: float) -> JobConfig:

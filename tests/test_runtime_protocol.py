@@ -11,7 +11,6 @@ import pytest
 from inkjet.grid import Grid
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.regions import partition
-from inkjet.runtime.assign import balance, regions_of
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     MAGIC,
@@ -28,6 +27,7 @@ from inkjet.runtime.protocol import (
     encode,
 )
 from inkjet.runtime.session import SessionSettings
+from inkjet_coordinator.assign import balance, regions_of
 
 KEYS = Keys("inkjet")
 

@@ -9,9 +9,9 @@ import time
 import pytest
 import zenoh
 from inkjet.runtime.local import free_port, spawn
-from inkjet.runtime.membership import Membership
-from inkjet.runtime.router import RouterSettings, open_router
 from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet_coordinator.membership import Membership
+from inkjet_router.router import RouterSettings, open_router
 
 pytestmark = pytest.mark.cluster
 

@@ -1,5 +1,8 @@
-"""The distributed runtime: DMPC regions, coordinator and plant as Zenoh services.
+"""What the services and the CLI share on the wire: protocol, sessions, inbox, lifecycle.
 
-Every message is a :mod:`inkjet.runtime.protocol` envelope on a key expression of
-:class:`inkjet.runtime.protocol.Keys`; docs/protocol.md lists them all.
+Also the client of the coordinator's API and the launcher of a local cluster. The services
+themselves live in their own packages (``inkjet_coordinator``, ``inkjet_region_worker``,
+``inkjet_plant_sim``, ``inkjet_router``); nothing here imports them. Every message is a
+:mod:`inkjet.runtime.protocol` envelope on a key of :class:`inkjet.runtime.protocol.Keys`;
+docs/protocol.md lists them all.
 """

@@ -25,8 +25,15 @@ from rich.table import Table
 from inkjet.config import ConfigError, load_job
 from inkjet.runtime import cluster
 from inkjet.runtime.client import Client, NoCoordinator, Refused
-from inkjet.runtime.jobstore import EXIT_CODES, TERMINAL
-from inkjet.runtime.protocol import DEFAULT_LIMITS, Kind, ProgressBody, ProtocolError, decode
+from inkjet.runtime.protocol import (
+    DEFAULT_LIMITS,
+    EXIT_CODES,
+    TERMINAL,
+    Kind,
+    ProgressBody,
+    ProtocolError,
+    decode,
+)
 from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings, close, open_session
 
 console = Console(stderr=True)

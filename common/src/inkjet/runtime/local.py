@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 SERVICES = {
-    "router": "inkjet.runtime.router",
+    "router": "inkjet_router.main",
     "coordinator": "inkjet_coordinator.main",
     "plant": "inkjet_plant_sim.main",
     "worker": "inkjet_region_worker.main",

@@ -109,8 +109,14 @@ class ReplyBody(_Model):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
+JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+TERMINAL: frozenset[str] = frozenset({"done", "failed", "cancelled"})
+EXIT_CODES = {"done": 0, "failed": 1, "cancelled": 3}
+"""Exit code of ``inkjet submit`` per final job status."""
+
+
 class ProgressBody(_Model):
-    status: str
+    status: JobStatus
     layers_done: int = Field(ge=0)
     layers: int = Field(ge=0)
     iterations: int = Field(0, ge=0)

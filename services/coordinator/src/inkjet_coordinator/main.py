@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from inkjet.runtime.coordinator import CoordinatorSettings, serve
 from inkjet.runtime.lifecycle import run_service
+
+from inkjet_coordinator.runner import CoordinatorSettings, serve
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from inkjet.runtime.lifecycle import run_service
-from inkjet.runtime.plant import PlantSettings, serve
+
+from inkjet_plant_sim.service import PlantSettings, serve
 
 
 def main(argv: list[str] | None = None) -> None:

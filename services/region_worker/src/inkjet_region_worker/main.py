@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from inkjet.runtime.lifecycle import run_service
-from inkjet.runtime.worker import WorkerSettings, serve
+
+from inkjet_region_worker.worker import WorkerSettings, serve
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -28,20 +28,14 @@ import threading
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel
-
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
 from inkjet.grid import Grid
 from inkjet.results import layer_file, read_layer, write_job, write_layer, write_metrics
-
-Status = Literal["queued", "running", "done", "failed", "cancelled"]
-TERMINAL: frozenset[str] = frozenset({"done", "failed", "cancelled"})
-EXIT_CODES = {"done": 0, "failed": 1, "cancelled": 3}
-"""Exit code of ``inkjet submit`` per final job status."""
+from inkjet.runtime.protocol import JobStatus
+from pydantic import BaseModel
 
 
 class JobState(BaseModel):
@@ -49,7 +43,7 @@ class JobState(BaseModel):
 
     id: str
     name: str
-    status: Status = "queued"
+    status: JobStatus = "queued"
     seq: int
     layers: int
     controllers: list[str]

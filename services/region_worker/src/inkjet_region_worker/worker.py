@@ -20,8 +20,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-from pydantic import Field
-
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
@@ -45,6 +43,7 @@ from inkjet.runtime.protocol import (
     decode_job_sample,
 )
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from pydantic import Field
 
 log = logging.getLogger("inkjet.worker")
 

@@ -1,4 +1,4 @@
-"""The plant simulator service and the coordinator's client for it.
+"""The plant simulator service: prints and scans one layer per query.
 
 One query per layer: the coordinator sends the droplet pattern and the true heights the
 layer is printed on; the plant-sim prints (seeded printer draws), scans and replies with
@@ -13,14 +13,9 @@ import json
 import logging
 import queue
 import threading
-import time
 from collections import OrderedDict
-from collections.abc import Callable
 
-import numpy as np
 import zenoh
-from pydantic import Field
-
 from inkjet.assembly import Plant
 from inkjet.config import ConfigError, parse_job
 from inkjet.runtime.protocol import (
@@ -36,6 +31,7 @@ from inkjet.runtime.protocol import (
     encode,
 )
 from inkjet.runtime.session import SessionSettings, close, open_session
+from pydantic import Field
 
 log = logging.getLogger("inkjet.plant")
 PLANT = "plant-sim"
@@ -47,10 +43,6 @@ class PlantSettings(SessionSettings):
     cached_jobs: int = Field(
         2, ge=1, le=100, description="Plants (printer + scanner models) kept built, one per job"
     )
-
-
-class PlantError(RuntimeError):
-    """The plant-sim refused a print request; the reason is the message."""
 
 
 class PlantSim:
@@ -135,73 +127,3 @@ def serve(settings: PlantSettings, stop: threading.Event) -> None:
         PlantSim(session, settings.keys, settings.cached_jobs, settings.limits).run(stop)
     finally:
         close(session, PLANT)
-
-
-class PlantClient:
-    """The coordinator's side: one blocking query per layer, retried until a plant answers."""
-
-    def __init__(
-        self, session: zenoh.Session, keys: Keys, timeout: float, limits: Limits = DEFAULT_LIMITS
-    ) -> None:
-        self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
-        self._token = zenoh.CancellationToken()
-
-    def cancel(self) -> None:
-        """Interrupt the query in flight (shutdown or job cancel)."""
-        self._token.cancel()
-
-    def print_layer(
-        self,
-        job: str,
-        config: dict,
-        controller: str,
-        layer: int,
-        pattern: np.ndarray,
-        heights: np.ndarray,
-        aborted: Callable[[], bool],
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(true heights, scan) after printing ``pattern`` on ``heights``."""
-        frame = encode(
-            Message(
-                Kind.PLANT_PRINT,
-                job=job,
-                layer=layer,
-                sender="coordinator",
-                body=PlantPrintBody(config=config, controller=controller),
-                arrays={"pattern": pattern, "heights": heights},
-            )
-        )
-        while not aborted():
-            if self._token.is_cancelled:
-                self._token = zenoh.CancellationToken()
-            replies = self.session.get(
-                self.keys.plant_print,
-                payload=frame,
-                timeout=self.timeout,
-                cancellation_token=self._token,
-            )
-            for reply in replies:
-                if reply.ok is None:
-                    log.warning("plant-sim error reply: %s", reply.err)
-                    continue
-                try:
-                    answer = decode(reply.ok.payload.to_bytes(), self.limits)
-                except ProtocolError as err:
-                    log.warning("dropped a plant reply: %s", err)
-                    continue
-                body = answer.body
-                if answer.kind is not Kind.REPLY or not isinstance(body, ReplyBody):
-                    log.warning("dropped a plant reply of kind %s", answer.kind)
-                    continue
-                if not body.ok:
-                    raise PlantError(body.reason)
-                return answer.arrays["heights"], answer.arrays["scan"]
-            if not aborted():
-                log.warning(
-                    "no plant-sim answered on %s for job %s layer %d; retrying in 1 s",
-                    self.keys.plant_print,
-                    job,
-                    layer,
-                )
-                time.sleep(1.0)
-        raise InterruptedError(f"job {job}: printing layer {layer} interrupted")

@@ -9,18 +9,17 @@ client's check is a convenience, this one is the rule.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import zenoh
-
 from inkjet.assembly import build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.mpc.dmpc import share_bytes
-from inkjet.runtime.assign import regions_of
-from inkjet.runtime.jobstore import TERMINAL, JobStore
 from inkjet.runtime.protocol import (
+    TERMINAL,
     Kind,
     Message,
     ProtocolError,
@@ -30,10 +29,11 @@ from inkjet.runtime.protocol import (
     encode,
 )
 from inkjet.runtime.session import SessionSettings
-from inkjet.runtime.solve import COORDINATOR
 
-if TYPE_CHECKING:
-    from inkjet.runtime.coordinator import JobRunner
+from inkjet_coordinator.assign import regions_of
+from inkjet_coordinator.dmpc import COORDINATOR
+from inkjet_coordinator.jobstore import JobStore
+from inkjet_coordinator.membership import Membership
 
 log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
@@ -60,6 +60,18 @@ def reply(
     )
 
 
+class Runner(Protocol):
+    """What the API needs of the job runner, which owns the queue's layer loop."""
+
+    current: str | None  # the job being run
+    wakeup: threading.Event  # set when a job is queued
+    membership: Membership
+
+    def assignment(self) -> dict[int, str]: ...
+
+    def cancel(self, job_id: str) -> bool: ...
+
+
 class CoordinatorApi:
     """Answers API queries from Zenoh threads; the job store does the locking."""
 
@@ -68,7 +80,7 @@ class CoordinatorApi:
         session: zenoh.Session,
         settings: SessionSettings,
         store: JobStore,
-        runner: JobRunner,
+        runner: Runner,
         worker_memory_gb: float = 6.0,
     ) -> None:
         self.keys, self.limits, self.store, self.runner = (

@@ -1,7 +1,4 @@
-"""A Zenoh router in a Python process, so a cluster needs no separate zenohd binary.
-
-Run it with ``python -m inkjet.runtime.router --listen tcp/127.0.0.1:7447``.
-"""
+"""A Zenoh router in a Python process, so a cluster needs no separate zenohd binary."""
 
 from __future__ import annotations
 
@@ -9,11 +6,9 @@ import logging
 import threading
 
 import zenoh
+from inkjet.runtime.session import DEFAULT_ENDPOINT, LEASE_FIELD, Endpoints, close, zenoh_config
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
-
-from inkjet.runtime.lifecycle import run_service
-from inkjet.runtime.session import DEFAULT_ENDPOINT, LEASE_FIELD, Endpoints, close, zenoh_config
 
 log = logging.getLogger("inkjet.router")
 
@@ -53,12 +48,3 @@ def run_router(settings: RouterSettings, stop: threading.Event) -> None:
         stop.wait()
     finally:
         close(session, "router")
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Parse flags / INKJET_* variables, then serve until SIGTERM or SIGINT."""
-    run_service("inkjet-router", RouterSettings, run_router, argv)
-
-
-if __name__ == "__main__":
-    main()

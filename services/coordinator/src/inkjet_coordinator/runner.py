@@ -3,7 +3,7 @@
 For every layer of a job: build the QP data from the last scan, solve it on the region
 workers (:class:`DistributedSolver`), send the droplet pattern to the plant-sim, store what
 came back, publish progress. Jobs run one at a time in submission order; everything is on
-disk (:mod:`inkjet.runtime.jobstore`) before the next step, so a restarted coordinator picks
+disk (:mod:`inkjet_coordinator.jobstore`) before the next step, so a restarted coordinator picks
 up queued jobs and resumes a running one at its first missing layer.
 """
 
@@ -16,18 +16,18 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from pydantic import Field
-
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
-from inkjet.runtime.api import CoordinatorApi
-from inkjet.runtime.jobstore import JobState, JobStore, now
-from inkjet.runtime.membership import Membership
-from inkjet.runtime.plant import PlantClient, PlantError
 from inkjet.runtime.protocol import Keys, Kind, Message, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
-from inkjet.runtime.solve import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
+from pydantic import Field
+
+from inkjet_coordinator.api import CoordinatorApi
+from inkjet_coordinator.dmpc import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
+from inkjet_coordinator.jobstore import JobState, JobStore, now
+from inkjet_coordinator.membership import Membership
+from inkjet_coordinator.plant_client import PlantClient, PlantError
 
 log = logging.getLogger("inkjet.coordinator")
 

@@ -13,7 +13,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
-
 from inkjet.runtime.protocol import Keys, ProtocolError
 
 log = logging.getLogger(__name__)

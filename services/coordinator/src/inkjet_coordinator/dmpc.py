@@ -24,14 +24,11 @@ from dataclasses import replace
 
 import numpy as np
 import zenoh
-
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
 from inkjet.mpc.dmpc import PriceStep, by_node
 from inkjet.mpc.driver import DMPCResult, PriceRun
-from inkjet.runtime.assign import balance, regions_of
 from inkjet.runtime.inbox import Inbox, SolveId
-from inkjet.runtime.membership import WorkerChange
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
     AssignBody,
@@ -46,6 +43,9 @@ from inkjet.runtime.protocol import (
     decode_job_sample,
 )
 from inkjet.runtime.session import publish
+
+from inkjet_coordinator.assign import balance, regions_of
+from inkjet_coordinator.membership import WorkerChange
 
 log = logging.getLogger("inkjet.coordinator")
 
