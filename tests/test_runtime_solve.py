@@ -58,7 +58,7 @@ def wait_until(condition, what: str, limit: float = 60.0) -> None:
 
 @contextmanager
 def workers(
-    network, names: list[str], mode: str = "client"
+    network, names: list[str], mode: str = "client", **extra: str
 ) -> Iterator[dict[str, subprocess.Popen]]:
     settings, _, membership, _, logs = network
     env = {
@@ -66,6 +66,7 @@ def workers(
         "INKJET_NAMESPACE": settings.namespace,
         "INKJET_LEASE_MS": str(LEASE_MS),
         "INKJET_MODE": mode,
+        **extra,
     }
     procs = {n: spawn("worker", {**env, "INKJET_WORKER_ID": n}, logs / f"{n}.log") for n in names}
     try:
@@ -161,6 +162,29 @@ def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
     with workers(network, ["p0", "p1"], mode="peer"):
         for ours, theirs in solve_layers(network, job(2, 2), ["p0", "p1"]):
             assert_same(ours, theirs)
+
+
+def test_peers_that_cannot_reach_each_other_fall_back_to_the_router(network, tmp_path) -> None:
+    """Without gossip the peers never learn of each other, as behind firewalls: Zenoh's
+    router does not pass their halos on, so they must go through it as clients."""
+    isolated = tmp_path / "no-gossip.json5"
+    isolated.write_text("{ scouting: { gossip: { enabled: false } } }")
+    logs = network[4]
+    with workers(
+        network,
+        ["q0", "q1"],
+        mode="peer",
+        INKJET_ZENOH_CONFIG=str(isolated),
+        INKJET_PEER_FALLBACK_SECONDS="2",
+    ):
+        (first, theirs), *rest = solve_layers(network, job(2, 2), ["q0", "q1"])
+        assert first.restarts >= 1, "the first attempt cannot finish peer to peer"
+        assert_same(first, theirs)
+        for ours, theirs in rest:
+            assert ours.restarts == 0
+            assert_same(ours, theirs)
+    for name in ("q0", "q1"):
+        assert "going through the router" in (logs / f"{name}.log").read_text()
 
 
 class FailAt(queue.Queue):

@@ -12,6 +12,7 @@ import json
 import logging
 import re
 import time
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import zenoh
@@ -46,6 +47,27 @@ Endpoints = Annotated[
 ]
 """Endpoints from a flag or env variable: a comma-separated list or repeated flags."""
 
+
+def _check_zenoh_file(path: Path | None) -> Path | None:
+    if path is not None:
+        try:
+            zenoh.Config.from_file(str(path))
+        except (zenoh.ZError, OSError) as err:
+            raise ValueError(
+                f"{path} is not a readable Zenoh configuration (JSON5): {err}"
+            ) from None
+    return path
+
+
+ZenohFile = Annotated[Path | None, AfterValidator(_check_zenoh_file)]
+"""A site's Zenoh configuration file, which this process's own settings are laid over."""
+
+ZENOH_CONFIG_FIELD = Field(
+    None,
+    description="Zenoh configuration file (JSON5) for site settings (timeouts, TLS, "
+    "interfaces …); this service's own settings (mode, endpoints, lease, scouting) are "
+    "laid over it (env INKJET_ZENOH_CONFIG)",
+)
 
 LEASE_FIELD = Field(
     3000,
@@ -85,6 +107,7 @@ class SessionSettings(BaseSettings):
         "a router (env INKJET_NAMESPACE)",
     )
     lease_ms: int = LEASE_FIELD
+    zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
     open_attempts: int = Field(
         30, ge=1, description="How often to try reaching the router before giving up"
     )
@@ -104,8 +127,11 @@ class SessionSettings(BaseSettings):
         return Limits(max_bytes=int(self.max_message_mb * 2**20))
 
 
-def zenoh_config(mode: str, connect: list[str], listen: list[str], lease_ms: int) -> zenoh.Config:
-    config = zenoh.Config()
+def zenoh_config(
+    mode: str, connect: list[str], listen: list[str], lease_ms: int, base: Path | None = None
+) -> zenoh.Config:
+    """The session's configuration: ``base`` (a site's file) with this process's on top."""
+    config = zenoh.Config.from_file(str(base)) if base else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("listen/endpoints", json.dumps(listen))
@@ -114,10 +140,16 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], lease_ms: int
     return config
 
 
-def open_session(settings: SessionSettings, role: str) -> zenoh.Session:
-    """Open a session, retrying with a clear log line while the router cannot be reached."""
-    listen = settings.listen or (["tcp/127.0.0.1:0"] if settings.mode == "peer" else [])
-    config = zenoh_config(settings.mode, settings.connect, listen, settings.lease_ms)
+def open_session(
+    settings: SessionSettings, role: str, mode: Literal["client", "peer"] | None = None
+) -> zenoh.Session:
+    """Open a session, retrying with a clear log line while the router cannot be reached.
+
+    ``mode`` overrides the settings' (a peer that cannot reach its peers goes client).
+    """
+    mode = mode or settings.mode
+    listen = settings.listen or (["tcp/127.0.0.1:0"] if mode == "peer" else [])
+    config = zenoh_config(mode, settings.connect, listen, settings.lease_ms, settings.zenoh_config)
     where = ", ".join(settings.connect) or "(no endpoint)"
     for attempt in range(1, settings.open_attempts + 1):
         try:
@@ -144,7 +176,7 @@ def open_session(settings: SessionSettings, role: str) -> zenoh.Session:
             "%s: Zenoh session %s open (%s mode, connected to %s)",
             role,
             session.zid(),
-            settings.mode,
+            mode,
             where,
         )
         return session

@@ -15,8 +15,11 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import zenoh
@@ -56,6 +59,12 @@ class WorkerSettings(SessionSettings):
         pattern=NAME_PATTERN,
         description="Unique id of this worker (env INKJET_WORKER_ID; default: random)",
     )
+    peer_fallback_seconds: float = Field(
+        10.0,
+        gt=0,
+        description="In peer mode: after this long without halo values from the "
+        "neighbours, go through the router instead (env INKJET_PEER_FALLBACK_SECONDS)",
+    )
 
 
 @dataclass
@@ -89,31 +98,92 @@ class RegionWorker:
     """Event loop of one worker process."""
 
     def __init__(
-        self, session: zenoh.Session, keys: Keys, worker_id: str, limits: Limits = DEFAULT_LIMITS
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        worker_id: str,
+        limits: Limits = DEFAULT_LIMITS,
+        via_router: Callable[[], zenoh.Session] | None = None,
+        fallback_seconds: float = 10.0,
     ) -> None:
+        """``via_router`` opens a client session: given to a peer, which falls back to it
+        when no halo value has come from its neighbours for ``fallback_seconds``."""
         self.session, self.keys, self.id, self.limits = session, keys, worker_id, limits
+        self.via_router, self.fallback_seconds = via_router, fallback_seconds
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.held: HeldJob | None = None
+        self._declared: list = []  # the assignment subscriber and the liveliness token
+        self._moved = time.monotonic()  # when the held share last advanced
 
     def _enqueue(self, sample: zenoh.Sample) -> None:
         self.events.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set; the liveliness token is the coordinator's view of us."""
-        assign = self.session.declare_subscriber(self.keys.assign(self.id), self._enqueue)
-        token = self.session.liveliness().declare_token(self.keys.worker_alive(self.id))
+        self._declare()
         log.info("worker %s ready for assignments", self.id)
         try:
             while not stop.is_set():
                 try:
                     key, frame = self.events.get(timeout=0.2)
                 except queue.Empty:
-                    continue
-                self.handle(key, frame)
+                    pass
+                else:
+                    self.handle(key, frame)
+                if self._cut_off():
+                    self._fall_back()
         finally:
-            token.undeclare()
-            assign.undeclare()
+            self._undeclare()
             self._release()
+
+    def _declare(self) -> None:
+        self._declared = [
+            self.session.declare_subscriber(self.keys.assign(self.id), self._enqueue),
+            self.session.liveliness().declare_token(self.keys.worker_alive(self.id)),
+        ]
+
+    def _undeclare(self) -> None:
+        for declared in self._declared:
+            declared.undeclare()
+        self._declared = []
+
+    def _cut_off(self) -> bool:
+        """A peer waiting this long for halo values cannot reach its neighbours directly.
+
+        Zenoh's router does not pass messages between two peers, so the only cure is to
+        go through the router as a client.
+        """
+        run = self.held.run if self.held else None
+        return (
+            self.via_router is not None
+            and run is not None
+            and run.phase in (Phase.PRICES, Phase.PRIMAL)
+            and time.monotonic() - self._moved > self.fallback_seconds
+        )
+
+    def _fall_back(self) -> None:
+        """Reopen as a client of the router; the coordinator sees us leave and come back,
+        and restarts the layer's solve, which now reaches everyone."""
+        assert self.via_router is not None
+        log.warning(
+            "worker %s: no halo values from its neighbours for %.0f s in peer mode, so "
+            "they cannot reach it directly; going through the router (client mode) from now on",
+            self.id,
+            self.fallback_seconds,
+        )
+        self._undeclare()
+        held, self.held = self.held, None
+        if held is not None:
+            for subscriber in held.subscribers:
+                subscriber.undeclare()
+            held.subscribers, held.subscribed = [], []
+        self.session.close()
+        self.session, self.via_router = self.via_router(), None
+        if held is not None:
+            self._subscribe(held)
+            held.solve, held.run, held.starts = None, None, {}
+            self.held = held
+        self._declare()
 
     def handle(self, key: str, frame: bytes) -> None:
         """Decode one received frame and act on it; anything invalid is logged and dropped."""
@@ -314,7 +384,7 @@ class RegionWorker:
             return
         link, was_done = WorkerLink(self, held), run.done
         while run.advance(link):
-            pass
+            self._moved = time.monotonic()
         if run.phase is not Phase.STARTS:
             held.starts = {}
         if run.done and not was_done:
@@ -398,7 +468,18 @@ def serve(settings: WorkerSettings, stop: threading.Event) -> None:
     """Run a worker until ``stop``: open the session, serve, close the session."""
     role = f"worker {settings.worker_id}"
     session = open_session(settings, role)
+    via_router = None
+    if settings.mode == "peer":
+        via_router = partial(open_session, settings, role, "client")
+    worker = RegionWorker(
+        session,
+        settings.keys,
+        settings.worker_id,
+        settings.limits,
+        via_router,
+        settings.peer_fallback_seconds,
+    )
     try:
-        RegionWorker(session, settings.keys, settings.worker_id, settings.limits).run(stop)
+        worker.run(stop)
     finally:
-        close(session, role)
+        close(worker.session, role)

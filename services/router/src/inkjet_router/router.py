@@ -6,7 +6,15 @@ import logging
 import threading
 
 import zenoh
-from inkjet.runtime.session import DEFAULT_ENDPOINT, LEASE_FIELD, Endpoints, close, zenoh_config
+from inkjet.runtime.session import (
+    DEFAULT_ENDPOINT,
+    LEASE_FIELD,
+    ZENOH_CONFIG_FIELD,
+    Endpoints,
+    ZenohFile,
+    close,
+    zenoh_config,
+)
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -25,11 +33,12 @@ class RouterSettings(BaseSettings):
         description="Endpoints the router listens on, comma-separated (env INKJET_ROUTER_LISTEN)",
     )
     lease_ms: int = LEASE_FIELD
+    zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
 
 
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """A router session; refuses to start if an endpoint is taken or invalid."""
-    config = zenoh_config("router", [], settings.listen, settings.lease_ms)
+    config = zenoh_config("router", [], settings.listen, settings.lease_ms, settings.zenoh_config)
     try:
         session = zenoh.open(config)
     except zenoh.ZError as err:
