@@ -59,7 +59,7 @@ def test_every_runtime_command_documents_every_option() -> None:
             if isinstance(param, TyperOption):
                 assert param.help, f"{command.name} {param.name}"
         names = {p.name for p in command.params}
-        if command.name not in ("up", "down"):
+        if command.name not in ("up", "down", "certs"):
             assert {"endpoint", "namespace"} <= names, command.name
 
 

@@ -35,7 +35,9 @@ def wait_until(condition, what: str, limit: float = 90.0) -> None:
 def running(tmp_path_factory):
     root = tmp_path_factory.mktemp("cluster") / ".inkjet"
     state = cluster.up(root, workers=2, port=None, namespace="servicetest", lease_ms=2000)
-    settings = SessionSettings(connect=[state.endpoint], namespace=state.namespace)
+    settings = SessionSettings(
+        connect=[state.endpoint], namespace=state.namespace, certs=state.certs
+    )
     session = open_session(settings, "test client")
     client = Client(session, settings.keys, timeout=30)
     try:
@@ -133,6 +135,7 @@ def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(runni
         "INKJET_CONNECT": state.endpoint,
         "INKJET_NAMESPACE": state.namespace,
         "INKJET_STATE_DIR": state.state_dir,
+        "INKJET_CERTS": state.certs,
     }
     restarted = spawn("coordinator", env, root / "logs" / "coordinator.log", detach=True)
     state.processes["coordinator"] = restarted.pid

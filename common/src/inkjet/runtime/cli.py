@@ -8,6 +8,7 @@ Every command that talks to the cluster takes ``--endpoint`` (env INKJET_CONNECT
 
 from __future__ import annotations
 
+import os
 import queue
 import time
 from collections.abc import Iterator
@@ -24,6 +25,8 @@ from rich.table import Table
 
 from inkjet.config import ConfigError, load_job
 from inkjet.runtime import cluster
+from inkjet.runtime.certs import ROLES, CertificateError, create_cluster
+from inkjet.runtime.certs import issue as issue_certificate
 from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -72,14 +75,21 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def connection(endpoint: str | None, namespace: str | None) -> SessionSettings:
-    """Explicit option or env first, then the local cluster's record, then the defaults."""
+    """Explicit option or env first, then the local cluster's record, then the defaults.
+
+    Certificates (the client's) come from INKJET_CERTS, else from the recorded cluster.
+    """
     recorded = cluster.read_state(ROOT)
+    chosen: dict[str, Any] = {}
+    if recorded and recorded.certs and not endpoint and "INKJET_CERTS" not in os.environ:
+        chosen["certs"] = recorded.certs
     try:
         return SessionSettings(
             connect=endpoint or (recorded.endpoint if recorded else DEFAULT_ENDPOINT),
             namespace=namespace or (recorded.namespace if recorded else "inkjet"),
             open_attempts=3,
             retry_seconds=1.0,
+            **chosen,
         )
     except ValueError as err:
         raise fail(str(err)) from None
@@ -124,8 +134,53 @@ def register(app: typer.Typer) -> None:
     app.add_typer(group, name="cluster")
     group.command("up")(cluster_up)
     group.command("down")(cluster_down)
+    group.command("certs")(cluster_certs)
     for command in (submit, jobs, status, result, workers, cancel):
         app.command()(command)
+
+
+def cluster_certs(
+    directory: Annotated[
+        Path, typer.Argument(help="Where the CA and the certificates go (or are).")
+    ],
+    issue: Annotated[
+        str | None,
+        typer.Option(
+            help=f"Only issue one certificate for this role ({', '.join(ROLES)}) with the CA "
+            "already in DIRECTORY, e.g. for a worker on a new host.",
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="With --issue: write the certificate, its key and ca.pem here."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Make a new CA even if DIRECTORY has one (revokes all others).")
+    ] = False,
+) -> None:
+    """Create the cluster's CA and one certificate per role (router, coordinator, worker,
+    plant-sim, client), or issue one more with --issue.
+
+    Each certificate's common name is its role, which the router's access control reads.
+    Keys are written readable by their owner only; keep ca.key off the cluster's hosts.
+    """
+    try:
+        if issue:
+            identity = issue_certificate(directory, issue, out)
+            console.print(f"issued {identity.certificate} and {identity.key} (CA {identity.ca})")
+            return
+        if (directory / "ca.key").exists() and not force:
+            raise fail(
+                f"{directory} already holds a CA; --issue ROLE adds a certificate, --force "
+                "replaces the CA (every certificate it signed stops working)"
+            )
+        made = create_cluster(directory)
+    except CertificateError as err:
+        raise fail(str(err)) from None
+    console.print(
+        f"created a CA and {len(made)} certificates in {directory}: "
+        + ", ".join(p.certificate.name for p in made)
+    )
 
 
 def cluster_up(
@@ -151,10 +206,23 @@ def cluster_up(
             "(halos go directly between workers; the router introduces them).",
         ),
     ] = WorkerMode.client,
+    insecure: Annotated[
+        bool,
+        typer.Option(
+            help="Plain TCP with no certificates and no access control: anyone who reaches "
+            "the port can watch, submit and disturb jobs. For experiments only.",
+        ),
+    ] = False,
 ) -> None:
-    """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1."""
+    """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1.
+
+    Secure by default: mutual TLS on every link with certificates from .inkjet/certs
+    (made on first use), and the router grants each role only what it needs.
+    """
     try:
-        state = cluster.up(ROOT, workers, port or None, namespace, lease_ms, worker_mode.value)
+        state = cluster.up(
+            ROOT, workers, port or None, namespace, lease_ms, worker_mode.value, not insecure
+        )
     except (RuntimeError, ValueError) as err:
         raise fail(str(err)) from None
     console.print(
@@ -167,7 +235,9 @@ def cluster_up(
             f"{ROOT / 'logs' / 'router.log'}",
             1,
         )
-    settings = SessionSettings(connect=[state.endpoint], namespace=namespace, open_attempts=30)
+    settings = SessionSettings(
+        connect=[state.endpoint], namespace=namespace, open_attempts=30, certs=state.certs
+    )
     try:
         session = open_session(settings, "inkjet cli")
     except ConnectionError as err:

@@ -1,9 +1,11 @@
 """A whole cluster on this machine, on loopback: router, coordinator, plant-sim, workers.
 
 ``inkjet cluster up`` starts them as detached processes and records their ids in
-``.inkjet/cluster.json``; ``inkjet cluster down`` stops exactly those processes (after
-checking each id still runs the service it was started as) with SIGTERM, so every service
-closes its Zenoh session on the way out. Logs go to ``.inkjet/logs/<service>.log``.
+``.inkjet/cluster.json``. It is secure unless told otherwise: certificates are made in
+``.inkjet/certs`` (once), the router listens on ``tls/`` only and grants each role what
+it needs (:mod:`inkjet.runtime.access`). ``inkjet cluster down`` stops exactly those
+processes (after checking each id still runs the service it was started as) with SIGTERM,
+so every service closes its Zenoh session on the way out. Logs go to ``.inkjet/logs/<service>.log``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
+from inkjet.runtime.certs import ensure_cluster
 from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
 
 
@@ -27,6 +30,7 @@ class ClusterState(BaseModel):
     namespace: str
     state_dir: str
     processes: dict[str, int]  # name (router, coordinator, plant, worker-1 …) → pid
+    certs: str | None = None  # the certificates' directory, if the cluster is secure
 
 
 def state_file(root: Path) -> Path:
@@ -67,11 +71,13 @@ def up(
     namespace: str,
     lease_ms: int,
     worker_mode: str = "client",
+    secure: bool = True,
 ) -> ClusterState:
     """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1.
 
     ``worker_mode`` "peer" lets the workers exchange halos directly (the router still
-    introduces them); the other services stay clients of the router.
+    introduces them); the other services stay clients of the router. ``secure`` (mutual
+    TLS and access control) makes the certificates in ``root/certs`` if they are missing.
     """
     existing = read_state(root)
     if existing is not None and running(existing):
@@ -82,7 +88,7 @@ def up(
     port = port or free_port()
     if not port_free(port):
         raise RuntimeError(f"port {port} on 127.0.0.1 is in use; pick another with --port")
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
     state_dir = root / "coordinator"
     env = {
         "INKJET_CONNECT": endpoint,
@@ -90,8 +96,13 @@ def up(
         "INKJET_LEASE_MS": str(lease_ms),
         "INKJET_ROUTER_LISTEN": endpoint,
         "INKJET_ROUTER_LEASE_MS": str(lease_ms),
+        "INKJET_ROUTER_NAMESPACE": namespace,
         "INKJET_STATE_DIR": str(state_dir),
     }
+    certs = (root / "certs").resolve() if secure else None
+    if certs is not None:
+        ensure_cluster(certs)
+        env |= {"INKJET_CERTS": str(certs), "INKJET_ROUTER_CERTS": str(certs)}
     logs = root / "logs"
     names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
     processes = {}
@@ -105,7 +116,11 @@ def up(
             _service(name), {**env, **extra}, logs / f"{name}.log", detach=True
         ).pid  # the others retry until the router is up
     state = ClusterState(
-        endpoint=endpoint, namespace=namespace, state_dir=str(state_dir), processes=processes
+        endpoint=endpoint,
+        namespace=namespace,
+        state_dir=str(state_dir),
+        processes=processes,
+        certs=str(certs) if certs else None,
     )
     root.mkdir(parents=True, exist_ok=True)
     state_file(root).write_text(state.model_dump_json(indent=2))

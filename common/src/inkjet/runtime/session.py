@@ -13,12 +13,14 @@ import logging
 import re
 import time
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import zenoh
-from pydantic import AfterValidator, BeforeValidator, Field
+from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from inkjet.runtime.access import access_control
+from inkjet.runtime.certs import Identity
 from inkjet.runtime.protocol import Keys, Limits, Message, encode
 
 log = logging.getLogger(__name__)
@@ -69,6 +71,27 @@ ZENOH_CONFIG_FIELD = Field(
     "laid over it (env INKJET_ZENOH_CONFIG)",
 )
 
+CERTS_FIELD = Field(
+    None,
+    description="Directory of the cluster's certificates (ca.pem, and this role's .pem and "
+    ".key, from `inkjet cluster certs`): every link is then mutual TLS, on tls/ endpoints "
+    "only (env INKJET_CERTS)",
+)
+
+
+def require_tls(endpoints: list[str], certs: Path | None, role: str) -> Identity | None:
+    """With certificates, the role's identity; refuses any endpoint that is not tls/."""
+    if certs is None:
+        return None
+    plain = [e for e in endpoints if not e.startswith("tls/")]
+    if plain:
+        raise ValueError(
+            f"with certificates every endpoint must be tls/…: {', '.join(plain)} would "
+            "carry the cluster's traffic unencrypted and unauthenticated"
+        )
+    return Identity.of(certs, role)
+
+
 LEASE_FIELD = Field(
     3000,
     ge=500,
@@ -85,6 +108,9 @@ class SessionSettings(BaseSettings):
     model_config = SettingsConfigDict(
         env_prefix="INKJET_", extra="ignore", cli_kebab_case=True, cli_implicit_flags=True
     )
+
+    certificate_role: ClassVar[str] = "client"
+    """The common name of the certificate this kind of process presents."""
 
     mode: Literal["client", "peer"] = Field(
         "client",
@@ -108,6 +134,7 @@ class SessionSettings(BaseSettings):
     )
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
+    certs: Path | None = CERTS_FIELD
     open_attempts: int = Field(
         30, ge=1, description="How often to try reaching the router before giving up"
     )
@@ -117,6 +144,15 @@ class SessionSettings(BaseSettings):
     max_message_mb: float = Field(
         256.0, gt=0, description="Larger received messages are dropped unread"
     )
+
+    @model_validator(mode="after")
+    def _check_tls(self) -> SessionSettings:
+        require_tls(self.connect + self.listen, self.certs, self.certificate_role)
+        return self
+
+    @property
+    def identity(self) -> Identity | None:
+        return require_tls(self.connect + self.listen, self.certs, self.certificate_role)
 
     @property
     def keys(self) -> Keys:
@@ -128,10 +164,34 @@ class SessionSettings(BaseSettings):
 
 
 def zenoh_config(
-    mode: str, connect: list[str], listen: list[str], lease_ms: int, base: Path | None = None
+    mode: str,
+    connect: list[str],
+    listen: list[str],
+    lease_ms: int,
+    base: Path | None = None,
+    identity: Identity | None = None,
+    access: dict[str, Any] | None = None,
 ) -> zenoh.Config:
-    """The session's configuration: ``base`` (a site's file) with this process's on top."""
+    """The session's configuration: ``base`` (a site's file) with this process's on top.
+
+    With an ``identity`` every link is mutual TLS and nothing else; ``access`` is an
+    ``access_control`` section (:mod:`inkjet.runtime.access`) for those who accept links.
+    """
     config = zenoh.Config.from_file(str(base)) if base else zenoh.Config()
+    if identity is not None:
+        config.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        tls = {
+            "root_ca_certificate": str(identity.ca),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+            "connect_certificate": str(identity.certificate),
+            "connect_private_key": str(identity.key),
+            "listen_certificate": str(identity.certificate),
+            "listen_private_key": str(identity.key),
+        }
+        config.insert_json5("transport/link/tls", json.dumps(tls))
+    if access is not None:
+        config.insert_json5("access_control", json.dumps(access))
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("listen/endpoints", json.dumps(listen))
@@ -148,8 +208,14 @@ def open_session(
     ``mode`` overrides the settings' (a peer that cannot reach its peers goes client).
     """
     mode = mode or settings.mode
-    listen = settings.listen or (["tcp/127.0.0.1:0"] if mode == "peer" else [])
-    config = zenoh_config(mode, settings.connect, listen, settings.lease_ms, settings.zenoh_config)
+    identity = settings.identity
+    scheme = "tls" if identity else "tcp"
+    listen = settings.listen or ([f"{scheme}/127.0.0.1:0"] if mode == "peer" else [])
+    # a secure peer accepts links from other peers, so it enforces the router's rules too
+    access = access_control(settings.keys) if identity and mode == "peer" else None
+    config = zenoh_config(
+        mode, settings.connect, listen, settings.lease_ms, settings.zenoh_config, identity, access
+    )
     where = ", ".join(settings.connect) or "(no endpoint)"
     for attempt in range(1, settings.open_attempts + 1):
         try:

@@ -13,6 +13,7 @@ import logging
 import queue
 import threading
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import zenoh
@@ -34,6 +35,8 @@ log = logging.getLogger("inkjet.coordinator")
 
 class CoordinatorSettings(SessionSettings):
     """Coordinator settings (flags or INKJET_* variables)."""
+
+    certificate_role: ClassVar[str] = "coordinator"
 
     state_dir: Path = Field(
         Path(".inkjet/coordinator"),

@@ -14,6 +14,7 @@ import logging
 import queue
 import threading
 from collections import OrderedDict
+from typing import ClassVar
 
 import zenoh
 from inkjet.assembly import Plant
@@ -39,6 +40,8 @@ PLANT = "plant-sim"
 
 class PlantSettings(SessionSettings):
     """Plant simulator settings (flags or INKJET_* variables)."""
+
+    certificate_role: ClassVar[str] = "plant-sim"
 
     cached_jobs: int = Field(
         2, ge=1, le=100, description="Plants (printer + scanner models) kept built, one per job"

@@ -20,6 +20,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
+from typing import ClassVar
 
 import numpy as np
 import zenoh
@@ -53,6 +54,8 @@ log = logging.getLogger("inkjet.worker")
 
 class WorkerSettings(SessionSettings):
     """Region worker settings (flags or INKJET_* variables)."""
+
+    certificate_role: ClassVar[str] = "worker"
 
     worker_id: str = Field(
         default_factory=lambda: f"worker-{uuid.uuid4().hex[:8]}",

@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import logging
 import threading
+from pathlib import Path
 
 import zenoh
+from inkjet.runtime.access import access_control
+from inkjet.runtime.protocol import Keys
 from inkjet.runtime.session import (
+    CERTS_FIELD,
     DEFAULT_ENDPOINT,
     LEASE_FIELD,
     ZENOH_CONFIG_FIELD,
     Endpoints,
     ZenohFile,
     close,
+    require_tls,
     zenoh_config,
 )
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 log = logging.getLogger("inkjet.router")
@@ -34,19 +39,38 @@ class RouterSettings(BaseSettings):
     )
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
+    certs: Path | None = CERTS_FIELD
+    namespace: str = Field(
+        "inkjet", description="Key prefix the access control grants (env INKJET_ROUTER_NAMESPACE)"
+    )
+
+    @model_validator(mode="after")
+    def _check_tls(self) -> RouterSettings:
+        require_tls(self.listen, self.certs, "router")
+        return self
 
 
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """A router session; refuses to start if an endpoint is taken or invalid."""
-    config = zenoh_config("router", [], settings.listen, settings.lease_ms, settings.zenoh_config)
+    identity = require_tls(settings.listen, settings.certs, "router")
+    access = access_control(Keys(settings.namespace)) if identity else None
+    config = zenoh_config(
+        "router", [], settings.listen, settings.lease_ms, settings.zenoh_config, identity, access
+    )
     try:
         session = zenoh.open(config)
     except zenoh.ZError as err:
         raise ConnectionError(
             f"router: cannot listen on {', '.join(settings.listen)} ({err}); "
-            "is another router already running there?"
+            "is another router already running there? (with certificates: is the access "
+            "control or a certificate file unreadable?)"
         ) from None
-    log.info("router %s listening on %s", session.zid(), ", ".join(settings.listen))
+    log.info(
+        "router %s listening on %s (%s)",
+        session.zid(),
+        ", ".join(settings.listen),
+        "mutual TLS, access control by role" if identity else "plain TCP: no authentication",
+    )
     return session
 
 

@@ -1,0 +1,95 @@
+"""Least privilege at the router: what each role's certificate may send and receive.
+
+Zenoh's access control (``access_control`` in a router's configuration) matches a link to a
+subject by its TLS certificate's common name, and filters every message on it: *ingress*
+is what the link sends into the router, *egress* what the router passes to it. A two-way
+flow needs both: a subscription is ``declare_subscriber`` in and ``put`` out; a query is
+``query`` in at the asker and out at the answerer, its ``reply`` the other way round.
+Everything else is denied, and denied messages vanish silently, so the tests check each
+grant by behaviour. A peer-mode worker applies the same rules to the links peers open to it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from inkjet.runtime.protocol import Keys
+
+Grant = tuple[str, str, list[str]]  # (flow, message, key expressions)
+
+
+def grants(keys: Keys) -> dict[str, list[Grant]]:
+    """Per role (certificate common name), what it may do; nothing else passes."""
+    ns = keys.ns
+    layer = f"{ns}/job/*/layer/*"
+    to_workers = [f"{ns}/assign/*", f"{layer}/start/*", f"{layer}/step"]
+    halos = [f"{layer}/price/*", f"{layer}/primal/*"]
+    to_coordinator = [f"{ns}/job/*/ready/*", f"{layer}/sums/*", f"{layer}/final/*"]
+    api, plant = f"{ns}/coordinator/api/*", keys.plant_print
+    progress = keys.progress()
+    alive = [keys.coordinator_alive, keys.workers_alive, keys.plant_alive]
+    liveliness = [("ingress", "declare_liveliness_subscriber", alive),
+                  ("ingress", "liveliness_query", alive),
+                  ("egress", "liveliness_token", alive),
+                  ("egress", "reply", alive)]  # fmt: skip
+    return {
+        "coordinator": [
+            ("ingress", "put", [*to_workers, progress]),
+            ("ingress", "declare_subscriber", to_coordinator),
+            ("egress", "put", to_coordinator),
+            ("ingress", "declare_queryable", [api]),
+            ("egress", "query", [api]),
+            ("ingress", "reply", [api]),
+            ("ingress", "query", [plant]),
+            ("egress", "reply", [plant]),
+            ("ingress", "liveliness_token", [keys.coordinator_alive]),
+            *liveliness,
+        ],
+        "worker": [
+            ("ingress", "declare_subscriber", [*to_workers, *halos]),
+            ("egress", "put", [*to_workers, *halos]),
+            ("ingress", "put", [*halos, *to_coordinator]),
+            ("ingress", "liveliness_token", [keys.workers_alive]),
+            ("egress", "liveliness_token", [keys.workers_alive]),  # peers see each other
+        ],
+        "plant-sim": [
+            ("ingress", "declare_queryable", [plant]),
+            ("egress", "query", [plant]),
+            ("ingress", "reply", [plant]),
+            ("ingress", "liveliness_token", [keys.plant_alive]),
+        ],
+        "client": [
+            ("ingress", "query", [api]),
+            ("egress", "reply", [api]),
+            ("ingress", "declare_subscriber", [progress]),
+            ("egress", "put", [progress]),
+            *liveliness,
+        ],
+    }
+
+
+def access_control(keys: Keys) -> dict[str, Any]:
+    """The ``access_control`` section granting each role exactly :func:`grants`."""
+    rules, subjects, policies = [], [], []
+    for role, granted in grants(keys).items():
+        ids = []
+        for number, (flow, message, key_exprs) in enumerate(granted):
+            ids.append(f"{role}-{number}")
+            rules.append(
+                {
+                    "id": ids[-1],
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": [message],
+                    "key_exprs": key_exprs,
+                }
+            )
+        subjects.append({"id": role, "cert_common_names": [role]})
+        policies.append({"id": f"{role}-policy", "rules": ids, "subjects": [role]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }

@@ -1,0 +1,174 @@
+"""The cluster's certificates: one CA, and one certificate per role, named by its role.
+
+Every link is mutual TLS: each side shows a certificate the cluster's CA signed, and the
+router's access control grants what a role may do by the certificate's common name
+(``coordinator``, ``worker``, ``plant-sim``, ``client``; the router's own is ``router``).
+A directory holds ``ca.pem`` and, per role it serves, ``{role}.pem`` and ``{role}.key``;
+``ca.key`` stays only where certificates are issued. Revoking means a new CA: issue every
+certificate again and restart the cluster.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+ROLES = ("router", "coordinator", "worker", "plant-sim", "client")
+VALID_DAYS = 825  # the longest validity common TLS stacks accept for a leaf
+CA_VALID_DAYS = 3650
+NAMES = ("localhost", "router", "coordinator", "plant-sim")
+"""Host names every certificate answers to: loopback, and the compose services' names."""
+
+
+class CertificateError(ValueError):
+    """Certificates missing, unreadable or not issued by the cluster's CA."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """The files one role presents: its certificate and key, and the CA it trusts."""
+
+    ca: Path
+    certificate: Path
+    key: Path
+
+    @classmethod
+    def of(cls, directory: Path, role: str) -> Identity:
+        """The role's files in ``directory``, checked to exist."""
+        if role not in ROLES:
+            raise CertificateError(f"role {role!r} is not one of {', '.join(ROLES)}")
+        identity = cls(directory / "ca.pem", directory / f"{role}.pem", directory / f"{role}.key")
+        missing = [
+            str(p) for p in (identity.ca, identity.certificate, identity.key) if not p.is_file()
+        ]
+        if missing:
+            raise CertificateError(
+                f"no {role} certificate in {directory}: missing {', '.join(missing)}; "
+                f"create them with `inkjet cluster certs {directory}`"
+            )
+        return identity
+
+
+def _now() -> datetime.datetime:
+    return datetime.datetime.now(datetime.UTC)
+
+
+def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+    """A private key readable by its owner only (written so, never chmod-ed afterwards)."""
+    data = key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as out:
+        out.write(data)
+
+
+def _write_certificate(path: Path, certificate: x509.Certificate) -> None:
+    path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
+
+
+def create_ca(directory: Path) -> None:
+    """A new CA in ``directory`` (ca.pem, ca.key), replacing any CA there."""
+    directory.mkdir(parents=True, exist_ok=True)
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "inkjet-dmpc cluster CA")])
+    now = _now()
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=CA_VALID_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(key, hashes.SHA256())
+    )
+    _write_key(directory / "ca.key", key)
+    _write_certificate(directory / "ca.pem", certificate)
+
+
+def issue(ca_directory: Path, role: str, out: Path | None = None) -> Identity:
+    """A certificate for ``role`` signed by the CA in ``ca_directory``, written to ``out``.
+
+    Its common name is the role (what access control matches); it answers to the names in
+    :data:`NAMES` and to 127.0.0.1 and ::1, and serves as client and server.
+    """
+    if role not in ROLES:
+        raise CertificateError(f"role {role!r} is not one of {', '.join(ROLES)}")
+    out = out or ca_directory
+    try:
+        ca_key = serialization.load_pem_private_key((ca_directory / "ca.key").read_bytes(), None)
+        ca = x509.load_pem_x509_certificate((ca_directory / "ca.pem").read_bytes())
+    except (OSError, ValueError) as err:
+        raise CertificateError(f"no usable CA in {ca_directory} ({err})") from None
+    if not isinstance(ca_key, ec.EllipticCurvePrivateKey):
+        raise CertificateError(f"{ca_directory / 'ca.key'} is not this tool's CA key")
+    key = ec.generate_private_key(ec.SECP256R1())
+    names = [x509.DNSName(n) for n in dict.fromkeys((*NAMES, role))]
+    names += [x509.IPAddress(ipaddress.ip_address(a)) for a in ("127.0.0.1", "::1")]
+    now = _now()
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=VALID_DAYS))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.SubjectAlternativeName(names), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+            ),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    if out != ca_directory:
+        (out / "ca.pem").write_bytes((ca_directory / "ca.pem").read_bytes())
+    _write_key(out / f"{role}.key", key)
+    _write_certificate(out / f"{role}.pem", certificate)
+    return Identity(out / "ca.pem", out / f"{role}.pem", out / f"{role}.key")
+
+
+def create_cluster(directory: Path) -> list[Identity]:
+    """A new CA and a certificate for every role, all in ``directory``."""
+    create_ca(directory)
+    return [issue(directory, role) for role in ROLES]
+
+
+def ensure_cluster(directory: Path) -> bool:
+    """Create the cluster's certificates unless every role's are there; True if created."""
+    if (directory / "ca.key").is_file() and all(
+        (directory / f"{role}.pem").is_file() for role in ROLES
+    ):
+        return False
+    create_cluster(directory)
+    return True
