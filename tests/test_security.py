@@ -1,0 +1,222 @@
+"""A secure cluster keeps out who has no certificate and lets each role do only its part.
+
+The cluster runs as processes (``inkjet cluster up``'s default: mutual TLS, access control
+at the router). Denied messages vanish silently, so every rule is checked by behaviour: a
+spy holding a role that may receive a key sees the legitimate messages on it and never the
+forged ones; a denied query is not answered; and the job disturbed all along prints
+exactly what one process prints.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from inkjet.closed_loop import run_job
+from inkjet.config import JobConfig
+from inkjet.runtime import cluster
+from inkjet.runtime.certs import Identity, create_ca, issue
+from inkjet.runtime.client import Client, NoCoordinator
+from inkjet.runtime.protocol import Keys, Kind, Message, StepBody, decode, encode
+from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
+
+pytestmark = pytest.mark.cluster
+NAMESPACE = "sectest"
+KEYS = Keys(NAMESPACE)
+
+
+def wait_until(condition, what: str, limit: float = 90.0) -> None:
+    deadline = time.monotonic() + limit
+    while not condition():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}"
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory):
+    root = tmp_path_factory.mktemp("secure") / ".inkjet"
+    state = cluster.up(root, workers=2, port=None, namespace=NAMESPACE, lease_ms=2000)
+    settings = SessionSettings(connect=[state.endpoint], namespace=NAMESPACE, certs=state.certs)
+    session = open_session(settings, "test client")
+    client = Client(session, KEYS, timeout=30)
+    try:
+        wait_until(client.coordinator_alive, "the coordinator")
+        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 2, "two workers")
+        yield state, client
+    finally:
+        close(session, "test client")
+        cluster.down(root)
+
+
+def connect_config(endpoint: str, identity: Identity | None) -> zenoh.Config:
+    config = zenoh_config("client", [endpoint], [], 2000, identity=identity)
+    config.insert_json5("connect/timeout_ms", "3000")
+    return config
+
+
+@contextmanager
+def session_as(state, role: str) -> Iterator[zenoh.Session]:
+    """A session holding the cluster's certificate of ``role``."""
+    session = zenoh.open(connect_config(state.endpoint, Identity.of(Path(state.certs), role)))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def job(**changes) -> dict:
+    base = {
+        "name": "sec",
+        "seed": 5,
+        "grid": {"nx": 16, "ny": 16},
+        "part": {"shape": "square", "layers": 12},
+        "controller": {"regions": [2, 2], "horizon": 2},
+        "compare_open_loop": False,
+    }
+    return JobConfig.model_validate({**base, **changes}).model_dump(mode="json")
+
+
+def test_the_router_listens_on_tls_only(secure) -> None:
+    state, _ = secure
+    assert state.endpoint.startswith("tls/")
+    router_log = (Path(state.certs).parent / "logs" / "router.log").read_text()
+    assert "mutual TLS, access control by role" in router_log
+
+
+@pytest.mark.parametrize("who", ["no certificate", "another CA's certificate", "plain tcp"])
+def test_a_session_without_the_cluster_s_certificate_cannot_connect(
+    secure, who: str, tmp_path: Path
+) -> None:
+    state, _ = secure
+    if who == "no certificate":
+        config = connect_config(state.endpoint, None)
+        config.insert_json5("transport/link/protocols", '["tls"]')
+        config.insert_json5(
+            "transport/link/tls/root_ca_certificate", json.dumps(f"{state.certs}/ca.pem")
+        )
+    elif who == "another CA's certificate":
+        create_ca(tmp_path)
+        config = connect_config(state.endpoint, issue(tmp_path, "client"))
+    else:
+        config = connect_config(state.endpoint.replace("tls/", "tcp/"), None)
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(config).close()
+
+
+class Spy:
+    """Receives on ``key`` with ``role``'s rights and records every sender it sees."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.senders: list[str] = []
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.senders.append(decode(sample.payload.to_bytes()).sender)
+        except ValueError:
+            self.senders.append("(undecodable)")
+
+
+def forged_step(job_id: str, layer: int) -> bytes:
+    body = StepBody(gamma=1e9, stop=True)
+    return encode(
+        Message(Kind.STEP, job=job_id, layer=layer, iteration=1, sender="forger", body=body)
+    )
+
+
+def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
+    state, client = secure
+    config = job()
+    job_id = client.call("submit", config=config)[0]["job_id"]
+    wait_until(
+        lambda: client.call("status", job_id=job_id)[0]["layers_done"]["dmpc"] >= 1,
+        "the job to run",
+    )
+    step_key = KEYS.layer_key(Kind.STEP, job_id, "*")
+    price_key = KEYS.layer_key(Kind.PRICE, job_id, "*", "*")
+    with (
+        session_as(state, "worker") as spy_session,
+        session_as(state, "worker") as worker,
+        session_as(state, "client") as intruder,
+        session_as(state, "plant-sim") as plant,
+    ):
+        steps, prices = Spy(spy_session, step_key), Spy(spy_session, price_key)
+        assigns = Spy(spy_session, KEYS.assign("*"))
+        # a worker may not use the API: submit, cancel and results go unanswered
+        as_worker = Client(worker, KEYS, timeout=2.0)
+        for action, kwargs in (
+            ("submit", {"config": job(name="sneaky")}),
+            ("cancel", {"job_id": job_id}),
+            ("result", {"job_id": job_id}),
+            ("jobs", {}),
+        ):
+            with pytest.raises(NoCoordinator):
+                as_worker.call(action, **kwargs)
+        for layer in range(12):  # steps from a worker, and from a client; prices from a client
+            worker.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
+            intruder.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
+            intruder.put(KEYS.layer_key(Kind.PRICE, job_id, layer, 0), forged_step(job_id, layer))
+        plant.put(KEYS.assign("worker-1"), forged_step(job_id, 0))  # a plant may not assign
+        # and a plant may not ask the coordinator anything either
+        with pytest.raises(NoCoordinator):
+            Client(plant, KEYS, timeout=2.0).call("cancel", job_id=job_id)
+        wait_until(
+            lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done",
+            "the job to finish",
+        )
+    assert steps.senders and set(steps.senders) == {"coordinator"}, "spy saw the real steps"
+    assert "forger" not in prices.senders
+    assert "forger" not in assigns.senders
+    _, files = client.call("result", job_id=job_id)
+    expected = run_job(JobConfig.model_validate(config))["dmpc"]
+    names = sorted(n for n in files if n.startswith("dmpc/layer_"))
+    assert len(names) == len(expected.layers)
+    for record, name in zip(expected.layers, names, strict=True):
+        layer = dict(np.load(io.BytesIO(files[name].tobytes())))
+        np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)
+
+
+def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
+    secure,
+) -> None:
+    """Zenoh pauses its TLS accept loop after each failed handshake (about 100 ms); a
+    bounded stream of them must still leave room for a legitimate client."""
+    state, client = secure
+    job_id = client.call("submit", config=job(name="flooded"))[0]["job_id"]
+    stop, failures = threading.Event(), []
+
+    def flood() -> None:
+        bad = connect_config(state.endpoint.replace("tls/", "tcp/"), None)
+        bad.insert_json5("connect/timeout_ms", "300")
+        while not stop.is_set():
+            try:
+                zenoh.open(bad).close()
+            except zenoh.ZError:
+                failures.append(1)
+
+    flooder = threading.Thread(target=flood, daemon=True)
+    flooder.start()
+    try:
+        time.sleep(1.0)
+        began = time.monotonic()
+        with session_as(state, "client") as late:
+            assert Client(late, KEYS, timeout=10).coordinator_alive()
+        joined = time.monotonic() - began
+        wait_until(
+            lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done",
+            "the job to finish during the flood",
+        )
+    finally:
+        stop.set()
+        flooder.join(timeout=10)
+    assert failures, "the flood made handshakes that failed"
+    assert joined < 10.0, f"a legitimate client took {joined:.1f} s to get in"
