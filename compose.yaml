@@ -1,18 +1,23 @@
 # inkjet-dmpc as containers: a Zenoh router, the coordinator, the plant-sim and any number
 # of region workers, all from the one image inkjet-dmpc:latest (`make images`).
 #
+#   sudo uv run inkjet cluster certs .inkjet/certs --owner 10001   # once (docs/security.md)
 #   docker compose up -d --scale region_worker=6      # or docker-compose (v1.29+)
-#   uv run inkjet submit --endpoint tcp/127.0.0.1:7447  # from the host, see docs/containers.md
+#   INKJET_CERTS=.inkjet/certs uv run inkjet submit --endpoint tls/127.0.0.1:7447 job.yaml
 #
-# The services share the private network `cluster`, which is internal (no route out of the
+# Every link is mutual TLS: each service holds only its own certificate and key (mounted
+# read-only, never the CA's key) and the router grants each role what it needs. The
+# services share the private network `cluster`, which is internal (no route out of the
 # machine). Multicast scouting is off in every session (inkjet.runtime.session), and every
-# service connects to the router by its name, tcp/router:7447. The router alone is also on
+# service connects to the router by its name, tls/router:7447. The router alone is also on
 # the network `edge`, through which its endpoint is published on the host:
 # ${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}. That endpoint is the only way
 # in: the host's CLI, or workers of another machine or another compose project, connect to it.
 #
 # Settings (environment or an .env file next to this one):
 #   INKJET_IMAGE         image of every service (default inkjet-dmpc:latest)
+#   INKJET_CERTS_DIR     the certificates from `inkjet cluster certs` (default ./.inkjet/certs),
+#                        readable by the containers' user 10001
 #   INKJET_ROUTER_BIND   host address the router's port is published on (default 127.0.0.1;
 #                        0.0.0.0 or a LAN address to let other machines' workers join)
 #   INKJET_ROUTER_PORT   host port of the router (default 7447)
@@ -21,7 +26,8 @@
 #   INKJET_LEASE_MS      Zenoh link lease: a vanished worker is noticed after about this long
 
 x-common-env: &common-env
-  INKJET_CONNECT: tcp/router:7447
+  INKJET_CONNECT: tls/router:7447
+  INKJET_CERTS: /run/inkjet/certs
   INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
   INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
   INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}
@@ -63,9 +69,15 @@ services:
     <<: *service
     command: ["inkjet-router"]
     environment:
-      INKJET_ROUTER_LISTEN: tcp/0.0.0.0:7447
+      INKJET_ROUTER_LISTEN: tls/0.0.0.0:7447
+      INKJET_ROUTER_CERTS: /run/inkjet/certs
+      INKJET_ROUTER_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
       INKJET_ROUTER_LEASE_MS: ${INKJET_LEASE_MS:-3000}
       INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
+    volumes:
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/router.pem:/run/inkjet/certs/router.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/router.key:/run/inkjet/certs/router.key:ro
     ports:
       - "${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}:7447"
     networks:
@@ -86,6 +98,9 @@ services:
       INKJET_STATE_DIR: /var/lib/inkjet/state
     volumes:
       - jobs:/var/lib/inkjet/state
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.pem:/run/inkjet/certs/coordinator.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.key:/run/inkjet/certs/coordinator.key:ro
     depends_on:
       router:
         condition: service_healthy
@@ -96,6 +111,10 @@ services:
     command: ["inkjet-plant-sim"]
     environment:
       <<: *common-env
+    volumes:
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.pem:/run/inkjet/certs/plant-sim.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.key:/run/inkjet/certs/plant-sim.key:ro
     depends_on:
       router:
         condition: service_healthy
@@ -106,6 +125,10 @@ services:
     command: ["inkjet-region-worker"]
     environment:
       <<: *common-env
+    volumes:
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.pem:/run/inkjet/certs/worker.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.key:/run/inkjet/certs/worker.key:ro
     depends_on:
       router:
         condition: service_healthy

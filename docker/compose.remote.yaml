@@ -2,10 +2,13 @@
 # machine, or another project on this one. They have a network of their own and reach the
 # cluster only through the router's published endpoint (docs/containers.md).
 #
-#   INKJET_CONNECT=tcp/printer-host.example:7447 \
+#   INKJET_CONNECT=tls/printer-host.example:7447 INKJET_CERTS_DIR=./worker-certs \
 #       docker compose -f docker/compose.remote.yaml -p inkjet-remote up -d --scale region_worker=4
 #
-# On the same machine, point them at the host: tcp/host.docker.internal:PORT, with the main
+# INKJET_CERTS_DIR holds ca.pem, worker.pem and worker.key, issued for this host by
+# `inkjet cluster certs DIR --issue worker --out ./worker-certs --owner 10001` where the
+# cluster's CA is (docs/security.md); the router's certificate must name printer-host.example.
+# On the same machine, point them at the host: tls/host.docker.internal:PORT, with the main
 # project's INKJET_ROUTER_BIND set to an address containers can reach (the docker0 address,
 # e.g. 172.17.0.1, or 0.0.0.0), since a port published on 127.0.0.1 is only the host's.
 
@@ -14,11 +17,16 @@ services:
     image: ${INKJET_IMAGE:-inkjet-dmpc:latest}
     command: ["inkjet-region-worker"]
     environment:
-      INKJET_CONNECT: ${INKJET_CONNECT:-tcp/host.docker.internal:7447}
+      INKJET_CONNECT: ${INKJET_CONNECT:-tls/host.docker.internal:7447}
+      INKJET_CERTS: /run/inkjet/certs
       INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
       INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
       INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}
       INKJET_OPEN_ATTEMPTS: "60"
+    volumes:
+      - ${INKJET_CERTS_DIR:-./worker-certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./worker-certs}/worker.pem:/run/inkjet/certs/worker.pem:ro
+      - ${INKJET_CERTS_DIR:-./worker-certs}/worker.key:/run/inkjet/certs/worker.key:ro
     extra_hosts:
       - "host.docker.internal:host-gateway"
     restart: unless-stopped

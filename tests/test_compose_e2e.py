@@ -21,6 +21,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -34,6 +35,7 @@ import pytest
 import yaml
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import free_port
 from inkjet.runtime.protocol import DEFAULT_LIMITS, Kind, ProgressBody, ProtocolError, decode
@@ -47,6 +49,7 @@ REMOTE_FILE = REPO / "docker" / "compose.remote.yaml"
 LOG_DIR = REPO / "build" / "logs"
 INKJET = str(Path(sys.executable).with_name("inkjet"))
 NAMESPACE = "inkjet"
+CONTAINER_USER = "10001"  # the image's user, who must read its key
 WORKERS = 3
 # Containers run their own BLAS build, and a worker's sweeps cover its band, which changes
 # with the assignment: equal to rounding, not to the last bit. The DMPC's Barzilai–Borwein
@@ -172,6 +175,7 @@ class Project:
     files: list[Path]
     env: dict[str, str]
     endpoint: str = ""
+    certs: Path | None = None  # the client's certificate is here
     session: Any = None
     client: Client | None = None
     progress: list[tuple[float, str, ProgressBody]] = field(default_factory=list)
@@ -248,7 +252,11 @@ class Project:
 
     def connect(self) -> None:
         settings = SessionSettings(
-            connect=[self.endpoint], namespace=NAMESPACE, open_attempts=60, retry_seconds=1.0
+            connect=[self.endpoint],
+            namespace=NAMESPACE,
+            open_attempts=60,
+            retry_seconds=1.0,
+            certs=self.certs,
         )
         self.session = open_session(settings, "e2e client")
         self.client = Client(self.session, settings.keys, timeout=30)
@@ -342,6 +350,8 @@ def cluster(images: None) -> Iterator[Project]:
     """compose.yaml up under a unique name, three workers, the router on a free host port."""
     gateway = host_gateway() or "127.0.0.1"
     port = free_port()
+    certs = Path(tempfile.mkdtemp(prefix="inkjet-e2e-certs-"))
+    hand_over(create_cluster(certs, hosts=[gateway]), CONTAINER_USER)
     project = Project(
         name=f"inkjete2e{uuid.uuid4().hex[:8]}",
         files=[COMPOSE_FILE],
@@ -349,8 +359,10 @@ def cluster(images: None) -> Iterator[Project]:
             "INKJET_ROUTER_BIND": gateway,
             "INKJET_ROUTER_PORT": str(port),
             "INKJET_LEASE_MS": "3000",
+            "INKJET_CERTS_DIR": str(certs),
         },
-        endpoint=f"tcp/{gateway}:{port}",
+        endpoint=f"tls/{gateway}:{port}",
+        certs=certs,
     )
     try:
         project.compose("up", "-d", "--scale", f"region_worker={WORKERS}")
@@ -428,11 +440,16 @@ def test_default_t_shape_submitted_from_the_host_matches_the_in_process_print(
 ) -> None:
     job_file = tmp_path / "job.yaml"
     job_file.write_text(run(INKJET, "example-job").stdout)
-    cli_env = {"INKJET_CONNECT": steady.endpoint, "INKJET_NAMESPACE": NAMESPACE}
+    cli_env = {
+        "INKJET_CONNECT": steady.endpoint,
+        "INKJET_NAMESPACE": NAMESPACE,
+        "INKJET_CERTS": str(steady.certs),
+    }
     submitted = run(INKJET, "submit", str(job_file), timeout=600, env=cli_env)
     job_id = submitted.stdout.strip().splitlines()[-1]
     assert f"job {job_id} done" in submitted.stderr, submitted.stderr[-2000:]
-    status = run(INKJET, "status", job_id, "--endpoint", steady.endpoint, "--namespace", NAMESPACE)
+    flags = ["--endpoint", steady.endpoint, "--namespace", NAMESPACE, "--certs", str(steady.certs)]
+    status = run(INKJET, "status", job_id, *flags)
     assert "done (ol 5/5, dmpc 5/5)" in status.stdout
     out = tmp_path / "result"
     run(
@@ -441,10 +458,7 @@ def test_default_t_shape_submitted_from_the_host_matches_the_in_process_print(
         job_id,
         "--out",
         str(out),
-        "--endpoint",
-        steady.endpoint,
-        "--namespace",
-        NAMESPACE,
+        *flags,
         timeout=300,
     )
     assert (out / "metrics.json").is_file() and (out / "final_profile.png").is_file()
@@ -570,6 +584,8 @@ def test_a_job_with_bad_fields_is_refused_with_the_local_message(
         steady.endpoint,
         "--namespace",
         NAMESPACE,
+        "--certs",
+        str(steady.certs),
         check=False,
     )
     assert validated.returncode == submitted.returncode == 2
@@ -577,7 +593,7 @@ def test_a_job_with_bad_fields_is_refused_with_the_local_message(
         assert line.strip() in validated.stderr and line.strip() in submitted.stderr, line
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/router:7999", "tcp/no-such-router:7447"])
+@pytest.mark.parametrize("endpoint", ["tls/router:7999", "tls/no-such-router:7447"])
 def test_a_service_given_a_wrong_router_endpoint_says_so_and_retries(
     steady: Project, endpoint: str
 ) -> None:
@@ -612,13 +628,16 @@ def test_a_service_given_a_wrong_router_endpoint_says_so_and_retries(
 def test_workers_of_a_second_project_join_only_through_the_published_endpoint(
     steady: Project,
 ) -> None:
-    host, _, port = steady.endpoint.removeprefix("tcp/").rpartition(":")
+    host, _, port = steady.endpoint.removeprefix("tls/").rpartition(":")
     if host.startswith("127."):
         pytest.skip("the router is published on loopback only: containers cannot reach it")
     remote = Project(
         name=f"{steady.name}remote",
         files=[REMOTE_FILE],
-        env={"INKJET_CONNECT": f"tcp/host.docker.internal:{port}"},
+        env={
+            "INKJET_CONNECT": f"tls/host.docker.internal:{port}",
+            "INKJET_CERTS_DIR": str(steady.certs),
+        },
     )
     try:
         remote.compose("up", "-d", "--scale", "region_worker=2")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,8 +25,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 ROLES = ("router", "coordinator", "worker", "plant-sim", "client")
 VALID_DAYS = 825  # the longest validity common TLS stacks accept for a leaf
 CA_VALID_DAYS = 3650
-NAMES = ("localhost", "router", "coordinator", "plant-sim")
-"""Host names every certificate answers to: loopback, and the compose services' names."""
+NAMES = ("localhost", "router", "host.docker.internal")
+"""Host names every certificate answers to: loopback, the compose router's name, and the
+name containers reach their host by. Others (a LAN name or address) are added per cluster."""
 
 
 class CertificateError(ValueError):
@@ -112,11 +114,14 @@ def create_ca(directory: Path) -> None:
     _write_certificate(directory / "ca.pem", certificate)
 
 
-def issue(ca_directory: Path, role: str, out: Path | None = None) -> Identity:
+def issue(
+    ca_directory: Path, role: str, out: Path | None = None, hosts: Sequence[str] = ()
+) -> Identity:
     """A certificate for ``role`` signed by the CA in ``ca_directory``, written to ``out``.
 
     Its common name is the role (what access control matches); it answers to the names in
-    :data:`NAMES` and to 127.0.0.1 and ::1, and serves as client and server.
+    :data:`NAMES`, to 127.0.0.1 and ::1 and to ``hosts`` (names or addresses the router is
+    reached by), and serves as client and server.
     """
     if role not in ROLES:
         raise CertificateError(f"role {role!r} is not one of {', '.join(ROLES)}")
@@ -129,8 +134,12 @@ def issue(ca_directory: Path, role: str, out: Path | None = None) -> Identity:
     if not isinstance(ca_key, ec.EllipticCurvePrivateKey):
         raise CertificateError(f"{ca_directory / 'ca.key'} is not this tool's CA key")
     key = ec.generate_private_key(ec.SECP256R1())
-    names = [x509.DNSName(n) for n in dict.fromkeys((*NAMES, role))]
-    names += [x509.IPAddress(ipaddress.ip_address(a)) for a in ("127.0.0.1", "::1")]
+    names: list[x509.GeneralName] = []
+    for host in dict.fromkeys(("127.0.0.1", "::1", *NAMES, *hosts)):
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            names.append(x509.DNSName(host))
     now = _now()
     certificate = (
         x509.CertificateBuilder()
@@ -158,10 +167,29 @@ def issue(ca_directory: Path, role: str, out: Path | None = None) -> Identity:
     return Identity(out / "ca.pem", out / f"{role}.pem", out / f"{role}.key")
 
 
-def create_cluster(directory: Path) -> list[Identity]:
+def create_cluster(directory: Path, hosts: Sequence[str] = ()) -> list[Identity]:
     """A new CA and a certificate for every role, all in ``directory``."""
     create_ca(directory)
-    return [issue(directory, role) for role in ROLES]
+    return [issue(directory, role, hosts=hosts) for role in ROLES]
+
+
+def hand_over(identities: Sequence[Identity], owner: str) -> None:
+    """Give the certificates and keys to ``owner`` (``UID[:GID]``), e.g. a container's user,
+    which must read its key while it stays unreadable to everyone else."""
+    uid, _, gid = owner.partition(":")
+    try:
+        ids = int(uid), int(gid or uid)
+    except ValueError:
+        raise CertificateError(f"owner {owner!r} is not UID or UID:GID (numbers)") from None
+    try:
+        for identity in identities:
+            for path in (identity.ca, identity.certificate, identity.key):
+                os.chown(path, *ids)
+    except PermissionError:
+        raise CertificateError(
+            f"cannot give the certificates to {owner}: changing owners needs root "
+            "(run the command with sudo)"
+        ) from None
 
 
 def ensure_cluster(directory: Path) -> bool:

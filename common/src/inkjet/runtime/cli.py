@@ -8,7 +8,6 @@ Every command that talks to the cluster takes ``--endpoint`` (env INKJET_CONNECT
 
 from __future__ import annotations
 
-import os
 import queue
 import time
 from collections.abc import Iterator
@@ -25,7 +24,7 @@ from rich.table import Table
 
 from inkjet.config import ConfigError, load_job
 from inkjet.runtime import cluster
-from inkjet.runtime.certs import ROLES, CertificateError, create_cluster
+from inkjet.runtime.certs import ROLES, CertificateError, create_cluster, hand_over
 from inkjet.runtime.certs import issue as issue_certificate
 from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.protocol import (
@@ -58,6 +57,14 @@ Namespace = Annotated[
         "one in .inkjet/cluster.json, else 'inkjet').",
     ),
 ]
+Certs = Annotated[
+    Path | None,
+    typer.Option(
+        envvar="INKJET_CERTS",
+        help="Directory with the cluster's ca.pem and a client certificate (client.pem, "
+        "client.key) for a tls/ endpoint (default: the cluster in .inkjet/cluster.json).",
+    ),
+]
 Timeout = Annotated[float, typer.Option(help="Seconds to wait for the coordinator to answer.")]
 JobId = Annotated[
     str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
@@ -74,22 +81,20 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
-def connection(endpoint: str | None, namespace: str | None) -> SessionSettings:
-    """Explicit option or env first, then the local cluster's record, then the defaults.
-
-    Certificates (the client's) come from INKJET_CERTS, else from the recorded cluster.
-    """
+def connection(
+    endpoint: str | None, namespace: str | None, certs: Path | None = None
+) -> SessionSettings:
+    """Explicit option or env first, then the local cluster's record, then the defaults."""
     recorded = cluster.read_state(ROOT)
-    chosen: dict[str, Any] = {}
-    if recorded and recorded.certs and not endpoint and "INKJET_CERTS" not in os.environ:
-        chosen["certs"] = recorded.certs
+    if recorded is not None and not endpoint:
+        certs = certs or (Path(recorded.certs) if recorded.certs else None)
     try:
         return SessionSettings(
             connect=endpoint or (recorded.endpoint if recorded else DEFAULT_ENDPOINT),
             namespace=namespace or (recorded.namespace if recorded else "inkjet"),
+            certs=certs,
             open_attempts=3,
             retry_seconds=1.0,
-            **chosen,
         )
     except ValueError as err:
         raise fail(str(err)) from None
@@ -97,10 +102,10 @@ def connection(endpoint: str | None, namespace: str | None) -> SessionSettings:
 
 @contextmanager
 def api(
-    endpoint: str | None, namespace: str | None, timeout: float
+    endpoint: str | None, namespace: str | None, certs: Path | None, timeout: float
 ) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
     """A session and API client; a clear error if no router or coordinator is there."""
-    settings = connection(endpoint, namespace)
+    settings = connection(endpoint, namespace, certs)
     try:
         session = open_session(settings, "inkjet cli")
     except ConnectionError as err:
@@ -154,6 +159,19 @@ def cluster_certs(
         Path | None,
         typer.Option(help="With --issue: write the certificate, its key and ca.pem here."),
     ] = None,
+    host: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="A name or address the router is reached by, besides localhost, 127.0.0.1, "
+            "router and host.docker.internal (repeat for several).",
+        ),
+    ] = None,
+    owner: Annotated[
+        str | None,
+        typer.Option(
+            help="UID[:GID] to own the files, e.g. 10001 for the containers' user (needs root).",
+        ),
+    ] = None,
     force: Annotated[
         bool, typer.Option(help="Make a new CA even if DIRECTORY has one (revokes all others).")
     ] = False,
@@ -166,7 +184,9 @@ def cluster_certs(
     """
     try:
         if issue:
-            identity = issue_certificate(directory, issue, out)
+            identity = issue_certificate(directory, issue, out, host or ())
+            if owner:
+                hand_over([identity], owner)
             console.print(f"issued {identity.certificate} and {identity.key} (CA {identity.ca})")
             return
         if (directory / "ca.key").exists() and not force:
@@ -174,7 +194,9 @@ def cluster_certs(
                 f"{directory} already holds a CA; --issue ROLE adds a certificate, --force "
                 "replaces the CA (every certificate it signed stops working)"
             )
-        made = create_cluster(directory)
+        made = create_cluster(directory, host or ())
+        if owner:
+            hand_over(made, owner)
     except CertificateError as err:
         raise fail(str(err)) from None
     console.print(
@@ -290,6 +312,7 @@ def submit(
     job_file: Annotated[Path, typer.Argument(help="Job YAML file (see `inkjet example-job`).")],
     endpoint: Endpoint = None,
     namespace: Namespace = None,
+    certs: Certs = None,
     wait: Annotated[
         bool,
         typer.Option(
@@ -305,7 +328,7 @@ def submit(
         job = load_job(job_file)
     except ConfigError as err:
         raise fail(f"{job_file} is not a valid job:\n{err}") from None
-    with api(endpoint, namespace, timeout) as (session, client, settings):
+    with api(endpoint, namespace, certs, timeout) as (session, client, settings):
         updates: queue.Queue[ProgressBody] = queue.Queue()
         job_id: list[str] = []
 
@@ -370,9 +393,14 @@ def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[Progr
                 return state
 
 
-def jobs(endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0) -> None:
+def jobs(
+    endpoint: Endpoint = None,
+    namespace: Namespace = None,
+    certs: Certs = None,
+    timeout: Timeout = 30.0,
+) -> None:
     """List the cluster's jobs, oldest first."""
-    with api(endpoint, namespace, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
         data, _ = call(client, "jobs")
     table = Table("job", "name", "status", "layers", "submitted")
     for state in data["jobs"]:
@@ -387,10 +415,14 @@ def jobs(endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeou
 
 
 def status(
-    job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+    job_id: JobId,
+    endpoint: Endpoint = None,
+    namespace: Namespace = None,
+    certs: Certs = None,
+    timeout: Timeout = 30.0,
 ) -> None:
     """Show a job's status and how many layers of each controller are printed."""
-    with api(endpoint, namespace, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
         data, _ = call(client, "status", job_id=job_id)
     state = data["job"]
     done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
@@ -407,10 +439,11 @@ def result(
     ],
     endpoint: Endpoint = None,
     namespace: Namespace = None,
+    certs: Certs = None,
     timeout: Timeout = 120.0,
 ) -> None:
     """Download a job's files: job.yaml, per-layer scans and patterns, metrics.json …"""
-    with api(endpoint, namespace, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
         data, files = call(client, "result", job_id=job_id)
     for name, content in files.items():
         relative = PurePosixPath(name)
@@ -427,10 +460,13 @@ def result(
 
 
 def workers(
-    endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+    endpoint: Endpoint = None,
+    namespace: Namespace = None,
+    certs: Certs = None,
+    timeout: Timeout = 30.0,
 ) -> None:
     """List live region workers and the regions each holds."""
-    with api(endpoint, namespace, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
         data, _ = call(client, "workers")
     table = Table("worker", f"regions of {data['job'] or 'no running job'}")
     for worker, regions in data["workers"].items():
@@ -439,9 +475,13 @@ def workers(
 
 
 def cancel(
-    job_id: JobId, endpoint: Endpoint = None, namespace: Namespace = None, timeout: Timeout = 30.0
+    job_id: JobId,
+    endpoint: Endpoint = None,
+    namespace: Namespace = None,
+    certs: Certs = None,
+    timeout: Timeout = 30.0,
 ) -> None:
     """Cancel a queued or running job."""
-    with api(endpoint, namespace, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
         data, _ = call(client, "cancel", job_id=job_id)
     console.print(f"{job_id}: {data['status']}")

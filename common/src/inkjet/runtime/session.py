@@ -82,6 +82,12 @@ CERTS_FIELD = Field(
 def require_tls(endpoints: list[str], certs: Path | None, role: str) -> Identity | None:
     """With certificates, the role's identity; refuses any endpoint that is not tls/."""
     if certs is None:
+        secure = [e for e in endpoints if e.startswith("tls/")]
+        if secure:
+            raise ValueError(
+                f"{', '.join(secure)} needs certificates: give their directory "
+                "(--certs or INKJET_CERTS; `inkjet cluster certs` makes them)"
+            )
         return None
     plain = [e for e in endpoints if not e.startswith("tls/")]
     if plain:
