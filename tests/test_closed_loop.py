@@ -88,6 +88,32 @@ def test_cli_print_writes_results(tmp_path: Path) -> None:
     assert "below open loop" in result.output
 
 
+def test_validate_opens_the_droplet_library_as_print_does(tmp_path: Path) -> None:
+    """A job whose library file is corrupt, or holds the wrong arrays, is not valid."""
+    corrupt, wrong = tmp_path / "corrupt.npz", tmp_path / "wrong.npz"
+    corrupt.write_bytes(b"not an npz archive")
+    np.savez(wrong, something_else=np.zeros(3))
+    for library in (corrupt, wrong):
+        job_file = tmp_path / f"{library.stem}.yaml"
+        job_file.write_text(json.dumps({"plant": {"library": {"source": str(library)}}}))
+        checked = CliRunner().invoke(app, ["validate", str(job_file)])
+        printed = CliRunner().invoke(app, ["print", str(job_file), "--layers", "1"])
+        assert checked.exit_code == printed.exit_code == 2, checked.output
+        said = "".join(checked.output.split())  # rich wraps long paths anywhere
+        assert "isnotavalidjob" in said and library.name in said
+        assert "Traceback" not in checked.output + printed.output
+
+
+def test_an_empty_job_file_is_an_error_that_says_so(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("\n# nothing but a comment\n")
+    result = CliRunner().invoke(app, ["validate", str(empty)])
+    assert result.exit_code == 2 and "is empty" in " ".join(result.output.split())
+    defaults = tmp_path / "defaults.yaml"
+    defaults.write_text("{}\n")
+    assert CliRunner().invoke(app, ["validate", str(defaults)]).exit_code == 0
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -142,10 +142,17 @@ def print_command(
 
 @app.command()
 def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to check.")]) -> None:
-    """Check a job file and report every problem, without running anything."""
+    """Check a job file and report every problem, without running anything.
+
+    Opens the droplet library the job names, as `print` does, so a file that would fail
+    there fails here.
+    """
+    from inkjet.assembly import build_library
+
     try:
         job = load_job(job_file)
-    except ConfigError as err:
+        build_library(job)
+    except USER_ERRORS as err:
         raise fail(f"{job_file} is not a valid job:\n{err}") from None
     console.print(
         f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "

@@ -191,7 +191,10 @@ def describe(error: ValidationError) -> str:
 def parse_job(data: Any) -> JobConfig:
     """Validate a decoded job document, raising :class:`ConfigError` with readable lines."""
     if data is None:
-        data = {}
+        raise ConfigError(
+            "job: empty; a job names at least what differs from the defaults "
+            "(`inkjet example-job` prints them all, `{}` takes them as they are)"
+        )
     if not isinstance(data, dict):
         raise ConfigError(f"job: expected a mapping of settings, got {type(data).__name__}")
     try:
@@ -211,6 +214,11 @@ def load_job(path: str | Path) -> JobConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"job file {path}: not valid YAML ({err})") from None
+    if data is None:
+        raise ConfigError(
+            f"job file {path} is empty; write the settings that differ from the defaults "
+            "(`inkjet example-job` prints them all; a file holding `{}` takes them as they are)"
+        )
     return parse_job(data)
 
 
