@@ -13,6 +13,7 @@ and raises :class:`ProtocolError` for anything malformed; receivers log and drop
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 from dataclasses import dataclass, field
@@ -295,7 +296,13 @@ def _read_arrays(header: Header, data: memoryview) -> dict[str, np.ndarray]:
     for spec in header.arrays:
         if any(d < 0 for d in spec.shape):
             raise ProtocolError(f"array {spec.name!r} has a negative dimension {spec.shape}")
-        sizes.append(int(np.prod(spec.shape, dtype=np.int64)) * DTYPES[spec.dtype].itemsize)
+        size = math.prod(spec.shape) * DTYPES[spec.dtype].itemsize  # exact: Python ints
+        if size > len(data):
+            raise ProtocolError(
+                f"array {spec.name!r} of shape {spec.shape} needs {size} bytes, the frame "
+                f"carries {len(data)}"
+            )
+        sizes.append(size)
     if sum(sizes) != len(data):
         raise ProtocolError(f"arrays declare {sum(sizes)} bytes, the frame carries {len(data)}")
     arrays, offset = {}, 0
