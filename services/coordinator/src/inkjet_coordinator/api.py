@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -60,6 +61,40 @@ def reply(
     )
 
 
+@dataclass(frozen=True)
+class Admission:
+    """What a submitted job may ask for: nodes, a place in the queue, memory per worker."""
+
+    worker_memory_gb: float = 6.0
+    max_nodes: int = 60_000_000  # a production tray at 600 × 300 dpi is 5.3e7
+    max_queued: int = 100
+
+    def refusal(self, job: JobConfig, queued: int, workers: int) -> str:
+        """Why ``job`` is not admitted with ``queued`` jobs waiting and ``workers`` live, or ""."""
+        nodes = job.grid.nx * job.grid.ny
+        if nodes > self.max_nodes:
+            return (
+                f"job too large: grid {job.grid.nx} × {job.grid.ny} is {nodes:,} nodes, above "
+                f"the limit of {self.max_nodes:,} (coordinator setting max_nodes)"
+            )
+        if queued >= self.max_queued:
+            return (
+                f"queue full: {queued} jobs are waiting, the limit is {self.max_queued} "
+                "(coordinator setting max_queued); submit again when one has started"
+            )
+        if job.controller.kind != "dmpc":
+            return ""
+        need = worker_memory_gb(job, workers)
+        if need <= self.worker_memory_gb:
+            return ""
+        return (
+            f"job too large for this cluster: each of its {workers} workers would need about "
+            f"{need:.1f} GB for grid {job.grid.nx} × {job.grid.ny} with horizon N = "
+            f"{job.controller.horizon}, above the limit of {self.worker_memory_gb:g} GB per "
+            "worker (coordinator setting worker_memory_gb); add workers or shrink the job"
+        )
+
+
 class Runner(Protocol):
     """What the API needs of the job runner, which owns the queue's layer loop."""
 
@@ -81,7 +116,7 @@ class CoordinatorApi:
         settings: SessionSettings,
         store: JobStore,
         runner: Runner,
-        worker_memory_gb: float = 6.0,
+        admission: Admission | None = None,
     ) -> None:
         self.keys, self.limits, self.store, self.runner = (
             settings.keys,
@@ -89,7 +124,7 @@ class CoordinatorApi:
             store,
             runner,
         )
-        self.worker_memory_gb = worker_memory_gb
+        self.admission = admission or Admission()
         self._queryable = session.declare_queryable(self.keys.coordinator_api("*"), self._on_query)
 
     def close(self) -> None:
@@ -164,9 +199,9 @@ class CoordinatorApi:
                 f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
                 "with `inkjet print`",
             )
-        too_big = self._too_big(job)
-        if too_big:
-            return reply(False, too_big)
+        refusal = self._refusal(job)
+        if refusal:
+            return reply(False, refusal)
         state = self.store.create(job)
         log.info(
             "job %s queued (%s, %d×%d, %d layers)",
@@ -179,20 +214,10 @@ class CoordinatorApi:
         self.runner.wakeup.set()
         return reply(True, job_id=state.id, layers=state.layers * len(state.controllers))
 
-    def _too_big(self, job: JobConfig) -> str:
-        """Why the job would not fit the workers' memory, or "" if it fits."""
-        if job.controller.kind != "dmpc":
-            return ""
+    def _refusal(self, job: JobConfig) -> str:
+        queued = sum(1 for state in self.store.all() if state.status == "queued")
         workers = max(1, len(self.runner.membership.live()))
-        need = worker_memory_gb(job, workers)
-        if need <= self.worker_memory_gb:
-            return ""
-        return (
-            f"job too large for this cluster: each of its {workers} workers would need about "
-            f"{need:.1f} GB for grid {job.grid.nx} × {job.grid.ny} with horizon N = "
-            f"{job.controller.horizon}, above the limit of {self.worker_memory_gb:g} GB per "
-            "worker (coordinator setting worker_memory_gb); add workers or shrink the job"
-        )
+        return self.admission.refusal(job, queued, workers)
 
     def _cancel(self, job_id: str, status: str) -> Message:
         if status in TERMINAL:

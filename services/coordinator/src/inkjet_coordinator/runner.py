@@ -24,7 +24,7 @@ from inkjet.runtime.protocol import Keys, Kind, Message, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from pydantic import Field
 
-from inkjet_coordinator.api import CoordinatorApi
+from inkjet_coordinator.api import Admission, CoordinatorApi
 from inkjet_coordinator.dmpc import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
 from inkjet_coordinator.jobstore import JobState, JobStore, now
 from inkjet_coordinator.membership import Membership
@@ -57,6 +57,12 @@ class CoordinatorSettings(SessionSettings):
         gt=0,
         description="Memory each region worker may use (GB); a job whose estimate per worker "
         "exceeds it is refused at submit",
+    )
+    max_nodes: int = Field(
+        60_000_000, ge=4, description="Largest grid (nx · ny) a submitted job may have"
+    )
+    max_queued: int = Field(
+        100, ge=1, description="Jobs that may wait in the queue; more are refused at submit"
     )
 
 
@@ -244,7 +250,8 @@ def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:
     try:
         store = JobStore(settings.state_dir)
         runner = JobRunner(session, settings, store)
-        api = CoordinatorApi(session, settings, store, runner, settings.worker_memory_gb)
+        admission = Admission(settings.worker_memory_gb, settings.max_nodes, settings.max_queued)
+        api = CoordinatorApi(session, settings, store, runner, admission)
         token = session.liveliness().declare_token(settings.keys.coordinator_alive)
         threading.Thread(target=lambda: (stop.wait(), runner.stop()), daemon=True).start()
         log.info("coordinator ready: %d jobs on disk in %s", len(store.all()), store.root)

@@ -1,0 +1,39 @@
+"""Admission at submit: a job is refused, with the estimate and the limit, when its grid,
+the queue or its memory per worker is over the coordinator's limits."""
+
+from __future__ import annotations
+
+import pytest
+from inkjet.config import JobConfig
+from inkjet_coordinator.api import Admission, worker_memory_gb
+
+
+def job(nx: int = 60, ny: int = 60, kind: str = "dmpc") -> JobConfig:
+    return JobConfig.model_validate({"grid": {"nx": nx, "ny": ny}, "controller": {"kind": kind}})
+
+
+def test_a_job_within_every_limit_is_admitted() -> None:
+    assert Admission().refusal(job(), queued=0, workers=2) == ""
+
+
+def test_a_grid_over_the_node_limit_is_refused_naming_both() -> None:
+    reason = Admission(max_nodes=3000).refusal(job(60, 60), queued=0, workers=2)
+    assert "3,600 nodes" in reason and "limit of 3,000" in reason and "max_nodes" in reason
+    assert Admission(max_nodes=3600).refusal(job(60, 60), queued=0, workers=2) == ""
+
+
+def test_a_full_queue_refuses_the_next_job() -> None:
+    limits = Admission(max_queued=2)
+    assert limits.refusal(job(), queued=1, workers=2) == ""
+    reason = limits.refusal(job(), queued=2, workers=2)
+    assert "queue full: 2 jobs" in reason and "limit is 2" in reason
+
+
+@pytest.mark.parametrize("workers", [1, 4])
+def test_memory_per_worker_is_estimated_for_the_live_workers(workers: int) -> None:
+    need = worker_memory_gb(job(), workers)
+    limits = Admission(worker_memory_gb=need * 0.99)
+    reason = limits.refusal(job(), queued=0, workers=workers)
+    assert f"each of its {workers} workers would need about {need:.1f} GB" in reason
+    assert Admission(worker_memory_gb=need).refusal(job(), queued=0, workers=workers) == ""
+    assert limits.refusal(job(kind="ol"), queued=0, workers=workers) == "", "no workers used"
