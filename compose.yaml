@@ -28,6 +28,8 @@
 x-common-env: &common-env
   INKJET_CONNECT: tls/router:7447
   INKJET_CERTS: /run/inkjet/certs
+  # Containers do not share /dev/shm: every payload goes on the (encrypted) link.
+  INKJET_SHARED_MEMORY: "false"
   INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
   INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
   INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}
@@ -71,6 +73,7 @@ services:
     environment:
       INKJET_ROUTER_LISTEN: tls/0.0.0.0:7447
       INKJET_ROUTER_CERTS: /run/inkjet/certs
+      INKJET_ROUTER_SHARED_MEMORY: "false"
       INKJET_ROUTER_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
       INKJET_ROUTER_LEASE_MS: ${INKJET_LEASE_MS:-3000}
       INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}

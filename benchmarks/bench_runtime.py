@@ -25,9 +25,10 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.driver import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
-from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.session import close, open_session
 from inkjet_coordinator.dmpc import DistributedSolver, Event
 from inkjet_coordinator.membership import Membership
+from inkjet_coordinator.runner import CoordinatorSettings
 from inkjet_router.router import RouterSettings, open_router
 
 
@@ -54,17 +55,35 @@ def scans(model: ControlModel, count: int) -> list[np.ndarray]:
 
 
 class Bench:
-    def __init__(self, workers: int, latency_ms: float = 0.0) -> None:
+    """A router and this process's coordinator side, with ``workers`` spawned workers.
+
+    ``certs``: the cluster's certificates, for mutual TLS and access control on every link
+    (:mod:`inkjet.runtime.certs`); ``shared_memory`` as the services' setting.
+    """
+
+    def __init__(
+        self,
+        workers: int,
+        latency_ms: float = 0.0,
+        certs: Path | None = None,
+        shared_memory: bool | None = None,
+    ) -> None:
         port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        self.router = open_router(RouterSettings(listen=[endpoint]))
+        endpoint = f"{'tls' if certs else 'tcp'}/127.0.0.1:{port}"
+        self.router = open_router(
+            RouterSettings(
+                listen=[endpoint], certs=certs, namespace="bench", shared_memory=shared_memory
+            )
+        )
         self.relay = None
         worker_endpoint = endpoint
         if latency_ms > 0:  # the workers' link to the router, as if they were on other hosts
             self.relay = DelayRelay(port, latency_ms / 1000)
             self.relay.start()
-            worker_endpoint = f"tcp/127.0.0.1:{self.relay.port}"
-        self.settings = SessionSettings(connect=[endpoint], namespace="bench")
+            worker_endpoint = endpoint.replace(str(port), str(self.relay.port))
+        self.settings = CoordinatorSettings(
+            connect=[endpoint], namespace="bench", certs=certs, shared_memory=shared_memory
+        )
         self.session = open_session(self.settings, "bench")
         self.events: queue.Queue[Event] = queue.Queue()
         self.membership = Membership(self.session, self.settings.keys, self.events.put)
@@ -75,6 +94,10 @@ class Bench:
             "INKJET_LOG_LEVEL": "WARNING",
             "INKJET_MODE": os.environ.get("INKJET_MODE", "client"),
         }
+        if certs is not None:
+            env["INKJET_CERTS"] = str(certs)
+        if shared_memory is not None:
+            env["INKJET_SHARED_MEMORY"] = str(shared_memory).lower()
         self.procs = [
             spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
             for i in range(workers)

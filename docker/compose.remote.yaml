@@ -19,6 +19,7 @@ services:
     environment:
       INKJET_CONNECT: ${INKJET_CONNECT:-tls/host.docker.internal:7447}
       INKJET_CERTS: /run/inkjet/certs
+      INKJET_SHARED_MEMORY: "false"
       INKJET_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
       INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
       INKJET_LEASE_MS: ${INKJET_LEASE_MS:-3000}

@@ -98,6 +98,15 @@ def require_tls(endpoints: list[str], certs: Path | None, role: str) -> Identity
     return Identity.of(certs, role)
 
 
+SHARED_MEMORY_FIELD = Field(
+    None,
+    description="Let Zenoh pass payloads of 3 KiB or more to processes on this host through "
+    "/dev/shm instead of the link (default: only without certificates, since those bytes "
+    "bypass TLS; off across containers, which do not share /dev/shm) "
+    "(env INKJET_SHARED_MEMORY)",
+)
+
+
 LEASE_FIELD = Field(
     3000,
     ge=500,
@@ -141,6 +150,7 @@ class SessionSettings(BaseSettings):
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
     certs: Path | None = CERTS_FIELD
+    shared_memory: bool | None = SHARED_MEMORY_FIELD
     open_attempts: int = Field(
         30, ge=1, description="How often to try reaching the router before giving up"
     )
@@ -177,13 +187,17 @@ def zenoh_config(
     base: Path | None = None,
     identity: Identity | None = None,
     access: dict[str, Any] | None = None,
+    shared_memory: bool | None = None,
 ) -> zenoh.Config:
     """The session's configuration: ``base`` (a site's file) with this process's on top.
 
     With an ``identity`` every link is mutual TLS and nothing else; ``access`` is an
     ``access_control`` section (:mod:`inkjet.runtime.access`) for those who accept links.
+    ``shared_memory`` None means on without an identity and off with one.
     """
     config = zenoh.Config.from_file(str(base)) if base else zenoh.Config()
+    shm = identity is None if shared_memory is None else shared_memory
+    config.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
     if identity is not None:
         config.insert_json5("transport/link/protocols", json.dumps(["tls"]))
         tls = {
@@ -220,7 +234,14 @@ def open_session(
     # a secure peer accepts links from other peers, so it enforces the router's rules too
     access = access_control(settings.keys) if identity and mode == "peer" else None
     config = zenoh_config(
-        mode, settings.connect, listen, settings.lease_ms, settings.zenoh_config, identity, access
+        mode,
+        settings.connect,
+        listen,
+        settings.lease_ms,
+        settings.zenoh_config,
+        identity,
+        access,
+        settings.shared_memory,
     )
     where = ", ".join(settings.connect) or "(no endpoint)"
     for attempt in range(1, settings.open_attempts + 1):

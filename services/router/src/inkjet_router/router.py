@@ -13,6 +13,7 @@ from inkjet.runtime.session import (
     CERTS_FIELD,
     DEFAULT_ENDPOINT,
     LEASE_FIELD,
+    SHARED_MEMORY_FIELD,
     ZENOH_CONFIG_FIELD,
     Endpoints,
     ZenohFile,
@@ -40,6 +41,7 @@ class RouterSettings(BaseSettings):
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
     certs: Path | None = CERTS_FIELD
+    shared_memory: bool | None = SHARED_MEMORY_FIELD
     namespace: str = Field(
         "inkjet", description="Key prefix the access control grants (env INKJET_ROUTER_NAMESPACE)"
     )
@@ -55,7 +57,14 @@ def open_router(settings: RouterSettings) -> zenoh.Session:
     identity = require_tls(settings.listen, settings.certs, "router")
     access = access_control(Keys(settings.namespace)) if identity else None
     config = zenoh_config(
-        "router", [], settings.listen, settings.lease_ms, settings.zenoh_config, identity, access
+        "router",
+        [],
+        settings.listen,
+        settings.lease_ms,
+        settings.zenoh_config,
+        identity,
+        access,
+        settings.shared_memory,
     )
     try:
         session = zenoh.open(config)
