@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
 import socket
 import tempfile
@@ -61,7 +62,7 @@ def bad_handshakes(port: int, rate: float, stop: threading.Event, sent: list[int
             time.sleep(1.0 / rate)
 
 
-def flood(certs: Path, rates: list[float], tries: int = 5) -> None:
+def flood(certs: Path, rates: list[float], tries: int = 3) -> None:
     """How long a legitimate client takes to get in while bad handshakes arrive at ``rate``/s.
 
     Each bad handshake is a TCP connection that sends a few bytes of garbage and closes;
@@ -72,8 +73,9 @@ def flood(certs: Path, rates: list[float], tries: int = 5) -> None:
     endpoint = f"tls/127.0.0.1:{port}"
     router = open_router(RouterSettings(listen=[endpoint], certs=certs, namespace="bench"))
     client = CoordinatorSettings(
-        connect=[endpoint], namespace="bench", certs=certs, open_attempts=10
+        connect=[endpoint], namespace="bench", certs=certs, open_attempts=2
     )
+    logging.getLogger("inkjet.runtime.session").setLevel(logging.ERROR)  # retries are expected
     print("\nlegitimate client's session open while bad TLS handshakes arrive (median of "
           f"{tries})")  # fmt: skip
     try:
@@ -92,7 +94,7 @@ def flood(certs: Path, rates: list[float], tries: int = 5) -> None:
                 try:
                     open_session(client, "bench client").close()
                 except ConnectionError:
-                    opens.append(float("inf"))  # did not get in within 10 attempts
+                    opens.append(float("inf"))  # did not get in within 2 attempts
                     continue
                 opens.append(time.perf_counter() - began)
             stop.set()
@@ -113,7 +115,7 @@ def main() -> None:
         "--flood-rates",
         type=float,
         nargs="+",
-        default=[0, 5, 10, 50, -1],
+        default=[0, 5, 10, 20, 50],
         help="bad handshakes per second for the flood test (0: none, -1: as fast as possible)",
     )
     args = parser.parse_args()

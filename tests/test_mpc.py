@@ -92,10 +92,13 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
     return Case(grid, problem, problem.layer_data(h, references, u_ref), h, references, u_ref)
 
 
+SOLVERS = ["piqp", "clarabel"]
+
+
 @cache
-def cmpc(horizon: int, v_min: float = 0.0) -> CMPCResult:
-    c = case(horizon, v_min)
-    return CentralizedMPC(c.problem).solve(c.data)
+def cmpc(horizon: int, solver: str = "piqp") -> CMPCResult:
+    c = case(horizon)
+    return CentralizedMPC(c.problem, solver).solve(c.data)
 
 
 def condensed(problem: MPCProblem, data: LayerData) -> tuple[np.ndarray, np.ndarray]:
@@ -151,9 +154,10 @@ def test_dynamics_rows_are_the_lifted_model_in_scaled_units(horizon: int) -> Non
 # --- centralized MPC --------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("horizon", [1, 3])
-def test_cmpc_satisfies_the_kkt_conditions(horizon: int) -> None:
-    c, result = case(horizon), cmpc(horizon)
+def test_cmpc_satisfies_the_kkt_conditions(horizon: int, solver: str) -> None:
+    c, result = case(horizon), cmpc(horizon, solver)
     p, x, big_n = c.problem, result.x, horizon
     m = big_n * p.n
     # Primal feasibility: F x = z and the box.
@@ -175,9 +179,10 @@ def test_cmpc_satisfies_the_kkt_conditions(horizon: int) -> None:
     assert reduced[at_lower].max() > 1e-3 and reduced[at_upper].min() < -1e-3, "bounds bind"
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("horizon", [1, 2, 3])
-def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int) -> None:
-    c, result = case(horizon), cmpc(horizon)
+def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int, solver: str) -> None:
+    c, result = case(horizon), cmpc(horizon, solver)
     inputs = bvls_inputs(c.problem, c.data)
     reference = c.problem.cost_of_inputs(inputs, c.data)
     assert result.objective == pytest.approx(reference, rel=1e-8)
@@ -186,16 +191,17 @@ def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int) -
     np.testing.assert_allclose(result.u, inputs[: c.problem.n] * V0, atol=1e-5 * V0)
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("horizon", [1, 3])
-def test_cmpc_keeps_its_setup_across_layers(horizon: int) -> None:
+def test_cmpc_keeps_its_setup_across_layers(horizon: int, solver: str) -> None:
     """One CentralizedMPC over several layers answers each as a fresh one would."""
     c = case(horizon)
     p, grid = c.problem, c.grid
-    mpc = CentralizedMPC(p)
+    mpc = CentralizedMPC(p, solver)
     for shift in (0.0, 0.5, -0.3):
         references = LAYER * (4 + shift + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
         data = p.layer_data(c.h, references, np.full((horizon, grid.n), V0))
-        result, fresh = mpc.solve(data), CentralizedMPC(p).solve(data)
+        result, fresh = mpc.solve(data), CentralizedMPC(p, solver).solve(data)
         assert result.objective == pytest.approx(fresh.objective, rel=1e-9)
         np.testing.assert_allclose(result.u, fresh.u, rtol=0, atol=1e-4 * V0)
         inputs = bvls_inputs(p, data)
@@ -211,13 +217,14 @@ def test_cmpc_variable_orders_are_permutations_with_the_same_optimum(
     permutation = getattr(cmpc_module, order)(p)
     assert sorted(permutation.tolist()) == list(range(p.n_variables))
     monkeypatch.setattr(cmpc_module, "multistage_order", getattr(cmpc_module, order))
-    result = CentralizedMPC(p).solve(c.data)
+    result = CentralizedMPC(p, "piqp").solve(c.data)
     assert result.objective == pytest.approx(cmpc(3).objective, rel=1e-9)
 
 
-def test_cmpc_matches_osqp() -> None:
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_cmpc_matches_osqp(solver: str) -> None:
     osqp = pytest.importorskip("osqp")
-    c, result = case(3), cmpc(3)
+    c, result = case(3), cmpc(3, solver)
     p = c.problem
     solver = osqp.OSQP()
     solver.setup(
@@ -249,9 +256,10 @@ def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> N
     assert result.converged
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
-    optimum = cmpc(horizon).objective
-    assert cost >= optimum * (1 - 1e-8), "nothing feasible beats the optimum (to solver accuracy)"
-    assert cost == pytest.approx(optimum, rel=1e-3)
+    for solver in SOLVERS:
+        optimum = cmpc(horizon, solver).objective
+        assert cost >= optimum * (1 - 1e-8), f"nothing feasible beats {solver}'s optimum"
+        assert cost == pytest.approx(optimum, rel=1e-3)
 
 
 def test_dmpc_layer_data_is_the_problem_s() -> None:

@@ -93,6 +93,11 @@ class ControllerConfig(_Section):
         "minima, marked not converged; a printer does not wait for the controller",
     )
     local_solver: Literal["closed_form", "piqp"] = "closed_form"
+    cmpc_solver: Literal["piqp", "clarabel"] | None = Field(
+        None,
+        description="CMPC's QP solver; default: piqp for N = 1, Clarabel for N > 1 (the "
+        "faster one here, docs/reproduction.md)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:

@@ -1,7 +1,7 @@
 """The three ways of choosing a layer's droplet pattern, behind one interface (paper §IV).
 
 * ``ol`` — open loop: the pre-planned pattern, blind to the scans.
-* ``cmpc`` — centralized MPC: the whole QP by piqp.
+* ``cmpc`` — centralized MPC: the whole QP by Clarabel or piqp.
 * ``dmpc`` — distributed MPC: Algorithm 1 over the regions, prices warm-started.
 """
 
@@ -49,7 +49,7 @@ class Centralized:
     model: ControlModel
 
     def __post_init__(self) -> None:
-        self.mpc = CentralizedMPC(self.model.problem)
+        self.mpc = CentralizedMPC(self.model.problem, self.model.job.controller.cmpc_solver)
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
         result = self.mpc.solve(self.model.layer_data(measured, layer))

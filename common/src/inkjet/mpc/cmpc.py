@@ -1,4 +1,12 @@
-"""Centralized MPC: the whole QP of eqs. (7)–(9), solved by piqp's interior-point method.
+"""Centralized MPC: the whole QP of eqs. (7)–(9), by an interior-point method.
+
+Two backends solve it, and give the same optimum (tests/test_mpc.py):
+
+* **Clarabel** (the default for N > 1): the sparse QP of eqs. (12)–(15) as it is, the
+  dynamics F x = z as a zero cone and the input box as two nonnegative cones. Its sparse
+  LDLᵀ with a fill-reducing ordering is about 20 × faster than piqp on this QP at 40²,
+  N = 5 and grows like nodes^1.9 (docs/reproduction.md).
+* **piqp** (the default for N = 1), set up as below.
 
 Why not piqp's defaults: its ``sparse_ldlt`` backend (AMD ordering, scalar LDLᵀ) is slow on
 this QP. Every column of 𝒜 and ℬ reaches about 12 grid rows, so the KKT factor is nearly
@@ -16,23 +24,32 @@ kernels, so the QP is handed to it in a shape it can split into narrow blocks:
 
 Both are the same QP, so the objective agrees with the default solve to solver accuracy.
 Dense blocks still cost O(n³) time per iteration and O(n²) memory, so large N and n stay
-slow: ~1 min at 40², N = 3 and ~20 min with ~10 GB at 60², N = 5.
+slow with piqp: ~1 min at 40², N = 3 and ~20 min with ~10 GB at 60², N = 5.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Literal, Protocol
 
+import clarabel
 import numpy as np
 import piqp
 import scipy.sparse as sp
 
 from inkjet.mpc.problem import LayerData, MPCProblem
 
+CMPCSolver = Literal["piqp", "clarabel"]
+
 
 class SolverError(RuntimeError):
     """The QP solver did not reach a solution."""
+
+
+def default_solver(horizon: int) -> CMPCSolver:
+    """The backend measured faster here: piqp's banded box QP for N = 1, else Clarabel."""
+    return "piqp" if horizon == 1 else "clarabel"
 
 
 @dataclass(frozen=True)
@@ -77,14 +94,86 @@ def multistage_order(problem: MPCProblem) -> np.ndarray:
     return node_order(problem) if node_flops < stage_flops else stage_order(problem)
 
 
+class Backend(Protocol):
+    """One way of solving the layer QP; kept between layers, whose matrices are the same."""
+
+    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
+        """(x in the problem's variable order, iterations)."""
+        ...
+
+
 class CentralizedMPC:
-    """Solves the layer QP with piqp each layer.
+    """Solves the layer QP each layer with ``solver`` (default :func:`default_solver`)."""
+
+    def __init__(
+        self,
+        problem: MPCProblem,
+        solver: CMPCSolver | None = None,
+        tolerance: float = 1e-8,
+        max_iter: int = 250,
+    ) -> None:
+        self.problem = problem
+        self.solver_name: CMPCSolver = solver or default_solver(problem.horizon)
+        backends = {"piqp": PiqpBackend, "clarabel": ClarabelBackend}
+        self.backend: Backend = backends[self.solver_name](problem, tolerance, max_iter)
+
+    def solve(self, data: LayerData) -> CMPCResult:
+        p = self.problem
+        start = time.perf_counter()
+        x, iterations = self.backend.solve(data)
+        return CMPCResult(
+            x=x,
+            u=np.clip(p.first_input(x), p.v_min, p.v_max),
+            objective=p.objective(x, data),
+            iterations=iterations,
+            seconds=time.perf_counter() - start,
+        )
+
+
+class ClarabelBackend:
+    """min ½ xᵀ(2H)x + cᵀx  s.t.  F x = z (zero cone), u ≤ u_max, −u ≤ −u_min (≥ 0 cones).
+
+    Set up on the first solve; later layers update only c and z.
+    """
+
+    def __init__(self, problem: MPCProblem, tolerance: float, max_iter: int) -> None:
+        p = self.problem = problem
+        m, n_u = p.F.shape[0], p.horizon * p.n
+        inputs = sp.hstack([sp.csr_matrix((n_u, p.n_variables - n_u)), sp.identity(n_u)])
+        self._constraints = sp.vstack([p.F, inputs, -inputs], format="csc")
+        m_u = slice(p.n_variables - n_u, p.n_variables)
+        self._box = np.concatenate([p.upper[m_u], -p.lower[m_u]])
+        self._cones = [clarabel.ZeroConeT(m), clarabel.NonnegativeConeT(2 * n_u)]
+        self._hessian = sp.diags(2.0 * p.h_diag, format="csc")
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.max_iter = max_iter
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
+        self._settings = settings
+        self._solver: clarabel.DefaultSolver | None = None
+
+    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
+        b = np.concatenate([data.z, self._box])
+        if self._solver is None:
+            self._solver = clarabel.DefaultSolver(
+                self._hessian, data.c, self._constraints, b, self._cones, self._settings
+            )
+        else:
+            self._solver.update(q=data.c, b=b)
+        result = self._solver.solve()
+        if result.status != clarabel.SolverStatus.Solved:
+            raise SolverError(f"Clarabel did not solve the centralized QP: {result.status}")
+        return np.asarray(result.x), int(result.iterations)
+
+
+class PiqpBackend:
+    """piqp's multistage KKT solver on the QP in a block-friendly order (module docstring).
 
     piqp is set up on the first solve (settings are read then); later layers only update
     the linear cost and the right-hand side, since the matrices stay the same.
     """
 
-    def __init__(self, problem: MPCProblem, tolerance: float = 1e-8, max_iter: int = 250) -> None:
+    def __init__(self, problem: MPCProblem, tolerance: float, max_iter: int) -> None:
         self.problem = problem
         self.tolerance = tolerance
         self.max_iter = max_iter
@@ -122,9 +211,8 @@ class CentralizedMPC:
         solver.setup(sp.csc_matrix(self._hessian), c, dynamics, b, None, None, None, lower, upper)
         return solver
 
-    def solve(self, data: LayerData) -> CMPCResult:
+    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
         p = self.problem
-        start = time.perf_counter()
         c, b = self._qp_vectors(data)
         if self._solver is None:
             self._solver = self._setup(c, b)
@@ -139,10 +227,4 @@ class CentralizedMPC:
         else:
             x = np.empty(p.n_variables)
             x[self._order] = solution
-        return CMPCResult(
-            x=x,
-            u=np.clip(p.first_input(x), p.v_min, p.v_max),
-            objective=p.objective(x, data),
-            iterations=int(self._solver.result.info.iter),
-            seconds=time.perf_counter() - start,
-        )
+        return x, int(self._solver.result.info.iter)
