@@ -193,6 +193,10 @@ def reproduce(
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the printer and scanner draws.")] = 0,
+    jobs: Annotated[
+        int,
+        typer.Option(help="Cells run at a time, each in its own process (one per free core)."),
+    ] = 1,
 ) -> None:
     """Reproduce the paper's Tables I and II (tracking and time) and a Fig. 7 timing plot."""
     from inkjet.reproduce import QUICK, Reproduction
@@ -203,6 +207,7 @@ def reproduce(
         horizons=horizons or base.horizons,
         budget_seconds=budget or base.budget_seconds,
         seed=seed,
+        jobs=jobs,
     )
     try:
         plan.check()

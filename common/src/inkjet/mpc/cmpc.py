@@ -3,9 +3,9 @@
 Two backends solve it, and give the same optimum (tests/test_mpc.py):
 
 * **Clarabel** (the default for N > 1): the sparse QP of eqs. (12)–(15) as it is, the
-  dynamics F x = z as a zero cone and the input box as two nonnegative cones. Its sparse
-  LDLᵀ with a fill-reducing ordering is about 20 × faster than piqp on this QP at 40²,
-  N = 5 and grows like nodes^1.9 (docs/reproduction.md).
+  dynamics F x = z as a zero cone and the input box as two nonnegative cones, factored by
+  its supernodal LDLᵀ (``faer``; the default ``qdldl`` is 10 × slower here: 201 s against
+  19 s at 40², N = 5, where piqp takes about 600 s). 117 s at 60², N = 5.
 * **piqp** (the default for N = 1), set up as below.
 
 Why not piqp's defaults: its ``sparse_ldlt`` backend (AMD ordering, scalar LDLᵀ) is slow on
@@ -149,6 +149,8 @@ class ClarabelBackend:
         settings.verbose = False
         settings.max_iter = max_iter
         settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
+        settings.direct_solve_method = "faer"  # supernodal: the factor is nearly dense
+        settings.max_threads = 1  # two threads were slower here, and cells run side by side
         self._settings = settings
         self._solver: clarabel.DefaultSolver | None = None
 
