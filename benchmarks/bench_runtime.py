@@ -66,7 +66,7 @@ class Bench:
         workers: int,
         latency_ms: float = 0.0,
         certs: Path | None = None,
-        shared_memory: bool | None = None,
+        shared_memory: bool = True,
     ) -> None:
         port = free_port()
         endpoint = f"{'tls' if certs else 'tcp'}/127.0.0.1:{port}"
@@ -96,8 +96,7 @@ class Bench:
         }
         if certs is not None:
             env["INKJET_CERTS"] = str(certs)
-        if shared_memory is not None:
-            env["INKJET_SHARED_MEMORY"] = str(shared_memory).lower()
+        env["INKJET_SHARED_MEMORY"] = str(shared_memory).lower()
         self.procs = [
             spawn("worker", {**env, "INKJET_WORKER_ID": f"b{i}"}, logs / f"b{i}.log")
             for i in range(workers)

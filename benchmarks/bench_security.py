@@ -1,11 +1,11 @@
-"""What security costs: per-iteration time of DMPC on 2 workers over plain TCP (with and
-without Zenoh's shared memory) and over mutual TLS with access control, side by side.
+"""What security costs: per-iteration time of DMPC on 2 workers over plain TCP and over
+mutual TLS with access control, each with and without Zenoh's shared memory, side by side.
 
 The configurations take turns, round after round, on the same jobs, so the machine's
-noise falls on all of them alike; medians per configuration and the ratio to plain TCP
-are printed. First, how long a legitimate client takes to get in during a stream of bad
-TLS handshakes. Then two jobs: a 12 × 12 grid, where an iteration is nearly all messaging, and a
-100 × 100 grid, N = 5, where the exports are tens of kB::
+noise falls on all of them alike; medians per configuration and their ratio to plain TCP
+with shared memory are printed. First, how long a legitimate client takes to get in during
+a stream of bad TLS handshakes. Then two jobs: a 12 × 12 grid, where an iteration is nearly
+all messaging, and a 100 × 100 grid, N = 5, where the exports are tens of kB::
 
     uv run python benchmarks/bench_security.py                # 3 rounds
     uv run python benchmarks/bench_security.py --rounds 5
@@ -33,8 +33,9 @@ from inkjet_router.router import RouterSettings, open_router
 
 CONFIGURATIONS = {
     "tcp, shared memory": {"certs": False, "shared_memory": True},
+    "TLS + ACL, shared memory": {"certs": True, "shared_memory": True},
     "tcp, no shared memory": {"certs": False, "shared_memory": False},
-    "mutual TLS + access control": {"certs": True, "shared_memory": False},
+    "TLS + ACL, no shared memory": {"certs": True, "shared_memory": False},
 }
 JOBS = {
     "12 × 12, N = 2 (messaging)": (job(12, 2, (2, 2), 1e-7), 4),
@@ -140,7 +141,7 @@ def main() -> None:
                 bench.close()
     print(f"\nmedian per DMPC iteration, {args.workers} workers, {args.rounds} rounds")
     for label in JOBS:
-        base = float(np.median(times[(label, "tcp, no shared memory")]))
+        base = float(np.median(times[(label, "tcp, shared memory")]))
         print(f"  {label}")
         for name in CONFIGURATIONS:
             median = float(np.median(times[(label, name)]))

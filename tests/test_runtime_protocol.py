@@ -131,7 +131,7 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
                 },
                 bytes(16),
             ),
-            "declare 24 bytes",
+            "needs 24 bytes, the frame carries 16",
         ),
         (
             frame_with_header(
@@ -151,7 +151,7 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}],
                 }
             ),
-            "declare",
+            "needs 8000000000000000000000000 bytes",
         ),
     ],
 )

@@ -23,8 +23,8 @@ import zenoh
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
-from inkjet.runtime.certs import Identity, create_ca, issue
-from inkjet.runtime.client import Client, NoCoordinator
+from inkjet.runtime.certs import Identity, create_ca, create_cluster, issue
+from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.protocol import Keys, Kind, Message, StepBody, decode, encode
 from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
 
@@ -40,9 +40,15 @@ def wait_until(condition, what: str, limit: float = 90.0) -> None:
         time.sleep(0.1)
 
 
+USERS = ("alice", "bob", "admin")
+
+
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
     root = tmp_path_factory.mktemp("secure") / ".inkjet"
+    create_cluster(root / "certs")
+    for user in USERS:  # besides the default user, client
+        issue(root / "certs", user)
     state = cluster.up(root, workers=2, port=None, namespace=NAMESPACE, lease_ms=2000)
     settings = SessionSettings(connect=[state.endpoint], namespace=NAMESPACE, certs=state.certs)
     session = open_session(settings, "test client")
@@ -183,6 +189,34 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
         layer = dict(np.load(io.BytesIO(files[name].tobytes())))
         np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
         np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)
+
+
+def test_a_job_is_its_owner_s_and_the_admin_s_only(secure) -> None:
+    state, _ = secure
+    with (
+        session_as(state, "alice") as alice_session,
+        session_as(state, "bob") as bob_session,
+        session_as(state, "admin") as admin_session,
+    ):
+        alice = Client(alice_session, KEYS, timeout=30, user="alice")
+        bob = Client(bob_session, KEYS, timeout=30, user="bob")
+        admin = Client(admin_session, KEYS, timeout=30, user="admin")
+        job_id = alice.call("submit", config=job(name="alices", part={"layers": 40}))[0]["job_id"]
+        assert alice.call("status", job_id=job_id)[0]["job"]["owner"] == "alice"
+        for action in ("status", "cancel", "result"):
+            with pytest.raises(Refused, match="is not yours"):
+                bob.call(action, job_id=job_id)
+        assert job_id not in {j["id"] for j in bob.call("jobs")[0]["jobs"]}
+        assert job_id in {j["id"] for j in admin.call("jobs")[0]["jobs"]}
+        # bob's certificate may not ask under alice's name: the router drops the query
+        as_alice = Client(bob_session, KEYS, timeout=2.0, user="alice")
+        with pytest.raises(NoCoordinator):
+            as_alice.call("cancel", job_id=job_id)
+        assert admin.call("cancel", job_id=job_id)[0]["status"] in ("cancelled", "cancelling")
+        wait_until(
+            lambda: alice.call("status", job_id=job_id)[0]["job"]["status"] == "cancelled",
+            "the admin's cancel",
+        )
 
 
 def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(

@@ -11,28 +11,44 @@ grant by behaviour. A peer-mode worker applies the same rules to the links peers
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
-from inkjet.runtime.protocol import Keys
+from inkjet.runtime.certs import check_user
+from inkjet.runtime.protocol import ADMIN, DEFAULT_USER, Keys
 
 Grant = tuple[str, str, list[str]]  # (flow, message, key expressions)
 
 
-def grants(keys: Keys) -> dict[str, list[Grant]]:
-    """Per role (certificate common name), what it may do; nothing else passes."""
+def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list[Grant]]:
+    """Per role or user (certificate common name), what it may do; nothing else passes.
+
+    Each user asks the API under its own name only, so the coordinator can tell who asked;
+    the admin asks under any.
+    """
     ns = keys.ns
     layer = f"{ns}/job/*/layer/*"
     to_workers = [f"{ns}/assign/*", f"{layer}/start/*", f"{layer}/step"]
     halos = [f"{layer}/price/*", f"{layer}/primal/*"]
     to_coordinator = [f"{ns}/job/*/ready/*", f"{layer}/sums/*", f"{layer}/final/*"]
-    api, plant = f"{ns}/coordinator/api/*", keys.plant_print
+    api, plant = keys.coordinator_api("*", "*"), keys.plant_print
     progress = keys.progress()
     alive = [keys.coordinator_alive, keys.workers_alive, keys.plant_alive]
     liveliness = [("ingress", "declare_liveliness_subscriber", alive),
                   ("ingress", "liveliness_query", alive),
                   ("egress", "liveliness_token", alive),
                   ("egress", "reply", alive)]  # fmt: skip
-    return {
+
+    def client(own_api: str) -> list[Grant]:
+        return [
+            ("ingress", "query", [own_api]),
+            ("egress", "reply", [own_api]),
+            ("ingress", "declare_subscriber", [progress]),
+            ("egress", "put", [progress]),
+            *liveliness,
+        ]
+
+    roles: dict[str, list[Grant]] = {
         "coordinator": [
             ("ingress", "put", [*to_workers, progress]),
             ("ingress", "declare_subscriber", to_coordinator),
@@ -58,20 +74,17 @@ def grants(keys: Keys) -> dict[str, list[Grant]]:
             ("ingress", "reply", [plant]),
             ("ingress", "liveliness_token", [keys.plant_alive]),
         ],
-        "client": [
-            ("ingress", "query", [api]),
-            ("egress", "reply", [api]),
-            ("ingress", "declare_subscriber", [progress]),
-            ("egress", "put", [progress]),
-            *liveliness,
-        ],
     }
+    for user in dict.fromkeys(users):
+        roles[check_user(user)] = client(keys.coordinator_api(user, "*"))
+    roles[ADMIN] = client(api)
+    return roles
 
 
-def access_control(keys: Keys) -> dict[str, Any]:
-    """The ``access_control`` section granting each role exactly :func:`grants`."""
+def access_control(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, Any]:
+    """The ``access_control`` section granting each role and user exactly :func:`grants`."""
     rules, subjects, policies = [], [], []
-    for role, granted in grants(keys).items():
+    for role, granted in grants(keys, users).items():
         ids = []
         for number, (flow, message, key_exprs) in enumerate(granted):
             ids.append(f"{role}-{number}")

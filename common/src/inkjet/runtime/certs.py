@@ -2,10 +2,11 @@
 
 Every link is mutual TLS: each side shows a certificate the cluster's CA signed, and the
 router's access control grants what a role may do by the certificate's common name
-(``coordinator``, ``worker``, ``plant-sim``, ``client``; the router's own is ``router``).
-A directory holds ``ca.pem`` and, per role it serves, ``{role}.pem`` and ``{role}.key``;
-``ca.key`` stays only where certificates are issued. Revoking means a new CA: issue every
-certificate again and restart the cluster.
+(``coordinator``, ``worker``, ``plant-sim``; the router's own is ``router``). A client's
+certificate is named by its user (``client`` by default, ``admin`` for the one who may act
+on every job). A directory holds ``ca.pem`` and, per name it serves, ``{name}.pem`` and
+``{name}.key``; ``ca.key`` stays only where certificates are issued. Revoking means a new
+CA: issue every certificate again and restart the cluster.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +24,9 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-ROLES = ("router", "coordinator", "worker", "plant-sim", "client")
+SERVICES = ("router", "coordinator", "worker", "plant-sim")
+ROLES = (*SERVICES, "client")
+_USER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 VALID_DAYS = 825  # the longest validity common TLS stacks accept for a leaf
 CA_VALID_DAYS = 3650
 NAMES = ("localhost", "router", "host.docker.internal")
@@ -43,20 +47,35 @@ class Identity:
     key: Path
 
     @classmethod
-    def of(cls, directory: Path, role: str) -> Identity:
-        """The role's files in ``directory``, checked to exist."""
-        if role not in ROLES:
-            raise CertificateError(f"role {role!r} is not one of {', '.join(ROLES)}")
-        identity = cls(directory / "ca.pem", directory / f"{role}.pem", directory / f"{role}.key")
+    def of(cls, directory: Path, name: str) -> Identity:
+        """The files of ``name`` (a role, or a client's user) in ``directory``, checked."""
+        check_name(name)
+        identity = cls(directory / "ca.pem", directory / f"{name}.pem", directory / f"{name}.key")
         missing = [
             str(p) for p in (identity.ca, identity.certificate, identity.key) if not p.is_file()
         ]
         if missing:
             raise CertificateError(
-                f"no {role} certificate in {directory}: missing {', '.join(missing)}; "
+                f"no {name} certificate in {directory}: missing {', '.join(missing)}; "
                 f"create them with `inkjet cluster certs {directory}`"
             )
         return identity
+
+
+def check_name(name: str) -> str:
+    """A certificate's name: a service role, or a user name that is not one."""
+    if not _USER.match(name):
+        raise CertificateError(
+            f"certificate name {name!r}: letters, digits, '_', '.' and '-', at most 64"
+        )
+    return name
+
+
+def check_user(user: str) -> str:
+    """A client's user name, which must not pass for a service's role."""
+    if user in SERVICES:
+        raise CertificateError(f"user {user!r} is a service's role; pick another name")
+    return check_name(user)
 
 
 def _now() -> datetime.datetime:
@@ -117,14 +136,14 @@ def create_ca(directory: Path) -> None:
 def issue(
     ca_directory: Path, role: str, out: Path | None = None, hosts: Sequence[str] = ()
 ) -> Identity:
-    """A certificate for ``role`` signed by the CA in ``ca_directory``, written to ``out``.
+    """A certificate for ``role`` (or a client's user) signed by the CA in ``ca_directory``,
+    written to ``out``.
 
     Its common name is the role (what access control matches); it answers to the names in
     :data:`NAMES`, to 127.0.0.1 and ::1 and to ``hosts`` (names or addresses the router is
     reached by), and serves as client and server.
     """
-    if role not in ROLES:
-        raise CertificateError(f"role {role!r} is not one of {', '.join(ROLES)}")
+    check_name(role)
     out = out or ca_directory
     try:
         ca_key = serialization.load_pem_private_key((ca_directory / "ca.key").read_bytes(), None)
@@ -190,6 +209,12 @@ def hand_over(identities: Sequence[Identity], owner: str) -> None:
             f"cannot give the certificates to {owner}: changing owners needs root "
             "(run the command with sudo)"
         ) from None
+
+
+def users_in(directory: Path) -> list[str]:
+    """The client users whose certificates ``directory`` holds (every name but the services')."""
+    names = sorted(p.stem for p in directory.glob("*.pem") if p.stem != "ca")
+    return [n for n in names if n not in SERVICES and (directory / f"{n}.key").is_file()]
 
 
 def ensure_cluster(directory: Path) -> bool:

@@ -24,11 +24,12 @@ from rich.table import Table
 
 from inkjet.config import ConfigError, load_job
 from inkjet.runtime import cluster
-from inkjet.runtime.certs import ROLES, CertificateError, create_cluster, hand_over
+from inkjet.runtime.certs import ROLES, CertificateError, check_user, create_cluster, hand_over
 from inkjet.runtime.certs import issue as issue_certificate
 from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
+    DEFAULT_USER,
     EXIT_CODES,
     TERMINAL,
     Kind,
@@ -65,6 +66,15 @@ Certs = Annotated[
         "client.key) for a tls/ endpoint (default: the cluster in .inkjet/cluster.json).",
     ),
 ]
+User = Annotated[
+    str | None,
+    typer.Option(
+        envvar="INKJET_USER",
+        help="Your user: the client certificate USER.pem in --certs, and the owner of the "
+        "jobs you submit; others' jobs are out of reach unless you are 'admin' "
+        "(default: client).",
+    ),
+]
 Timeout = Annotated[float, typer.Option(help="Seconds to wait for the coordinator to answer.")]
 JobId = Annotated[
     str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
@@ -82,7 +92,10 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def connection(
-    endpoint: str | None, namespace: str | None, certs: Path | None = None
+    endpoint: str | None,
+    namespace: str | None,
+    certs: Path | None = None,
+    user: str | None = None,
 ) -> SessionSettings:
     """Explicit option or env first, then the local cluster's record, then the defaults."""
     recorded = cluster.read_state(ROOT)
@@ -93,6 +106,7 @@ def connection(
             connect=endpoint or (recorded.endpoint if recorded else DEFAULT_ENDPOINT),
             namespace=namespace or (recorded.namespace if recorded else "inkjet"),
             certs=certs,
+            user=user or DEFAULT_USER,
             open_attempts=3,
             retry_seconds=1.0,
         )
@@ -102,16 +116,20 @@ def connection(
 
 @contextmanager
 def api(
-    endpoint: str | None, namespace: str | None, certs: Path | None, timeout: float
+    endpoint: str | None,
+    namespace: str | None,
+    certs: Path | None,
+    user: str | None,
+    timeout: float,
 ) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
     """A session and API client; a clear error if no router or coordinator is there."""
-    settings = connection(endpoint, namespace, certs)
+    settings = connection(endpoint, namespace, certs, user)
     try:
         session = open_session(settings, "inkjet cli")
     except ConnectionError as err:
         raise fail(str(err)) from None
     try:
-        client = Client(session, settings.keys, timeout, settings.limits)
+        client = Client(session, settings.keys, timeout, settings.limits, settings.user)
         if not client.coordinator_alive():
             raise fail(
                 f"no coordinator is running on {', '.join(settings.connect)} (namespace "
@@ -155,9 +173,17 @@ def cluster_certs(
             "already in DIRECTORY, e.g. for a worker on a new host.",
         ),
     ] = None,
+    user: Annotated[
+        str | None,
+        typer.Option(
+            help="Only issue a client certificate for this user (its common name), e.g. "
+            "alice, or admin, who may act on every job; a local cluster admits every user "
+            "whose certificate DIRECTORY holds, a router those in INKJET_ROUTER_USERS.",
+        ),
+    ] = None,
     out: Annotated[
         Path | None,
-        typer.Option(help="With --issue: write the certificate, its key and ca.pem here."),
+        typer.Option(help="With --issue or --user: write the certificate, key and ca.pem here."),
     ] = None,
     host: Annotated[
         list[str] | None,
@@ -183,8 +209,11 @@ def cluster_certs(
     Keys are written readable by their owner only; keep ca.key off the cluster's hosts.
     """
     try:
-        if issue:
-            identity = issue_certificate(directory, issue, out, host or ())
+        if issue or user:
+            name = check_user(user) if user else issue
+            if name not in ROLES and not user:
+                raise CertificateError(f"--issue {name!r}: a role is one of {', '.join(ROLES)}")
+            identity = issue_certificate(directory, name, out, host or ())
             if owner:
                 hand_over([identity], owner)
             console.print(f"issued {identity.certificate} and {identity.key} (CA {identity.ca})")
@@ -313,6 +342,7 @@ def submit(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     wait: Annotated[
         bool,
         typer.Option(
@@ -328,7 +358,7 @@ def submit(
         job = load_job(job_file)
     except ConfigError as err:
         raise fail(f"{job_file} is not a valid job:\n{err}") from None
-    with api(endpoint, namespace, certs, timeout) as (session, client, settings):
+    with api(endpoint, namespace, certs, user, timeout) as (session, client, settings):
         updates: queue.Queue[ProgressBody] = queue.Queue()
         job_id: list[str] = []
 
@@ -397,10 +427,11 @@ def jobs(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     timeout: Timeout = 30.0,
 ) -> None:
     """List the cluster's jobs, oldest first."""
-    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, user, timeout) as (_, client, _settings):
         data, _ = call(client, "jobs")
     table = Table("job", "name", "status", "layers", "submitted")
     for state in data["jobs"]:
@@ -419,10 +450,11 @@ def status(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     timeout: Timeout = 30.0,
 ) -> None:
     """Show a job's status and how many layers of each controller are printed."""
-    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, user, timeout) as (_, client, _settings):
         data, _ = call(client, "status", job_id=job_id)
     state = data["job"]
     done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
@@ -440,10 +472,11 @@ def result(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     timeout: Timeout = 120.0,
 ) -> None:
     """Download a job's files: job.yaml, per-layer scans and patterns, metrics.json …"""
-    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, user, timeout) as (_, client, _settings):
         data, files = call(client, "result", job_id=job_id)
     for name, content in files.items():
         relative = PurePosixPath(name)
@@ -463,10 +496,11 @@ def workers(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     timeout: Timeout = 30.0,
 ) -> None:
     """List live region workers and the regions each holds."""
-    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, user, timeout) as (_, client, _settings):
         data, _ = call(client, "workers")
     table = Table("worker", f"regions of {data['job'] or 'no running job'}")
     for worker, regions in data["workers"].items():
@@ -479,9 +513,10 @@ def cancel(
     endpoint: Endpoint = None,
     namespace: Namespace = None,
     certs: Certs = None,
+    user: User = None,
     timeout: Timeout = 30.0,
 ) -> None:
     """Cancel a queued or running job."""
-    with api(endpoint, namespace, certs, timeout) as (_, client, _settings):
+    with api(endpoint, namespace, certs, user, timeout) as (_, client, _settings):
         data, _ = call(client, "cancel", job_id=job_id)
     console.print(f"{job_id}: {data['status']}")

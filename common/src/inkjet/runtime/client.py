@@ -9,6 +9,7 @@ import zenoh
 
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
+    DEFAULT_USER,
     Action,
     Keys,
     Kind,
@@ -39,8 +40,11 @@ class Client:
         keys: Keys,
         timeout: float = 30.0,
         limits: Limits = DEFAULT_LIMITS,
+        user: str = DEFAULT_USER,
     ) -> None:
+        """``user``: the common name of the session's client certificate."""
         self.session, self.keys, self.timeout, self.limits = session, keys, timeout, limits
+        self.user = user
 
     def coordinator_alive(self) -> bool:
         replies = self.session.liveliness().get(self.keys.coordinator_alive, timeout=5.0)
@@ -55,7 +59,7 @@ class Client:
             sender="cli",
             body=RequestBody(action=action, job_id=job_id, config=config),
         )
-        key = self.keys.coordinator_api(action)
+        key = self.keys.coordinator_api(self.user, action)
         data: dict[str, Any] | None = None
         arrays: dict[str, np.ndarray] = {}
         replies = self.session.get(

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from inkjet.runtime.certs import ensure_cluster
+from inkjet.runtime.certs import ensure_cluster, users_in
 from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
 
 
@@ -102,7 +102,11 @@ def up(
     certs = (root / "certs").resolve() if secure else None
     if certs is not None:
         ensure_cluster(certs)
-        env |= {"INKJET_CERTS": str(certs), "INKJET_ROUTER_CERTS": str(certs)}
+        env |= {
+            "INKJET_CERTS": str(certs),
+            "INKJET_ROUTER_CERTS": str(certs),
+            "INKJET_ROUTER_USERS": ",".join(users_in(certs)),
+        }
     logs = root / "logs"
     names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
     processes = {}

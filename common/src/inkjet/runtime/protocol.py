@@ -110,6 +110,11 @@ class ReplyBody(_Model):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
+ADMIN = "admin"
+"""The user who may see, cancel and fetch every job; others only their own."""
+DEFAULT_USER = "client"
+"""The user of the default client certificate, and of every client on an insecure cluster."""
+
 JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 TERMINAL: frozenset[str] = frozenset({"done", "failed", "cancelled"})
 EXIT_CODES = {"done": 0, "failed": 1, "cancelled": 3}
@@ -342,8 +347,21 @@ class Keys:
             )
         self.ns = namespace
 
-    def coordinator_api(self, action: str) -> str:
-        return f"{self.ns}/coordinator/api/{action}"
+    def coordinator_api(self, user: str, action: str) -> str:
+        """A client's API key: its user name (its certificate's common name), then the action.
+
+        The router admits a user's certificate under its own name only, so the name in the
+        key is authenticated; the coordinator reads ownership from it.
+        """
+        return f"{self.ns}/coordinator/api/{user}/{action}"
+
+    def user_of(self, key: str) -> str:
+        """The user of an API key (see :meth:`coordinator_api`)."""
+        prefix = f"{self.ns}/coordinator/api/"
+        user = key.removeprefix(prefix).partition("/")[0]
+        if not key.startswith(prefix) or not _NAME.match(user):
+            raise ProtocolError(f"{key!r} is not an API key")
+        return user
 
     @property
     def coordinator_alive(self) -> str:

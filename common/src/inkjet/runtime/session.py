@@ -20,8 +20,8 @@ from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from inkjet.runtime.access import access_control
-from inkjet.runtime.certs import Identity
-from inkjet.runtime.protocol import Keys, Limits, Message, encode
+from inkjet.runtime.certs import Identity, check_user
+from inkjet.runtime.protocol import DEFAULT_USER, Keys, Limits, Message, encode
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,9 @@ Endpoints = Annotated[
     list[str], NoDecode, BeforeValidator(_split), AfterValidator(_check_endpoints)
 ]
 """Endpoints from a flag or env variable: a comma-separated list or repeated flags."""
+
+Names = Annotated[list[str], NoDecode, BeforeValidator(_split)]
+"""Names from a flag or env variable: a comma-separated list or repeated flags."""
 
 
 def _check_zenoh_file(path: Path | None) -> Path | None:
@@ -99,11 +102,10 @@ def require_tls(endpoints: list[str], certs: Path | None, role: str) -> Identity
 
 
 SHARED_MEMORY_FIELD = Field(
-    None,
+    True,
     description="Let Zenoh pass payloads of 3 KiB or more to processes on this host through "
-    "/dev/shm instead of the link (default: only without certificates, since those bytes "
-    "bypass TLS; off across containers, which do not share /dev/shm) "
-    "(env INKJET_SHARED_MEMORY)",
+    "/dev/shm (files only this user can read) instead of the link; turn it off across "
+    "containers, which do not share /dev/shm (env INKJET_SHARED_MEMORY)",
 )
 
 
@@ -150,7 +152,12 @@ class SessionSettings(BaseSettings):
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
     certs: Path | None = CERTS_FIELD
-    shared_memory: bool | None = SHARED_MEMORY_FIELD
+    user: str = Field(
+        DEFAULT_USER,
+        description="A client's user: its certificate (USER.pem, USER.key in --certs) and "
+        "the owner of the jobs it submits; 'admin' may act on every job (env INKJET_USER)",
+    )
+    shared_memory: bool = SHARED_MEMORY_FIELD
     open_attempts: int = Field(
         30, ge=1, description="How often to try reaching the router before giving up"
     )
@@ -163,12 +170,18 @@ class SessionSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _check_tls(self) -> SessionSettings:
-        require_tls(self.connect + self.listen, self.certs, self.certificate_role)
+        check_user(self.user)
+        require_tls(self.connect + self.listen, self.certs, self.certificate_name)
         return self
 
     @property
+    def certificate_name(self) -> str:
+        """The common name (and file name) of the certificate this process presents."""
+        return self.user if self.certificate_role == "client" else self.certificate_role
+
+    @property
     def identity(self) -> Identity | None:
-        return require_tls(self.connect + self.listen, self.certs, self.certificate_role)
+        return require_tls(self.connect + self.listen, self.certs, self.certificate_name)
 
     @property
     def keys(self) -> Keys:
@@ -187,17 +200,15 @@ def zenoh_config(
     base: Path | None = None,
     identity: Identity | None = None,
     access: dict[str, Any] | None = None,
-    shared_memory: bool | None = None,
+    shared_memory: bool = True,
 ) -> zenoh.Config:
     """The session's configuration: ``base`` (a site's file) with this process's on top.
 
     With an ``identity`` every link is mutual TLS and nothing else; ``access`` is an
     ``access_control`` section (:mod:`inkjet.runtime.access`) for those who accept links.
-    ``shared_memory`` None means on without an identity and off with one.
     """
     config = zenoh.Config.from_file(str(base)) if base else zenoh.Config()
-    shm = identity is None if shared_memory is None else shared_memory
-    config.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
+    config.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     if identity is not None:
         config.insert_json5("transport/link/protocols", json.dumps(["tls"]))
         tls = {

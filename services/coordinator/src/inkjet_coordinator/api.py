@@ -20,6 +20,8 @@ from inkjet.assembly import build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.mpc.dmpc import share_bytes
 from inkjet.runtime.protocol import (
+    ADMIN,
+    DEFAULT_USER,
     TERMINAL,
     Kind,
     Message,
@@ -33,7 +35,7 @@ from inkjet.runtime.session import SessionSettings
 
 from inkjet_coordinator.assign import regions_of
 from inkjet_coordinator.dmpc import COORDINATOR
-from inkjet_coordinator.jobstore import JobStore
+from inkjet_coordinator.jobstore import JobState, JobStore
 from inkjet_coordinator.membership import Membership
 
 log = logging.getLogger("inkjet.coordinator.api")
@@ -125,7 +127,9 @@ class CoordinatorApi:
             runner,
         )
         self.admission = admission or Admission()
-        self._queryable = session.declare_queryable(self.keys.coordinator_api("*"), self._on_query)
+        self._queryable = session.declare_queryable(
+            self.keys.coordinator_api("*", "*"), self._on_query
+        )
 
     def close(self) -> None:
         self._queryable.undeclare()
@@ -137,9 +141,10 @@ class CoordinatorApi:
             body = request.body
             if request.kind is not Kind.REQUEST or not isinstance(body, RequestBody):
                 raise ProtocolError(f"{request.kind} is not a request")
-            if key != self.keys.coordinator_api(body.action):
+            user = self.keys.user_of(key)
+            if key != self.keys.coordinator_api(user, body.action):
                 raise ProtocolError(f"action {body.action!r} asked on {key}")
-            answers = self.handle(body)
+            answers = self.handle(body, user)
             for answer in answers:  # one reply, or one per file of a result
                 query.reply(key, encode(answer))
             return
@@ -151,12 +156,12 @@ class CoordinatorApi:
             answer = reply(False, f"coordinator error: {err}")
         query.reply(key, encode(answer))
 
-    def handle(self, body: RequestBody) -> Iterator[Message]:
-        """The replies to one request: one, except for ``result``, which sends one per file
-        so no reply holds the whole job (a 1000 × 1000 job's layers are ~100 MB)."""
+    def handle(self, body: RequestBody, user: str = DEFAULT_USER) -> Iterator[Message]:
+        """The replies to ``user``'s request: one, except for ``result``, which sends one per
+        file so no reply holds the whole job (a 1000 × 1000 job's layers are ~100 MB)."""
         if body.action == "result" and body.job_id is not None:
             state = self.store.get(body.job_id)
-            if state is not None:
+            if state is not None and self._may(user, state):
                 paths = self.store.result_files(state.id)
                 if not paths:
                     yield reply(True, status=state.status, files=0)
@@ -164,13 +169,19 @@ class CoordinatorApi:
                     content = np.frombuffer(self.store.read(state.id, path), dtype=np.uint8)
                     yield reply(True, arrays={path: content}, status=state.status, files=len(paths))
                 return
-        yield self._answer(body)
+        yield self._answer(body, user)
 
-    def _answer(self, body: RequestBody) -> Message:
+    @staticmethod
+    def _may(user: str, state: JobState) -> bool:
+        """Only the job's owner, or the admin, may see, cancel or fetch it."""
+        return user in (state.owner, ADMIN)
+
+    def _answer(self, body: RequestBody, user: str) -> Message:
         if body.action == "submit":
-            return self._submit(body.config)
+            return self._submit(body.config, user)
         if body.action == "jobs":
-            return reply(True, jobs=[s.model_dump() for s in self.store.all()])
+            mine = [s.model_dump() for s in self.store.all() if self._may(user, s)]
+            return reply(True, jobs=mine)
         if body.action == "workers":
             assignment = self.runner.assignment()
             live = self.runner.membership.live()
@@ -182,12 +193,15 @@ class CoordinatorApi:
         state = self.store.get(body.job_id)
         if state is None:
             return reply(False, f"no job {body.job_id!r} (see `inkjet jobs`)")
+        if not self._may(user, state):
+            log.warning("refused %s of job %s to user %s", body.action, state.id, user)
+            return reply(False, f"job {state.id} is not yours: only its owner or {ADMIN} may")
         if body.action == "status":
             done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
             return reply(True, job=state.model_dump(), layers_done=done)
         return self._cancel(state.id, state.status)
 
-    def _submit(self, config: dict | None) -> Message:
+    def _submit(self, config: dict | None, user: str) -> Message:
         try:
             job = parse_job(config)
         except ConfigError as err:
@@ -202,10 +216,11 @@ class CoordinatorApi:
         refusal = self._refusal(job)
         if refusal:
             return reply(False, refusal)
-        state = self.store.create(job)
+        state = self.store.create(job, user)
         log.info(
-            "job %s queued (%s, %d×%d, %d layers)",
+            "job %s queued for %s (%s, %d×%d, %d layers)",
             state.id,
+            user,
             job.controller.kind,
             job.grid.nx,
             job.grid.ny,

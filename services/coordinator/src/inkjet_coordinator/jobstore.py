@@ -34,7 +34,7 @@ from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
 from inkjet.grid import Grid
 from inkjet.results import layer_file, read_layer, write_job, write_layer, write_metrics
-from inkjet.runtime.protocol import JobStatus
+from inkjet.runtime.protocol import DEFAULT_USER, JobStatus
 from pydantic import BaseModel
 
 
@@ -51,6 +51,7 @@ class JobState(BaseModel):
     started: str | None = None
     finished: str | None = None
     reason: str = ""
+    owner: str = DEFAULT_USER  # the user who submitted it (their certificate's name)
 
 
 def now() -> str:
@@ -84,8 +85,8 @@ class JobStore:
     def directory(self, job_id: str) -> Path:
         return self.root / job_id
 
-    def create(self, job: JobConfig) -> JobState:
-        """Queue a validated job under a new id."""
+    def create(self, job: JobConfig, owner: str = DEFAULT_USER) -> JobState:
+        """Queue a validated job under a new id, owned by ``owner``."""
         with self._lock:
             seq = max((s.seq for s in self._all()), default=0) + 1
             name = job.name[:40] if job.name[0].isalnum() else f"job{job.name[:40]}"
@@ -97,6 +98,7 @@ class JobStore:
                 layers=job.part.layers,
                 controllers=controllers_of(job),
                 submitted=now(),
+                owner=owner,
             )
             write_job(self.directory(job_id), job)
             self._write(state)

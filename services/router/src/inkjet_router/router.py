@@ -8,7 +8,7 @@ from pathlib import Path
 
 import zenoh
 from inkjet.runtime.access import access_control
-from inkjet.runtime.protocol import Keys
+from inkjet.runtime.protocol import DEFAULT_USER, Keys
 from inkjet.runtime.session import (
     CERTS_FIELD,
     DEFAULT_ENDPOINT,
@@ -16,6 +16,7 @@ from inkjet.runtime.session import (
     SHARED_MEMORY_FIELD,
     ZENOH_CONFIG_FIELD,
     Endpoints,
+    Names,
     ZenohFile,
     close,
     require_tls,
@@ -41,9 +42,14 @@ class RouterSettings(BaseSettings):
     lease_ms: int = LEASE_FIELD
     zenoh_config: ZenohFile = ZENOH_CONFIG_FIELD
     certs: Path | None = CERTS_FIELD
-    shared_memory: bool | None = SHARED_MEMORY_FIELD
+    shared_memory: bool = SHARED_MEMORY_FIELD
     namespace: str = Field(
         "inkjet", description="Key prefix the access control grants (env INKJET_ROUTER_NAMESPACE)"
+    )
+    users: Names = Field(
+        [DEFAULT_USER],
+        description="Client users admitted, each with a certificate of its name; 'admin' "
+        "always is (env INKJET_ROUTER_USERS, comma-separated)",
     )
 
     @model_validator(mode="after")
@@ -55,7 +61,7 @@ class RouterSettings(BaseSettings):
 def open_router(settings: RouterSettings) -> zenoh.Session:
     """A router session; refuses to start if an endpoint is taken or invalid."""
     identity = require_tls(settings.listen, settings.certs, "router")
-    access = access_control(Keys(settings.namespace)) if identity else None
+    access = access_control(Keys(settings.namespace), settings.users) if identity else None
     config = zenoh_config(
         "router",
         [],
