@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from inkjet.droplet import PICOLITRE_MM3
+from inkjet.levels import as_array
 from inkjet.library import DropletLibraryConfig
 from inkjet.path import PATHS
 from inkjet.printer import PrinterConfig
@@ -162,6 +163,15 @@ class JobConfig(_Section):
             from inkjet.parts import load_mask  # reads the file: a missing mask fails here
 
             load_mask(Path(self.part.shape), nx, ny)
+        levels = self.plant.printer.drop_levels_pl
+        if levels is not None:
+            top = float(as_array(levels)[-1])
+            if top > self.controller.v_max_pl:
+                raise ValueError(
+                    f"plant.printer.drop_levels_pl reaches {top:g} pL, above "
+                    f"controller.v_max_pl ({self.controller.v_max_pl:g} pL), the most a node "
+                    "may be given"
+                )
         source = self.plant.library.source
         if source != "synthetic" and not Path(source).is_file():
             raise ValueError(f"plant.library.source: no droplet library file at {source}")

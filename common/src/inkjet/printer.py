@@ -14,10 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from inkjet.droplet import PICOLITRE_MM3
 from inkjet.grid import Grid
+from inkjet.levels import Levels, as_array, check_levels, diffuse
 from inkjet.library import DropletLibrary
 from inkjet.model import UnstableFlowError, check_stable
 from inkjet.sweep import Band, Droplets, Sweep
@@ -29,6 +30,11 @@ class PrinterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     flowability_factor: float = 1.2
+    drop_levels_pl: Levels | None = Field(
+        None,
+        description="the volumes a node can receive per layer, a list from 0 pL up, or "
+        "{volume_pl, max_drops}; default: any volume",
+    )
 
     @field_validator("flowability_factor")
     @classmethod
@@ -36,6 +42,11 @@ class PrinterConfig(BaseModel):
         if not 0.0 < v <= 10.0:
             raise ValueError(f"flowability_factor must be > 0 and ≤ 10, got {v}")
         return v
+
+    @field_validator("drop_levels_pl")
+    @classmethod
+    def _levels(cls, v: Levels | None) -> Levels | None:
+        return check_levels(v) if isinstance(v, list) else v
 
 
 @dataclass(frozen=True)
@@ -62,6 +73,7 @@ class Printer:
     placement_sigma: float
     seed: int
     flowability_factor: float = 1.2
+    levels: np.ndarray | None = None  # the head's drop levels (pL); None: any volume
     plant_flowability: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -104,7 +116,13 @@ class Printer:
             placement_sigma,
             seed,
             flowability_factor=config.flowability_factor,
+            levels=None if config.drop_levels_pl is None else as_array(config.drop_levels_pl),
         )
+
+    def printed_volumes(self, u_by_node: np.ndarray) -> np.ndarray:
+        """What the head jets for the command ``u`` (pL by node): on its levels, if any."""
+        u = np.clip(np.asarray(u_by_node, dtype=float), 0.0, None)
+        return u if self.levels is None else diffuse(u, self.levels, self.path)
 
     def draws(self, layer: int) -> LayerDraws:
         """The droplets and placement errors of ``layer``: a function of (seed, layer) only."""
@@ -138,7 +156,8 @@ class Printer:
     def print_layer(self, h: np.ndarray, u_by_node: np.ndarray, layer: int) -> np.ndarray:
         """Print layer ``layer`` on height map ``h`` (mm, by node) with volumes ``u`` (pL, by node).
 
-        Negative commands are printed as no droplet (a nozzle cannot take liquid away).
+        Negative commands are printed as no droplet (a nozzle cannot take liquid away); with
+        drop levels the command is first put on them (:func:`inkjet.levels.diffuse`).
         """
         n = self.grid.n
         h = np.asarray(h, dtype=float)
@@ -147,6 +166,7 @@ class Printer:
             raise ValueError(f"h and u_by_node must have shape ({n},), got {h.shape}, {u.shape}")
         if not (np.isfinite(h).all() and np.isfinite(u).all()):
             raise ValueError("h and u_by_node must be finite")
+        u = self.printed_volumes(u)
         sweep = Sweep(
             Band(self.grid, 0, self.grid.ny),
             self.path,
@@ -155,4 +175,4 @@ class Printer:
             self.droplets(layer),
             PICOLITRE_MM3 / self.grid.cell_area,
         )
-        return sweep.forward(h[:, None], np.clip(u, 0.0, None)[:, None])[:, 0]
+        return sweep.forward(h[:, None], u[:, None])[:, 0]
