@@ -73,3 +73,32 @@ def test_bad_drop_levels_are_refused_naming_the_field(levels, message) -> None:
     with pytest.raises(ConfigError) as err:
         parse_job({"plant": {"printer": {"drop_levels_pl": levels}}})
     assert "drop_levels_pl" in str(err.value) and message in str(err.value)
+
+
+def test_printer_ready_bitmaps_round_trip(tmp_path) -> None:
+    """The PNG's level indices, read back with the sidecar, give what the plant printed."""
+    from inkjet import bitmaps
+    from inkjet.closed_loop import run_job
+    from inkjet.results import write_results
+
+    job = JobConfig.model_validate(
+        {
+            "grid": {"nx": 14, "ny": 9},
+            "part": {"layers": 2},
+            "model": {"path": "serpentine"},
+            "controller": {"regions": [2, 1], "horizon": 2},
+            "plant": {"printer": {"drop_levels_pl": {"volume_pl": 39.0625, "max_drops": 24}}},
+        }
+    )
+    runs = run_job(job)
+    write_results(tmp_path, job, runs, Grid(14, 9))
+    plant = Plant.from_job(job)
+    for kind, run in runs.items():
+        for record in run.layers:
+            png = tmp_path / kind / f"layer_{record.layer:03d}_levels.png"
+            indices, sidecar = bitmaps.read(png)
+            assert indices.dtype == np.int64 and indices.max() <= 24
+            assert sidecar["layer"] == record.layer and sidecar["path"] == "serpentine"
+            assert (sidecar["nx"], sidecar["ny"]) == (14, 9) and len(sidecar["levels_pl"]) == 25
+            printed = plant.printer.printed_volumes(record.pattern)
+            np.testing.assert_array_equal(bitmaps.volumes(png), Grid(14, 9).to_map(printed))

@@ -6,6 +6,8 @@ Layout::
     metrics.json                  per controller: ‖e‖₂, RMS, max error, per-layer time/iterations
     <controller>/layer_NNN.npz    heights (true), scan (measured), pattern (pL), reference;
                                   each an (ny, nx) map; written as the layer completes
+    <controller>/layer_NNN_levels.png, .json
+                                  with drop levels: the printer-ready layer (inkjet.bitmaps)
     final_profile.png             final heights against the reference, OL and MPC (Fig. 6)
 """
 
@@ -19,6 +21,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, dump_job
 from inkjet.grid import Grid
@@ -40,9 +43,14 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
 
 
 def write_layer(
-    directory: Path, controller: str, record: LayerRecord, reference: np.ndarray, grid: Grid
+    directory: Path,
+    controller: str,
+    record: LayerRecord,
+    reference: np.ndarray,
+    grid: Grid,
+    bitmap: LevelBitmap | None = None,
 ) -> Path:
-    """Store one completed layer."""
+    """Store one completed layer, and its printer-ready bitmap if the head has levels."""
     path = layer_file(directory, controller, record.layer)
     maps = {
         "heights": record.heights,
@@ -60,6 +68,8 @@ def write_layer(
             converged=record.converged,
         ),
     )
+    if bitmap is not None:
+        bitmap.write(path.with_name(f"{path.stem}_levels.png"), record.pattern, record.layer)
     return path
 
 
@@ -101,9 +111,11 @@ def write_results(
 
     directory.mkdir(parents=True, exist_ok=True)
     write_job(directory, job)
+    bitmap = LevelBitmap.of(job)
     for kind, run in runs.items():
         reference_step = run.reference / len(run.layers)
         for record in run.layers:
-            write_layer(directory, kind, record, reference_step * (record.layer + 1), grid)
+            reference = reference_step * (record.layer + 1)
+            write_layer(directory, kind, record, reference, grid, bitmap)
     final_profile_figure(runs, grid, directory / "final_profile.png")
     return write_metrics(directory, runs)

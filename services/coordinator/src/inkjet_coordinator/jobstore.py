@@ -30,6 +30,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
 from inkjet.grid import Grid
@@ -166,7 +167,8 @@ class JobStore:
         directory = self.directory(job_id)
         if prices is not None:
             _atomic_save(self.prices_file(job_id, record.layer), prices)
-        write_layer(directory, controller, record, reference, grid)
+        bitmap = LevelBitmap.of(self.config(job_id))
+        write_layer(directory, controller, record, reference, grid, bitmap)
         if prices is not None and record.layer > 0:
             self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)
 
