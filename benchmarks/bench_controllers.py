@@ -74,7 +74,7 @@ def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], f
     seconds, iterations = closed_loop(size, horizon, job_at(size, horizon).part.layers)
     model, measured = first_layer(size, horizon)
     dmpc = Distributed(model).mpc
-    x = dmpc.solve(measured, model.references(0), model.input_references()).x
+    x = dmpc.solve(measured, model.references(0), model.input_references(0)).x
     return seconds, iterations, true_cost(model, x, model.layer_data(measured, 0))
 
 

@@ -32,7 +32,7 @@ def closed_loop(size: int, horizon: int, layers: int) -> tuple[list[float], list
     measured = plant.heights.copy()
     seconds, iterations = [], []
     for layer in range(layers):
-        result = dmpc.solve(measured, model.references(layer), model.input_references())
+        result = dmpc.solve(measured, model.references(layer), model.input_references(layer))
         seconds.append(result.seconds)
         iterations.append(result.iterations)
         measured = plant.print_layer(result.u, layer)

@@ -140,7 +140,9 @@ class Bench:
         try:
             for layer, scan in enumerate(scans(model, count)):
                 ours = solver.solve(scan, layer)
-                theirs = reference.solve(scan, model.references(layer), model.input_references())
+                theirs = reference.solve(
+                    scan, model.references(layer), model.input_references(layer)
+                )
                 assert ours.iterations == theirs.iterations
                 self.worst = max(self.worst, float(np.abs(ours.u - theirs.u).max()))
                 results.append((ours, theirs))

@@ -123,7 +123,7 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     try:
         for layer in range(layers):
             measured = model.reference(layer) + rng.normal(0.0, 0.003, model.grid.n)
-            inputs = (measured, model.references(layer), model.input_references())
+            inputs = (measured, model.references(layer), model.input_references(layer))
             results.append((solver.solve(measured, layer), reference.solve(*inputs)))
     finally:
         solver.close()

@@ -18,7 +18,7 @@ from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.mpc.problem import LayerData, LayerQP, MPCProblem, Weights
-from inkjet.parts import part_mask
+from inkjet.parts import Part, load_part
 from inkjet.path import printing_path
 from inkjet.printer import Printer
 from inkjet.regions import Region, partition
@@ -54,7 +54,7 @@ class ControlModel:
     job: JobConfig
     grid: Grid
     path: np.ndarray
-    mask: np.ndarray
+    part: Part
     regions: list[Region]
     qp: LayerQP
     stencil: np.ndarray
@@ -65,29 +65,29 @@ class ControlModel:
         return self.job.part.layer_height_mm
 
     def reference(self, layers: int) -> np.ndarray:
-        """Desired heights (mm, by node) after ``layers`` layers: h_d = L · layer height."""
-        return layers * self.layer_height * self.mask
+        """Desired heights (mm, by node) after ``layers`` layers: the layer height times
+        how many of them cover the node."""
+        return self.layer_height * self.part.covered(layers)
 
     def references(self, layer: int, band: Band | None = None) -> np.ndarray:
         """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
 
         On ``band``'s nodes only, if given. The prediction runs past the last layer as if
-        printing went on, which keeps r and ū consistent.
+        printing went on (the last slice repeating), which keeps r and ū consistent.
         """
-        mask = self.mask if band is None else self.mask[band.span]
-        layers = layer + np.arange(self.qp.horizon + 1)
-        return layers[:, None] * self.layer_height * mask[None, :]
+        span = slice(None) if band is None else band.span
+        return np.stack([self.reference(layer + i)[span] for i in range(self.qp.horizon + 1)])
 
-    def open_loop_pattern(self) -> np.ndarray:
-        """The pre-planned pattern: the nominal volume on the part's footprint (pL, by node)."""
+    def open_loop_pattern(self, layer: int) -> np.ndarray:
+        """The pre-planned pattern of ``layer``: the nominal volume on its footprint (pL)."""
         c = self.job.controller
-        return np.clip(self.mask * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
+        footprint = self.part.footprint(layer)
+        return np.clip(footprint * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
 
-    def input_references(self, nodes: np.ndarray | None = None) -> np.ndarray:
-        """ū_0 … ū_{N−1}: the open-loop pattern at every horizon step (N, nodes)."""
-        pattern = self.open_loop_pattern()
-        pattern = pattern if nodes is None else pattern[nodes]
-        return np.broadcast_to(pattern, (self.qp.horizon, pattern.size))
+    def input_references(self, layer: int, nodes: np.ndarray | None = None) -> np.ndarray:
+        """ū_0 … ū_{N−1} for printing ``layer``: the open-loop patterns ahead (N, nodes)."""
+        where = slice(None) if nodes is None else nodes
+        return np.stack([self.open_loop_pattern(layer + i)[where] for i in range(self.qp.horizon)])
 
     def droplets(self) -> Droplets:
         return Droplets.uniform(self.stencil, self.path, self.volume_factor)
@@ -129,7 +129,9 @@ class ControlModel:
 
     def layer_data(self, measured: np.ndarray, layer: int) -> LayerData:
         """The QP data for printing layer ``layer`` (0-based) on the measured heights."""
-        return self.problem.layer_data(measured, self.references(layer), self.input_references())
+        return self.problem.layer_data(
+            measured, self.references(layer), self.input_references(layer)
+        )
 
 
 def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -> ControlModel:
@@ -141,7 +143,7 @@ def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -
         job=job,
         grid=grid,
         path=printing_path(job.model.path, grid),
-        mask=part_mask(job.part.shape, grid),
+        part=load_part(job.part.shape, grid, job.part.layers, job.part.layer_height_mm),
         regions=partition(grid, *c.regions),
         qp=LayerQP(
             c.horizon,

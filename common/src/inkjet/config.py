@@ -64,8 +64,9 @@ class PartConfig(_Section):
 
     shape: str = Field(
         "t-shape",
-        description="'t-shape', 'square' or the path of a PNG mask "
-        "with one pixel per node (dark = print)",
+        description="'t-shape', 'square', the path of a PNG mask with one pixel per node "
+        "(dark = print), of a folder of such masks numbered by layer from 0, or of an STL "
+        "solid (centred on the bed, sliced through the middle of every layer)",
     )
     layers: int = Field(5, ge=1, le=10_000)
     layer_height_mm: float = Field(0.03, gt=0, le=10)
@@ -160,9 +161,11 @@ class JobConfig(_Section):
                 f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}"
             )
         if self.part.shape not in BUILTIN_SHAPES:
-            from inkjet.parts import load_mask  # reads the file: a missing mask fails here
+            from inkjet.grid import Grid
+            from inkjet.parts import load_part  # reads the files: a bad part fails here
 
-            load_mask(Path(self.part.shape), nx, ny)
+            grid = Grid(nx, ny, self.grid.pitch_mm)
+            load_part(self.part.shape, grid, self.part.layers, self.part.layer_height_mm)
         levels = self.plant.printer.drop_levels_pl
         if levels is not None:
             top = float(as_array(levels)[-1])

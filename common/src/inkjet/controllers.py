@@ -41,7 +41,7 @@ class OpenLoop:
     model: ControlModel
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
-        return LayerPlan(self.model.open_loop_pattern(), 0.0, 0, True)
+        return LayerPlan(self.model.open_loop_pattern(layer), 0.0, 0, True)
 
 
 @dataclass
@@ -69,7 +69,8 @@ class Distributed:
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
         m = self.model
-        return LayerPlan.of(self.mpc.solve(measured, m.references(layer), m.input_references()))
+        inputs = (measured, m.references(layer), m.input_references(layer))
+        return LayerPlan.of(self.mpc.solve(*inputs))
 
 
 CONTROLLERS: dict[str, type[OpenLoop] | type[Centralized] | type[Distributed]] = {

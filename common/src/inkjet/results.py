@@ -25,6 +25,7 @@ from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, dump_job
 from inkjet.grid import Grid
+from inkjet.parts import load_part
 
 
 def layer_file(directory: Path, controller: str, layer: int) -> Path:
@@ -112,10 +113,13 @@ def write_results(
     directory.mkdir(parents=True, exist_ok=True)
     write_job(directory, job)
     bitmap = LevelBitmap.of(job)
+    part, height = (
+        load_part(job.part.shape, grid, job.part.layers, job.part.layer_height_mm),
+        job.part.layer_height_mm,
+    )
     for kind, run in runs.items():
-        reference_step = run.reference / len(run.layers)
         for record in run.layers:
-            reference = reference_step * (record.layer + 1)
+            reference = height * part.covered(record.layer + 1)
             write_layer(directory, kind, record, reference, grid, bitmap)
     final_profile_figure(runs, grid, directory / "final_profile.png")
     return write_metrics(directory, runs)

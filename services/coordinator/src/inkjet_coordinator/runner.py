@@ -178,7 +178,6 @@ class JobRunner:
                 self.settings.stall_seconds,
                 self.settings.limits,
             )
-        reference_step = model.reference(layers) / layers
         try:
             for layer in range(done, layers):
                 plan = (self.solver or OpenLoop(model)).plan(measured, layer)
@@ -200,7 +199,7 @@ class JobRunner:
                     state.id,
                     controller,
                     record,
-                    reference_step * (layer + 1),
+                    model.reference(layer + 1),
                     model.grid,
                     self.solver.prices if self.solver else None,
                 )

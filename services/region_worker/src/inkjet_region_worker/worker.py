@@ -367,7 +367,7 @@ class RegionWorker:
                 share,
                 held.exchange,
                 model.references(solve.layer, share.band),
-                model.input_references(share.nodes),
+                model.input_references(solve.layer, share.nodes),
             )
             held.inbox.begin(solve)
         if j in held.starts:
