@@ -72,7 +72,7 @@ def finished(client: Client, job_id: str) -> dict:
 
 
 def layers_of(files: dict, controller: str) -> list[dict]:
-    names = sorted(n for n in files if n.startswith(f"{controller}/layer_"))
+    names = sorted(n for n in files if n.startswith(f"{controller}/layer_") and n.endswith(".npz"))
     return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
 
 
@@ -94,6 +94,35 @@ def test_a_cluster_print_equals_the_in_process_print(running) -> None:
                     layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
                 )
             assert int(layer["iterations"]) == record.iterations
+
+
+def test_a_cone_from_an_stl_with_drop_levels_prints_on_the_cluster_as_in_process(
+    running, tmp_path
+) -> None:
+    """3-D parts and drop levels: the same layers, and the same printer-ready bitmaps."""
+    import trimesh
+
+    _, _, client = running
+    cone = tmp_path / "cone.stl"
+    trimesh.creation.cone(radius=0.7, height=0.12, sections=48).export(cone)
+    config = job(
+        name="cone",
+        part={"shape": str(cone), "layers": 4},
+        plant={"printer": {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}}},
+    )
+    job_id = client.call("submit", config=config)[0]["job_id"]
+    assert finished(client, job_id)["status"] == "done"
+    _, files = client.call("result", job_id=job_id)
+    expected = run_job(JobConfig.model_validate(config))
+    for controller, run in expected.items():
+        stored = layers_of(files, controller)
+        assert len(stored) == len(run.layers)
+        for record, layer in zip(run.layers, stored, strict=True):
+            for name in ("pattern", "heights", "scan"):
+                np.testing.assert_allclose(
+                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
+                )
+            assert f"{controller}/layer_{record.layer:03d}_levels.png" in files
 
 
 def test_jobs_are_validated_again_and_refused_with_a_reason(running) -> None:

@@ -183,7 +183,7 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
     assert "forger" not in assigns.senders
     _, files = client.call("result", job_id=job_id)
     expected = run_job(JobConfig.model_validate(config))["dmpc"]
-    names = sorted(n for n in files if n.startswith("dmpc/layer_"))
+    names = sorted(n for n in files if n.startswith("dmpc/layer_") and n.endswith(".npz"))
     assert len(names) == len(expected.layers)
     for record, name in zip(expected.layers, names, strict=True):
         layer = dict(np.load(io.BytesIO(files[name].tobytes())))

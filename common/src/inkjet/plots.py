@@ -1,4 +1,5 @@
-"""PNG figures: final height profiles against the reference (Fig. 6) and solve times (Fig. 7)."""
+"""PNG figures: final height profiles against the reference (Fig. 6), the profile of every
+layer of a 3-D part, and solve times (Fig. 7)."""
 
 from __future__ import annotations
 
@@ -53,6 +54,29 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     cut.set_ylabel("height (µm)")
     cut.legend()
     cut.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def layer_profiles_figure(
+    runs: Mapping[str, PrintRun], references: Sequence[np.ndarray], grid: Grid, path: Path
+) -> None:
+    """The cut along x through the middle row after every layer, one panel per controller,
+    with each layer's reference dashed: how a part that changes shape is followed."""
+    fig, axes = plt.subplots(
+        1, len(runs), figsize=(5.5 * len(runs), 4), sharey=True, layout="constrained", squeeze=False
+    )
+    x = (np.arange(grid.nx) + 0.5) * grid.pitch
+    middle = grid.ny // 2
+    colours = plt.cm.viridis(np.linspace(0, 0.9, len(references)))
+    for ax, (kind, run) in zip(axes[0], runs.items(), strict=True):
+        for record, reference, colour in zip(run.layers, references, colours, strict=False):
+            ax.plot(x, grid.to_map(reference)[middle] * 1e3, "--", color=colour, linewidth=0.8)
+            ax.plot(x, grid.to_map(record.heights)[middle] * 1e3, color=colour)
+        ax.set_title(f"{LABELS.get(kind, kind)}: ‖e‖₂ = {run.tracking_error():.3f} mm")
+        ax.set_xlabel(f"x (mm) at y = {(middle + 0.5) * grid.pitch:.2f} mm")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("height (µm); dashed: reference after each layer")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
