@@ -81,8 +81,13 @@ class Bench:
             self.relay = DelayRelay(port, latency_ms / 1000)
             self.relay.start()
             worker_endpoint = endpoint.replace(str(port), str(self.relay.port))
-        self.settings = CoordinatorSettings(
-            connect=[endpoint], namespace="bench", certs=certs, shared_memory=shared_memory
+        self.settings = CoordinatorSettings(  # a client whatever INKJET_MODE says (workers')
+            connect=[endpoint],
+            namespace="bench",
+            certs=certs,
+            shared_memory=shared_memory,
+            mode="client",
+            zenoh_config=None,
         )
         self.session = open_session(self.settings, "bench")
         self.events: queue.Queue[Event] = queue.Queue()
