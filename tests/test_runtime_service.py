@@ -76,6 +76,21 @@ def layers_of(files: dict, controller: str) -> list[dict]:
     return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
 
 
+def same_layers(files: dict, config: dict) -> list[tuple]:
+    """(in-process record, cluster layer) pairs, after checking that every map agrees."""
+    pairs = []
+    for controller, run in run_job(JobConfig.model_validate(config)).items():
+        stored = layers_of(files, controller)
+        assert len(stored) == len(run.layers)
+        for record, layer in zip(run.layers, stored, strict=True):
+            for name in ("pattern", "heights", "scan"):
+                np.testing.assert_allclose(
+                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
+                )
+            pairs.append((record, {**layer, "controller": controller}))
+    return pairs
+
+
 def test_a_cluster_print_equals_the_in_process_print(running) -> None:
     _, _, client = running
     config = job()
@@ -84,16 +99,8 @@ def test_a_cluster_print_equals_the_in_process_print(running) -> None:
     data, files = client.call("result", job_id=job_id)
     assert data["status"] == "done"
     assert {"job.yaml", "metrics.json", "final_profile.png", "state.json"} <= set(files)
-    expected = run_job(JobConfig.model_validate(config))
-    for controller, run in expected.items():
-        stored = layers_of(files, controller)
-        assert len(stored) == len(run.layers)
-        for record, layer in zip(run.layers, stored, strict=True):
-            for name in ("pattern", "heights", "scan"):
-                np.testing.assert_allclose(
-                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
-                )
-            assert int(layer["iterations"]) == record.iterations
+    for record, layer in same_layers(files, config):
+        assert int(layer["iterations"]) == record.iterations
 
 
 def test_a_cone_from_an_stl_with_drop_levels_prints_on_the_cluster_as_in_process(
@@ -113,16 +120,8 @@ def test_a_cone_from_an_stl_with_drop_levels_prints_on_the_cluster_as_in_process
     job_id = client.call("submit", config=config)[0]["job_id"]
     assert finished(client, job_id)["status"] == "done"
     _, files = client.call("result", job_id=job_id)
-    expected = run_job(JobConfig.model_validate(config))
-    for controller, run in expected.items():
-        stored = layers_of(files, controller)
-        assert len(stored) == len(run.layers)
-        for record, layer in zip(run.layers, stored, strict=True):
-            for name in ("pattern", "heights", "scan"):
-                np.testing.assert_allclose(
-                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
-                )
-            assert f"{controller}/layer_{record.layer:03d}_levels.png" in files
+    for record, layer in same_layers(files, config):
+        assert f"{layer['controller']}/layer_{record.layer:03d}_levels.png" in files
 
 
 def test_jobs_are_validated_again_and_refused_with_a_reason(running) -> None:
