@@ -254,3 +254,41 @@ def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
         flooder.join(timeout=10)
     assert failures, "the flood made handshakes that failed"
     assert joined < 10.0, f"a legitimate client took {joined:.1f} s to get in"
+
+
+def test_secure_peers_link_directly_and_print_as_one_process(tmp_path: Path) -> None:
+    """Peer-mode workers accept each other's worker certificates and pass halos directly,
+    under the same rules (no fallback to the router)."""
+    root = tmp_path / ".inkjet"
+    state = cluster.up(root, 2, None, "secpeers", 2000, worker_mode="peer")
+    try:
+        settings = SessionSettings(
+            connect=[state.endpoint], namespace="secpeers", certs=state.certs
+        )
+        session = open_session(settings, "test client")
+        try:
+            client = Client(session, Keys("secpeers"), timeout=30)
+            wait_until(
+                lambda: (
+                    client.coordinator_alive() and len(client.call("workers")[0]["workers"]) == 2
+                ),
+                "the cluster",
+            )
+            config = job(name="peers", part={"shape": "square", "layers": 3})
+            job_id = client.call("submit", config=config)[0]["job_id"]
+            wait_until(
+                lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done",
+                "the job",
+            )
+            _, files = client.call("result", job_id=job_id)
+        finally:
+            close(session, "test client")
+    finally:
+        cluster.down(root)
+    logs = "".join((root / "logs" / f"worker-{i}.log").read_text() for i in (1, 2))
+    assert "peer mode" in logs and "going through the router" not in logs
+    expected = run_job(JobConfig.model_validate(config))["dmpc"]
+    names = sorted(n for n in files if n.startswith("dmpc/layer_") and n.endswith(".npz"))
+    for record, name in zip(expected.layers, names, strict=True):
+        layer = dict(np.load(io.BytesIO(files[name].tobytes())))
+        np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)

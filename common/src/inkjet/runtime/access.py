@@ -63,6 +63,7 @@ def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list
         ],
         "worker": [
             ("ingress", "declare_subscriber", [*to_workers, *halos]),
+            ("egress", "declare_subscriber", halos),  # a peer tells its peers what it reads
             ("egress", "put", [*to_workers, *halos]),
             ("ingress", "put", [*halos, *to_coordinator]),
             ("ingress", "liveliness_token", [keys.workers_alive]),
@@ -81,10 +82,28 @@ def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list
     return roles
 
 
-def access_control(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, Any]:
-    """The ``access_control`` section granting each role and user exactly :func:`grants`."""
+MESSAGES = (
+    "put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+)  # fmt: skip
+
+
+def access_control(
+    keys: Keys, users: Sequence[str] = (DEFAULT_USER,), peer: bool = False
+) -> dict[str, Any]:
+    """The ``access_control`` section granting each role and user exactly :func:`grants`.
+
+    ``peer``: for a peer's own session, whose link to the router must carry everything the
+    router lets through (the router filters it already).
+    """
     rules, subjects, policies = [], [], []
-    for role, granted in grants(keys, users).items():
+    granted_to = grants(keys, users)
+    if peer:
+        everything = [
+            (flow, m, [f"{keys.ns}/**"]) for flow in ("ingress", "egress") for m in MESSAGES
+        ]
+        granted_to = {"router": everything, **granted_to}
+    for role, granted in granted_to.items():
         ids = []
         for number, (flow, message, key_exprs) in enumerate(granted):
             ids.append(f"{role}-{number}")

@@ -243,7 +243,7 @@ def open_session(
     scheme = "tls" if identity else "tcp"
     listen = settings.listen or ([f"{scheme}/127.0.0.1:0"] if mode == "peer" else [])
     # a secure peer accepts links from other peers, so it enforces the router's rules too
-    access = access_control(settings.keys) if identity and mode == "peer" else None
+    access = access_control(settings.keys, peer=True) if identity and mode == "peer" else None
     config = zenoh_config(
         mode,
         settings.connect,
