@@ -1,12 +1,12 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
-Per iteration the coordinator receives four numbers per region (their
-:class:`PartialSums`, one message per share), adds them in region order as
-:meth:`DistributedMPC.solve` does, and broadcasts γ^s with the stop decision —
-O(regions) traffic whatever the grid size. It
-never builds a model: it assigns regions to live workers (a worker's regions are its
-share), sends each region its scan and warm-start prices, and keeps the prices from layer
-to layer.
+The algorithm is :class:`inkjet.mpc.driver.PriceRun`, the same as in one process; this
+module carries its messages (:class:`CoordinatorLink`) and keeps the solve going when
+workers come and go. Per iteration the coordinator receives four numbers per region (their
+partial sums, one message per share) and broadcasts γ^s with the stop decision —
+O(regions) traffic whatever the grid size. It never builds a model: it assigns regions to
+live workers (a worker's regions are its share), sends each region its scan and warm-start
+prices, and keeps the prices from layer to layer.
 
 If a worker holding a region disappears mid-solve, its regions are reassigned and the
 layer's solve restarts from the prices the layer started with. Regions keep state between
