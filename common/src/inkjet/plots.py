@@ -3,7 +3,7 @@ layer of a 3-D part, and solve times (Fig. 7)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -87,12 +87,14 @@ def timing_figure(
     horizons: Sequence[int],
     over_budget_at: float,
     path: Path,
+    partial: Collection[tuple[str, int, int]] = (),
 ) -> None:
     """Per-layer solve time against grid size, one line per controller and horizon (Fig. 7).
 
-    ``seconds[kind][N]`` lists a time per size, ``None`` where the cell did not finish within
-    its budget; those are drawn as × at ``over_budget_at``, the per-layer time the budget
-    allows (a lower bound of the true time).
+    ``seconds[kind][N]`` lists a time per size, ``None`` where the cell finished no layer
+    within its budget; those are drawn as × at ``over_budget_at``, the per-layer time the
+    budget allows (a lower bound of the true time). Cells in ``partial`` (kind, N, size) ran
+    out of budget after some layers: their time, over those layers, is drawn hollow.
     """
     fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
     for kind, by_horizon in seconds.items():
@@ -105,11 +107,17 @@ def timing_figure(
                 linestyle="-" if kind == "dmpc" else "--",
                 label=f"{LABELS.get(kind, kind)} N={horizon}",
             )
+            colour = line.get_color()
+            cut = [
+                (s, v) for s, v in zip(sizes, values, strict=True) if (kind, horizon, s) in partial
+            ]
+            if cut:
+                ax.plot(*zip(*cut, strict=True), "o", color=colour, markerfacecolor="white")
             over = [s for s, v in zip(sizes, by_horizon[horizon], strict=True) if v is None]
-            ax.plot(over, [over_budget_at] * len(over), "x", color=line.get_color(), markersize=9)
+            ax.plot(over, [over_budget_at] * len(over), "x", color=colour, markersize=9)
     ax.axhline(over_budget_at, color="grey", linewidth=0.8, linestyle=":")
     ax.annotate(
-        "× over budget",
+        "budget per layer; × none done, ○ first layers only",
         (sizes[0], over_budget_at),
         textcoords="offset points",
         xytext=(2, 4),

@@ -171,9 +171,15 @@ class Reproduction:
             }
             for kind in ("cmpc", "dmpc")
         }
+        partial = {
+            (c.kind, c.horizon, c.size)
+            for c in cells
+            if c.status == "over budget" and c.layer_seconds
+        }
         timing_figure(
-            self.sizes, times, self.horizons, self.budget_seconds / LAYERS, out / "timing.png"
-        )
+            self.sizes, times, self.horizons, self.budget_seconds / LAYERS,
+            out / "timing.png", partial,
+        )  # fmt: skip
         return tables
 
     @staticmethod
