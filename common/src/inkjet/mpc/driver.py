@@ -115,9 +115,8 @@ class ShareRun:
         self.phase = Phase.STARTS
         self.iteration = 1
         big_n, band = share.qp.horizon, share.band.n
-        self.prices = np.empty((share.size, big_n))  # λ on the own nodes
-        self.primal = np.empty((share.size, 2 * big_n))  # [e | u] on the own nodes
-        self.gradient = np.empty((share.size, big_n))
+        # (own nodes, N) each once the solve begins: λ, [e | u] and ∇g of the share
+        self.prices = self.primal = self.gradient = np.empty((0, big_n))
         self._band = {"price": np.zeros((band, big_n)), "primal": np.zeros((band, 2 * big_n))}
 
     def advance(self, link: ShareLink) -> bool:
