@@ -113,10 +113,8 @@ def write_results(
     directory.mkdir(parents=True, exist_ok=True)
     write_job(directory, job)
     bitmap = LevelBitmap.of(job)
-    part, height = (
-        load_part(job.part.shape, grid, job.part.layers, job.part.layer_height_mm),
-        job.part.layer_height_mm,
-    )
+    height = job.part.layer_height_mm
+    part = load_part(job.part.shape, grid, job.part.layers, height)
     for kind, run in runs.items():
         for record in run.layers:
             reference = height * part.covered(record.layer + 1)

@@ -158,6 +158,7 @@ class JobStore:
         reference: np.ndarray,
         grid: Grid,
         prices: np.ndarray | None,
+        bitmap: LevelBitmap | None = None,
     ) -> None:
         """Prices first: a layer file is the mark that the layer, warm start included, is done.
 
@@ -167,7 +168,6 @@ class JobStore:
         directory = self.directory(job_id)
         if prices is not None:
             _atomic_save(self.prices_file(job_id, record.layer), prices)
-        bitmap = LevelBitmap.of(self.config(job_id))
         write_layer(directory, controller, record, reference, grid, bitmap)
         if prices is not None and record.layer > 0:
             self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)

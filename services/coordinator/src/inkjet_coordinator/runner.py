@@ -18,6 +18,7 @@ from typing import ClassVar
 import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel, build_control_model
+from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
 from inkjet.runtime.protocol import Keys, Kind, Message, ProgressBody
@@ -178,6 +179,7 @@ class JobRunner:
                 self.settings.stall_seconds,
                 self.settings.limits,
             )
+        bitmap = LevelBitmap.of(model.job)  # printer-ready layers, with drop levels
         try:
             for layer in range(done, layers):
                 plan = (self.solver or OpenLoop(model)).plan(measured, layer)
@@ -202,6 +204,7 @@ class JobRunner:
                     model.reference(layer + 1),
                     model.grid,
                     self.solver.prices if self.solver else None,
+                    bitmap,
                 )
                 if records:  # its maps are on disk: keep the newest layer's only
                     records[-1] = records[-1].without_maps()
