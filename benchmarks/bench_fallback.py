@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from bench_runtime import Bench, job, scans
 from inkjet.assembly import build_control_model
-from inkjet_coordinator.dmpc import DistributedSolver
+from inkjet_coordinator.solver import DistributedSolver
 
 CASES = {
     "peers, linked directly": {"INKJET_MODE": "peer"},

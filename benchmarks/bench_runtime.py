@@ -23,12 +23,12 @@ import numpy as np
 from delay_relay import DelayRelay
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.driver import DistributedMPC
+from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.session import close, open_session
-from inkjet_coordinator.dmpc import DistributedSolver, Event
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.runner import CoordinatorSettings
+from inkjet_coordinator.solver import DistributedSolver, Event
 from inkjet_router.router import RouterSettings, open_router
 
 
@@ -138,7 +138,7 @@ class Bench:
         )
         c = config.controller
         reference = DistributedMPC(
-            model.qp, model.grid, model.regions, model.operator, model.halo, c.tolerance,
+            model.qp, model.grid, model.regions, model.operator, model.halo_rows, c.tolerance,
             c.max_iterations,
         )  # fmt: skip
         results = []

@@ -25,9 +25,10 @@ from inkjet.grid import Grid
 from inkjet.model import FlowModel, lift
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC, CMPCResult
-from inkjet.mpc.dmpc import PartialSums, PriceStep, Share, by_node
-from inkjet.mpc.driver import DistributedMPC
-from inkjet.mpc.problem import LayerData, MPCProblem, Weights
+from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.price_step import PartialSums, PriceStep
+from inkjet.mpc.problem import LayerData, MPCProblem, Weights, by_node
+from inkjet.mpc.share import Share
 from inkjet.path import printing_path
 from inkjet.regions import partition
 from inkjet.sweep import Band, Droplets, Sweep, halo_rows

@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.driver import DistributedMPC
+from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.protocol import Kind, Message, StepBody, encode
 from inkjet.runtime.session import SessionSettings, close, open_session
-from inkjet_coordinator.dmpc import DistributedSolver, Event
 from inkjet_coordinator.membership import Membership
+from inkjet_coordinator.solver import DistributedSolver, Event
 from inkjet_router.router import RouterSettings, open_router
 
 pytestmark = pytest.mark.cluster
@@ -115,7 +115,7 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     )
     c = config.controller
     reference = DistributedMPC(
-        model.qp, model.grid, model.regions, model.operator, model.halo, c.tolerance,
+        model.qp, model.grid, model.regions, model.operator, model.halo_rows, c.tolerance,
         c.max_iterations,
     )  # fmt: skip
     rng = np.random.default_rng(7)
@@ -152,7 +152,7 @@ def test_workers_on_bands_of_a_tall_grid_reproduce_in_process_dmpc(network, pool
     """Each share sees only its rows and the halo; the solve is the whole grid's."""
     config = job(2, 4, nx=10, ny=120)
     model = build_control_model(config)
-    assert model.halo < 40, "the bands are narrower than the grid"
+    assert model.halo_rows < 40, "the bands are narrower than the grid"
     for ours, theirs in solve_layers(network, config, list(pool)[:2], layers=1):
         assert ours.iterations == theirs.iterations
         assert_same(ours, theirs)

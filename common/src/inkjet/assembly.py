@@ -99,7 +99,7 @@ class ControlModel:
         return Sweep(band, self.path, m.flowability, m.flow_radius, self.droplets(), scale)
 
     @cached_property
-    def halo(self) -> int:
+    def halo_rows(self) -> int:
         """Rows a band reaches past the rows it answers for (see :func:`inkjet.sweep.halo_rows`)."""
         m = self.job.model
 

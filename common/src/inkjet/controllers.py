@@ -14,8 +14,9 @@ import numpy as np
 
 from inkjet.assembly import ControlModel
 from inkjet.config import ControllerKind
+from inkjet.mpc.algorithm import DMPCResult
 from inkjet.mpc.cmpc import CentralizedMPC
-from inkjet.mpc.driver import DistributedMPC, DMPCResult
+from inkjet.mpc.dmpc import DistributedMPC
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,7 @@ class Distributed:
     def __post_init__(self) -> None:
         m, c = self.model, self.model.job.controller
         self.mpc = DistributedMPC(
-            m.qp, m.grid, m.regions, m.operator, m.halo, c.tolerance, c.max_iterations,
+            m.qp, m.grid, m.regions, m.operator, m.halo_rows, c.tolerance, c.max_iterations,
             c.local_solver, max_seconds=c.max_seconds,
         )  # fmt: skip
 

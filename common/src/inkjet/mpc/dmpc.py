@@ -1,331 +1,153 @@
-"""Distributed MPC by dual decomposition with Barzilai–Borwein price steps (paper §IV-C, Alg. 1).
+"""Algorithm 1 in one process: :class:`DistributedMPC` over the in-process :class:`MemoryBus`.
 
-The work is split so that a process's step needs only its own data, its neighbours' halo
-values and a few global scalars — the same code runs in one process here and across
-processes in the distributed runtime:
-
-* :class:`Share` — the regions one process holds: the local minimisation of L_j (Alg. 1
-  line 6), their block of the dual gradient ∇g = F x − z (line 8), the price update
-  (line 10) and the partial sums the global step size and stopping test need. F is never
-  stored: 𝒜 and ℬ are applied once per iteration for all N horizon steps by sweeps of the
-  step model over the share's rows and a halo (:mod:`inkjet.sweep`).
-* :class:`PriceStep` — the coordinator's share: the Barzilai–Borwein step size (eq. 19),
-  safeguarded, and the relative price change test (line 11), from the shares' partial sums.
-
-:mod:`inkjet.mpc.driver` runs these pieces as Algorithm 1, in one process or on a cluster.
-
-H is diagonal and the box acts node by node, so the local minima, and with them every
-iterate, do not depend on how the grid is split: shares only distribute the work.
+The shares and the coordinator's side are the same :class:`~inkjet.mpc.algorithm.ShareRun`
+and :class:`~inkjet.mpc.algorithm.PriceRun` a cluster runs; only the link differs.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal, Protocol
+import time
+from collections.abc import Callable
+from dataclasses import replace
 
-import numba
 import numpy as np
-import piqp
-import scipy.sparse as sp
 
-from inkjet.mpc.problem import LayerQP
+from inkjet.grid import Grid
+from inkjet.mpc.algorithm import DMPCResult, ExportKind, PriceRun, ShareRun
+from inkjet.mpc.exchange import ExchangePlan
+from inkjet.mpc.price_step import PriceStep
+from inkjet.mpc.problem import LayerData, LayerQP, stacked
+from inkjet.mpc.share import LayerOperator, LocalSolver, Share
 from inkjet.regions import Region
 from inkjet.sweep import Band
 
-LocalSolver = Literal["closed_form", "piqp"]
+
+class MemoryBus:
+    """The in-process link: messages are array references in dictionaries, never copied."""
+
+    def __init__(self) -> None:
+        self._starts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._values: dict[tuple[ExportKind, int, int], np.ndarray] = {}
+        self._sums: dict[tuple[int, int], np.ndarray] = {}
+        self._steps: dict[int, tuple[float, bool]] = {}
+        self._finals: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    # the coordinator's side
+    def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None:
+        self._starts[region] = (scan, prices)
+
+    def sums(self, lead: int, iteration: int) -> np.ndarray | None:
+        return self._sums.get((lead, iteration))
+
+    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
+        self._steps[iteration] = (gamma, stop)
+        # every share has read the values of this iteration before it sent its sums
+        self._values = {k: v for k, v in self._values.items() if k[2] > iteration}
+
+    def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
+        return self._finals.get((lead, iteration))
+
+    # the shares' side
+    def start(self, region: int) -> tuple[np.ndarray, np.ndarray] | None:
+        return self._starts.get(region)
+
+    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
+        return self._values.get((kind, region, iteration))
+
+    def step(self, iteration: int) -> tuple[float, bool] | None:
+        return self._steps.get(iteration)
+
+    def send_values(
+        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
+    ) -> None:
+        self._values[(kind, region, iteration)] = values
+
+    def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
+        self._sums[(lead, iteration)] = sums
+
+    def send_final(self, lead: int, iteration: int, u0: np.ndarray, prices: np.ndarray) -> None:
+        self._finals[(lead, iteration)] = (u0, prices)
 
 
-@dataclass(frozen=True)
-class PartialSums:
-    """A share's contribution to the global scalars of one iteration."""
+class DistributedMPC:
+    """Algorithm 1 in one process: the shares and the coordinator's side over a MemoryBus.
 
-    dg_dlam: float  # (∇g_j^s − ∇g_j^{s−1})ᵀ (λ_j^s − λ_j^{s−1})
-    dg_dg: float  # ‖∇g_j^s − ∇g_j^{s−1}‖²
-    grad_sq: float  # ‖∇g_j^s‖²
-    price_sq: float  # ‖λ_j^s‖²
-
-    def __add__(self, other: PartialSums) -> PartialSums:
-        return PartialSums(
-            self.dg_dlam + other.dg_dlam,
-            self.dg_dg + other.dg_dg,
-            self.grad_sq + other.grad_sq,
-            self.price_sq + other.price_sq,
-        )
-
-    @classmethod
-    def from_array(cls, values: np.ndarray) -> PartialSums:
-        return cls(*(float(v) for v in values))
-
-
-ZERO_SUMS = PartialSums(0.0, 0.0, 0.0, 0.0)
-
-
-def add_by_region(by_region: np.ndarray) -> PartialSums:
-    """The global sums from each region's, added in region order.
-
-    Every region's own sums are computed the same way whichever share holds it, and this
-    order does not depend on the shares either, so γ and the stopping test are the same
-    for every assignment (to the last bit, where the regions' values are).
-    """
-    total = ZERO_SUMS
-    for row in by_region:
-        total = total + PartialSums.from_array(row)
-    return total
-
-
-class LayerOperator(Protocol):
-    """𝒜 and ℬ on one band of rows, in the QP's scaled units, for lanes stacked as columns.
-
-    :class:`inkjet.sweep.Sweep` is the one the controllers use; a band of all rows is exact.
-    """
-
-    band: Band
-
-    def forward(
-        self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
-    ) -> np.ndarray: ...
-
-    def adjoint(
-        self, prices: np.ndarray, overwrite: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]: ...
-
-
-class Share:
-    """The regions one process holds, and their part of Algorithm 1 (lines 6, 8 and 10).
-
-    The share owns the nodes of its regions; every vector it keeps is (own nodes, N), one
-    lane per horizon step. Its operator covers the rows of those nodes widened by a halo,
-    so the rows and columns of 𝒜 and ℬ it needs are there, and it reads the neighbours'
-    prices and primal values on the halo only. Per lane i (eq. 12, e_0 measured)::
-
-        (F x)_i  = e_i − 𝒜 e_{i−1} − ℬ u_{i−1}           one forward sweep, N lanes
-        Fᵀ λ     = (λ_i − 𝒜ᵀ λ_{i+1}  for e_i,  −ℬᵀ λ_{i+1} for u_i)   one adjoint sweep
+    ``shares`` lists the regions of each share (default: one share of all regions, whose
+    operator covers the whole grid and is exact); each share's operator is made for its
+    rows widened by ``halo_rows`` rows, and it reads its neighbours' exports, exactly as on a
+    cluster. Prices are warm-started from layer to layer.
     """
 
     def __init__(
         self,
         qp: LayerQP,
+        grid: Grid,
         regions: list[Region],
-        operator: LayerOperator,
+        operator_for: Callable[[Band], LayerOperator],
+        halo_rows: int,
+        tolerance: float = 1e-4,
+        max_iterations: int = 500,
         solver: LocalSolver = "closed_form",
+        shares: list[list[int]] | None = None,
+        max_seconds: float | None = None,
     ) -> None:
-        if not regions:
-            raise ValueError("a share holds at least one region")
-        regions = sorted(regions, key=lambda r: r.index)
-        self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
-        band = operator.band
-        self.band = band
-        self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
-        if not band.contains(self.nodes).all():
-            raise ValueError("the operator's band does not cover the share's nodes")
-        self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
-        self.where = as_slice(self.nodes)  # and of whole-grid vectors
-        # Each region's rows of the share's vectors, in node order, for its partial sums.
-        self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
-        self._region_starts = np.cumsum([0] + [r.nodes.size for r in regions])
-        big_n = qp.horizon
-        self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
-        self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
-        self.z = np.zeros((self.nodes.size, big_n))
-        self.c_u = np.zeros((self.nodes.size, big_n))
-        self._previous: tuple[np.ndarray, np.ndarray] | None = None
-
-    @property
-    def size(self) -> int:
-        return int(self.nodes.size)
+        self.qp, self.regions = qp, regions
+        plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo_rows)
+        self.plan = plan
+        self.shares = [
+            Share(qp, [regions[j] for j in held], operator_for(band), solver)
+            for held, band in zip(plan.shares, plan.bands, strict=True)
+        ]
+        self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]
+        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
+        self.tolerance, self.max_iterations, self.max_seconds = (
+            tolerance,
+            max_iterations,
+            max_seconds,
+        )
+        self.prices = np.zeros((grid.n, qp.horizon))
 
     def layer_data(
         self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(z, c_u) on the own nodes from the band's scan and references (mm) and ū (pL).
-
-        ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
-        ū_0 … ū_{N−1} (N, own nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
-        all in one forward sweep; c_u = −2 R ū.
-        """
-        qp, big_n = self.qp, self.qp.horizon
-        ell = qp.layer_height
-        r = np.asarray(references, dtype=float) / ell
-        lanes = np.column_stack([np.asarray(heights, dtype=float) / ell, *r[1:big_n]])
-        moved = self.operator.forward(lanes, np.zeros_like(lanes))
-        z = moved[self.own] - r[1:].T[self.own]
-        c_u = -2.0 * qp.weights.r * np.asarray(u_ref, dtype=float).T / qp.v_nominal
-        return z, c_u
-
-    def start_layer(self, z: np.ndarray, c_u: np.ndarray) -> None:
-        """Take this layer's z_j and c_j and forget the previous layer's iterates."""
-        self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
-        self._previous = None
-
-    def local_minimum(
-        self, prices: np.ndarray, scratch: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
-
-        ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
-        """
-        own = self.own
-        # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
-        dual_e = prices[own].copy()
-        a, b = self.operator.adjoint(prices, overwrite=scratch)
-        dual_e[:, :-1] -= a[own, 1:]
-        linear_u = b[own]
-        np.subtract(self.c_u, linear_u, out=linear_u)
-        if self.solver == "closed_form":
-            # H_j diagonal and a box: the minimiser is the clipped stationary point.
-            dual_e /= -2.0 * self.error_weight
-            linear_u /= -2.0 * self.qp.weights.r
-            return dual_e, np.clip(linear_u, self.lower, self.upper, out=linear_u)
-        m, big_n = self.size, self.qp.horizon
-        hessian = np.concatenate(
-            [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
+    ) -> LayerData:
+        """z and c as the shares compute them, for costs and comparisons with CMPC."""
+        big_n, n = self.qp.horizon, self.prices.shape[0]
+        z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
+        for share in self.shares:
+            z[share.where], c_u[share.where] = share.layer_data(
+                heights[share.band.span], references[:, share.band.span], u_ref[:, share.where]
+            )
+        c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
+        u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
+        return LayerData(
+            z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
         )
-        x = solve_box_qp(
-            sp.diags(hessian, format="csc"),
-            np.concatenate([dual_e.ravel(), linear_u.ravel()]),
-            np.concatenate([np.full(m * big_n, -np.inf), np.full(m * big_n, self.lower)]),
-            np.concatenate([np.full(m * big_n, np.inf), np.full(m * big_n, self.upper)]),
-        )
-        return x[: m * big_n].reshape(m, big_n), x[m * big_n :].reshape(m, big_n)
 
-    def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8."""
-        previous = np.empty_like(errors)
-        previous[:, 0] = 0.0
-        previous[:, 1:] = errors[:, :-1]
-        predicted = self.operator.forward(previous, inputs, overwrite=True)[self.own]
-        np.subtract(errors[self.own], predicted, out=predicted)
-        predicted -= self.z
-        return predicted
-
-    def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> np.ndarray:
-        """Each held region's part of the BB step (eq. 19) and the stopping test, then remember.
-
-        One row (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) per region, in region order; the first
-        iteration has no differences yet.
-        """
-        previous = self._previous or (gradient, prices)
-        sums = _region_sums(gradient, prices, *previous, self._region_rows, self._region_starts)
-        self._previous = (gradient, prices.copy())  # the caller updates its prices in place
-        return sums
-
-    def lipschitz_factors(self) -> tuple[float, float, float]:
-        """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
-
-        𝒜 and ℬ are non-negative (a stable A_k is), so 1-norms are sums: ℬᵀ1 for the u
-        columns, 1 + 𝒜ᵀ1 for e_1 … e_{N−1} (1 for e_N), and 1 + 𝒜1 + ℬ1 for the rows.
-        """
-        ones, coupled = np.ones((self.band.n, 1)), self.qp.horizon > 1
-        a_cols, b_cols = self.operator.adjoint(ones)
-        rows = self.operator.forward(ones if coupled else np.zeros_like(ones), ones)
-        own = self.own
-        e_cols = 1.0 + (float(a_cols[own].max()) if coupled else 0.0)
-        col = max(e_cols, float(b_cols[own].max()))
-        row = 1.0 + float(rows[own].max())
-        return col, row, min(float(self.error_weight.min()), self.qp.weights.r)
-
-
-def solve_box_qp(
-    hessian: sp.csc_matrix, linear: np.ndarray, lower: np.ndarray, upper: np.ndarray
-) -> np.ndarray:
-    """min ½ xᵀ Hessian x + linearᵀ x over a box, by piqp (for non-diagonal local Hessians)."""
-    solver = piqp.SparseSolver()
-    solver.settings.verbose = False
-    solver.settings.eps_abs = 1e-10
-    solver.settings.eps_rel = 1e-10
-    solver.setup(hessian, linear, None, None, None, None, None, lower, upper)
-    status = solver.solve()
-    if status != piqp.PIQP_SOLVED:
-        raise RuntimeError(f"piqp did not solve a local subproblem: {status}")
-    return np.asarray(solver.result.x)
-
-
-@dataclass
-class PriceStep:
-    """The coordinator's part of Algorithm 1: BB step size (eq. 19) and the stopping test.
-
-    The BB ratio is used when it is positive and finite, clamped to
-    [safe_step · min_factor, safe_step · max_factor]; otherwise the previous step is kept
-    (the first iteration uses ``safe_step``). ``safe_step = 2 min(H) / (‖F‖₁‖F‖∞)`` is a step
-    no larger than 1/Lipschitz of ∇g, so plain gradient ascent with it cannot diverge.
-    """
-
-    safe_step: float
-    tolerance: float
-    min_factor: float = 1e-2
-    max_factor: float = 1e6
-    step: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.step = self.safe_step
-
-    def next_step(self, sums: PartialSums, first: bool) -> float:
-        if not first and sums.dg_dg > 0 and sums.dg_dlam < 0:
-            bb = -sums.dg_dlam / sums.dg_dg
-            if np.isfinite(bb):
-                self.step = float(
-                    np.clip(bb, self.safe_step * self.min_factor, self.safe_step * self.max_factor)
-                )
-        return self.step
-
-    def converged(self, step: float, sums: PartialSums) -> bool:
-        """‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ, with λ^{s+1} − λ^s = γ ∇g^s."""
-        if sums.price_sq == 0.0:
-            return sums.grad_sq == 0.0
-        return step * np.sqrt(sums.grad_sq) <= self.tolerance * np.sqrt(sums.price_sq)
-
-    @staticmethod
-    def safe_step_from(factors: list[tuple[float, float, float]]) -> float:
-        col = max(f[0] for f in factors)
-        row = max(f[1] for f in factors)
-        h_min = min(f[2] for f in factors)
-        return 2.0 * h_min / (col * row)
-
-
-def stacked(by_node: np.ndarray) -> np.ndarray:
-    """(n, N) lanes → one vector stacked by horizon step, the layout of MPCProblem."""
-    return np.ascontiguousarray(by_node.T).ravel()
-
-
-def by_node(stack: np.ndarray, horizon: int) -> np.ndarray:
-    """The inverse of :func:`stacked`."""
-    return np.ascontiguousarray(np.asarray(stack, dtype=float).reshape(horizon, -1).T)
-
-
-SHARE_BYTES_PER_NODE = 120
-SHARE_BYTES_PER_NODE_AND_STEP = 160
-"""Peak memory of a share per node of its band, fixed and per horizon step: the sweep's
-per-step arrays, the iterates kept between iterations and one iteration's temporaries.
-Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
-
-
-def share_bytes(band_nodes: int, horizon: int) -> int:
-    """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
-    return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
-
-
-@numba.njit(cache=True, nogil=True)
-def _region_sums(
-    gradient, prices, previous_gradient, previous_prices, rows, starts
-):  # pragma: no cover - compiled
-    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays."""
-    sums = np.zeros((starts.size - 1, 4))
-    for region in range(starts.size - 1):
-        dg_dlam = dg_dg = grad_sq = price_sq = 0.0
-        for i in rows[starts[region] : starts[region + 1]]:
-            for j in range(gradient.shape[1]):
-                g, lam = gradient[i, j], prices[i, j]
-                dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
-                dg_dlam += dg * dlam
-                dg_dg += dg * dg
-                grad_sq += g * g
-                price_sq += lam * lam
-        sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
-    return sums
-
-
-def as_slice(indices: np.ndarray) -> slice | np.ndarray:
-    """Sorted indices as a slice when they are a contiguous run (views instead of copies)."""
-    if indices.size and indices[-1] - indices[0] + 1 == indices.size:
-        return slice(int(indices[0]), int(indices[-1]) + 1)
-    return indices
+    def solve(self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray) -> DMPCResult:
+        """One layer from the scan ``heights`` (mm), r_0 … r_N (mm) and ū (pL)."""
+        deadline = None if self.max_seconds is None else time.perf_counter() + self.max_seconds
+        price_run = PriceRun(
+            self.qp, self.regions, self.plan.shares, self.safe_step, self.tolerance,
+            self.max_iterations, np.asarray(heights, dtype=float), self.prices, deadline,
+        )  # fmt: skip
+        runs = [
+            ShareRun(share, exchange, references[:, share.band.span], u_ref[:, share.where])
+            for share, exchange in zip(self.shares, self.exchanges, strict=True)
+        ]
+        bus = MemoryBus()
+        while not price_run.done:
+            moved = price_run.advance(bus)
+            for run in runs:
+                while run.advance(bus):
+                    moved = True
+            if not moved:
+                raise RuntimeError("Algorithm 1 stalled in one process: a share misses a message")
+        result = price_run.result
+        assert result is not None
+        self.prices = result.prices
+        big_n, n = self.qp.horizon, self.prices.shape[0]
+        errors, inputs = np.empty((n, big_n)), np.empty((n, big_n))
+        for run in runs:
+            errors[run.share.where] = run.primal[:, :big_n]
+            inputs[run.share.where] = run.primal[:, big_n:]
+        return replace(result, x=np.concatenate([stacked(errors), stacked(inputs)]))

@@ -45,7 +45,7 @@ class ExchangePlan:
 
     @classmethod
     def build(
-        cls, grid: Grid, regions: list[Region], shares: list[list[int]], halo: int
+        cls, grid: Grid, regions: list[Region], shares: list[list[int]], halo_rows: int
     ) -> ExchangePlan:
         shares = sorted(sorted(s) for s in shares)
         held = [r for s in shares for r in s]
@@ -53,7 +53,7 @@ class ExchangePlan:
             raise ValueError(
                 f"the shares {shares} must hold each of the {len(regions)} regions exactly once"
             )
-        bands = [share_band(grid, [regions[j] for j in s], halo) for s in shares]
+        bands = [share_band(grid, [regions[j] for j in s], halo_rows) for s in shares]
         owner = np.empty(len(regions), dtype=np.int64)
         for k, share in enumerate(shares):
             owner[share] = k
@@ -105,8 +105,8 @@ class ShareExchange:
     exports: dict[int, np.ndarray]  # own regions others read: their exports' rows in ours
 
 
-def share_band(grid: Grid, regions: list[Region], halo: int) -> Band:
-    """The rows a share's operator covers: its regions' rows widened by ``halo`` rows."""
+def share_band(grid: Grid, regions: list[Region], halo_rows: int) -> Band:
+    """The rows a share's operator covers: its regions' rows widened by ``halo_rows`` rows."""
     first = min(r.y_range[0] for r in regions)
     last = max(r.y_range[1] for r in regions)
-    return Band.around(grid, first, last, halo)
+    return Band.around(grid, first, last, halo_rows)

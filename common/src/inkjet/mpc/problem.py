@@ -175,3 +175,13 @@ class MPCProblem:
 
     def inputs(self, x: np.ndarray) -> np.ndarray:
         return x[self.horizon * self.n :].reshape(self.horizon, self.n)
+
+
+def stacked(by_node: np.ndarray) -> np.ndarray:
+    """(n, N) lanes → one vector stacked by horizon step, the layout of MPCProblem."""
+    return np.ascontiguousarray(by_node.T).ravel()
+
+
+def by_node(stack: np.ndarray, horizon: int) -> np.ndarray:
+    """The inverse of :func:`stacked`."""
+    return np.ascontiguousarray(np.asarray(stack, dtype=float).reshape(horizon, -1).T)

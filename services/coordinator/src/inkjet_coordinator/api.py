@@ -18,7 +18,7 @@ import numpy as np
 import zenoh
 from inkjet.assembly import build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
-from inkjet.mpc.dmpc import share_bytes
+from inkjet.mpc.share import share_bytes
 from inkjet.runtime.protocol import (
     ADMIN,
     DEFAULT_USER,
@@ -34,9 +34,9 @@ from inkjet.runtime.protocol import (
 from inkjet.runtime.session import SessionSettings
 
 from inkjet_coordinator.assign import regions_of
-from inkjet_coordinator.dmpc import COORDINATOR
 from inkjet_coordinator.jobstore import JobState, JobStore
 from inkjet_coordinator.membership import Membership
+from inkjet_coordinator.solver import COORDINATOR
 
 log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
@@ -47,7 +47,7 @@ PROCESS_BASE_GB = 0.35
 def worker_memory_gb(job: JobConfig, workers: int) -> float:
     """Estimated peak memory of one of ``workers`` workers holding an even share of ``job``."""
     model = build_control_model(job)
-    rows = -(-job.grid.ny // workers) + 2 * model.halo
+    rows = -(-job.grid.ny // workers) + 2 * model.halo_rows
     band = min(rows, job.grid.ny) * job.grid.nx
     return PROCESS_BASE_GB + share_bytes(band, job.controller.horizon) / 2**30
 

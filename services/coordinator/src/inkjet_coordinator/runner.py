@@ -26,10 +26,10 @@ from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from pydantic import Field
 
 from inkjet_coordinator.api import Admission, CoordinatorApi
-from inkjet_coordinator.dmpc import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
 from inkjet_coordinator.jobstore import JobState, JobStore, now
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.plant_client import PlantClient, PlantError
+from inkjet_coordinator.solver import COORDINATOR, DistributedSolver, Event, JobCancelled, JobFailed
 
 log = logging.getLogger("inkjet.coordinator")
 

@@ -1,7 +1,7 @@
 """The region worker: holds a share of a job (some of its regions) and runs its part of Alg. 1.
 
 A worker builds only its share: the sweeps over the share's rows and the halo, never the
-whole grid's model. The algorithm is :class:`inkjet.mpc.driver.ShareRun`, the same one
+whole grid's model. The algorithm is :class:`inkjet.mpc.algorithm.ShareRun`, the same one
 ``inkjet print`` runs in one process; the worker only carries its messages: a
 :class:`WorkerLink` reads the starts, halo values and steps that have arrived and
 publishes what the run sends.
@@ -27,9 +27,9 @@ import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
-from inkjet.mpc.dmpc import Share
-from inkjet.mpc.driver import Halo, Phase, ShareRun
+from inkjet.mpc.algorithm import ExportKind, Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
+from inkjet.mpc.share import Share
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -276,7 +276,7 @@ class RegionWorker:
         """Hold exactly ``body.regions`` from now on, and tell the coordinator they are ready."""
         model = held.model
         try:
-            plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo)
+            plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo_rows)
             index = next(k for k, s in enumerate(plan.shares) if s == sorted(body.regions))
         except (ValueError, StopIteration):
             self._refuse(
@@ -414,7 +414,7 @@ class WorkerLink:
         message = self.held.starts.get(region)
         return None if message is None else (message.arrays["scan"], message.arrays["prices"])
 
-    def values(self, kind: Halo, region: int, iteration: int) -> np.ndarray | None:
+    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
         message = self.held.inbox.get(Kind(kind), region, iteration)
         return None if message is None else message.arrays["values"]
 
@@ -426,7 +426,9 @@ class WorkerLink:
         assert isinstance(body, StepBody)
         return body.gamma, body.stop
 
-    def send_values(self, kind: Halo, region: int, iteration: int, values: np.ndarray) -> None:
+    def send_values(
+        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
+    ) -> None:
         self._send(Kind(kind), region, iteration, {"values": values})
 
     def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:

@@ -1,6 +1,6 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
-The algorithm is :class:`inkjet.mpc.driver.PriceRun`, the same as in one process; this
+The algorithm is :class:`inkjet.mpc.algorithm.PriceRun`, the same as in one process; this
 module carries its messages (:class:`CoordinatorLink`) and keeps the solve going when
 workers come and go. Per iteration the coordinator receives four numbers per region (their
 partial sums, one message per share) and broadcasts γ^s with the stop decision —
@@ -26,8 +26,9 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
-from inkjet.mpc.dmpc import PriceStep, by_node
-from inkjet.mpc.driver import DMPCResult, PriceRun
+from inkjet.mpc.algorithm import DMPCResult, PriceRun
+from inkjet.mpc.price_step import PriceStep
+from inkjet.mpc.problem import by_node
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,

@@ -1,39 +1,48 @@
-"""Algorithm 1 as two message-driven halves, and the in-process transport that runs them.
+"""Algorithm 1 (paper §IV-C) as two message-driven halves, written once for every transport.
 
-The algorithm is written once, here, and only the way its messages travel differs:
+Where each line of Algorithm 1 is computed:
 
-* :class:`ShareRun` — a share's side of one solve (lines 6, 8 and 10): from its regions'
-  starts (scan and warm-start λ) to z and c, then per iteration the local minima, the
-  gradient and partial sums, and the price update on the coordinator's step.
-* :class:`PriceRun` — the coordinator's side (lines 9 and 11): the starts, the BB step
-  from the shares' partial sums, the stop test, and the final pattern.
+====  =====================================================  ==========================
+line  what                                                   where
+====  =====================================================  ==========================
+3     λ^0 = the previous layer's prices                     :class:`PriceRun` (starts)
+6     x_j^{s+1} = argmin L_j(x_j, λ^s), box-bounded         :meth:`Share.local_minimum`
+8     ∇g^s = F x^s − z, the share's block                   :meth:`Share.gradient`
+9     γ^s by Barzilai–Borwein (eq. 19), from partial sums   :meth:`PriceStep.next_step`
+10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's nodes         :class:`ShareRun` (on the step)
+11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :meth:`PriceStep.converged`
+13    u_L = clip(u_0 · v_nominal) from the last iterate     :class:`PriceRun` (finish)
+====  =====================================================  ==========================
+
+* :class:`ShareRun` — a share's side of one solve: from its regions' starts (scan and
+  warm-start λ) to z and c, then per iteration lines 6, 8 and 10.
+* :class:`PriceRun` — the coordinator's side: the starts, lines 9 and 11, the final pattern.
 
 Each half is advanced by its owner as far as the messages that have arrived allow
 (``advance`` returns False when it must wait), through a link: :class:`ShareLink` and
-:class:`PriceLink`. :class:`MemoryBus` is the in-process link that :class:`DistributedMPC`
-(``inkjet print``) uses; the region worker and the coordinator implement the same two
-protocols with Zenoh messages, so the tests in one process run the distributed code path.
+:class:`PriceLink`. :class:`inkjet.mpc.dmpc.MemoryBus` is the in-process link that
+:class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``) uses; the region worker and the
+coordinator implement the same two protocols with Zenoh messages, so the tests in one
+process run the distributed code path.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 from typing import Literal, Protocol
 
 import numpy as np
 
-from inkjet.grid import Grid
-from inkjet.mpc.dmpc import LayerOperator, LocalSolver, PriceStep, Share, add_by_region, stacked
-from inkjet.mpc.exchange import ExchangePlan, ShareExchange
-from inkjet.mpc.problem import LayerData, LayerQP
+from inkjet.mpc.exchange import ShareExchange
+from inkjet.mpc.price_step import PriceStep, add_by_region
+from inkjet.mpc.problem import LayerQP
+from inkjet.mpc.share import Share
 from inkjet.regions import Region
-from inkjet.sweep import Band
 
-Halo = Literal["price", "primal"]
-"""What a region sends the shares whose bands reach it: λ^s, then [e^s | u^s]."""
+ExportKind = Literal["price", "primal"]
+"""What a region exports to the shares whose bands reach it: λ^s, then [e^s | u^s]."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +66,7 @@ class ShareLink(Protocol):
         """The region's scan (nodes,) and warm-start λ (nodes, N), once they are here."""
         ...
 
-    def values(self, kind: Halo, region: int, iteration: int) -> np.ndarray | None:
+    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
         """The region's exported values of ``kind`` at ``iteration``, once they are here."""
         ...
 
@@ -65,7 +74,9 @@ class ShareLink(Protocol):
         """(γ^s, stop) for ``iteration``, once the coordinator has sent it."""
         ...
 
-    def send_values(self, kind: Halo, region: int, iteration: int, values: np.ndarray) -> None: ...
+    def send_values(
+        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
+    ) -> None: ...
 
     def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None: ...
 
@@ -178,7 +189,7 @@ class ShareRun:
         self.phase = Phase.PRICES
         return True
 
-    def _gathered(self, link: ShareLink, kind: Halo, own: np.ndarray) -> np.ndarray | None:
+    def _gathered(self, link: ShareLink, kind: ExportKind, own: np.ndarray) -> np.ndarray | None:
         """The band's values: ``own`` on the share's nodes, the neighbours' exports around."""
         received = [link.values(kind, p, self.iteration) for p in self.exchange.sources]
         if any(values is None for values in received):
@@ -190,7 +201,7 @@ class ShareRun:
             band[place.positions] = values[place.picks]  # type: ignore[index]
         return band
 
-    def _send_exports(self, link: ShareLink, kind: Halo, own: np.ndarray) -> None:
+    def _send_exports(self, link: ShareLink, kind: ExportKind, own: np.ndarray) -> None:
         for region, rows in self.exchange.exports.items():
             link.send_values(kind, region, self.iteration, own[rows])
 
@@ -286,132 +297,3 @@ class PriceRun:
             residuals=self.residuals,
         )
         return True
-
-
-class MemoryBus:
-    """The in-process link: messages are array references in dictionaries, never copied."""
-
-    def __init__(self) -> None:
-        self._starts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._values: dict[tuple[Halo, int, int], np.ndarray] = {}
-        self._sums: dict[tuple[int, int], np.ndarray] = {}
-        self._steps: dict[int, tuple[float, bool]] = {}
-        self._finals: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-
-    # the coordinator's side
-    def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None:
-        self._starts[region] = (scan, prices)
-
-    def sums(self, lead: int, iteration: int) -> np.ndarray | None:
-        return self._sums.get((lead, iteration))
-
-    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
-        self._steps[iteration] = (gamma, stop)
-        # every share has read the values of this iteration before it sent its sums
-        self._values = {k: v for k, v in self._values.items() if k[2] > iteration}
-
-    def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
-        return self._finals.get((lead, iteration))
-
-    # the shares' side
-    def start(self, region: int) -> tuple[np.ndarray, np.ndarray] | None:
-        return self._starts.get(region)
-
-    def values(self, kind: Halo, region: int, iteration: int) -> np.ndarray | None:
-        return self._values.get((kind, region, iteration))
-
-    def step(self, iteration: int) -> tuple[float, bool] | None:
-        return self._steps.get(iteration)
-
-    def send_values(self, kind: Halo, region: int, iteration: int, values: np.ndarray) -> None:
-        self._values[(kind, region, iteration)] = values
-
-    def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
-        self._sums[(lead, iteration)] = sums
-
-    def send_final(self, lead: int, iteration: int, u0: np.ndarray, prices: np.ndarray) -> None:
-        self._finals[(lead, iteration)] = (u0, prices)
-
-
-class DistributedMPC:
-    """Algorithm 1 in one process: the shares and the coordinator's side over a MemoryBus.
-
-    ``shares`` lists the regions of each share (default: one share of all regions, whose
-    operator covers the whole grid and is exact); each share's operator is made for its
-    rows widened by ``halo`` rows, and it reads its neighbours' exports, exactly as on a
-    cluster. Prices are warm-started from layer to layer.
-    """
-
-    def __init__(
-        self,
-        qp: LayerQP,
-        grid: Grid,
-        regions: list[Region],
-        operator_for: Callable[[Band], LayerOperator],
-        halo: int,
-        tolerance: float = 1e-4,
-        max_iterations: int = 500,
-        solver: LocalSolver = "closed_form",
-        shares: list[list[int]] | None = None,
-        max_seconds: float | None = None,
-    ) -> None:
-        self.qp, self.regions = qp, regions
-        plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo)
-        self.plan = plan
-        self.shares = [
-            Share(qp, [regions[j] for j in held], operator_for(band), solver)
-            for held, band in zip(plan.shares, plan.bands, strict=True)
-        ]
-        self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]
-        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
-        self.tolerance, self.max_iterations, self.max_seconds = (
-            tolerance,
-            max_iterations,
-            max_seconds,
-        )
-        self.prices = np.zeros((grid.n, qp.horizon))
-
-    def layer_data(
-        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
-    ) -> LayerData:
-        """z and c as the shares compute them, for costs and comparisons with CMPC."""
-        big_n, n = self.qp.horizon, self.prices.shape[0]
-        z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
-        for share in self.shares:
-            z[share.where], c_u[share.where] = share.layer_data(
-                heights[share.band.span], references[:, share.band.span], u_ref[:, share.where]
-            )
-        c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
-        u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
-        return LayerData(
-            z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
-        )
-
-    def solve(self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray) -> DMPCResult:
-        """One layer from the scan ``heights`` (mm), r_0 … r_N (mm) and ū (pL)."""
-        deadline = None if self.max_seconds is None else time.perf_counter() + self.max_seconds
-        price_run = PriceRun(
-            self.qp, self.regions, self.plan.shares, self.safe_step, self.tolerance,
-            self.max_iterations, np.asarray(heights, dtype=float), self.prices, deadline,
-        )  # fmt: skip
-        runs = [
-            ShareRun(share, exchange, references[:, share.band.span], u_ref[:, share.where])
-            for share, exchange in zip(self.shares, self.exchanges, strict=True)
-        ]
-        bus = MemoryBus()
-        while not price_run.done:
-            moved = price_run.advance(bus)
-            for run in runs:
-                while run.advance(bus):
-                    moved = True
-            if not moved:
-                raise RuntimeError("Algorithm 1 stalled in one process: a share misses a message")
-        result = price_run.result
-        assert result is not None
-        self.prices = result.prices
-        big_n, n = self.qp.horizon, self.prices.shape[0]
-        errors, inputs = np.empty((n, big_n)), np.empty((n, big_n))
-        for run in runs:
-            errors[run.share.where] = run.primal[:, :big_n]
-            inputs[run.share.where] = run.primal[:, big_n:]
-        return replace(result, x=np.concatenate([stacked(errors), stacked(inputs)]))

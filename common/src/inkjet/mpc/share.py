@@ -1,0 +1,234 @@
+"""A share of Algorithm 1: the regions one process holds, and its lines 6 and 8 (paper §IV-C).
+
+:class:`Share` computes the local minima of L_j (line 6), its block of the dual gradient
+∇g = F x − z (line 8) and the partial sums from which the coordinator's
+:class:`~inkjet.mpc.price_step.PriceStep` forms γ^s (line 9) and the stop test (line 11).
+The price update itself (line 10) is where the step arrives: in
+:class:`~inkjet.mpc.algorithm.ShareRun`. F is never stored: 𝒜 and ℬ are applied once per
+iteration for all N horizon steps by sweeps of the step model over the share's rows and a
+halo (:mod:`inkjet.sweep`).
+
+H is diagonal and the box acts node by node, so the local minima, and with them every
+iterate, do not depend on how the grid is split: shares only distribute the work.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Protocol
+
+import numba
+import numpy as np
+import piqp
+import scipy.sparse as sp
+
+from inkjet.mpc.problem import LayerQP
+from inkjet.regions import Region
+from inkjet.sweep import Band
+
+LocalSolver = Literal["closed_form", "piqp"]
+
+
+class LayerOperator(Protocol):
+    """𝒜 and ℬ on one band of rows, in the QP's scaled units, for lanes stacked as columns.
+
+    :class:`inkjet.sweep.Sweep` is the one the controllers use; a band of all rows is exact.
+    """
+
+    band: Band
+
+    def forward(
+        self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
+    ) -> np.ndarray: ...
+
+    def adjoint(
+        self, prices: np.ndarray, overwrite: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class Share:
+    """The regions one process holds, and their part of Algorithm 1 (lines 6 and 8).
+
+    The share owns the nodes of its regions; every vector it keeps is (own nodes, N), one
+    lane per horizon step. Its operator covers the rows of those nodes widened by a halo,
+    so the rows and columns of 𝒜 and ℬ it needs are there, and it reads the neighbours'
+    prices and primal values on the halo only. Per lane i (eq. 12, e_0 measured)::
+
+        (F x)_i  = e_i − 𝒜 e_{i−1} − ℬ u_{i−1}           one forward sweep, N lanes
+        Fᵀ λ     = (λ_i − 𝒜ᵀ λ_{i+1}  for e_i,  −ℬᵀ λ_{i+1} for u_i)   one adjoint sweep
+    """
+
+    def __init__(
+        self,
+        qp: LayerQP,
+        regions: list[Region],
+        operator: LayerOperator,
+        solver: LocalSolver = "closed_form",
+    ) -> None:
+        if not regions:
+            raise ValueError("a share holds at least one region")
+        regions = sorted(regions, key=lambda r: r.index)
+        self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
+        band = operator.band
+        self.band = band
+        self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
+        if not band.contains(self.nodes).all():
+            raise ValueError("the operator's band does not cover the share's nodes")
+        self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
+        self.where = as_slice(self.nodes)  # and of whole-grid vectors
+        # Each region's rows of the share's vectors, in node order, for its partial sums.
+        self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
+        self._region_starts = np.cumsum([0] + [r.nodes.size for r in regions])
+        big_n = qp.horizon
+        self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
+        self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
+        self.z = np.zeros((self.nodes.size, big_n))
+        self.c_u = np.zeros((self.nodes.size, big_n))
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def size(self) -> int:
+        return int(self.nodes.size)
+
+    def layer_data(
+        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(z, c_u) on the own nodes from the band's scan and references (mm) and ū (pL).
+
+        ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
+        ū_0 … ū_{N−1} (N, own nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
+        all in one forward sweep; c_u = −2 R ū.
+        """
+        qp, big_n = self.qp, self.qp.horizon
+        ell = qp.layer_height
+        r = np.asarray(references, dtype=float) / ell
+        lanes = np.column_stack([np.asarray(heights, dtype=float) / ell, *r[1:big_n]])
+        moved = self.operator.forward(lanes, np.zeros_like(lanes))
+        z = moved[self.own] - r[1:].T[self.own]
+        c_u = -2.0 * qp.weights.r * np.asarray(u_ref, dtype=float).T / qp.v_nominal
+        return z, c_u
+
+    def start_layer(self, z: np.ndarray, c_u: np.ndarray) -> None:
+        """Take this layer's z_j and c_j and forget the previous layer's iterates."""
+        self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
+        self._previous = None
+
+    def local_minimum(
+        self, prices: np.ndarray, scratch: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
+
+        ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
+        """
+        own = self.own
+        # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
+        dual_e = prices[own].copy()
+        a, b = self.operator.adjoint(prices, overwrite=scratch)
+        dual_e[:, :-1] -= a[own, 1:]
+        linear_u = b[own]
+        np.subtract(self.c_u, linear_u, out=linear_u)
+        if self.solver == "closed_form":
+            # H_j diagonal and a box: the minimiser is the clipped stationary point.
+            dual_e /= -2.0 * self.error_weight
+            linear_u /= -2.0 * self.qp.weights.r
+            return dual_e, np.clip(linear_u, self.lower, self.upper, out=linear_u)
+        m, big_n = self.size, self.qp.horizon
+        hessian = np.concatenate(
+            [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
+        )
+        x = solve_box_qp(
+            sp.diags(hessian, format="csc"),
+            np.concatenate([dual_e.ravel(), linear_u.ravel()]),
+            np.concatenate([np.full(m * big_n, -np.inf), np.full(m * big_n, self.lower)]),
+            np.concatenate([np.full(m * big_n, np.inf), np.full(m * big_n, self.upper)]),
+        )
+        return x[: m * big_n].reshape(m, big_n), x[m * big_n :].reshape(m, big_n)
+
+    def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8."""
+        previous = np.empty_like(errors)
+        previous[:, 0] = 0.0
+        previous[:, 1:] = errors[:, :-1]
+        predicted = self.operator.forward(previous, inputs, overwrite=True)[self.own]
+        np.subtract(errors[self.own], predicted, out=predicted)
+        predicted -= self.z
+        return predicted
+
+    def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> np.ndarray:
+        """Each held region's part of the BB step (eq. 19) and the stopping test, then remember.
+
+        One row (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) per region, in region order; the first
+        iteration has no differences yet.
+        """
+        previous = self._previous or (gradient, prices)
+        sums = _region_sums(gradient, prices, *previous, self._region_rows, self._region_starts)
+        self._previous = (gradient, prices.copy())  # the caller updates its prices in place
+        return sums
+
+    def lipschitz_factors(self) -> tuple[float, float, float]:
+        """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
+
+        𝒜 and ℬ are non-negative (a stable A_k is), so 1-norms are sums: ℬᵀ1 for the u
+        columns, 1 + 𝒜ᵀ1 for e_1 … e_{N−1} (1 for e_N), and 1 + 𝒜1 + ℬ1 for the rows.
+        """
+        ones, coupled = np.ones((self.band.n, 1)), self.qp.horizon > 1
+        a_cols, b_cols = self.operator.adjoint(ones)
+        rows = self.operator.forward(ones if coupled else np.zeros_like(ones), ones)
+        own = self.own
+        e_cols = 1.0 + (float(a_cols[own].max()) if coupled else 0.0)
+        col = max(e_cols, float(b_cols[own].max()))
+        row = 1.0 + float(rows[own].max())
+        return col, row, min(float(self.error_weight.min()), self.qp.weights.r)
+
+
+def solve_box_qp(
+    hessian: sp.csc_matrix, linear: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
+    """min ½ xᵀ Hessian x + linearᵀ x over a box, by piqp (for non-diagonal local Hessians)."""
+    solver = piqp.SparseSolver()
+    solver.settings.verbose = False
+    solver.settings.eps_abs = 1e-10
+    solver.settings.eps_rel = 1e-10
+    solver.setup(hessian, linear, None, None, None, None, None, lower, upper)
+    status = solver.solve()
+    if status != piqp.PIQP_SOLVED:
+        raise RuntimeError(f"piqp did not solve a local subproblem: {status}")
+    return np.asarray(solver.result.x)
+
+
+SHARE_BYTES_PER_NODE = 120
+SHARE_BYTES_PER_NODE_AND_STEP = 160
+"""Peak memory of a share per node of its band, fixed and per horizon step: the sweep's
+per-step arrays, the iterates kept between iterations and one iteration's temporaries.
+Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
+
+
+def share_bytes(band_nodes: int, horizon: int) -> int:
+    """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
+    return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+
+
+@numba.njit(cache=True, nogil=True)
+def _region_sums(
+    gradient, prices, previous_gradient, previous_prices, rows, starts
+):  # pragma: no cover - compiled
+    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays."""
+    sums = np.zeros((starts.size - 1, 4))
+    for region in range(starts.size - 1):
+        dg_dlam = dg_dg = grad_sq = price_sq = 0.0
+        for i in rows[starts[region] : starts[region + 1]]:
+            for j in range(gradient.shape[1]):
+                g, lam = gradient[i, j], prices[i, j]
+                dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
+                dg_dlam += dg * dlam
+                dg_dg += dg * dg
+                grad_sq += g * g
+                price_sq += lam * lam
+        sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
+    return sums
+
+
+def as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """Sorted indices as a slice when they are a contiguous run (views instead of copies)."""
+    if indices.size and indices[-1] - indices[0] + 1 == indices.size:
+        return slice(int(indices[0]), int(indices[-1]) + 1)
+    return indices
