@@ -20,9 +20,9 @@ line  what                                                   where
 
 Each half is advanced by its owner as far as the messages that have arrived allow
 (``advance`` returns False when it must wait), through a link: :class:`ShareLink` and
-:class:`PriceLink`. :class:`inkjet.mpc.dmpc.MemoryBus` is the in-process link that
-:class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``) uses; the region worker and the
-coordinator implement the same two protocols with Zenoh messages, so the tests in one
+:class:`PriceLink`. Their calls become the same messages everywhere
+(:mod:`inkjet.runtime.links`): on Zenoh between the region workers and the coordinator, in
+memory in :class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``), so the tests in one
 process run the distributed code path.
 """
 
@@ -35,7 +35,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from inkjet.mpc.exchange import ShareExchange
+from inkjet.mpc.exchange import ShareExchange, lead, share_nodes
 from inkjet.mpc.price_step import PriceStep, add_by_region
 from inkjet.mpc.problem import LayerQP
 from inkjet.mpc.share import Share
@@ -122,7 +122,7 @@ class ShareRun:
     ) -> None:
         self.share, self.exchange = share, exchange
         self.references, self.u_ref = references, u_ref
-        self.lead = share.regions[0].index  # names the share in its sums and final values
+        self.lead = lead([r.index for r in share.regions])
         self.phase = Phase.STARTS
         self.iteration = 1
         big_n, band = share.qp.horizon, share.band.n
@@ -230,7 +230,7 @@ class PriceRun:
         self.scan, self.prices = scan, prices
         self.max_iterations, self.deadline = max_iterations, deadline
         self.price_step = PriceStep(safe_step, tolerance)
-        self.share_nodes = [np.sort(np.concatenate([regions[j].nodes for j in s])) for s in shares]
+        self.share_nodes = [share_nodes(regions, s) for s in shares]
         self.iteration = 1
         self.residuals: list[float] = []
         self.converged = False
@@ -241,7 +241,7 @@ class PriceRun:
 
     @property
     def leads(self) -> list[int]:
-        return [share[0] for share in self.shares]
+        return [lead(share) for share in self.shares]
 
     def advance(self, link: PriceLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""

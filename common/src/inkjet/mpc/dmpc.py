@@ -1,7 +1,8 @@
-"""Algorithm 1 in one process: :class:`DistributedMPC` over the in-process :class:`MemoryBus`.
+"""Algorithm 1 in one process: :class:`DistributedMPC`, over the in-memory transport.
 
 The shares and the coordinator's side are the same :class:`~inkjet.mpc.algorithm.ShareRun`
-and :class:`~inkjet.mpc.algorithm.PriceRun` a cluster runs; only the link differs.
+and :class:`~inkjet.mpc.algorithm.PriceRun` a cluster runs, and their link calls become the
+same messages (:mod:`inkjet.runtime.links`); only the transport differs.
 """
 
 from __future__ import annotations
@@ -13,69 +14,24 @@ from dataclasses import replace
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import DMPCResult, ExportKind, PriceRun, ShareRun
+from inkjet.mpc.algorithm import DMPCResult, PriceRun, ShareRun
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import LayerData, LayerQP, stacked
 from inkjet.mpc.share import LayerOperator, LocalSolver, Share
 from inkjet.regions import Region
+from inkjet.runtime.links import MemoryTransport
 from inkjet.sweep import Band
 
 
-class MemoryBus:
-    """The in-process link: messages are array references in dictionaries, never copied."""
-
-    def __init__(self) -> None:
-        self._starts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._values: dict[tuple[ExportKind, int, int], np.ndarray] = {}
-        self._sums: dict[tuple[int, int], np.ndarray] = {}
-        self._steps: dict[int, tuple[float, bool]] = {}
-        self._finals: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-
-    # the coordinator's side
-    def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None:
-        self._starts[region] = (scan, prices)
-
-    def sums(self, lead: int, iteration: int) -> np.ndarray | None:
-        return self._sums.get((lead, iteration))
-
-    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
-        self._steps[iteration] = (gamma, stop)
-        # every share has read the values of this iteration before it sent its sums
-        self._values = {k: v for k, v in self._values.items() if k[2] > iteration}
-
-    def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
-        return self._finals.get((lead, iteration))
-
-    # the shares' side
-    def start(self, region: int) -> tuple[np.ndarray, np.ndarray] | None:
-        return self._starts.get(region)
-
-    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
-        return self._values.get((kind, region, iteration))
-
-    def step(self, iteration: int) -> tuple[float, bool] | None:
-        return self._steps.get(iteration)
-
-    def send_values(
-        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
-    ) -> None:
-        self._values[(kind, region, iteration)] = values
-
-    def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
-        self._sums[(lead, iteration)] = sums
-
-    def send_final(self, lead: int, iteration: int, u0: np.ndarray, prices: np.ndarray) -> None:
-        self._finals[(lead, iteration)] = (u0, prices)
-
-
 class DistributedMPC:
-    """Algorithm 1 in one process: the shares and the coordinator's side over a MemoryBus.
+    """Algorithm 1 in one process: the shares and the coordinator's side over a MemoryTransport.
 
     ``shares`` lists the regions of each share (default: one share of all regions, whose
     operator covers the whole grid and is exact); each share's operator is made for its
     rows widened by ``halo_rows`` rows, and it reads its neighbours' exports, exactly as on a
-    cluster. Prices are warm-started from layer to layer.
+    cluster. Prices are warm-started from layer to layer. ``wire``: every message goes
+    through the wire format (encoded and decoded), as it would between processes.
     """
 
     def __init__(
@@ -90,6 +46,7 @@ class DistributedMPC:
         solver: LocalSolver = "closed_form",
         shares: list[list[int]] | None = None,
         max_seconds: float | None = None,
+        wire: bool = False,
     ) -> None:
         self.qp, self.regions = qp, regions
         plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo_rows)
@@ -106,6 +63,7 @@ class DistributedMPC:
             max_seconds,
         )
         self.prices = np.zeros((grid.n, qp.horizon))
+        self.wire = wire
 
     def layer_data(
         self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
@@ -134,11 +92,11 @@ class DistributedMPC:
             ShareRun(share, exchange, references[:, share.band.span], u_ref[:, share.where])
             for share, exchange in zip(self.shares, self.exchanges, strict=True)
         ]
-        bus = MemoryBus()
+        share_link, price_link = MemoryTransport(self.wire).links()
         while not price_run.done:
-            moved = price_run.advance(bus)
+            moved = price_run.advance(price_link)
             for run in runs:
-                while run.advance(bus):
+                while run.advance(share_link):
                     moved = True
             if not moved:
                 raise RuntimeError("Algorithm 1 stalled in one process: a share misses a message")

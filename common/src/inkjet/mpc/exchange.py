@@ -10,6 +10,7 @@ assignment (all shares, sent with it) and the halo, so a message is checked by i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,8 +76,7 @@ class ExchangePlan:
         return int(self.owner[region])
 
     def lead(self, share: int) -> int:
-        """The share's first region, which names the share in its messages."""
-        return self.shares[share][0]
+        return lead(self.shares[share])
 
     def sources(self, share: int) -> list[int]:
         """Regions of other shares its band reaches: their starts and exports it reads."""
@@ -103,6 +103,16 @@ class ShareExchange:
     starts: dict[int, Placement]  # own and source regions: where their start values land
     imports: dict[int, Placement]  # source regions: where their exports land in the band
     exports: dict[int, np.ndarray]  # own regions others read: their exports' rows in ours
+
+
+def lead(share: Sequence[int]) -> int:
+    """The region that names a share in its ready, sums and final messages: its first."""
+    return min(share)
+
+
+def share_nodes(regions: list[Region], share: Sequence[int]) -> np.ndarray:
+    """The nodes a share owns (sorted): its vectors' rows, in every process."""
+    return np.sort(np.concatenate([regions[j].nodes for j in share]))
 
 
 def share_band(grid: Grid, regions: list[Region], halo_rows: int) -> Band:

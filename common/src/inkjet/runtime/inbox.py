@@ -60,10 +60,15 @@ class Inbox:
         self._held = {k: m for k, m in self._held.items() if k[0] >= solve}
 
     def advance(self, floor: int) -> None:
-        """Iterations below ``floor`` of the current solve are done: free them."""
+        """Iterations below ``floor`` of the current solve are done: free them.
+
+        Iteration 0 holds the solve's starts, which stay until the solve is over.
+        """
         self.floor = max(self.floor, floor)
         self._held = {
-            k: m for k, m in self._held.items() if k[0] != self.solve or k[3] >= self.floor
+            k: m
+            for k, m in self._held.items()
+            if k[0] != self.solve or k[3] >= self.floor or k[3] == 0
         }
 
     def offer(self, message: Message) -> bool:
@@ -94,7 +99,7 @@ class Inbox:
         if self.solve is None or solve > self.solve:
             if message.iteration > 1:
                 return f"too far ahead: iteration {message.iteration} of a solve not begun"
-        elif message.iteration < self.floor:
+        elif 0 < message.iteration < self.floor:
             return f"late: iteration {message.iteration} is done (now at {self.floor})"
         elif message.iteration > self.floor + self.lookahead:
             return (

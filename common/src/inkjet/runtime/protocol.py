@@ -150,21 +150,29 @@ BODIES: dict[Kind, type[_Model]] = {
     Kind.PLANT_PRINT: PlantPrintBody,
 }
 
-ARRAYS: dict[Kind, frozenset[str] | None] = {
-    Kind.ASSIGN: frozenset(),
-    Kind.READY: frozenset(),
-    Kind.START: frozenset({"scan", "prices"}),
-    Kind.PRICE: frozenset({"values"}),
-    Kind.PRIMAL: frozenset({"values"}),
-    Kind.SUMS: frozenset({"sums"}),
-    Kind.STEP: frozenset(),
-    Kind.FINAL: frozenset({"u0", "prices"}),
-    Kind.REQUEST: frozenset(),
+ARRAYS: dict[Kind, tuple[str, ...] | None] = {
+    Kind.ASSIGN: (),
+    Kind.READY: (),
+    Kind.START: ("scan", "prices"),
+    Kind.PRICE: ("values",),
+    Kind.PRIMAL: ("values",),
+    Kind.SUMS: ("sums",),
+    Kind.STEP: (),
+    Kind.FINAL: ("u0", "prices"),
+    Kind.REQUEST: (),
     Kind.REPLY: None,
-    Kind.PROGRESS: frozenset(),
-    Kind.PLANT_PRINT: frozenset({"pattern", "heights"}),
+    Kind.PROGRESS: (),
+    Kind.PLANT_PRINT: ("pattern", "heights"),
 }
-"""Array names each kind carries exactly; None: any names (replies carry files, maps …)."""
+"""Array names each kind carries exactly, in order; None: any names (replies carry files …)."""
+
+
+def array_names(kind: Kind) -> tuple[str, ...]:
+    """The arrays ``kind`` carries, in the order links pack and unpack them."""
+    names = ARRAYS[kind]
+    if names is None:
+        raise ProtocolError(f"{kind} carries arrays of any name")
+    return names
 
 
 class ArraySpec(_Model):
@@ -293,7 +301,7 @@ def _read_arrays(header: Header, data: memoryview) -> dict[str, np.ndarray]:
     expected = ARRAYS[header.kind]
     if len(set(names)) != len(names):
         raise ProtocolError(f"{header.kind}: duplicate array names")
-    if expected is not None and set(names) != expected:
+    if expected is not None and set(names) != set(expected):
         raise ProtocolError(
             f"{header.kind} carries arrays {sorted(names)}, expected {sorted(expected)}"
         )
@@ -402,6 +410,14 @@ class Keys:
         if kind is Kind.STEP:
             return f"{self.ns}/job/{job}/layer/{layer}/step"
         return f"{self.ns}/job/{job}/layer/{layer}/{kind}/{region}"
+
+    def of(self, message: Message) -> str:
+        """The key a worker's or the coordinator's job message is published on."""
+        if message.kind is Kind.READY:
+            return self.ready(message.job, message.region)
+        if message.kind is Kind.STEP or message.kind in LAYER_KINDS:
+            return self.layer_key(message.kind, message.job, message.layer, message.region)
+        raise ProtocolError(f"{message.kind} is not published on a job key")
 
     def progress(self, job: str = "*") -> str:
         return f"{self.ns}/job/{job}/progress"

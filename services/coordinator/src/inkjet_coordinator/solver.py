@@ -1,12 +1,12 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
-The algorithm is :class:`inkjet.mpc.algorithm.PriceRun`, the same as in one process; this
-module carries its messages (:class:`CoordinatorLink`) and keeps the solve going when
-workers come and go. Per iteration the coordinator receives four numbers per region (their
-partial sums, one message per share) and broadcasts γ^s with the stop decision —
-O(regions) traffic whatever the grid size. It never builds a model: it assigns regions to
-live workers (a worker's regions are its share), sends each region its scan and warm-start
-prices, and keeps the prices from layer to layer.
+The algorithm is :class:`inkjet.mpc.algorithm.PriceRun`, the same as in one process, and its
+messages are those of :mod:`inkjet.runtime.links`; this module publishes them, checks what
+arrives and keeps the solve going when workers come and go. Per iteration the coordinator
+receives four numbers per region (their partial sums, one message per share) and
+broadcasts γ^s with the stop decision — O(regions) traffic whatever the grid size. It never
+builds a model: it assigns regions to live workers (a worker's regions are its share),
+sends each region its scan and warm-start prices, and keeps the prices from layer to layer.
 
 If a worker holding a region disappears mid-solve, its regions are reassigned and the
 layer's solve restarts from the prices the layer started with. Regions keep state between
@@ -27,9 +27,11 @@ import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
 from inkjet.mpc.algorithm import DMPCResult, PriceRun
+from inkjet.mpc.exchange import lead, share_nodes
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import by_node
 from inkjet.runtime.inbox import Inbox, SolveId
+from inkjet.runtime.links import MessagePriceLink, Outbox, shape_error
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
     AssignBody,
@@ -39,8 +41,6 @@ from inkjet.runtime.protocol import (
     Message,
     ProtocolError,
     ReadyBody,
-    StartBody,
-    StepBody,
     decode_job_sample,
 )
 from inkjet.runtime.session import publish
@@ -176,14 +176,16 @@ class DistributedSolver:
             self.model.qp,
             self.model.regions,
             self.shares,
-            PriceStep.safe_step_from([self.factors[share[0]] for share in self.shares]),
+            PriceStep.safe_step_from([self.factors[lead] for lead in self.leads]),
             c.tolerance,
             c.max_iterations,
             scan,
             self.prices,
             deadline,
         )
-        link = CoordinatorLink(self, solve)
+        link = MessagePriceLink(
+            Outbox(self._publish, self.job, solve, COORDINATOR), self.inbox, self.epoch
+        )
 
         def moved_on() -> bool:
             while run.advance(link):
@@ -196,12 +198,13 @@ class DistributedSolver:
 
     @property
     def leads(self) -> list[int]:
-        """The first region of each share, which names it in ready, sums and final messages."""
-        return [share[0] for share in self.shares]
+        return [lead(share) for share in self.shares]
 
-    def _share_nodes(self, lead: int) -> np.ndarray:
-        share = next(s for s in self.shares if s[0] == lead)
-        return np.sort(np.concatenate([self.model.regions[j].nodes for j in share]))
+    def _share(self, named: int) -> list[int]:
+        return next(share for share in self.shares if lead(share) == named)
+
+    def _publish(self, message: Message) -> None:
+        publish(self.session, self.keys.of(message), message)
 
     # -- assignment -------------------------------------------------------------------------
 
@@ -309,65 +312,10 @@ class DistributedSolver:
             return f"region {j} does not name a share"
         if self.assignment.get(j) != message.sender:
             return f"sender {message.sender} does not hold region {j}"
+        share = self._share(j)
         if message.kind is Kind.SUMS:
-            share = next(s for s in self.shares if s[0] == j)
-            shapes = {"sums": (len(share), 4)}
-        elif message.kind is Kind.FINAL:
-            m = self._share_nodes(j).size
-            shapes = {"u0": (m,), "prices": (m, self.model.qp.horizon)}
-        else:
-            return f"the coordinator does not take {message.kind} here"
-        for name, shape in shapes.items():
-            array = message.arrays[name]
-            if array.shape != shape or array.dtype != np.float64:
-                return f"{name} of shape {array.shape} {array.dtype}, expected {shape} float64"
-        return None
-
-
-class CoordinatorLink:
-    """A :class:`PriceLink` over Zenoh: the solver's inbox, and publishing."""
-
-    def __init__(self, solver: DistributedSolver, solve: SolveId) -> None:
-        self.solver, self.solve = solver, solve
-
-    def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None:
-        body = StartBody(epoch=self.solver.epoch)
-        self._send(Kind.START, region, 0, body, {"scan": scan, "prices": prices})
-
-    def sums(self, lead: int, iteration: int) -> np.ndarray | None:
-        message = self.solver.inbox.get(Kind.SUMS, lead, iteration)
-        return None if message is None else message.arrays["sums"]
-
-    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
-        self._send(Kind.STEP, -1, iteration, StepBody(gamma=gamma, stop=stop), {})
-        self.solver.inbox.advance(iteration)
-
-    def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
-        message = self.solver.inbox.get(Kind.FINAL, lead, iteration)
-        return None if message is None else (message.arrays["u0"], message.arrays["prices"])
-
-    def _send(
-        self,
-        kind: Kind,
-        region: int,
-        iteration: int,
-        body: StartBody | StepBody,
-        arrays: dict[str, np.ndarray],
-    ) -> None:
-        solver = self.solver
-        layer = self.solve.layer
-        publish(
-            solver.session,
-            solver.keys.layer_key(kind, solver.job, layer, region),
-            Message(
-                kind,
-                job=solver.job,
-                layer=layer,
-                attempt=self.solve.attempt,
-                iteration=iteration,
-                region=region,
-                sender=COORDINATOR,
-                body=body,
-                arrays=arrays,
-            ),
-        )
+            return shape_error(message, (len(share), 4))
+        if message.kind is Kind.FINAL:
+            m = share_nodes(self.model.regions, share).size
+            return shape_error(message, (m,), (m, self.model.qp.horizon))
+        return f"the coordinator does not take {message.kind} here"

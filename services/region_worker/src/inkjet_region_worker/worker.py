@@ -2,9 +2,9 @@
 
 A worker builds only its share: the sweeps over the share's rows and the halo, never the
 whole grid's model. The algorithm is :class:`inkjet.mpc.algorithm.ShareRun`, the same one
-``inkjet print`` runs in one process; the worker only carries its messages: a
-:class:`WorkerLink` reads the starts, halo values and steps that have arrived and
-publishes what the run sends.
+``inkjet print`` runs in one process, and its link calls become the messages of
+:mod:`inkjet.runtime.links`: the worker reads them from its inbox and publishes what the
+run sends.
 
 A worker is event driven: one thread takes decoded messages off a queue and advances the
 share as far as the messages allow.
@@ -22,15 +22,15 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import ClassVar
 
-import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
-from inkjet.mpc.algorithm import ExportKind, Phase, ShareRun
+from inkjet.mpc.algorithm import Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.mpc.share import Share
 from inkjet.runtime.inbox import Inbox, SolveId
+from inkjet.runtime.links import MessageShareLink, Outbox, shape_error
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
     NAME_PATTERN,
@@ -42,7 +42,6 @@ from inkjet.runtime.protocol import (
     ProtocolError,
     ReadyBody,
     StartBody,
-    StepBody,
     decode,
     decode_job_sample,
 )
@@ -70,31 +69,77 @@ class WorkerSettings(SessionSettings):
     )
 
 
-@dataclass
-class HeldJob:
-    """One job's cheap model, this worker's share of it and the exchange plan."""
+@dataclass(frozen=True)
+class LoadedJob:
+    """A job's config and cheap model (grid, path, part, regions): kept across reassignments."""
 
     job: str
     raw: dict  # the config as assigned, to notice a different job under the same id
     config: JobConfig
     model: ControlModel
-    epoch: int = -1
-    plan: ExchangePlan | None = None
-    index: int = -1  # of our share in plan.shares
-    share: Share | None = None
-    exchange: ShareExchange | None = None  # our part of the plan
-    subscribers: list = field(default_factory=list)
-    subscribed: list[str] = field(default_factory=list)  # their keys
-    solve: SolveId | None = None
-    starts: dict[int, Message] = field(default_factory=dict)  # of the current solve
-    run: ShareRun | None = None  # the current solve, once its first start is here
+
+
+@dataclass(frozen=True)
+class Solve:
+    """The solve attempt this worker is in, and its share's run of Algorithm 1."""
+
+    id: SolveId
+    run: ShareRun
+
+
+@dataclass
+class HeldJob:
+    """This worker's share of a job under one assignment, complete once it exists."""
+
+    loaded: LoadedJob
+    epoch: int
+    plan: ExchangePlan
+    index: int  # of our share in plan.shares
+    share: Share
+    exchange: ShareExchange  # our part of the plan
+    solve: Solve | None = None
     inbox: Inbox = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.inbox = Inbox(self.job, self._check)
+
+    @property
+    def job(self) -> str:
+        return self.loaded.job
+
+    @property
+    def model(self) -> ControlModel:
+        return self.loaded.model
 
     @property
     def lead(self) -> int:
         """The region that names our share in ready, sums and final messages."""
-        assert self.plan is not None
         return self.plan.lead(self.index)
+
+    def begin(self, solve: SolveId) -> None:
+        """Start a new run of our share for ``solve``, forgetting older solves' messages."""
+        share, model = self.share, self.model
+        run = ShareRun(
+            share,
+            self.exchange,
+            model.references(solve.layer, share.band),
+            model.input_references(solve.layer, share.nodes),
+        )
+        self.solve = Solve(solve, run)
+        self.inbox.begin(solve)
+
+    def _check(self, message: Message) -> str | None:
+        """A start, price or primal message must have exactly its region's sizes."""
+        big_n, j = self.model.qp.horizon, message.region
+        if message.kind is Kind.STEP:
+            return None
+        if not 0 <= j < len(self.plan.regions):
+            return f"region {j} does not exist"
+        if message.kind is Kind.START:
+            nodes = self.plan.regions[j].nodes.size
+            return shape_error(message, (nodes,), (nodes, big_n))
+        lanes = big_n * (1 if message.kind is Kind.PRICE else 2)
+        return shape_error(message, (self.plan.exports[j].size, lanes))
 
 
 class RegionWorker:
@@ -116,6 +161,7 @@ class RegionWorker:
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.held: HeldJob | None = None
         self._declared: list = []  # the assignment subscriber and the liveliness token
+        self._subscribed: dict[str, zenoh.Subscriber] = {}  # the held job's keys
         self._moved = time.monotonic()  # when the held share last advanced
 
     def _enqueue(self, sample: zenoh.Sample) -> None:
@@ -156,11 +202,11 @@ class RegionWorker:
         Zenoh's router does not pass messages between two peers, so the only cure is to
         go through the router as a client.
         """
-        run = self.held.run if self.held else None
+        solve = self.held.solve if self.held else None
         return (
             self.via_router is not None
-            and run is not None
-            and run.phase in (Phase.PRICES, Phase.PRIMAL)
+            and solve is not None
+            and solve.run.phase in (Phase.PRICES, Phase.PRIMAL)
             and time.monotonic() - self._moved > self.fallback_seconds
         )
 
@@ -175,17 +221,12 @@ class RegionWorker:
             self.fallback_seconds,
         )
         self._undeclare()
-        held, self.held = self.held, None
-        if held is not None:
-            for subscriber in held.subscribers:
-                subscriber.undeclare()
-            held.subscribers, held.subscribed = [], []
+        self._unsubscribe()
         self.session.close()
         self.session, self.via_router = self.via_router(), None
-        if held is not None:
-            self._subscribe(held)
-            held.solve, held.run, held.starts = None, None, {}
-            self.held = held
+        if self.held is not None:
+            self.held.solve = None
+            self._subscribe(self.held)
         self._declare()
 
     def handle(self, key: str, frame: bytes) -> None:
@@ -202,7 +243,7 @@ class RegionWorker:
             log.warning("dropped a message on %s: %s", key, err)
             return
         held = self.held
-        if held is None or message.job != held.job or held.share is None:
+        if held is None or message.job != held.job:
             log.warning(
                 "dropped %s: foreign, this worker holds %s",
                 message.describe(),
@@ -232,121 +273,123 @@ class RegionWorker:
                 held.epoch,
             )
             return
-        if held is not None and (held.job != message.job or held.raw != body.config):
+        if held is not None and (held.job != message.job or held.loaded.raw != body.config):
             self._release()
             held = None
         if not body.regions:
-            if held is not None:
-                self._release()
+            self._release()
             log.info("released job %s", message.job)
             return
-        if held is None:
-            held = self._load(message.job, body)
-            if held is None:
-                return
-        held.epoch = body.epoch
-        self._hold(held, body)
+        loaded = held.loaded if held is not None else self._load(message.job, body)
+        if loaded is None:
+            return
+        self._hold(loaded, body)
 
     def _refuse(self, job: str, body: AssignBody, reason: str) -> None:
         log.error("cannot hold regions %s of job %s: %s", body.regions, job, reason)
-        self._send(
-            Message(
-                Kind.READY,
-                job=job,
-                region=min(body.regions),
-                sender=self.id,
-                body=ReadyBody(epoch=body.epoch, factors=(0.0, 0.0, 0.0), error=reason),
-            )
-        )
+        self._send_ready(job, min(body.regions), body.epoch, (0.0, 0.0, 0.0), reason)
 
-    def _load(self, job: str, body: AssignBody) -> HeldJob | None:
+    def _send_ready(
+        self,
+        job: str,
+        lead: int,
+        epoch: int,
+        factors: tuple[float, float, float],
+        error: str = "",
+    ) -> None:
+        message = Message(
+            Kind.READY,
+            job=job,
+            region=lead,
+            sender=self.id,
+            body=ReadyBody(epoch=epoch, factors=factors, error=error),
+        )
+        publish(self.session, self.keys.of(message), message)
+
+    def _load(self, job: str, body: AssignBody) -> LoadedJob | None:
         """Read the job: grid, path, part, regions and model droplet (cheap at any size)."""
         try:
             config = parse_job(body.config)
-            model = build_control_model(config)
+            return LoadedJob(job, body.config, config, build_control_model(config))
         except (ConfigError, DropletLibraryError, ValueError) as err:
             self._refuse(job, body, str(err))
             return None
-        held = HeldJob(job, body.config, config, model)
-        held.inbox = Inbox(job, lambda m: _check_values(held, m))
-        self.held = held
-        return held
 
-    def _hold(self, held: HeldJob, body: AssignBody) -> None:
+    def _hold(self, loaded: LoadedJob, body: AssignBody) -> None:
         """Hold exactly ``body.regions`` from now on, and tell the coordinator they are ready."""
-        model = held.model
+        model = loaded.model
         try:
             plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo_rows)
-            index = next(k for k, s in enumerate(plan.shares) if s == sorted(body.regions))
-        except (ValueError, StopIteration):
+            index = plan.shares.index(sorted(body.regions))
+        except ValueError:
             self._refuse(
-                held.job, body, f"regions {body.regions} are not one of the shares {body.shares}"
+                loaded.job,
+                body,
+                f"regions {body.regions} are not one of the shares {body.shares}",
             )
             return
-        if (
-            held.plan is None
-            or held.plan.shares[held.index] != plan.shares[index]
-            or (held.plan.bands[held.index] != plan.bands[index])
-        ):
-            regions = [model.regions[j] for j in plan.shares[index]]
-            band = plan.bands[index]
-            log.info(
-                "job %s: building the share of regions %s, rows %d–%d (%d nodes)",
-                held.job,
-                plan.shares[index],
-                band.row0,
-                band.row0 + band.rows - 1,
-                band.n,
-            )
-            held.share = Share(
-                model.qp, regions, model.operator(band), held.config.controller.local_solver
-            )
-        held.plan, held.index = plan, index
-        assert held.share is not None
-        held.exchange = plan.view(index, held.share.nodes)
-        held.solve, held.run, held.starts = None, None, {}
+        share = self._share_for(loaded, plan, index)
+        held = HeldJob(loaded, body.epoch, plan, index, share, plan.view(index, share.nodes))
+        self.held = held
         self._subscribe(held)
-        assert held.share is not None
-        self._send(
-            Message(
-                Kind.READY,
-                job=held.job,
-                region=held.lead,
-                sender=self.id,
-                body=ReadyBody(epoch=held.epoch, factors=held.share.lipschitz_factors()),
-            )
-        )
+        self._send_ready(held.job, held.lead, held.epoch, share.lipschitz_factors())
         log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, body.regions)
+
+    def _share_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Share:
+        """The share of ``plan``'s ``index``: the one held already if its regions and band
+        are the same, else built (its sweeps are most of a worker's set-up)."""
+        held = self.held
+        regions, band = plan.shares[index], plan.bands[index]
+        if (
+            held is not None
+            and held.plan.shares[held.index] == regions
+            and (held.plan.bands[held.index] == band)
+        ):
+            return held.share
+        model = loaded.model
+        log.info(
+            "job %s: building the share of regions %s, rows %d–%d (%d nodes)",
+            loaded.job,
+            regions,
+            band.row0,
+            band.row0 + band.rows - 1,
+            band.n,
+        )
+        return Share(
+            model.qp,
+            [model.regions[j] for j in regions],
+            model.operator(band),
+            loaded.config.controller.local_solver,
+        )
 
     def _subscribe(self, held: HeldJob) -> None:
         """Listen to the steps and to the starts and exports of every region the band reaches."""
-        assert held.plan is not None
-        mine = held.plan.shares[held.index]
-        assert held.exchange is not None
         sources = held.exchange.sources
+        mine = held.plan.shares[held.index]
         keys = [self.keys.layer_key(Kind.STEP, held.job)]
         keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine + sources)]
         for kind in (Kind.PRICE, Kind.PRIMAL):
             keys += [self.keys.layer_key(kind, held.job, "*", p) for p in sources]
-        if keys == held.subscribed:
-            return
-        for subscriber in held.subscribers:
+        for key in set(self._subscribed) - set(keys):
+            self._subscribed.pop(key).undeclare()
+        for key in keys:
+            if key not in self._subscribed:
+                self._subscribed[key] = self.session.declare_subscriber(key, self._enqueue)
+
+    def _unsubscribe(self) -> None:
+        for subscriber in self._subscribed.values():
             subscriber.undeclare()
-        held.subscribers = [self.session.declare_subscriber(k, self._enqueue) for k in keys]
-        held.subscribed = keys
+        self._subscribed = {}
 
     def _release(self) -> None:
-        if self.held is not None:
-            for subscriber in self.held.subscribers:
-                subscriber.undeclare()
-            self.held = None
+        self._unsubscribe()
+        self.held = None
 
     # -- solving ----------------------------------------------------------------------------
 
     def _on_start(self, held: HeldJob, message: Message) -> None:
         body = message.body
-        assert isinstance(body, StartBody) and held.exchange is not None
-        assert held.share is not None
+        assert isinstance(body, StartBody)  # the protocol's table fixes each kind's body
         j, solve = message.region, SolveId.of(message)
         if j not in held.exchange.starts or body.epoch != held.epoch:
             log.warning(
@@ -357,116 +400,34 @@ class RegionWorker:
                 held.epoch,
             )
             return
-        if held.solve is not None and solve < held.solve:
-            log.warning("dropped %s: late, now in %s", message.describe(), held.solve)
+        current = held.solve.id if held.solve else None
+        if current is not None and solve < current:
+            log.warning("dropped %s: late, now in %s", message.describe(), current)
             return
-        if held.solve is None or solve > held.solve or held.run is None:
-            share, model = held.share, held.model
-            held.solve, held.starts = solve, {}
-            held.run = ShareRun(
-                share,
-                held.exchange,
-                model.references(solve.layer, share.band),
-                model.input_references(solve.layer, share.nodes),
-            )
-            held.inbox.begin(solve)
-        if j in held.starts:
-            log.warning("dropped %s: duplicate start", message.describe())
-            return
-        nodes = held.model.regions[j].nodes.size
-        scan, prices = message.arrays["scan"], message.arrays["prices"]
-        if scan.shape != (nodes,) or prices.shape != (nodes, held.model.qp.horizon):
-            log.warning("dropped %s: arrays of the wrong size", message.describe())
-            return
-        held.starts[j] = message
+        if current is None or solve > current:
+            held.begin(solve)
+        held.inbox.offer(message)  # duplicates and sizes are the inbox's to refuse
 
     def _advance(self, held: HeldJob) -> None:
         """Move the share on as far as the messages that are here allow."""
-        run = held.run
-        if run is None:
+        if held.solve is None:
             return
-        link, was_done = WorkerLink(self, held), run.done
+        run = held.solve.run
+        outbox = Outbox(self._publish, held.job, held.solve.id, self.id)
+        link, was_done = MessageShareLink(outbox, held.inbox), run.done
         while run.advance(link):
             self._moved = time.monotonic()
-        if run.phase is not Phase.STARTS:
-            held.starts = {}
         if run.done and not was_done:
             log.info(
-                "job %s %s: share done after %d iterations", held.job, held.solve, run.iteration
+                "job %s %s: share done after %d iterations",
+                held.job,
+                held.solve.id,
+                run.iteration,
             )
         held.inbox.advance(run.iteration)
 
-    def _send(self, message: Message) -> None:
-        if message.kind is Kind.READY:
-            key = self.keys.ready(message.job, message.region)
-        else:
-            key = self.keys.layer_key(message.kind, message.job, message.layer, message.region)
-        publish(self.session, key, message)
-
-
-class WorkerLink:
-    """A :class:`ShareLink` over Zenoh: the held job's starts and inbox, and publishing."""
-
-    def __init__(self, worker: RegionWorker, held: HeldJob) -> None:
-        self.worker, self.held = worker, held
-
-    def start(self, region: int) -> tuple[np.ndarray, np.ndarray] | None:
-        message = self.held.starts.get(region)
-        return None if message is None else (message.arrays["scan"], message.arrays["prices"])
-
-    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
-        message = self.held.inbox.get(Kind(kind), region, iteration)
-        return None if message is None else message.arrays["values"]
-
-    def step(self, iteration: int) -> tuple[float, bool] | None:
-        message = self.held.inbox.get(Kind.STEP, -1, iteration)
-        if message is None:
-            return None
-        body = message.body
-        assert isinstance(body, StepBody)
-        return body.gamma, body.stop
-
-    def send_values(
-        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
-    ) -> None:
-        self._send(Kind(kind), region, iteration, {"values": values})
-
-    def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
-        self._send(Kind.SUMS, lead, iteration, {"sums": sums})
-
-    def send_final(self, lead: int, iteration: int, u0: np.ndarray, prices: np.ndarray) -> None:
-        self._send(Kind.FINAL, lead, iteration, {"u0": u0, "prices": prices})
-
-    def _send(self, kind: Kind, region: int, iteration: int, arrays: dict[str, np.ndarray]) -> None:
-        held = self.held
-        assert held.solve is not None
-        self.worker._send(
-            Message(
-                kind,
-                job=held.job,
-                layer=held.solve.layer,
-                attempt=held.solve.attempt,
-                iteration=iteration,
-                region=region,
-                sender=self.worker.id,
-                arrays=arrays,
-            )
-        )
-
-
-def _check_values(held: HeldJob, message: Message) -> str | None:
-    """A price or primal message must have exactly the shape of its region's exports."""
-    if message.kind is Kind.STEP:
-        return None
-    plan = held.plan
-    if plan is None or not 0 <= message.region < len(plan.regions):
-        return f"region {message.region} does not exist"
-    lanes = held.model.qp.horizon * (1 if message.kind is Kind.PRICE else 2)
-    expected = (plan.exports[message.region].size, lanes)
-    values = message.arrays["values"]
-    if values.shape != expected or values.dtype != np.float64:
-        return f"values of shape {values.shape} {values.dtype}, expected {expected} float64"
-    return None
+    def _publish(self, message: Message) -> None:
+        publish(self.session, self.keys.of(message), message)
 
 
 def serve(settings: WorkerSettings, stop: threading.Event) -> None:
