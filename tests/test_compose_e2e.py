@@ -38,8 +38,9 @@ from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import free_port
-from inkjet.runtime.protocol import DEFAULT_LIMITS, Kind, ProgressBody, ProtocolError, decode
+from inkjet.runtime.messages import Kind, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.wire import DEFAULT_LIMITS, ProtocolError, decode
 
 pytestmark = pytest.mark.docker
 

@@ -17,21 +17,23 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from inkjet.runtime.protocol import (
-    MAGIC,
-    PROTOCOL_VERSION,
+from inkjet.runtime.messages import (
     AssignBody,
     Kind,
-    Limits,
-    Message,
     PlantPrintBody,
     ProgressBody,
-    ProtocolError,
     ReadyBody,
     ReplyBody,
     RequestBody,
     StartBody,
     StepBody,
+)
+from inkjet.runtime.wire import (
+    MAGIC,
+    PROTOCOL_VERSION,
+    Limits,
+    Message,
+    ProtocolError,
     decode,
     encode,
 )

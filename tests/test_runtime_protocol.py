@@ -12,21 +12,10 @@ from inkjet.grid import Grid
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.regions import partition
 from inkjet.runtime.inbox import Inbox, SolveId
-from inkjet.runtime.protocol import (
-    MAGIC,
-    Empty,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    StartBody,
-    StepBody,
-    decode,
-    decode_job_sample,
-    encode,
-)
+from inkjet.runtime.keys import Keys, decode_job_sample
+from inkjet.runtime.messages import Empty, Kind, StartBody, StepBody
 from inkjet.runtime.session import SessionSettings
+from inkjet.runtime.wire import MAGIC, Limits, Message, ProtocolError, decode, encode
 from inkjet_coordinator.assign import balance, regions_of
 
 KEYS = Keys("inkjet")

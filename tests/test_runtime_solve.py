@@ -23,8 +23,9 @@ from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.driver import DistributedMPC
 from inkjet.runtime.local import free_port, spawn
-from inkjet.runtime.protocol import Kind, Message, StepBody, encode
+from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.wire import Message, encode
 from inkjet_coordinator.dmpc import DistributedSolver, Event
 from inkjet_coordinator.membership import Membership
 from inkjet_router.router import RouterSettings, open_router

@@ -25,8 +25,10 @@ from inkjet.config import JobConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import Identity, create_ca, create_cluster, issue
 from inkjet.runtime.client import Client, NoCoordinator, Refused
-from inkjet.runtime.protocol import Keys, Kind, Message, StepBody, decode, encode
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
+from inkjet.runtime.wire import Message, decode, encode
 
 pytestmark = pytest.mark.cluster
 NAMESPACE = "sectest"

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from inkjet.runtime.certs import check_user
-from inkjet.runtime.protocol import ADMIN, DEFAULT_USER, Keys
+from inkjet.runtime.keys import ADMIN, DEFAULT_USER, Keys
 
 Grant = tuple[str, str, list[str]]  # (flow, message, key expressions)
 

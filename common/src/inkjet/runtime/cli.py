@@ -27,17 +27,10 @@ from inkjet.runtime import cluster
 from inkjet.runtime.certs import ROLES, CertificateError, check_user, create_cluster, hand_over
 from inkjet.runtime.certs import issue as issue_certificate
 from inkjet.runtime.client import Client, NoCoordinator, Refused
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    DEFAULT_USER,
-    EXIT_CODES,
-    TERMINAL,
-    Kind,
-    ProgressBody,
-    ProtocolError,
-    decode,
-)
+from inkjet.runtime.keys import DEFAULT_USER
+from inkjet.runtime.messages import EXIT_CODES, TERMINAL, Kind, ProgressBody
 from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings, close, open_session
+from inkjet.runtime.wire import DEFAULT_LIMITS, ProtocolError, decode
 
 console = Console(stderr=True)
 ROOT = Path(".inkjet")

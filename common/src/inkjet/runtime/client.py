@@ -7,20 +7,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    DEFAULT_USER,
-    Action,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    ReplyBody,
-    RequestBody,
-    decode,
-    encode,
-)
+from inkjet.runtime.keys import DEFAULT_USER, Keys
+from inkjet.runtime.messages import Action, Kind, ReplyBody, RequestBody
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode, encode
 
 
 class NoCoordinator(ConnectionError):

@@ -14,7 +14,8 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from inkjet.runtime.protocol import Kind, Message
+from inkjet.runtime.messages import Kind
+from inkjet.runtime.wire import Message
 
 log = logging.getLogger(__name__)
 

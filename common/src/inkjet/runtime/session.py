@@ -21,7 +21,8 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from inkjet.runtime.access import access_control
 from inkjet.runtime.certs import Identity, check_user
-from inkjet.runtime.protocol import DEFAULT_USER, Keys, Limits, Message, encode
+from inkjet.runtime.keys import DEFAULT_USER, Keys
+from inkjet.runtime.wire import Limits, Message, encode
 
 log = logging.getLogger(__name__)
 

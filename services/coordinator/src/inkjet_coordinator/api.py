@@ -19,19 +19,10 @@ import zenoh
 from inkjet.assembly import build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.mpc.dmpc import share_bytes
-from inkjet.runtime.protocol import (
-    ADMIN,
-    DEFAULT_USER,
-    TERMINAL,
-    Kind,
-    Message,
-    ProtocolError,
-    ReplyBody,
-    RequestBody,
-    decode,
-    encode,
-)
+from inkjet.runtime.keys import ADMIN, DEFAULT_USER
+from inkjet.runtime.messages import TERMINAL, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
+from inkjet.runtime.wire import Message, ProtocolError, decode, encode
 
 from inkjet_coordinator.assign import regions_of
 from inkjet_coordinator.dmpc import COORDINATOR

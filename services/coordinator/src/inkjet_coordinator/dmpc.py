@@ -29,20 +29,10 @@ from inkjet.controllers import LayerPlan
 from inkjet.mpc.dmpc import PriceStep, by_node
 from inkjet.mpc.driver import DMPCResult, PriceRun
 from inkjet.runtime.inbox import Inbox, SolveId
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    AssignBody,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    ReadyBody,
-    StartBody,
-    StepBody,
-    decode_job_sample,
-)
+from inkjet.runtime.keys import Keys, decode_job_sample
+from inkjet.runtime.messages import AssignBody, Kind, ReadyBody, StartBody, StepBody
 from inkjet.runtime.session import publish
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError
 
 from inkjet_coordinator.assign import balance, regions_of
 from inkjet_coordinator.membership import WorkerChange

@@ -35,7 +35,8 @@ from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
 from inkjet.grid import Grid
 from inkjet.results import layer_file, read_layer, write_job, write_layer, write_metrics
-from inkjet.runtime.protocol import DEFAULT_USER, JobStatus
+from inkjet.runtime.keys import DEFAULT_USER
+from inkjet.runtime.messages import JobStatus
 from pydantic import BaseModel
 
 

@@ -13,7 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
-from inkjet.runtime.protocol import Keys, ProtocolError
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.wire import ProtocolError
 
 log = logging.getLogger(__name__)
 

@@ -12,18 +12,9 @@ from collections.abc import Callable
 
 import numpy as np
 import zenoh
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    PlantPrintBody,
-    ProtocolError,
-    ReplyBody,
-    decode,
-    encode,
-)
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.messages import Kind, PlantPrintBody, ReplyBody
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode, encode
 
 log = logging.getLogger("inkjet.coordinator.plant")
 

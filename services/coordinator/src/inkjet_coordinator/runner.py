@@ -21,8 +21,10 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
-from inkjet.runtime.protocol import Keys, Kind, Message, ProgressBody
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.messages import Kind, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from inkjet.runtime.wire import Message
 from pydantic import Field
 
 from inkjet_coordinator.api import Admission, CoordinatorApi

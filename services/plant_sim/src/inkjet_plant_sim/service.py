@@ -19,19 +19,10 @@ from typing import ClassVar
 import zenoh
 from inkjet.assembly import Plant
 from inkjet.config import ConfigError, parse_job
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    PlantPrintBody,
-    ProtocolError,
-    ReplyBody,
-    decode,
-    encode,
-)
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.messages import Kind, PlantPrintBody, ReplyBody
 from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode, encode
 from pydantic import Field
 
 log = logging.getLogger("inkjet.plant")

@@ -31,22 +31,10 @@ from inkjet.mpc.dmpc import Share
 from inkjet.mpc.driver import Halo, Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.runtime.inbox import Inbox, SolveId
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    NAME_PATTERN,
-    AssignBody,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    ReadyBody,
-    StartBody,
-    StepBody,
-    decode,
-    decode_job_sample,
-)
+from inkjet.runtime.keys import Keys, decode_job_sample
+from inkjet.runtime.messages import NAME_PATTERN, AssignBody, Kind, ReadyBody, StartBody, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode
 from pydantic import Field
 
 log = logging.getLogger("inkjet.worker")

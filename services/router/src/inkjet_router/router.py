@@ -8,7 +8,7 @@ from pathlib import Path
 
 import zenoh
 from inkjet.runtime.access import access_control
-from inkjet.runtime.protocol import DEFAULT_USER, Keys
+from inkjet.runtime.keys import DEFAULT_USER, Keys
 from inkjet.runtime.session import (
     CERTS_FIELD,
     DEFAULT_ENDPOINT,
