@@ -115,9 +115,13 @@ class ProgressBody(Body):
     status: JobStatus = Field(description="the job's status now")
     layers_done: int = Field(ge=0, description="layers printed so far, all controllers")
     layers: int = Field(ge=0, description="layers in all, every controller's counted")
-    iterations: int = Field(0, ge=0, description="DMPC iterations of the last layer")
-    seconds: float = Field(0.0, description="solve time of the last layer")
-    message: str = Field("", description="why the job failed, or what happened")
+    iterations: int = Field(
+        0, ge=0, description="iterations of the layer just printed; 0 on a change of status"
+    )
+    seconds: float = Field(0.0, description="planning time of the layer just printed")
+    message: str = Field(
+        "", description="what happened (`dmpc layer 2/3: …`), or why the job failed or stopped"
+    )
 
 
 class PlantPrintBody(Body):

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 from inkjet.runtime.keys import Keys
-from inkjet.runtime.messages import Kind, PlantPrintBody, ReplyBody
+from inkjet.runtime.messages import ArrayName, Kind, PlantPrintBody, ReplyBody
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode, encode
 
 log = logging.getLogger("inkjet.coordinator.plant")
@@ -54,7 +54,7 @@ class PlantClient:
                 layer=layer,
                 sender="coordinator",
                 body=PlantPrintBody(config=config, controller=controller),
-                arrays={"pattern": pattern, "heights": heights},
+                arrays={ArrayName.PATTERN: pattern, ArrayName.HEIGHTS: heights},
             )
         )
         while not aborted():
@@ -81,7 +81,7 @@ class PlantClient:
                     continue
                 if not body.ok:
                     raise PlantError(body.reason)
-                return answer.arrays["heights"], answer.arrays["scan"]
+                return answer.arrays[ArrayName.HEIGHTS], answer.arrays[ArrayName.SCAN]
             if not aborted():
                 log.warning(
                     "no plant-sim answered on %s for job %s layer %d; retrying in 1 s",

@@ -20,7 +20,7 @@ import zenoh
 from inkjet.assembly import Plant
 from inkjet.config import ConfigError, parse_job
 from inkjet.runtime.keys import Keys
-from inkjet.runtime.messages import Kind, PlantPrintBody, ReplyBody
+from inkjet.runtime.messages import ArrayName, Kind, PlantPrintBody, ReplyBody
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode, encode
 from pydantic import Field
@@ -81,7 +81,7 @@ class PlantSim:
             assert isinstance(body, PlantPrintBody)
             plant = self._plant(request.job, body.config)
             n = plant.heights.size
-            pattern, heights = request.arrays["pattern"], request.arrays["heights"]
+            pattern, heights = request.arrays[ArrayName.PATTERN], request.arrays[ArrayName.HEIGHTS]
             if pattern.shape != (n,) or heights.shape != (n,):
                 raise ProtocolError(
                     f"pattern and heights must have shape ({n},), got "
@@ -101,7 +101,7 @@ class PlantSim:
             layer=request.layer,
             sender=PLANT,
             body=ReplyBody(ok=True),
-            arrays={"heights": plant.heights, "scan": scan},
+            arrays={ArrayName.HEIGHTS: plant.heights, ArrayName.SCAN: scan},
         )
 
     def _plant(self, job: str, config: dict) -> Plant:
