@@ -9,7 +9,6 @@ from __future__ import annotations
 import io
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -19,16 +18,9 @@ from inkjet.runtime import cluster
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
+from waiting import wait_until
 
 pytestmark = pytest.mark.cluster
-
-
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    """Poll until ``condition()``; the limit only turns a hang into a failure."""
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
 
 
 @pytest.fixture(scope="module")

@@ -29,17 +29,11 @@ from inkjet.runtime.keys import Keys
 from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
 from inkjet.runtime.wire import Message, decode, encode
+from waiting import wait_until
 
 pytestmark = pytest.mark.cluster
 NAMESPACE = "sectest"
 KEYS = Keys(NAMESPACE)
-
-
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
 
 
 USERS = ("alice", "bob", "admin")

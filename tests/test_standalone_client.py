@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,18 +17,12 @@ import yaml
 from inkjet.runtime import cluster
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
+from waiting import wait_until
 
 pytestmark = pytest.mark.cluster
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "docs" / "examples"
 NAMESPACE = "standalone"
-
-
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
 
 
 @pytest.fixture(scope="module")
