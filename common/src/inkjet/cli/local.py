@@ -1,31 +1,18 @@
-"""The ``inkjet`` command line: print a part, reproduce the paper's tables, manage jobs."""
+"""Commands that run in this process, no cluster: print, validate, example-job, reproduce."""
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, get_args
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from inkjet.config import ConfigError, ControllerKind, JobConfig, dump_job, load_job, parse_job
-from inkjet.runtime.cli import register
+from inkjet.cli.common import console, progress_bar, reported
+from inkjet.config import ControllerKind, JobConfig, dump_job, load_job, parse_job
 
-app = typer.Typer(
-    help="Closed-loop ink-jet 3D printing by distributed model predictive control.",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-)
-console = Console(stderr=True)
+app = typer.Typer()
 
-USER_ERRORS = (ConfigError, ValueError, OSError)
-
-
-def fail(message: str, code: int = 2) -> typer.Exit:
-    console.print(f"[red]error:[/red] {message}", highlight=False)
-    return typer.Exit(code)
+BUILTIN_CONTROLLERS = get_args(ControllerKind)
 
 
 def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobConfig:
@@ -43,15 +30,24 @@ def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobC
     return parse_job(data)
 
 
-def layer_progress() -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[status]}"),
-        TimeElapsedColumn(),
-        console=console,
-    )
+def check_controller(choice: str | None) -> str | None:
+    """``--controller`` is a built-in kind or ``module:Class``; anything else is refused here."""
+    if choice is None or choice in BUILTIN_CONTROLLERS:
+        return choice
+    module, _, name = choice.partition(":")
+    if not (module and name.isidentifier() and all(p.isidentifier() for p in module.split("."))):
+        raise typer.BadParameter(
+            f"{choice!r} is neither {', '.join(BUILTIN_CONTROLLERS)} nor module:Class "
+            "(e.g. mymodule:MyController)"
+        )
+    return choice
+
+
+def controller_overrides(choice: str | None) -> dict[str, str | None]:
+    """The job overrides ``--controller`` stands for: a kind, or a class of the user's own."""
+    if choice is not None and ":" in choice:
+        return {"controller.kind": "custom", "controller.class": choice}
+    return {"controller.kind": choice}
 
 
 @app.command("print")
@@ -70,7 +66,13 @@ def print_command(
         ),
     ] = Path("results/print"),
     controller: Annotated[
-        ControllerKind | None, typer.Option(help="Override controller.kind: ol, cmpc or dmpc.")
+        str | None,
+        typer.Option(
+            metavar="<kind|class>",
+            callback=check_controller,
+            help="Override controller.kind: ol, cmpc, dmpc, or module:Class — a controller "
+            "class of your own, run in this process.",
+        ),
     ] = None,
     shape: Annotated[
         str | None,
@@ -97,11 +99,11 @@ def print_command(
     from inkjet.closed_loop import run_job
     from inkjet.results import write_results
 
-    try:
+    with reported():
         job = job_with_overrides(
             job_file,
             {
-                "controller.kind": controller,
+                **controller_overrides(controller),
                 "part.shape": shape,
                 "grid.nx": nx,
                 "grid.ny": ny,
@@ -111,13 +113,11 @@ def print_command(
                 "compare_open_loop": compare_open_loop,
             },
         )
-    except USER_ERRORS as err:
-        raise fail(str(err)) from None
     console.print(
         f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
         f"layers, {job.controller.kind.upper()} N={job.controller.horizon}"
     )
-    with layer_progress() as progress:
+    with progress_bar() as progress:
         tasks: dict[str, Any] = {}
 
         def on_layer(kind: str, record: Any) -> None:
@@ -127,10 +127,8 @@ def print_command(
             progress.update(tasks[kind], advance=1, status=status)
 
         progress.console.print("building the lifted model …")
-        try:
+        with reported():
             runs = run_job(job, on_layer)
-        except USER_ERRORS as err:
-            raise fail(str(err)) from None
     metrics = write_results(out, job, runs, job_grid(job))
     for kind, values in metrics.items():
         line = f"{kind.upper():5s} ‖e‖₂ = {values['tracking_error_l2_mm']:.4f} mm"
@@ -149,11 +147,9 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
     """
     from inkjet.assembly import build_library
 
-    try:
+    with reported(prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
         build_library(job)
-    except USER_ERRORS as err:
-        raise fail(f"{job_file} is not a valid job:\n{err}") from None
     console.print(
         f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "
         f"{job.part.layers} layers, {job.controller.kind})"
@@ -209,11 +205,9 @@ def reproduce(
         seed=seed,
         jobs=jobs,
     )
-    try:
+    with reported(ValueError):
         plan.check()
-    except ValueError as err:
-        raise fail(str(err)) from None
-    with layer_progress() as progress:
+    with progress_bar() as progress:
         task = progress.add_task("cells", total=plan.cell_count(), status="")
 
         def on_cell(label: str) -> None:
@@ -222,12 +216,3 @@ def reproduce(
         tables = plan.run(out, on_cell)
     typer.echo(tables)
     console.print(f"tables in {out}/tables.md, plot in {out}/timing.png")
-
-
-def main() -> None:
-    """Console entry point: warnings and errors of the libraries as plain log lines."""
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    app()
-
-
-register(app)

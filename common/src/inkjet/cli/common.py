@@ -1,0 +1,61 @@
+"""What every ``inkjet`` command shares: the console, the error path and the progress bar.
+
+Messages go to stderr so that what a command prints on stdout (a job id, a table, YAML)
+can be piped; a user's mistake ends in one red line and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from inkjet.config import ConfigError
+
+console = Console(stderr=True)
+
+LOCAL_CLUSTER = Path(".inkjet")
+"""Where `inkjet cluster up` records the local cluster, its certificates and its logs."""
+
+USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, ValueError, OSError)
+"""What a bad job file, option or path raises: reported, not a traceback."""
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Report ``message`` and return the exit to raise (``raise fail(...) from None``)."""
+    console.print(f"[red]error:[/red] {message}", highlight=False)
+    return typer.Exit(code)
+
+
+@contextmanager
+def reported(*errors: type[Exception], prefix: str = "") -> Iterator[None]:
+    """Turn ``errors`` (default: the user's mistakes) raised inside into :func:`fail`."""
+    caught = errors or USER_ERRORS
+    try:
+        yield
+    except typer.Exit:  # click's Exit is a RuntimeError: let it through
+        raise
+    except caught as err:
+        raise fail(f"{prefix}{err}") from None
+
+
+def progress_bar() -> Progress:
+    """A bar per task: description, bar, done/total, a status line and the time so far."""
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+
+
+def print_table(table: Table) -> None:
+    """A table on stdout, where a script reads it, unlike the messages on stderr."""
+    Console().print(table)

@@ -1,0 +1,147 @@
+"""How a command reaches a cluster: the connection options, declared once for every command.
+
+A command decorated with :func:`connects` takes one ``connection: Connection`` parameter;
+the decorator gives it ``--endpoint``, ``--namespace``, ``--certs``, ``--user`` and
+``--timeout``. Without them it uses the cluster recorded in ``.inkjet/cluster.json`` by
+``inkjet cluster up``, else tcp/127.0.0.1:7447.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+import zenoh
+
+from inkjet.cli.common import LOCAL_CLUSTER, fail, reported
+from inkjet.runtime.client import Client, NoCoordinator, Refused
+from inkjet.runtime.cluster import read_state
+from inkjet.runtime.protocol import DEFAULT_USER
+from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings, close, open_session
+
+OPTIONS: dict[str, Any] = {
+    "endpoint": Annotated[
+        str | None,
+        typer.Option(
+            envvar="INKJET_CONNECT",
+            help="Zenoh router endpoint(s) of the cluster, comma-separated "
+            "(default: the cluster in .inkjet/cluster.json, else tcp/127.0.0.1:7447).",
+        ),
+    ],
+    "namespace": Annotated[
+        str | None,
+        typer.Option(
+            envvar="INKJET_NAMESPACE",
+            help="Key-expression namespace of the cluster (default: the "
+            "one in .inkjet/cluster.json, else 'inkjet').",
+        ),
+    ],
+    "certs": Annotated[
+        Path | None,
+        typer.Option(
+            envvar="INKJET_CERTS",
+            help="Directory with the cluster's ca.pem and a client certificate (client.pem, "
+            "client.key) for a tls/ endpoint (default: the cluster in .inkjet/cluster.json).",
+        ),
+    ],
+    "user": Annotated[
+        str | None,
+        typer.Option(
+            envvar="INKJET_USER",
+            help="Your user: the client certificate USER.pem in --certs, and the owner of the "
+            "jobs you submit; others' jobs are out of reach unless you are 'admin' "
+            "(default: client).",
+        ),
+    ],
+    "timeout": Annotated[
+        float, typer.Option(help="Seconds to wait for the coordinator to answer.")
+    ],
+}
+"""Each connection option's type and help, by the name of its :class:`Connection` field."""
+
+
+@dataclass(frozen=True)
+class Connection:
+    """The cluster a command talks to and who is asking, as given on the command line."""
+
+    endpoint: str | None
+    namespace: str | None
+    certs: Path | None
+    user: str | None
+    timeout: float
+
+    def settings(self) -> SessionSettings:
+        """Explicit option or env first, then the local cluster's record, then the defaults."""
+        recorded = read_state(LOCAL_CLUSTER)
+        certs = self.certs
+        if recorded is not None and not self.endpoint:
+            certs = certs or (Path(recorded.certs) if recorded.certs else None)
+        with reported(ValueError):
+            return SessionSettings(
+                connect=self.endpoint or (recorded.endpoint if recorded else DEFAULT_ENDPOINT),
+                namespace=self.namespace or (recorded.namespace if recorded else "inkjet"),
+                certs=certs,
+                user=self.user or DEFAULT_USER,
+                open_attempts=3,
+                retry_seconds=1.0,
+            )
+
+    @contextmanager
+    def api(self) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
+        """A session and API client; a clear error if no router or coordinator is there."""
+        settings = self.settings()
+        with reported(ConnectionError):
+            session = open_session(settings, "inkjet cli")
+        try:
+            client = Client(session, settings.keys, self.timeout, settings.limits, settings.user)
+            if not client.coordinator_alive():
+                raise fail(
+                    f"no coordinator is running on {', '.join(settings.connect)} (namespace "
+                    f"{settings.namespace!r}); start a cluster with `inkjet cluster up`"
+                )
+            yield session, client, settings
+        finally:
+            close(session, "inkjet cli")
+
+
+def call(client: Client, action: str, **kwargs: Any) -> tuple[dict, dict]:
+    """One API call; the coordinator's refusal or absence is the user's error message."""
+    with reported(Refused, NoCoordinator):
+        return client.call(action, **kwargs)
+
+
+def connects(timeout: float = 30.0) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """Give a command the connection options (``--timeout`` defaulting to ``timeout``).
+
+    The command declares ``connection: Connection`` instead of the five options; its own
+    parameters come first in ``--help``, then the connection options.
+    """
+    options = [
+        inspect.Parameter(
+            name,
+            inspect.Parameter.KEYWORD_ONLY,
+            annotation=kind,
+            default=timeout if name == "timeout" else None,
+        )
+        for name, kind in OPTIONS.items()
+    ]
+
+    def decorate(command: Callable[..., None]) -> Callable[..., None]:
+        signature = inspect.signature(command, eval_str=True)
+        own = [p for p in signature.parameters.values() if p.name != "connection"]
+
+        def run(**values: Any) -> None:
+            given = {field.name: values.pop(field.name) for field in fields(Connection)}
+            command(connection=Connection(**given), **values)
+
+        for attribute in ("__name__", "__doc__", "__module__"):  # typer's command name, help
+            setattr(run, attribute, getattr(command, attribute))
+        run.__signature__ = signature.replace(parameters=[*own, *options])  # type: ignore[attr-defined]
+        return run
+
+    return decorate

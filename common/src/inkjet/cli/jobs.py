@@ -1,0 +1,184 @@
+"""Commands on a cluster's jobs: submit, jobs, status, result, workers, cancel."""
+
+from __future__ import annotations
+
+import queue
+from pathlib import Path, PurePosixPath
+from typing import Annotated
+
+import typer
+import zenoh
+from rich.table import Table
+
+from inkjet.cli.common import console, fail, print_table, progress_bar, reported
+from inkjet.cli.connection import Connection, call, connects
+from inkjet.config import ConfigError, load_job
+from inkjet.runtime.client import Client
+from inkjet.runtime.protocol import (
+    DEFAULT_LIMITS,
+    EXIT_CODES,
+    TERMINAL,
+    Kind,
+    ProgressBody,
+    ProtocolError,
+    decode,
+)
+
+app = typer.Typer()
+
+JobId = Annotated[
+    str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
+]
+
+
+@app.command()
+@connects()
+def submit(
+    job_file: Annotated[Path, typer.Argument(help="Job YAML file (see `inkjet example-job`).")],
+    connection: Connection,
+    wait: Annotated[
+        bool,
+        typer.Option(
+            help="Follow the job to its end with a progress bar; "
+            "the exit code is then the job's (0 done, 1 failed, "
+            "3 cancelled)."
+        ),
+    ] = True,
+) -> None:
+    """Validate JOB_FILE here, queue it on the cluster and follow its progress."""
+    with reported(ConfigError, prefix=f"{job_file} is not a valid job:\n"):
+        job = load_job(job_file)
+    with connection.api() as (session, client, settings):
+        updates: queue.Queue[ProgressBody] = queue.Queue()
+        job_id: list[str] = []
+
+        def on_progress(sample: zenoh.Sample) -> None:
+            try:
+                message = decode(sample.payload.to_bytes(), DEFAULT_LIMITS)
+            except ProtocolError:
+                return
+            if (
+                message.kind is Kind.PROGRESS
+                and job_id
+                and message.job == job_id[0]
+                and isinstance(message.body, ProgressBody)
+            ):
+                updates.put(message.body)
+
+        subscriber = session.declare_subscriber(settings.keys.progress(), on_progress)
+        data, _ = call(client, "submit", config=job.model_dump(mode="json"))
+        job_id.append(data["job_id"])
+        typer.echo(data["job_id"])
+        console.print(f"queued {data['job_id']}")
+        if not wait:
+            return
+        try:
+            final = _follow(client, data["job_id"], int(data["layers"]), updates)
+        except KeyboardInterrupt:
+            console.print(f"stopped following; the job goes on (inkjet status {job_id[0]})")
+            raise typer.Exit(130) from None
+        finally:
+            subscriber.undeclare()
+    console.print(
+        f"job {job_id[0]} {final['status']}"
+        + (f": {final['reason']}" if final.get("reason") else "")
+    )
+    raise typer.Exit(EXIT_CODES.get(final["status"], 1))
+
+
+def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[ProgressBody]) -> dict:
+    """Progress bar from PROGRESS messages, and a status poll now and then as a backstop."""
+    with progress_bar() as progress:
+        task = progress.add_task(job_id, total=layers, status="queued")
+        while True:
+            try:
+                body = updates.get(timeout=2.0)
+                progress.update(task, completed=body.layers_done, status=body.message)
+                if body.status not in TERMINAL:
+                    continue
+            except queue.Empty:
+                pass
+            data, _ = call(client, "status", job_id=job_id)
+            state = data["job"]
+            progress.update(task, completed=sum(data["layers_done"].values()))
+            if state["status"] in TERMINAL:
+                return state
+
+
+@app.command()
+@connects()
+def jobs(connection: Connection) -> None:
+    """List the cluster's jobs, oldest first."""
+    with connection.api() as (_, client, _settings):
+        data, _ = call(client, "jobs")
+    table = Table("job", "name", "status", "layers", "submitted")
+    for state in data["jobs"]:
+        table.add_row(
+            state["id"],
+            state["name"],
+            state["status"],
+            f"{state['layers']} × {len(state['controllers'])}",
+            state["submitted"],
+        )
+    print_table(table)
+
+
+@app.command()
+@connects()
+def status(job_id: JobId, connection: Connection) -> None:
+    """Show a job's status and how many layers of each controller are printed."""
+    with connection.api() as (_, client, _settings):
+        data, _ = call(client, "status", job_id=job_id)
+    state = data["job"]
+    done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
+    typer.echo(
+        f"{state['id']}: {state['status']} ({done})"
+        + (f" — {state['reason']}" if state["reason"] else "")
+    )
+
+
+@app.command()
+@connects(timeout=120.0)
+def result(
+    job_id: JobId,
+    out: Annotated[
+        Path, typer.Option(help="Directory to write the job's files to (created if missing).")
+    ],
+    connection: Connection,
+) -> None:
+    """Download a job's files: job.yaml, per-layer scans and patterns, metrics.json …"""
+    with connection.api() as (_, client, _settings):
+        data, files = call(client, "result", job_id=job_id)
+    for name, content in files.items():
+        relative = PurePosixPath(name)
+        if relative.is_absolute() or ".." in relative.parts:
+            raise fail(f"refusing to write {name!r} outside {out}")
+        target = out / relative
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(content.tobytes())
+    console.print(f"{len(files)} files of {job_id} ({data['status']}) in {out}/")
+    if data["status"] != "done":
+        console.print(
+            f"[yellow]note:[/yellow] the job is {data['status']}; the files are what it has so far"
+        )
+
+
+@app.command()
+@connects()
+def workers(connection: Connection) -> None:
+    """List live region workers and the regions each holds."""
+    with connection.api() as (_, client, _settings):
+        data, _ = call(client, "workers")
+    table = Table("worker", f"regions of {data['job'] or 'no running job'}")
+    for worker, regions in data["workers"].items():
+        table.add_row(worker, " ".join(map(str, regions)) or "-")
+    print_table(table)
+
+
+@app.command()
+@connects()
+def cancel(job_id: JobId, connection: Connection) -> None:
+    """Cancel a queued or running job."""
+    with connection.api() as (_, client, _settings):
+        data, _ = call(client, "cancel", job_id=job_id)
+    console.print(f"{job_id}: {data['status']}")
