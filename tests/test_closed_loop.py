@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from inkjet.assembly import job_grid
 from inkjet.cli import app
+from inkjet.cli.local import controller_overrides
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig, parse_job
 from inkjet.results import read_layer, write_results
@@ -128,3 +129,14 @@ def test_cli_bad_input_is_a_message_not_a_traceback(args: list[str], message: st
     assert result.exit_code == 2
     assert message in " ".join(result.output.split())
     assert "Traceback" not in result.output
+
+
+def test_a_controller_of_ones_own_is_a_custom_kind_with_its_class() -> None:
+    assert controller_overrides("mymodule:MyController") == {
+        "controller.kind": "custom",
+        "controller.class": "mymodule:MyController",
+    }
+    assert controller_overrides("cmpc") == {"controller.kind": "cmpc"}
+    assert controller_overrides(None) == {"controller.kind": None}
+    result = CliRunner().invoke(app, ["print", "--controller", "neither"])
+    assert result.exit_code == 2 and "module:Class" in result.output

@@ -63,6 +63,21 @@ def test_every_runtime_command_documents_every_option() -> None:
             assert {"endpoint", "namespace"} <= names, command.name
 
 
+def test_every_cluster_command_takes_the_same_connection_options() -> None:
+    """The connection options are declared once: same help, env and default everywhere."""
+    root = get_command(app)
+    assert isinstance(root, TyperGroup)
+    seen: dict[str, tuple] = {}
+    for name in ("submit", "jobs", "status", "result", "workers", "cancel"):
+        options = {p.name: p for p in root.commands[name].params if isinstance(p, TyperOption)}
+        for option in ("endpoint", "namespace", "certs", "user", "timeout"):
+            param = options[option]
+            described = (param.opts, param.help, param.envvar)
+            assert seen.setdefault(option, described) == described, f"{name} --{option}"
+    defaults = {n: {p.name: p.default for p in root.commands[n].params} for n in ("jobs", "result")}
+    assert defaults["jobs"]["timeout"] == 30.0 and defaults["result"]["timeout"] == 120.0
+
+
 def test_submit_follows_the_job_and_the_other_commands_see_it(workdir: Path) -> None:
     result = invoke("submit", "job.yaml")
     assert result.exit_code == 0, result.output

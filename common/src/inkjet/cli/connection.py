@@ -108,6 +108,11 @@ class Connection:
         finally:
             close(session, "inkjet cli")
 
+    def request(self, action: str, **kwargs: Any) -> tuple[dict, dict]:
+        """One API call in a session of its own, for the commands that need no more."""
+        with self.api() as (_, client, _settings):
+            return call(client, action, **kwargs)
+
 
 def call(client: Client, action: str, **kwargs: Any) -> tuple[dict, dict]:
     """One API call; the coordinator's refusal or absence is the user's error message."""

@@ -109,8 +109,7 @@ def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[Progr
 @connects()
 def jobs(connection: Connection) -> None:
     """List the cluster's jobs, oldest first."""
-    with connection.api() as (_, client, _settings):
-        data, _ = call(client, "jobs")
+    data, _ = connection.request("jobs")
     table = Table("job", "name", "status", "layers", "submitted")
     for state in data["jobs"]:
         table.add_row(
@@ -127,8 +126,7 @@ def jobs(connection: Connection) -> None:
 @connects()
 def status(job_id: JobId, connection: Connection) -> None:
     """Show a job's status and how many layers of each controller are printed."""
-    with connection.api() as (_, client, _settings):
-        data, _ = call(client, "status", job_id=job_id)
+    data, _ = connection.request("status", job_id=job_id)
     state = data["job"]
     done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
     typer.echo(
@@ -147,8 +145,7 @@ def result(
     connection: Connection,
 ) -> None:
     """Download a job's files: job.yaml, per-layer scans and patterns, metrics.json …"""
-    with connection.api() as (_, client, _settings):
-        data, files = call(client, "result", job_id=job_id)
+    data, files = connection.request("result", job_id=job_id)
     for name, content in files.items():
         relative = PurePosixPath(name)
         if relative.is_absolute() or ".." in relative.parts:
@@ -167,8 +164,7 @@ def result(
 @connects()
 def workers(connection: Connection) -> None:
     """List live region workers and the regions each holds."""
-    with connection.api() as (_, client, _settings):
-        data, _ = call(client, "workers")
+    data, _ = connection.request("workers")
     table = Table("worker", f"regions of {data['job'] or 'no running job'}")
     for worker, regions in data["workers"].items():
         table.add_row(worker, " ".join(map(str, regions)) or "-")
@@ -179,6 +175,5 @@ def workers(connection: Connection) -> None:
 @connects()
 def cancel(job_id: JobId, connection: Connection) -> None:
     """Cancel a queued or running job."""
-    with connection.api() as (_, client, _settings):
-        data, _ = call(client, "cancel", job_id=job_id)
+    data, _ = connection.request("cancel", job_id=job_id)
     console.print(f"{job_id}: {data['status']}")
