@@ -25,19 +25,15 @@ from inkjet.config import JobConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import Identity, create_ca, create_cluster, issue
 from inkjet.runtime.client import Client, NoCoordinator, Refused
-from inkjet.runtime.protocol import Keys, Kind, Message, StepBody, decode, encode
+from inkjet.runtime.keys import Keys
+from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
+from inkjet.runtime.wire import Message, decode, encode
+from waiting import wait_until
 
 pytestmark = pytest.mark.cluster
 NAMESPACE = "sectest"
 KEYS = Keys(NAMESPACE)
-
-
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
 
 
 USERS = ("alice", "bob", "admin")

@@ -2,7 +2,7 @@
 
 :class:`MessageShareLink` (a :class:`~inkjet.mpc.algorithm.ShareLink`) and
 :class:`MessagePriceLink` (a :class:`~inkjet.mpc.algorithm.PriceLink`) turn every call into
-a :class:`~inkjet.runtime.protocol.Message` of the solve, with its arrays in the order the
+a :class:`~inkjet.runtime.wire.Message` of the solve, with its arrays in the order the
 protocol lists them, and read arrived messages back. Where messages go and where arrived
 ones wait is a transport's business, as in an HTTP client with real and in-memory
 transports:
@@ -24,16 +24,17 @@ from pydantic import BaseModel
 
 from inkjet.mpc.algorithm import ExportKind
 from inkjet.runtime.inbox import SolveId
-from inkjet.runtime.protocol import (
-    Empty,
-    Kind,
-    Message,
-    StartBody,
-    StepBody,
-    array_names,
-    decode,
-    encode,
-)
+from inkjet.runtime.messages import SPECS, Empty, Kind, StartBody, StepBody
+from inkjet.runtime.wire import Message, decode, encode
+
+
+def array_names(kind: Kind) -> tuple[str, ...]:
+    """The arrays a solve message of ``kind`` carries, in the protocol's order."""
+    names = SPECS[kind].arrays
+    if names is None:
+        raise ValueError(f"{kind} is not a message of a solve")
+    return names
+
 
 Post = Callable[[Message], None]
 """Sends one message on its way (publishes it, or holds it in memory)."""

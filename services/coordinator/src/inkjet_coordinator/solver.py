@@ -31,19 +31,11 @@ from inkjet.mpc.exchange import lead, share_nodes
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import by_node
 from inkjet.runtime.inbox import Inbox, SolveId
+from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessagePriceLink, Outbox, shape_error
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    AssignBody,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    ReadyBody,
-    decode_job_sample,
-)
+from inkjet.runtime.messages import AssignBody, Kind, ReadyBody
 from inkjet.runtime.session import publish
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError
 
 from inkjet_coordinator.assign import balance, regions_of
 from inkjet_coordinator.membership import WorkerChange
@@ -204,7 +196,7 @@ class DistributedSolver:
         return next(share for share in self.shares if lead(share) == named)
 
     def _publish(self, message: Message) -> None:
-        publish(self.session, self.keys.of(message), message)
+        publish(self.session, self.keys.of(message.kind, **message.ids()), message)
 
     # -- assignment -------------------------------------------------------------------------
 

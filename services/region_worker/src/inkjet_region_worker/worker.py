@@ -30,22 +30,11 @@ from inkjet.mpc.algorithm import Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.mpc.share import Share
 from inkjet.runtime.inbox import Inbox, SolveId
+from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessageShareLink, Outbox, shape_error
-from inkjet.runtime.protocol import (
-    DEFAULT_LIMITS,
-    NAME_PATTERN,
-    AssignBody,
-    Keys,
-    Kind,
-    Limits,
-    Message,
-    ProtocolError,
-    ReadyBody,
-    StartBody,
-    decode,
-    decode_job_sample,
-)
+from inkjet.runtime.messages import NAME_PATTERN, AssignBody, Kind, ReadyBody, StartBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode
 from pydantic import Field
 
 log = logging.getLogger("inkjet.worker")
@@ -304,7 +293,7 @@ class RegionWorker:
             sender=self.id,
             body=ReadyBody(epoch=epoch, factors=factors, error=error),
         )
-        publish(self.session, self.keys.of(message), message)
+        self._publish(message)
 
     def _load(self, job: str, body: AssignBody) -> LoadedJob | None:
         """Read the job: grid, path, part, regions and model droplet (cheap at any size)."""
@@ -427,7 +416,7 @@ class RegionWorker:
         held.inbox.advance(run.iteration)
 
     def _publish(self, message: Message) -> None:
-        publish(self.session, self.keys.of(message), message)
+        publish(self.session, self.keys.of(message.kind, **message.ids()), message)
 
 
 def serve(settings: WorkerSettings, stop: threading.Event) -> None:
