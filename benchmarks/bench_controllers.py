@@ -19,32 +19,34 @@ import numpy as np
 import scipy.sparse as sp
 from bench_kernel import closed_loop
 from inkjet.assembly import ControlModel, build_control_model, build_library
-from inkjet.controllers import Distributed
 from inkjet.mpc.cmpc import CentralizedMPC
-from inkjet.mpc.problem import LayerData
+from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.problem import LayerData, LayerInputs
 
 from common import job_at, machine_line, within_budget
 
 DMPC_TARGET_SECONDS = 3.0
 
 
-def first_layer(size: int, horizon: int) -> tuple[ControlModel, np.ndarray]:
+def first_layer(size: int, horizon: int) -> tuple[ControlModel, LayerInputs]:
+    """The job's model and its first layer, printed on the flat substrate."""
     job = job_at(size, horizon)
     model = build_control_model(job, build_library(job))
-    return model, np.zeros(model.grid.n)
+    return model, model.layer_inputs(np.zeros(model.grid.n), 0)
 
 
 def piqp_solve(size: int, horizon: int) -> tuple[float, float]:
-    model, measured = first_layer(size, horizon)
-    result = CentralizedMPC(model.problem).solve(model.layer_data(measured, 0))
-    return result.seconds, true_cost(model, result.x, model.layer_data(measured, 0))
+    model, inputs = first_layer(size, horizon)
+    result = CentralizedMPC(model.problem).solve(inputs)
+    return result.seconds, true_cost(model, result.x, model.problem.layer_data(inputs))
 
 
 def osqp_solve(size: int, horizon: int) -> tuple[float, float]:
     import osqp
 
-    model, measured = first_layer(size, horizon)
-    p, data = model.problem, model.layer_data(measured, 0)
+    model, inputs = first_layer(size, horizon)
+    p = model.problem
+    data = p.layer_data(inputs)
     start = time.perf_counter()
     constraints = sp.vstack([p.F, sp.identity(p.n_variables)], format="csc")
     solver = osqp.OSQP()
@@ -72,10 +74,9 @@ def true_cost(model: ControlModel, x: np.ndarray, data: LayerData) -> float:
 def dmpc_closed_loop(size: int, horizon: int) -> tuple[list[float], list[int], float]:
     """Per-layer seconds and iterations over the job, and the cost DMPC reaches on layer 0."""
     seconds, iterations = closed_loop(size, horizon, job_at(size, horizon).part.layers)
-    model, measured = first_layer(size, horizon)
-    dmpc = Distributed(model).mpc
-    x = dmpc.solve(measured, model.references(0), model.input_references(0)).x
-    return seconds, iterations, true_cost(model, x, model.layer_data(measured, 0))
+    model, inputs = first_layer(size, horizon)
+    x = DistributedMPC.from_model(model).solve(inputs).x
+    return seconds, iterations, true_cost(model, x, model.problem.layer_data(inputs))
 
 
 def show(result: tuple[float, float] | None, budget: float) -> str:

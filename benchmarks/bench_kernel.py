@@ -16,7 +16,7 @@ import statistics
 import time
 
 from inkjet.assembly import Plant, build_control_model, build_library
-from inkjet.controllers import Distributed
+from inkjet.mpc.dmpc import DistributedMPC
 
 from common import job_at, machine_line
 
@@ -27,12 +27,12 @@ def closed_loop(size: int, horizon: int, layers: int) -> tuple[list[float], list
     job = job_at(size, horizon)
     library = build_library(job)
     model = build_control_model(job, library)
-    dmpc = Distributed(model).mpc
+    dmpc = DistributedMPC.from_model(model)
     plant = Plant.from_job(job, library)
     measured = plant.heights.copy()
     seconds, iterations = [], []
     for layer in range(layers):
-        result = dmpc.solve(measured, model.references(layer), model.input_references(layer))
+        result = dmpc.solve(model.layer_inputs(measured, layer))
         seconds.append(result.seconds)
         iterations.append(result.iterations)
         measured = plant.print_layer(result.u, layer)

@@ -136,18 +136,12 @@ class Bench:
             self.events,
             lambda: False,
         )
-        c = config.controller
-        reference = DistributedMPC(
-            model.qp, model.grid, model.regions, model.operator, model.halo_rows, c.tolerance,
-            c.max_iterations,
-        )  # fmt: skip
+        reference = DistributedMPC.from_model(model)
         results = []
         try:
             for layer, scan in enumerate(scans(model, count)):
                 ours = solver.solve(scan, layer)
-                theirs = reference.solve(
-                    scan, model.references(layer), model.input_references(layer)
-                )
+                theirs = reference.solve(model.layer_inputs(scan, layer))
                 assert ours.iterations == theirs.iterations
                 self.worst = max(self.worst, float(np.abs(ours.u - theirs.u).max()))
                 results.append((ours, theirs))

@@ -24,10 +24,12 @@ from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.model import FlowModel, lift
 from inkjet.mpc import cmpc as cmpc_module
-from inkjet.mpc.cmpc import CentralizedMPC, CMPCResult
+from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.price_step import PartialSums, PriceStep
-from inkjet.mpc.problem import LayerData, MPCProblem, Weights, by_node
+from inkjet.mpc.problem import LayerData, LayerInputs, MPCProblem, Weights, by_node
+from inkjet.mpc.result import MPCResult
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.path import printing_path
 from inkjet.regions import partition
@@ -50,9 +52,9 @@ class Case:
     u_ref: np.ndarray
 
     @property
-    def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What a DMPC solve takes: the scan, r_0 … r_N and ū (the data's source)."""
-        return self.h, self.references, self.u_ref
+    def inputs(self) -> LayerInputs:
+        """What a solve takes: the scan, r_0 … r_N and ū (the data's source)."""
+        return LayerInputs(self.h, self.references, self.u_ref)
 
     def operator(self, band: Band) -> Sweep:
         """The sweeps of the same model, in the QP's units."""
@@ -65,10 +67,8 @@ class Case:
         """DMPC with one share per region (or one share), each seeing the whole grid."""
         parts = partition(self.grid, *regions)
         shares = [[r.index] for r in parts] if split else None
-        qp = self.problem.qp
-        return DistributedMPC(
-            qp, self.grid, parts, self.operator, self.grid.ny, shares=shares, **options
-        )
+        qp, settings = self.problem.qp, DMPCSettings(**options)
+        return DistributedMPC(qp, self.grid, parts, self.operator, self.grid.ny, settings, shares)
 
 
 @cache
@@ -90,16 +90,17 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
     h[(ix >= nx - 2) & (iy >= ny - 2)] += 2.0 * LAYER
     references = LAYER * (layer + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
     u_ref = np.full((horizon, grid.n), V0)
-    return Case(grid, problem, problem.layer_data(h, references, u_ref), h, references, u_ref)
+    data = problem.layer_data(LayerInputs(h, references, u_ref))
+    return Case(grid, problem, data, h, references, u_ref)
 
 
 SOLVERS = ["piqp", "clarabel"]
 
 
 @cache
-def cmpc(horizon: int, solver: str = "piqp") -> CMPCResult:
+def cmpc(horizon: int, solver: str = "piqp") -> MPCResult:
     c = case(horizon)
-    return CentralizedMPC(c.problem, solver).solve(c.data)
+    return CentralizedMPC(c.problem, solver).solve(c.inputs)
 
 
 def condensed(problem: MPCProblem, data: LayerData) -> tuple[np.ndarray, np.ndarray]:
@@ -201,8 +202,9 @@ def test_cmpc_keeps_its_setup_across_layers(horizon: int, solver: str) -> None:
     mpc = CentralizedMPC(p, solver)
     for shift in (0.0, 0.5, -0.3):
         references = LAYER * (4 + shift + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
-        data = p.layer_data(c.h, references, np.full((horizon, grid.n), V0))
-        result, fresh = mpc.solve(data), CentralizedMPC(p, solver).solve(data)
+        inputs = LayerInputs(c.h, references, np.full((horizon, grid.n), V0))
+        data = p.layer_data(inputs)
+        result, fresh = mpc.solve(inputs), CentralizedMPC(p, solver).solve(inputs)
         assert result.objective == pytest.approx(fresh.objective, rel=1e-9)
         np.testing.assert_allclose(result.u, fresh.u, rtol=0, atol=1e-4 * V0)
         inputs = bvls_inputs(p, data)
@@ -218,7 +220,7 @@ def test_cmpc_variable_orders_are_permutations_with_the_same_optimum(
     permutation = getattr(cmpc_module, order)(p)
     assert sorted(permutation.tolist()) == list(range(p.n_variables))
     monkeypatch.setattr(cmpc_module, "multistage_order", getattr(cmpc_module, order))
-    result = CentralizedMPC(p, "piqp").solve(c.data)
+    result = CentralizedMPC(p, "piqp").solve(c.inputs)
     assert result.objective == pytest.approx(cmpc(3).objective, rel=1e-9)
 
 
@@ -253,7 +255,7 @@ def test_cmpc_matches_osqp(solver: str) -> None:
 def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> None:
     c = case(horizon)
     p = c.problem
-    result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(*c.inputs)
+    result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(c.inputs)
     assert result.converged
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
@@ -268,7 +270,7 @@ def test_dmpc_layer_data_is_the_problem_s() -> None:
     c = case(3)
     references = LAYER * (4 + np.arange(4))[:, None] * np.ones((1, c.grid.n))
     u_ref = np.full((3, c.grid.n), V0)
-    mine = c.dmpc((3, 2)).layer_data(c.h, references, u_ref)
+    mine = c.dmpc((3, 2)).layer_data(LayerInputs(c.h, references, u_ref))
     np.testing.assert_allclose(mine.z, c.data.z, rtol=0, atol=1e-12)
     np.testing.assert_allclose(mine.c, c.data.c, rtol=0, atol=1e-12)
     assert mine.constant == pytest.approx(c.data.constant, rel=1e-12)
@@ -287,7 +289,7 @@ def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
     """Splitting into shares only distributes Algorithm 1; the iterates stay the same."""
     c = case(3)
     results = [
-        c.dmpc(regions, split, tolerance=1e-6).solve(*c.inputs)
+        c.dmpc(regions, split, tolerance=1e-6).solve(c.inputs)
         for regions, split in [((1, 1), False), ((2, 2), True), ((3, 2), True), ((NX, NY), True)]
     ]
     for result in results[1:]:
@@ -303,7 +305,7 @@ def test_the_split_into_shares_does_not_change_a_bit() -> None:
         DistributedMPC(c.problem.qp, c.grid, parts, c.operator, c.grid.ny, shares=shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]], [[0], [1, 2, 3, 4], [5]])
     ]
-    results = [run.solve(*c.inputs) for run in runs]
+    results = [run.solve(c.inputs) for run in runs]
     for result in results[1:]:
         np.testing.assert_array_equal(result.x, results[0].x)
         np.testing.assert_array_equal(result.prices, results[0].prices)
@@ -320,16 +322,17 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
     h = LAYER * (2 + 0.3 * np.random.default_rng(2).standard_normal(grid.n))
     references = LAYER * (2 + np.arange(4))[:, None] * np.ones((1, grid.n))
     u_ref = np.full((3, grid.n), V0)
-    c = Case(grid, problem, problem.layer_data(h, references, u_ref), h, references, u_ref)
+    data = problem.layer_data(LayerInputs(h, references, u_ref))
+    c = Case(grid, problem, data, h, references, u_ref)
     halo = halo_rows(lambda g, band: replace(c, grid=g).operator(band), grid)
     assert halo < 50
     parts = partition(grid, 2, 3)
     runs = [
-        DistributedMPC(problem.qp, grid, parts, c.operator, halo, tolerance=1e-6, shares=shares)
+        DistributedMPC(problem.qp, grid, parts, c.operator, halo, DMPCSettings(1e-6), shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]])
     ]
     assert [s.band.rows for s in runs[1].shares] == [50 + halo, 50 + 2 * halo, 50 + halo]
-    one, split = (run.solve(*c.inputs) for run in runs)
+    one, split = (run.solve(c.inputs) for run in runs)
     assert split.iterations == one.iterations
     np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
 
@@ -339,7 +342,7 @@ def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
     c = case(horizon)
     p = c.problem
     rng = np.random.default_rng(3)
-    closed_run, qp_run = c.dmpc((3, 2)), c.dmpc((3, 2), solver="piqp")
+    closed_run, qp_run = c.dmpc((3, 2)), c.dmpc((3, 2), local_solver="piqp")
     for closed, qp in zip(closed_run.shares, qp_run.shares, strict=True):
         z, c_u = by_node(c.data.z, horizon), by_node(c.data.c[horizon * p.n :], horizon)
         for share in (closed, qp):
@@ -364,12 +367,12 @@ def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
 def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
     c = case(3, v_min=0.2 * V0)
     p = c.problem
-    dmpc = c.dmpc((2, 2), max_iterations=2, solver=solver)
+    dmpc = c.dmpc((2, 2), max_iterations=2, local_solver=solver)
     rng = np.random.default_rng(5)
     for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.shape)):
         if prices is not None:
             dmpc.prices = prices  # a bad warm start drives the local minima into the bounds
-        result = dmpc.solve(*c.inputs)
+        result = dmpc.solve(c.inputs)
         assert result.iterations == 2 and not result.converged
         assert np.all((result.u >= p.v_min) & (result.u <= p.v_max))
     assert np.isclose(result.u, p.v_min).any() and np.isclose(result.u, p.v_max).any()
@@ -377,10 +380,10 @@ def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
 
 def test_a_passed_deadline_stops_the_solve_with_a_pattern_in_the_box() -> None:
     c = case(3, v_min=0.2 * V0)
-    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(*c.inputs)
+    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(c.inputs)
     assert result.iterations == 1 and not result.converged
     assert np.all((result.u >= c.problem.v_min) & (result.u <= c.problem.v_max))
-    unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(*c.inputs)
+    unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.inputs)
     assert unhurried.iterations == 40
 
 
@@ -438,8 +441,8 @@ def test_safe_step_is_below_one_over_the_dual_lipschitz_constant(
 def test_warm_start_needs_fewer_iterations_on_an_identical_layer() -> None:
     c = case(3)
     dmpc = c.dmpc((2, 2), tolerance=1e-5, max_iterations=3000)
-    cold = dmpc.solve(*c.inputs)
-    warm = dmpc.solve(*c.inputs)
+    cold = dmpc.solve(c.inputs)
+    warm = dmpc.solve(c.inputs)
     assert cold.converged and warm.converged
     assert warm.iterations < cold.iterations / 2
     cold_cost = c.problem.cost_of_inputs(c.problem.inputs(cold.x), c.data)

@@ -113,18 +113,14 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
         lambda: False,
         stall_seconds=60,
     )
-    c = config.controller
-    reference = DistributedMPC(
-        model.qp, model.grid, model.regions, model.operator, model.halo_rows, c.tolerance,
-        c.max_iterations,
-    )  # fmt: skip
+    reference = DistributedMPC.from_model(model)
     rng = np.random.default_rng(7)
     results = []
     try:
         for layer in range(layers):
             measured = model.reference(layer) + rng.normal(0.0, 0.003, model.grid.n)
-            inputs = (measured, model.references(layer), model.input_references(layer))
-            results.append((solver.solve(measured, layer), reference.solve(*inputs)))
+            inputs = model.layer_inputs(measured, layer)
+            results.append((solver.solve(measured, layer), reference.solve(inputs)))
     finally:
         solver.close()
     return results

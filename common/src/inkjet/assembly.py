@@ -17,7 +17,7 @@ from inkjet.droplet import PICOLITRE_MM3, Footprints, place
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift
-from inkjet.mpc.problem import LayerData, LayerQP, MPCProblem, Weights
+from inkjet.mpc.problem import LayerInputs, LayerQP, MPCProblem, Weights
 from inkjet.parts import Part, load_part
 from inkjet.path import printing_path
 from inkjet.printer import Printer
@@ -127,11 +127,9 @@ class ControlModel:
             self.lifted, qp.horizon, qp.weights, qp.v_min, qp.v_max, qp.v_nominal, qp.layer_height
         )
 
-    def layer_data(self, measured: np.ndarray, layer: int) -> LayerData:
-        """The QP data for printing layer ``layer`` (0-based) on the measured heights."""
-        return self.problem.layer_data(
-            measured, self.references(layer), self.input_references(layer)
-        )
+    def layer_inputs(self, measured: np.ndarray, layer: int) -> LayerInputs:
+        """What a controller reads to print layer ``layer`` (0-based) on the measured heights."""
+        return LayerInputs(measured, self.references(layer), self.input_references(layer))
 
 
 def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -> ControlModel:

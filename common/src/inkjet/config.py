@@ -7,11 +7,21 @@ problem into one :class:`ConfigError` whose lines name the field and what is all
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from inkjet.droplet import PICOLITRE_MM3
 from inkjet.levels import as_array
@@ -20,12 +30,22 @@ from inkjet.path import PATHS
 from inkjet.printer import PrinterConfig
 from inkjet.scanner import ScannerConfig
 
-ControllerKind = Literal["ol", "cmpc", "dmpc"]
+ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
+CLASS_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
+"""``module:Class``, the module by its dotted import name."""
 BUILTIN_SHAPES = ("t-shape", "square")
 
 
 class ConfigError(ValueError):
     """A job configuration that cannot be used; the message lists every problem, one per line."""
+
+
+def field_error(field: str, message: str) -> ValidationError:
+    """An error located at ``field``, from a validator of the section holding it."""
+    detail = InitErrorDetails(
+        type=PydanticCustomError("value_error", message), loc=(field,), input=None
+    )
+    return ValidationError.from_exception_data("field", [detail])
 
 
 class _Section(BaseModel):
@@ -75,7 +95,15 @@ class PartConfig(_Section):
 class ControllerConfig(_Section):
     """Which controller picks the droplet volumes, and its MPC settings (paper §IV)."""
 
+    model_config = ConfigDict(extra="forbid", serialize_by_alias=True)
+
     kind: ControllerKind = "dmpc"
+    controller_class: str | None = Field(
+        None,
+        alias="class",
+        description="with kind custom: the controller, as 'module:Class' of an importable "
+        "module (docs/controllers.md)",
+    )
     horizon: int = Field(5, ge=1, le=50, description="prediction horizon N (layers)")
     q: float = Field(1.0, gt=0, description="tracking weight Q")
     p: float = Field(1.0, gt=0, description="terminal weight P")
@@ -101,8 +129,20 @@ class ControllerConfig(_Section):
         "faster one here, docs/reproduction.md)",
     )
 
+    @field_validator("controller_class")
+    @classmethod
+    def _class_only_for_custom(cls, spec: str | None, info: ValidationInfo) -> str | None:
+        kind = info.data.get("kind", "custom")  # absent when kind itself is invalid
+        if spec is not None and kind != "custom":
+            raise ValueError(f"only for kind 'custom', not {kind!r}; leave it out or unset")
+        if spec is not None and not CLASS_SPEC.fullmatch(spec):
+            raise ValueError(f"{spec!r} is not 'module:Class' (e.g. 'mymodule:MyController')")
+        return spec
+
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:
+        if self.kind == "custom" and self.controller_class is None:
+            raise field_error("class", "kind 'custom' needs the controller, as 'module:Class'")
         if self.v_min_pl > self.v_max_pl:
             raise ValueError(
                 f"v_min_pl ({self.v_min_pl}) must not exceed v_max_pl ({self.v_max_pl})"

@@ -1,22 +1,30 @@
-"""The three ways of choosing a layer's droplet pattern, behind one interface (paper §IV).
+"""The ways of choosing a layer's droplet pattern, behind one interface (paper §IV).
 
 * ``ol`` — open loop: the pre-planned pattern, blind to the scans.
 * ``cmpc`` — centralized MPC: the whole QP by Clarabel or piqp.
 * ``dmpc`` — distributed MPC: Algorithm 1 over the regions, prices warm-started.
+* ``custom`` — a class of the user's, named by ``controller.class`` (docs/controllers.md).
+
+A controller is built once per print from the job's :class:`ControlModel` and asked for
+each layer's pattern with :meth:`Controller.plan`; the closed loop, the plant, the records
+and the figures are the same whichever it is.
 """
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from inkjet.assembly import ControlModel
-from inkjet.config import ControllerKind
-from inkjet.mpc.algorithm import DMPCResult
+from inkjet.config import ConfigError, ControllerConfig, ControllerKind
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.problem import LayerInputs
+from inkjet.mpc.result import MPCResult
 
 
 @dataclass(frozen=True)
@@ -29,12 +37,19 @@ class LayerPlan:
     converged: bool
 
     @classmethod
-    def of(cls, result: DMPCResult) -> LayerPlan:
+    def of(cls, result: MPCResult) -> LayerPlan:
         return cls(result.u, result.seconds, result.iterations, result.converged)
 
 
 class Controller(Protocol):
-    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan: ...
+    """Plans every layer of one print; built as ``Controller(model)``."""
+
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        """The pattern for printing ``layer`` (0-based) on the ``measured`` heights (mm)."""
+        ...
+
+
+ControllerFactory = Callable[[ControlModel], Controller]
 
 
 @dataclass
@@ -45,41 +60,86 @@ class OpenLoop:
         return LayerPlan(self.model.open_loop_pattern(layer), 0.0, 0, True)
 
 
-@dataclass
-class Centralized:
-    model: ControlModel
-
-    def __post_init__(self) -> None:
-        self.mpc = CentralizedMPC(self.model.problem, self.model.job.controller.cmpc_solver)
-
-    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
-        result = self.mpc.solve(self.model.layer_data(measured, layer))
-        return LayerPlan(result.u, result.seconds, result.iterations, True)
+class LayerSolver(Protocol):
+    def solve(self, inputs: LayerInputs) -> MPCResult: ...
 
 
 @dataclass
-class Distributed:
-    model: ControlModel
+class Predictive:
+    """An MPC controller: each layer's QP from the scan, solved by ``mpc``."""
 
-    def __post_init__(self) -> None:
-        m, c = self.model, self.model.job.controller
-        self.mpc = DistributedMPC(
-            m.qp, m.grid, m.regions, m.operator, m.halo_rows, c.tolerance, c.max_iterations,
-            c.local_solver, max_seconds=c.max_seconds,
-        )  # fmt: skip
+    model: ControlModel
+    mpc: LayerSolver
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
-        m = self.model
-        inputs = (measured, m.references(layer), m.input_references(layer))
-        return LayerPlan.of(self.mpc.solve(*inputs))
+        return LayerPlan.of(self.mpc.solve(self.model.layer_inputs(measured, layer)))
 
 
-CONTROLLERS: dict[str, type[OpenLoop] | type[Centralized] | type[Distributed]] = {
-    "ol": OpenLoop,
-    "cmpc": Centralized,
-    "dmpc": Distributed,
-}
+def centralized(model: ControlModel) -> Predictive:
+    return Predictive(model, CentralizedMPC(model.problem, model.job.controller.cmpc_solver))
+
+
+def distributed(model: ControlModel) -> Predictive:
+    return Predictive(model, DistributedMPC.from_model(model))
+
+
+BUILT_IN: dict[str, ControllerFactory] = {"ol": OpenLoop, "cmpc": centralized, "dmpc": distributed}
 
 
 def make_controller(kind: ControllerKind, model: ControlModel) -> Controller:
-    return CONTROLLERS[kind](model)
+    if kind == "custom":
+        return Checked(custom_class(model.job.controller)(model), model)
+    return BUILT_IN[kind](model)
+
+
+def custom_class(config: ControllerConfig) -> ControllerFactory:
+    """The class ``controller.class`` names; every way it cannot be used is a ConfigError."""
+    spec = config.controller_class
+    assert spec is not None, "validated: kind custom has a class"
+    module_name, _, class_name = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        raise ConfigError(
+            f"controller.class: no module {err.name!r} to import for {spec!r}; the module "
+            "must be importable, e.g. its folder on PYTHONPATH"
+        ) from None
+    except Exception as err:  # the user's module failed while it was imported
+        raise ConfigError(
+            f"controller.class: importing module {module_name!r} failed: "
+            f"{type(err).__name__}: {err}"
+        ) from None
+    found = getattr(module, class_name, None)
+    if found is None:
+        raise ConfigError(f"controller.class: module {module_name!r} has no {class_name!r}")
+    if not isinstance(found, type) or not callable(getattr(found, "plan", None)):
+        raise ConfigError(
+            f"controller.class: {spec!r} is not a controller: a class built from the job's "
+            "ControlModel, with plan(measured, layer) returning a LayerPlan"
+        )
+    return found
+
+
+@dataclass
+class Checked:
+    """A user's controller whose patterns are checked: the plant prints whatever it gets."""
+
+    controller: Controller
+    model: ControlModel
+
+    def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
+        plan = self.controller.plan(measured, layer)
+        c, n = self.model.job.controller, self.model.grid.n
+        who = f"controller.class {c.controller_class}"
+        if not isinstance(plan, LayerPlan):
+            raise ValueError(f"{who}: plan() returned a {type(plan).__name__}, not a LayerPlan")
+        shape = np.shape(plan.pattern)
+        if shape != (n,):
+            raise ValueError(f"{who}: layer {layer}'s pattern has shape {shape}, not ({n},)")
+        inside = (plan.pattern >= c.v_min_pl) & (plan.pattern <= c.v_max_pl)  # NaN is not
+        if not np.all(inside):
+            raise ValueError(
+                f"{who}: layer {layer}'s pattern leaves [controller.v_min_pl, "
+                f"controller.v_max_pl] = [{c.v_min_pl:g}, {c.v_max_pl:g}] pL"
+            )
+        return plan

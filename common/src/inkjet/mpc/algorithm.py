@@ -29,7 +29,6 @@ process run the distributed code path.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from enum import Enum
 from typing import Literal, Protocol
 
@@ -38,25 +37,16 @@ import numpy as np
 from inkjet.mpc.exchange import ShareExchange
 from inkjet.mpc.price_step import PriceStep, add_by_region
 from inkjet.mpc.problem import LayerQP
+from inkjet.mpc.result import DMPCResult
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.regions import Region
 
 ExportKind = Literal["price", "primal"]
 """What a region exports to the shares whose bands reach it: λ^s, then [e^s | u^s]."""
 
-
-@dataclass(frozen=True)
-class DMPCResult:
-    """One layer's solve, in one process or on a cluster."""
-
-    u: np.ndarray  # droplet pattern to apply, pL by node, within [v_min, v_max]
-    prices: np.ndarray  # λ by node and horizon step (n, N): the next layer's warm start
-    iterations: int
-    converged: bool
-    seconds: float  # from the starts to the last share's final values
-    residuals: list[float]  # ‖∇g^s‖ per iteration
-    restarts: int = 0  # solves begun again after a worker was lost (cluster only)
-    x: np.ndarray | None = None  # stacked [e_1 … e_N, u_0 … u_{N−1}] (in one process)
+StopReason = Literal["converged", "iteration limit", "deadline"]
+"""Why Algorithm 1 stopped: line 11's test, s_max, or the layer's deadline."""
 
 
 class ShareLink(Protocol):
@@ -211,7 +201,8 @@ class PriceRun:
 
     ``shares`` are the regions of each share (sorted, ordered by first region);
     ``prices`` λ by node (n, N) from the previous layer; ``deadline`` a perf_counter time
-    after which the solve stops with the last local minima.
+    after which the solve stops with the last local minima (see
+    :meth:`DMPCSettings.deadline`, which a layer's restarts share).
     """
 
     def __init__(
@@ -220,24 +211,22 @@ class PriceRun:
         regions: list[Region],
         shares: list[list[int]],
         safe_step: float,
-        tolerance: float,
-        max_iterations: int,
         scan: np.ndarray,
         prices: np.ndarray,
+        settings: DMPCSettings,
         deadline: float | None = None,
     ) -> None:
         self.qp, self.regions, self.shares = qp, regions, shares
         self.scan, self.prices = scan, prices
-        self.max_iterations, self.deadline = max_iterations, deadline
-        self.price_step = PriceStep(safe_step, tolerance)
+        self.max_iterations, self.deadline = settings.max_iterations, deadline
+        self.price_step = PriceStep(safe_step, settings.tolerance)
         self.share_nodes = [np.sort(np.concatenate([regions[j].nodes for j in s])) for s in shares]
         self.iteration = 1
         self.residuals: list[float] = []
-        self.converged = False
+        self.stop: StopReason | None = None
         self.result: DMPCResult | None = None
         self._began = time.perf_counter()
         self._started = False
-        self._stopped = False
 
     @property
     def leads(self) -> list[int]:
@@ -250,7 +239,7 @@ class PriceRun:
                 link.send_start(region.index, self.scan[region.nodes], self.prices[region.nodes])
             self._started = True
             return True
-        if not self._stopped:
+        if self.stop is None:
             return self._step(link)
         if self.result is None:
             return self._finish(link)
@@ -271,13 +260,21 @@ class PriceRun:
         sums = add_by_region(by_region)
         gamma = self.price_step.next_step(sums, first=s == 1)  # eq. 19
         self.residuals.append(float(np.sqrt(sums.grad_sq)))
-        self.converged = s > 1 and bool(self.price_step.converged(gamma, sums))  # line 11
-        late = self.deadline is not None and time.perf_counter() > self.deadline
-        self._stopped = self.converged or s == self.max_iterations or late
-        link.send_step(s, gamma, self._stopped)
-        if not self._stopped:
+        self.stop = self._stop_reason(s > 1 and bool(self.price_step.converged(gamma, sums)))
+        link.send_step(s, gamma, self.stop is not None)
+        if self.stop is None:
             self.iteration = s + 1
         return True
+
+    def _stop_reason(self, converged: bool) -> StopReason | None:
+        """Line 11's test (``converged``), s_max or the deadline; None to go on."""
+        if converged:
+            return "converged"
+        if self.iteration == self.max_iterations:
+            return "iteration limit"
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            return "deadline"
+        return None
 
     def _finish(self, link: PriceLink) -> bool:
         """u = clip(u_0 · v_nominal) and λ, gathered from the shares, which cover the grid."""
@@ -288,12 +285,14 @@ class PriceRun:
         u0, prices = np.empty(n), np.empty((n, qp.horizon))
         for nodes, (share_u0, share_prices) in zip(self.share_nodes, finals, strict=True):  # type: ignore[misc]
             u0[nodes], prices[nodes] = share_u0, share_prices
+        assert self.stop is not None
         self.result = DMPCResult(
             u=np.clip(u0 * qp.v_nominal, qp.v_min, qp.v_max),
-            prices=prices,
+            status=self.stop,
+            converged=self.stop == "converged",
             iterations=self.iteration,
-            converged=self.converged,
             seconds=time.perf_counter() - self._began,
+            prices=prices,
             residuals=self.residuals,
         )
         return True

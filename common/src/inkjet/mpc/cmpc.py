@@ -30,15 +30,15 @@ slow with piqp: ~1 min at 40², N = 3 and ~20 min with ~10 GB at 60², N = 5.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, NamedTuple, Protocol
 
 import clarabel
 import numpy as np
 import piqp
 import scipy.sparse as sp
 
-from inkjet.mpc.problem import LayerData, MPCProblem
+from inkjet.mpc.problem import LayerData, LayerInputs, MPCProblem
+from inkjet.mpc.result import MPCResult
 
 CMPCSolver = Literal["piqp", "clarabel"]
 
@@ -50,15 +50,6 @@ class SolverError(RuntimeError):
 def default_solver(horizon: int) -> CMPCSolver:
     """The backend measured faster here: piqp's banded box QP for N = 1, else Clarabel."""
     return "piqp" if horizon == 1 else "clarabel"
-
-
-@dataclass(frozen=True)
-class CMPCResult:
-    x: np.ndarray
-    u: np.ndarray  # droplet pattern to apply, pL by node
-    objective: float
-    iterations: int
-    seconds: float
 
 
 def stage_order(problem: MPCProblem) -> np.ndarray:
@@ -94,12 +85,21 @@ def multistage_order(problem: MPCProblem) -> np.ndarray:
     return node_order(problem) if node_flops < stage_flops else stage_order(problem)
 
 
+class Solution(NamedTuple):
+    """A backend's answer, in its solver's own terms."""
+
+    x: np.ndarray  # in the problem's variable order
+    iterations: int
+    status: str  # the solver's status, by its name
+    solved: bool  # the status is the solver's "solved"
+
+
 class Backend(Protocol):
     """One way of solving the layer QP; kept between layers, whose matrices are the same."""
 
-    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
-        """(x in the problem's variable order, iterations)."""
-        ...
+    label: str  # the solver's name in messages
+
+    def solve(self, data: LayerData) -> Solution: ...
 
 
 class CentralizedMPC:
@@ -117,16 +117,23 @@ class CentralizedMPC:
         backends = {"piqp": PiqpBackend, "clarabel": ClarabelBackend}
         self.backend: Backend = backends[self.solver_name](problem, tolerance, max_iter)
 
-    def solve(self, data: LayerData) -> CMPCResult:
+    def solve(self, inputs: LayerInputs) -> MPCResult:
+        """One layer: z and c from the explicit 𝒜 (eq. 12), then the whole QP at once."""
         p = self.problem
+        data = p.layer_data(inputs)
         start = time.perf_counter()
-        x, iterations = self.backend.solve(data)
-        return CMPCResult(
-            x=x,
-            u=np.clip(p.first_input(x), p.v_min, p.v_max),
-            objective=p.objective(x, data),
-            iterations=iterations,
+        solution = self.backend.solve(data)
+        if not solution.solved:
+            label = self.backend.label
+            raise SolverError(f"{label} did not solve the centralized QP: {solution.status}")
+        return MPCResult(
+            u=np.clip(p.first_input(solution.x), p.v_min, p.v_max),
+            status=solution.status,
+            converged=solution.solved,
+            iterations=solution.iterations,
             seconds=time.perf_counter() - start,
+            objective=p.objective(solution.x, data),
+            x=solution.x,
         )
 
 
@@ -135,6 +142,8 @@ class ClarabelBackend:
 
     Set up on the first solve; later layers update only c and z.
     """
+
+    label = "Clarabel"
 
     def __init__(self, problem: MPCProblem, tolerance: float, max_iter: int) -> None:
         p = self.problem = problem
@@ -154,7 +163,7 @@ class ClarabelBackend:
         self._settings = settings
         self._solver: clarabel.DefaultSolver | None = None
 
-    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
+    def solve(self, data: LayerData) -> Solution:
         b = np.concatenate([data.z, self._box])
         if self._solver is None:
             self._solver = clarabel.DefaultSolver(
@@ -163,9 +172,8 @@ class ClarabelBackend:
         else:
             self._solver.update(q=data.c, b=b)
         result = self._solver.solve()
-        if result.status != clarabel.SolverStatus.Solved:
-            raise SolverError(f"Clarabel did not solve the centralized QP: {result.status}")
-        return np.asarray(result.x), int(result.iterations)
+        solved = result.status == clarabel.SolverStatus.Solved
+        return Solution(np.asarray(result.x), int(result.iterations), str(result.status), solved)
 
 
 class PiqpBackend:
@@ -174,6 +182,8 @@ class PiqpBackend:
     piqp is set up on the first solve (settings are read then); later layers only update
     the linear cost and the right-hand side, since the matrices stay the same.
     """
+
+    label = "piqp"
 
     def __init__(self, problem: MPCProblem, tolerance: float, max_iter: int) -> None:
         self.problem = problem
@@ -213,7 +223,7 @@ class PiqpBackend:
         solver.setup(sp.csc_matrix(self._hessian), c, dynamics, b, None, None, None, lower, upper)
         return solver
 
-    def solve(self, data: LayerData) -> tuple[np.ndarray, int]:
+    def solve(self, data: LayerData) -> Solution:
         p = self.problem
         c, b = self._qp_vectors(data)
         if self._solver is None:
@@ -221,12 +231,13 @@ class PiqpBackend:
         else:
             self._solver.update(c=c, b=b)
         status = self._solver.solve()
+        iterations = int(self._solver.result.info.iter)
         if status != piqp.PIQP_SOLVED:
-            raise SolverError(f"piqp did not solve the centralized QP: {status}")
+            return Solution(np.empty(0), iterations, status.name, False)
         solution = np.asarray(self._solver.result.x)
         if p.horizon == 1:
             x = p.states_from_inputs(solution[None, :], data)
         else:
             x = np.empty(p.n_variables)
             x[self._order] = solution
-        return x, int(self._solver.result.info.iter)
+        return Solution(x, iterations, status.name, True)

@@ -6,20 +6,25 @@ and :class:`~inkjet.mpc.algorithm.PriceRun` a cluster runs; only the link differ
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import DMPCResult, ExportKind, PriceRun, ShareRun
+from inkjet.mpc.algorithm import ExportKind, PriceRun, ShareRun
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.price_step import PriceStep
-from inkjet.mpc.problem import LayerData, LayerQP, stacked
-from inkjet.mpc.share import LayerOperator, LocalSolver, Share
+from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, stacked
+from inkjet.mpc.result import DMPCResult
+from inkjet.mpc.settings import DMPCSettings
+from inkjet.mpc.share import LayerOperator, Share
 from inkjet.regions import Region
 from inkjet.sweep import Band
+
+if TYPE_CHECKING:
+    from inkjet.assembly import ControlModel
 
 
 class MemoryBus:
@@ -85,53 +90,59 @@ class DistributedMPC:
         regions: list[Region],
         operator_for: Callable[[Band], LayerOperator],
         halo_rows: int,
-        tolerance: float = 1e-4,
-        max_iterations: int = 500,
-        solver: LocalSolver = "closed_form",
+        settings: DMPCSettings | None = None,
         shares: list[list[int]] | None = None,
-        max_seconds: float | None = None,
     ) -> None:
         self.qp, self.regions = qp, regions
+        self.settings = settings or DMPCSettings()
         plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo_rows)
         self.plan = plan
         self.shares = [
-            Share(qp, [regions[j] for j in held], operator_for(band), solver)
+            Share(qp, [regions[j] for j in held], operator_for(band), self.settings.local_solver)
             for held, band in zip(plan.shares, plan.bands, strict=True)
         ]
         self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]
         self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
-        self.tolerance, self.max_iterations, self.max_seconds = (
-            tolerance,
-            max_iterations,
-            max_seconds,
-        )
         self.prices = np.zeros((grid.n, qp.horizon))
 
-    def layer_data(
-        self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
-    ) -> LayerData:
+    @classmethod
+    def from_model(
+        cls, model: ControlModel, shares: list[list[int]] | None = None
+    ) -> DistributedMPC:
+        """The job's DMPC: its QP, regions, sweeps, halo and settings; ``shares`` as above."""
+        settings = DMPCSettings.of(model.job.controller)
+        return cls(
+            model.qp, model.grid, model.regions, model.operator, model.halo_rows, settings, shares
+        )
+
+    def layer_data(self, inputs: LayerInputs) -> LayerData:
         """z and c as the shares compute them, for costs and comparisons with CMPC."""
         big_n, n = self.qp.horizon, self.prices.shape[0]
         z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
         for share in self.shares:
             z[share.where], c_u[share.where] = share.layer_data(
-                heights[share.band.span], references[:, share.band.span], u_ref[:, share.where]
+                inputs.scan[share.band.span], *self._on_share(share, inputs)
             )
         c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
-        u_bar = np.asarray(u_ref, dtype=float) / self.qp.v_nominal
+        u_bar = np.asarray(inputs.u_ref, dtype=float) / self.qp.v_nominal
         return LayerData(
             z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
         )
 
-    def solve(self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray) -> DMPCResult:
-        """One layer from the scan ``heights`` (mm), r_0 … r_N (mm) and ū (pL)."""
-        deadline = None if self.max_seconds is None else time.perf_counter() + self.max_seconds
+    @staticmethod
+    def _on_share(share: Share, inputs: LayerInputs) -> tuple[np.ndarray, np.ndarray]:
+        """r_0 … r_N on the share's band and ū on its own nodes: what its ShareRun reads."""
+        return inputs.references[:, share.band.span], inputs.u_ref[:, share.where]
+
+    def solve(self, inputs: LayerInputs) -> DMPCResult:
+        """One layer: Algorithm 1 from the scan, references and ū, prices warm-started."""
         price_run = PriceRun(
-            self.qp, self.regions, self.plan.shares, self.safe_step, self.tolerance,
-            self.max_iterations, np.asarray(heights, dtype=float), self.prices, deadline,
+            self.qp, self.regions, self.plan.shares, self.safe_step,
+            np.asarray(inputs.scan, dtype=float), self.prices, self.settings,
+            self.settings.deadline(),
         )  # fmt: skip
         runs = [
-            ShareRun(share, exchange, references[:, share.band.span], u_ref[:, share.where])
+            ShareRun(share, exchange, *self._on_share(share, inputs))
             for share, exchange in zip(self.shares, self.exchanges, strict=True)
         ]
         bus = MemoryBus()
@@ -146,8 +157,8 @@ class DistributedMPC:
         assert result is not None
         self.prices = result.prices
         big_n, n = self.qp.horizon, self.prices.shape[0]
-        errors, inputs = np.empty((n, big_n)), np.empty((n, big_n))
+        e, u = np.empty((n, big_n)), np.empty((n, big_n))
         for run in runs:
-            errors[run.share.where] = run.primal[:, :big_n]
-            inputs[run.share.where] = run.primal[:, big_n:]
-        return replace(result, x=np.concatenate([stacked(errors), stacked(inputs)]))
+            e[run.share.where] = run.primal[:, :big_n]
+            u[run.share.where] = run.primal[:, big_n:]
+        return replace(result, x=np.concatenate([stacked(e), stacked(u)]))

@@ -67,6 +67,20 @@ class LayerQP:
 
 
 @dataclass(frozen=True)
+class LayerInputs:
+    """What a controller reads to plan one layer; every controller's layer QP comes from it.
+
+    ``scan`` is the measured h_L (mm, by node), ``references`` r_0 … r_N (mm, (N+1, n)) and
+    ``u_ref`` the open-loop patterns ū_0 … ū_{N−1} (pL, (N, n)). CMPC turns it into z and c
+    with the explicit 𝒜 (:meth:`MPCProblem.layer_data`); DMPC's shares each read their band.
+    """
+
+    scan: np.ndarray
+    references: np.ndarray
+    u_ref: np.ndarray
+
+
+@dataclass(frozen=True)
 class LayerData:
     """What changes from layer to layer: the right-hand side z and the linear cost c."""
 
@@ -133,16 +147,13 @@ class MPCProblem:
         u_part = -sp.kron(sp.identity(big_n), self.B)
         return sp.hstack([e_part, u_part], format="csr")
 
-    def layer_data(self, h: np.ndarray, references: np.ndarray, u_ref: np.ndarray) -> LayerData:
-        """z and c for the current scan ``h`` (mm), references r_0…r_N (mm) and ū_0…ū_{N-1} (pL).
-
-        ``references`` is (N+1, n) and ``u_ref`` is (N, n).
-        """
+    def layer_data(self, inputs: LayerInputs) -> LayerData:
+        """z and c for the scan h_L, references r_0…r_N and open-loop patterns ū_0…ū_{N-1}."""
         ell, v0 = self.layer_height, self.v_nominal
-        r = np.asarray(references, dtype=float) / ell
-        u_bar = np.asarray(u_ref, dtype=float) / v0
+        r = np.asarray(inputs.references, dtype=float) / ell
+        u_bar = np.asarray(inputs.u_ref, dtype=float) / v0
         z = np.empty(self.horizon * self.n)
-        z[: self.n] = self.A @ (np.asarray(h, dtype=float) / ell) - r[1]
+        z[: self.n] = self.A @ (np.asarray(inputs.scan, dtype=float) / ell) - r[1]
         for i in range(1, self.horizon):
             z[i * self.n : (i + 1) * self.n] = self.A @ r[i] - r[i + 1]
         c = np.concatenate([np.zeros(self.horizon * self.n), -2.0 * self.weights.r * u_bar.ravel()])

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 from inkjet.assembly import build_control_model
-from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
 from inkjet.mpc.share import share_bytes
 from inkjet.runtime.protocol import (
     ADMIN,
@@ -52,6 +52,23 @@ def worker_memory_gb(job: JobConfig, workers: int) -> float:
     return PROCESS_BASE_GB + share_bytes(band, job.controller.horizon) / 2**30
 
 
+def controller_refusal(controller: ControllerConfig) -> str:
+    """Why the cluster does not run ``controller``, or "" if it does."""
+    if controller.kind in CLUSTER_CONTROLLERS:
+        return ""
+    runs = f"the cluster runs {' and '.join(CLUSTER_CONTROLLERS)}"
+    if controller.kind == "custom":
+        return (
+            f"controller.kind 'custom' (controller.class {controller.controller_class!r}): "
+            f"{runs}; a controller class of your own runs in one process, the one that "
+            "imports it: print it with `inkjet print`"
+        )
+    return (
+        f"controller.kind {controller.kind!r}: {runs}; print {controller.kind} in one process "
+        "with `inkjet print`"
+    )
+
+
 def reply(
     ok: bool, reason: str = "", arrays: dict[str, np.ndarray] | None = None, **data: Any
 ) -> Message:
@@ -73,6 +90,9 @@ class Admission:
 
     def refusal(self, job: JobConfig, queued: int, workers: int) -> str:
         """Why ``job`` is not admitted with ``queued`` jobs waiting and ``workers`` live, or ""."""
+        unsupported = controller_refusal(job.controller)
+        if unsupported:
+            return unsupported
         nodes = job.grid.nx * job.grid.ny
         if nodes > self.max_nodes:
             return (
@@ -206,13 +226,6 @@ class CoordinatorApi:
             job = parse_job(config)
         except ConfigError as err:
             return reply(False, f"invalid job:\n{err}")
-        if job.controller.kind not in CLUSTER_CONTROLLERS:
-            return reply(
-                False,
-                f"controller.kind {job.controller.kind!r}: the cluster runs "
-                f"{' and '.join(CLUSTER_CONTROLLERS)}; print cmpc in one process "
-                "with `inkjet print`",
-            )
         refusal = self._refusal(job)
         if refusal:
             return reply(False, refusal)

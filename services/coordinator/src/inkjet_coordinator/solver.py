@@ -29,6 +29,7 @@ from inkjet.controllers import LayerPlan
 from inkjet.mpc.algorithm import DMPCResult, PriceRun
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import by_node
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
     DEFAULT_LIMITS,
@@ -103,6 +104,7 @@ class DistributedSolver:
         self.session, self.keys, self.job, self.config = session, keys, job, config
         self.model, self.live, self.events, self.cancelled = model, live, events, cancelled
         self.stall_seconds, self.limits = stall_seconds, limits
+        self.settings = DMPCSettings.of(model.job.controller)
         big_n, n = model.qp.horizon, model.grid.n
         if prices is None:
             self.prices = np.zeros((n, big_n))
@@ -142,8 +144,7 @@ class DistributedSolver:
 
     def solve(self, scan: np.ndarray, layer: int) -> DMPCResult:
         """Algorithm 1 for one layer; restarts (from the same prices) until a solve finishes."""
-        restarts, c = 0, self.model.job.controller
-        deadline = None if c.max_seconds is None else time.perf_counter() + c.max_seconds
+        restarts, deadline = 0, self.settings.deadline()
         while True:
             try:
                 self._ensure_assignment()
@@ -169,7 +170,6 @@ class DistributedSolver:
 
     def _attempt(self, scan: np.ndarray, layer: int, deadline: float | None) -> DMPCResult:
         """One solve attempt; the layer's deadline runs from its first attempt."""
-        c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
         run = PriceRun(
@@ -177,10 +177,9 @@ class DistributedSolver:
             self.model.regions,
             self.shares,
             PriceStep.safe_step_from([self.factors[share[0]] for share in self.shares]),
-            c.tolerance,
-            c.max_iterations,
             scan,
             self.prices,
+            self.settings,
             deadline,
         )
         link = CoordinatorLink(self, solve)

@@ -29,6 +29,7 @@ from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
 from inkjet.mpc.algorithm import ExportKind, Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
@@ -298,9 +299,8 @@ class RegionWorker:
                 band.row0 + band.rows - 1,
                 band.n,
             )
-            held.share = Share(
-                model.qp, regions, model.operator(band), held.config.controller.local_solver
-            )
+            settings = DMPCSettings.of(held.config.controller)
+            held.share = Share(model.qp, regions, model.operator(band), settings.local_solver)
         held.plan, held.index = plan, index
         assert held.share is not None
         held.exchange = plan.view(index, held.share.nodes)
