@@ -1,5 +1,6 @@
 """Admission at submit: a job is refused, with the estimate and the limit, when its grid,
-the queue or its memory per worker is over the coordinator's limits."""
+the queue or its memory per worker is over the coordinator's limits, and with the reason
+when the cluster does not run its controller."""
 
 from __future__ import annotations
 
@@ -37,3 +38,14 @@ def test_memory_per_worker_is_estimated_for_the_live_workers(workers: int) -> No
     assert f"each of its {workers} workers would need about {need:.1f} GB" in reason
     assert Admission(worker_memory_gb=need).refusal(job(), queued=0, workers=workers) == ""
     assert limits.refusal(job(kind="ol"), queued=0, workers=workers) == "", "no workers used"
+
+
+def test_a_controller_class_of_ones_own_is_refused_it_runs_in_one_process() -> None:
+    custom = JobConfig.model_validate(
+        {"controller": {"kind": "custom", "class": "mymodule:MyController"}}
+    )
+    reason = Admission().refusal(custom, queued=0, workers=2)
+    assert "controller.kind 'custom'" in reason and "'mymodule:MyController'" in reason
+    assert "runs in one process" in reason and "inkjet print" in reason
+    cmpc = Admission().refusal(job(kind="cmpc"), queued=0, workers=2)
+    assert "the cluster runs dmpc and ol" in cmpc and "inkjet print" in cmpc

@@ -142,7 +142,8 @@ class ControllerConfig(_Section):
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:
         if self.kind == "custom" and self.controller_class is None:
-            raise field_error("class", "kind 'custom' needs the controller, as 'module:Class'")
+            needs = "kind 'custom' needs the controller's class, as 'module:Class'"
+            raise field_error("class", needs)
         if self.v_min_pl > self.v_max_pl:
             raise ValueError(
                 f"v_min_pl ({self.v_min_pl}) must not exceed v_max_pl ({self.v_max_pl})"

@@ -285,7 +285,6 @@ class PriceRun:
         u0, prices = np.empty(n), np.empty((n, qp.horizon))
         for nodes, (share_u0, share_prices) in zip(self.share_nodes, finals, strict=True):  # type: ignore[misc]
             u0[nodes], prices[nodes] = share_u0, share_prices
-        assert self.stop is not None
         self.result = DMPCResult(
             u=np.clip(u0 * qp.v_nominal, qp.v_min, qp.v_max),
             status=self.stop,

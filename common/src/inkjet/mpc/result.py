@@ -19,7 +19,7 @@ class MPCResult:
     status: str  # the solver's own word: Clarabel's or piqp's status, or why DMPC stopped
     converged: bool
     iterations: int
-    seconds: float
+    seconds: float  # CMPC: the solver's call; DMPC: from the starts to the last final values
     objective: float | None = None  # the QP's cost at x; DMPC's x meets F x = z only in the limit
     x: np.ndarray | None = None  # stacked [e_1 … e_N, u_0 … u_{N−1}] (in one process)
 

@@ -82,7 +82,8 @@ def reply(
 
 @dataclass(frozen=True)
 class Admission:
-    """What a submitted job may ask for: nodes, a place in the queue, memory per worker."""
+    """What a submitted job may ask for: a controller the cluster runs, nodes, a place in the
+    queue, memory per worker."""
 
     worker_memory_gb: float = 6.0
     max_nodes: int = 60_000_000  # a production tray at 600 × 300 dpi is 5.3e7

@@ -26,9 +26,10 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
-from inkjet.mpc.algorithm import DMPCResult, PriceRun
+from inkjet.mpc.algorithm import PriceRun
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import by_node
+from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.protocol import (
