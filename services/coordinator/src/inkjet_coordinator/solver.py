@@ -26,10 +26,12 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
-from inkjet.mpc.algorithm import DMPCResult, PriceRun
+from inkjet.mpc.algorithm import PriceRun
 from inkjet.mpc.exchange import lead, share_nodes
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import by_node
+from inkjet.mpc.result import DMPCResult
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessagePriceLink, Outbox, shape_error
@@ -95,6 +97,7 @@ class DistributedSolver:
         self.session, self.keys, self.job, self.config = session, keys, job, config
         self.model, self.live, self.events, self.cancelled = model, live, events, cancelled
         self.stall_seconds, self.limits = stall_seconds, limits
+        self.settings = DMPCSettings.of(model.job.controller)
         big_n, n = model.qp.horizon, model.grid.n
         if prices is None:
             self.prices = np.zeros((n, big_n))
@@ -134,8 +137,7 @@ class DistributedSolver:
 
     def solve(self, scan: np.ndarray, layer: int) -> DMPCResult:
         """Algorithm 1 for one layer; restarts (from the same prices) until a solve finishes."""
-        restarts, c = 0, self.model.job.controller
-        deadline = None if c.max_seconds is None else time.perf_counter() + c.max_seconds
+        restarts, deadline = 0, self.settings.deadline()
         while True:
             try:
                 self._ensure_assignment()
@@ -161,7 +163,6 @@ class DistributedSolver:
 
     def _attempt(self, scan: np.ndarray, layer: int, deadline: float | None) -> DMPCResult:
         """One solve attempt; the layer's deadline runs from its first attempt."""
-        c = self.model.job.controller
         solve = SolveId(layer, self.ids.next())
         self.inbox.begin(solve)
         run = PriceRun(
@@ -169,10 +170,9 @@ class DistributedSolver:
             self.model.regions,
             self.shares,
             PriceStep.safe_step_from([self.factors[lead] for lead in self.leads]),
-            c.tolerance,
-            c.max_iterations,
             scan,
             self.prices,
+            self.settings,
             deadline,
         )
         link = MessagePriceLink(

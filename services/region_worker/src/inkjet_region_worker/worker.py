@@ -28,6 +28,7 @@ from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
 from inkjet.mpc.algorithm import Phase, ShareRun
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
+from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
@@ -348,7 +349,7 @@ class RegionWorker:
             model.qp,
             [model.regions[j] for j in regions],
             model.operator(band),
-            loaded.config.controller.local_solver,
+            DMPCSettings.of(loaded.config.controller).local_solver,
         )
 
     def _subscribe(self, held: HeldJob) -> None:
