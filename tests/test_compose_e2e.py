@@ -24,7 +24,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from helpers import wait_until
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.runtime.certs import create_cluster, hand_over
@@ -149,19 +150,6 @@ def host_gateway() -> str | None:
 def docker_logs(container: str) -> str:
     result = run("docker", "logs", container, check=False)
     return result.stdout + result.stderr
-
-
-def wait_until(
-    condition: Callable[[], Any], what: str, limit: float = 120.0, pause: float = 0.5
-) -> Any:
-    """Poll until ``condition()`` is truthy and return it; the limit turns a hang into a failure."""
-    deadline = time.monotonic() + limit
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"gave up after {limit:g} s waiting for {what}"
-        time.sleep(pause)
 
 
 # --- the project ------------------------------------------------------------------------------
@@ -428,6 +416,28 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
                     )
 
 
+def fault_job_under_way(project: Project, name: str) -> tuple[dict[str, PrintRun], str]:
+    """The fault job ``name`` printed here, then submitted and run for two layers: the
+    in-process print and the job's id."""
+    config = fault_job(name)
+    reference = in_process(config)
+    job_id = project.submit(config)
+    project.wait_layers(job_id, "dmpc", 2)
+    return reference, job_id
+
+
+def region_holders_until_it_ends(project: Project, job_id: str) -> set[str]:
+    """Every worker seen holding a region while ``job_id`` runs, watched until it ends."""
+    holders: set[str] = set()
+
+    def ended() -> bool:
+        holders.update(w for w, regions in project.live_workers().items() if regions)
+        return project.status(job_id)["job"]["status"] in ("done", "failed", "cancelled")
+
+    wait_until(ended, f"job {job_id} to end", 300, pause=0.5)
+    return holders
+
+
 def progress_of(project: Project, job_id: str, since: float) -> list[ProgressBody]:
     return [body for t, job, body in list(project.progress) if job == job_id and t >= since]
 
@@ -467,10 +477,7 @@ def test_default_t_shape_submitted_from_the_host_matches_the_in_process_print(
 
 
 def test_a_worker_killed_mid_job_is_replaced_and_the_print_is_unchanged(steady: Project) -> None:
-    config = fault_job("kill-worker")
-    reference = in_process(config)
-    job_id = steady.submit(config)
-    steady.wait_layers(job_id, "dmpc", 2)
+    reference, job_id = fault_job_under_way(steady, "kill-worker")
     holders = [w for w, regions in steady.live_workers().items() if regions]
     assert holders, "no worker holds a region mid-job"
     victim = steady.containers("region_worker")[0]
@@ -484,10 +491,7 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_print_is_unchanged(steady: 
 def test_a_coordinator_stopped_mid_job_resumes_from_its_last_completed_layer(
     steady: Project,
 ) -> None:
-    config = fault_job("restart-coordinator")
-    reference = in_process(config)
-    job_id = steady.submit(config)
-    steady.wait_layers(job_id, "dmpc", 2)
+    reference, job_id = fault_job_under_way(steady, "restart-coordinator")
     steady.compose("stop", "--timeout", "20", "coordinator")
     assert "it resumes when the coordinator restarts" in steady.logs("coordinator")
     # The job store is on the named volume: count the layers it holds while nothing runs.
@@ -518,21 +522,10 @@ def test_a_coordinator_stopped_mid_job_resumes_from_its_last_completed_layer(
 
 
 def test_workers_scaled_up_mid_job_take_regions_and_the_print_is_unchanged(steady: Project) -> None:
-    config = fault_job("scale-up")
-    reference = in_process(config)
     before = set(steady.live_workers())
-    job_id = steady.submit(config)
-    steady.wait_layers(job_id, "dmpc", 2)
+    reference, job_id = fault_job_under_way(steady, "scale-up")
     steady.compose("up", "-d", "--no-recreate", "--scale", "region_worker=6", "region_worker")
-    newcomers_with_regions: set[str] = set()
-
-    def finished() -> bool:
-        for worker, regions in steady.live_workers().items():
-            if worker not in before and regions:
-                newcomers_with_regions.add(worker)
-        return steady.status(job_id)["job"]["status"] in ("done", "failed", "cancelled")
-
-    wait_until(finished, f"job {job_id} to finish", 300, pause=0.5)
+    newcomers_with_regions = region_holders_until_it_ends(steady, job_id) - before
     steady.wait_done(job_id)
     assert len(steady.live_workers()) == 6
     assert newcomers_with_regions, "no worker that joined mid-job was given a region"
@@ -542,10 +535,7 @@ def test_workers_scaled_up_mid_job_take_regions_and_the_print_is_unchanged(stead
 def test_a_worker_cut_off_the_network_and_reconnected_rejoins_and_the_print_is_unchanged(
     steady: Project,
 ) -> None:
-    config = fault_job("disconnect")
-    reference = in_process(config)
-    job_id = steady.submit(config)
-    steady.wait_layers(job_id, "dmpc", 2)
+    reference, job_id = fault_job_under_way(steady, "disconnect")
     network, victim = steady.network("cluster"), steady.containers("region_worker")[0]
     run("docker", "network", "disconnect", network, victim)
     try:
@@ -658,13 +648,7 @@ def test_workers_of_a_second_project_join_only_through_the_published_endpoint(
         config["part"]["layers"] = 4
         before = set(steady.live_workers())
         job_id = steady.submit(config)
-        holders: set[str] = set()
-
-        def finished() -> bool:
-            holders.update(w for w, regions in steady.live_workers().items() if regions)
-            return steady.status(job_id)["job"]["status"] in ("done", "failed", "cancelled")
-
-        wait_until(finished, f"job {job_id}", 300)
+        holders = region_holders_until_it_ends(steady, job_id)
         steady.wait_done(job_id)
         assert len(holders) == len(before) == WORKERS + 2
         assert_same_print(steady.result_files(job_id), in_process(config))
@@ -675,11 +659,11 @@ def test_workers_of_a_second_project_join_only_through_the_published_endpoint(
 
 
 def test_services_stop_cleanly_on_sigterm(steady: Project) -> None:
+    """Exit code 0, not SIGKILL's 137 after the 15 s grace; how long services take to stop
+    is measured by ``benchmarks/bench_shutdown.py``."""
     victim = steady.containers("region_worker")[-1]
-    started = time.monotonic()
     run("docker", "stop", "--time", "15", victim)
-    assert time.monotonic() - started < 10, "the worker ignored SIGTERM until SIGKILL"
     state = run("docker", "inspect", "-f", "{{.State.ExitCode}}", victim).stdout.strip()
-    assert state == "0", f"exit code {state}"
+    assert state == "0", f"exit code {state}: the worker ignored SIGTERM until SIGKILL"
     logs = docker_logs(victim)
     assert "received SIGTERM, shutting down" in logs and "Zenoh session closed" in logs

@@ -37,6 +37,19 @@ SHAPES = [(7, 5), (5, 7), (12, 12)]
 PATHS = ["raster", "serpentine"]
 
 
+def flow_cases(max_side: int) -> dict[str, st.SearchStrategy]:
+    """Strategies for a flow model (grid sides, path, K as a fraction of K_max, window
+    radius) and a seed for its layer."""
+    return {
+        "nx": st.integers(2, max_side),
+        "ny": st.integers(2, max_side),
+        "kind": st.sampled_from(PATHS),
+        "k_fraction": st.floats(0.01, 1.0),
+        "radius": st.integers(0, 2),
+        "seed": st.integers(0, 2**31),
+    }
+
+
 @cache
 def build(
     nx: int, ny: int, kind: str = "raster", k: float = K, radius: int = RADIUS
@@ -156,14 +169,7 @@ def test_step_matrices_are_eq3_and_conserve_mass(shape: tuple[int, int], kind: s
 
 
 @settings(max_examples=25, deadline=None)
-@given(
-    nx=st.integers(2, 8),
-    ny=st.integers(2, 8),
-    kind=st.sampled_from(PATHS),
-    k_fraction=st.floats(0.01, 1.0),
-    radius=st.integers(0, 2),
-    seed=st.integers(0, 2**31),
-)
+@given(**flow_cases(max_side=8))
 def test_print_layer_adds_exactly_the_fired_volume(
     nx: int, ny: int, kind: str, k_fraction: float, radius: int, seed: int
 ) -> None:
@@ -241,15 +247,7 @@ def test_truncated_lift_matches_step_model_within_documented_tolerance(
 
 
 @settings(max_examples=25, deadline=None)
-@given(
-    nx=st.integers(2, 7),
-    ny=st.integers(2, 7),
-    kind=st.sampled_from(PATHS),
-    k_fraction=st.floats(0.01, 1.0),
-    radius=st.integers(0, 2),
-    tolerance=st.sampled_from([0.0, 1e-7, 1e-4, 1e-2]),
-    seed=st.integers(0, 2**31),
-)
+@given(**flow_cases(max_side=7), tolerance=st.sampled_from([0.0, 1e-7, 1e-4, 1e-2]))
 def test_lift_property(
     nx: int, ny: int, kind: str, k_fraction: float, radius: int, tolerance: float, seed: int
 ) -> None:

@@ -7,15 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import synthetic_library
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
 from inkjet.library import DropletLibrary, DropletLibraryConfig, DropletLibraryError
 from pydantic import ValidationError
 
 PITCH = 0.125
-
-
-def synthetic(seed: int = 0, **kwargs) -> DropletLibrary:
-    return DropletLibrary.synthetic(DropletLibraryConfig(**kwargs), np.random.default_rng(seed))
 
 
 def centroid(stencils: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +73,7 @@ def test_config_forbids_unknown_fields() -> None:
 
 
 def test_synthetic_statistics_follow_the_configured_sigmas() -> None:
-    lib = synthetic(count=5000, volume_sigma=0.08, width_sigma=0.12, nominal_width=0.5)
+    lib = synthetic_library(count=5000, volume_sigma=0.08, width_sigma=0.12, nominal_width=0.5)
     assert lib.stencils.shape == (5000, 5, 5)
     assert lib.volume_factors.mean() == pytest.approx(1.0, abs=0.005)
     assert lib.volume_factors.std() == pytest.approx(0.08, abs=0.005)
@@ -89,23 +86,23 @@ def test_synthetic_statistics_follow_the_configured_sigmas() -> None:
 
 
 def test_synthetic_is_seeded_and_clipped_positive() -> None:
-    a, b, c = synthetic(1), synthetic(1), synthetic(2)
+    a, b, c = synthetic_library(1), synthetic_library(1), synthetic_library(2)
     np.testing.assert_array_equal(a.stencils, b.stencils)
     np.testing.assert_array_equal(a.volume_factors, b.volume_factors)
     assert not np.array_equal(a.volume_factors, c.volume_factors)
-    wild = synthetic(count=2000, volume_sigma=0.9, width_sigma=0.9)
+    wild = synthetic_library(count=2000, volume_sigma=0.9, width_sigma=0.9)
     assert wild.volume_factors.min() > 0 and wild.widths.min() > 0
 
 
 def test_zero_sigmas_give_identical_nominal_droplets() -> None:
-    lib = synthetic(count=10, volume_sigma=0.0, width_sigma=0.0)
+    lib = synthetic_library(count=10, volume_sigma=0.0, width_sigma=0.0)
     np.testing.assert_array_equal(lib.volume_factors, 1.0)
     for s in lib.stencils:
         np.testing.assert_allclose(s, gaussian_stencil(0.45, 2), atol=1e-15)
 
 
 def test_mean_stencil_is_volume_weighted_and_sums_to_one() -> None:
-    lib = synthetic(count=400)
+    lib = synthetic_library(count=400)
     mean = lib.mean_stencil()
     assert mean.sum() == pytest.approx(1.0, abs=1e-12)
     np.testing.assert_allclose(mean, mean[::-1, ::-1], atol=1e-12)  # symmetric
@@ -116,7 +113,7 @@ def test_mean_stencil_is_volume_weighted_and_sums_to_one() -> None:
 
 
 def test_shifted_gaussians_move_their_centroid() -> None:
-    lib = synthetic(count=20)
+    lib = synthetic_library(count=20)
     idx = np.arange(20)
     shifts = np.random.default_rng(3).uniform(-0.5, 0.5, (20, 2))
     np.testing.assert_allclose(
@@ -134,7 +131,7 @@ def test_shifted_gaussians_move_their_centroid() -> None:
 
 
 def test_shifted_measured_droplets_keep_mass_and_move_exactly() -> None:
-    base = synthetic(count=6)
+    base = synthetic_library(count=6)
     measured = DropletLibrary(base.stencils, base.volume_factors)  # no widths: interpolated
     shifts = np.array([[0.3, -0.2], [-0.5, 0.5], [0.0, 0.0], [0.1, 0.4], [-0.25, 0.0], [0.5, 0]])
     moved = measured.shifted_stencils(np.arange(6), shifts)
@@ -153,7 +150,7 @@ def test_shifted_measured_droplets_keep_mass_and_move_exactly() -> None:
 
 
 def test_save_load_round_trip(tmp_path: Path) -> None:
-    lib = synthetic(count=30)
+    lib = synthetic_library(count=30)
     path = tmp_path / "library"  # no suffix: must not become library.npz
     lib.save(path, pitch_mm=PITCH, nominal_volume_pl=80.0)
     assert path.is_file()
@@ -172,7 +169,7 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
 
 def test_saving_a_synthetic_library_needs_its_scale(tmp_path: Path) -> None:
     with pytest.raises(DropletLibraryError, match="pitch_mm and nominal_volume_pl"):
-        synthetic(count=3).save(tmp_path / "x.npz")
+        synthetic_library(count=3).save(tmp_path / "x.npz")
 
 
 def test_load_resamples_fine_profiles_onto_the_grid(tmp_path: Path) -> None:
@@ -216,7 +213,7 @@ def test_load_warns_when_the_stencil_crops_the_droplet(tmp_path: Path) -> None:
 
 
 def test_from_config_loads_a_file_source(tmp_path: Path) -> None:
-    synthetic(count=4).save(tmp_path / "lib.npz", pitch_mm=PITCH, nominal_volume_pl=10.0)
+    synthetic_library(count=4).save(tmp_path / "lib.npz", pitch_mm=PITCH, nominal_volume_pl=10.0)
     config = DropletLibraryConfig(source=tmp_path / "lib.npz", stencil_radius=3)
     lib = DropletLibrary.from_config(config, PITCH, np.random.default_rng(0))
     assert lib.stencils.shape == (4, 7, 7) and lib.widths is None

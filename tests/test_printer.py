@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import synthetic_library
 from inkjet.droplet import PICOLITRE_MM3, place
 from inkjet.grid import Grid
-from inkjet.library import DropletLibrary, DropletLibraryConfig
+from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, UnstableFlowError
 from inkjet.path import printing_path
 from inkjet.printer import Printer, PrinterConfig
@@ -15,10 +16,6 @@ from pydantic import ValidationError
 GRID = Grid(9, 7)
 PATH = printing_path("serpentine", GRID)
 K = 0.15
-
-
-def library(seed: int = 0, **kwargs) -> DropletLibrary:
-    return DropletLibrary.synthetic(DropletLibraryConfig(**kwargs), np.random.default_rng(seed))
 
 
 def printer(
@@ -30,7 +27,9 @@ def printer(
     grid: Grid = GRID,
 ) -> Printer:
     path = printing_path("serpentine", grid)
-    return Printer(grid, path, K, 1, lib or library(), sigma, seed, flowability_factor=factor)
+    return Printer(
+        grid, path, K, 1, lib or synthetic_library(), sigma, seed, flowability_factor=factor
+    )
 
 
 def volumes(seed: int, n: int = GRID.n) -> np.ndarray:
@@ -68,7 +67,7 @@ def test_layer_result_does_not_depend_on_the_command_pattern() -> None:
 
 
 def test_draw_statistics() -> None:
-    p = printer(library(count=7), sigma=0.3, grid=Grid(30, 30))
+    p = printer(synthetic_library(count=7), sigma=0.3, grid=Grid(30, 30))
     d = p.draws(0)
     assert d.offsets.std() == pytest.approx(0.3, rel=0.05)
     assert abs(d.offsets.mean()) < 0.02
@@ -77,7 +76,7 @@ def test_draw_statistics() -> None:
 
 @pytest.mark.parametrize("measured", [False, True])
 def test_mass_is_conserved(measured: bool) -> None:
-    lib = library(count=20, volume_sigma=0.3)
+    lib = synthetic_library(count=20, volume_sigma=0.3)
     if measured:  # no widths: the printer shifts stencils by interpolation
         lib = DropletLibrary(lib.stencils, lib.volume_factors)
     p = printer(lib, sigma=0.9)  # large errors: many droplets clipped at the border
@@ -93,7 +92,7 @@ def test_mass_is_conserved(measured: bool) -> None:
 
 
 def test_noise_free_printer_is_the_model() -> None:
-    lib = library(volume_sigma=0.0, width_sigma=0.0)
+    lib = synthetic_library(volume_sigma=0.0, width_sigma=0.0)
     p = printer(lib, sigma=0.0, factor=1.0)
     h0 = np.random.default_rng(1).uniform(0.0, 0.03, GRID.n)
     u = volumes(4)
@@ -104,7 +103,7 @@ def test_noise_free_printer_is_the_model() -> None:
 
 def test_placement_errors_move_the_droplets() -> None:
     grid = Grid(20, 20)
-    p = printer(library(count=30), sigma=0.4, grid=grid)
+    p = printer(synthetic_library(count=30), sigma=0.4, grid=grid)
     droplets = p.droplets(0)
     footprints = place(grid, droplets.centres, droplets.stencils[droplets.stencil_of])
     d = p.draws(0)
@@ -139,7 +138,7 @@ def test_bad_inputs() -> None:
 
 def test_unstable_plant_flowability_names_the_factor() -> None:
     with pytest.raises(UnstableFlowError, match="flowability_factor"):
-        Printer(GRID, PATH, 0.24, 1, library(count=3), 0.25, 0, flowability_factor=1.2)
+        Printer(GRID, PATH, 0.24, 1, synthetic_library(count=3), 0.25, 0, flowability_factor=1.2)
 
 
 def test_config() -> None:
@@ -154,7 +153,7 @@ def test_config() -> None:
         path=PATH,
         flowability=K,
         flow_radius=1,
-        library=library(count=3),
+        library=synthetic_library(count=3),
         placement_sigma=0.1,
         seed=2,
     )

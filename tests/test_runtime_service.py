@@ -6,47 +6,27 @@ jobs are refused with a reason; jobs queue; a coordinator stopped mid-job resume
 
 from __future__ import annotations
 
-import io
 import os
 import signal
-import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import StartCluster, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import spawn
-from inkjet.runtime.session import SessionSettings, close, open_session
 
 pytestmark = pytest.mark.cluster
 
 
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    """Poll until ``condition()``; the limit only turns a hang into a failure."""
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
-
-
 @pytest.fixture(scope="module")
-def running(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cluster") / ".inkjet"
-    state = cluster.up(root, workers=2, port=None, namespace="servicetest", lease_ms=2000)
-    settings = SessionSettings(
-        connect=[state.endpoint], namespace=state.namespace, certs=state.certs
-    )
-    session = open_session(settings, "test client")
-    client = Client(session, settings.keys, timeout=30)
-    try:
-        wait_until(client.coordinator_alive, "the coordinator")
-        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 2, "two workers")
-        yield root, state, client
-    finally:
-        close(session, "test client")
-        cluster.down(root)
+def running(start_cluster: StartCluster) -> Iterator[tuple[Path, cluster.ClusterState, Client]]:
+    with start_cluster("servicetest") as started:
+        yield started.root, started.state, started.client
 
 
 def job(**changes) -> dict:
@@ -69,11 +49,6 @@ def finished(client: Client, job_id: str) -> dict:
 
     wait_until(done, f"job {job_id} to finish")
     return state
-
-
-def layers_of(files: dict, controller: str) -> list[dict]:
-    names = sorted(n for n in files if n.startswith(f"{controller}/layer_") and n.endswith(".npz"))
-    return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
 
 
 def same_layers(files: dict, config: dict) -> list[tuple]:

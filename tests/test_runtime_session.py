@@ -4,24 +4,16 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 
 import pytest
 import zenoh
+from helpers import wait_until
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet_coordinator.membership import Membership
 from inkjet_router.router import RouterSettings, open_router
 
 pytestmark = pytest.mark.cluster
-
-
-def wait_until(condition, what: str, limit: float = 60.0) -> None:
-    """Poll until ``condition()``; the limit only turns a hang into a failure."""
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.05)
 
 
 def test_a_session_retries_until_the_router_comes_up(caplog) -> None:

@@ -13,12 +13,12 @@ import os
 import queue
 import signal
 import subprocess
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from helpers import wait_until
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
@@ -46,14 +46,6 @@ def network(tmp_path_factory):
     membership.close()
     close(session, "test coordinator")
     close(router, "test router")
-
-
-def wait_until(condition, what: str, limit: float = 60.0) -> None:
-    """Poll until ``condition()``; the limit only turns a hang into a failure."""
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.05)
 
 
 @contextmanager
@@ -225,32 +217,20 @@ def test_bad_messages_injected_mid_solve_are_dropped_and_change_nothing(
             session.put(key, encode(message))
 
         session.put(price, b"not a frame")
-        put(
-            price,
-            Message(
-                Kind.PRICE,
-                job=job_id,
-                layer=0,
-                attempt=attempt,
-                iteration=3,
-                region=0,
-                sender="intruder",
-                arrays={"values": np.zeros(3)},
-            ),
-        )
-        put(
-            price,
-            Message(
-                Kind.PRICE,
-                job="other",
-                layer=0,
-                attempt=attempt,
-                iteration=3,
-                region=0,
-                sender="intruder",
-                arrays={"values": np.zeros(3)},
-            ),
-        )
+        for wrong_size_or_foreign in (job_id, "other"):
+            put(
+                price,
+                Message(
+                    Kind.PRICE,
+                    job=wrong_size_or_foreign,
+                    layer=0,
+                    attempt=attempt,
+                    iteration=3,
+                    region=0,
+                    sender="intruder",
+                    arrays={"values": np.zeros(3)},
+                ),
+            )
         for late_or_ahead in ((attempt - 1, 2), (attempt, 9)):
             put(
                 step,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from inkjet.grid import Grid
@@ -134,15 +132,12 @@ def test_scans_are_seeded_per_layer() -> None:
     assert not np.array_equal(a, scanner(seed=6).scan(h, 2))
 
 
-def test_a_100_by_100_scan_is_fast() -> None:
+def test_a_100_by_100_scan_measures_every_node() -> None:
+    """How long it takes is measured by ``benchmarks/bench_scanner.py``."""
     grid = Grid(100, 100)
-    s = scanner(grid)
     h = np.random.default_rng(0).uniform(0.0, 0.1, grid.n)
-    s.scan(h, 0)
-    start = time.perf_counter()
-    measured = s.scan(h, 1)
-    assert time.perf_counter() - start < 0.5
-    assert np.isfinite(measured).all()
+    measured = scanner(grid).scan(h, 1)
+    assert measured.shape == (grid.n,) and np.isfinite(measured).all()
 
 
 def test_bad_inputs_and_config() -> None:

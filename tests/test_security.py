@@ -9,7 +9,6 @@ exactly what one process prints.
 
 from __future__ import annotations
 
-import io
 import json
 import threading
 import time
@@ -20,46 +19,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from helpers import StartCluster, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
-from inkjet.runtime.certs import Identity, create_ca, create_cluster, issue
+from inkjet.runtime.certs import Identity, create_ca, issue
 from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.protocol import Keys, Kind, Message, StepBody, decode, encode
-from inkjet.runtime.session import SessionSettings, close, open_session, zenoh_config
+from inkjet.runtime.session import zenoh_config
 
 pytestmark = pytest.mark.cluster
 NAMESPACE = "sectest"
 KEYS = Keys(NAMESPACE)
 
 
-def wait_until(condition, what: str, limit: float = 90.0) -> None:
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.1)
-
-
 USERS = ("alice", "bob", "admin")
 
 
 @pytest.fixture(scope="module")
-def secure(tmp_path_factory):
-    root = tmp_path_factory.mktemp("secure") / ".inkjet"
-    create_cluster(root / "certs")
-    for user in USERS:  # besides the default user, client
-        issue(root / "certs", user)
-    state = cluster.up(root, workers=2, port=None, namespace=NAMESPACE, lease_ms=2000)
-    settings = SessionSettings(connect=[state.endpoint], namespace=NAMESPACE, certs=state.certs)
-    session = open_session(settings, "test client")
-    client = Client(session, KEYS, timeout=30)
-    try:
-        wait_until(client.coordinator_alive, "the coordinator")
-        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 2, "two workers")
-        yield state, client
-    finally:
-        close(session, "test client")
-        cluster.down(root)
+def secure(start_cluster: StartCluster) -> Iterator[tuple[cluster.ClusterState, Client]]:
+    with start_cluster(NAMESPACE, users=USERS) as running:
+        yield running.state, running.client
 
 
 def connect_config(endpoint: str, identity: Identity | None) -> zenoh.Config:
@@ -183,10 +163,9 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
     assert "forger" not in assigns.senders
     _, files = client.call("result", job_id=job_id)
     expected = run_job(JobConfig.model_validate(config))["dmpc"]
-    names = sorted(n for n in files if n.startswith("dmpc/layer_") and n.endswith(".npz"))
-    assert len(names) == len(expected.layers)
-    for record, name in zip(expected.layers, names, strict=True):
-        layer = dict(np.load(io.BytesIO(files[name].tobytes())))
+    stored = layers_of(files, "dmpc")
+    assert len(stored) == len(expected.layers)
+    for record, layer in zip(expected.layers, stored, strict=True):
         np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
         np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)
 
@@ -223,7 +202,8 @@ def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
     secure,
 ) -> None:
     """Zenoh pauses its TLS accept loop after each failed handshake (about 100 ms); a
-    bounded stream of them must still leave room for a legitimate client."""
+    bounded stream of them must still leave room for a legitimate client (how long it
+    takes to get in is measured by ``benchmarks/bench_security.py``)."""
     state, client = secure
     job_id = client.call("submit", config=job(name="flooded"))[0]["job_id"]
     stop, failures = threading.Event(), []
@@ -241,10 +221,8 @@ def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
     flooder.start()
     try:
         time.sleep(1.0)
-        began = time.monotonic()
         with session_as(state, "client") as late:
             assert Client(late, KEYS, timeout=10).coordinator_alive()
-        joined = time.monotonic() - began
         wait_until(
             lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done",
             "the job to finish during the flood",
@@ -253,42 +231,23 @@ def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
         stop.set()
         flooder.join(timeout=10)
     assert failures, "the flood made handshakes that failed"
-    assert joined < 10.0, f"a legitimate client took {joined:.1f} s to get in"
 
 
-def test_secure_peers_link_directly_and_print_as_one_process(tmp_path: Path) -> None:
+def test_secure_peers_link_directly_and_print_as_one_process(
+    start_cluster: StartCluster,
+) -> None:
     """Peer-mode workers accept each other's worker certificates and pass halos directly,
     under the same rules (no fallback to the router)."""
-    root = tmp_path / ".inkjet"
-    state = cluster.up(root, 2, None, "secpeers", 2000, worker_mode="peer")
-    try:
-        settings = SessionSettings(
-            connect=[state.endpoint], namespace="secpeers", certs=state.certs
+    with start_cluster("secpeers", worker_mode="peer") as peers:
+        client = peers.client
+        config = job(name="peers", part={"shape": "square", "layers": 3})
+        job_id = client.call("submit", config=config)[0]["job_id"]
+        wait_until(
+            lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done", "the job"
         )
-        session = open_session(settings, "test client")
-        try:
-            client = Client(session, Keys("secpeers"), timeout=30)
-            wait_until(
-                lambda: (
-                    client.coordinator_alive() and len(client.call("workers")[0]["workers"]) == 2
-                ),
-                "the cluster",
-            )
-            config = job(name="peers", part={"shape": "square", "layers": 3})
-            job_id = client.call("submit", config=config)[0]["job_id"]
-            wait_until(
-                lambda: client.call("status", job_id=job_id)[0]["job"]["status"] == "done",
-                "the job",
-            )
-            _, files = client.call("result", job_id=job_id)
-        finally:
-            close(session, "test client")
-    finally:
-        cluster.down(root)
-    logs = "".join((root / "logs" / f"worker-{i}.log").read_text() for i in (1, 2))
+        _, files = client.call("result", job_id=job_id)
+    logs = "".join((peers.root / "logs" / f"worker-{i}.log").read_text() for i in (1, 2))
     assert "peer mode" in logs and "going through the router" not in logs
     expected = run_job(JobConfig.model_validate(config))["dmpc"]
-    names = sorted(n for n in files if n.startswith("dmpc/layer_") and n.endswith(".npz"))
-    for record, name in zip(expected.layers, names, strict=True):
-        layer = dict(np.load(io.BytesIO(files[name].tobytes())))
+    for record, layer in zip(expected.layers, layers_of(files, "dmpc"), strict=True):
         np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)

@@ -1,0 +1,86 @@
+"""Helpers shared by the tests: polling with a limit, a local cluster with an API client, and
+a seeded synthetic droplet library."""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from inkjet.library import DropletLibrary, DropletLibraryConfig
+from inkjet.runtime import cluster
+from inkjet.runtime.certs import create_cluster, issue
+from inkjet.runtime.client import Client
+from inkjet.runtime.session import SessionSettings, close, open_session
+
+
+def wait_until(
+    condition: Callable[[], Any], what: str, limit: float = 90.0, pause: float = 0.1
+) -> Any:
+    """Poll until ``condition()`` is truthy and return it; the limit only turns a hang into
+    a failure."""
+    deadline = time.monotonic() + limit
+    while True:
+        value = condition()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"gave up after {limit:g} s waiting for {what}"
+        time.sleep(pause)
+
+
+@dataclass
+class LocalCluster:
+    """A cluster of service processes on loopback, and an API client connected to it."""
+
+    root: Path
+    state: cluster.ClusterState
+    client: Client
+
+
+@contextmanager
+def local_cluster(
+    root: Path, namespace: str, users: tuple[str, ...] = (), worker_mode: str = "client"
+) -> Iterator[LocalCluster]:
+    """A secure cluster of two workers in ``root``, as ``inkjet cluster up`` starts it,
+    handed over once the coordinator answers and both workers have joined.
+
+    ``users`` are issued certificates besides the default ``client``; ``worker_mode`` is
+    "client" or "peer".
+    """
+    if users:
+        create_cluster(root / "certs")
+        for user in users:
+            issue(root / "certs", user)
+    state = cluster.up(
+        root, workers=2, port=None, namespace=namespace, lease_ms=2000, worker_mode=worker_mode
+    )
+    settings = SessionSettings(connect=[state.endpoint], namespace=namespace, certs=state.certs)
+    session = open_session(settings, "test client")
+    client = Client(session, settings.keys, timeout=30)
+    try:
+        wait_until(client.coordinator_alive, "the coordinator")
+        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 2, "two workers")
+        yield LocalCluster(root, state, client)
+    finally:
+        close(session, "test client")
+        cluster.down(root)
+
+
+def layers_of(files: dict[str, np.ndarray], controller: str) -> list[dict[str, np.ndarray]]:
+    """The arrays of ``controller``'s layers, in order, from a job's result files."""
+    names = sorted(n for n in files if n.startswith(f"{controller}/layer_") and n.endswith(".npz"))
+    return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
+
+
+StartCluster = Callable[..., AbstractContextManager[LocalCluster]]
+"""``start_cluster(namespace, **options)``: :func:`local_cluster` in a fresh directory."""
+
+
+def synthetic_library(seed: int = 0, **config: Any) -> DropletLibrary:
+    """The synthetic droplet library of ``DropletLibraryConfig(**config)``, drawn from ``seed``."""
+    return DropletLibrary.synthetic(DropletLibraryConfig(**config), np.random.default_rng(seed))
