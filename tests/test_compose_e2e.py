@@ -185,31 +185,24 @@ class Project:
         return self.compose("ps", "-q", service).stdout.split()
 
     def network(self, name: str) -> str:
-        out = run(
-            "docker",
-            "network",
-            "ls",
-            "-q",
-            "--filter",
-            f"label=com.docker.compose.project={self.name}",
-            "--filter",
-            f"label=com.docker.compose.network={name}",
-        ).stdout.split()
-        assert len(out) == 1, f"network {name} of {self.name}: {out}"
-        return out[0]
+        return self.labelled("network", name)
 
     def volume(self, name: str) -> str:
+        return self.labelled("volume", name)
+
+    def labelled(self, kind: str, name: str) -> str:
+        """The id of the project's one ``kind`` (network or volume) that compose named ``name``."""
         out = run(
             "docker",
-            "volume",
+            kind,
             "ls",
             "-q",
             "--filter",
             f"label=com.docker.compose.project={self.name}",
             "--filter",
-            f"label=com.docker.compose.volume={name}",
+            f"label=com.docker.compose.{kind}={name}",
         ).stdout.split()
-        assert len(out) == 1, f"volume {name} of {self.name}: {out}"
+        assert len(out) == 1, f"{kind} {name} of {self.name}: {out}"
         return out[0]
 
     def logs(self, service: str) -> str:
