@@ -9,15 +9,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from helpers import StartCluster
 from inkjet.runtime import cluster
-from inkjet.runtime.client import Client
-from inkjet.runtime.session import SessionSettings, close, open_session
-from waiting import wait_until
 
 pytestmark = pytest.mark.cluster
 
@@ -26,19 +25,9 @@ NAMESPACE = "standalone"
 
 
 @pytest.fixture(scope="module")
-def secure(tmp_path_factory):
-    root = tmp_path_factory.mktemp("standalone") / ".inkjet"
-    state = cluster.up(root, workers=1, port=None, namespace=NAMESPACE, lease_ms=2000)
-    settings = SessionSettings(connect=[state.endpoint], namespace=NAMESPACE, certs=state.certs)
-    session = open_session(settings, "test client")
-    client = Client(session, settings.keys, timeout=30)
-    try:
-        wait_until(client.coordinator_alive, "the coordinator")
-        wait_until(lambda: len(client.call("workers")[0]["workers"]) == 1, "a worker")
-        yield state
-    finally:
-        close(session, "test client")
-        cluster.down(root)
+def secure(start_cluster: StartCluster) -> Iterator[cluster.ClusterState]:
+    with start_cluster(NAMESPACE) as running:
+        yield running.state
 
 
 def test_the_standalone_client_prints_a_job_and_fetches_its_result(secure, tmp_path) -> None:
