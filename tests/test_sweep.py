@@ -18,7 +18,7 @@ from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.path import printing_path
-from inkjet.sweep import HALO_TOLERANCE, Band, Droplets, Sweep, halo_rows
+from inkjet.sweep import HALO_TOLERANCE, Band, Droplets, Sweep, halo_rows, lane_storage
 
 K = 0.1
 STENCIL = gaussian_stencil(0.45, 2)
@@ -136,3 +136,43 @@ def test_a_band_with_the_halo_answers_for_its_rows(kind: str, k: float) -> None:
 def test_a_short_grid_gets_every_row_as_halo() -> None:
     grid = Grid(20, 12)
     assert halo_rows(sweep_on("raster"), grid) == grid.ny
+
+
+@pytest.mark.parametrize("count", range(1, 10))
+def test_the_fast_path_is_the_general_path_bit_for_bit(count: int) -> None:
+    """Interior steps skip bounds checks and unroll the 3 × 3 flow; any lane count, in blocks."""
+    grid = Grid(12, 14)
+    band = Band(grid, 3, 8)  # edges at both sides and at the grid's border
+    sweep = sweep_on("serpentine", factor=1.07)(grid, band)
+    rng = np.random.default_rng(count)
+    h, u, prices = (rng.standard_normal((band.n, count)) for _ in range(3))
+    np.testing.assert_array_equal(sweep.forward(h, u), sweep.forward(h, u, general=True))
+    for fast, general in zip(
+        sweep.adjoint(prices), sweep.adjoint(prices, general=True), strict=True
+    ):
+        np.testing.assert_array_equal(fast, general)
+    a, b = sweep.adjoint(prices)
+    left = np.sum(sweep.forward(h, u) * prices, axis=0)
+    np.testing.assert_allclose(left, np.sum(h * a + u * b, axis=0), rtol=1e-12)
+
+
+@pytest.mark.parametrize("count", [1, 5, 7])
+def test_lane_storage_is_swept_in_place(count: int) -> None:
+    """Lanes from lane_storage are overwritten without a copy, with the same values."""
+    grid = Grid(9, 10)
+    sweep = sweep_on("raster")(grid, Band(grid, 0, grid.ny))
+    h, u = lanes(grid, 8, count)
+    expected_forward, (expected_a, expected_b) = sweep.forward(h, u), sweep.adjoint(h)
+    state = lane_storage(grid.n, count)
+    state[:] = h
+    assert sweep.forward(state, u, overwrite=True) is state
+    np.testing.assert_array_equal(state, expected_forward)
+    state[:] = h
+    out = np.full((grid.n, count), np.nan)
+    a, b = sweep.adjoint(state, overwrite=True, out=out)
+    assert a is state and b is out
+    np.testing.assert_array_equal(a, expected_a)
+    np.testing.assert_array_equal(b, expected_b)
+    plain = h.copy()  # not lane storage: copied in and back
+    assert sweep.forward(plain, u, overwrite=True) is plain
+    np.testing.assert_array_equal(plain, expected_forward)

@@ -27,77 +27,100 @@ from inkjet.grid import Grid
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
-@numba.njit(**_JIT)
-def _flow(state, flux, x0, x1, y0, y1, row0, nx, kh, kv):  # pragma: no cover - compiled
-    """state ← A_k state on the window [x0, x1] × [y0, y1] (global rows, band-local storage)."""
-    lanes = state.shape[1]
-    m = 0
-    for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
-        for x in range(x0, x1):
-            a = base + x
-            k = kh[y - row0, x]
-            for lane in range(lanes):
-                flux[m, lane] = k * (state[a, lane] - state[a + 1, lane])
-            m += 1
-    for y in range(y0, y1):
-        base = (y - row0) * nx
-        for x in range(x0, x1 + 1):
-            a = base + x
-            k = kv[y - row0, x]
-            for lane in range(lanes):
-                flux[m, lane] = k * (state[a, lane] - state[a + nx, lane])
-            m += 1
-    m = 0
-    for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
-        for x in range(x0, x1):
-            a = base + x
-            for lane in range(lanes):
-                state[a, lane] -= flux[m, lane]
-                state[a + 1, lane] += flux[m, lane]
-            m += 1
-    for y in range(y0, y1):
-        base = (y - row0) * nx
-        for x in range(x0, x1 + 1):
-            a = base + x
-            for lane in range(lanes):
-                state[a, lane] -= flux[m, lane]
-                state[a + nx, lane] += flux[m, lane]
-            m += 1
+LANE_WIDTH = 5
+"""Lanes a sweep moves as one block: the default horizon N = 5, so its lanes need no padding.
+
+A compile-time constant, so every lane loop of the kernels has a fixed trip count and
+compiles to straight code with no run-time lane loop or alias checks; other lane counts
+run in blocks, the last one padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands
+in it). The sweeps run in storage of whole blocks (see :func:`lane_storage`).
+"""
 
 
 @numba.njit(**_JIT)
-def _flow_3x3(state, r, x0, nx, kh, kv):  # pragma: no cover - compiled
-    """state ← A_k state on an interior 3 × 3 window (flow radius 1), unrolled: ~5× faster.
+def _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv):  # pragma: no cover
+    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows, band storage).
 
-    ``r`` is the window's first band row, ``x0`` its first column.
+    ``state`` is the band's storage flattened, ``lane0`` the block's first lane: node a's
+    lane l of the block is ``state[(a * blocks + lane0 // W) * W + l]``.
     """
-    a0 = r * nx + x0
-    a1, a2 = a0 + nx, a0 + 2 * nx
+    width = LANE_WIDTH
+    block = lane0 // width
+    m = 0
+    for y in range(y0, y1 + 1):
+        base = (y - row0) * nx
+        for x in range(x0, x1):
+            a = ((base + x) * blocks + block) * width
+            b = a + blocks * width
+            k = kh[y - row0, x]
+            for lane in range(width):
+                flux[m, lane] = k * (state[a + lane] - state[b + lane])
+            m += 1
+    for y in range(y0, y1):
+        base = (y - row0) * nx
+        for x in range(x0, x1 + 1):
+            a = ((base + x) * blocks + block) * width
+            b = a + nx * blocks * width
+            k = kv[y - row0, x]
+            for lane in range(width):
+                flux[m, lane] = k * (state[a + lane] - state[b + lane])
+            m += 1
+    m = 0
+    for y in range(y0, y1 + 1):
+        base = (y - row0) * nx
+        for x in range(x0, x1):
+            a = ((base + x) * blocks + block) * width
+            b = a + blocks * width
+            for lane in range(width):
+                state[a + lane] -= flux[m, lane]
+                state[b + lane] += flux[m, lane]
+            m += 1
+    for y in range(y0, y1):
+        base = (y - row0) * nx
+        for x in range(x0, x1 + 1):
+            a = ((base + x) * blocks + block) * width
+            b = a + nx * blocks * width
+            for lane in range(width):
+                state[a + lane] -= flux[m, lane]
+                state[b + lane] += flux[m, lane]
+            m += 1
+
+
+@numba.njit(**_JIT)
+def _flow_3x3(state, lane0, r, x0, nx, blocks, kh, kv):  # pragma: no cover - compiled
+    """One block ← A_k block on an interior 3 × 3 window (flow radius 1), unrolled.
+
+    ``r`` is the window's first band row, ``x0`` its first column; the same sums in the
+    same order as :func:`_flow`, so either gives the same bits.
+    """
+    width = LANE_WIDTH
+    step = blocks * width
+    a0 = ((r * nx + x0) * blocks + lane0 // width) * width
+    a1, a2 = a0 + nx * step, a0 + 2 * nx * step
     h00, h01 = kh[r, x0], kh[r, x0 + 1]
     h10, h11 = kh[r + 1, x0], kh[r + 1, x0 + 1]
     h20, h21 = kh[r + 2, x0], kh[r + 2, x0 + 1]
     v00, v01, v02 = kv[r, x0], kv[r, x0 + 1], kv[r, x0 + 2]
     v10, v11, v12 = kv[r + 1, x0], kv[r + 1, x0 + 1], kv[r + 1, x0 + 2]
-    for lane in range(state.shape[1]):
-        s00, s01, s02 = state[a0, lane], state[a0 + 1, lane], state[a0 + 2, lane]
-        s10, s11, s12 = state[a1, lane], state[a1 + 1, lane], state[a1 + 2, lane]
-        s20, s21, s22 = state[a2, lane], state[a2 + 1, lane], state[a2 + 2, lane]
+    for lane in range(width):
+        i0, i1, i2 = a0 + lane, a1 + lane, a2 + lane
+        s00, s01, s02 = state[i0], state[i0 + step], state[i0 + 2 * step]
+        s10, s11, s12 = state[i1], state[i1 + step], state[i1 + 2 * step]
+        s20, s21, s22 = state[i2], state[i2 + step], state[i2 + 2 * step]
         f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
         f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
         f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
         g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
         g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
-        state[a0, lane] = s00 - f0 - g0
-        state[a0 + 1, lane] = s01 + f0 - f1 - g1
-        state[a0 + 2, lane] = s02 + f1 - g2
-        state[a1, lane] = s10 - f2 + g0 - g3
-        state[a1 + 1, lane] = s11 + f2 - f3 + g1 - g4
-        state[a1 + 2, lane] = s12 + f3 + g2 - g5
-        state[a2, lane] = s20 - f4 + g3
-        state[a2 + 1, lane] = s21 + f4 - f5 + g4
-        state[a2 + 2, lane] = s22 + f5 + g5
+        state[i0] = s00 - f0 - g0
+        state[i0 + step] = s01 + f0 - f1 - g1
+        state[i0 + 2 * step] = s02 + f1 - g2
+        state[i1] = s10 - f2 + g0 - g3
+        state[i1 + step] = s11 + f2 - f3 + g1 - g4
+        state[i1 + 2 * step] = s12 + f3 + g2 - g5
+        state[i2] = s20 - f4 + g3
+        state[i2 + step] = s21 + f4 - f5 + g4
+        state[i2 + 2 * step] = s22 + f5 + g5
 
 
 @numba.njit(**_JIT)
@@ -127,58 +150,69 @@ def _droplet_weights(
 
 @numba.njit(**_JIT)
 def _sweep(
-    state, out, volumes, backward, nx, row0, rows, radius, nozzle_x, nozzle_y, commanded,
-    centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    storage, out, volumes, backward, general, nx, row0, rows, radius, nozzle_x, nozzle_y,
+    commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
 
-    One body for both directions keeps them each other's exact transpose.
+    The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward)
+    lanes of ``storage`` (band nodes, blocks × LANE_WIDTH). One body for both directions
+    keeps them each other's exact transpose. ``general`` sends every step down the general
+    path (bounds checked, windowed flow), which the fast path must match bit for bit.
     """
-    lanes = state.shape[1]
-    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1, lanes))
-    buffer = np.empty(lanes)
+    width = LANE_WIDTH
+    blocks = storage.shape[1] // width
+    lanes = out.shape[1] if backward else volumes.shape[1]
+    state = storage.reshape(storage.size)
+    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1, width))
+    buffer = np.zeros(width)
     row1 = row0 + rows - 1
     size = stencils.shape[1]
     half = size // 2
     steps = nozzle_x.size
-    for i in range(steps):
-        k = steps - 1 - i if backward else i
-        st, px, py = stencil_of[k], centre_x[k], centre_y[k]
-        whole = half <= px < nx - half and row0 + half <= py <= row1 - half
-        if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
-            buffer[:] = 0.0
-            for dy in range(size):
-                y = py + dy - half
-                if row0 <= y <= row1:
-                    for dx in range(size):
-                        x = px + dx - half
-                        if whole or 0 <= x < nx:
-                            w = stencils[st, dy, dx]
-                            a = (y - row0) * nx + x
-                            for lane in range(lanes):
-                                buffer[lane] += w * state[a, lane]
-            for lane in range(lanes):
-                out[commanded[k], lane] += weights[k] * buffer[lane]
-        cx, cy = nozzle_x[k], nozzle_y[k]
-        x0, x1 = max(cx - radius, 0), min(cx + radius, nx - 1)
-        y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
-        if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2:
-            _flow_3x3(state, y0 - row0, x0, nx, kh, kv)
-        else:
-            _flow(state, flux, x0, x1, y0, y1, row0, nx, kh, kv)
-        if not backward:  # h ← A_k h + B_k u_k
-            for lane in range(lanes):
-                buffer[lane] = weights[k] * volumes[commanded[k], lane]
-            for dy in range(size):
-                y = py + dy - half
-                if row0 <= y <= row1:
-                    for dx in range(size):
-                        x = px + dx - half
-                        if whole or 0 <= x < nx:
-                            w = stencils[st, dy, dx]
-                            a = (y - row0) * nx + x
-                            for lane in range(lanes):
-                                state[a, lane] += w * buffer[lane]
+    for lane0 in range(0, lanes, width):
+        used = min(width, lanes - lane0)  # the block's lanes that hold a right-hand side
+        block = lane0 // width
+        for i in range(steps):
+            k = steps - 1 - i if backward else i
+            st, px, py = stencil_of[k], centre_x[k], centre_y[k]
+            whole = half <= px < nx - half and row0 + half <= py <= row1 - half
+            whole = whole and not general
+            if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
+                buffer[:] = 0.0
+                for dy in range(size):
+                    y = py + dy - half
+                    if whole or row0 <= y <= row1:
+                        for dx in range(size):
+                            x = px + dx - half
+                            if whole or 0 <= x < nx:
+                                w = stencils[st, dy, dx]
+                                a = (((y - row0) * nx + x) * blocks + block) * width
+                                for lane in range(width):
+                                    buffer[lane] += w * state[a + lane]
+                for lane in range(used):
+                    out[commanded[k], lane0 + lane] += weights[k] * buffer[lane]
+            cx, cy = nozzle_x[k], nozzle_y[k]
+            x0, x1 = max(cx - radius, 0), min(cx + radius, nx - 1)
+            y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
+            if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2 and not general:
+                _flow_3x3(state, lane0, y0 - row0, x0, nx, blocks, kh, kv)
+            else:
+                _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv)
+            if not backward:  # h ← A_k h + B_k u_k
+                for lane in range(width):  # a padding lane gets no droplet
+                    v = volumes[commanded[k], lane0 + lane] if lane < used else 0.0
+                    buffer[lane] = weights[k] * v
+                for dy in range(size):
+                    y = py + dy - half
+                    if whole or row0 <= y <= row1:
+                        for dx in range(size):
+                            x = px + dx - half
+                            if whole or 0 <= x < nx:
+                                w = stencils[st, dy, dx]
+                                a = (((y - row0) * nx + x) * blocks + block) * width
+                                for lane in range(width):
+                                    state[a + lane] += w * buffer[lane]
 
 
 @dataclass(frozen=True)
@@ -285,26 +319,91 @@ class Sweep:
         )  # fmt: skip
 
     def forward(
-        self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
+        self,
+        heights: np.ndarray,
+        volumes: np.ndarray,
+        overwrite: bool = False,
+        general: bool = False,
     ) -> np.ndarray:
         """𝒜 h + ℬ u for lanes stacked as columns: (band nodes, lanes) each.
 
-        ``overwrite`` lets the sweep run in ``heights`` itself (a float64 C array).
+        ``overwrite`` lets the sweep run in ``heights`` itself: without a copy if they are
+        :func:`lane_storage`, else copied in and back. ``general``: the general path only.
         """
-        state = heights if overwrite else np.array(heights, dtype=float, order="C", ndmin=2)
-        volumes = np.ascontiguousarray(volumes, dtype=float)
-        _sweep(state, state[:0], volumes, False, *self._args())
-        return state
+        volumes = np.asarray(volumes, dtype=float)
+        return self._run(
+            heights, overwrite, lambda s: _sweep(s, s[:0], volumes, False, general, *self._args())
+        )
 
-    def adjoint(self, prices: np.ndarray, overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def adjoint(
+        self,
+        prices: np.ndarray,
+        overwrite: bool = False,
+        out: np.ndarray | None = None,
+        general: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns.
 
-        ``overwrite`` lets the sweep run in ``prices`` itself (a float64 C array).
+        ``overwrite`` lets the sweep run in ``prices`` itself (as :meth:`forward`);
+        ``out`` (band nodes, lanes) receives ℬᵀ λ instead of a new array.
         """
-        state = prices if overwrite else np.array(prices, dtype=float, order="C", ndmin=2)
-        out = np.zeros_like(state)
-        _sweep(state, out, state[:0], True, *self._args())
-        return state, out
+        lanes = prices.shape[1]
+        if out is None:
+            out = np.zeros((self.band.n, lanes))
+        else:
+            out.fill(0.0)
+        swept = self._run(
+            prices, overwrite, lambda s: _sweep(s, out, s[:0, :lanes], True, general, *self._args())
+        )
+        return swept, out
+
+    @staticmethod
+    def _run(
+        lanes: np.ndarray, overwrite: bool, sweep_in: Callable[[np.ndarray], None]
+    ) -> np.ndarray:
+        """Run ``sweep_in`` on padded storage holding ``lanes`` (band nodes, m); the result.
+
+        With ``overwrite`` the result is ``lanes`` (no copy if they are lane storage).
+        """
+        storage = _storage_of(lanes) if overwrite else None
+        if storage is not None:
+            sweep_in(storage)
+            return lanes
+        storage = lane_storage(*np.shape(lanes))
+        storage[:] = lanes
+        sweep_in(storage.base)
+        if overwrite:
+            lanes[...] = storage
+            return lanes
+        return storage
+
+
+def lane_storage(nodes: int, lanes: int) -> np.ndarray:
+    """Zeroed (nodes, lanes) float64 lanes that a sweep with ``overwrite`` runs in directly.
+
+    They are the first ``lanes`` columns of rows padded to whole blocks of LANE_WIDTH.
+    """
+    width = -(-lanes // LANE_WIDTH) * LANE_WIDTH
+    return np.zeros((nodes, width))[:, :lanes]
+
+
+def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
+    """The padded storage whose first columns ``lanes`` are, if it is :func:`lane_storage`."""
+    base = lanes.base if isinstance(lanes, np.ndarray) else None
+    if (
+        base is None
+        or base.ndim != 2
+        or lanes.ndim != 2
+        or base.dtype != np.float64
+        or not base.flags.c_contiguous
+        or base.shape[1] % LANE_WIDTH
+        or base.shape[0] != lanes.shape[0]
+        or base.shape[1] - lanes.shape[1] >= LANE_WIDTH
+        or lanes.strides != base.strides
+        or lanes.ctypes.data != base.ctypes.data
+    ):
+        return None
+    return base
 
 
 def _band_links(band: Band, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
