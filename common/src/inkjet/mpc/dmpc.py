@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from inkjet.mpc.problem import LayerQP
 from inkjet.regions import Region
-from inkjet.sweep import Band
+from inkjet.sweep import Band, lane_storage
 
 LocalSolver = Literal["closed_form", "piqp"]
 
@@ -86,7 +86,7 @@ class LayerOperator(Protocol):
     ) -> np.ndarray: ...
 
     def adjoint(
-        self, prices: np.ndarray, overwrite: bool = False
+        self, prices: np.ndarray, overwrite: bool = False, out: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
@@ -129,6 +129,14 @@ class Share:
         self.z = np.zeros((self.nodes.size, big_n))
         self.c_u = np.zeros((self.nodes.size, big_n))
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
+        # Buffers reused every iteration (fresh band-sized arrays cost page faults):
+        own_count = self.nodes.size
+        self._rows = np.arange(band.n)[self.own]  # the own rows of band vectors, as indices
+        self.primal = np.zeros((own_count, 2 * big_n))  # [e | u] of the last local minimum
+        self._own_prices = np.zeros((own_count, big_n))
+        self._pushed = np.zeros((band.n, big_n))  # ℬᵀ λ
+        self._previous_errors = lane_storage(band.n, big_n)  # the forward sweep runs in it
+        self._gradient = np.zeros((own_count, big_n))
 
     @property
     def size(self) -> int:
@@ -163,20 +171,24 @@ class Share:
         """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
 
         ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
+        e_j and u_j are the halves of :attr:`primal`, overwritten by the next call.
         """
-        own = self.own
+        own, big_n = self.own, self.qp.horizon
         # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
-        dual_e = prices[own].copy()
-        a, b = self.operator.adjoint(prices, overwrite=scratch)
-        dual_e[:, :-1] -= a[own, 1:]
-        linear_u = b[own]
-        np.subtract(self.c_u, linear_u, out=linear_u)
+        np.copyto(self._own_prices, prices[own])
+        a, b = self.operator.adjoint(prices, overwrite=scratch, out=self._pushed)
+        errors, inputs = self.primal[:, :big_n], self.primal[:, big_n:]
         if self.solver == "closed_form":
             # H_j diagonal and a box: the minimiser is the clipped stationary point.
-            dual_e /= -2.0 * self.error_weight
-            linear_u /= -2.0 * self.qp.weights.r
-            return dual_e, np.clip(linear_u, self.lower, self.upper, out=linear_u)
-        m, big_n = self.size, self.qp.horizon
+            _clipped_stationary_point(
+                self._own_prices, a, b, self.c_u, self._rows, -2.0 * self.error_weight,
+                -2.0 * self.qp.weights.r, self.lower, self.upper, errors, inputs,
+            )  # fmt: skip
+            return errors, inputs
+        dual_e = self._own_prices
+        dual_e[:, :-1] -= a[own, 1:]
+        linear_u = self.c_u - b[own]
+        m = self.size
         hessian = np.concatenate(
             [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
         )
@@ -186,17 +198,20 @@ class Share:
             np.concatenate([np.full(m * big_n, -np.inf), np.full(m * big_n, self.lower)]),
             np.concatenate([np.full(m * big_n, np.inf), np.full(m * big_n, self.upper)]),
         )
-        return x[: m * big_n].reshape(m, big_n), x[m * big_n :].reshape(m, big_n)
+        errors[:] = x[: m * big_n].reshape(m, big_n)
+        inputs[:] = x[m * big_n :].reshape(m, big_n)
+        return errors, inputs
 
     def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8."""
-        previous = np.empty_like(errors)
-        previous[:, 0] = 0.0
-        previous[:, 1:] = errors[:, :-1]
-        predicted = self.operator.forward(previous, inputs, overwrite=True)[self.own]
-        np.subtract(errors[self.own], predicted, out=predicted)
-        predicted -= self.z
-        return predicted
+        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8.
+
+        The result is overwritten by the next call.
+        """
+        previous = self._previous_errors  # e_{i−1}, e_0 = 0
+        _shift_lanes(errors, previous)
+        predicted = self.operator.forward(previous, inputs, overwrite=True)
+        _residual(errors, predicted, self.z, self._rows, self._gradient)
+        return self._gradient
 
     def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> np.ndarray:
         """Each held region's part of the BB step (eq. 19) and the stopping test, then remember.
@@ -204,10 +219,12 @@ class Share:
         One row (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) per region, in region order; the first
         iteration has no differences yet.
         """
-        previous = self._previous or (gradient, prices)
-        sums = _region_sums(gradient, prices, *previous, self._region_rows, self._region_starts)
-        self._previous = (gradient, prices.copy())  # the caller updates its prices in place
-        return sums
+        if self._previous is None:
+            self._previous = (gradient.copy(), prices.copy())
+        # the sums pass also keeps this iteration's values for the next one's differences
+        return _region_sums(
+            gradient, prices, *self._previous, self._region_rows, self._region_starts
+        )
 
     def lipschitz_factors(self) -> tuple[float, float, float]:
         """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
@@ -304,11 +321,64 @@ def share_bytes(band_nodes: int, horizon: int) -> int:
     return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
 
 
+def ascend(prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
+    """λ ← λ + γ ∇g in place (Alg. 1 line 10), with no temporary."""
+    _add_scaled(prices, step, gradient)
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_scaled(prices, step, gradient):  # pragma: no cover - compiled
+    for i in range(prices.shape[0]):
+        for j in range(prices.shape[1]):
+            prices[i, j] += step * gradient[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _clipped_stationary_point(
+    own_prices, moved, pushed, c_u, rows, e_scale, u_scale, lower, upper, errors, inputs
+):  # pragma: no cover - compiled
+    """e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box).
+
+    ``moved`` and ``pushed`` are band arrays read at the own ``rows``; the same operations
+    in the same order as the array expressions they replace.
+    """
+    lanes = errors.shape[1]
+    for i in range(rows.size):
+        row = rows[i]
+        for j in range(lanes):
+            dual = own_prices[i, j]
+            if j + 1 < lanes:
+                dual -= moved[row, j + 1]
+            errors[i, j] = dual / e_scale[j]
+            inputs[i, j] = min(max((c_u[i, j] - pushed[row, j]) / u_scale, lower), upper)
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_lanes(errors, previous):  # pragma: no cover - compiled
+    """previous_i = e_{i−1}, previous_0 = 0: the states the forward sweep starts from."""
+    for i in range(errors.shape[0]):
+        previous[i, 0] = 0.0
+        for j in range(1, errors.shape[1]):
+            previous[i, j] = errors[i, j - 1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _residual(errors, predicted, z, rows, gradient):  # pragma: no cover - compiled
+    """∇g = (e − predicted) − z on the own ``rows`` of the band arrays."""
+    for i in range(rows.size):
+        row = rows[i]
+        for j in range(gradient.shape[1]):
+            gradient[i, j] = (errors[row, j] - predicted[row, j]) - z[i, j]
+
+
 @numba.njit(cache=True, nogil=True)
 def _region_sums(
     gradient, prices, previous_gradient, previous_prices, rows, starts
 ):  # pragma: no cover - compiled
-    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays."""
+    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays.
+
+    Then the previous arrays take this iteration's values, in the same pass.
+    """
     sums = np.zeros((starts.size - 1, 4))
     for region in range(starts.size - 1):
         dg_dlam = dg_dg = grad_sq = price_sq = 0.0
@@ -320,6 +390,7 @@ def _region_sums(
                 dg_dg += dg * dg
                 grad_sq += g * g
                 price_sq += lam * lam
+                previous_gradient[i, j], previous_prices[i, j] = g, lam
         sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
     return sums
 

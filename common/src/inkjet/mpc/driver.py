@@ -26,11 +26,19 @@ from typing import Literal, Protocol
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.mpc.dmpc import LayerOperator, LocalSolver, PriceStep, Share, add_by_region, stacked
+from inkjet.mpc.dmpc import (
+    LayerOperator,
+    LocalSolver,
+    PriceStep,
+    Share,
+    add_by_region,
+    ascend,
+    stacked,
+)
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.mpc.problem import LayerData, LayerQP
 from inkjet.regions import Region
-from inkjet.sweep import Band
+from inkjet.sweep import Band, lane_storage
 
 Halo = Literal["price", "primal"]
 """What a region sends the shares whose bands reach it: λ^s, then [e^s | u^s]."""
@@ -117,7 +125,8 @@ class ShareRun:
         big_n, band = share.qp.horizon, share.band.n
         # (own nodes, N) each once the solve begins: λ, [e | u] and ∇g of the share
         self.prices = self.primal = self.gradient = np.empty((0, big_n))
-        self._band = {"price": np.zeros((band, big_n)), "primal": np.zeros((band, 2 * big_n))}
+        # the adjoint sweeps in the band's prices: lane storage, so without a copy
+        self._band = {"price": lane_storage(band, big_n), "primal": np.zeros((band, 2 * big_n))}
 
     def advance(self, link: ShareLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""
@@ -128,7 +137,8 @@ class ShareRun:
             prices = self._gathered(link, "price", self.prices)
             if prices is None:
                 return False
-            self.primal = np.hstack(share.local_minimum(prices, scratch=True))  # line 6
+            share.local_minimum(prices, scratch=True)  # line 6
+            self.primal = share.primal
             self._send_exports(link, "primal", self.primal)
             self.phase = Phase.PRIMAL
             return True
@@ -146,7 +156,7 @@ class ShareRun:
             if step is None:
                 return False
             gamma, stop = step
-            self.prices += gamma * self.gradient  # line 10; the sums keep a copy of the old
+            ascend(self.prices, gamma, self.gradient)  # line 10; the sums keep the old
             if stop:
                 u0 = self.primal[:, share.qp.horizon].copy()
                 link.send_final(self.lead, s, u0, self.prices)

@@ -1,0 +1,171 @@
+"""The sweeps near the core's limit: this tree against a baseline revision, side by side.
+
+Each implementation runs in its own child process (the baseline's ``common/src`` taken from
+git), alternating, and prints medians: ns per band node and iteration of the two sweeps
+alone (N = 5 lanes) and of a whole DMPC iteration in one process (sweeps, vector work and
+the driver), at each size; the one-process s/layer at 100² (closed loop, N = 5); and the
+plant's layer emulation (printer and scanner) at the largest size beside the solve's::
+
+    uv run python benchmarks/bench_sweep.py
+    uv run python benchmarks/bench_sweep.py --baseline 307b07c --sizes 100 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def sweeps_ns(size: int, repeats: int) -> float:
+    """Median ns per node of one adjoint and one forward sweep, 5 lanes, in place."""
+    import numpy as np
+    from inkjet import sweep as module
+    from inkjet.assembly import build_control_model, build_library
+
+    from common import job_at
+
+    job = job_at(size, 5)
+    model = build_control_model(job, build_library(job))
+    sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
+    rng = np.random.default_rng(0)
+    start, volumes = rng.random((model.grid.n, 5)), rng.random((model.grid.n, 5))
+    make = getattr(module, "lane_storage", lambda n, lanes: np.zeros((n, lanes)))
+    state = make(model.grid.n, 5)
+    times = []
+    for _ in range(repeats):
+        state[:] = start
+        began = time.perf_counter()
+        sweep.adjoint(state, overwrite=True)
+        sweep.forward(state, volumes, overwrite=True)
+        times.append(time.perf_counter() - began)
+    return statistics.median(times) / model.grid.n * 1e9
+
+
+def iteration_ns(size: int, iterations: int) -> float:
+    """ns per node and DMPC iteration over one layer's solve, stopped after ``iterations``."""
+    import numpy as np
+    from inkjet.assembly import build_control_model, build_library
+    from inkjet.controllers import Distributed
+
+    from common import job_at
+
+    job = job_at(size, 5)
+    model = build_control_model(job, build_library(job))
+    dmpc = Distributed(model).mpc
+    dmpc.max_iterations, dmpc.tolerance = iterations, 0.0
+    inputs = (np.zeros(model.grid.n), model.references(0), model.input_references(0))
+    dmpc.solve(*inputs)  # compiles, and warms the prices as a closed loop would
+    result = dmpc.solve(*inputs)
+    return result.seconds / result.iterations / model.grid.n * 1e9
+
+
+def layers(size: int, count: int) -> dict:
+    """Closed loop: median solve s/layer, and the plant's printer and scanner s/layer."""
+    from inkjet.assembly import Plant, build_control_model, build_library
+    from inkjet.controllers import Distributed
+
+    from common import job_at
+
+    job = job_at(size, 5)
+    library = build_library(job)
+    model = build_control_model(job, library)
+    dmpc = Distributed(model).mpc
+    plant = Plant.from_job(job, library)
+    measured = plant.heights.copy()
+    solve, printer, scanner, pattern = [], [], [], []
+    for layer in range(count):
+        result = dmpc.solve(measured, model.references(layer), model.input_references(layer))
+        solve.append(result.seconds)
+        began = time.perf_counter()
+        plant.heights = plant.printer.print_layer(plant.heights, result.u, layer)
+        printer.append(time.perf_counter() - began)
+        began = time.perf_counter()
+        measured = plant.scanner.scan(plant.heights, layer)
+        scanner.append(time.perf_counter() - began)
+        pattern.append(float(abs(result.u).sum()))
+    return {
+        "solve": statistics.median(solve),
+        "printer": statistics.median(printer),
+        "scanner": statistics.median(scanner),
+        "pattern": pattern,
+    }
+
+
+def child(task: str, args: list[int]) -> None:
+    functions = {"sweeps": sweeps_ns, "iteration": iteration_ns, "layers": layers}
+    print(json.dumps(functions[task](*args)))
+
+
+def run(source: Path, task: str, *args: int) -> object:
+    """``task`` in a child process that imports the package from ``source``."""
+    env = dict(os.environ, PYTHONPATH=f"{source}{os.pathsep}{HERE}")
+    command = [sys.executable, __file__, "--child", task, *map(str, args)]
+    out = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--baseline", default="307b07c", help="git revision to compare with")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
+    parser.add_argument("--rounds", type=int, default=3, help="alternating runs per figure")
+    parser.add_argument("--layers", type=int, default=5, help="closed-loop layers at 100²")
+    parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args.child[0], [int(a) for a in args.child[1:]])
+        return
+    from common import machine_line
+
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", args.baseline, "common/src"],
+            check=True, capture_output=True,
+        ).stdout  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        sources = {"baseline": Path(tmp) / "common/src", "this tree": ROOT / "common/src"}
+        print(f"baseline {args.baseline} against this tree, {machine_line()}")
+
+        def side_by_side(label: str, task: str, *task_args: int, unit: str = "") -> dict:
+            runs: dict[str, list] = {name: [] for name in sources}
+            for _ in range(args.rounds):
+                for name, source in sources.items():
+                    runs[name].append(run(source, task, *task_args))
+            medians = {name: statistics.median(v) for name, v in runs.items()}
+            old, new = medians["baseline"], medians["this tree"]
+            print(f"{label:<44} {old:10.3f} {new:10.3f} {old / new:7.2f}× {unit}", flush=True)
+            return medians
+
+        print(f"{'':<44} {'baseline':>10} {'this tree':>10} {'ratio':>8}")
+        for size in args.sizes:
+            side_by_side(
+                f"both sweeps, {size}²", "sweeps", size, 9 if size < 500 else 3, unit="ns/node"
+            )
+        for size in args.sizes:
+            iterations = 40 if size < 500 else 6
+            side_by_side(f"DMPC iteration, {size}²", "iteration", size, iterations, unit="ns/node")
+        small = {name: run(source, "layers", 100, args.layers) for name, source in sources.items()}
+        old, new = small["baseline"], small["this tree"]
+        same = "identical" if old["pattern"] == new["pattern"] else "DIFFERENT"
+        print(f"{'solve s/layer, 100², N = 5':<44} {old['solve']:10.3f} {new['solve']:10.3f} "
+              f"{old['solve'] / new['solve']:7.2f}× (patterns {same})")  # fmt: skip
+        big = max(args.sizes)
+        figures = run(sources["this tree"], "layers", big, 1)
+        print(
+            f"this tree at {big}², one layer: solve {figures['solve']:.2f} s, printer "
+            f"{figures['printer']:.2f} s, scanner {figures['scanner']:.2f} s"
+        )
+
+
+if __name__ == "__main__":
+    main()
