@@ -148,6 +148,33 @@ def _droplet_weights(
     return weights
 
 
+@numba.njit(inline="always", **_JIT)
+def _droplet(
+    state, buffer, backward, whole, stencil, px, py, row0, row1, nx, blocks, block
+):  # fmt: skip  # pragma: no cover - compiled
+    """Forward: state += stencil ⊗ buffer (B_k u_k). Backward: buffer += stencilᵀ state (B_kᵀ μ).
+
+    ``whole``: the stencil lies in the band and the grid, so nothing is checked.
+    """
+    width = LANE_WIDTH
+    size = stencil.shape[0]
+    half = size // 2
+    for dy in range(size):
+        y = py + dy - half
+        if whole or row0 <= y <= row1:
+            for dx in range(size):
+                x = px + dx - half
+                if whole or 0 <= x < nx:
+                    w = stencil[dy, dx]
+                    a = (((y - row0) * nx + x) * blocks + block) * width
+                    if backward:
+                        for lane in range(width):
+                            buffer[lane] += w * state[a + lane]
+                    else:
+                        for lane in range(width):
+                            state[a + lane] += w * buffer[lane]
+
+
 @numba.njit(**_JIT)
 def _sweep(
     storage, out, volumes, backward, general, nx, row0, rows, radius, nozzle_x, nozzle_y,
@@ -180,16 +207,9 @@ def _sweep(
             whole = whole and not general
             if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
                 buffer[:] = 0.0
-                for dy in range(size):
-                    y = py + dy - half
-                    if whole or row0 <= y <= row1:
-                        for dx in range(size):
-                            x = px + dx - half
-                            if whole or 0 <= x < nx:
-                                w = stencils[st, dy, dx]
-                                a = (((y - row0) * nx + x) * blocks + block) * width
-                                for lane in range(width):
-                                    buffer[lane] += w * state[a + lane]
+                _droplet(
+                    state, buffer, True, whole, stencils[st], px, py, row0, row1, nx, blocks, block
+                )
                 for lane in range(used):
                     out[commanded[k], lane0 + lane] += weights[k] * buffer[lane]
             cx, cy = nozzle_x[k], nozzle_y[k]
@@ -203,16 +223,9 @@ def _sweep(
                 for lane in range(width):  # a padding lane gets no droplet
                     v = volumes[commanded[k], lane0 + lane] if lane < used else 0.0
                     buffer[lane] = weights[k] * v
-                for dy in range(size):
-                    y = py + dy - half
-                    if whole or row0 <= y <= row1:
-                        for dx in range(size):
-                            x = px + dx - half
-                            if whole or 0 <= x < nx:
-                                w = stencils[st, dy, dx]
-                                a = (((y - row0) * nx + x) * blocks + block) * width
-                                for lane in range(width):
-                                    state[a + lane] += w * buffer[lane]
+                _droplet(
+                    state, buffer, False, whole, stencils[st], px, py, row0, row1, nx, blocks, block
+                )
 
 
 @dataclass(frozen=True)
