@@ -39,8 +39,9 @@ from inkjet.mpc.price_step import PriceStep, add_by_region
 from inkjet.mpc.problem import LayerQP
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
-from inkjet.mpc.share import Share
+from inkjet.mpc.share import Share, ascend
 from inkjet.regions import Region
+from inkjet.sweep import lane_storage
 
 ExportKind = Literal["price", "primal"]
 """What a region exports to the shares whose bands reach it: λ^s, then [e^s | u^s]."""
@@ -118,7 +119,8 @@ class ShareRun:
         big_n, band = share.qp.horizon, share.band.n
         # (own nodes, N) each once the solve begins: λ, [e | u] and ∇g of the share
         self.prices = self.primal = self.gradient = np.empty((0, big_n))
-        self._band = {"price": np.zeros((band, big_n)), "primal": np.zeros((band, 2 * big_n))}
+        # the adjoint sweeps in the band's prices: lane storage, so without a copy
+        self._band = {"price": lane_storage(band, big_n), "primal": np.zeros((band, 2 * big_n))}
 
     def advance(self, link: ShareLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""
@@ -129,7 +131,8 @@ class ShareRun:
             prices = self._gathered(link, "price", self.prices)
             if prices is None:
                 return False
-            self.primal = np.hstack(share.local_minimum(prices, scratch=True))  # line 6
+            share.local_minimum(prices, scratch=True)  # line 6
+            self.primal = share.primal
             self._send_exports(link, "primal", self.primal)
             self.phase = Phase.PRIMAL
             return True
@@ -147,7 +150,7 @@ class ShareRun:
             if step is None:
                 return False
             gamma, stop = step
-            self.prices += gamma * self.gradient  # line 10; the sums keep a copy of the old
+            ascend(self.prices, gamma, self.gradient)  # line 10; the sums keep the old
             if stop:
                 u0 = self.primal[:, share.qp.horizon].copy()
                 link.send_final(self.lead, s, u0, self.prices)
