@@ -280,7 +280,7 @@ def local_cost(share: Share, prices: np.ndarray, x: np.ndarray, problem: MPCProb
     """L_j without its constant: x_jᵀ H_j x_j + x_jᵀ (c_j + Σ_p F_pjᵀ λ_p), from explicit F."""
     big_n, n = problem.horizon, problem.n
     columns = np.concatenate([np.arange(2 * big_n)[:, None] * n + share.nodes[None, :]]).ravel()
-    linear = np.concatenate([np.zeros(big_n * share.size), (share.c_u.T).ravel()])
+    linear = np.concatenate([np.zeros(big_n * share.size), (share.c_u[share.own].T).ravel()])
     linear += (problem.F.T @ prices)[columns]
     return float(x @ (problem.h_diag[columns] * x) + linear @ x)
 
@@ -312,8 +312,8 @@ def test_the_split_into_shares_does_not_change_a_bit() -> None:
 
 
 def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> None:
-    """Bands of a taller grid, widened by the halo, are the whole grid to rounding."""
-    grid = Grid(12, 150)
+    """Bands of a taller grid, widened by twice the halo, are the whole grid to rounding."""
+    grid = Grid(12, 300)
     path = printing_path("raster", grid)
     flow = FlowModel(grid, path, 0.1, 1)
     problem = MPCProblem(
@@ -331,7 +331,7 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
         DistributedMPC(problem.qp, grid, parts, c.operator, halo, DMPCSettings(1e-6), shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]])
     ]
-    assert [s.band.rows for s in runs[1].shares] == [50 + halo, 50 + 2 * halo, 50 + halo]
+    assert [s.band.rows for s in runs[1].shares] == [100 + 2 * halo, 100 + 4 * halo, 100 + 2 * halo]
     one, split = (run.solve(c.inputs) for run in runs)
     assert split.iterations == one.iterations
     np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
@@ -353,12 +353,15 @@ def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
     for closed, qp in zip(closed_run.shares, qp_run.shares, strict=True):
         z, c_u = by_node(c.data.z, horizon), by_node(c.data.c[horizon * p.n :], horizon)
         for share in (closed, qp):
-            share.start_layer(z[share.nodes], c_u[share.nodes])
+            share.start_layer(z[share.nodes], c_u[share.band.span])
         for scale in (0.0, 0.1, 10.0):
             prices = scale * rng.standard_normal((p.n, horizon))
             stack = np.ascontiguousarray(prices.T).ravel()
-            x_closed = np.concatenate([v.T.ravel() for v in closed.local_minimum(prices)])
-            x_qp = np.concatenate([v.T.ravel() for v in qp.local_minimum(prices)])
+            # each share's minimiser of L_j: the own rows of its band's local minimum
+            x_closed = np.concatenate(
+                [v[closed.own].T.ravel() for v in closed.local_minimum(prices)]
+            )
+            x_qp = np.concatenate([v[qp.own].T.ravel() for v in qp.local_minimum(prices)])
             best = local_cost(closed, stack, x_closed, p)
             found = local_cost(closed, stack, x_qp, p)
             # The clipped stationary point is the exact minimum; piqp's interior-point answer

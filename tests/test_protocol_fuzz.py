@@ -52,10 +52,8 @@ def samples() -> list[bytes]:
                 factors=(1.0, 2.0, 0.1))),
         Message(Kind.START, job="j", layer=2, attempt=7, region=1, sender="c",
                 body=StartBody(epoch=3), arrays={"scan": lanes[:, 0], "prices": lanes}),
-        Message(Kind.PRICE, job="j", layer=2, attempt=7, iteration=4, region=1, sender="w",
+        Message(Kind.GRADIENT, job="j", layer=2, attempt=7, iteration=4, region=1, sender="w",
                 arrays={"values": lanes}),
-        Message(Kind.PRIMAL, job="j", layer=2, attempt=7, iteration=4, region=1, sender="w",
-                arrays={"values": np.hstack([lanes, lanes])}),
         Message(Kind.SUMS, job="j", layer=2, attempt=7, iteration=4, region=0, sender="w",
                 arrays={"sums": rng.standard_normal((2, 4))}),
         Message(Kind.STEP, job="j", layer=2, attempt=7, iteration=4, sender="c",
@@ -130,7 +128,7 @@ def test_a_hundred_thousand_random_and_mutated_frames_give_only_protocol_errors(
 )
 def test_hostile_shapes_are_refused_before_any_allocation(shape: list[int]) -> None:
     header = {
-        "version": PROTOCOL_VERSION, "kind": "price", "job": "j", "layer": 0, "attempt": 0,
+        "version": PROTOCOL_VERSION, "kind": "gradient", "job": "j", "layer": 0, "attempt": 0,
         "iteration": 1, "region": 0, "sender": "w", "body": {},
         "arrays": [{"name": "values", "dtype": "float64", "shape": shape}],
     }  # fmt: skip

@@ -15,7 +15,15 @@ from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.messages import Empty, Kind, StartBody, StepBody
 from inkjet.runtime.session import SessionSettings
-from inkjet.runtime.wire import MAGIC, Limits, Message, ProtocolError, decode, encode
+from inkjet.runtime.wire import (
+    MAGIC,
+    PROTOCOL_VERSION,
+    Limits,
+    Message,
+    ProtocolError,
+    decode,
+    encode,
+)
 from inkjet_coordinator.assign import balance, regions_of
 
 KEYS = Keys("inkjet")
@@ -30,7 +38,7 @@ def price(
     attempt: int = 1,
 ) -> Message:
     return Message(
-        Kind.PRICE,
+        Kind.GRADIENT,
         job=job,
         layer=layer,
         attempt=attempt,
@@ -93,19 +101,27 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (b"XXXX" + bytes(8), "bad magic"),
         (MAGIC + struct.pack("<I", 10**6) + b"{}", "past the frame end"),
         (MAGIC + struct.pack("<I", 2) + b"{]", "invalid header"),
-        (frame_with_header({"version": 99, "kind": "price"}), "protocol version 99"),
-        (frame_with_header({"version": 2, "kind": "bogus"}), "invalid header"),
-        (frame_with_header({"version": 2, "kind": "price", "extra": 1}), "invalid header"),
+        (frame_with_header({"version": 99, "kind": "gradient"}), "protocol version 99"),
+        (frame_with_header({"version": PROTOCOL_VERSION, "kind": "bogus"}), "invalid header"),
         (
-            frame_with_header({"version": 2, "kind": "step", "body": {"gamma": "x", "stop": 1}}),
+            frame_with_header({"version": PROTOCOL_VERSION, "kind": "gradient", "extra": 1}),
+            "invalid header",
+        ),
+        (
+            frame_with_header(
+                {"version": PROTOCOL_VERSION, "kind": "step", "body": {"gamma": "x", "stop": 1}}
+            ),
             "invalid step body",
         ),
-        (frame_with_header({"version": 2, "kind": "price", "arrays": []}), "expected ['values']"),
+        (
+            frame_with_header({"version": PROTOCOL_VERSION, "kind": "gradient", "arrays": []}),
+            "expected ['values']",
+        ),
         (
             frame_with_header(
                 {
-                    "version": 2,
-                    "kind": "price",
+                    "version": PROTOCOL_VERSION,
+                    "kind": "gradient",
                     "arrays": [{"name": "values", "dtype": "object", "shape": [1]}],
                 }
             ),
@@ -114,8 +130,8 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 2,
-                    "kind": "price",
+                    "version": PROTOCOL_VERSION,
+                    "kind": "gradient",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [3]}],
                 },
                 bytes(16),
@@ -125,8 +141,8 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 2,
-                    "kind": "price",
+                    "version": PROTOCOL_VERSION,
+                    "kind": "gradient",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [-1]}],
                 }
             ),
@@ -135,8 +151,8 @@ def frame_with_header(header: dict, payload: bytes = b"") -> bytes:
         (
             frame_with_header(
                 {
-                    "version": 2,
-                    "kind": "price",
+                    "version": PROTOCOL_VERSION,
+                    "kind": "gradient",
                     "arrays": [{"name": "values", "dtype": "float64", "shape": [10**12, 10**12]}],
                 }
             ),
@@ -166,22 +182,22 @@ def test_encode_refuses_unsupported_arrays_and_wrong_bodies() -> None:
 
 def test_keys_parse_back_and_headers_must_match_their_key() -> None:
     keys = Keys("lab/inkjet")
-    key = keys.layer_key(Kind.PRICE, "j1", 4, 2)
-    assert key == "lab/inkjet/job/j1/layer/4/price/2"
+    key = keys.layer_key(Kind.GRADIENT, "j1", 4, 2)
+    assert key == "lab/inkjet/job/j1/layer/4/gradient/2"
     info = keys.parse(key)
-    assert (info.kind, info.job, info.layer, info.region) == (Kind.PRICE, "j1", 4, 2)
+    assert (info.kind, info.job, info.layer, info.region) == (Kind.GRADIENT, "j1", 4, 2)
     assert keys.parse(keys.layer_key(Kind.STEP, "j1", 4)).kind is Kind.STEP
     assert keys.parse(keys.ready("j1", 3)).region == 3
     assert keys.parse(keys.progress("j1")).kind is Kind.PROGRESS
     good = encode(price(layer=4, region=2))
     assert decode_job_sample(keys, key, good).region == 2
     with pytest.raises(ProtocolError, match="does not match key"):
-        decode_job_sample(keys, keys.layer_key(Kind.PRICE, "j1", 4, 3), good)
+        decode_job_sample(keys, keys.layer_key(Kind.GRADIENT, "j1", 4, 3), good)
     with pytest.raises(ProtocolError, match="does not match key"):
-        decode_job_sample(keys, keys.layer_key(Kind.PRIMAL, "j1", 4, 2), good)
+        decode_job_sample(keys, keys.layer_key(Kind.SUMS, "j1", 4, 2), good)
     for bad in (
-        "other/job/j1/layer/0/price/1",
-        "lab/inkjet/job/j1/layer/x/price/1",
+        "other/job/j1/layer/0/gradient/1",
+        "lab/inkjet/job/j1/layer/x/gradient/1",
         "lab/inkjet/job/j1/layer/0/sums",
         "lab/inkjet/job/j1/layer/0/nope/1",
     ):
@@ -208,13 +224,13 @@ def test_inbox_keeps_early_messages_and_drops_late_duplicate_foreign(caplog) -> 
     assert not box.offer(price(job="other"))
     assert box.offer(price(iteration=1))
     assert not box.offer(price(iteration=1))  # duplicate
-    assert box.get(Kind.PRICE, 0, 1) is not None and box.get(Kind.PRICE, 0, 2) is not None
+    assert box.get(Kind.GRADIENT, 0, 1) is not None and box.get(Kind.GRADIENT, 0, 2) is not None
     box.advance(2)
-    assert box.get(Kind.PRICE, 0, 1) is None
+    assert box.get(Kind.GRADIENT, 0, 1) is None
     assert not box.offer(price(iteration=1))  # late
     box.begin(SolveId(0, 2))
-    assert box.get(Kind.PRICE, 0, 1) is not None  # the early one was kept
-    assert box.get(Kind.PRICE, 0, 2) is None  # the old attempt's are gone
+    assert box.get(Kind.GRADIENT, 0, 1) is not None  # the early one was kept
+    assert box.get(Kind.GRADIENT, 0, 2) is None  # the old attempt's are gone
     assert not box.offer(price(iteration=3, attempt=1))  # late: an older attempt
     assert not box.offer(price(iteration=1, attempt=0))  # late: older still
     reasons = " ".join(r.getMessage() for r in caplog.records)

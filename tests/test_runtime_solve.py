@@ -207,7 +207,7 @@ def test_bad_messages_injected_mid_solve_are_dropped_and_change_nothing(
 
     def inject(sums: Message) -> None:
         job_id, attempt = sums.job, sums.attempt
-        price = keys.layer_key(Kind.PRICE, job_id, 0, 0)
+        price = keys.layer_key(Kind.GRADIENT, job_id, 0, 0)
         step = keys.layer_key(Kind.STEP, job_id, 0)
 
         def put(key: str, message: Message) -> None:
@@ -218,7 +218,7 @@ def test_bad_messages_injected_mid_solve_are_dropped_and_change_nothing(
             put(
                 price,
                 Message(
-                    Kind.PRICE,
+                    Kind.GRADIENT,
                     job=wrong_size_or_foreign,
                     layer=0,
                     attempt=attempt,

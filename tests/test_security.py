@@ -129,7 +129,7 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
         "the job to run",
     )
     step_key = KEYS.layer_key(Kind.STEP, job_id, "*")
-    price_key = KEYS.layer_key(Kind.PRICE, job_id, "*", "*")
+    price_key = KEYS.layer_key(Kind.GRADIENT, job_id, "*", "*")
     with (
         session_as(state, "worker") as spy_session,
         session_as(state, "worker") as worker,
@@ -151,7 +151,9 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
         for layer in range(12):  # steps from a worker, and from a client; prices from a client
             worker.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
             intruder.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
-            intruder.put(KEYS.layer_key(Kind.PRICE, job_id, layer, 0), forged_step(job_id, layer))
+            intruder.put(
+                KEYS.layer_key(Kind.GRADIENT, job_id, layer, 0), forged_step(job_id, layer)
+            )
         plant.put(KEYS.assign("worker-1"), forged_step(job_id, 0))  # a plant may not assign
         # and a plant may not ask the coordinator anything either
         with pytest.raises(NoCoordinator):

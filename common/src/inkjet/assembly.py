@@ -84,7 +84,7 @@ class ControlModel:
         footprint = self.part.footprint(layer)
         return np.clip(footprint * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
 
-    def input_references(self, layer: int, nodes: np.ndarray | None = None) -> np.ndarray:
+    def input_references(self, layer: int, nodes: np.ndarray | slice | None = None) -> np.ndarray:
         """ū_0 … ū_{N−1} for printing ``layer``: the open-loop patterns ahead (N, nodes)."""
         where = slice(None) if nodes is None else nodes
         return np.stack([self.open_loop_pattern(layer + i)[where] for i in range(self.qp.horizon)])

@@ -9,7 +9,7 @@ line  what                                                   where
 6     x_j^{s+1} = argmin L_j(x_j, λ^s), box-bounded         :meth:`Share.local_minimum`
 8     ∇g^s = F x^s − z, the share's block                   :meth:`Share.gradient`
 9     γ^s by Barzilai–Borwein (eq. 19), from partial sums   :meth:`PriceStep.next_step`
-10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's nodes         :class:`ShareRun` (on the step)
+10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's band          :class:`ShareRun` (on the step)
 11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :meth:`PriceStep.converged`
 13    u_L = clip(u_0 · v_nominal) from the last iterate     :class:`PriceRun` (finish)
 ====  =====================================================  ==========================
@@ -41,10 +41,6 @@ from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share, ascend
 from inkjet.regions import Region
-from inkjet.sweep import lane_storage
-
-ExportKind = Literal["price", "primal"]
-"""What a region exports to the shares whose bands reach it: λ^s, then [e^s | u^s]."""
 
 StopReason = Literal["converged", "iteration limit", "deadline"]
 """Why Algorithm 1 stopped: line 11's test, s_max, or the layer's deadline."""
@@ -57,17 +53,15 @@ class ShareLink(Protocol):
         """The region's scan (nodes,) and warm-start λ (nodes, N), once they are here."""
         ...
 
-    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
-        """The region's exported values of ``kind`` at ``iteration``, once they are here."""
+    def gradient(self, region: int, iteration: int) -> np.ndarray | None:
+        """The region's exported ∇g^s (exported nodes, N), once it is here."""
         ...
 
     def step(self, iteration: int) -> tuple[float, bool] | None:
         """(γ^s, stop) for ``iteration``, once the coordinator has sent it."""
         ...
 
-    def send_values(
-        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
-    ) -> None: ...
+    def send_gradient(self, region: int, iteration: int, values: np.ndarray) -> None: ...
 
     def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None: ...
 
@@ -92,16 +86,21 @@ class PriceLink(Protocol):
 
 class Phase(Enum):
     STARTS = "waiting for the starts of the band's regions"
-    PRICES = "waiting for halo prices"
-    PRIMAL = "waiting for halo primal values"
     STEP = "waiting for the step size"
+    GRADIENTS = "waiting for the neighbours' gradients on the halo"
     DONE = "done"
 
 
 class ShareRun:
     """One share's side of one solve; arrays are (nodes, N), one lane per horizon step.
 
-    ``references`` are r_0 … r_N on the share's band (mm), ``u_ref`` ū on its own nodes (pL).
+    The share keeps λ on its whole band: the starts bring it, and every iteration moves
+    it by λ += γ ∇g with its own ∇g on its nodes and its neighbours' on the halo — the
+    same arithmetic on the same values as the neighbours', so the band's λ is theirs to
+    the last bit. An iteration thus waits for two messages in turn: the sums going out
+    (with the gradient exports beside them), and the step coming back.
+
+    ``references`` are r_0 … r_N and ``u_ref`` ū on the share's band (mm, pL).
     """
 
     def __init__(
@@ -117,48 +116,23 @@ class ShareRun:
         self.phase = Phase.STARTS
         self.iteration = 1
         big_n, band = share.qp.horizon, share.band.n
-        # (own nodes, N) each once the solve begins: λ, [e | u] and ∇g of the share
-        self.prices = self.primal = self.gradient = np.empty((0, big_n))
-        # the adjoint sweeps in the band's prices: lane storage, so without a copy
-        self._band = {"price": lane_storage(band, big_n), "primal": np.zeros((band, 2 * big_n))}
+        self.prices = np.zeros((band, big_n))  # λ^s on the band
+        self.gradient = np.zeros((band, big_n))  # ∇g^s on the band: own, then imported
+        self.step_size = 0.0
+
+    @property
+    def primal(self) -> np.ndarray:
+        """[e | u] of the last local minimum on the band (band nodes, 2N)."""
+        return self.share.primal
 
     def advance(self, link: ShareLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""
-        share, s = self.share, self.iteration
         if self.phase is Phase.STARTS:
             return self._begin(link)
-        if self.phase is Phase.PRICES:
-            prices = self._gathered(link, "price", self.prices)
-            if prices is None:
-                return False
-            share.local_minimum(prices, scratch=True)  # line 6
-            self.primal = share.primal
-            self._send_exports(link, "primal", self.primal)
-            self.phase = Phase.PRIMAL
-            return True
-        if self.phase is Phase.PRIMAL:
-            primal = self._gathered(link, "primal", self.primal)
-            if primal is None:
-                return False
-            big_n = share.qp.horizon
-            self.gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])  # line 8
-            link.send_sums(self.lead, s, share.partial_sums(self.gradient, self.prices))
-            self.phase = Phase.STEP
-            return True
         if self.phase is Phase.STEP:
-            step = link.step(s)
-            if step is None:
-                return False
-            gamma, stop = step
-            ascend(self.prices, gamma, self.gradient)  # line 10; the sums keep the old
-            if stop:
-                u0 = self.primal[:, share.qp.horizon].copy()
-                link.send_final(self.lead, s, u0, self.prices)
-                self.phase = Phase.DONE
-            else:
-                self.iteration, self.phase = s + 1, Phase.PRICES
-                self._send_exports(link, "price", self.prices)
-            return True
+            return self._on_step(link)
+        if self.phase is Phase.GRADIENTS:
+            return self._on_gradients(link)
         return False
 
     @property
@@ -166,37 +140,61 @@ class ShareRun:
         return self.phase is Phase.DONE
 
     def _begin(self, link: ShareLink) -> bool:
-        """With every start here: this layer's z and c, then the first price exports."""
+        """With every start here: this layer's z and c and λ^1 on the band, then s = 1."""
         starts = {j: link.start(j) for j in self.exchange.starts}
         if any(start is None for start in starts.values()):
             return False
         share = self.share
-        scan, prices = np.zeros(share.band.n), self._band["price"]
+        scan = np.zeros(share.band.n)
         for j, place in self.exchange.starts.items():
             region_scan, region_prices = starts[j]  # type: ignore[misc]
             scan[place.positions] = region_scan[place.picks]
-            prices[place.positions] = region_prices[place.picks]
+            self.prices[place.positions] = region_prices[place.picks]
         share.start_layer(*share.layer_data(scan, self.references, self.u_ref))
-        self.prices = prices[share.own].copy()
-        self._send_exports(link, "price", self.prices)
-        self.phase = Phase.PRICES
+        self._iterate(link)
         return True
 
-    def _gathered(self, link: ShareLink, kind: ExportKind, own: np.ndarray) -> np.ndarray | None:
-        """The band's values: ``own`` on the share's nodes, the neighbours' exports around."""
-        received = [link.values(kind, p, self.iteration) for p in self.exchange.sources]
+    def _iterate(self, link: ShareLink) -> None:
+        """Lines 6 and 8 on the band, then the sums out and the gradient exports beside."""
+        share, s, big_n = self.share, self.iteration, self.share.qp.horizon
+        primal = share.primal
+        share.local_minimum(self.prices)  # line 6
+        own_gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])  # line 8
+        self.gradient[share.own] = own_gradient
+        for region, rows in self.exchange.exports.items():
+            link.send_gradient(region, s, own_gradient[rows])
+        link.send_sums(self.lead, s, share.partial_sums(own_gradient, self.prices[share.own]))
+        self.phase = Phase.STEP
+
+    def _on_step(self, link: ShareLink) -> bool:
+        step = link.step(self.iteration)
+        if step is None:
+            return False
+        self.step_size, stop = step
+        if stop:  # line 10 on the own nodes is all the final values need
+            own = self.share.own
+            prices = self.prices[own]
+            ascend(prices, self.step_size, self.gradient[own])
+            u0 = self.primal[own, self.share.qp.horizon]
+            link.send_final(self.lead, self.iteration, u0, prices)
+            self.phase = Phase.DONE
+        else:
+            self.phase = Phase.GRADIENTS
+        return True
+
+    def _on_gradients(self, link: ShareLink) -> bool:
+        """With the halo's ∇g^s here: λ^{s+1} = λ^s + γ^s ∇g^s on the band (line 10)."""
+        s = self.iteration
+        received = [link.gradient(p, s) for p in self.exchange.sources]
         if any(values is None for values in received):
-            return None
-        band = self._band[kind]
-        band[self.share.own] = own  # with the sources below, every node of the band is set
+            return False
         for p, values in zip(self.exchange.sources, received, strict=True):
             place = self.exchange.imports[p]
-            band[place.positions] = values[place.picks]  # type: ignore[index]
-        return band
-
-    def _send_exports(self, link: ShareLink, kind: ExportKind, own: np.ndarray) -> None:
-        for region, rows in self.exchange.exports.items():
-            link.send_values(kind, region, self.iteration, own[rows])
+            self.gradient[place.positions] = values[place.picks]  # type: ignore[index]
+        ascend(self.prices, self.step_size, self.gradient)
+        self.iteration = s + 1
+        self._iterate(link)
+        return True
 
 
 class PriceRun:

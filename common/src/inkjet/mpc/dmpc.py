@@ -79,9 +79,10 @@ class DistributedMPC:
         big_n, n = self.qp.horizon, self.prices.shape[0]
         z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
         for share in self.shares:
-            z[share.where], c_u[share.where] = share.layer_data(
+            z[share.where], band_c_u = share.layer_data(
                 inputs.scan[share.band.span], *self._on_share(share, inputs)
             )
+            c_u[share.where] = band_c_u[share.own]
         c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
         u_bar = np.asarray(inputs.u_ref, dtype=float) / self.qp.v_nominal
         return LayerData(
@@ -90,8 +91,9 @@ class DistributedMPC:
 
     @staticmethod
     def _on_share(share: Share, inputs: LayerInputs) -> tuple[np.ndarray, np.ndarray]:
-        """r_0 … r_N on the share's band and ū on its own nodes: what its ShareRun reads."""
-        return inputs.references[:, share.band.span], inputs.u_ref[:, share.where]
+        """r_0 … r_N and ū on the share's band: what its ShareRun reads."""
+        span = share.band.span
+        return inputs.references[:, span], inputs.u_ref[:, span]
 
     def solve(self, inputs: LayerInputs) -> DMPCResult:
         """One layer: Algorithm 1 from the scan, references and ū, prices warm-started."""
@@ -118,6 +120,6 @@ class DistributedMPC:
         big_n, n = self.qp.horizon, self.prices.shape[0]
         e, u = np.empty((n, big_n)), np.empty((n, big_n))
         for run in runs:
-            e[run.share.where] = run.primal[:, :big_n]
-            u[run.share.where] = run.primal[:, big_n:]
+            own = run.primal[run.share.own]
+            e[run.share.where], u[run.share.where] = own[:, :big_n], own[:, big_n:]
         return replace(result, x=np.concatenate([stacked(e), stacked(u)]))

@@ -1,9 +1,9 @@
 """Which nodes each region sends its neighbours, and where each receiver puts them.
 
 Every share (a set of regions, held by one process) has an operator that covers the
-share's rows widened by the halo (:func:`share_band`). Per iteration, region p
-publishes its prices, and then its primal values, on ``exports[p]``: the nodes of p that
-lie in some other share's band. A share reads the exports of every region its band
+share's rows widened by the halo twice (:func:`share_band`). Per iteration, region p
+publishes its gradient on ``exports[p]``: the nodes of p that lie in some other share's
+band, whose λ that share moves with it. A share reads the exports of every region its band
 reaches. Only values travel; every process derives the same plan from the job, the
 assignment (all shares, sent with it) and the halo, so a message is checked by its shape.
 """
@@ -116,7 +116,12 @@ def share_nodes(regions: list[Region], share: Sequence[int]) -> np.ndarray:
 
 
 def share_band(grid: Grid, regions: list[Region], halo_rows: int) -> Band:
-    """The rows a share's operator covers: its regions' rows widened by ``halo_rows`` rows."""
+    """The rows a share's operator covers: its regions' rows widened by twice ``halo_rows``.
+
+    One halo makes the adjoint sweep, and with it the local minimum, exact on the regions'
+    rows and one halo around them; that is the second halo the forward sweep of the
+    gradient reads, so the gradient is exact on the regions' rows from λ alone.
+    """
     first = min(r.y_range[0] for r in regions)
     last = max(r.y_range[1] for r in regions)
-    return Band.around(grid, first, last, halo_rows)
+    return Band.around(grid, first, last, 2 * halo_rows)

@@ -48,10 +48,12 @@ class LayerOperator(Protocol):
 class Share:
     """The regions one process holds, and their part of Algorithm 1 (lines 6 and 8).
 
-    The share owns the nodes of its regions; every vector it keeps is (own nodes, N), one
-    lane per horizon step. Its operator covers the rows of those nodes widened by a halo,
-    so the rows and columns of 𝒜 and ℬ it needs are there, and it reads the neighbours'
-    prices and primal values on the halo only. Per lane i (eq. 12, e_0 measured)::
+    The share owns the nodes of its regions; its operator covers the rows of those nodes
+    widened by a halo on each side twice over: the local minimum (e, u) is then exact on
+    the own rows and one halo around them, which is what the forward sweep of the
+    gradient needs to be exact on the own rows. So a share needs λ on its band, never its
+    neighbours' primal values; vectors are (nodes, N), one lane per horizon step, on the
+    band (λ, e, u, ū) or on the own nodes (z, ∇g). Per lane i (eq. 12, e_0 measured)::
 
         (F x)_i  = e_i − 𝒜 e_{i−1} − ℬ u_{i−1}           one forward sweep, N lanes
         Fᵀ λ     = (λ_i − 𝒜ᵀ λ_{i+1}  for e_i,  −ℬᵀ λ_{i+1} for u_i)   one adjoint sweep
@@ -82,13 +84,13 @@ class Share:
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
         self.z = np.zeros((self.nodes.size, big_n))
-        self.c_u = np.zeros((self.nodes.size, big_n))
+        self.c_u = np.zeros((band.n, big_n))
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
         # Buffers reused every iteration (fresh band-sized arrays cost page faults):
         own_count = self.nodes.size
         self._rows = np.arange(band.n)[self.own]  # the own rows of band vectors, as indices
-        self.primal = np.zeros((own_count, 2 * big_n))  # [e | u] of the last local minimum
-        self._own_prices = np.zeros((own_count, big_n))
+        self.primal = np.zeros((band.n, 2 * big_n))  # [e | u] of the last local minimum
+        self._moved = lane_storage(band.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
         self._pushed = np.zeros((band.n, big_n))  # ℬᵀ λ
         self._previous_errors = lane_storage(band.n, big_n)  # the forward sweep runs in it
         self._gradient = np.zeros((own_count, big_n))
@@ -100,10 +102,10 @@ class Share:
     def layer_data(
         self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(z, c_u) on the own nodes from the band's scan and references (mm) and ū (pL).
+        """z on the own nodes and c_u on the band from its scan, references (mm) and ū (pL).
 
         ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
-        ū_0 … ū_{N−1} (N, own nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
+        ū_0 … ū_{N−1} (N, band nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
         all in one forward sweep; c_u = −2 R ū.
         """
         qp, big_n = self.qp, self.qp.horizon
@@ -120,30 +122,28 @@ class Share:
         self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
         self._previous = None
 
-    def local_minimum(
-        self, prices: np.ndarray, scratch: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
+    def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(e, u) = argmin L for the band's prices λ (band nodes, N): Alg. 1 line 6.
 
-        ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
-        e_j and u_j are the halves of :attr:`primal`, overwritten by the next call.
+        On the whole band, exact on the own nodes and one halo around them. e and u are
+        the halves of :attr:`primal`, overwritten by the next call.
         """
-        own, big_n = self.own, self.qp.horizon
+        big_n = self.qp.horizon
         # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
-        np.copyto(self._own_prices, prices[own])
-        a, b = self.operator.adjoint(prices, overwrite=scratch, out=self._pushed)
+        np.copyto(self._moved, prices)
+        a, b = self.operator.adjoint(self._moved, overwrite=True, out=self._pushed)
         errors, inputs = self.primal[:, :big_n], self.primal[:, big_n:]
         if self.solver == "closed_form":
-            # H_j diagonal and a box: the minimiser is the clipped stationary point.
+            # H diagonal and a box: the minimiser is the clipped stationary point.
             _clipped_stationary_point(
-                self._own_prices, a, b, self.c_u, self._rows, -2.0 * self.error_weight,
-                -2.0 * self.qp.weights.r, self.lower, self.upper, errors, inputs,
+                prices, a, b, self.c_u, -2.0 * self.error_weight, -2.0 * self.qp.weights.r,
+                self.lower, self.upper, errors, inputs,
             )  # fmt: skip
             return errors, inputs
-        dual_e = self._own_prices
-        dual_e[:, :-1] -= a[own, 1:]
-        linear_u = self.c_u - b[own]
-        m = self.size
+        dual_e = prices.copy()
+        dual_e[:, :-1] -= a[:, 1:]
+        linear_u = self.c_u - b
+        m = self.band.n
         hessian = np.concatenate(
             [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
         )
@@ -238,22 +238,20 @@ def _add_scaled(prices, step, gradient):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _clipped_stationary_point(
-    own_prices, moved, pushed, c_u, rows, e_scale, u_scale, lower, upper, errors, inputs
+    prices, moved, pushed, c_u, e_scale, u_scale, lower, upper, errors, inputs
 ):  # pragma: no cover - compiled
     """e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box).
 
-    ``moved`` and ``pushed`` are band arrays read at the own ``rows``; the same operations
-    in the same order as the array expressions they replace.
+    The same operations in the same order as the array expressions they replace.
     """
     lanes = errors.shape[1]
-    for i in range(rows.size):
-        row = rows[i]
+    for i in range(errors.shape[0]):
         for j in range(lanes):
-            dual = own_prices[i, j]
+            dual = prices[i, j]
             if j + 1 < lanes:
-                dual -= moved[row, j + 1]
+                dual -= moved[i, j + 1]
             errors[i, j] = dual / e_scale[j]
-            inputs[i, j] = min(max((c_u[i, j] - pushed[row, j]) / u_scale, lower), upper)
+            inputs[i, j] = min(max((c_u[i, j] - pushed[i, j]) / u_scale, lower), upper)
 
 
 @numba.njit(cache=True, nogil=True)

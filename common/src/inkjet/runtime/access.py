@@ -16,6 +16,7 @@ from typing import Any
 
 from inkjet.runtime.certs import check_user
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER, Keys
+from inkjet.runtime.messages import Kind
 
 Grant = tuple[str, str, list[str]]  # (flow, message, key expressions)
 
@@ -29,7 +30,7 @@ def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list
     ns = keys.ns
     layer = f"{ns}/job/*/layer/*"
     to_workers = [f"{ns}/assign/*", f"{layer}/start/*", f"{layer}/step"]
-    halos = [f"{layer}/price/*", f"{layer}/primal/*"]
+    halos = [keys.layer_key(Kind.GRADIENT, "*")]
     to_coordinator = [f"{ns}/job/*/ready/*", f"{layer}/sums/*", f"{layer}/final/*"]
     api, plant = keys.coordinator_api("*", "*"), keys.plant_print
     progress = keys.progress()

@@ -22,7 +22,6 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel
 
-from inkjet.mpc.algorithm import ExportKind
 from inkjet.runtime.inbox import SolveId
 from inkjet.runtime.messages import SPECS, Empty, Kind, StartBody, StepBody
 from inkjet.runtime.wire import Message, decode, encode
@@ -97,7 +96,7 @@ def shape_error(message: Message, *shapes: tuple[int, ...]) -> str | None:
 
 
 class MessageShareLink:
-    """A share's link calls as messages: starts, halo values and steps in; exports, sums out."""
+    """A share's link calls as messages: starts, halo gradients and steps in; exports, sums out."""
 
     def __init__(self, outbox: Outbox, mailbox: Mailbox) -> None:
         self.outbox, self.mailbox = outbox, mailbox
@@ -106,8 +105,8 @@ class MessageShareLink:
         message = self.mailbox.get(Kind.START, region, 0)
         return None if message is None else unpack(message)  # type: ignore[return-value]
 
-    def values(self, kind: ExportKind, region: int, iteration: int) -> np.ndarray | None:
-        message = self.mailbox.get(Kind(kind), region, iteration)
+    def gradient(self, region: int, iteration: int) -> np.ndarray | None:
+        message = self.mailbox.get(Kind.GRADIENT, region, iteration)
         return None if message is None else unpack(message)[0]
 
     def step(self, iteration: int) -> tuple[float, bool] | None:
@@ -118,10 +117,8 @@ class MessageShareLink:
         assert isinstance(body, StepBody)  # the protocol's table fixes each kind's body
         return body.gamma, body.stop
 
-    def send_values(
-        self, kind: ExportKind, region: int, iteration: int, values: np.ndarray
-    ) -> None:
-        self.outbox.send(Kind(kind), region, iteration, values)
+    def send_gradient(self, region: int, iteration: int, values: np.ndarray) -> None:
+        self.outbox.send(Kind.GRADIENT, region, iteration, values)
 
     def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:
         self.outbox.send(Kind.SUMS, lead, iteration, sums)

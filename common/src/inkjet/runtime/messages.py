@@ -24,8 +24,7 @@ class Kind(StrEnum):
     ASSIGN = "assign"
     READY = "ready"
     START = "start"
-    PRICE = "price"
-    PRIMAL = "primal"
+    GRADIENT = "gradient"
     SUMS = "sums"
     STEP = "step"
     FINAL = "final"
@@ -164,11 +163,12 @@ SPECS: dict[Kind, KindSpec] = {
         "coordinator → workers",
         "a region's scan and warm-start λ for a solve attempt",
     ),
-    Kind.PRICE: KindSpec(
-        Empty, (ArrayName.VALUES,), LAYER_REGION_KEY, "worker → workers", "λ_j^s on exported nodes"
-    ),
-    Kind.PRIMAL: KindSpec(
-        Empty, (ArrayName.VALUES,), LAYER_REGION_KEY, "worker → workers", "e_j^s, u_j^s on them"
+    Kind.GRADIENT: KindSpec(
+        Empty,
+        (ArrayName.VALUES,),
+        LAYER_REGION_KEY,
+        "worker → workers",
+        "∇g_j^s on the nodes other shares' bands hold, beside the sums",
     ),
     Kind.SUMS: KindSpec(
         Empty,

@@ -38,7 +38,7 @@ PROCESS_BASE_GB = 0.35
 def worker_memory_gb(job: JobConfig, workers: int) -> float:
     """Estimated peak memory of one of ``workers`` workers holding an even share of ``job``."""
     model = build_control_model(job)
-    rows = -(-job.grid.ny // workers) + 2 * model.halo_rows
+    rows = -(-job.grid.ny // workers) + 4 * model.halo_rows  # twice the halo each side
     band = min(rows, job.grid.ny) * job.grid.nx
     return PROCESS_BASE_GB + share_bytes(band, job.controller.horizon) / 2**30
 

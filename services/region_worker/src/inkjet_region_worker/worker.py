@@ -113,13 +113,13 @@ class HeldJob:
             share,
             self.exchange,
             model.references(solve.layer, share.band),
-            model.input_references(solve.layer, share.nodes),
+            model.input_references(solve.layer, share.band.span),
         )
         self.solve = Solve(solve, run)
         self.inbox.begin(solve)
 
     def _check(self, message: Message) -> str | None:
-        """A start, price or primal message must have exactly its region's sizes."""
+        """A start or gradient message must have exactly its region's sizes."""
         big_n, j = self.model.qp.horizon, message.region
         if message.kind is Kind.STEP:
             return None
@@ -128,8 +128,7 @@ class HeldJob:
         if message.kind is Kind.START:
             nodes = self.plan.regions[j].nodes.size
             return shape_error(message, (nodes,), (nodes, big_n))
-        lanes = big_n * (1 if message.kind is Kind.PRICE else 2)
-        return shape_error(message, (self.plan.exports[j].size, lanes))
+        return shape_error(message, (self.plan.exports[j].size, big_n))
 
 
 class RegionWorker:
@@ -196,7 +195,7 @@ class RegionWorker:
         return (
             self.via_router is not None
             and solve is not None
-            and solve.run.phase in (Phase.PRICES, Phase.PRIMAL)
+            and solve.run.phase is Phase.GRADIENTS
             and time.monotonic() - self._moved > self.fallback_seconds
         )
 
@@ -242,7 +241,7 @@ class RegionWorker:
             return
         if message.kind is Kind.START:
             self._on_start(held, message)
-        elif message.kind in (Kind.PRICE, Kind.PRIMAL, Kind.STEP):
+        elif message.kind in (Kind.GRADIENT, Kind.STEP):
             held.inbox.offer(message)
         else:
             log.warning("dropped %s: workers do not take %s", message.describe(), message.kind)
@@ -358,8 +357,7 @@ class RegionWorker:
         mine = held.plan.shares[held.index]
         keys = [self.keys.layer_key(Kind.STEP, held.job)]
         keys += [self.keys.layer_key(Kind.START, held.job, "*", j) for j in sorted(mine + sources)]
-        for kind in (Kind.PRICE, Kind.PRIMAL):
-            keys += [self.keys.layer_key(kind, held.job, "*", p) for p in sources]
+        keys += [self.keys.layer_key(Kind.GRADIENT, held.job, "*", p) for p in sources]
         for key in set(self._subscribed) - set(keys):
             self._subscribed.pop(key).undeclare()
         for key in keys:
