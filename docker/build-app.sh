@@ -12,15 +12,7 @@
 # not change (the third-party venv while uv.lock is unchanged).
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
-force=0
-while [ $# -gt 0 ]; do
-    case "$1" in
-        --force) force=1 ;;
-        -h|--help) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
-        *) die "unknown argument: $1" ;;
-    esac
-    shift
-done
+parse_force_option "$@"
 
 need docker
 image_exists "$BASE_IMAGE" || die "base image $BASE_IMAGE is missing: run docker/build-base.sh"

@@ -14,15 +14,7 @@ source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
 PIP_SPEC="${INKJET_PIP_SPEC:-pip==26.3}"   # pip used on the host for downloading
 
-force=0
-while [ $# -gt 0 ]; do
-    case "$1" in
-        --force) force=1 ;;
-        -h|--help) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
-        *) die "unknown argument: $1" ;;
-    esac
-    shift
-done
+parse_force_option "$@"
 
 need uv "https://docs.astral.sh/uv/"
 cd "$REPO_ROOT"

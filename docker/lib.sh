@@ -34,6 +34,20 @@ need() {
     command -v "$1" >/dev/null 2>&1 || die "'$1' not found${2:+ ($2)}"
 }
 
+# A build step's options: --force sets force=1 (rebuild even if up to date); --help prints
+# the script's header comment.
+parse_force_option() {
+    force=0
+    while [ $# -gt 0 ]; do
+        case "$1" in
+            --force) force=1 ;;
+            -h|--help) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+            *) die "unknown argument: $1" ;;
+        esac
+        shift
+    done
+}
+
 image_exists() { docker image inspect "$1" >/dev/null 2>&1; }
 
 sha256_of() { sha256sum "$@" | awk '{print $1}'; }
