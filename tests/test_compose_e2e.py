@@ -58,7 +58,9 @@ WORKERS = 3
 # step ratios amplify rounding in the pattern to ~1e-8 relative, which moves heights by
 # ~1e-10 mm: heights and scans are held to 1e-9 mm, patterns (pL) to 1e-8 of their scale.
 ATOL = {"heights": 1e-9, "scan": 1e-9, "pattern": 1e-8 * 1000.0}
-FAULT_LAYERS = 12
+FAULT_LAYERS = 40
+"""Layers of a fault job: at about a second a layer, long enough that a container killed,
+cut off or started after two layers acts while the job runs."""
 
 
 # --- environment ------------------------------------------------------------------------------
@@ -375,11 +377,11 @@ def default_job() -> dict[str, Any]:
     return JobConfig().model_dump(mode="json")
 
 
-def fault_job(name: str, layers: int = FAULT_LAYERS) -> dict[str, Any]:
+def fault_job(name: str) -> dict[str, Any]:
     """The T-shape with more layers and DMPC alone: long enough to interrupt mid-job."""
     data = default_job()
     data.update(name=name, compare_open_loop=False)
-    data["part"]["layers"] = layers
+    data["part"]["layers"] = FAULT_LAYERS
     return data
 
 
@@ -410,12 +412,10 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
                     )
 
 
-def fault_job_under_way(
-    project: Project, name: str, layers: int = FAULT_LAYERS
-) -> tuple[dict[str, PrintRun], str]:
+def fault_job_under_way(project: Project, name: str) -> tuple[dict[str, PrintRun], str]:
     """The fault job ``name`` printed here, then submitted and run for two layers: the
     in-process print and the job's id."""
-    config = fault_job(name, layers)
+    config = fault_job(name)
     reference = in_process(config)
     job_id = project.submit(config)
     project.wait_layers(job_id, "dmpc", 2)
@@ -519,8 +519,7 @@ def test_a_coordinator_stopped_mid_job_resumes_from_its_last_completed_layer(
 
 def test_workers_scaled_up_mid_job_take_regions_and_the_print_is_unchanged(steady: Project) -> None:
     before = set(steady.live_workers())
-    # long enough that workers started now join while it runs (a container takes ~10 s)
-    reference, job_id = fault_job_under_way(steady, "scale-up", layers=4 * FAULT_LAYERS)
+    reference, job_id = fault_job_under_way(steady, "scale-up")
     steady.compose("up", "-d", "--no-recreate", "--scale", "region_worker=6", "region_worker")
     newcomers_with_regions = region_holders_until_it_ends(steady, job_id) - before
     steady.wait_done(job_id)
