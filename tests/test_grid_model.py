@@ -139,7 +139,7 @@ def test_grid_rejects_degenerate_sizes() -> None:
     with pytest.raises(ValueError, match="at least 2 × 2"):
         Grid(1, 5)
     with pytest.raises(ValueError, match="pitch"):
-        Grid(3, 3, pitch=0.0)
+        Grid(3, 3, pitch_x=0.0)
 
 
 # --- step model (eqs. 3–4) --------------------------------------------------------------------

@@ -31,8 +31,8 @@ def test_a_cube_slices_to_its_square_in_every_layer(tmp_path: Path) -> None:
     np.testing.assert_allclose(areas, 2.0 * 1.5, rtol=0.1)  # a pixel's worth at the rim
     assert (part.slices == part.slices[0]).all(), "a prism: the same square every layer"
     ix, iy = GRID.coords(np.flatnonzero(part.slices[0]))
-    centre = (np.array([ix.mean(), iy.mean()]) + 0.5) * GRID.pitch
-    np.testing.assert_allclose(centre, [2.5, 2.5], atol=GRID.pitch)  # centred on the bed
+    centre = (np.array([ix.mean(), iy.mean()]) + 0.5) * GRID.pitch_x
+    np.testing.assert_allclose(centre, [2.5, 2.5], atol=GRID.pitch_x)  # centred on the bed
 
 
 def test_a_cone_narrows_and_its_reference_holds_its_volume(tmp_path: Path) -> None:
@@ -45,7 +45,7 @@ def test_a_cone_narrows_and_its_reference_holds_its_volume(tmp_path: Path) -> No
     areas = part.slices.sum(axis=1) * GRID.cell_area
     z = (np.arange(layers) + 0.5) * LAYER
     expected = np.pi * (radius * (1 - z / height)) ** 2
-    rim = 2 * np.pi * radius * (1 - z / height) * GRID.pitch  # one pixel around the edge
+    rim = 2 * np.pi * radius * (1 - z / height) * GRID.pitch_x  # one pixel around the edge
     assert (np.abs(areas - expected) <= rim + GRID.cell_area).all()
     assert (np.diff(areas) <= 0).all(), "it narrows"
     # the reference after all layers holds the sliced volume, within a pixel ring per slice

@@ -19,7 +19,7 @@ def scanner(grid: Grid = GRID, seed: int = 0, **kwargs) -> Scanner:
 def node_xy(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """Node positions (mm) at the cell centres."""
     ix, iy = grid.coords(np.arange(grid.n))
-    return (ix + 0.5) * grid.pitch, (iy + 0.5) * grid.pitch
+    return (ix + 0.5) * grid.pitch_x, (iy + 0.5) * grid.pitch_y
 
 
 def block(grid: Grid, height: float = 0.03) -> np.ndarray:
@@ -30,8 +30,8 @@ def block(grid: Grid, height: float = 0.03) -> np.ndarray:
 
 def test_geometry_one_profile_per_row_centred() -> None:
     x, y = scanner().point_positions()
-    np.testing.assert_allclose(y, (np.arange(30) + 0.5) * GRID.pitch)
-    assert x.min() > 0 and x.max() < 40 * GRID.pitch
+    np.testing.assert_allclose(y, (np.arange(30) + 0.5) * GRID.pitch_y)
+    assert x.min() > 0 and x.max() < 40 * GRID.pitch_x
     # The part (5 mm) is narrower than a profile (10 mm): 400 of the 800 points fall on it.
     assert x.size == 400
     np.testing.assert_allclose(np.diff(x), 10.0 / 800)
@@ -42,7 +42,7 @@ def test_wide_parts_are_covered_by_side_by_side_profiles() -> None:
     x, _ = scanner(wide).point_positions()
     assert x.size == 1000
     np.testing.assert_allclose(np.diff(x), 10.0 / 800)
-    counts = np.bincount((x / wide.pitch).astype(int), minlength=100)
+    counts = np.bincount((x / wide.pitch_x).astype(int), minlength=100)
     assert counts.min() == counts.max() == 10
     h = np.full(wide.n, 0.04)
     np.testing.assert_allclose(scanner(wide, **IDEAL).scan(h, 0), h, atol=1e-15)
@@ -66,14 +66,14 @@ def test_ideal_scanner_recovers_a_smooth_surface() -> None:
 def test_sparse_profiles_are_interpolated_between_rows() -> None:
     _, y = node_xy(GRID)
     h = 0.01 + 0.002 * y
-    s = scanner(profile_spacing_mm=2 * GRID.pitch, **IDEAL)
+    s = scanner(profile_spacing_mm=2 * GRID.pitch_y, **IDEAL)
     _, lines = s.point_positions()
     assert lines.size == 15
     measured = s.scan(h, 0)
     assert np.isfinite(measured).all()
     # Rows between profiles are filled from their neighbours; a linear slope survives.
     inner = (y > 0.2) & (y < 3.5)
-    np.testing.assert_allclose(measured[inner], h[inner], atol=0.002 * 2 * GRID.pitch * 0.51)
+    np.testing.assert_allclose(measured[inner], h[inner], atol=0.002 * 2 * GRID.pitch_y * 0.51)
 
 
 def test_noise_statistics() -> None:

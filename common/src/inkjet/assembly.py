@@ -16,7 +16,7 @@ from inkjet.config import JobConfig
 from inkjet.droplet import PICOLITRE_MM3, Footprints, place
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
-from inkjet.model import FlowModel, LiftedModel, lift
+from inkjet.model import FlowModel, LiftedModel, lift, link_flowability
 from inkjet.mpc.problem import LayerInputs, LayerQP, MPCProblem, Weights
 from inkjet.parts import Part, load_part
 from inkjet.path import printing_path
@@ -30,13 +30,13 @@ LIBRARY_STREAM = 0x11B
 
 
 def job_grid(job: JobConfig) -> Grid:
-    return Grid(job.grid.nx, job.grid.ny, job.grid.pitch_mm)
+    return Grid(job.grid.nx, job.grid.ny, *job.grid.pitch_xy)
 
 
 def build_library(job: JobConfig) -> DropletLibrary:
     """The job's droplet library: synthetic from (seed, LIBRARY_STREAM), or loaded from file."""
     rng = np.random.default_rng([job.seed, 0, LIBRARY_STREAM])
-    return DropletLibrary.from_config(job.plant.library, job.grid.pitch_mm, rng)
+    return DropletLibrary.from_config(job.plant.library, job.grid.pitch_xy, rng)
 
 
 @dataclass
@@ -92,11 +92,16 @@ class ControlModel:
     def droplets(self) -> Droplets:
         return Droplets.uniform(self.stencil, self.path, self.volume_factor)
 
+    @cached_property
+    def flowability(self) -> np.ndarray:
+        """K of every link: the job's square-grid K weighted by the pitches (eq. 3)."""
+        return link_flowability(self.grid, self.job.model.flowability)
+
     def operator(self, band: Band) -> Sweep:
         """𝒜 and ℬ on ``band`` in the QP's scaled units (layer heights, nominal volumes)."""
         m = self.job.model
         scale = PICOLITRE_MM3 / self.grid.cell_area * self.qp.volume_scale
-        return Sweep(band, self.path, m.flowability, m.flow_radius, self.droplets(), scale)
+        return Sweep(band, self.path, self.flowability, m.flow_radius, self.droplets(), scale)
 
     @cached_property
     def halo_rows(self) -> int:
@@ -106,7 +111,8 @@ class ControlModel:
         def probe(grid: Grid, band: Band) -> Sweep:
             path = printing_path(m.path, grid)
             droplets = Droplets.uniform(self.stencil, path, self.volume_factor)
-            return Sweep(band, path, m.flowability, m.flow_radius, droplets, 1.0)
+            k = link_flowability(grid, m.flowability)
+            return Sweep(band, path, k, m.flow_radius, droplets, 1.0)
 
         return halo_rows(probe, self.grid)
 
@@ -114,7 +120,7 @@ class ControlModel:
     def lifted(self) -> LiftedModel:
         """𝒜 and ℬ as sparse matrices (eq. 6), for the centralized controller."""
         m = self.job.model
-        flow = FlowModel(self.grid, self.path, m.flowability, m.flow_radius)
+        flow = FlowModel(self.grid, self.path, self.flowability, m.flow_radius)
         footprints = place(self.grid, self.path, self.stencil)
         footprints = Footprints(footprints.nodes, footprints.heights * self.volume_factor)
         return lift(flow, footprints, m.lift_tolerance)
@@ -172,7 +178,7 @@ class Plant:
             job.plant.printer,
             grid=grid,
             path=printing_path(job.model.path, grid),
-            flowability=job.model.flowability,
+            flowability=link_flowability(grid, job.model.flowability),
             flow_radius=job.model.flow_radius,
             library=library or build_library(job),
             placement_sigma=lib_config.placement_sigma,

@@ -41,7 +41,7 @@ class LevelBitmap:
         levels = job.plant.printer.drop_levels_pl
         if levels is None:
             return None
-        grid = Grid(job.grid.nx, job.grid.ny, job.grid.pitch_mm)
+        grid = Grid(job.grid.nx, job.grid.ny, *job.grid.pitch_xy)
         path = printing_path(job.model.path, grid)
         return cls(grid, as_array(levels), job.model.path, path)
 
@@ -61,7 +61,7 @@ class LevelBitmap:
             "layer": layer,
             "nx": self.grid.nx,
             "ny": self.grid.ny,
-            "pitch_mm": self.grid.pitch,
+            "pitch_mm": self.grid.pitch_mm,
             "levels_pl": self.levels.tolist(),
             "path": self.path_kind,
             "orientation": "pixel (row y, column x) is node (x, y); row 0 is y = 0",

@@ -24,6 +24,7 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from inkjet.droplet import PICOLITRE_MM3
+from inkjet.grid import per_axis
 from inkjet.levels import as_array
 from inkjet.library import DropletLibraryConfig
 from inkjet.path import PATHS
@@ -52,18 +53,49 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+MAX_PITCH_MM = 10.0
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 class GridConfig(_Section):
-    """The ``nx × ny`` node grid and its pitch."""
+    """The ``nx × ny`` node grid and its pitch, one for both axes or one per axis."""
 
     nx: int = Field(60, ge=2, le=2000, description="nodes along x")
     ny: int = Field(60, ge=2, le=2000, description="nodes along y")
-    pitch_mm: float = Field(0.125, gt=0, le=10, description="node spacing (mm)")
+    pitch_mm: float | tuple[float, float] = Field(
+        0.125, description="node spacing (mm): one number for both axes, or [x, y]"
+    )
+
+    @field_validator("pitch_mm", mode="plain")
+    @classmethod
+    def _pitch(cls, value: Any) -> float | tuple[float, float]:
+        """One number, or a pair [x, y] (kept a pair); each > 0 and ≤ MAX_PITCH_MM."""
+        pair = isinstance(value, list | tuple)
+        numbers = list(value) if pair else [value]
+        if (pair and len(numbers) != 2) or not all(_is_number(v) for v in numbers):
+            raise ValueError(f"must be one number or a pair [x, y] of numbers (mm), got {value!r}")
+        if not all(0 < v <= MAX_PITCH_MM for v in numbers):
+            raise ValueError(f"every pitch must be > 0 and ≤ {MAX_PITCH_MM:g} mm, got {value!r}")
+        return (float(numbers[0]), float(numbers[1])) if pair else float(value)
+
+    @property
+    def pitch_xy(self) -> tuple[float, float]:
+        """(pitch along x, pitch along y) in mm."""
+        return per_axis(self.pitch_mm)
 
 
 class ModelConfig(_Section):
     """The controller's height model (paper §III)."""
 
-    flowability: float = Field(0.1, gt=0, description="K on every link; stable range K ≤ 0.25")
+    flowability: float = Field(
+        0.1,
+        gt=0,
+        description="K on every link of a square grid, stable for K ≤ 0.25; with a pitch per "
+        "axis a link gets K · (pitch across it) / (pitch along it), docs/model.md",
+    )
     flow_radius: int = Field(
         1, ge=0, le=10, description="links within this many nodes of the nozzle flow at a time step"
     )
@@ -189,23 +221,25 @@ class JobConfig(_Section):
                 f"controller.regions {px} × {py} does not fit the {nx} × {ny} grid: "
                 f"at most {nx} across and {ny} down"
             )
-        limit = stable_flowability(nx, ny)
+        limit = stable_flowability(self.grid)
+        pitch_x, pitch_y = self.grid.pitch_xy
+        pitch = "" if pitch_x == pitch_y else f" of the {pitch_x:g} × {pitch_y:g} mm grid"
         k = self.model.flowability
         if k > limit:
             raise ValueError(
-                f"model.flowability {k:g} is outside the stable range 0 < K ≤ {limit:g}"
+                f"model.flowability {k:g} is outside the stable range 0 < K ≤ {limit:g}{pitch}"
             )
         plant_k = k * self.plant.printer.flowability_factor
         if plant_k > limit:
             raise ValueError(
                 f"plant.printer.flowability_factor makes the printer's K "
-                f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}"
+                f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}{pitch}"
             )
         if self.part.shape not in BUILTIN_SHAPES:
             from inkjet.grid import Grid
             from inkjet.parts import load_part  # reads the files: a bad part fails here
 
-            grid = Grid(nx, ny, self.grid.pitch_mm)
+            grid = Grid(nx, ny, *self.grid.pitch_xy)
             load_part(self.part.shape, grid, self.part.layers, self.part.layer_height_mm)
         levels = self.plant.printer.drop_levels_pl
         if levels is not None:
@@ -226,15 +260,17 @@ class JobConfig(_Section):
         """Open-loop droplet volume: the configured one, or one layer height over a cell."""
         if self.controller.nominal_volume_pl is not None:
             return self.controller.nominal_volume_pl
-        return self.part.layer_height_mm * self.grid.pitch_mm**2 / PICOLITRE_MM3
+        pitch_x, pitch_y = self.grid.pitch_xy
+        return self.part.layer_height_mm * pitch_x * pitch_y / PICOLITRE_MM3
 
 
-def stable_flowability(nx: int, ny: int) -> float:
-    """Largest uniform K for an nx × ny grid (see :func:`inkjet.model.max_stable_flowability`)."""
+def stable_flowability(grid: GridConfig) -> float:
+    """Largest uniform square-grid K on the job's grid (see
+    :func:`inkjet.model.max_stable_flowability`)."""
     from inkjet.grid import Grid
     from inkjet.model import max_stable_flowability
 
-    return max_stable_flowability(Grid(nx, ny))
+    return max_stable_flowability(Grid(grid.nx, grid.ny, *grid.pitch_xy))
 
 
 def describe(error: ValidationError) -> str:

@@ -12,29 +12,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inkjet.grid import Grid
+from inkjet.grid import Grid, per_axis
 
 PICOLITRE_MM3 = 1e-6
 """Droplet volumes are in picolitres; heights are in mm; 1 pL = 1e-6 mm³."""
 
 
 def gaussian_stencil(
-    sigma: float, radius: int, offset: tuple[float, float] = (0.0, 0.0)
+    sigma: float | tuple[float, float], radius: int, offset: tuple[float, float] = (0.0, 0.0)
 ) -> np.ndarray:
-    """A (2r+1)² stencil of a Gaussian spot of width ``sigma`` (in pitches), centred at ``offset``.
+    """A (2r+1)² stencil of a Gaussian spot of width ``sigma`` (in nodes), centred at ``offset``.
 
-    Each cell gets the Gaussian's integral over the cell (via erf), so narrow spots stay exact.
+    ``sigma`` is one width or (along x, along y). Each cell gets the Gaussian's integral
+    over the cell (via erf), so narrow spots stay exact.
     """
     from scipy.special import erf
 
+    sigma_x, sigma_y = per_axis(sigma)
     edges = np.arange(-radius, radius + 2) - 0.5
-    scale = np.sqrt(2.0) * sigma
 
-    def cell_mass(shift: float) -> np.ndarray:
-        cdf = 0.5 * (1.0 + erf((edges - shift) / scale))
+    def cell_mass(shift: float, width: float) -> np.ndarray:
+        cdf = 0.5 * (1.0 + erf((edges - shift) / (np.sqrt(2.0) * width)))
         return np.diff(cdf)
 
-    stencil = np.outer(cell_mass(offset[1]), cell_mass(offset[0]))
+    stencil = np.outer(cell_mass(offset[1], sigma_y), cell_mass(offset[0], sigma_x))
     return stencil / stencil.sum()
 
 

@@ -1,7 +1,8 @@
 """The printing grid and its graph: nodes, links and the incidence matrix D (paper eq. 2).
 
 Nodes are numbered row-major, ``i = iy * nx + ix``. Links join 4-neighbours and point in
-the +x or +y direction: horizontal links come first, then vertical ones.
+the +x or +y direction: horizontal links come first, then vertical ones. The pitch may differ
+between the axes (a 600 × 300 dpi head): node (ix, iy) stands for a ``pitch_x × pitch_y`` cell.
 """
 
 from __future__ import annotations
@@ -12,20 +13,47 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+PitchMM = float | tuple[float, float]
+"""A grid pitch (mm): one number for both axes, or (x, y)."""
+
+
+def per_axis(value: float | tuple[float, float]) -> tuple[float, float]:
+    """(along x, along y) of one value for both axes or of a pair."""
+    return (value[0], value[1]) if isinstance(value, tuple | list) else (value, value)
+
+
+def nodes_per_mean_pitch(pitch: PitchMM) -> tuple[float, float]:
+    """How many nodes along x and along y one mean pitch √(p_x p_y) spans.
+
+    Round things (a droplet, a placement error) given in mean pitches keep their physical
+    size on an anisotropic grid: they cover more nodes along the finer axis. Both are 1
+    on a square grid.
+    """
+    pitch_x, pitch_y = per_axis(pitch)
+    return float(np.sqrt(pitch_y / pitch_x)), float(np.sqrt(pitch_x / pitch_y))
+
 
 @dataclass(frozen=True)
 class Grid:
-    """An ``nx × ny`` grid of nodes with spacing ``pitch`` (mm)."""
+    """An ``nx × ny`` grid of nodes, ``pitch_x`` apart along x and ``pitch_y`` along y (mm).
+
+    ``pitch_y`` defaults to ``pitch_x``: one pitch means a square grid.
+    """
 
     nx: int
     ny: int
-    pitch: float = 0.125
+    pitch_x: float = 0.125
+    pitch_y: float = None  # type: ignore[assignment]  # None: pitch_x, set in __post_init__
 
     def __post_init__(self) -> None:
+        if self.pitch_y is None:
+            object.__setattr__(self, "pitch_y", self.pitch_x)
         if self.nx < 2 or self.ny < 2:
             raise ValueError(f"grid must be at least 2 × 2 nodes, got {self.nx} × {self.ny}")
-        if self.pitch <= 0:
-            raise ValueError(f"pitch must be positive, got {self.pitch}")
+        if not (self.pitch_x > 0 and self.pitch_y > 0):
+            raise ValueError(
+                f"pitch_x and pitch_y must be positive, got {self.pitch_x} and {self.pitch_y}"
+            )
 
     @property
     def n(self) -> int:
@@ -35,7 +63,16 @@ class Grid:
     @property
     def cell_area(self) -> float:
         """Area (mm²) one node stands for; height × cell_area is volume."""
-        return self.pitch * self.pitch
+        return self.pitch_x * self.pitch_y
+
+    @property
+    def square(self) -> bool:
+        return self.pitch_x == self.pitch_y
+
+    @property
+    def pitch_mm(self) -> PitchMM:
+        """The pitch as a job writes it: one number for a square grid, else (x, y)."""
+        return self.pitch_x if self.square else (self.pitch_x, self.pitch_y)
 
     @property
     def n_horizontal_links(self) -> int:

@@ -2,8 +2,9 @@
 
 The paper's plant picks, for every deposition, a random droplet out of 167 measured samples;
 the controller's model uses their average shape. A library holds M droplet *stencils*
-(M, S, S) of volume fractions on the grid pitch, each summing to one, and their volumes as
-*volume factors* relative to the nominal volume.
+(M, S, S) of volume fractions on the grid's nodes, each summing to one, and their volumes as
+*volume factors* relative to the nominal volume. On a grid with a pitch per axis a round
+droplet covers more nodes along the finer axis.
 
 A library is either synthetic (Gaussian spots with random width and volume, see
 :meth:`DropletLibrary.synthetic`) or loaded from a user's measurements, an ``.npz`` file with
@@ -29,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 from scipy.special import erf
 
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
+from inkjet.grid import PitchMM, nodes_per_mean_pitch, per_axis
 
 MIN_FACTOR = 1e-3
 """Floor for drawn volume factors and width factors, so that "clipped positive" stays > 0."""
@@ -74,7 +76,9 @@ class DropletLibraryConfig(BaseModel):
     @classmethod
     def _width(cls, v: float) -> float:
         if not 0.0 < v <= 5.0:
-            raise ValueError(f"nominal_width (Gaussian σ in pitches) must be > 0 and ≤ 5, got {v}")
+            raise ValueError(
+                f"nominal_width (Gaussian σ in mean pitches) must be > 0 and ≤ 5, got {v}"
+            )
         return v
 
     @field_validator("stencil_radius")
@@ -89,8 +93,10 @@ class DropletLibraryConfig(BaseModel):
 class DropletLibrary:
     """M droplet stencils (M, S, S) of volume fractions and their volume factors (M,).
 
-    ``widths`` (Gaussian σ in pitches) is set for synthetic libraries, so sub-pitch shifts can
-    re-evaluate the Gaussian exactly; measured libraries are shifted by interpolation.
+    ``widths`` (Gaussian σ in mean pitches √(p_x p_y)) is set for synthetic libraries, so
+    sub-pitch shifts can re-evaluate the Gaussian exactly; measured libraries are shifted by
+    interpolation. ``width_nodes`` is how many nodes one mean pitch spans along x and y
+    (:func:`inkjet.grid.nodes_per_mean_pitch`), 1 and 1 on a square grid.
     ``pitch_mm`` and ``nominal_volume_pl`` give the physical scale when known (a loaded
     library knows both: the grid pitch and its mean measured volume).
     """
@@ -98,8 +104,9 @@ class DropletLibrary:
     stencils: np.ndarray
     volume_factors: np.ndarray
     widths: np.ndarray | None = None
-    pitch_mm: float | None = None
+    pitch_mm: PitchMM | None = None
     nominal_volume_pl: float | None = None
+    width_nodes: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         s, v = self.stencils, self.volume_factors
@@ -127,45 +134,60 @@ class DropletLibrary:
     # --- construction -----------------------------------------------------------------------
 
     @classmethod
-    def synthetic(cls, config: DropletLibraryConfig, rng: np.random.Generator) -> DropletLibrary:
+    def synthetic(
+        cls, config: DropletLibraryConfig, rng: np.random.Generator, grid_pitch: PitchMM = 1.0
+    ) -> DropletLibrary:
         """Gaussian droplets with volume ~ N(1, volume_sigma) and width ~ nominal·N(1, width_sigma).
 
         Both are clipped to stay positive. The factors are kept as drawn (mean 1 in
         expectation, not rescaled), so a finite library carries a small volume bias, as a
-        measured one would relative to the controller's nominal volume.
+        measured one would relative to the controller's nominal volume. Widths are in mean
+        pitches of ``grid_pitch`` (one pitch or (x, y), mm): the spots are round in mm.
         """
         m = config.count
         factors = np.clip(rng.normal(1.0, config.volume_sigma, m), MIN_FACTOR, None)
         widths = config.nominal_width * np.clip(
             rng.normal(1.0, config.width_sigma, m), MIN_FACTOR, None
         )
-        stencils = np.stack([gaussian_stencil(w, config.stencil_radius) for w in widths])
-        return cls(stencils=stencils, volume_factors=factors, widths=widths)
+        across, down = nodes_per_mean_pitch(grid_pitch)
+        stencils = np.stack(
+            [gaussian_stencil((w * across, w * down), config.stencil_radius) for w in widths]
+        )
+        return cls(
+            stencils=stencils,
+            volume_factors=factors,
+            widths=widths,
+            width_nodes=(across, down),
+        )
 
     @classmethod
     def from_config(
-        cls, config: DropletLibraryConfig, grid_pitch: float, rng: np.random.Generator
+        cls, config: DropletLibraryConfig, grid_pitch: PitchMM, rng: np.random.Generator
     ) -> DropletLibrary:
-        """The library ``config.source`` names: synthetic (drawn from ``rng``) or a file."""
+        """The library ``config.source`` names: synthetic (drawn from ``rng``) or a file.
+
+        ``grid_pitch`` (mm) is one pitch or (x, y).
+        """
         if config.source == "synthetic":
-            return cls.synthetic(config, rng)
+            return cls.synthetic(config, rng, grid_pitch)
         return cls.load(config.source, grid_pitch, config.stencil_radius)
 
     @classmethod
-    def load(cls, path: str | Path, grid_pitch: float, stencil_radius: int = 2) -> DropletLibrary:
+    def load(cls, path: str | Path, grid_pitch: PitchMM, stencil_radius: int = 2) -> DropletLibrary:
         """Read measured droplets (``heights``, ``pitch_mm``) and resample them onto the grid.
 
         Volume = Σ heights · pitch² (mm³). Each profile is integrated onto grid cells of size
-        ``grid_pitch`` centred on the profile's centroid, which conserves volume, and cropped
-        to the (2r+1)² stencil. Volume factors are volumes over their mean.
+        ``grid_pitch`` (one pitch or (x, y), mm) centred on the profile's centroid, which
+        conserves volume, and cropped to the (2r+1)² stencil. Volume factors are volumes
+        over their mean.
         """
-        if grid_pitch <= 0:
+        if min(per_axis(grid_pitch)) <= 0:
             raise DropletLibraryError(f"grid_pitch must be > 0 mm, got {grid_pitch}")
         if stencil_radius < 0:
             raise DropletLibraryError(f"stencil_radius must be ≥ 0, got {stencil_radius}")
         heights, pitch = _read_npz(Path(path))
         volumes = heights.sum(axis=(1, 2)) * pitch * pitch
-        stencils = _resample(heights, pitch, grid_pitch, stencil_radius)
+        stencils = _resample(heights, pitch, per_axis(grid_pitch), stencil_radius)
         kept = stencils.sum(axis=(1, 2))  # fraction of each volume inside the stencil
         if kept.min() < 1.0 - CROP_WARNING:
             worst = int(np.argmin(kept))
@@ -178,7 +200,7 @@ class DropletLibrary:
         return cls(
             stencils=stencils,
             volume_factors=volumes / volumes.mean(),
-            pitch_mm=float(grid_pitch),
+            pitch_mm=grid_pitch,
             nominal_volume_pl=float(volumes.mean() / PICOLITRE_MM3),
         )
 
@@ -192,6 +214,8 @@ class DropletLibrary:
 
         Heights = stencil · volume factor · nominal volume / pitch². The scale defaults to the
         library's own ``pitch_mm`` / ``nominal_volume_pl``; a synthetic library needs both.
+        The format samples x and y at one pitch, so a library on a grid with a pitch per
+        axis is saved only with an explicit ``pitch_mm``.
         """
         pitch = pitch_mm if pitch_mm is not None else self.pitch_mm
         volume = nominal_volume_pl if nominal_volume_pl is not None else self.nominal_volume_pl
@@ -199,6 +223,11 @@ class DropletLibrary:
             raise DropletLibraryError(
                 "saving needs the physical scale: pass pitch_mm and nominal_volume_pl "
                 "(a synthetic library has neither)"
+            )
+        if isinstance(pitch, tuple):
+            raise DropletLibraryError(
+                f"the library file samples x and y at one pitch_mm; this library is on a "
+                f"{pitch[0]:g} × {pitch[1]:g} mm grid: pass the pitch_mm to save it at"
             )
         if pitch <= 0 or volume <= 0:
             raise DropletLibraryError(
@@ -232,23 +261,32 @@ class DropletLibrary:
         if np.any(np.abs(shifts) > 0.5 + 1e-12):
             raise ValueError("sub-pitch shifts must lie within [-0.5, 0.5] pitches")
         if self.widths is not None:
-            return _gaussian_stencils(self.widths[droplets], self.radius, shifts)
+            across, down = self.width_nodes
+            widths = self.widths[droplets]
+            return _gaussian_stencils(widths * across, widths * down, self.radius, shifts)
         return _bilinear_shift(self.stencils[droplets], shifts)
 
 
 # --- helpers ------------------------------------------------------------------------------------
 
 
-def _gaussian_stencils(widths: np.ndarray, radius: int, shifts: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`gaussian_stencil`: one (2r+1)² stencil per width and (x, y) shift."""
+def _gaussian_stencils(
+    widths_x: np.ndarray, widths_y: np.ndarray, radius: int, shifts: np.ndarray
+) -> np.ndarray:
+    """Vectorised :func:`gaussian_stencil`: one (2r+1)² stencil per width (x, y, in nodes) and
+    (x, y) shift."""
     edges = np.arange(-radius, radius + 2) - 0.5
-    scale = np.sqrt(2.0) * widths[:, None]
 
-    def cell_mass(shift: np.ndarray) -> np.ndarray:
-        cdf = 0.5 * (1.0 + erf((edges[None, :] - shift[:, None]) / scale))
+    def cell_mass(shift: np.ndarray, widths: np.ndarray) -> np.ndarray:
+        cdf = 0.5 * (
+            1.0 + erf((edges[None, :] - shift[:, None]) / (np.sqrt(2.0) * widths[:, None]))
+        )
         return np.diff(cdf, axis=1)
 
-    out = cell_mass(shifts[:, 1])[:, :, None] * cell_mass(shifts[:, 0])[:, None, :]
+    out = (
+        cell_mass(shifts[:, 1], widths_y)[:, :, None]
+        * cell_mass(shifts[:, 0], widths_x)[:, None, :]
+    )
     return out / out.sum(axis=(1, 2), keepdims=True)
 
 
@@ -353,16 +391,19 @@ def _overlap(
     return np.clip(length, 0.0, None) / pitch
 
 
-def _resample(heights: np.ndarray, pitch: float, grid_pitch: float, radius: int) -> np.ndarray:
+def _resample(
+    heights: np.ndarray, pitch: float, grid_pitch: tuple[float, float], radius: int
+) -> np.ndarray:
     """Integrate each profile onto the grid cells of the stencil, centred on its centroid.
 
-    Samples are treated as uniform cells of side ``pitch``; the result is each target cell's
-    share of the volume (not yet renormalised, so cropping shows as a sum below 1).
+    Samples are treated as uniform cells of side ``pitch``, target cells as ``grid_pitch``
+    (x, y); the result is each target cell's share of the volume (not yet renormalised, so
+    cropping shows as a sum below 1).
     """
     _, h, w = heights.shape
     total = heights.sum(axis=(1, 2))
     cx = (heights.sum(axis=1) @ np.arange(w)) / total * pitch
     cy = (heights.sum(axis=2) @ np.arange(h)) / total * pitch
-    wx = _overlap(cx, grid_pitch, radius, w, pitch)
-    wy = _overlap(cy, grid_pitch, radius, h, pitch)
+    wx = _overlap(cx, grid_pitch[0], radius, w, pitch)
+    wy = _overlap(cy, grid_pitch[1], radius, h, pitch)
     return np.einsum("mjr,mrc,mkc->mjk", wy, heights, wx) / total[:, None, None]

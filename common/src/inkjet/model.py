@@ -31,14 +31,32 @@ class StepWindow:
     a_local: np.ndarray
 
 
+def link_flowability(grid: Grid, flowability: float | np.ndarray) -> np.ndarray:
+    """K of every link from the square-grid K: ``K · p_⊥ / p_∥`` (the job's ``flowability``).
+
+    Liquid crosses the face between two cells like a diffusive flux: volume per step
+    ``D Δt · (face length / link length) · Δh``. Spread over the cell area ``p_x p_y`` it
+    moves the height by ``D Δt / p_∥² · Δh``. Taking ``K = D Δt / (p_x p_y)`` — the K of a
+    square grid with the same cell area — a link along x gets ``K p_y / p_x`` and one
+    along y ``K p_x / p_y``; on a square grid every link keeps K exactly.
+    """
+    k = np.broadcast_to(np.asarray(flowability, dtype=float), (grid.n_links,))
+    along_x = np.arange(grid.n_links) < grid.n_horizontal_links
+    return k * np.where(along_x, grid.pitch_y / grid.pitch_x, grid.pitch_x / grid.pitch_y)
+
+
 def max_stable_flowability(grid: Grid) -> float:
-    """Largest uniform K for which every A_k is non-negative and non-expansive.
+    """Largest uniform square-grid K for which every A_k is non-negative and non-expansive.
 
     A_k = I − L_K with L_K a weighted graph Laplacian. If every node's weighted degree is at
     most 1, A_k has a non-negative diagonal (no node gives away more liquid than it has) and
-    by Gershgorin its eigenvalues lie in [−1, 1]. Interior nodes have 4 links, so K ≤ 1/4.
+    by Gershgorin its eigenvalues lie in [−1, 1]. The busiest node has up to two links
+    along each axis, weighted by :func:`link_flowability`: K ≤ 1/4 on a square grid of at
+    least 3 × 3 nodes, K ≤ 1 / (2 p_y/p_x + 2 p_x/p_y) on an anisotropic one.
     """
-    return 0.25 if min(grid.nx, grid.ny) >= 3 else 1.0 / 3.0 if max(grid.nx, grid.ny) >= 3 else 0.5
+    along_x = min(grid.nx - 1, 2) * (grid.pitch_y / grid.pitch_x)
+    along_y = min(grid.ny - 1, 2) * (grid.pitch_x / grid.pitch_y)
+    return 1.0 / (along_x + along_y)
 
 
 def check_stable(grid: Grid, flowability: float | np.ndarray) -> None:
@@ -51,8 +69,8 @@ def check_stable(grid: Grid, flowability: float | np.ndarray) -> None:
     if degree.max() > 1.0 + 1e-12:
         raise UnstableFlowError(
             "flowability K is outside the stable range: the links of a node may carry at "
-            f"most 1 in total (K ≤ {max_stable_flowability(grid):g} for a uniform K), "
-            f"got {degree.max():g}"
+            f"most 1 in total (K ≤ {max_stable_flowability(grid):g} for a uniform "
+            f"square-grid K), got {degree.max():g}"
         )
 
 

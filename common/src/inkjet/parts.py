@@ -148,7 +148,7 @@ def slice_stl(path: Path, grid: Grid, layers: int, layer_height: float) -> np.nd
         )
     low, high = mesh.bounds
     size = high[:2] - low[:2]
-    bed = np.array([grid.nx, grid.ny]) * grid.pitch
+    bed = np.array([grid.nx * grid.pitch_x, grid.ny * grid.pitch_y])
     if (size > bed).any():
         raise MaskError(
             f"part.shape: {path} is {size[0]:g} × {size[1]:g} mm across, larger than the "
@@ -172,8 +172,8 @@ def _inside(triangles: np.ndarray, grid: Grid, heights: np.ndarray) -> np.ndarra
     ix, iy = grid.coords(np.arange(grid.n))
     # Lines through node centres can run exactly along an edge shared by two triangles
     # (a cone's seams through its axis); nudged off by a generic amount, no line does.
-    x = (ix + 0.5 + 1.3e-7) * grid.pitch
-    y = (iy + 0.5 + 0.7e-7) * grid.pitch
+    x = (ix + 0.5 + 1.3e-7) * grid.pitch_x
+    y = (iy + 0.5 + 0.7e-7) * grid.pitch_y
     below = np.zeros((heights.size, grid.n), dtype=np.int64)
     for a, b, c in triangles:
         lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)

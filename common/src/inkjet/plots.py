@@ -28,7 +28,7 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     top = max([reference.max(), *(m.max() for m in finals.values())]) * 1e3
     fig = plt.figure(figsize=(4 * (len(finals) + 1), 7.5), layout="constrained")
     grid_spec = fig.add_gridspec(2, len(finals) + 1, height_ratios=[1.3, 1])
-    extent = (0, grid.nx * grid.pitch, grid.ny * grid.pitch, 0)
+    extent = (0, grid.nx * grid.pitch_x, grid.ny * grid.pitch_y, 0)
     panels = {"reference": reference, **finals}
     # A panel is a few hundred pixels wide: larger maps are shown every step-th node
     # (a 1000 × 1000 map would otherwise cost matplotlib hundreds of MB to resample).
@@ -45,12 +45,12 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
         ax.set_ylabel("y (mm)")
     fig.colorbar(image, ax=fig.axes, label="height (µm)", shrink=0.8)
     cut = fig.add_subplot(grid_spec[1, :])
-    y = (np.arange(grid.ny) + 0.5) * grid.pitch
+    y = (np.arange(grid.ny) + 0.5) * grid.pitch_y
     middle = grid.nx // 2
     cut.plot(y, reference[:, middle] * 1e3, "k--", label="reference")
     for kind, heights in finals.items():
         cut.plot(y, heights[:, middle] * 1e3, label=LABELS.get(kind, kind))
-    cut.set_xlabel(f"y (mm) at x = {(middle + 0.5) * grid.pitch:.2f} mm")
+    cut.set_xlabel(f"y (mm) at x = {(middle + 0.5) * grid.pitch_x:.2f} mm")
     cut.set_ylabel("height (µm)")
     cut.legend()
     cut.grid(alpha=0.3)
@@ -66,7 +66,7 @@ def layer_profiles_figure(
     fig, axes = plt.subplots(
         1, len(runs), figsize=(5.5 * len(runs), 4), sharey=True, layout="constrained", squeeze=False
     )
-    x = (np.arange(grid.nx) + 0.5) * grid.pitch
+    x = (np.arange(grid.nx) + 0.5) * grid.pitch_x
     middle = grid.ny // 2
     colours = plt.cm.viridis(np.linspace(0, 0.9, len(references)))
     for ax, (kind, run) in zip(axes[0], runs.items(), strict=True):
@@ -74,7 +74,7 @@ def layer_profiles_figure(
             ax.plot(x, grid.to_map(reference)[middle] * 1e3, "--", color=colour, linewidth=0.8)
             ax.plot(x, grid.to_map(record.heights)[middle] * 1e3, color=colour)
         ax.set_title(f"{LABELS.get(kind, kind)}: ‖e‖₂ = {run.tracking_error():.3f} mm")
-        ax.set_xlabel(f"x (mm) at y = {(middle + 0.5) * grid.pitch:.2f} mm")
+        ax.set_xlabel(f"x (mm) at y = {(middle + 0.5) * grid.pitch_y:.2f} mm")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("height (µm); dashed: reference after each layer")
     fig.savefig(path, dpi=110)

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import Grid
+from inkjet.grid import Grid, nodes_per_mean_pitch
 from inkjet.levels import Levels, as_array, check_levels, diffuse
 from inkjet.library import DropletLibrary
 from inkjet.model import UnstableFlowError, check_stable
@@ -54,15 +54,17 @@ class LayerDraws:
     """The random part of one printed layer, in time-step order."""
 
     droplets: np.ndarray  # (n,) index into the library
-    offsets: np.ndarray  # (n, 2) placement error (x, y) in pitches
+    offsets: np.ndarray  # (n, 2) placement error (x, y) in nodes
 
 
 @dataclass
 class Printer:
     """The plant: prints a layer with random library droplets, placement error and true K.
 
-    ``flowability`` is the controller model's K (scalar or per link); the plant flows with
-    ``flowability × flowability_factor``. ``placement_sigma`` is in pitches.
+    ``flowability`` is the controller model's K (scalar or per link, as
+    :func:`inkjet.model.link_flowability` gives it); the plant flows with
+    ``flowability × flowability_factor``. ``placement_sigma`` is in mean pitches √(p_x p_y):
+    the landing error is round in mm, so it spans more nodes along the finer axis.
     """
 
     grid: Grid
@@ -79,7 +81,9 @@ class Printer:
     def __post_init__(self) -> None:
         self.path = np.asarray(self.path, dtype=np.int64)
         if self.placement_sigma < 0:
-            raise ValueError(f"placement_sigma must be ≥ 0 pitches, got {self.placement_sigma}")
+            raise ValueError(
+                f"placement_sigma must be ≥ 0 mean pitches, got {self.placement_sigma}"
+            )
         if self.seed < 0:
             raise ValueError(f"seed must be ≥ 0, got {self.seed}")
         if self.flow_radius < 0:
@@ -131,7 +135,8 @@ class Printer:
         rng = np.random.default_rng([self.seed, layer])
         n = self.grid.n
         droplets = rng.integers(self.library.count, size=n)
-        offsets = rng.normal(0.0, 1.0, size=(n, 2)) * self.placement_sigma
+        sigma = self.placement_sigma * np.array(nodes_per_mean_pitch(self.grid.pitch_mm))
+        offsets = rng.normal(0.0, 1.0, size=(n, 2)) * sigma
         return LayerDraws(droplets=droplets, offsets=offsets)
 
     def droplets(self, layer: int) -> Droplets:

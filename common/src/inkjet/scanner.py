@@ -1,13 +1,14 @@
 """Emulation of a line-profile laser scanner (Keyence LJ-G030-like) measuring each layer.
 
-Geometry: node (ix, iy) sits at the centre of its cell, at ((ix + ½)·p, (iy + ½)·p) mm, so the
-part covers [0, nx·p] × [0, ny·p]. The true surface between nodes is the bilinear interpolant
+Geometry: node (ix, iy) sits at the centre of its cell, at ((ix + ½)·p_x, (iy + ½)·p_y) mm, so
+the part covers [0, nx·p_x] × [0, ny·p_y]. The true surface between nodes is the bilinear interpolant
 of the node heights, extended linearly over the outer half cells (so a sloped plane stays a
 plane up to the border).
 
 A profile is a line along x of ``points_per_profile`` equally spaced points across
 ``profile_width_mm``. The head sweeps along y and takes a profile every
-``profile_spacing_mm`` (default: the grid pitch, one profile through every row of nodes), at
+``profile_spacing_mm`` (default: the grid pitch along y, one profile through every row of
+nodes), at
 y = (j + ½)·spacing. If the part is wider than one profile, profiles are tiled side by side;
 the tiled span is centred on the part, and points off the part are discarded.
 
@@ -95,34 +96,28 @@ class Scanner:
 
     @property
     def spacing(self) -> float:
-        return self.config.profile_spacing_mm or self.grid.pitch
+        return self.config.profile_spacing_mm or self.grid.pitch_y
 
     def point_positions(self) -> tuple[np.ndarray, np.ndarray]:
         """x of the points on the part (tiled profiles, centred) and y of the profile lines."""
-        c, p = self.config, self.grid.pitch
-        width = self.grid.nx * p
+        c = self.config
+        width = self.grid.nx * self.grid.pitch_x
         tiles = int(np.ceil(width / c.profile_width_mm - 1e-9))
         step = c.profile_width_mm / c.points_per_profile
         start = 0.5 * (width - tiles * c.profile_width_mm)
         x = start + (np.arange(tiles * c.points_per_profile) + 0.5) * step
         x = x[(x >= 0) & (x < width)]
-        height = self.grid.ny * p
+        height = self.grid.ny * self.grid.pitch_y
         y = (np.arange(int(np.ceil(height / self.spacing))) + 0.5) * self.spacing
         return x, y[y < height]
 
     def true_surface(self, heights_by_node: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of the node heights at the points x (p,) × y (q,) → (q, p)."""
         h = self.grid.to_map(np.asarray(heights_by_node, dtype=float))
-        fx, ix = self._cell(x, self.grid.nx)
-        fy, iy = self._cell(y, self.grid.ny)
+        fx, ix = _cell(x, self.grid.pitch_x, self.grid.nx)
+        fy, iy = _cell(y, self.grid.pitch_y, self.grid.ny)
         rows = h[iy] * (1.0 - fy)[:, None] + h[iy + 1] * fy[:, None]
         return rows[:, ix] * (1.0 - fx) + rows[:, ix + 1] * fx
-
-    def _cell(self, pos: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Left node and fraction for linear interpolation, extrapolating at the borders."""
-        u = pos / self.grid.pitch - 0.5
-        left = np.clip(np.floor(u).astype(np.int64), 0, n - 2)
-        return u - left, left
 
     def profiles(self, heights_by_node: np.ndarray, layer: int) -> ScanProfiles:
         """The raw points of one scan: true surface + noise, quantised, with dropouts."""
@@ -142,8 +137,8 @@ class Scanner:
     def resample(self, scan: ScanProfiles) -> np.ndarray:
         """Grid heights by node: mean of the valid points per cell, empty cells filled."""
         g = self.grid
-        ix = np.minimum((scan.x / g.pitch).astype(np.int64), g.nx - 1)
-        iy = np.minimum((scan.y / g.pitch).astype(np.int64), g.ny - 1)
+        ix = np.minimum((scan.x / g.pitch_x).astype(np.int64), g.nx - 1)
+        iy = np.minimum((scan.y / g.pitch_y).astype(np.int64), g.ny - 1)
         cell = (iy[:, None] * g.nx + ix[None, :]).ravel()
         z = scan.z.ravel()
         valid = np.isfinite(z)
@@ -158,6 +153,14 @@ class Scanner:
         if heights.shape != (self.grid.n,):
             raise ValueError(f"heights must have shape ({self.grid.n},), got {heights.shape}")
         return self.resample(self.profiles(heights, layer))
+
+
+def _cell(pos: np.ndarray, pitch: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Left node and fraction for linear interpolation along an axis of ``n`` nodes
+    ``pitch`` apart, extrapolating at the borders."""
+    u = pos / pitch - 0.5
+    left = np.clip(np.floor(u).astype(np.int64), 0, n - 2)
+    return u - left, left
 
 
 def _fill(image: np.ndarray) -> np.ndarray:

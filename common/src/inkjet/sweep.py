@@ -17,7 +17,7 @@ The kernels are compiled by numba, release the GIL and are cached on disk.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -454,7 +454,7 @@ def halo_rows(
     ``tolerance`` (relative) are the halo. ``sweep_on(grid, band)`` builds the job's
     sweep for another grid. A grid too short to show the decay gets all its rows.
     """
-    probe = Grid(min(grid.nx, 64), min(grid.ny, 256))
+    probe = replace(grid, nx=min(grid.nx, 64), ny=min(grid.ny, 256))  # same pitches
     rows = probe.ny
     cut = rows // 2
     whole = sweep_on(probe, Band(probe, 0, rows))
