@@ -89,6 +89,20 @@ def test_cli_print_writes_results(tmp_path: Path) -> None:
     assert "below open loop" in result.output
 
 
+def test_a_job_with_a_pitch_per_axis_validates_and_prints(tmp_path: Path) -> None:
+    job_file = tmp_path / "tray.yaml"
+    tray = {"grid": {"nx": 12, "ny": 10, "pitch_mm": [0.0423, 0.0847]}, "part": {"layers": 2}}
+    job_file.write_text(json.dumps({**tray, "controller": {"horizon": 1, "regions": [2, 2]}}))
+    checked = CliRunner().invoke(app, ["validate", str(job_file)])
+    assert checked.exit_code == 0, checked.output
+    out = tmp_path / "out"
+    printed = CliRunner().invoke(app, ["print", str(job_file), "--out", str(out)])
+    assert printed.exit_code == 0, printed.output
+    record = read_layer(out, "dmpc", 1)
+    assert record.heights.shape == (120,) and np.isfinite(record.heights).all()
+    assert "below open loop" in printed.output
+
+
 def test_validate_opens_the_droplet_library_as_print_does(tmp_path: Path) -> None:
     """A job whose library file is corrupt, or holds the wrong arrays, is not valid."""
     corrupt, wrong = tmp_path / "corrupt.npz", tmp_path / "wrong.npz"

@@ -4,7 +4,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from inkjet.config import ConfigError, JobConfig, load_job, parse_job
+import yaml
+from inkjet.config import ConfigError, JobConfig, dump_job, load_job, parse_job
 from matplotlib import image
 
 
@@ -35,6 +36,36 @@ def error_of(data: dict) -> str:
 )
 def test_bad_values_are_named(data: dict, expected: str) -> None:
     assert expected in error_of(data)
+
+
+@pytest.mark.parametrize(
+    ("pitch", "expected"),
+    [
+        ([0, 1], "grid.pitch_mm: every pitch must be > 0 and ≤ 10 mm, got [0, 1]"),
+        ([1], "grid.pitch_mm: must be one number or a pair [x, y] of numbers (mm), got [1]"),
+        ([0.1, 0.1, 0.1], "grid.pitch_mm: must be one number or a pair [x, y]"),
+        ("a", "grid.pitch_mm: must be one number or a pair [x, y] of numbers (mm), got 'a'"),
+        ([0.1, "a"], "grid.pitch_mm: must be one number or a pair [x, y]"),
+        (True, "grid.pitch_mm: must be one number or a pair [x, y]"),
+        (-0.1, "grid.pitch_mm: every pitch must be > 0 and ≤ 10 mm, got -0.1"),
+        ([0.1, 11], "grid.pitch_mm: every pitch must be > 0 and ≤ 10 mm, got [0.1, 11]"),
+    ],
+)
+def test_bad_pitches_are_named(pitch: object, expected: str) -> None:
+    assert expected in error_of({"grid": {"pitch_mm": pitch}})
+
+
+def test_a_pitch_per_axis() -> None:
+    square = parse_job({"grid": {"pitch_mm": 0.1}})
+    assert square.grid.pitch_mm == 0.1 and square.grid.pitch_xy == (0.1, 0.1)
+    tray = parse_job({"grid": {"pitch_mm": [0.0423, 0.0847]}})
+    assert tray.grid.pitch_xy == (0.0423, 0.0847)
+    assert tray.nominal_volume_pl == pytest.approx(0.03 * 0.0423 * 0.0847 / 1e-6)
+    assert parse_job(yaml.safe_load(dump_job(tray))) == tray
+    assert "pitch_mm: 0.125\n" in dump_job(JobConfig())  # one number stays one number
+    # the stable K is the square-grid K of the busiest node's weighted links
+    message = error_of({"grid": {"pitch_mm": [0.05, 0.1]}, "model": {"flowability": 0.21}})
+    assert "stable range 0 < K ≤ 0.2 of the 0.05 × 0.1 mm grid" in message
 
 
 def test_every_problem_is_reported_at_once() -> None:

@@ -6,6 +6,7 @@
 * The lifted model is the step model run along the path: exactly without truncation, and
   within the error :class:`~inkjet.model.LiftedModel` documents with it.
 * Flowabilities outside (0, K_max] are refused with :class:`~inkjet.model.UnstableFlowError`.
+* All of it holds on a grid with a pitch per axis too, where a link carries K · p_⊥ / p_∥.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from inkjet.model import (
     LiftedModel,
     UnstableFlowError,
     lift,
+    link_flowability,
     max_stable_flowability,
 )
 from inkjet.path import printing_path
@@ -35,6 +37,8 @@ MASS_ATOL = 1e-9
 V0 = 0.03 * 0.125**2 / PICOLITRE_MM3  # one layer height of liquid per cell, pL
 SHAPES = [(7, 5), (5, 7), (12, 12)]
 PATHS = ["raster", "serpentine"]
+SQUARE = (0.125, 0.125)
+PITCHES = [SQUARE, (0.0423, 0.0847)]  # and a 600 × 300 dpi tray
 
 
 def flow_cases(max_side: int) -> dict[str, st.SearchStrategy]:
@@ -52,19 +56,28 @@ def flow_cases(max_side: int) -> dict[str, st.SearchStrategy]:
 
 @cache
 def build(
-    nx: int, ny: int, kind: str = "raster", k: float = K, radius: int = RADIUS
+    nx: int,
+    ny: int,
+    kind: str = "raster",
+    k: float = K,
+    radius: int = RADIUS,
+    pitch: tuple[float, float] = SQUARE,
 ) -> tuple[Grid, np.ndarray, FlowModel, Footprints]:
-    grid = Grid(nx, ny)
+    grid = Grid(nx, ny, *pitch)
     path = printing_path(kind, grid)
-    flow = FlowModel(grid, path, k, radius)
+    flow = FlowModel(grid, path, link_flowability(grid, k), radius)
     return grid, path, flow, place(grid, path, gaussian_stencil(0.45, 2))
 
 
 @cache
 def lifted(
-    nx: int, ny: int, kind: str = "raster", tolerance: float = LIFT_TOLERANCE
+    nx: int,
+    ny: int,
+    kind: str = "raster",
+    tolerance: float = LIFT_TOLERANCE,
+    pitch: tuple[float, float] = SQUARE,
 ) -> LiftedModel:
-    _, _, flow, footprints = build(nx, ny, kind)
+    _, _, flow, footprints = build(nx, ny, kind, pitch=pitch)
     return lift(flow, footprints, tolerance)
 
 
@@ -140,15 +153,32 @@ def test_grid_rejects_degenerate_sizes() -> None:
         Grid(1, 5)
     with pytest.raises(ValueError, match="pitch"):
         Grid(3, 3, pitch_x=0.0)
+    with pytest.raises(ValueError, match="pitch_y must be positive"):
+        Grid(3, 3, 0.1, -0.1)
+
+
+def test_one_pitch_is_a_square_grid() -> None:
+    grid = Grid(3, 3, 0.1)
+    assert (grid.pitch_x, grid.pitch_y, grid.pitch_mm) == (0.1, 0.1, 0.1)
+    assert grid == Grid(3, 3, 0.1, 0.1)
+    tray = Grid(3, 3, 0.0423, 0.0847)
+    assert tray.pitch_mm == (0.0423, 0.0847)
+    assert tray.cell_area == 0.0423 * 0.0847
 
 
 # --- step model (eqs. 3–4) --------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("pitch", PITCHES)
 @pytest.mark.parametrize("kind", PATHS)
 @pytest.mark.parametrize("shape", [(7, 5), (5, 7)])
-def test_step_matrices_are_eq3_and_conserve_mass(shape: tuple[int, int], kind: str) -> None:
-    grid, path, flow, _ = build(*shape, kind)
+def test_step_matrices_are_eq3_and_conserve_mass(
+    shape: tuple[int, int], kind: str, pitch: tuple[float, float]
+) -> None:
+    grid, path, flow, _ = build(*shape, kind, pitch=pitch)
+    pitch_x, pitch_y = pitch
+    along_x = np.arange(grid.n_links) < grid.n_horizontal_links
+    k_links = np.where(along_x, K * pitch_y / pitch_x, K * pitch_x / pitch_y)
     d = grid.incidence()
     for k in range(grid.n):
         a_k = flow.step_matrix(k)
@@ -161,21 +191,24 @@ def test_step_matrices_are_eq3_and_conserve_mass(shape: tuple[int, int], kind: s
             min(cy + RADIUS, grid.ny - 1),
         )
         k_diag = np.zeros(grid.n_links)
-        k_diag[grid.links_in_box(*box)] = K
+        k_diag[grid.links_in_box(*box)] = k_links[grid.links_in_box(*box)]
         expected = sp.identity(grid.n) - d @ sp.diags(k_diag) @ d.T
         assert abs(a_k - expected).max() < 1e-15
         np.testing.assert_allclose(column_sums(a_k), 1.0, rtol=0, atol=1e-15)
         assert a_k.min() >= 0.0, "K ≤ K_max keeps A_k non-negative"
 
 
+@pytest.mark.parametrize("pitch", PITCHES)
 @settings(max_examples=25, deadline=None)
 @given(**flow_cases(max_side=8))
 def test_print_layer_adds_exactly_the_fired_volume(
-    nx: int, ny: int, kind: str, k_fraction: float, radius: int, seed: int
-) -> None:
-    grid = Grid(nx, ny)
+    pitch: tuple[float, float], nx: int, ny: int, kind: str, k_fraction: float, radius: int,
+    seed: int,
+) -> None:  # fmt: skip
+    grid = Grid(nx, ny, *pitch)
     path = printing_path(kind, grid)
-    flow = FlowModel(grid, path, k_fraction * max_stable_flowability(grid), radius)
+    k = link_flowability(grid, k_fraction * max_stable_flowability(grid))
+    flow = FlowModel(grid, path, k, radius)
     footprints = place(grid, path, gaussian_stencil(0.45, 2))
     h, v = random_layer(grid, seed)
     after = flow.print_layer(h, footprints, v)
@@ -186,24 +219,30 @@ def test_print_layer_adds_exactly_the_fired_volume(
 # --- lifted model (eqs. 5–6) ------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("pitch", PITCHES)
 @pytest.mark.parametrize("tolerance", [0.0, 1e-9, LIFT_TOLERANCE, 1e-3])
 @pytest.mark.parametrize("kind", PATHS)
 @pytest.mark.parametrize("shape", SHAPES)
-def test_lifted_model_conserves_mass(shape: tuple[int, int], kind: str, tolerance: float) -> None:
-    """1ᵀ𝒜 = 1ᵀ and every ℬ column holds 1 pL per pL, at every truncation tolerance."""
-    grid = Grid(*shape)
-    model = lifted(*shape, kind, tolerance)
+def test_lifted_model_conserves_mass(
+    shape: tuple[int, int], kind: str, tolerance: float, pitch: tuple[float, float]
+) -> None:
+    """1ᵀ𝒜 = 1ᵀ and every ℬ column holds 1 pL per pL (Σ h · p_x p_y), at every tolerance."""
+    grid = Grid(*shape, *pitch)
+    model = lifted(*shape, kind, tolerance, pitch)
     np.testing.assert_allclose(column_sums(model.A), 1.0, rtol=0, atol=MASS_ATOL)
     np.testing.assert_allclose(droplet_volumes(grid, model.B), 1.0, rtol=0, atol=MASS_ATOL)
     assert model.A.min() >= 0.0 and model.B.min() >= 0.0
 
 
+@pytest.mark.parametrize("pitch", PITCHES)
 @pytest.mark.parametrize("chunk", [None, 1, 3, 1000])
 @pytest.mark.parametrize("kind", PATHS)
 @pytest.mark.parametrize("shape", SHAPES)
-def test_exact_lift_is_the_step_model(shape: tuple[int, int], kind: str, chunk: int | None) -> None:
+def test_exact_lift_is_the_step_model(
+    shape: tuple[int, int], kind: str, chunk: int | None, pitch: tuple[float, float]
+) -> None:
     """Without truncation, 𝒜 h + ℬ u is print_layer along the path, for any chunking."""
-    grid, path, flow, footprints = build(*shape, kind)
+    grid, path, flow, footprints = build(*shape, kind, pitch=pitch)
     model = lift(flow, footprints, 0.0, chunk=chunk)
     for seed in range(3):
         h, v = random_layer(grid, seed)
@@ -297,6 +336,45 @@ def test_max_stable_flowability_is_the_limit(shape: tuple[int, int], k_max: floa
         assert np.abs(np.linalg.eigvalsh(a_k)).max() <= 1.0 + 1e-12
     with pytest.raises(UnstableFlowError, match=r"outside the stable range.*K ≤"):
         FlowModel(grid, path, k_max * 1.001, 2)
+
+
+@pytest.mark.parametrize(
+    ("pitch", "shape", "k_max"),
+    [
+        ((0.05, 0.1), (5, 5), 1 / (2 * 2 + 2 / 2)),  # links along x carry 2 K, along y K/2
+        ((0.1, 0.05), (5, 5), 1 / (2 * 2 + 2 / 2)),
+        ((0.1, 0.3), (5, 2), 1 / (2 * 3 + 1 / 3)),
+        ((0.3, 0.1), (5, 2), 1 / (2 / 3 + 3)),
+    ],
+)
+def test_max_stable_flowability_weighs_the_links_by_the_pitches(
+    pitch: tuple[float, float], shape: tuple[int, int], k_max: float
+) -> None:
+    """Gershgorin on the per-link K: the limit holds exactly, and no further."""
+    grid = Grid(*shape, *pitch)
+    path = printing_path("raster", grid)
+    assert max_stable_flowability(grid) == pytest.approx(k_max, rel=1e-12)
+    flow = FlowModel(grid, path, link_flowability(grid, k_max), 2)
+    for k in range(grid.n):
+        a_k = flow.step_matrix(k).toarray()
+        assert a_k.min() >= -1e-15
+        assert np.abs(np.linalg.eigvalsh(a_k)).max() <= 1.0 + 1e-12
+    with pytest.raises(UnstableFlowError, match="stable range"):
+        FlowModel(grid, path, link_flowability(grid, k_max * 1.001), 2)
+
+
+def test_link_flowability_is_k_times_the_face_over_the_link_length() -> None:
+    square = Grid(4, 3)
+    assert np.array_equal(link_flowability(square, K), np.full(square.n_links, K))
+    grid = Grid(4, 3, 0.0423, 0.0847)
+    k = link_flowability(grid, K)
+    h = grid.n_horizontal_links
+    np.testing.assert_allclose(k[:h], K * 0.0847 / 0.0423, rtol=1e-15)
+    np.testing.assert_allclose(k[h:], K * 0.0423 / 0.0847, rtol=1e-15)
+    # per unit of height difference, the volume a link moves in a step is D Δt · face / length
+    # with K = D Δt / (p_x p_y): the same D on both axes
+    np.testing.assert_allclose(k[:h] * grid.cell_area * 0.0423 / 0.0847, K * grid.cell_area)
+    np.testing.assert_allclose(k[h:] * grid.cell_area * 0.0847 / 0.0423, K * grid.cell_area)
 
 
 @pytest.mark.parametrize("k", [0.0, -0.1])

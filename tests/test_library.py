@@ -204,6 +204,46 @@ def test_load_conserves_volume_for_an_odd_pitch_ratio(tmp_path: Path) -> None:
     assert lib.nominal_volume_pl == pytest.approx(heights.sum() * coarse**2 / PICOLITRE_MM3)
 
 
+def spread_mm(stencils: np.ndarray, pitch: tuple[float, float]) -> np.ndarray:
+    """(x, y) standard deviation (mm) of the spot each stencil integrates over cells of
+    ``pitch`` (x, y) mm: the stencil's, less the cells' own 1/12 (Sheppard's correction)."""
+    size = stencils.shape[-1]
+    r = np.arange(size) - size // 2
+    cx, cy = centroid(stencils)
+    var_x = (stencils.sum(axis=1) @ r**2) / stencils.sum(axis=(1, 2)) - cx**2
+    var_y = (stencils.sum(axis=2) @ r**2) / stencils.sum(axis=(1, 2)) - cy**2
+    return np.sqrt(np.stack([var_x, var_y], axis=1) - 1 / 12) * np.array(pitch)
+
+
+def test_synthetic_droplets_are_round_in_mm_on_a_pitch_per_axis() -> None:
+    """600 × 300 dpi: a droplet spans twice as many nodes along x as along y."""
+    tray = (0.0423, 0.0847)
+    config = DropletLibraryConfig(count=5, nominal_width=1.0, stencil_radius=6)
+    lib = DropletLibrary.synthetic(config, np.random.default_rng(0), tray)
+    mean_pitch = np.sqrt(tray[0] * tray[1])  # σ is the width in mean pitches, on both axes
+    expected = np.repeat((lib.widths * mean_pitch)[:, None], 2, axis=1)
+    np.testing.assert_allclose(spread_mm(lib.stencils, tray), expected, rtol=2e-3)
+    shifted = lib.shifted_stencils(np.arange(5), np.full((5, 2), 0.3))
+    np.testing.assert_allclose(spread_mm(shifted, tray), expected, rtol=2e-3)
+    cx, cy = centroid(shifted)
+    np.testing.assert_allclose([cx, cy], 0.3, atol=1e-3)
+
+
+def test_load_resamples_onto_a_pitch_per_axis(tmp_path: Path) -> None:
+    tray = (0.0423, 0.0847)
+    fine = 0.005
+    heights = gaussian_profile(0.06, fine, 121, (0.31, 0.29))[None]
+    path = write(tmp_path / "round.npz", heights=heights, pitch_mm=fine)
+    lib = DropletLibrary.load(path, grid_pitch=tray, stencil_radius=4)
+    assert lib.stencils.shape == (1, 9, 9) and lib.pitch_mm == tray
+    cx, cy = centroid(lib.stencils)
+    np.testing.assert_allclose([cx, cy], 0.0, atol=1e-3)
+    spread = spread_mm(lib.stencils, tray)
+    np.testing.assert_allclose(spread[0], 0.06, rtol=0.06)  # round, up to the cells' p²/12
+    with pytest.raises(DropletLibraryError, match="one pitch_mm"):
+        lib.save(tmp_path / "again.npz")
+
+
 def test_load_warns_when_the_stencil_crops_the_droplet(tmp_path: Path) -> None:
     heights = gaussian_profile(0.3, PITCH / 5, 41, (0.5, 0.5))[None]
     path = write(tmp_path / "wide.npz", heights=heights, pitch_mm=PITCH / 5)

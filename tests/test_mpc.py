@@ -8,6 +8,8 @@
   step's closed form is the piqp solve and the KKT point of its local Lagrangian; its
   pattern stays in the box even when stopped early; the BB step's safeguards hold; and
   warm-started prices make an identical second layer cheaper.
+* DMPC = CMPC, and bands widened by the halo = the whole grid, on a grid with a pitch per
+  axis as well.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
-from inkjet.model import FlowModel, lift
+from inkjet.model import FlowModel, lift, link_flowability
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
@@ -40,6 +42,9 @@ LAYER = 0.03  # mm
 V0 = LAYER * 0.125**2 / PICOLITRE_MM3  # 468.75 pL: one layer height on one cell
 NX, NY = 8, 6
 STENCIL = gaussian_stencil(0.45, 2)
+K = 0.1
+SQUARE = (0.125, 0.125)
+TRAY = (0.0423, 0.0847)  # 600 × 300 dpi
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,7 @@ class Case:
     h: np.ndarray
     references: np.ndarray
     u_ref: np.ndarray
+    v0: float = V0  # one layer height on one cell (pL)
 
     @property
     def inputs(self) -> LayerInputs:
@@ -60,8 +66,8 @@ class Case:
         """The sweeps of the same model, in the QP's units."""
         path = printing_path("raster", self.grid)
         droplets = Droplets.uniform(STENCIL, path)
-        scale = PICOLITRE_MM3 / self.grid.cell_area * V0 / LAYER
-        return Sweep(band, path, 0.1, 1, droplets, scale)
+        scale = PICOLITRE_MM3 / self.grid.cell_area * self.v0 / LAYER
+        return Sweep(band, path, link_flowability(self.grid, K), 1, droplets, scale)
 
     def dmpc(self, regions: tuple[int, int], split: bool = True, **options) -> DistributedMPC:
         """DMPC with one share per region (or one share), each seeing the whole grid."""
@@ -72,16 +78,23 @@ class Case:
 
 
 @cache
-def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
+def case(
+    horizon: int,
+    v_min: float = 0.0,
+    nx: int = NX,
+    ny: int = NY,
+    pitch: tuple[float, float] = SQUARE,
+) -> Case:
     """A layer whose scan has a dip too deep and a bump too high for one layer to fix.
 
     So the optimum presses against both bounds of the box, which is what the tests need.
     """
-    grid = Grid(nx, ny)
+    grid = Grid(nx, ny, *pitch)
     path = printing_path("raster", grid)
-    flow = FlowModel(grid, path, 0.1, 1)
+    flow = FlowModel(grid, path, link_flowability(grid, K), 1)
     lifted = lift(flow, place(grid, path, STENCIL), 0.0)  # exact, as the sweeps are
-    problem = MPCProblem(lifted, horizon, Weights(), v_min, 2 * V0, V0, LAYER)
+    v0 = LAYER * grid.cell_area / PICOLITRE_MM3
+    problem = MPCProblem(lifted, horizon, Weights(), v_min, 2 * v0, v0, LAYER)
     rng = np.random.default_rng(7)
     layer = 4
     h = LAYER * (layer + 0.2 * rng.standard_normal(grid.n))
@@ -89,17 +102,17 @@ def case(horizon: int, v_min: float = 0.0, nx: int = NX, ny: int = NY) -> Case:
     h[(ix < 3) & (iy < 3)] -= 2.5 * LAYER
     h[(ix >= nx - 2) & (iy >= ny - 2)] += 2.0 * LAYER
     references = LAYER * (layer + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
-    u_ref = np.full((horizon, grid.n), V0)
+    u_ref = np.full((horizon, grid.n), v0)
     data = problem.layer_data(LayerInputs(h, references, u_ref))
-    return Case(grid, problem, data, h, references, u_ref)
+    return Case(grid, problem, data, h, references, u_ref, v0)
 
 
 SOLVERS = ["piqp", "clarabel"]
 
 
 @cache
-def cmpc(horizon: int, solver: str = "piqp") -> MPCResult:
-    c = case(horizon)
+def cmpc(horizon: int, solver: str = "piqp", pitch: tuple[float, float] = SQUARE) -> MPCResult:
+    c = case(horizon, pitch=pitch)
     return CentralizedMPC(c.problem, solver).solve(c.inputs)
 
 
@@ -250,17 +263,20 @@ def test_cmpc_matches_osqp(solver: str) -> None:
 # --- distributed MPC --------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("pitch", [SQUARE, TRAY])
 @pytest.mark.parametrize("horizon", [1, 3])
 @pytest.mark.parametrize("regions", [(1, 1), (2, 2), (3, 2)])
-def test_dmpc_reaches_the_cmpc_cost(regions: tuple[int, int], horizon: int) -> None:
-    c = case(horizon)
+def test_dmpc_reaches_the_cmpc_cost(
+    regions: tuple[int, int], horizon: int, pitch: tuple[float, float]
+) -> None:
+    c = case(horizon, pitch=pitch)
     p = c.problem
     result = c.dmpc(regions, tolerance=1e-7, max_iterations=5000).solve(c.inputs)
     assert result.converged
     # DMPC's inputs, with the errors the model predicts from them: a feasible point.
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)
     for solver in SOLVERS:
-        optimum = cmpc(horizon, solver).objective
+        optimum = cmpc(horizon, solver, pitch).objective
         assert cost >= optimum * (1 - 1e-8), f"nothing feasible beats {solver}'s optimum"
         assert cost == pytest.approx(optimum, rel=1e-3)
 
@@ -311,21 +327,31 @@ def test_the_split_into_shares_does_not_change_a_bit() -> None:
         np.testing.assert_array_equal(result.prices, results[0].prices)
 
 
-def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> None:
-    """Bands of a taller grid, widened by the halo, are the whole grid to rounding."""
-    grid = Grid(12, 150)
+@pytest.mark.parametrize("pitch", [SQUARE, TRAY, TRAY[::-1]])
+def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve(
+    pitch: tuple[float, float],
+) -> None:
+    """Bands of a taller grid, widened by the halo, are the whole grid to rounding.
+
+    The halo is measured on the grid's own pitches: links along y carry K/2 on the tray,
+    2 K turned by 90°, so what crosses a band's edge decays faster, or slower.
+    """
+    grid = Grid(12, 150, *pitch)
     path = printing_path("raster", grid)
-    flow = FlowModel(grid, path, 0.1, 1)
+    flow = FlowModel(grid, path, link_flowability(grid, K), 1)
+    v0 = LAYER * grid.cell_area / PICOLITRE_MM3
     problem = MPCProblem(
-        lift(flow, place(grid, path, STENCIL), 0.0), 3, Weights(), 0, 2 * V0, V0, LAYER
+        lift(flow, place(grid, path, STENCIL), 0.0), 3, Weights(), 0, 2 * v0, v0, LAYER
     )
     h = LAYER * (2 + 0.3 * np.random.default_rng(2).standard_normal(grid.n))
     references = LAYER * (2 + np.arange(4))[:, None] * np.ones((1, grid.n))
-    u_ref = np.full((3, grid.n), V0)
+    u_ref = np.full((3, grid.n), v0)
     data = problem.layer_data(LayerInputs(h, references, u_ref))
-    c = Case(grid, problem, data, h, references, u_ref)
+    c = Case(grid, problem, data, h, references, u_ref, v0)
     halo = halo_rows(lambda g, band: replace(c, grid=g).operator(band), grid)
+    square = halo_rows(lambda g, band: replace(c, grid=Grid(g.nx, g.ny)).operator(band), grid)
     assert halo < 50
+    assert np.sign(halo - square) == np.sign(pitch[0] - pitch[1])
     parts = partition(grid, 2, 3)
     runs = [
         DistributedMPC(problem.qp, grid, parts, c.operator, halo, DMPCSettings(1e-6), shares)

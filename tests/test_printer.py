@@ -7,13 +7,14 @@ import pytest
 from helpers import synthetic_library
 from inkjet.droplet import PICOLITRE_MM3, place
 from inkjet.grid import Grid
-from inkjet.library import DropletLibrary
-from inkjet.model import FlowModel, UnstableFlowError
+from inkjet.library import DropletLibrary, DropletLibraryConfig
+from inkjet.model import FlowModel, UnstableFlowError, link_flowability
 from inkjet.path import printing_path
 from inkjet.printer import Printer, PrinterConfig
 from pydantic import ValidationError
 
 GRID = Grid(9, 7)
+TRAY = Grid(9, 7, 0.0423, 0.0847)  # 600 × 300 dpi
 PATH = printing_path("serpentine", GRID)
 K = 0.15
 
@@ -27,8 +28,9 @@ def printer(
     grid: Grid = GRID,
 ) -> Printer:
     path = printing_path("serpentine", grid)
+    k = link_flowability(grid, K)
     return Printer(
-        grid, path, K, 1, lib or synthetic_library(), sigma, seed, flowability_factor=factor
+        grid, path, k, 1, lib or synthetic_library(), sigma, seed, flowability_factor=factor
     )
 
 
@@ -74,30 +76,49 @@ def test_draw_statistics() -> None:
     assert set(np.unique(d.droplets)) == set(range(7))
 
 
+def test_placement_error_is_round_in_mm_on_a_pitch_per_axis() -> None:
+    tray = Grid(30, 30, 0.0423, 0.0847)
+    d = printer(synthetic_library(count=7), sigma=0.3, grid=tray).draws(0)
+    mean_pitch = np.sqrt(tray.cell_area)
+    spread_mm = d.offsets.std(axis=0) * [tray.pitch_x, tray.pitch_y]
+    np.testing.assert_allclose(spread_mm, 0.3 * mean_pitch, rtol=0.06)
+
+
+@pytest.mark.parametrize("grid", [GRID, TRAY], ids=["square", "tray"])
 @pytest.mark.parametrize("measured", [False, True])
-def test_mass_is_conserved(measured: bool) -> None:
-    lib = synthetic_library(count=20, volume_sigma=0.3)
+def test_mass_is_conserved(measured: bool, grid: Grid) -> None:
+    """Σ Δh · p_x p_y is exactly the volume fired, on any pitch."""
+    lib = DropletLibrary.synthetic(
+        DropletLibraryConfig(count=20, volume_sigma=0.3),
+        np.random.default_rng(0),
+        grid.pitch_mm,
+    )
     if measured:  # no widths: the printer shifts stencils by interpolation
         lib = DropletLibrary(lib.stencils, lib.volume_factors)
-    p = printer(lib, sigma=0.9)  # large errors: many droplets clipped at the border
-    h0 = np.random.default_rng(0).uniform(0.0, 0.05, GRID.n)
+    p = printer(lib, sigma=0.9, grid=grid)  # large errors: many droplets clipped at the border
+    h0 = np.random.default_rng(0).uniform(0.0, 0.05, grid.n)
     u = volumes(3)
     u[::5] = 0.0
     h1 = p.print_layer(h0, u, 1)
     factors = p.droplets(1).factors
-    deposited = (h1 - h0).sum() * GRID.cell_area
+    deposited = (h1 - h0).sum() * grid.cell_area
     expected = (u[PATH] * factors).sum() * PICOLITRE_MM3
     assert deposited == pytest.approx(expected, rel=1e-9)
     assert np.any(factors != 1.0) and h1.min() >= 0
 
 
-def test_noise_free_printer_is_the_model() -> None:
-    lib = synthetic_library(volume_sigma=0.0, width_sigma=0.0)
-    p = printer(lib, sigma=0.0, factor=1.0)
-    h0 = np.random.default_rng(1).uniform(0.0, 0.03, GRID.n)
+@pytest.mark.parametrize("grid", [GRID, TRAY], ids=["square", "tray"])
+def test_noise_free_printer_is_the_model(grid: Grid) -> None:
+    lib = DropletLibrary.synthetic(
+        DropletLibraryConfig(volume_sigma=0.0, width_sigma=0.0),
+        np.random.default_rng(0),
+        grid.pitch_mm,
+    )
+    p = printer(lib, sigma=0.0, factor=1.0, grid=grid)
+    h0 = np.random.default_rng(1).uniform(0.0, 0.03, grid.n)
     u = volumes(4)
-    model = FlowModel(GRID, PATH, K, 1)
-    expected = model.print_layer(h0, place(GRID, PATH, lib.mean_stencil()), u[PATH])
+    model = FlowModel(grid, PATH, link_flowability(grid, K), 1)
+    expected = model.print_layer(h0, place(grid, PATH, lib.mean_stencil()), u[PATH])
     np.testing.assert_allclose(p.print_layer(h0, u, 0), expected, rtol=1e-12, atol=1e-15)
 
 

@@ -48,10 +48,30 @@ def test_wide_parts_are_covered_by_side_by_side_profiles() -> None:
     np.testing.assert_allclose(scanner(wide, **IDEAL).scan(h, 0), h, atol=1e-15)
 
 
+def test_geometry_follows_a_pitch_per_axis() -> None:
+    tray = Grid(40, 30, 0.0423, 0.0847)  # 600 × 300 dpi: 1.69 × 2.54 mm
+    x, y = scanner(tray).point_positions()
+    np.testing.assert_allclose(y, (np.arange(30) + 0.5) * 0.0847)  # one profile per row
+    assert x.min() > 0 and x.max() < 40 * 0.0423
+    counts = np.bincount((x / 0.0423).astype(int), minlength=40)
+    assert counts.min() >= 3 and counts.max() - counts.min() <= 1  # every column sampled
+
+
 def test_ideal_scanner_recovers_planes_exactly() -> None:
     x, y = node_xy(GRID)
     for h in (np.full(GRID.n, 0.03), 0.01 + 0.004 * x - 0.002 * y):
         np.testing.assert_allclose(scanner(**IDEAL).scan(h, 0), h, atol=1e-14)
+
+
+def test_ideal_scanner_recovers_planes_on_a_pitch_per_axis() -> None:
+    tray = Grid(40, 30, 0.0423, 0.0847)
+    x, y = node_xy(tray)
+    flat = np.full(tray.n, 0.03)
+    np.testing.assert_allclose(scanner(tray, **IDEAL).scan(flat, 0), flat, atol=1e-14)
+    # 3 or 4 points per 42.3 µm column, off its centre by at most half a point step
+    plane = 0.01 + 0.004 * x - 0.002 * y
+    half_step = 0.5 * 10.0 / 800
+    np.testing.assert_allclose(scanner(tray, **IDEAL).scan(plane, 0), plane, atol=0.004 * half_step)
 
 
 def test_ideal_scanner_recovers_a_smooth_surface() -> None:

@@ -69,7 +69,7 @@ class GridConfig(_Section):
         0.125, description="node spacing (mm): one number for both axes, or [x, y]"
     )
 
-    @field_validator("pitch_mm", mode="plain")
+    @field_validator("pitch_mm", mode="before")
     @classmethod
     def _pitch(cls, value: Any) -> float | tuple[float, float]:
         """One number, or a pair [x, y] (kept a pair); each > 0 and ≤ MAX_PITCH_MM."""
