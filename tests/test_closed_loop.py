@@ -101,6 +101,12 @@ def test_a_job_with_a_pitch_per_axis_validates_and_prints(tmp_path: Path) -> Non
     record = read_layer(out, "dmpc", 1)
     assert record.heights.shape == (120,) and np.isfinite(record.heights).all()
     assert "below open loop" in printed.output
+    for bad in ([0, 1], [1], "a"):
+        job_file.write_text(json.dumps({"grid": {"pitch_mm": bad}}))
+        checked = CliRunner().invoke(app, ["validate", str(job_file)])
+        said = " ".join(checked.output.split())
+        assert checked.exit_code == 2 and "grid.pitch_mm: " in said, checked.output
+        assert "[x, y]" in said or "> 0 and ≤ 10 mm" in said  # printed as written
 
 
 def test_validate_opens_the_droplet_library_as_print_does(tmp_path: Path) -> None:

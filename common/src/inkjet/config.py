@@ -261,7 +261,7 @@ class JobConfig(_Section):
         if self.controller.nominal_volume_pl is not None:
             return self.controller.nominal_volume_pl
         pitch_x, pitch_y = self.grid.pitch_xy
-        return self.part.layer_height_mm * pitch_x * pitch_y / PICOLITRE_MM3
+        return self.part.layer_height_mm * (pitch_x * pitch_y) / PICOLITRE_MM3
 
 
 def stable_flowability(grid: GridConfig) -> float:

@@ -67,6 +67,7 @@ class Grid:
 
     @property
     def square(self) -> bool:
+        """One pitch on both axes: every link carries K itself."""
         return self.pitch_x == self.pitch_y
 
     @property

@@ -1,9 +1,9 @@
 """Emulation of a line-profile laser scanner (Keyence LJ-G030-like) measuring each layer.
 
 Geometry: node (ix, iy) sits at the centre of its cell, at ((ix + ½)·p_x, (iy + ½)·p_y) mm, so
-the part covers [0, nx·p_x] × [0, ny·p_y]. The true surface between nodes is the bilinear interpolant
-of the node heights, extended linearly over the outer half cells (so a sloped plane stays a
-plane up to the border).
+the part covers [0, nx·p_x] × [0, ny·p_y]. The true surface between nodes is the bilinear
+interpolant of the node heights, extended linearly over the outer half cells (so a sloped
+plane stays a plane up to the border).
 
 A profile is a line along x of ``points_per_profile`` equally spaced points across
 ``profile_width_mm``. The head sweeps along y and takes a profile every

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -28,7 +29,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, ValueError, OSError)
 
 def fail(message: str, code: int = 2) -> typer.Exit:
     """Report ``message`` and return the exit to raise (``raise fail(...) from None``)."""
-    console.print(f"[red]error:[/red] {message}", highlight=False)
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False)  # "[x, y]" is text
     return typer.Exit(code)
 
 
