@@ -164,8 +164,8 @@ def overhead(bench: Bench, workers: int) -> None:
     print(f"  in-process arithmetic          {theirs * 1e3:8.3f} ms")
     print(f"  overhead (difference)          {(ours - theirs) * 1e3:8.3f} ms")
     print(
-        "  per iteration and share: price and primal exports of its regions that another "
-        "share reads, one sums message; one step from the coordinator"
+        "  per iteration and share: the gradient exports of its regions that another share "
+        "reads, beside one sums message; one step from the coordinator"
     )
 
 
