@@ -15,6 +15,7 @@ import numpy as np
 from inkjet.config import JobConfig
 from inkjet.droplet import PICOLITRE_MM3, Footprints, place
 from inkjet.grid import Grid
+from inkjet.halo import measure_halos
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.mpc.problem import LayerInputs, LayerQP, MPCProblem, Weights
@@ -23,7 +24,8 @@ from inkjet.path import printing_path
 from inkjet.printer import Printer
 from inkjet.regions import Region, partition
 from inkjet.scanner import Scanner
-from inkjet.sweep import Band, Droplets, Sweep, halo_rows
+from inkjet.sweep import Droplets, Sweep
+from inkjet.tiles import Halo, Halos, Tile
 
 LIBRARY_STREAM = 0x11B
 """Seed word of the synthetic droplet library's draws, apart from the per-layer streams."""
@@ -44,7 +46,7 @@ class ControlModel:
     """The controller's view of a job: grid, path, part, regions, QP settings and the model.
 
     Building it is cheap at any grid size: the model is the step model itself, applied by
-    sweeps (:meth:`operator`) on whatever band of rows a process holds. Only the
+    sweeps (:meth:`operator`) on whatever tile of the grid a process holds. Only the
     centralized controller needs 𝒜 and ℬ as matrices (:attr:`lifted`), built on first use.
 
     The model droplet is the library's mean droplet (paper §V): its mean shape, scaled by the
@@ -69,14 +71,14 @@ class ControlModel:
         how many of them cover the node."""
         return self.layer_height * self.part.covered(layers)
 
-    def references(self, layer: int, band: Band | None = None) -> np.ndarray:
+    def references(self, layer: int, tile: Tile | None = None) -> np.ndarray:
         """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
 
-        On ``band``'s nodes only, if given. The prediction runs past the last layer as if
+        On ``tile``'s nodes only (tile-local order), if given. The prediction runs past the last layer as if
         printing went on (the last slice repeating), which keeps r and ū consistent.
         """
-        span = slice(None) if band is None else band.span
-        return np.stack([self.reference(layer + i)[span] for i in range(self.qp.horizon + 1)])
+        where = slice(None) if tile is None else tile.nodes
+        return np.stack([self.reference(layer + i)[where] for i in range(self.qp.horizon + 1)])
 
     def open_loop_pattern(self, layer: int) -> np.ndarray:
         """The pre-planned pattern of ``layer``: the nominal volume on its footprint (pL)."""
@@ -92,23 +94,28 @@ class ControlModel:
     def droplets(self) -> Droplets:
         return Droplets.uniform(self.stencil, self.path, self.volume_factor)
 
-    def operator(self, band: Band) -> Sweep:
-        """𝒜 and ℬ on ``band`` in the QP's scaled units (layer heights, nominal volumes)."""
+    def operator(self, tile: Tile) -> Sweep:
+        """𝒜 and ℬ on ``tile`` in the QP's scaled units (layer heights, nominal volumes)."""
         m = self.job.model
         scale = PICOLITRE_MM3 / self.grid.cell_area * self.qp.volume_scale
-        return Sweep(band, self.path, m.flowability, m.flow_radius, self.droplets(), scale)
+        return Sweep(tile, self.path, m.flowability, m.flow_radius, self.droplets(), scale)
 
     @cached_property
-    def halo_rows(self) -> int:
-        """Rows a band reaches past the rows it answers for (see :func:`inkjet.sweep.halo_rows`)."""
+    def halos(self) -> Halos:
+        """How far each sweep reaches past a tile's own nodes (see :mod:`inkjet.halo`)."""
         m = self.job.model
 
-        def probe(grid: Grid, band: Band) -> Sweep:
+        def probe(grid: Grid, tile: Tile) -> Sweep:
             path = printing_path(m.path, grid)
             droplets = Droplets.uniform(self.stencil, path, self.volume_factor)
-            return Sweep(band, path, m.flowability, m.flow_radius, droplets, 1.0)
+            return Sweep(tile, path, m.flowability, m.flow_radius, droplets, 1.0)
 
-        return halo_rows(probe, self.grid)
+        return measure_halos(probe, self.grid)
+
+    @property
+    def halo(self) -> Halo:
+        """The halo of a share's tile: one operator serves both sweeps."""
+        return self.halos.union
 
     @cached_property
     def lifted(self) -> LiftedModel:

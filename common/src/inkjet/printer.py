@@ -21,7 +21,8 @@ from inkjet.grid import Grid
 from inkjet.levels import Levels, as_array, check_levels, diffuse
 from inkjet.library import DropletLibrary
 from inkjet.model import UnstableFlowError, check_stable
-from inkjet.sweep import Band, Droplets, Sweep
+from inkjet.sweep import Droplets, Sweep
+from inkjet.tiles import Tile
 
 
 class PrinterConfig(BaseModel):
@@ -168,7 +169,7 @@ class Printer:
             raise ValueError("h and u_by_node must be finite")
         u = self.printed_volumes(u)
         sweep = Sweep(
-            Band(self.grid, 0, self.grid.ny),
+            Tile.whole(self.grid),
             self.path,
             self.plant_flowability,
             self.flow_radius,

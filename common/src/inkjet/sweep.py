@@ -6,10 +6,11 @@ heights. A_k = I − D K_k Dᵀ is symmetric, so the *adjoint sweep* runs the pa
 at step k it first reads ``(ℬᵀ λ)_k = B_kᵀ μ`` and then moves ``μ ← A_k μ``; at the end
 ``μ = 𝒜ᵀ λ``. Several right-hand sides (*lanes*, e.g. the N horizon steps) share one sweep.
 
-A sweep may cover a *band* of grid rows only: the steps whose nozzle lies in the band, with
-every link that leaves the band closed and every droplet share that lands outside it
-dropped. A band's rows then equal the whole grid's up to what crosses its edges, which
-decays geometrically with the distance (see :func:`halo_rows`); a band of all rows is exact.
+A sweep may cover a *tile* of the grid only (:class:`inkjet.tiles.Tile`, a rectangle): the
+steps whose nozzle lies in the tile, with every link that leaves the tile closed and every
+droplet share that lands outside it dropped. A tile's nodes then equal the whole grid's up
+to what crosses its edges, which decays geometrically with the distance (see
+:mod:`inkjet.halo`); the tile of the whole grid is exact.
 
 The kernels are compiled by numba, release the GIL and are cached on disk.
 """
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from inkjet.grid import Grid
+from inkjet.tiles import Tile
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -38,36 +39,36 @@ in it). The sweeps run in storage of whole blocks (see :func:`lane_storage`).
 
 
 @numba.njit(**_JIT)
-def _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv):  # pragma: no cover
-    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows, band storage).
+def _flow(state, flux, lane0, x0, x1, y0, y1, row0, col0, cols, blocks, kh, kv):  # pragma: no cover
+    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global nodes, tile storage).
 
-    ``state`` is the band's storage flattened, ``lane0`` the block's first lane: node a's
-    lane l of the block is ``state[(a * blocks + lane0 // W) * W + l]``.
+    ``state`` is the tile's storage flattened, ``lane0`` the block's first lane: tile node
+    a's lane l of the block is ``state[(a * blocks + lane0 // W) * W + l]``.
     """
     width = LANE_WIDTH
     block = lane0 // width
     m = 0
     for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1):
             a = ((base + x) * blocks + block) * width
             b = a + blocks * width
-            k = kh[y - row0, x]
+            k = kh[y - row0, x - col0]
             for lane in range(width):
                 flux[m, lane] = k * (state[a + lane] - state[b + lane])
             m += 1
     for y in range(y0, y1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
             a = ((base + x) * blocks + block) * width
-            b = a + nx * blocks * width
-            k = kv[y - row0, x]
+            b = a + cols * blocks * width
+            k = kv[y - row0, x - col0]
             for lane in range(width):
                 flux[m, lane] = k * (state[a + lane] - state[b + lane])
             m += 1
     m = 0
     for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1):
             a = ((base + x) * blocks + block) * width
             b = a + blocks * width
@@ -76,10 +77,10 @@ def _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv):  # prag
                 state[b + lane] += flux[m, lane]
             m += 1
     for y in range(y0, y1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
             a = ((base + x) * blocks + block) * width
-            b = a + nx * blocks * width
+            b = a + cols * blocks * width
             for lane in range(width):
                 state[a + lane] -= flux[m, lane]
                 state[b + lane] += flux[m, lane]
@@ -87,16 +88,16 @@ def _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv):  # prag
 
 
 @numba.njit(**_JIT)
-def _flow_3x3(state, lane0, r, x0, nx, blocks, kh, kv):  # pragma: no cover - compiled
+def _flow_3x3(state, lane0, r, x0, cols, blocks, kh, kv):  # pragma: no cover - compiled
     """One block ← A_k block on an interior 3 × 3 window (flow radius 1), unrolled.
 
-    ``r`` is the window's first band row, ``x0`` its first column; the same sums in the
-    same order as :func:`_flow`, so either gives the same bits.
+    ``r`` and ``x0`` are the window's first row and column in the tile, ``cols`` the tile's
+    width; the same sums in the same order as :func:`_flow`, so either gives the same bits.
     """
     width = LANE_WIDTH
     step = blocks * width
-    a0 = ((r * nx + x0) * blocks + lane0 // width) * width
-    a1, a2 = a0 + nx * step, a0 + 2 * nx * step
+    a0 = ((r * cols + x0) * blocks + lane0 // width) * width
+    a1, a2 = a0 + cols * step, a0 + 2 * cols * step
     h00, h01 = kh[r, x0], kh[r, x0 + 1]
     h10, h11 = kh[r + 1, x0], kh[r + 1, x0 + 1]
     h20, h21 = kh[r + 2, x0], kh[r + 2, x0 + 1]
@@ -150,11 +151,12 @@ def _droplet_weights(
 
 @numba.njit(inline="always", **_JIT)
 def _droplet(
-    state, buffer, backward, whole, stencil, px, py, row0, row1, nx, blocks, block
+    state, buffer, backward, whole, stencil, px, py, row0, row1, col0, col1, blocks, block
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state += stencil ⊗ buffer (B_k u_k). Backward: buffer += stencilᵀ state (B_kᵀ μ).
 
-    ``whole``: the stencil lies in the band and the grid, so nothing is checked.
+    ``whole``: the stencil lies in the tile (rows row0 … row1, columns col0 … col1), so
+    nothing is checked; else the shares landing outside it are dropped.
     """
     width = LANE_WIDTH
     size = stencil.shape[0]
@@ -164,9 +166,9 @@ def _droplet(
         if whole or row0 <= y <= row1:
             for dx in range(size):
                 x = px + dx - half
-                if whole or 0 <= x < nx:
+                if whole or col0 <= x <= col1:
                     w = stencil[dy, dx]
-                    a = (((y - row0) * nx + x) * blocks + block) * width
+                    a = (((y - row0) * (col1 - col0 + 1) + x - col0) * blocks + block) * width
                     if backward:
                         for lane in range(width):
                             buffer[lane] += w * state[a + lane]
@@ -177,13 +179,13 @@ def _droplet(
 
 @numba.njit(**_JIT)
 def _sweep(
-    storage, out, volumes, backward, general, nx, row0, rows, radius, nozzle_x, nozzle_y,
-    commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
 
     The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward)
-    lanes of ``storage`` (band nodes, blocks × LANE_WIDTH). One body for both directions
+    lanes of ``storage`` (tile nodes, blocks × LANE_WIDTH). One body for both directions
     keeps them each other's exact transpose. ``general`` sends every step down the general
     path (bounds checked, windowed flow), which the fast path must match bit for bit.
     """
@@ -193,7 +195,7 @@ def _sweep(
     state = storage.reshape(storage.size)
     flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1, width))
     buffer = np.zeros(width)
-    row1 = row0 + rows - 1
+    row1, col1 = row0 + rows - 1, col0 + cols - 1
     size = stencils.shape[1]
     half = size // 2
     steps = nozzle_x.size
@@ -203,29 +205,31 @@ def _sweep(
         for i in range(steps):
             k = steps - 1 - i if backward else i
             st, px, py = stencil_of[k], centre_x[k], centre_y[k]
-            whole = half <= px < nx - half and row0 + half <= py <= row1 - half
+            whole = col0 + half <= px <= col1 - half and row0 + half <= py <= row1 - half
             whole = whole and not general
             if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
                 buffer[:] = 0.0
                 _droplet(
-                    state, buffer, True, whole, stencils[st], px, py, row0, row1, nx, blocks, block
-                )
+                    state, buffer, True, whole, stencils[st], px, py, row0, row1, col0, col1,
+                    blocks, block,
+                )  # fmt: skip
                 for lane in range(used):
                     out[commanded[k], lane0 + lane] += weights[k] * buffer[lane]
             cx, cy = nozzle_x[k], nozzle_y[k]
-            x0, x1 = max(cx - radius, 0), min(cx + radius, nx - 1)
+            x0, x1 = max(cx - radius, col0), min(cx + radius, col1)
             y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
             if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2 and not general:
-                _flow_3x3(state, lane0, y0 - row0, x0, nx, blocks, kh, kv)
+                _flow_3x3(state, lane0, y0 - row0, x0 - col0, cols, blocks, kh, kv)
             else:
-                _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv)
+                _flow(state, flux, lane0, x0, x1, y0, y1, row0, col0, cols, blocks, kh, kv)
             if not backward:  # h ← A_k h + B_k u_k
                 for lane in range(width):  # a padding lane gets no droplet
                     v = volumes[commanded[k], lane0 + lane] if lane < used else 0.0
                     buffer[lane] = weights[k] * v
                 _droplet(
-                    state, buffer, False, whole, stencils[st], px, py, row0, row1, nx, blocks, block
-                )
+                    state, buffer, False, whole, stencils[st], px, py, row0, row1, col0, col1,
+                    blocks, block,
+                )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -253,44 +257,8 @@ class Droplets:
         )
 
 
-@dataclass(frozen=True)
-class Band:
-    """Grid rows ``[row0, row0 + rows)``: the nodes a sweep holds, numbered band-locally."""
-
-    grid: Grid
-    row0: int
-    rows: int
-
-    @classmethod
-    def around(cls, grid: Grid, first: int, last: int, halo: int) -> Band:
-        """Rows ``first … last`` widened by ``halo`` rows on each side, cut at the grid."""
-        row0 = max(first - halo, 0)
-        return cls(grid, row0, min(last + halo, grid.ny - 1) - row0 + 1)
-
-    @property
-    def n(self) -> int:
-        return self.rows * self.grid.nx
-
-    @property
-    def offset(self) -> int:
-        """Global index of the band's first node."""
-        return self.row0 * self.grid.nx
-
-    def local(self, nodes: np.ndarray) -> np.ndarray:
-        """Band-local indices of global nodes that lie in the band."""
-        return np.asarray(nodes) - self.offset
-
-    def contains(self, nodes: np.ndarray) -> np.ndarray:
-        return (nodes >= self.offset) & (nodes < self.offset + self.n)
-
-    @property
-    def span(self) -> slice:
-        """The band's nodes as a slice of a whole-grid vector (its rows are contiguous)."""
-        return slice(self.offset, self.offset + self.n)
-
-
 class Sweep:
-    """𝒜, ℬ and their transposes on one band, by sweeps of the step model.
+    """𝒜, ℬ and their transposes on one tile, by sweeps of the step model.
 
     ``flowability`` is K, a scalar or one value per link of the whole grid; ``scale``
     turns the droplets' volume units into the state's height units (mm per pL by default).
@@ -298,20 +266,20 @@ class Sweep:
 
     def __init__(
         self,
-        band: Band,
+        tile: Tile,
         path: np.ndarray,
         flowability: float | np.ndarray,
         flow_radius: int,
         droplets: Droplets,
         scale: float,
     ) -> None:
-        grid = band.grid
-        self.band, self.radius, self.scale = band, int(flow_radius), float(scale)
+        grid = tile.grid
+        self.tile, self.radius, self.scale = tile, int(flow_radius), float(scale)
         path = np.asarray(path, dtype=np.int64)
-        steps = np.flatnonzero(band.contains(path))  # in path order
+        steps = np.flatnonzero(tile.contains(path))  # in path order
         nodes = path[steps]
         self.nozzle_x, self.nozzle_y = (np.ascontiguousarray(c) for c in grid.coords(nodes))
-        self.commanded = band.local(nodes)
+        self.commanded = tile.local(nodes)
         centres = droplets.centres[steps]
         self.centre_x, self.centre_y = (np.ascontiguousarray(c) for c in grid.coords(centres))
         self.stencil_of = np.ascontiguousarray(droplets.stencil_of[steps])
@@ -321,12 +289,12 @@ class Sweep:
             np.ascontiguousarray(droplets.factors[steps], dtype=float), grid.nx, grid.ny,
             self.scale,
         )  # fmt: skip
-        self.kh, self.kv = _band_links(band, flowability)
+        self.kh, self.kv = _tile_links(tile, flowability)
 
     def _args(self) -> tuple:
-        b = self.band
+        t = self.tile
         return (
-            b.grid.nx, b.row0, b.rows, self.radius, self.nozzle_x, self.nozzle_y,
+            t.row0, t.rows, t.col0, t.cols, self.radius, self.nozzle_x, self.nozzle_y,
             self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
             self.weights, self.kh, self.kv,
         )  # fmt: skip
@@ -338,7 +306,7 @@ class Sweep:
         overwrite: bool = False,
         general: bool = False,
     ) -> np.ndarray:
-        """𝒜 h + ℬ u for lanes stacked as columns: (band nodes, lanes) each.
+        """𝒜 h + ℬ u for lanes stacked as columns: (tile nodes, lanes) each.
 
         ``overwrite`` lets the sweep run in ``heights`` itself: without a copy if they are
         :func:`lane_storage`, else copied in and back. ``general``: the general path only.
@@ -358,11 +326,11 @@ class Sweep:
         """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns.
 
         ``overwrite`` lets the sweep run in ``prices`` itself (as :meth:`forward`);
-        ``out`` (band nodes, lanes) receives ℬᵀ λ instead of a new array.
+        ``out`` (tile nodes, lanes) receives ℬᵀ λ instead of a new array.
         """
         lanes = prices.shape[1]
         if out is None:
-            out = np.zeros((self.band.n, lanes))
+            out = np.zeros((self.tile.n, lanes))
         else:
             out.fill(0.0)
         swept = self._run(
@@ -374,7 +342,7 @@ class Sweep:
     def _run(
         lanes: np.ndarray, overwrite: bool, sweep_in: Callable[[np.ndarray], None]
     ) -> np.ndarray:
-        """Run ``sweep_in`` on padded storage holding ``lanes`` (band nodes, m); the result.
+        """Run ``sweep_in`` on padded storage holding ``lanes`` (tile nodes, m); the result.
 
         With ``overwrite`` the result is ``lanes`` (no copy if they are lane storage).
         """
@@ -419,65 +387,14 @@ def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
     return base
 
 
-def _band_links(band: Band, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """K of the band's horizontal (rows, nx−1) and vertical (rows−1, nx) links."""
-    g = band.grid
+def _tile_links(tile: Tile, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K of the tile's horizontal (rows, cols−1) and vertical (rows−1, cols) links."""
+    g = tile.grid
     k = np.broadcast_to(np.asarray(flowability, dtype=float), (g.n_links,))
     horizontal = k[: g.n_horizontal_links].reshape(g.ny, g.nx - 1)
     vertical = k[g.n_horizontal_links :].reshape(g.ny - 1, g.nx)
-    last = band.row0 + band.rows
+    rows, cols = slice(tile.row0, tile.row0 + tile.rows), slice(tile.col0, tile.col0 + tile.cols)
     return (
-        np.ascontiguousarray(horizontal[band.row0 : last]),
-        np.ascontiguousarray(vertical[band.row0 : last - 1]),
+        np.ascontiguousarray(horizontal[rows, tile.col0 : tile.col0 + tile.cols - 1]),
+        np.ascontiguousarray(vertical[tile.row0 : tile.row0 + tile.rows - 1, cols]),
     )
-
-
-HALO_TOLERANCE = 1e-15
-"""What a band may miss at the rows it answers for, relative to the largest value.
-
-A few units in the last place: what crosses a band's edge has then shrunk into the
-rounding noise, so a solve does not depend, beyond rounding, on how the regions are dealt
-out to workers.
-"""
-
-
-def halo_rows(
-    sweep_on: Callable[[Grid, Band], Sweep], grid: Grid, tolerance: float = HALO_TOLERANCE
-) -> int:
-    """The fewest rows a band must reach past its own so they match the whole grid's.
-
-    Liquid crosses a band's edge only along the path's flow windows, and what crosses
-    shrinks geometrically with every row (by about 0.35 per row at K = 0.1, 0.55 at
-    K = 0.25). This measures it on a strip of the job's settings: the grid is cut in
-    two, each half swept alone with fixed uneven inputs, and the rows up to where
-    the forward and the adjoint sweep of either half differ from the whole by more than
-    ``tolerance`` (relative) are the halo. ``sweep_on(grid, band)`` builds the job's
-    sweep for another grid. A grid too short to show the decay gets all its rows.
-    """
-    probe = Grid(min(grid.nx, 64), min(grid.ny, 256))
-    rows = probe.ny
-    cut = rows // 2
-    whole = sweep_on(probe, Band(probe, 0, rows))
-    # Fixed uneven inputs (a constant λ would hide the adjoint's errors: 𝒜's columns sum
-    # to one with or without the band's edge).
-    wave = 1.0 + 0.5 * np.cos(np.arange(probe.n) * 2.399963)[:, None]
-    zero = np.zeros_like(wave)
-    lanes = np.hstack([wave, zero]), np.hstack([zero, wave[::-1]])
-    reference = [whole.forward(*lanes), np.hstack(whole.adjoint(wave))]
-    worst = np.zeros(rows)  # by distance from the cut
-    for band in (Band(probe, 0, cut), Band(probe, cut, rows - cut)):
-        part = sweep_on(probe, band)
-        inside = band.span
-        results = [
-            part.forward(lanes[0][inside], lanes[1][inside]),
-            np.hstack(part.adjoint(wave[inside])),
-        ]
-        for mine, full in zip(results, reference, strict=True):
-            # each lane (𝒜 or ℬ, either way) relative to its own largest value
-            error = np.abs(mine - full[inside]) / np.abs(full).max(axis=0)
-            by_row = error.max(axis=1).reshape(band.rows, probe.nx).max(axis=1)
-            distance = np.arange(band.rows) if band.row0 else np.arange(band.rows)[::-1]
-            np.maximum.at(worst, distance, by_row)
-    far = np.flatnonzero(worst > tolerance)
-    needed = int(far.max()) + 1 if far.size else 0
-    return grid.ny if needed >= cut else needed

@@ -101,7 +101,7 @@ class Phase(Enum):
 class ShareRun:
     """One share's side of one solve; arrays are (nodes, N), one lane per horizon step.
 
-    ``references`` are r_0 … r_N on the share's band (mm), ``u_ref`` ū on its own nodes (pL).
+    ``references`` are r_0 … r_N on the share's tile (mm), ``u_ref`` ū on its own nodes (pL).
     """
 
     def __init__(
@@ -116,7 +116,7 @@ class ShareRun:
         self.lead = lead([r.index for r in share.regions])
         self.phase = Phase.STARTS
         self.iteration = 1
-        big_n, band = share.qp.horizon, share.band.n
+        big_n, band = share.qp.horizon, share.tile.n
         # (own nodes, N) each once the solve begins: λ, [e | u] and ∇g of the share
         self.prices = self.primal = self.gradient = np.empty((0, big_n))
         # the adjoint sweeps in the band's prices: lane storage, so without a copy
@@ -171,7 +171,7 @@ class ShareRun:
         if any(start is None for start in starts.values()):
             return False
         share = self.share
-        scan, prices = np.zeros(share.band.n), self._band["price"]
+        scan, prices = np.zeros(share.tile.n), self._band["price"]
         for j, place in self.exchange.starts.items():
             region_scan, region_prices = starts[j]  # type: ignore[misc]
             scan[place.positions] = region_scan[place.picks]

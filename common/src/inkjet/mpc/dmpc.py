@@ -23,7 +23,7 @@ from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import LayerOperator, Share
 from inkjet.regions import Region
 from inkjet.runtime.links import MemoryTransport
-from inkjet.sweep import Band
+from inkjet.tiles import Halo, Tile
 
 if TYPE_CHECKING:
     from inkjet.assembly import ControlModel
@@ -34,8 +34,8 @@ class DistributedMPC:
 
     ``shares`` lists the regions of each share (default: one share of all regions, whose
     operator covers the whole grid and is exact); each share's operator is made for its
-    rows widened by ``halo_rows`` rows, and it reads its neighbours' exports, exactly as on a
-    cluster. Prices are warm-started from layer to layer. ``wire``: every message goes
+    tile, its regions' rectangle widened by ``halo``, and it reads its neighbours' exports,
+    exactly as on a cluster. Prices are warm-started from layer to layer. ``wire``: every message goes
     through the wire format (encoded and decoded), as it would between processes.
     """
 
@@ -44,19 +44,19 @@ class DistributedMPC:
         qp: LayerQP,
         grid: Grid,
         regions: list[Region],
-        operator_for: Callable[[Band], LayerOperator],
-        halo_rows: int,
+        operator_for: Callable[[Tile], LayerOperator],
+        halo: Halo,
         settings: DMPCSettings | None = None,
         shares: list[list[int]] | None = None,
         wire: bool = False,
     ) -> None:
         self.qp, self.regions = qp, regions
         self.settings = settings or DMPCSettings()
-        plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo_rows)
+        plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo)
         self.plan = plan
         self.shares = [
-            Share(qp, [regions[j] for j in held], operator_for(band), self.settings.local_solver)
-            for held, band in zip(plan.shares, plan.bands, strict=True)
+            Share(qp, [regions[j] for j in held], operator_for(tile), self.settings.local_solver)
+            for held, tile in zip(plan.shares, plan.tiles, strict=True)
         ]
         self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]
         self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
@@ -70,7 +70,7 @@ class DistributedMPC:
         """The job's DMPC: its QP, regions, sweeps, halo and settings; the rest as above."""
         settings = DMPCSettings.of(model.job.controller)
         return cls(
-            model.qp, model.grid, model.regions, model.operator, model.halo_rows, settings,
+            model.qp, model.grid, model.regions, model.operator, model.halo, settings,
             shares, wire,
         )  # fmt: skip
 
@@ -80,7 +80,7 @@ class DistributedMPC:
         z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
         for share in self.shares:
             z[share.where], c_u[share.where] = share.layer_data(
-                inputs.scan[share.band.span], *self._on_share(share, inputs)
+                inputs.scan[share.tile.nodes], *self._on_share(share, inputs)
             )
         c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
         u_bar = np.asarray(inputs.u_ref, dtype=float) / self.qp.v_nominal
@@ -90,8 +90,8 @@ class DistributedMPC:
 
     @staticmethod
     def _on_share(share: Share, inputs: LayerInputs) -> tuple[np.ndarray, np.ndarray]:
-        """r_0 … r_N on the share's band and ū on its own nodes: what its ShareRun reads."""
-        return inputs.references[:, share.band.span], inputs.u_ref[:, share.where]
+        """r_0 … r_N on the share's tile and ū on its own nodes: what its ShareRun reads."""
+        return inputs.references[:, share.tile.nodes], inputs.u_ref[:, share.where]
 
     def solve(self, inputs: LayerInputs) -> DMPCResult:
         """One layer: Algorithm 1 from the scan, references and ū, prices warm-started."""

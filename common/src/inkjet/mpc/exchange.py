@@ -1,11 +1,13 @@
 """Which nodes each region sends its neighbours, and where each receiver puts them.
 
 Every share (a set of regions, held by one process) has an operator that covers the
-share's rows widened by the halo (:func:`share_band`). Per iteration, region p
-publishes its prices, and then its primal values, on ``exports[p]``: the nodes of p that
-lie in some other share's band. A share reads the exports of every region its band
-reaches. Only values travel; every process derives the same plan from the job, the
-assignment (all shares, sent with it) and the halo, so a message is checked by its shape.
+share's tile: its regions' bounding rectangle widened by the halo on every side
+(:func:`share_tile`). Per iteration, region p publishes its prices, and then its primal
+values, on ``exports[p]``: the nodes of p that lie in some other share's tile. A share reads
+the exports of every region its tile reaches: on a grid of tiles its up to eight
+neighbours, edges and corners alike, since the plan goes by node sets. Only values travel;
+every process derives the same plan from the job, the assignment (all shares, sent with
+it) and the halo, so a message is checked by its shape.
 """
 
 from __future__ import annotations
@@ -17,20 +19,20 @@ import numpy as np
 
 from inkjet.grid import Grid
 from inkjet.regions import Region
-from inkjet.sweep import Band
+from inkjet.tiles import Halo, Tile
 
 
 @dataclass(frozen=True)
 class Placement:
-    """Where values of a source land in a band: ``band_values[positions] = values[picks]``."""
+    """Where values of a source land in a tile: ``tile_values[positions] = values[picks]``."""
 
     positions: np.ndarray
     picks: np.ndarray
 
     @classmethod
-    def of(cls, band: Band, nodes: np.ndarray) -> Placement:
-        inside = band.contains(nodes)
-        return cls(band.local(nodes[inside]), np.flatnonzero(inside))
+    def of(cls, tile: Tile, nodes: np.ndarray) -> Placement:
+        inside = tile.contains(nodes)
+        return cls(tile.local(nodes[inside]), np.flatnonzero(inside))
 
 
 @dataclass(frozen=True)
@@ -39,14 +41,14 @@ class ExchangePlan:
 
     regions: list[Region]
     shares: list[list[int]]  # regions of each share, sorted; shares ordered by first region
-    bands: list[Band]
+    tiles: list[Tile]
     owner: np.ndarray  # share of each region
-    exports: list[np.ndarray]  # per region: its nodes other shares' bands hold (sorted)
+    exports: list[np.ndarray]  # per region: its nodes other shares' tiles hold (sorted)
     readers: list[set[int]]  # per region: the other shares that read its exports
 
     @classmethod
     def build(
-        cls, grid: Grid, regions: list[Region], shares: list[list[int]], halo_rows: int
+        cls, grid: Grid, regions: list[Region], shares: list[list[int]], halo: Halo
     ) -> ExchangePlan:
         shares = sorted(sorted(s) for s in shares)
         held = [r for s in shares for r in s]
@@ -54,23 +56,22 @@ class ExchangePlan:
             raise ValueError(
                 f"the shares {shares} must hold each of the {len(regions)} regions exactly once"
             )
-        bands = [share_band(grid, [regions[j] for j in s], halo_rows) for s in shares]
+        tiles = [share_tile(grid, [regions[j] for j in s], halo) for s in shares]
         owner = np.empty(len(regions), dtype=np.int64)
         for k, share in enumerate(shares):
             owner[share] = k
         exports, readers = [], []
         for region in regions:
-            reading = [
-                k
-                for k, band in enumerate(bands)
-                if k != owner[region.index] and band.contains(region.nodes).any()
-            ]
             inside = np.zeros(region.nodes.size, dtype=bool)
-            for k in reading:
-                inside |= bands[k].contains(region.nodes)
+            reading = set()
+            for k, tile in enumerate(tiles):
+                if k == owner[region.index] or not tile.overlaps(region.x_range, region.y_range):
+                    continue
+                inside |= tile.contains(region.nodes)
+                reading.add(k)
             exports.append(region.nodes[inside])
-            readers.append(set(reading))
-        return cls(regions, shares, bands, owner, exports, readers)
+            readers.append(reading)
+        return cls(regions, shares, tiles, owner, exports, readers)
 
     def share_of(self, region: int) -> int:
         return int(self.owner[region])
@@ -79,17 +80,17 @@ class ExchangePlan:
         return lead(self.shares[share])
 
     def sources(self, share: int) -> list[int]:
-        """Regions of other shares its band reaches: their starts and exports it reads."""
+        """Regions of other shares its tile reaches: their starts and exports it reads."""
         return [p for p, r in enumerate(self.readers) if share in r]
 
     def view(self, share: int, nodes: np.ndarray) -> ShareExchange:
         """Share ``share``'s part of the plan, whose own nodes are ``nodes`` (sorted)."""
-        band, sources = self.bands[share], self.sources(share)
+        tile, sources = self.tiles[share], self.sources(share)
         held = self.shares[share]
         return ShareExchange(
             sources=sources,
-            starts={j: Placement.of(band, self.regions[j].nodes) for j in held + sources},
-            imports={p: Placement.of(band, self.exports[p]) for p in sources},
+            starts={j: Placement.of(tile, self.regions[j].nodes) for j in held + sources},
+            imports={p: Placement.of(tile, self.exports[p]) for p in sources},
             exports={j: np.searchsorted(nodes, self.exports[j]) for j in held if self.readers[j]},
         )
 
@@ -99,9 +100,9 @@ class ShareExchange:
     """What one share sends and receives, worked out once per assignment so that an
     iteration only copies values."""
 
-    sources: list[int]  # regions of other shares its band reaches
+    sources: list[int]  # regions of other shares its tile reaches
     starts: dict[int, Placement]  # own and source regions: where their start values land
-    imports: dict[int, Placement]  # source regions: where their exports land in the band
+    imports: dict[int, Placement]  # source regions: where their exports land in the tile
     exports: dict[int, np.ndarray]  # own regions others read: their exports' rows in ours
 
 
@@ -115,8 +116,8 @@ def share_nodes(regions: list[Region], share: Sequence[int]) -> np.ndarray:
     return np.sort(np.concatenate([regions[j].nodes for j in share]))
 
 
-def share_band(grid: Grid, regions: list[Region], halo_rows: int) -> Band:
-    """The rows a share's operator covers: its regions' rows widened by ``halo_rows`` rows."""
-    first = min(r.y_range[0] for r in regions)
-    last = max(r.y_range[1] for r in regions)
-    return Band.around(grid, first, last, halo_rows)
+def share_tile(grid: Grid, regions: list[Region], halo: Halo) -> Tile:
+    """What a share's operator covers: its regions' bounding rectangle widened by ``halo``."""
+    x_range = min(r.x_range[0] for r in regions), max(r.x_range[1] for r in regions)
+    y_range = min(r.y_range[0] for r in regions), max(r.y_range[1] for r in regions)
+    return Tile.around(grid, x_range, y_range, halo)

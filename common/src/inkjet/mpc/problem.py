@@ -72,7 +72,7 @@ class LayerInputs:
 
     ``scan`` is the measured h_L (mm, by node), ``references`` r_0 … r_N (mm, (N+1, n)) and
     ``u_ref`` the open-loop patterns ū_0 … ū_{N−1} (pL, (N, n)). CMPC turns it into z and c
-    with the explicit 𝒜 (:meth:`MPCProblem.layer_data`); DMPC's shares each read their band.
+    with the explicit 𝒜 (:meth:`MPCProblem.layer_data`); DMPC's shares each read their tile.
     """
 
     scan: np.ndarray

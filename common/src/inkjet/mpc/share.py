@@ -5,8 +5,8 @@
 :class:`~inkjet.mpc.price_step.PriceStep` forms γ^s (line 9) and the stop test (line 11).
 The price update itself (line 10) is where the step arrives: in
 :class:`~inkjet.mpc.algorithm.ShareRun`. F is never stored: 𝒜 and ℬ are applied once per
-iteration for all N horizon steps by sweeps of the step model over the share's rows and a
-halo (:mod:`inkjet.sweep`).
+iteration for all N horizon steps by sweeps of the step model over the share's tile: its
+regions' rectangle and a halo (:mod:`inkjet.sweep`).
 
 H is diagonal and the box acts node by node, so the local minima, and with them every
 iterate, do not depend on how the grid is split: shares only distribute the work.
@@ -23,18 +23,19 @@ import scipy.sparse as sp
 
 from inkjet.mpc.problem import LayerQP
 from inkjet.regions import Region
-from inkjet.sweep import Band, lane_storage
+from inkjet.sweep import lane_storage
+from inkjet.tiles import Tile
 
 LocalSolver = Literal["closed_form", "piqp"]
 
 
 class LayerOperator(Protocol):
-    """𝒜 and ℬ on one band of rows, in the QP's scaled units, for lanes stacked as columns.
+    """𝒜 and ℬ on one tile, in the QP's scaled units, for lanes stacked as columns.
 
-    :class:`inkjet.sweep.Sweep` is the one the controllers use; a band of all rows is exact.
+    :class:`inkjet.sweep.Sweep` is the one the controllers use; the whole grid's is exact.
     """
 
-    band: Band
+    tile: Tile
 
     def forward(
         self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
@@ -49,7 +50,7 @@ class Share:
     """The regions one process holds, and their part of Algorithm 1 (lines 6 and 8).
 
     The share owns the nodes of its regions; every vector it keeps is (own nodes, N), one
-    lane per horizon step. Its operator covers the rows of those nodes widened by a halo,
+    lane per horizon step. Its operator covers the rectangle of those nodes widened by a halo,
     so the rows and columns of 𝒜 and ℬ it needs are there, and it reads the neighbours'
     prices and primal values on the halo only. Per lane i (eq. 12, e_0 measured)::
 
@@ -68,12 +69,12 @@ class Share:
             raise ValueError("a share holds at least one region")
         regions = sorted(regions, key=lambda r: r.index)
         self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
-        band = operator.band
-        self.band = band
+        tile = operator.tile
+        self.tile = tile
         self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
-        if not band.contains(self.nodes).all():
-            raise ValueError("the operator's band does not cover the share's nodes")
-        self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
+        if not tile.contains(self.nodes).all():
+            raise ValueError("the operator's tile does not cover the share's nodes")
+        self.own = as_slice(tile.local(self.nodes))  # the own rows of tile vectors
         self.where = as_slice(self.nodes)  # and of whole-grid vectors
         # Each region's rows of the share's vectors, in node order, for its partial sums.
         self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
@@ -84,13 +85,13 @@ class Share:
         self.z = np.zeros((self.nodes.size, big_n))
         self.c_u = np.zeros((self.nodes.size, big_n))
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
-        # Buffers reused every iteration (fresh band-sized arrays cost page faults):
+        # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
         own_count = self.nodes.size
-        self._rows = np.arange(band.n)[self.own]  # the own rows of band vectors, as indices
+        self._rows = np.arange(tile.n)[self.own]  # the own rows of tile vectors, as indices
         self.primal = np.zeros((own_count, 2 * big_n))  # [e | u] of the last local minimum
         self._own_prices = np.zeros((own_count, big_n))
-        self._pushed = np.zeros((band.n, big_n))  # ℬᵀ λ
-        self._previous_errors = lane_storage(band.n, big_n)  # the forward sweep runs in it
+        self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ
+        self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
         self._gradient = np.zeros((own_count, big_n))
 
     @property
@@ -100,9 +101,9 @@ class Share:
     def layer_data(
         self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(z, c_u) on the own nodes from the band's scan and references (mm) and ū (pL).
+        """(z, c_u) on the own nodes from the tile's scan and references (mm) and ū (pL).
 
-        ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
+        ``heights`` is (tile nodes,), ``references`` r_0 … r_N (N+1, tile nodes), ``u_ref``
         ū_0 … ū_{N−1} (N, own nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
         all in one forward sweep; c_u = −2 R ū.
         """
@@ -123,7 +124,7 @@ class Share:
     def local_minimum(
         self, prices: np.ndarray, scratch: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(e_j, u_j) = argmin L_j for the band's prices λ (band nodes, N): Alg. 1 line 6.
+        """(e_j, u_j) = argmin L_j for the tile's prices λ (tile nodes, N): Alg. 1 line 6.
 
         ``scratch``: the caller's ``prices`` may be overwritten (the adjoint sweeps in it).
         e_j and u_j are the halves of :attr:`primal`, overwritten by the next call.
@@ -158,7 +159,7 @@ class Share:
         return errors, inputs
 
     def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8.
+        """∇g_j = (F x − z)_j from the tile's e and u (tile nodes, N): Alg. 1 line 8.
 
         The result is overwritten by the next call.
         """
@@ -187,7 +188,7 @@ class Share:
         𝒜 and ℬ are non-negative (a stable A_k is), so 1-norms are sums: ℬᵀ1 for the u
         columns, 1 + 𝒜ᵀ1 for e_1 … e_{N−1} (1 for e_N), and 1 + 𝒜1 + ℬ1 for the rows.
         """
-        ones, coupled = np.ones((self.band.n, 1)), self.qp.horizon > 1
+        ones, coupled = np.ones((self.tile.n, 1)), self.qp.horizon > 1
         a_cols, b_cols = self.operator.adjoint(ones)
         rows = self.operator.forward(ones if coupled else np.zeros_like(ones), ones)
         own = self.own
@@ -214,14 +215,14 @@ def solve_box_qp(
 
 SHARE_BYTES_PER_NODE = 120
 SHARE_BYTES_PER_NODE_AND_STEP = 160
-"""Peak memory of a share per node of its band, fixed and per horizon step: the sweep's
+"""Peak memory of a share per node of its tile, fixed and per horizon step: the sweep's
 per-step arrays, the iterates kept between iterations and one iteration's temporaries.
 Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
 
 
-def share_bytes(band_nodes: int, horizon: int) -> int:
-    """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
-    return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+def share_bytes(tile_nodes: int, horizon: int) -> int:
+    """Estimated peak memory (bytes) of a share whose tile holds ``tile_nodes`` nodes."""
+    return tile_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
 
 
 def ascend(prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
@@ -242,7 +243,7 @@ def _clipped_stationary_point(
 ):  # pragma: no cover - compiled
     """e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box).
 
-    ``moved`` and ``pushed`` are band arrays read at the own ``rows``; the same operations
+    ``moved`` and ``pushed`` are tile arrays read at the own ``rows``; the same operations
     in the same order as the array expressions they replace.
     """
     lanes = errors.shape[1]
@@ -267,7 +268,7 @@ def _shift_lanes(errors, previous):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _residual(errors, predicted, z, rows, gradient):  # pragma: no cover - compiled
-    """∇g = (e − predicted) − z on the own ``rows`` of the band arrays."""
+    """∇g = (e − predicted) − z on the own ``rows`` of the tile arrays."""
     for i in range(rows.size):
         row = rows[i]
         for j in range(gradient.shape[1]):

@@ -1,6 +1,6 @@
 """The region worker: holds a share of a job (some of its regions) and runs its part of Alg. 1.
 
-A worker builds only its share: the sweeps over the share's rows and the halo, never the
+A worker builds only its share: the sweeps over the share's tile and the halo, never the
 whole grid's model. The algorithm is :class:`inkjet.mpc.algorithm.ShareRun`, the same one
 ``inkjet print`` runs in one process, and its link calls become the messages of
 :mod:`inkjet.runtime.links`: the worker reads them from its inbox and publishes what the
@@ -112,7 +112,7 @@ class HeldJob:
         run = ShareRun(
             share,
             self.exchange,
-            model.references(solve.layer, share.band),
+            model.references(solve.layer, share.tile),
             model.input_references(solve.layer, share.nodes),
         )
         self.solve = Solve(solve, run)
@@ -309,7 +309,7 @@ class RegionWorker:
         """Hold exactly ``body.regions`` from now on, and tell the coordinator they are ready."""
         model = loaded.model
         try:
-            plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo_rows)
+            plan = ExchangePlan.build(model.grid, model.regions, body.shares, model.halo)
             index = plan.shares.index(sorted(body.regions))
         except ValueError:
             self._refuse(
@@ -326,34 +326,34 @@ class RegionWorker:
         log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, body.regions)
 
     def _share_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Share:
-        """The share of ``plan``'s ``index``: the one held already if its regions and band
+        """The share of ``plan``'s ``index``: the one held already if its regions and tile
         are the same, else built (its sweeps are most of a worker's set-up)."""
         held = self.held
-        regions, band = plan.shares[index], plan.bands[index]
+        regions, tile = plan.shares[index], plan.tiles[index]
         if (
             held is not None
             and held.plan.shares[held.index] == regions
-            and (held.plan.bands[held.index] == band)
+            and (held.plan.tiles[held.index] == tile)
         ):
             return held.share
         model = loaded.model
         log.info(
-            "job %s: building the share of regions %s, rows %d–%d (%d nodes)",
+            "job %s: building the share of regions %s, rows %d–%d × columns %d–%d (%d nodes)",
             loaded.job,
             regions,
-            band.row0,
-            band.row0 + band.rows - 1,
-            band.n,
+            *tile.y_range,
+            *tile.x_range,
+            tile.n,
         )
         return Share(
             model.qp,
             [model.regions[j] for j in regions],
-            model.operator(band),
+            model.operator(tile),
             DMPCSettings.of(loaded.config.controller).local_solver,
         )
 
     def _subscribe(self, held: HeldJob) -> None:
-        """Listen to the steps and to the starts and exports of every region the band reaches."""
+        """Listen to the steps and to the starts and exports of every region the tile reaches."""
         sources = held.exchange.sources
         mine = held.plan.shares[held.index]
         keys = [self.keys.layer_key(Kind.STEP, held.job)]
