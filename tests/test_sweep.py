@@ -2,10 +2,12 @@
 
 * A forward sweep is 𝒜 h + ℬ u of the exactly lifted model, the adjoint sweep is
   (𝒜ᵀ λ, ℬᵀ λ), on non-square grids, both path types and several flow radii.
-* The adjoint is the forward sweep's exact transpose, on any band (dot-product test).
+* The adjoint is the forward sweep's exact transpose, on any band of rows and on a tile with
+  edges on all four sides (dot-product test).
 * A sweep conserves mass: what the heights gain is the droplets' volume.
-* A band widened by :func:`halo_rows` answers for its own rows as the whole grid does, to
-  the documented tolerance; a narrower one does not (the probe measures something real).
+* A band or tile widened by the halo :func:`measure_halos` finds answers for its own nodes
+  as the whole grid does, to the documented tolerance, each sweep with its own halo; a
+  narrower one does not (the cut tests across y and across x measure something real).
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.path import printing_path
-from inkjet.sweep import HALO_TOLERANCE, Band, Droplets, Sweep, halo_rows, lane_storage
+from inkjet.halo import HALO_TOLERANCE, measure_halos
+from inkjet.sweep import Droplets, Sweep, lane_storage
+from inkjet.tiles import Halo, Tile
 
 K = 0.1
 STENCIL = gaussian_stencil(0.45, 2)
@@ -28,9 +32,9 @@ PATHS = ["raster", "serpentine"]
 
 
 def sweep_on(kind: str, k: float = K, radius: int = 1, factor: float = 1.0):
-    def make(grid: Grid, band: Band) -> Sweep:
+    def make(grid: Grid, tile: Tile) -> Sweep:
         path = printing_path(kind, grid)
-        return Sweep(band, path, k, radius, Droplets.uniform(STENCIL, path, factor), SCALE)
+        return Sweep(tile, path, k, radius, Droplets.uniform(STENCIL, path, factor), SCALE)
 
     return make
 
@@ -52,7 +56,7 @@ def lanes(grid: Grid, seed: int, count: int = 3) -> tuple[np.ndarray, np.ndarray
 @pytest.mark.parametrize("shape", SHAPES)
 def test_sweeps_are_the_exact_lifted_model(shape: tuple[int, int], kind: str, radius: int) -> None:
     grid = Grid(*shape)
-    sweep = sweep_on(kind, radius=radius)(grid, Band(grid, 0, grid.ny))
+    sweep = sweep_on(kind, radius=radius)(grid, Tile.whole(grid))
     model = exact(*shape, kind, radius)
     h, u = lanes(grid, 1)
     forward = sweep.forward(h, u)
@@ -65,13 +69,16 @@ def test_sweeps_are_the_exact_lifted_model(shape: tuple[int, int], kind: str, ra
 
 
 @pytest.mark.parametrize("kind", PATHS)
-@pytest.mark.parametrize("rows", [(0, 13), (3, 6), (9, 4)])
-def test_adjoint_is_the_transpose_on_any_band(kind: str, rows: tuple[int, int]) -> None:
+@pytest.mark.parametrize(
+    "box", [(0, 13, 0, 11), (3, 6, 0, 11), (9, 4, 0, 11), (3, 6, 2, 7), (0, 9, 4, 7)]
+)
+def test_adjoint_is_the_transpose_on_any_tile(kind: str, box: tuple[int, int, int, int]) -> None:
+    """Bands of full rows, a tile with edges on all four sides, one at the grid's corner."""
     grid = Grid(11, 13)
-    band = Band(grid, *rows)
-    sweep = sweep_on(kind, radius=1, factor=1.07)(grid, band)
+    tile = Tile(grid, *box)
+    sweep = sweep_on(kind, radius=1, factor=1.07)(grid, tile)
     rng = np.random.default_rng(4)
-    h, u, prices = (rng.standard_normal((band.n, 2)) for _ in range(3))
+    h, u, prices = (rng.standard_normal((tile.n, 2)) for _ in range(3))
     a, b = sweep.adjoint(prices)
     left = np.sum(sweep.forward(h, u) * prices, axis=0)
     right = np.sum(h * a, axis=0) + np.sum(u * b, axis=0)
@@ -82,7 +89,7 @@ def test_adjoint_is_the_transpose_on_any_band(kind: str, rows: tuple[int, int]) 
 def test_a_sweep_conserves_mass(kind: str) -> None:
     grid = Grid(10, 7)
     factor = 0.93
-    sweep = sweep_on(kind, factor=factor)(grid, Band(grid, 0, grid.ny))
+    sweep = sweep_on(kind, factor=factor)(grid, Tile.whole(grid))
     h, u = lanes(grid, 2)
     after = sweep.forward(h, u)
     gained = (after - h).sum(axis=0) * grid.cell_area
@@ -98,7 +105,7 @@ def test_droplets_follow_their_centres_and_stencils() -> None:
     centres = np.clip(path + rng.integers(-2, 3, grid.n), 0, grid.n - 1)
     factors = rng.uniform(0.8, 1.2, grid.n)
     droplets = Droplets(stencils, np.arange(grid.n), centres, factors)
-    sweep = Sweep(Band(grid, 0, grid.ny), path, K, 1, droplets, SCALE)
+    sweep = Sweep(Tile.whole(grid), path, K, 1, droplets, SCALE)
     footprints = place(grid, centres, stencils)
     footprints = Footprints(footprints.nodes, footprints.heights * factors[:, None])
     h, u = lanes(grid, 5, 1)
@@ -110,18 +117,19 @@ def test_droplets_follow_their_centres_and_stencils() -> None:
 def test_a_band_with_the_halo_answers_for_its_rows(kind: str, k: float) -> None:
     grid = Grid(37, 320)
     make = sweep_on(kind, k)
-    halo = halo_rows(make, grid)
-    assert 10 < halo < 120
-    whole = make(grid, Band(grid, 0, grid.ny))
+    halo = measure_halos(make, grid).union
+    assert 10 < min(halo.y_minus, halo.y_plus) <= max(halo.y_minus, halo.y_plus) < 120
+    whole = make(grid, Tile.whole(grid))
     h, u = lanes(grid, 6, 2)
     forward, (a, b) = whole.forward(h, u), whole.adjoint(h)
     first, last = 140, 169
-    for width, close in ((halo, True), (halo // 3, False)):
-        band = Band.around(grid, first, last, width)
+    narrow = Halo(halo.y_minus // 3, halo.y_plus // 3, 0, 0)
+    for width, close in ((halo, True), (narrow, False)):
+        band = Tile.around(grid, (0, grid.nx - 1), (first, last), width)
         part = make(grid, band)
         own = slice((first - band.row0) * grid.nx, (last + 1 - band.row0) * grid.nx)
         rows = slice(first * grid.nx, (last + 1) * grid.nx)
-        mine = band.span
+        mine = band.nodes
         errors = [
             np.abs(part.forward(h[mine], u[mine])[own] - forward[rows]).max()
             / np.abs(forward).max(),
@@ -134,18 +142,66 @@ def test_a_band_with_the_halo_answers_for_its_rows(kind: str, k: float) -> None:
 
 
 def test_a_short_grid_gets_every_row_as_halo() -> None:
+    """Where the probe is too short to show the decay, the halo is the grid's extent."""
     grid = Grid(20, 12)
-    assert halo_rows(sweep_on("raster"), grid) == grid.ny
+    halos = measure_halos(sweep_on("raster"), grid)
+    assert halos.forward.y_minus == grid.ny and halos.forward.x_minus == grid.nx
 
 
+@pytest.mark.parametrize("k", [0.1, 0.25])
+def test_the_halo_across_x_follows_the_nozzle(k: float) -> None:
+    """Raster carries liquid on along +x, so the forward sweep needs more columns toward −x
+    and the adjoint, which runs the path backwards, toward +x; serpentine alternates, so
+    both sides need about the same."""
+    grid = Grid(300, 300)
+    raster = measure_halos(sweep_on("raster", k), grid)
+    assert raster.forward.x_minus > 1.5 * raster.forward.x_plus > 10
+    assert raster.adjoint.x_plus > 1.5 * raster.adjoint.x_minus > 10
+    assert raster.forward.y_minus > 5 * raster.forward.y_plus
+    assert raster.adjoint.y_plus > 5 * raster.adjoint.y_minus
+    serpentine = measure_halos(sweep_on("serpentine", k), grid)
+    for halo in (serpentine.forward, serpentine.adjoint):
+        assert abs(halo.x_minus - halo.x_plus) <= 2 and halo.x_minus > 10
+
+
+@pytest.mark.parametrize(("kind", "k"), [("raster", 0.1), ("serpentine", 0.1), ("raster", 0.25)])
+def test_a_tile_with_the_halo_answers_for_its_nodes(kind: str, k: float) -> None:
+    """Cut on all four sides: each sweep with its own halo matches the whole grid; with a
+    third of the halo across x (full across y) it does not."""
+    grid = Grid(200, 190)
+    make = sweep_on(kind, k)
+    halos = measure_halos(make, grid)
+    whole = make(grid, Tile.whole(grid))
+    h, u = lanes(grid, 9, 2)
+    forward, (a, b) = whole.forward(h, u), whole.adjoint(h)
+    box = (80, 119), (70, 109)
+    own = Tile(grid, box[1][0], 40, box[0][0], 40).nodes
+    for sweep, halo in (("forward", halos.forward), ("adjoint", halos.adjoint)):
+        narrow = Halo(halo.y_minus, halo.y_plus, halo.x_minus // 3, halo.x_plus // 3)
+        for width, close in ((halo, True), (narrow, False)):
+            tile = Tile.around(grid, *box, width)
+            assert tile.n < grid.n and tile.cols < grid.nx and tile.rows < grid.ny
+            part, mine, at = make(grid, tile), tile.nodes, tile.local(own)
+            if sweep == "forward":
+                pairs = [(part.forward(h[mine], u[mine]), forward)]
+            else:
+                pairs = list(zip(part.adjoint(h[mine]), (a, b), strict=True))
+            errors = [np.abs(p[at] - w[own]).max() / np.abs(w).max() for p, w in pairs]
+            assert bool(max(errors) <= 10 * HALO_TOLERANCE) is close, (sweep, errors)
+
+
+@pytest.mark.parametrize("box", [(3, 8, 0, 12), (3, 8, 2, 7)])
 @pytest.mark.parametrize("count", range(1, 10))
-def test_the_fast_path_is_the_general_path_bit_for_bit(count: int) -> None:
-    """Interior steps skip bounds checks and unroll the 3 × 3 flow; any lane count, in blocks."""
+def test_the_fast_path_is_the_general_path_bit_for_bit(
+    count: int, box: tuple[int, int, int, int]
+) -> None:
+    """Interior steps skip bounds checks and unroll the 3 × 3 flow; any lane count, in blocks;
+    on a band (edges above and below and at the grid's border) and on a tile (four edges)."""
     grid = Grid(12, 14)
-    band = Band(grid, 3, 8)  # edges at both sides and at the grid's border
-    sweep = sweep_on("serpentine", factor=1.07)(grid, band)
+    tile = Tile(grid, *box)
+    sweep = sweep_on("serpentine", factor=1.07)(grid, tile)
     rng = np.random.default_rng(count)
-    h, u, prices = (rng.standard_normal((band.n, count)) for _ in range(3))
+    h, u, prices = (rng.standard_normal((tile.n, count)) for _ in range(3))
     np.testing.assert_array_equal(sweep.forward(h, u), sweep.forward(h, u, general=True))
     for fast, general in zip(
         sweep.adjoint(prices), sweep.adjoint(prices, general=True), strict=True
@@ -160,7 +216,7 @@ def test_the_fast_path_is_the_general_path_bit_for_bit(count: int) -> None:
 def test_lane_storage_is_swept_in_place(count: int) -> None:
     """Lanes from lane_storage are overwritten without a copy, with the same values."""
     grid = Grid(9, 10)
-    sweep = sweep_on("raster")(grid, Band(grid, 0, grid.ny))
+    sweep = sweep_on("raster")(grid, Tile.whole(grid))
     h, u = lanes(grid, 8, count)
     expected_forward, (expected_a, expected_b) = sweep.forward(h, u), sweep.adjoint(h)
     state = lane_storage(grid.n, count)

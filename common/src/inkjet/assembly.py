@@ -26,6 +26,7 @@ from inkjet.regions import Region, partition
 from inkjet.scanner import Scanner
 from inkjet.sweep import Droplets, Sweep
 from inkjet.tiles import Halo, Halos, Tile
+from inkjet.tiling import RegionGrid, Tiling, pick_tiling
 
 LIBRARY_STREAM = 0x11B
 """Seed word of the synthetic droplet library's draws, apart from the per-layer streams."""
@@ -74,8 +75,9 @@ class ControlModel:
     def references(self, layer: int, tile: Tile | None = None) -> np.ndarray:
         """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
 
-        On ``tile``'s nodes only (tile-local order), if given. The prediction runs past the last layer as if
-        printing went on (the last slice repeating), which keeps r and ū consistent.
+        On ``tile``'s nodes only (tile-local order), if given. The prediction runs past the
+        last layer as if printing went on (the last slice repeating), which keeps r and ū
+        consistent.
         """
         where = slice(None) if tile is None else tile.nodes
         return np.stack([self.reference(layer + i)[where] for i in range(self.qp.horizon + 1)])
@@ -116,6 +118,19 @@ class ControlModel:
     def halo(self) -> Halo:
         """The halo of a share's tile: one operator serves both sweeps."""
         return self.halos.union
+
+    @cached_property
+    def region_grid(self) -> RegionGrid:
+        return RegionGrid.of(self.grid, self.regions, *self.job.controller.regions)
+
+    def tiling(self, workers: int) -> Tiling:
+        """``controller.tiles`` if the job names one, else the best for ``workers`` workers."""
+        forced = self.job.controller.tiles
+        return Tiling(*forced) if forced else pick_tiling(self.region_grid, workers, self.halo)
+
+    def tiles(self, workers: int) -> list[list[int]]:
+        """The regions of each tile of the tiling for ``workers`` workers, row-major."""
+        return self.region_grid.tiles(self.tiling(workers))
 
     @cached_property
     def lifted(self) -> LiftedModel:

@@ -29,6 +29,7 @@ from inkjet.library import DropletLibraryConfig
 from inkjet.path import PATHS
 from inkjet.printer import PrinterConfig
 from inkjet.scanner import ScannerConfig
+from inkjet.tiling import Tiling, count_refusal
 
 ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
 CLASS_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
@@ -55,8 +56,8 @@ class _Section(BaseModel):
 class GridConfig(_Section):
     """The ``nx × ny`` node grid and its pitch."""
 
-    nx: int = Field(60, ge=2, le=2000, description="nodes along x")
-    ny: int = Field(60, ge=2, le=2000, description="nodes along y")
+    nx: int = Field(60, ge=2, description="nodes along x")
+    ny: int = Field(60, ge=2, description="nodes along y")
     pitch_mm: float = Field(0.125, gt=0, le=10, description="node spacing (mm)")
 
 
@@ -114,6 +115,12 @@ class ControllerConfig(_Section):
         None, gt=0, description="open-loop droplet volume; default: one layer height per cell"
     )
     regions: tuple[int, int] = Field((3, 3), description="DMPC partition px × py")
+    tiles: tuple[int, int] | None = Field(
+        None,
+        description="DMPC on a cluster: the regions grouped into tx × ty tiles of whole "
+        "regions, one per worker; default: the tiling whose largest tile with its halo is "
+        "smallest for the live workers",
+    )
     tolerance: float = Field(1e-4, gt=0, lt=1, description="DMPC stop: relative price change Λ")
     max_iterations: int = Field(500, ge=1, le=100_000, description="DMPC s_max")
     max_seconds: float | None = Field(
@@ -189,6 +196,10 @@ class JobConfig(_Section):
                 f"controller.regions {px} × {py} does not fit the {nx} × {ny} grid: "
                 f"at most {nx} across and {ny} down"
             )
+        if self.controller.tiles is not None:
+            refusal = count_refusal(Tiling(*self.controller.tiles), px, py)
+            if refusal:
+                raise ValueError(refusal)
         limit = stable_flowability(nx, ny)
         k = self.model.flowability
         if k > limit:

@@ -33,6 +33,9 @@ out to workers.
 PROBE_NORMAL, PROBE_ALONG = 256, 64
 """The probe's nodes across the cut (room for the decay on both halves) and along it."""
 
+PROBE_SEED = 0x4A10
+"""Seed of the probe's inputs, so every process measures the same halo."""
+
 SweepOn = Callable[[Grid, Tile], Sweep]
 """Builds the job's sweep on a tile of another grid (the probe)."""
 
@@ -68,8 +71,10 @@ def _cut_test(
         halves = Tile.of_rows(probe, 0, cut), Tile.of_rows(probe, cut, extent - cut)
     whole = sweep_on(probe, Tile.whole(probe))
     # Fixed uneven inputs (a constant λ would hide the adjoint's errors: 𝒜's columns sum
-    # to one with or without the tile's edge).
-    wave = 1.0 + 0.5 * np.cos(np.arange(probe.n) * 2.399963)[:, None]
+    # to one with or without the tile's edge), about zero and all positive: the flow across
+    # an edge goes with the differences, the droplet shares dropped with the volumes.
+    noise = np.random.default_rng(PROBE_SEED).uniform(-1.0, 1.0, (probe.n, 1))
+    wave = np.hstack([noise, 1.0 + noise])
     zero = np.zeros_like(wave)
     lanes = np.hstack([wave, zero]), np.hstack([zero, wave[::-1]])
     reference = [whole.forward(*lanes), np.hstack(whole.adjoint(wave))]

@@ -74,14 +74,8 @@ class Tile:
 
     def __post_init__(self) -> None:
         g = self.grid
-        if not (
-            0 <= self.row0
-            and 1 <= self.rows
-            and self.row0 + self.rows <= g.ny
-            and 0 <= self.col0
-            and 1 <= self.cols
-            and self.col0 + self.cols <= g.nx
-        ):
+        rows_fit = 0 <= self.row0 < self.row0 + self.rows <= g.ny
+        if not (rows_fit and 0 <= self.col0 < self.col0 + self.cols <= g.nx):
             raise ValueError(f"{self} does not lie in the {g.nx} × {g.ny} grid")
 
     @classmethod

@@ -35,8 +35,9 @@ class DistributedMPC:
     ``shares`` lists the regions of each share (default: one share of all regions, whose
     operator covers the whole grid and is exact); each share's operator is made for its
     tile, its regions' rectangle widened by ``halo``, and it reads its neighbours' exports,
-    exactly as on a cluster. Prices are warm-started from layer to layer. ``wire``: every message goes
-    through the wire format (encoded and decoded), as it would between processes.
+    exactly as on a cluster. Prices are warm-started from layer to layer. ``wire``: every
+    message goes through the wire format (encoded and decoded), as it would between
+    processes.
     """
 
     def __init__(

@@ -16,13 +16,15 @@ from typing import Any, Protocol
 
 import numpy as np
 import zenoh
-from inkjet.assembly import build_control_model
+from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
+from inkjet.mpc.exchange import share_tile
 from inkjet.mpc.share import share_bytes
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
 from inkjet.runtime.messages import TERMINAL, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
 from inkjet.runtime.wire import Message, ProtocolError, decode, encode
+from inkjet.tiling import Tiling, deal, tiling_refusal
 
 from inkjet_coordinator.assign import regions_of
 from inkjet_coordinator.jobstore import JobState, JobStore
@@ -35,12 +37,15 @@ PROCESS_BASE_GB = 0.35
 """A worker's memory before any job: interpreter, numpy, scipy, numba, Zenoh."""
 
 
-def worker_memory_gb(job: JobConfig, workers: int) -> float:
-    """Estimated peak memory of one of ``workers`` workers holding an even share of ``job``."""
-    model = build_control_model(job)
-    rows = -(-job.grid.ny // workers) + 2 * model.halo_rows
-    band = min(rows, job.grid.ny) * job.grid.nx
-    return PROCESS_BASE_GB + share_bytes(band, job.controller.horizon) / 2**30
+def worker_memory_gb(job: JobConfig, workers: int, model: ControlModel | None = None) -> float:
+    """Estimated peak memory of the worker with the largest tile (with its halo) when
+    ``workers`` workers hold ``job``, as the coordinator would assign it."""
+    model = model or build_control_model(job)
+    largest = max(
+        share_tile(model.grid, [model.regions[j] for j in share], model.halo).n
+        for share in deal(model.tiles(workers), workers)
+    )
+    return PROCESS_BASE_GB + share_bytes(largest, job.controller.horizon) / 2**30
 
 
 def controller_refusal(controller: ControllerConfig) -> str:
@@ -74,7 +79,7 @@ def reply(
 @dataclass(frozen=True)
 class Admission:
     """What a submitted job may ask for: a controller the cluster runs, nodes, a place in the
-    queue, memory per worker."""
+    queue, a tiling that works, memory per worker."""
 
     worker_memory_gb: float = 6.0
     max_nodes: int = 60_000_000  # a production tray at 600 × 300 dpi is 5.3e7
@@ -98,7 +103,12 @@ class Admission:
             )
         if job.controller.kind != "dmpc":
             return ""
-        need = worker_memory_gb(job, workers)
+        model = build_control_model(job)
+        if job.controller.tiles is not None:
+            refusal = tiling_refusal(model.region_grid, Tiling(*job.controller.tiles), model.halo)
+            if refusal:
+                return refusal
+        need = worker_memory_gb(job, workers, model)
         if need <= self.worker_memory_gb:
             return ""
         return (

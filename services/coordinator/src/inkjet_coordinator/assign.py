@@ -1,30 +1,27 @@
-"""Which live worker holds which regions: an even load, and each worker's regions adjacent.
+"""Which live worker holds which regions: one rectangle of regions each, kept where it was.
 
-A worker's regions are its share, and its sweeps cover the rows of all of them plus the
-halo, so the regions are dealt out in consecutive runs of the row-major region order:
-shares are then bands of rows, and the halo is paid once per share, not once per region.
-Loads differ by at most one region. A share is cheap to build, so a worker joining or
-leaving may move every run; the runs keep their previous owners where that is still fair.
+A worker's regions are its share, and its sweeps cover their bounding rectangle plus the
+halo on every side, so the regions go out as the tiles of the job's tiling
+(:meth:`inkjet.assembly.ControlModel.tiles`), one per worker; the halo is then paid once
+per tile, not once per region. With fewer workers than tiles, each worker takes a run of
+consecutive tiles. A share is cheap to build, so a worker joining or leaving may move
+every tile; the tiles keep their previous owners where that is still fair.
 """
 
 from __future__ import annotations
 
+from inkjet.tiling import deal
+
 
 def balance(
-    regions: list[int], workers: list[str], previous: dict[int, str] | None = None
+    tiles: list[list[int]], workers: list[str], previous: dict[int, str] | None = None
 ) -> dict[int, str]:
-    """Region → worker over ``workers`` (non-empty): consecutive runs of ``regions``."""
+    """Region → worker over ``workers`` (non-empty): each worker one run of ``tiles``
+    (the regions of each tile, in tile order), one tile each if there are enough."""
     if not workers:
         raise ValueError("cannot assign regions without a live worker")
     previous = previous or {}
-    ordered = sorted(regions)
-    count = min(len(workers), len(ordered))
-    size, extra = divmod(len(ordered), count)
-    runs, start = [], 0
-    for k in range(count):
-        end = start + size + (k < extra)
-        runs.append(ordered[start:end])
-        start = end
+    runs = deal(tiles, len(workers))
     free = sorted(workers)
     owners: list[str | None] = []
     for run in runs:  # a run stays with the worker that held most of it, if still free

@@ -5,7 +5,8 @@ messages are those of :mod:`inkjet.runtime.links`; this module publishes them, c
 arrives and keeps the solve going when workers come and go. Per iteration the coordinator
 receives four numbers per region (their partial sums, one message per share) and
 broadcasts γ^s with the stop decision — O(regions) traffic whatever the grid size. It never
-builds a model: it assigns regions to live workers (a worker's regions are its share),
+builds the grid's operators: it assigns tiles of regions to live workers (a worker's regions
+are its share),
 sends each region its scan and warm-start prices, and keeps the prices from layer to layer.
 
 If a worker holding a region disappears mid-solve, its regions are reassigned and the
@@ -206,7 +207,7 @@ class DistributedSolver:
             log.info("job %s: waiting for a region worker to join", self.job)
             self._wait(lambda: bool(self.live()), "a worker to join", stall=False)
         live = self.live()
-        wanted = balance([r.index for r in self.model.regions], live, self.assignment)
+        wanted = balance(self.model.tiles(len(live)), live, self.assignment)
         if wanted == self.assignment and len(self.factors) == len(self.shares):
             return
         self.epoch = self.ids.next()
