@@ -4,7 +4,8 @@
   free tracking errors) and matches independent bounded least-squares and OSQP solves, for
   every variable order it may hand to piqp and across layers that reuse its setup.
 * DMPC reaches CMPC's cost for several partitions and horizons, with the same iterates for
-  any split into shares (also when each share sees only its rows and the halo); its local
+  any split into shares (also when each share sees only its rows and the halo, or only its
+  tile and the halo on all four sides, reading up to eight neighbours); its local
   step's closed form is the piqp solve and the KKT point of its local Lagrangian; its
   pattern stays in the box even when stopped early; the BB step's safeguards hold; and
   warm-started prices make an identical second layer cheaper.
@@ -13,7 +14,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, partial
 
 import numpy as np
 import pytest
@@ -22,18 +23,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
+from inkjet.halo import measure_halos
 from inkjet.model import FlowModel, lift
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.price_step import PartialSums, PriceStep
-from inkjet.mpc.problem import LayerData, LayerInputs, MPCProblem, Weights, by_node
+from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, MPCProblem, Weights, by_node
 from inkjet.mpc.result import MPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.path import printing_path
 from inkjet.regions import partition
-from inkjet.sweep import Band, Droplets, Sweep, halo_rows
+from inkjet.sweep import Droplets, Sweep
+from inkjet.tiles import Halo, Tile
+from inkjet.tiling import RegionGrid, Tiling
 from scipy.optimize import lsq_linear
 
 LAYER = 0.03  # mm
@@ -56,19 +60,31 @@ class Case:
         """What a solve takes: the scan, r_0 … r_N and ū (the data's source)."""
         return LayerInputs(self.h, self.references, self.u_ref)
 
-    def operator(self, band: Band) -> Sweep:
+    def operator(self, tile: Tile) -> Sweep:
         """The sweeps of the same model, in the QP's units."""
-        path = printing_path("raster", self.grid)
-        droplets = Droplets.uniform(STENCIL, path)
-        scale = PICOLITRE_MM3 / self.grid.cell_area * V0 / LAYER
-        return Sweep(band, path, 0.1, 1, droplets, scale)
+        return operator(self.grid, tile)
 
     def dmpc(self, regions: tuple[int, int], split: bool = True, **options) -> DistributedMPC:
         """DMPC with one share per region (or one share), each seeing the whole grid."""
         parts = partition(self.grid, *regions)
         shares = [[r.index] for r in parts] if split else None
         qp, settings = self.problem.qp, DMPCSettings(**options)
-        return DistributedMPC(qp, self.grid, parts, self.operator, self.grid.ny, settings, shares)
+        return DistributedMPC(
+            qp, self.grid, parts, self.operator, everything(self.grid), settings, shares
+        )
+
+
+def operator(grid: Grid, tile: Tile) -> Sweep:
+    """The sweeps of the cases' model on ``grid``, in the QP's units."""
+    path = printing_path("raster", grid)
+    droplets = Droplets.uniform(STENCIL, path)
+    scale = PICOLITRE_MM3 / grid.cell_area * V0 / LAYER
+    return Sweep(tile, path, 0.1, 1, droplets, scale)
+
+
+def everything(grid: Grid) -> Halo:
+    """A halo that widens every tile to the whole grid."""
+    return Halo.uniform(max(grid.nx, grid.ny))
 
 
 @cache
@@ -302,7 +318,7 @@ def test_the_split_into_shares_does_not_change_a_bit() -> None:
     c = case(3)
     parts = partition(c.grid, 3, 2)
     runs = [
-        DistributedMPC(c.problem.qp, c.grid, parts, c.operator, c.grid.ny, shares=shares)
+        DistributedMPC(c.problem.qp, c.grid, parts, c.operator, everything(c.grid), shares=shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]], [[0], [1, 2, 3, 4], [5]])
     ]
     results = [run.solve(c.inputs) for run in runs]
@@ -324,14 +340,18 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
     u_ref = np.full((3, grid.n), V0)
     data = problem.layer_data(LayerInputs(h, references, u_ref))
     c = Case(grid, problem, data, h, references, u_ref)
-    halo = halo_rows(lambda g, band: replace(c, grid=g).operator(band), grid)
-    assert halo < 50
+    halo = measure_halos(lambda g, tile: replace(c, grid=g).operator(tile), grid).union
+    assert max(halo.y_minus, halo.y_plus) < 50
     parts = partition(grid, 2, 3)
     runs = [
         DistributedMPC(problem.qp, grid, parts, c.operator, halo, DMPCSettings(1e-6), shares)
         for shares in (None, [[0, 1], [2, 3], [4, 5]])
     ]
-    assert [s.band.rows for s in runs[1].shares] == [50 + halo, 50 + 2 * halo, 50 + halo]
+    assert [s.tile.rows for s in runs[1].shares] == [
+        50 + halo.y_plus,
+        50 + halo.y_minus + halo.y_plus,
+        50 + halo.y_minus,
+    ]
     one, split = (run.solve(c.inputs) for run in runs)
     assert split.iterations == one.iterations
     np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
@@ -342,6 +362,34 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve() -> N
     ).solve(c.inputs)  # fmt: skip
     assert wired.iterations == split.iterations
     np.testing.assert_array_equal(wired.x, split.x)
+
+
+def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve() -> None:
+    """3 × 3 tiles of 6 × 6 regions, each smaller than the grid both ways and widened by
+    the halo on all four sides, are the whole grid to rounding; the middle one reads its
+    eight neighbours."""
+    grid, horizon = Grid(150, 140), 3
+    qp = LayerQP(horizon, Weights(), 0.0, 2 * V0, V0, LAYER)
+    rng = np.random.default_rng(5)
+    h = LAYER * (2 + 0.3 * rng.standard_normal(grid.n))
+    references = LAYER * (2 + np.arange(horizon + 1))[:, None] * np.ones((1, grid.n))
+    inputs = LayerInputs(h, references, np.full((horizon, grid.n), V0))
+    halo = measure_halos(operator, grid).union
+    parts = partition(grid, 6, 6)
+    tiles = RegionGrid.of(grid, parts, 6, 6).tiles(Tiling(3, 3))
+    one, tiled = (
+        DistributedMPC(qp, grid, parts, partial(operator, grid), halo, DMPCSettings(1e-6), shares)
+        for shares in (None, tiles)
+    )
+    for share in tiled.shares:
+        assert share.tile.cols < grid.nx and share.tile.rows < grid.ny
+    middle = tiled.plan.shares.index(tiles[4])
+    neighbours = {tiled.plan.share_of(p) for p in tiled.plan.sources(middle)}
+    assert len(neighbours) == 8
+    expected, result = one.solve(inputs), tiled.solve(inputs)
+    assert result.iterations == expected.iterations
+    np.testing.assert_allclose(result.x, expected.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(result.prices, expected.prices, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("horizon", [1, 3])

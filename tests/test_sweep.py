@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
 from inkjet.grid import Grid
+from inkjet.halo import HALO_TOLERANCE, measure_halos
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.path import printing_path
-from inkjet.halo import HALO_TOLERANCE, measure_halos
 from inkjet.sweep import Droplets, Sweep, lane_storage
 from inkjet.tiles import Halo, Tile
 
