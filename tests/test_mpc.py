@@ -376,7 +376,7 @@ def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve() -> 
     inputs = LayerInputs(h, references, np.full((horizon, grid.n), V0))
     halo = measure_halos(operator, grid).union
     parts = partition(grid, 6, 6)
-    tiles = RegionGrid.of(grid, parts, 6, 6).tiles(Tiling(3, 3))
+    tiles = RegionGrid.of(grid, 6, 6).tiles(Tiling(3, 3))
     one, tiled = (
         DistributedMPC(qp, grid, parts, partial(operator, grid), halo, DMPCSettings(1e-6), shares)
         for shares in (None, tiles)

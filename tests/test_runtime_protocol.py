@@ -16,6 +16,8 @@ from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.messages import Empty, Kind, StartBody, StepBody
 from inkjet.runtime.session import SessionSettings
 from inkjet.runtime.wire import MAGIC, Limits, Message, ProtocolError, decode, encode
+from inkjet.tiles import Halo
+from inkjet.tiling import RegionGrid, Tiling
 from inkjet_coordinator.assign import balance, regions_of
 
 KEYS = Keys("inkjet")
@@ -229,40 +231,49 @@ def test_inbox_applies_the_receivers_size_check() -> None:
 
 
 @pytest.mark.parametrize(
-    ("regions", "shares", "halo"),
+    ("shape", "regions", "shares", "halo"),
     [
-        ((1, 1), [[0]], 3),
-        ((2, 2), [[0, 1], [2, 3]], 3),
-        ((3, 4), [[0, 1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11]], 2),
-        ((3, 4), [[0], [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]], 20),
-        ((2, 3), [[0, 5], [1, 2, 3, 4]], 1),
+        ((7, 16), (1, 1), [[0]], Halo.uniform(3)),
+        ((7, 16), (2, 2), [[0, 1], [2, 3]], Halo.uniform(3)),
+        ((7, 16), (3, 4), [[0, 1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11]], Halo.uniform(2)),
+        ((7, 16), (3, 4), [[0], [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]], Halo.uniform(20)),
+        ((7, 16), (2, 3), [[0, 5], [1, 2, 3, 4]], Halo.uniform(1)),
+        ((7, 16), (3, 4), [[0, 1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11]], Halo(3, 1, 0, 2)),
+        (
+            (20, 17),
+            (6, 6),
+            RegionGrid.of(Grid(20, 17), 6, 6).tiles(Tiling(3, 3)),
+            Halo(3, 1, 2, 4),
+        ),
+        ((20, 17), (4, 3), [[r] for r in range(12)], Halo(2, 2, 1, 3)),
     ],
 )
-def test_exchange_plan_fills_every_band_with_the_right_values(
-    regions: tuple[int, int], shares: list[list[int]], halo: int
+def test_exchange_plan_fills_every_tile_with_the_right_values(
+    shape: tuple[int, int], regions: tuple[int, int], shares: list[list[int]], halo: Halo
 ) -> None:
-    """Own values plus the sources' exports give exactly the band of a global vector."""
-    grid = Grid(7, 16)
+    """Own values plus the sources' exports give exactly the tile of a global vector: bands
+    of rows, and tiles with neighbours on all sides and corners."""
+    grid = Grid(*shape)
     parts = partition(grid, *regions)
     plan = ExchangePlan.build(grid, parts, shares, halo)
     values = np.random.default_rng(1).normal(size=(grid.n, 3))
     for k, held in enumerate(plan.shares):
-        band = plan.bands[k]
+        tile = plan.tiles[k]
         nodes = np.sort(np.concatenate([parts[j].nodes for j in held]))
-        filled = np.full((band.n, 3), np.nan)
-        filled[band.local(nodes)] = values[nodes]
+        filled = np.full((tile.n, 3), np.nan)
+        filled[tile.local(nodes)] = values[nodes]
         view = plan.view(k, nodes)
         for p in view.sources:
             assert plan.share_of(p) != k and k in plan.readers[p]
             place = view.imports[p]
             filled[place.positions] = values[plan.exports[p]][place.picks]
-        np.testing.assert_array_equal(filled, values[band.span])
+        np.testing.assert_array_equal(filled, values[tile.nodes])
         for j, rows in view.exports.items():  # what the share sends from its own vectors
             np.testing.assert_array_equal(values[nodes][rows], values[plan.exports[j]])
-    for p, region in enumerate(parts):  # nothing is sent that no other band holds
+    for p, region in enumerate(parts):  # nothing is sent that no other tile holds
         held_elsewhere = [
-            band.contains(region.nodes)
-            for k, band in enumerate(plan.bands)
+            tile.contains(region.nodes)
+            for k, tile in enumerate(plan.tiles)
             if k != plan.share_of(p)
         ]
         wanted = np.any(held_elsewhere, axis=0) if held_elsewhere else np.zeros(0, bool)
@@ -274,20 +285,38 @@ def test_exchange_plan_refuses_shares_that_do_not_cover_the_regions() -> None:
     parts = partition(grid, 2, 2)
     for shares in ([[0, 1], [2]], [[0, 1], [1, 2, 3]]):
         with pytest.raises(ValueError, match="exactly once"):
-            ExchangePlan.build(grid, parts, shares, 1)
+            ExchangePlan.build(grid, parts, shares, Halo.uniform(1))
 
 
 def test_balance_is_even_deals_runs_and_keeps_owners() -> None:
-    regions = list(range(9))
+    """With fewer workers than tiles (here: one region each), runs of consecutive tiles."""
+    regions = [[r] for r in range(9)]
     first = balance(regions, ["a", "b", "c", "d"])
     assert [regions_of(first, w) for w in "abcd"] == [[0, 1, 2], [3, 4], [5, 6], [7, 8]]
     after = balance(regions, ["a", "c", "d"], first)
     assert [regions_of(after, w) for w in "acd"] == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
     assert balance(regions, ["a", "c", "d"], after) == after
     assert balance(regions, ["d", "c", "a"], after) == after  # the order of the list is no input
-    assert set(balance([0, 1], ["a", "b", "c"]).values()) <= {"a", "b", "c"}
+    assert set(balance([[0], [1]], ["a", "b", "c"]).values()) <= {"a", "b", "c"}
     with pytest.raises(ValueError, match="without a live worker"):
         balance(regions, [])
+
+
+def test_balance_gives_each_worker_one_rectangle_and_keeps_owners() -> None:
+    """4 × 4 regions as 2 × 2 tiles: every region assigned, each worker one tile, the same
+    assignment when nothing changes, and tiles stay where they were when a worker leaves."""
+    grid = Grid(16, 16)
+    regions = RegionGrid.of(grid, 4, 4)
+    tiles = regions.tiles(Tiling(2, 2))
+    assert tiles == [[0, 1, 4, 5], [2, 3, 6, 7], [8, 9, 12, 13], [10, 11, 14, 15]]
+    first = balance(tiles, ["w3", "w1", "w0", "w2"])
+    assert sorted(first) == list(range(16))
+    assert sorted(regions_of(first, w) for w in ("w0", "w1", "w2", "w3")) == tiles
+    assert balance(tiles, ["w0", "w1", "w2", "w3"], first) == first
+    moved = balance(regions.tiles(Tiling(1, 3)), ["w0", "w2", "w3"], first)
+    assert sorted(moved) == list(range(16))
+    assert [regions_of(moved, w) for w in ("w0", "w2", "w3")] == regions.tiles(Tiling(1, 3))
+    assert balance(regions.tiles(Tiling(1, 3)), ["w0", "w2", "w3"], moved) == moved
 
 
 def test_session_settings_read_flags_lists_and_reject_bad_endpoints(monkeypatch) -> None:

@@ -121,7 +121,7 @@ class ControlModel:
 
     @cached_property
     def region_grid(self) -> RegionGrid:
-        return RegionGrid.of(self.grid, self.regions, *self.job.controller.regions)
+        return RegionGrid.of(self.grid, *self.job.controller.regions)
 
     def tiling(self, workers: int) -> Tiling:
         """``controller.tiles`` if the job names one, else the best for ``workers`` workers."""

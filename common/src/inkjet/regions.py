@@ -28,18 +28,14 @@ def partition(grid: Grid, px: int, py: int) -> list[Region]:
             f"partition {px} × {py} does not fit the {grid.nx} × {grid.ny} grid: "
             f"at most {grid.nx} regions across and {grid.ny} down"
         )
-    x_cuts = np.array_split(np.arange(grid.nx), px)
-    y_cuts = np.array_split(np.arange(grid.ny), py)
     regions = []
-    for ys in y_cuts:
-        for xs in x_cuts:
-            nodes = grid.nodes_in_box(int(xs[0]), int(xs[-1]), int(ys[0]), int(ys[-1]))
-            regions.append(
-                Region(
-                    len(regions),
-                    np.sort(nodes),
-                    (int(xs[0]), int(xs[-1])),
-                    (int(ys[0]), int(ys[-1])),
-                )
-            )
+    for y_range in cuts(grid.ny, py):
+        for x_range in cuts(grid.nx, px):
+            nodes = grid.nodes_in_box(*x_range, *y_range)
+            regions.append(Region(len(regions), np.sort(nodes), x_range, y_range))
     return regions
+
+
+def cuts(extent: int, parts: int) -> list[tuple[int, int]]:
+    """``0 … extent − 1`` in ``parts`` near-equal runs, as (first, last) each."""
+    return [(int(run[0]), int(run[-1])) for run in np.array_split(np.arange(extent), parts)]

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.regions import Region
+from inkjet.regions import cuts
 from inkjet.tiles import Halo, widen
 
 
@@ -41,13 +41,9 @@ class RegionGrid:
     grid: Grid
 
     @classmethod
-    def of(cls, grid: Grid, regions: list[Region], px: int, py: int) -> RegionGrid:
-        """From a row-major partition into ``px × py`` regions."""
-        return cls(
-            [regions[i].x_range for i in range(px)],
-            [regions[j * px].y_range for j in range(py)],
-            grid,
-        )
+    def of(cls, grid: Grid, px: int, py: int) -> RegionGrid:
+        """The regions of :func:`inkjet.regions.partition` into ``px × py``."""
+        return cls(cuts(grid.nx, px), cuts(grid.ny, py), grid)
 
     @property
     def px(self) -> int:
