@@ -1,12 +1,16 @@
 """Admission at submit: a job is refused, with the estimate and the limit, when its grid,
-the queue or its memory per worker is over the coordinator's limits, and with the reason
-when the cluster does not run its controller."""
+the queue or its memory per worker (by the largest tile with its halo) is over the
+coordinator's limits, with the reason when the cluster does not run its controller, and
+when the tiling it forces cannot work."""
 
 from __future__ import annotations
 
 import pytest
+from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet_coordinator.api import Admission, worker_memory_gb
+from inkjet.mpc.share import share_bytes
+from inkjet.tiling import Tiling
+from inkjet_coordinator.api import PROCESS_BASE_GB, Admission, worker_memory_gb
 
 
 def job(nx: int = 60, ny: int = 60, kind: str = "dmpc") -> JobConfig:
@@ -49,3 +53,31 @@ def test_a_controller_class_of_ones_own_is_refused_it_runs_in_one_process() -> N
     assert "runs in one process" in reason and "inkjet print" in reason
     cmpc = Admission().refusal(job(kind="cmpc"), queued=0, workers=2)
     assert "the cluster runs dmpc and ol" in cmpc and "inkjet print" in cmpc
+
+
+def test_memory_per_worker_goes_with_the_largest_tile_with_its_halo() -> None:
+    """A 3000 × 2000 bed (beyond any fixed grid bound) on 16 workers: 8 × 2 tiles of
+    375 × 1000 nodes, each widened by the halo on its inner sides (one side across y)."""
+    bed = JobConfig.model_validate(
+        {"grid": {"nx": 3000, "ny": 2000}, "controller": {"regions": [8, 8]}}
+    )
+    model = build_control_model(bed)
+    assert model.tiling(16) == Tiling(8, 2)
+    halo = model.halo
+    largest = (375 + halo.x_minus + halo.x_plus) * (1000 + max(halo.y_minus, halo.y_plus))
+    expected = PROCESS_BASE_GB + share_bytes(largest, bed.controller.horizon) / 2**30
+    assert worker_memory_gb(bed, 16, model) == pytest.approx(expected)
+    shares = [worker_memory_gb(bed, w, model) - PROCESS_BASE_GB for w in (4, 16)]
+    assert shares[1] < shares[0] / 3
+    assert Admission().refusal(bed, queued=0, workers=16) == ""
+
+
+def test_a_forced_tiling_narrower_than_its_halo_is_refused() -> None:
+    """Regions of 20 columns: a tile of one is narrower than the 22-column halo."""
+    forced = JobConfig.model_validate({"controller": {"regions": [3, 3], "tiles": [3, 1]}})
+    reason = Admission().refusal(forced, queued=0, workers=3)
+    assert "controller.tiles [3, 1]" in reason and "20 columns wide" in reason
+    halo = build_control_model(forced).halo.x_minus
+    assert f"halo of {halo}" in reason and "at most tx = 1 fits" in reason
+    whole = JobConfig.model_validate({"controller": {"regions": [3, 3], "tiles": [1, 1]}})
+    assert Admission().refusal(whole, queued=0, workers=3) == ""

@@ -27,6 +27,9 @@ def error_of(data: dict) -> str:
         ({"grid": {"nx": 3, "ny": 3}, "controller": {"regions": [4, 3]}}, "more regions than"),
         ({"grid": {"nx": 10, "ny": 3}, "controller": {"regions": [1, 4]}}, "does not fit the 10"),
         ({"model": {"path": "spiral"}}, "path must be one of ['raster', 'serpentine']"),
+        ({"controller": {"tiles": [4, 1]}}, "controller.tiles [4, 1] asks for more tiles than"),
+        ({"controller": {"regions": [4, 2], "tiles": [2, 3]}}, "at most 4 across and 2 down"),
+        ({"controller": {"tiles": [0, 1]}}, "controller.tiles [0, 1] must be at least 1 × 1"),
         ({"colour": "red"}, "colour: Extra inputs are not permitted"),
         ({"plant": {"library": {"source": "/nonexistent.npz"}}}, "no droplet library file"),
         ({"part": {"shape": "/nonexistent.png"}}, "part.shape: no mask file at /nonexistent.png"),
@@ -35,6 +38,16 @@ def error_of(data: dict) -> str:
 )
 def test_bad_values_are_named(data: dict, expected: str) -> None:
     assert expected in error_of(data)
+
+
+def test_a_production_tray_is_a_valid_grid() -> None:
+    """No fixed bound on the grid: a 3000 × 2000 bed and the 11,575 × 4,606 tray validate
+    (what a cluster takes is the coordinator's admission, by memory per worker)."""
+    for nx, ny in ((3000, 2000), (11575, 4606)):
+        job = parse_job({"grid": {"nx": nx, "ny": ny}, "controller": {"regions": [32, 16]}})
+        assert (job.grid.nx, job.grid.ny) == (nx, ny)
+    job = parse_job({"controller": {"regions": [4, 2], "tiles": [2, 2]}})
+    assert job.controller.tiles == (2, 2)
 
 
 def test_every_problem_is_reported_at_once() -> None:
