@@ -22,10 +22,12 @@ from helpers import wait_until
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.exchange import ExchangePlan
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.wire import Message, encode
+from inkjet.tiling import Tiling
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.solver import DistributedSolver, Event
 from inkjet_router.router import RouterSettings, open_router
@@ -141,8 +143,25 @@ def test_workers_on_bands_of_a_tall_grid_reproduce_in_process_dmpc(network, pool
     """Each share sees only its rows and the halo; the solve is the whole grid's."""
     config = job(2, 4, nx=10, ny=120)
     model = build_control_model(config)
-    assert model.halo_rows < 40, "the bands are narrower than the grid"
+    assert max(model.halo.y_minus, model.halo.y_plus) < 40, "the bands are narrower than the grid"
     for ours, theirs in solve_layers(network, config, list(pool)[:2], layers=1):
+        assert ours.iterations == theirs.iterations
+        assert_same(ours, theirs)
+
+
+def test_workers_on_tiles_reproduce_in_process_dmpc(network, pool) -> None:
+    """4 × 4 regions forced into 2 × 2 tiles (the picker's choice too), each smaller than
+    the grid both ways: every worker sees its tile and the halo on all sides and reads its
+    three neighbours, corners included; the solve is the whole grid's."""
+    config = job(4, 4, nx=120, ny=120).model_copy(deep=True)
+    config.controller.tiles = (2, 2)
+    model = build_control_model(config)
+    assert build_control_model(job(4, 4, nx=120, ny=120)).tiling(4) == Tiling(2, 2)
+    plan = ExchangePlan.build(model.grid, model.regions, model.tiles(4), model.halo)
+    for k, tile in enumerate(plan.tiles):
+        assert tile.cols < model.grid.nx and tile.rows < model.grid.ny
+        assert len({plan.share_of(p) for p in plan.sources(k)}) == 3
+    for ours, theirs in solve_layers(network, config, list(pool), layers=1):
         assert ours.iterations == theirs.iterations
         assert_same(ours, theirs)
 
