@@ -9,7 +9,7 @@ line  what                                                   where
 6     x_j^{s+1} = argmin L_j(x_j, λ^s), box-bounded         :meth:`Share.local_minimum`
 8     ∇g^s = F x^s − z, the share's block                   :meth:`Share.gradient`
 9     γ^s by Barzilai–Borwein (eq. 19), from partial sums   :meth:`PriceStep.next_step`
-10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's band          :class:`ShareRun` (on the step)
+10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's tile          :class:`ShareRun` (on the step)
 11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :meth:`PriceStep.converged`
 13    u_L = clip(u_0 · v_nominal) from the last iterate     :class:`PriceRun` (finish)
 ====  =====================================================  ==========================
@@ -85,7 +85,7 @@ class PriceLink(Protocol):
 
 
 class Phase(Enum):
-    STARTS = "waiting for the starts of the band's regions"
+    STARTS = "waiting for the starts of the tile's regions"
     STEP = "waiting for the step size"
     GRADIENTS = "waiting for the neighbours' gradients on the halo"
     DONE = "done"
@@ -94,13 +94,13 @@ class Phase(Enum):
 class ShareRun:
     """One share's side of one solve; arrays are (nodes, N), one lane per horizon step.
 
-    The share keeps λ on its whole band: the starts bring it, and every iteration moves
+    The share keeps λ on its whole tile: the starts bring it, and every iteration moves
     it by λ += γ ∇g with its own ∇g on its nodes and its neighbours' on the halo — the
-    same arithmetic on the same values as the neighbours', so the band's λ is theirs to
+    same arithmetic on the same values as the neighbours', so the tile's λ is theirs to
     the last bit. An iteration thus waits for two messages in turn: the sums going out
     (with the gradient exports beside them), and the step coming back.
 
-    ``references`` are r_0 … r_N and ``u_ref`` ū on the share's band (mm, pL).
+    ``references`` are r_0 … r_N and ``u_ref`` ū on the share's tile (mm, pL).
     """
 
     def __init__(
@@ -115,14 +115,14 @@ class ShareRun:
         self.lead = lead([r.index for r in share.regions])
         self.phase = Phase.STARTS
         self.iteration = 1
-        big_n, band = share.qp.horizon, share.band.n
-        self.prices = np.zeros((band, big_n))  # λ^s on the band
-        self.gradient = np.zeros((band, big_n))  # ∇g^s on the band: own, then imported
+        big_n, tile = share.qp.horizon, share.tile.n
+        self.prices = np.zeros((tile, big_n))  # λ^s on the tile
+        self.gradient = np.zeros((tile, big_n))  # ∇g^s on the tile: own, then imported
         self.step_size = 0.0
 
     @property
     def primal(self) -> np.ndarray:
-        """[e | u] of the last local minimum on the band (band nodes, 2N)."""
+        """[e | u] of the last local minimum on the tile (tile nodes, 2N)."""
         return self.share.primal
 
     def advance(self, link: ShareLink) -> bool:
@@ -140,12 +140,12 @@ class ShareRun:
         return self.phase is Phase.DONE
 
     def _begin(self, link: ShareLink) -> bool:
-        """With every start here: this layer's z and c and λ^1 on the band, then s = 1."""
+        """With every start here: this layer's z and c and λ^1 on the tile, then s = 1."""
         starts = {j: link.start(j) for j in self.exchange.starts}
         if any(start is None for start in starts.values()):
             return False
         share = self.share
-        scan = np.zeros(share.band.n)
+        scan = np.zeros(share.tile.n)
         for j, place in self.exchange.starts.items():
             region_scan, region_prices = starts[j]  # type: ignore[misc]
             scan[place.positions] = region_scan[place.picks]
@@ -155,7 +155,7 @@ class ShareRun:
         return True
 
     def _iterate(self, link: ShareLink) -> None:
-        """Lines 6 and 8 on the band, then the sums out and the gradient exports beside."""
+        """Lines 6 and 8 on the tile, then the sums out and the gradient exports beside."""
         share, s, big_n = self.share, self.iteration, self.share.qp.horizon
         primal = share.primal
         share.local_minimum(self.prices)  # line 6
@@ -183,7 +183,7 @@ class ShareRun:
         return True
 
     def _on_gradients(self, link: ShareLink) -> bool:
-        """With the halo's ∇g^s here: λ^{s+1} = λ^s + γ^s ∇g^s on the band (line 10)."""
+        """With the halo's ∇g^s here: λ^{s+1} = λ^s + γ^s ∇g^s on the tile (line 10)."""
         s = self.iteration
         received = [link.gradient(p, s) for p in self.exchange.sources]
         if any(values is None for values in received):

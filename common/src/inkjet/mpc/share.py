@@ -5,8 +5,8 @@
 :class:`~inkjet.mpc.price_step.PriceStep` forms γ^s (line 9) and the stop test (line 11).
 The price update itself (line 10) is where the step arrives: in
 :class:`~inkjet.mpc.algorithm.ShareRun`. F is never stored: 𝒜 and ℬ are applied once per
-iteration for all N horizon steps by sweeps of the step model over the share's rows and a
-halo (:mod:`inkjet.sweep`).
+iteration for all N horizon steps by sweeps of the step model over the share's tile: its
+regions' rectangle and a halo (:mod:`inkjet.sweep`).
 
 H is diagonal and the box acts node by node, so the local minima, and with them every
 iterate, do not depend on how the grid is split: shares only distribute the work.
@@ -23,18 +23,19 @@ import scipy.sparse as sp
 
 from inkjet.mpc.problem import LayerQP
 from inkjet.regions import Region
-from inkjet.sweep import Band, lane_storage
+from inkjet.sweep import lane_storage
+from inkjet.tiles import Tile
 
 LocalSolver = Literal["closed_form", "piqp"]
 
 
 class LayerOperator(Protocol):
-    """𝒜 and ℬ on one band of rows, in the QP's scaled units, for lanes stacked as columns.
+    """𝒜 and ℬ on one tile, in the QP's scaled units, for lanes stacked as columns.
 
-    :class:`inkjet.sweep.Sweep` is the one the controllers use; a band of all rows is exact.
+    :class:`inkjet.sweep.Sweep` is the one the controllers use; the whole grid's is exact.
     """
 
-    band: Band
+    tile: Tile
 
     def forward(
         self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
@@ -48,12 +49,13 @@ class LayerOperator(Protocol):
 class Share:
     """The regions one process holds, and their part of Algorithm 1 (lines 6 and 8).
 
-    The share owns the nodes of its regions; its operator covers the rows of those nodes
-    widened by a halo on each side twice over: the local minimum (e, u) is then exact on
-    the own rows and one halo around them, which is what the forward sweep of the
-    gradient needs to be exact on the own rows. So a share needs λ on its band, never its
+    The share owns the nodes of its regions; its operator covers the rectangle of those
+    nodes widened on each side by the forward sweep's reach and then the adjoint's
+    (:meth:`inkjet.tiles.Halos.chained`): the local minimum (e, u) is then exact on the own
+    nodes and the forward reach around them, which is what the forward sweep of the
+    gradient needs to be exact on the own nodes. So a share needs λ on its tile, never its
     neighbours' primal values; vectors are (nodes, N), one lane per horizon step, on the
-    band (λ, e, u, ū) or on the own nodes (z, ∇g). Per lane i (eq. 12, e_0 measured)::
+    tile (λ, e, u, ū) or on the own nodes (z, ∇g). Per lane i (eq. 12, e_0 measured)::
 
         (F x)_i  = e_i − 𝒜 e_{i−1} − ℬ u_{i−1}           one forward sweep, N lanes
         Fᵀ λ     = (λ_i − 𝒜ᵀ λ_{i+1}  for e_i,  −ℬᵀ λ_{i+1} for u_i)   one adjoint sweep
@@ -70,12 +72,12 @@ class Share:
             raise ValueError("a share holds at least one region")
         regions = sorted(regions, key=lambda r: r.index)
         self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
-        band = operator.band
-        self.band = band
+        tile = operator.tile
+        self.tile = tile
         self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
-        if not band.contains(self.nodes).all():
-            raise ValueError("the operator's band does not cover the share's nodes")
-        self.own = as_slice(band.local(self.nodes))  # the own rows of band vectors
+        if not tile.contains(self.nodes).all():
+            raise ValueError("the operator's tile does not cover the share's nodes")
+        self.own = as_slice(tile.local(self.nodes))  # the own rows of tile vectors
         self.where = as_slice(self.nodes)  # and of whole-grid vectors
         # Each region's rows of the share's vectors, in node order, for its partial sums.
         self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
@@ -84,15 +86,15 @@ class Share:
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
         self.z = np.zeros((self.nodes.size, big_n))
-        self.c_u = np.zeros((band.n, big_n))
+        self.c_u = np.zeros((tile.n, big_n))
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
-        # Buffers reused every iteration (fresh band-sized arrays cost page faults):
+        # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
         own_count = self.nodes.size
-        self._rows = np.arange(band.n)[self.own]  # the own rows of band vectors, as indices
-        self.primal = np.zeros((band.n, 2 * big_n))  # [e | u] of the last local minimum
-        self._moved = lane_storage(band.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
-        self._pushed = np.zeros((band.n, big_n))  # ℬᵀ λ
-        self._previous_errors = lane_storage(band.n, big_n)  # the forward sweep runs in it
+        self._rows = np.arange(tile.n)[self.own]  # the own rows of tile vectors, as indices
+        self.primal = np.zeros((tile.n, 2 * big_n))  # [e | u] of the last local minimum
+        self._moved = lane_storage(tile.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
+        self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ
+        self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
         self._gradient = np.zeros((own_count, big_n))
 
     @property
@@ -102,10 +104,10 @@ class Share:
     def layer_data(
         self, heights: np.ndarray, references: np.ndarray, u_ref: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """z on the own nodes and c_u on the band from its scan, references (mm) and ū (pL).
+        """z on the own nodes and c_u on the tile from its scan, references (mm) and ū (pL).
 
-        ``heights`` is (band nodes,), ``references`` r_0 … r_N (N+1, band nodes), ``u_ref``
-        ū_0 … ū_{N−1} (N, band nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
+        ``heights`` is (tile nodes,), ``references`` r_0 … r_N (N+1, tile nodes), ``u_ref``
+        ū_0 … ū_{N−1} (N, tile nodes). z_1 = 𝒜 h − r_1, z_{i+1} = 𝒜 r_i − r_{i+1} (eq. 12),
         all in one forward sweep; c_u = −2 R ū.
         """
         qp, big_n = self.qp, self.qp.horizon
@@ -123,9 +125,9 @@ class Share:
         self._previous = None
 
     def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(e, u) = argmin L for the band's prices λ (band nodes, N): Alg. 1 line 6.
+        """(e, u) = argmin L for the tile's prices λ (tile nodes, N): Alg. 1 line 6.
 
-        On the whole band, exact on the own nodes and one halo around them. e and u are
+        On the whole tile, exact on the own nodes and the forward reach around them. e and u are
         the halves of :attr:`primal`, overwritten by the next call.
         """
         big_n = self.qp.horizon
@@ -143,7 +145,7 @@ class Share:
         dual_e = prices.copy()
         dual_e[:, :-1] -= a[:, 1:]
         linear_u = self.c_u - b
-        m = self.band.n
+        m = self.tile.n
         hessian = np.concatenate(
             [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
         )
@@ -158,7 +160,7 @@ class Share:
         return errors, inputs
 
     def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∇g_j = (F x − z)_j from the band's e and u (band nodes, N): Alg. 1 line 8.
+        """∇g_j = (F x − z)_j from the tile's e and u (tile nodes, N): Alg. 1 line 8.
 
         The result is overwritten by the next call.
         """
@@ -187,7 +189,7 @@ class Share:
         𝒜 and ℬ are non-negative (a stable A_k is), so 1-norms are sums: ℬᵀ1 for the u
         columns, 1 + 𝒜ᵀ1 for e_1 … e_{N−1} (1 for e_N), and 1 + 𝒜1 + ℬ1 for the rows.
         """
-        ones, coupled = np.ones((self.band.n, 1)), self.qp.horizon > 1
+        ones, coupled = np.ones((self.tile.n, 1)), self.qp.horizon > 1
         a_cols, b_cols = self.operator.adjoint(ones)
         rows = self.operator.forward(ones if coupled else np.zeros_like(ones), ones)
         own = self.own
@@ -214,14 +216,14 @@ def solve_box_qp(
 
 SHARE_BYTES_PER_NODE = 120
 SHARE_BYTES_PER_NODE_AND_STEP = 160
-"""Peak memory of a share per node of its band, fixed and per horizon step: the sweep's
+"""Peak memory of a share per node of its tile, fixed and per horizon step: the sweep's
 per-step arrays, the iterates kept between iterations and one iteration's temporaries.
 Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
 
 
-def share_bytes(band_nodes: int, horizon: int) -> int:
-    """Estimated peak memory (bytes) of a share whose band holds ``band_nodes`` nodes."""
-    return band_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
+def share_bytes(tile_nodes: int, horizon: int) -> int:
+    """Estimated peak memory (bytes) of a share whose tile holds ``tile_nodes`` nodes."""
+    return tile_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
 
 
 def ascend(prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
@@ -265,7 +267,7 @@ def _shift_lanes(errors, previous):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _residual(errors, predicted, z, rows, gradient):  # pragma: no cover - compiled
-    """∇g = (e − predicted) − z on the own ``rows`` of the band arrays."""
+    """∇g = (e − predicted) − z on the own ``rows`` of the tile arrays."""
     for i in range(rows.size):
         row = rows[i]
         for j in range(gradient.shape[1]):
