@@ -7,7 +7,10 @@ the driver), at each size; the one-process s/layer at 100² (closed loop, N = 5)
 plant's layer emulation (printer and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
-    uv run python benchmarks/bench_sweep.py --baseline 307b07c --sizes 100 1000
+    uv run python benchmarks/bench_sweep.py --baseline 51e98a9 --sizes 100 1000
+
+The baseline must have this tree's controller API (``DistributedMPC.from_model``,
+``DMPCSettings``, ``solve(LayerInputs)``): 51e98a9 or later.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -39,8 +43,7 @@ def sweeps_ns(size: int, repeats: int) -> float:
     sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
     rng = np.random.default_rng(0)
     start, volumes = rng.random((model.grid.n, 5)), rng.random((model.grid.n, 5))
-    make = getattr(module, "lane_storage", lambda n, lanes: np.zeros((n, lanes)))
-    state = make(model.grid.n, 5)
+    state = module.lane_storage(model.grid.n, 5)
     times = []
     for _ in range(repeats):
         state[:] = start
@@ -55,36 +58,36 @@ def iteration_ns(size: int, iterations: int) -> float:
     """ns per node and DMPC iteration over one layer's solve, stopped after ``iterations``."""
     import numpy as np
     from inkjet.assembly import build_control_model, build_library
-    from inkjet.controllers import Distributed
+    from inkjet.mpc.dmpc import DistributedMPC
 
     from common import job_at
 
     job = job_at(size, 5)
     model = build_control_model(job, build_library(job))
-    dmpc = Distributed(model).mpc
-    dmpc.max_iterations, dmpc.tolerance = iterations, 0.0
-    inputs = (np.zeros(model.grid.n), model.references(0), model.input_references(0))
-    dmpc.solve(*inputs)  # compiles, and warms the prices as a closed loop would
-    result = dmpc.solve(*inputs)
+    dmpc = DistributedMPC.from_model(model)
+    dmpc.settings = replace(dmpc.settings, max_iterations=iterations, tolerance=0.0)
+    inputs = model.layer_inputs(np.zeros(model.grid.n), 0)
+    dmpc.solve(inputs)  # compiles, and warms the prices as a closed loop would
+    result = dmpc.solve(inputs)
     return result.seconds / result.iterations / model.grid.n * 1e9
 
 
 def layers(size: int, count: int) -> dict:
     """Closed loop: median solve s/layer, and the plant's printer and scanner s/layer."""
     from inkjet.assembly import Plant, build_control_model, build_library
-    from inkjet.controllers import Distributed
+    from inkjet.mpc.dmpc import DistributedMPC
 
     from common import job_at
 
     job = job_at(size, 5)
     library = build_library(job)
     model = build_control_model(job, library)
-    dmpc = Distributed(model).mpc
+    dmpc = DistributedMPC.from_model(model)
     plant = Plant.from_job(job, library)
     measured = plant.heights.copy()
     solve, printer, scanner, pattern = [], [], [], []
     for layer in range(count):
-        result = dmpc.solve(measured, model.references(layer), model.input_references(layer))
+        result = dmpc.solve(model.layer_inputs(measured, layer))
         solve.append(result.seconds)
         began = time.perf_counter()
         plant.heights = plant.printer.print_layer(plant.heights, result.u, layer)
@@ -116,7 +119,7 @@ def run(source: Path, task: str, *args: int) -> object:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--baseline", default="307b07c", help="git revision to compare with")
+    parser.add_argument("--baseline", default="51e98a9", help="git revision to compare with")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--rounds", type=int, default=3, help="alternating runs per figure")
     parser.add_argument("--layers", type=int, default=5, help="closed-loop layers at 100²")
@@ -136,15 +139,19 @@ def main() -> None:
         sources = {"baseline": Path(tmp) / "common/src", "this tree": ROOT / "common/src"}
         print(f"baseline {args.baseline} against this tree, {machine_line()}")
 
-        def side_by_side(label: str, task: str, *task_args: int, unit: str = "") -> dict:
+        def side_by_side(
+            label: str, task: str, *task_args: int, unit: str = "", key: str = ""
+        ) -> dict[str, list]:
+            """Runs of ``task`` alternating between the sources; prints the medians' line."""
             runs: dict[str, list] = {name: [] for name in sources}
             for _ in range(args.rounds):
                 for name, source in sources.items():
                     runs[name].append(run(source, task, *task_args))
-            medians = {name: statistics.median(v) for name, v in runs.items()}
-            old, new = medians["baseline"], medians["this tree"]
+            old, new = (
+                statistics.median(r[key] if key else r for r in runs[name]) for name in sources
+            )
             print(f"{label:<44} {old:10.3f} {new:10.3f} {old / new:7.2f}× {unit}", flush=True)
-            return medians
+            return runs
 
         print(f"{'':<44} {'baseline':>10} {'this tree':>10} {'ratio':>8}")
         for size in args.sizes:
@@ -154,11 +161,11 @@ def main() -> None:
         for size in args.sizes:
             iterations = 40 if size < 500 else 6
             side_by_side(f"DMPC iteration, {size}²", "iteration", size, iterations, unit="ns/node")
-        small = {name: run(source, "layers", 100, args.layers) for name, source in sources.items()}
-        old, new = small["baseline"], small["this tree"]
-        same = "identical" if old["pattern"] == new["pattern"] else "DIFFERENT"
-        print(f"{'solve s/layer, 100², N = 5':<44} {old['solve']:10.3f} {new['solve']:10.3f} "
-              f"{old['solve'] / new['solve']:7.2f}× (patterns {same})")  # fmt: skip
+        loops = side_by_side(
+            "solve s/layer, 100², N = 5, closed loop", "layers", 100, args.layers, key="solve"
+        )
+        patterns = {json.dumps(r["pattern"]) for runs in loops.values() for r in runs}
+        print(f"closed-loop patterns {'identical' if len(patterns) == 1 else 'DIFFERENT'}")
         big = max(args.sizes)
         figures = run(sources["this tree"], "layers", big, 1)
         print(
