@@ -23,104 +23,103 @@ import numba
 import numpy as np
 
 from inkjet.grid import Grid
+from inkjet.lanes import load, store
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
-
 LANE_WIDTH = 5
-"""Lanes a sweep moves as one block: the default horizon N = 5, so its lanes need no padding.
+"""Lanes a sweep moves as one block, one lane vector (:mod:`inkjet.lanes`): N = 5 by default.
 
-A compile-time constant, so every lane loop of the kernels has a fixed trip count and
-compiles to straight code with no run-time lane loop or alias checks; other lane counts
-run in blocks, the last one padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands
-in it). The sweeps run in storage of whole blocks (see :func:`lane_storage`).
+A compile-time constant, so a node's block of lanes is one SIMD value and every operation
+on it one vector instruction, with no lane loop or alias checks; other lane counts run in
+blocks, the last one padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands in it).
+The sweeps run in storage of whole blocks (see :func:`lane_storage`).
 """
+W = LANE_WIDTH
+
+
+@numba.njit(inline="always", **_JIT)
+def _get(array, at):  # pragma: no cover - compiled
+    """The block of W lanes at element ``at`` of a flat array, as one vector."""
+    return load(array, at, W)
 
 
 @numba.njit(**_JIT)
-def _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv):  # pragma: no cover
-    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows, band storage).
+def _flow(
+    state, flux, x0, x1, y0, y1, row0, col0, cols, blocks, block, kh, kv
+):  # fmt: skip  # pragma: no cover - compiled
+    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows and columns).
 
-    ``state`` is the band's storage flattened, ``lane0`` the block's first lane: node a's
-    lane l of the block is ``state[(a * blocks + lane0 // W) * W + l]``.
+    ``state`` is the storage flattened: node (y, x)'s block is the vector at
+    ``(((y − row0) · cols + x − col0) · blocks + block) · W``. Every flux is taken from the
+    old state first, then applied link by link (horizontal, then vertical links).
     """
-    width = LANE_WIDTH
-    block = lane0 // width
+    step = blocks * W  # from a node's block to the next node's
+    down = cols * step  # to the node one row down
     m = 0
     for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1):
-            a = ((base + x) * blocks + block) * width
-            b = a + blocks * width
-            k = kh[y - row0, x]
-            for lane in range(width):
-                flux[m, lane] = k * (state[a + lane] - state[b + lane])
+            a = ((base + x) * blocks + block) * W
+            store(flux, m * W, kh[y - row0, x - col0] * (_get(state, a) - _get(state, a + step)))
             m += 1
     for y in range(y0, y1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
-            a = ((base + x) * blocks + block) * width
-            b = a + nx * blocks * width
-            k = kv[y - row0, x]
-            for lane in range(width):
-                flux[m, lane] = k * (state[a + lane] - state[b + lane])
+            a = ((base + x) * blocks + block) * W
+            store(flux, m * W, kv[y - row0, x - col0] * (_get(state, a) - _get(state, a + down)))
             m += 1
     m = 0
     for y in range(y0, y1 + 1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1):
-            a = ((base + x) * blocks + block) * width
-            b = a + blocks * width
-            for lane in range(width):
-                state[a + lane] -= flux[m, lane]
-                state[b + lane] += flux[m, lane]
+            _exchange(state, ((base + x) * blocks + block) * W, step, _get(flux, m * W))
             m += 1
     for y in range(y0, y1):
-        base = (y - row0) * nx
+        base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
-            a = ((base + x) * blocks + block) * width
-            b = a + nx * blocks * width
-            for lane in range(width):
-                state[a + lane] -= flux[m, lane]
-                state[b + lane] += flux[m, lane]
+            _exchange(state, ((base + x) * blocks + block) * W, down, _get(flux, m * W))
             m += 1
+
+
+@numba.njit(inline="always", **_JIT)
+def _exchange(state, a, apart, flux):  # pragma: no cover - compiled
+    """The flux leaves the node whose block is at ``a`` for the one ``apart`` further on."""
+    store(state, a, _get(state, a) - flux)
+    store(state, a + apart, _get(state, a + apart) + flux)
 
 
 @numba.njit(**_JIT)
-def _flow_3x3(state, lane0, r, x0, nx, blocks, kh, kv):  # pragma: no cover - compiled
-    """One block ← A_k block on an interior 3 × 3 window (flow radius 1), unrolled.
+def _flow_3x3(state, a0, r, c, cols, blocks, kh, kv):  # pragma: no cover - compiled
+    """One block ← A_k block on an interior 3 × 3 window (flow radius 1), in registers.
 
-    ``r`` is the window's first band row, ``x0`` its first column; the same sums in the
-    same order as :func:`_flow`, so either gives the same bits.
+    ``a0`` is the window's first block, ``r`` and ``c`` its first row and column in the
+    storage; the same sums in the same order as :func:`_flow`, so either gives the same bits.
     """
-    width = LANE_WIDTH
-    step = blocks * width
-    a0 = ((r * nx + x0) * blocks + lane0 // width) * width
-    a1, a2 = a0 + nx * step, a0 + 2 * nx * step
-    h00, h01 = kh[r, x0], kh[r, x0 + 1]
-    h10, h11 = kh[r + 1, x0], kh[r + 1, x0 + 1]
-    h20, h21 = kh[r + 2, x0], kh[r + 2, x0 + 1]
-    v00, v01, v02 = kv[r, x0], kv[r, x0 + 1], kv[r, x0 + 2]
-    v10, v11, v12 = kv[r + 1, x0], kv[r + 1, x0 + 1], kv[r + 1, x0 + 2]
-    for lane in range(width):
-        i0, i1, i2 = a0 + lane, a1 + lane, a2 + lane
-        s00, s01, s02 = state[i0], state[i0 + step], state[i0 + 2 * step]
-        s10, s11, s12 = state[i1], state[i1 + step], state[i1 + 2 * step]
-        s20, s21, s22 = state[i2], state[i2 + step], state[i2 + 2 * step]
-        f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
-        f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
-        f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
-        g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
-        g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
-        state[i0] = s00 - f0 - g0
-        state[i0 + step] = s01 + f0 - f1 - g1
-        state[i0 + 2 * step] = s02 + f1 - g2
-        state[i1] = s10 - f2 + g0 - g3
-        state[i1 + step] = s11 + f2 - f3 + g1 - g4
-        state[i1 + 2 * step] = s12 + f3 + g2 - g5
-        state[i2] = s20 - f4 + g3
-        state[i2 + step] = s21 + f4 - f5 + g4
-        state[i2 + 2 * step] = s22 + f5 + g5
+    step = blocks * W
+    a1, a2 = a0 + cols * step, a0 + 2 * cols * step
+    h00, h01 = kh[r, c], kh[r, c + 1]
+    h10, h11 = kh[r + 1, c], kh[r + 1, c + 1]
+    h20, h21 = kh[r + 2, c], kh[r + 2, c + 1]
+    v00, v01, v02 = kv[r, c], kv[r, c + 1], kv[r, c + 2]
+    v10, v11, v12 = kv[r + 1, c], kv[r + 1, c + 1], kv[r + 1, c + 2]
+    s00, s01, s02 = _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step)
+    s10, s11, s12 = _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step)
+    s20, s21, s22 = _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step)
+    f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
+    f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
+    f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
+    g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
+    g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
+    store(state, a0, s00 - f0 - g0)
+    store(state, a0 + step, s01 + f0 - f1 - g1)
+    store(state, a0 + 2 * step, s02 + f1 - g2)
+    store(state, a1, s10 - f2 + g0 - g3)
+    store(state, a1 + step, s11 + f2 - f3 + g1 - g4)
+    store(state, a1 + 2 * step, s12 + f3 + g2 - g5)
+    store(state, a2, s20 - f4 + g3)
+    store(state, a2 + step, s21 + f4 - f5 + g4)
+    store(state, a2 + 2 * step, s22 + f5 + g5)
 
 
 @numba.njit(**_JIT)
@@ -150,82 +149,86 @@ def _droplet_weights(
 
 @numba.njit(inline="always", **_JIT)
 def _droplet(
-    state, buffer, backward, whole, stencil, px, py, row0, row1, nx, blocks, block
+    state, buffer, backward, whole, stencil, px, py, row0, row1, col0, col1, cols, blocks, block
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state += stencil ⊗ buffer (B_k u_k). Backward: buffer += stencilᵀ state (B_kᵀ μ).
 
-    ``whole``: the stencil lies in the band and the grid, so nothing is checked.
+    ``whole``: the stencil lies in the storage's rows and columns, so nothing is checked.
     """
-    width = LANE_WIDTH
     size = stencil.shape[0]
     half = size // 2
+    droplet = _get(buffer, 0)
     for dy in range(size):
         y = py + dy - half
         if whole or row0 <= y <= row1:
+            base = (y - row0) * cols - col0
             for dx in range(size):
                 x = px + dx - half
-                if whole or 0 <= x < nx:
+                if whole or col0 <= x <= col1:
                     w = stencil[dy, dx]
-                    a = (((y - row0) * nx + x) * blocks + block) * width
+                    a = ((base + x) * blocks + block) * W
                     if backward:
-                        for lane in range(width):
-                            buffer[lane] += w * state[a + lane]
+                        droplet += w * _get(state, a)
                     else:
-                        for lane in range(width):
-                            state[a + lane] += w * buffer[lane]
+                        store(state, a, _get(state, a) + w * droplet)
+    if backward:
+        store(buffer, 0, droplet)
 
 
 @numba.njit(**_JIT)
 def _sweep(
-    storage, out, volumes, backward, general, nx, row0, rows, radius, nozzle_x, nozzle_y,
-    commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
 
     The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward)
-    lanes of ``storage`` (band nodes, blocks × LANE_WIDTH). One body for both directions
-    keeps them each other's exact transpose. ``general`` sends every step down the general
-    path (bounds checked, windowed flow), which the fast path must match bit for bit.
+    lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
+    columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
+    both directions keeps them each other's exact transpose. ``general`` sends every step
+    down the general path (bounds checked, windowed flow), which the fast path must match
+    bit for bit.
     """
-    width = LANE_WIDTH
-    blocks = storage.shape[1] // width
+    blocks = storage.shape[1] // W
     lanes = out.shape[1] if backward else volumes.shape[1]
     state = storage.reshape(storage.size)
-    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1, width))
-    buffer = np.zeros(width)
-    row1 = row0 + rows - 1
-    size = stencils.shape[1]
-    half = size // 2
+    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
+    buffer = np.zeros(W)
+    row1, col1 = row0 + rows - 1, col0 + cols - 1
+    half = stencils.shape[1] // 2
     steps = nozzle_x.size
-    for lane0 in range(0, lanes, width):
-        used = min(width, lanes - lane0)  # the block's lanes that hold a right-hand side
-        block = lane0 // width
+    for lane0 in range(0, lanes, W):
+        used = min(W, lanes - lane0)  # the block's lanes that hold a right-hand side
+        block = lane0 // W
         for i in range(steps):
             k = steps - 1 - i if backward else i
             st, px, py = stencil_of[k], centre_x[k], centre_y[k]
-            whole = half <= px < nx - half and row0 + half <= py <= row1 - half
+            whole = col0 + half <= px <= col1 - half and row0 + half <= py <= row1 - half
             whole = whole and not general
             if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
                 buffer[:] = 0.0
                 _droplet(
-                    state, buffer, True, whole, stencils[st], px, py, row0, row1, nx, blocks, block
-                )
+                    state, buffer, True, whole, stencils[st], px, py, row0, row1, col0, col1,
+                    cols, blocks, block,
+                )  # fmt: skip
                 for lane in range(used):
                     out[commanded[k], lane0 + lane] += weights[k] * buffer[lane]
             cx, cy = nozzle_x[k], nozzle_y[k]
-            x0, x1 = max(cx - radius, 0), min(cx + radius, nx - 1)
+            x0, x1 = max(cx - radius, col0), min(cx + radius, col1)
             y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
             if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2 and not general:
-                _flow_3x3(state, lane0, y0 - row0, x0, nx, blocks, kh, kv)
+                r, c = y0 - row0, x0 - col0
+                _flow_3x3(state, ((r * cols + c) * blocks + block) * W, r, c, cols, blocks, kh, kv)
             else:
-                _flow(state, flux, lane0, x0, x1, y0, y1, row0, nx, blocks, kh, kv)
+                _flow(state, flux, x0, x1, y0, y1, row0, col0, cols, blocks, block, kh, kv)
             if not backward:  # h ← A_k h + B_k u_k
-                for lane in range(width):  # a padding lane gets no droplet
+                for lane in range(W):  # a padding lane gets no droplet
                     v = volumes[commanded[k], lane0 + lane] if lane < used else 0.0
                     buffer[lane] = weights[k] * v
                 _droplet(
-                    state, buffer, False, whole, stencils[st], px, py, row0, row1, nx, blocks, block
-                )
+                    state, buffer, False, whole, stencils[st], px, py, row0, row1, col0, col1,
+                    cols, blocks, block,
+                )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -326,7 +329,7 @@ class Sweep:
     def _args(self) -> tuple:
         b = self.band
         return (
-            b.grid.nx, b.row0, b.rows, self.radius, self.nozzle_x, self.nozzle_y,
+            b.row0, b.rows, 0, b.grid.nx, self.radius, self.nozzle_x, self.nozzle_y,
             self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
             self.weights, self.kh, self.kv,
         )  # fmt: skip

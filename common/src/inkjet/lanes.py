@@ -1,0 +1,125 @@
+"""Lane vectors: one node's block of lanes as a single SIMD value in numba-compiled code.
+
+A sweep does the same arithmetic on every lane of a node (:mod:`inkjet.sweep`). Written as
+scalar lane loops, numba leaves it scalar: its SLP vectorizer is off and the loop
+vectorizer needs run-time alias checks it declines at a handful of lanes. A
+:class:`LaneVector` is an LLVM ``<width x double>`` instead, so every ``+``, ``-`` and
+scalar ``*`` on it is one vector instruction (or a few, split to the machine's width),
+each lane rounded exactly as the scalar operation would be: plain IEEE ``fadd``, ``fsub``
+and ``fmul``, no fast-math flags, so no contraction into FMA and no reassociation.
+
+:func:`load` and :func:`store` move a vector between a flat float64 array and a register
+at an element offset, unchecked; ``scalar * vector`` scales every lane. The width is a
+compile-time constant of the caller: numba caches compiled code by the caller's source
+file, so the caller, not this module, is where it is set.
+"""
+
+from __future__ import annotations
+
+import operator
+
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.core.imputils import lower_builtin
+from numba.core.typing.templates import AbstractTemplate, infer_global, signature
+from numba.extending import intrinsic, models, register_model
+
+
+class LaneVector(types.Type):
+    """``width`` float64 lanes held as one LLVM vector."""
+
+    def __init__(self, width: int) -> None:
+        self.width = width
+        super().__init__(name=f"LaneVector({width})")
+
+
+@register_model(LaneVector)
+class _LaneVectorModel(models.PrimitiveModel):
+    def __init__(self, dmm: object, fe_type: LaneVector) -> None:
+        super().__init__(dmm, fe_type, _llvm(fe_type.width))
+
+
+def _llvm(width: int) -> ir.VectorType:
+    return ir.VectorType(ir.DoubleType(), width)
+
+
+def _flat_float64(array: types.Type) -> bool:
+    return isinstance(array, types.Array) and array.ndim == 1 and array.dtype == types.float64
+
+
+def _pointer(context, builder, sig, args, width):
+    """The address of ``array[index]`` (the first two arguments) as a pointer to a vector."""
+    data = context.make_array(sig.args[0])(context, builder, args[0]).data
+    offset = context.cast(builder, args[1], sig.args[1], types.intp)
+    element = builder.gep(data, [offset], inbounds=True)
+    return builder.bitcast(element, _llvm(width).as_pointer())
+
+
+@intrinsic
+def load(typingctx, array, index, width):
+    """``array[index : index + width]`` (1-D float64, not bounds checked) as a vector.
+
+    ``width`` must be a compile-time constant (a literal or a module-level int).
+    """
+    if not (_flat_float64(array) and isinstance(width, types.IntegerLiteral)):
+        return None
+    vector = LaneVector(width.literal_value)
+
+    def codegen(context, builder, sig, args):
+        return builder.load(_pointer(context, builder, sig, args, vector.width), align=8)
+
+    return signature(vector, array, index, width), codegen
+
+
+@intrinsic
+def store(typingctx, array, index, value):
+    """``array[index : index + width] = value`` (1-D float64, not bounds checked)."""
+    if not (_flat_float64(array) and isinstance(value, LaneVector)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        builder.store(args[2], _pointer(context, builder, sig, args, value.width), align=8)
+        return context.get_dummy_value()
+
+    return signature(types.none, array, index, value), codegen
+
+
+@infer_global(operator.add)
+@infer_global(operator.sub)
+@infer_global(operator.iadd)
+@infer_global(operator.isub)
+class _Elementwise(AbstractTemplate):
+    def generic(self, args: tuple, kws: dict) -> object:
+        if len(args) == 2 and isinstance(args[0], LaneVector) and args[0] == args[1]:
+            return signature(args[0], *args)
+        return None
+
+
+@infer_global(operator.mul)
+class _Scaled(AbstractTemplate):
+    def generic(self, args: tuple, kws: dict) -> object:
+        if len(args) == 2 and isinstance(args[0], types.Number) and isinstance(args[1], LaneVector):
+            return signature(args[1], types.float64, args[1])
+        return None
+
+
+@lower_builtin(operator.add, LaneVector, LaneVector)
+@lower_builtin(operator.iadd, LaneVector, LaneVector)
+def _add(context, builder, sig, args):
+    return builder.fadd(*args)
+
+
+@lower_builtin(operator.sub, LaneVector, LaneVector)
+@lower_builtin(operator.isub, LaneVector, LaneVector)
+def _sub(context, builder, sig, args):
+    return builder.fsub(*args)
+
+
+@lower_builtin(operator.mul, types.float64, LaneVector)
+def _scale(context, builder, sig, args):
+    width = sig.args[1].width
+    lanes = cgutils.get_null_value(_llvm(width))
+    lanes = builder.insert_element(lanes, args[0], ir.Constant(ir.IntType(32), 0))
+    mask = ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width)
+    return builder.fmul(builder.shuffle_vector(lanes, lanes, mask), args[1])
