@@ -85,6 +85,19 @@ def store(typingctx, array, index, value):
     return signature(types.none, array, index, value), codegen
 
 
+@intrinsic
+def zeros(typingctx, width):
+    """A vector of ``width`` lanes of +0.0 (``width`` a compile-time constant)."""
+    if not isinstance(width, types.IntegerLiteral):
+        return None
+    vector = LaneVector(width.literal_value)
+
+    def codegen(context, builder, sig, args):
+        return cgutils.get_null_value(_llvm(vector.width))
+
+    return signature(vector, width), codegen
+
+
 @infer_global(operator.add)
 @infer_global(operator.sub)
 @infer_global(operator.iadd)
@@ -123,3 +136,59 @@ def _scale(context, builder, sig, args):
     lanes = builder.insert_element(lanes, args[0], ir.Constant(ir.IntType(32), 0))
     mask = ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width)
     return builder.fmul(builder.shuffle_vector(lanes, lanes, mask), args[1])
+
+
+def _row_lanes(context, builder, sig, args, width):
+    """The array, and per lane its element pointer and whether it is one of the ``count``."""
+    array_type = sig.args[0]
+    array = context.make_array(array_type)(context, builder, args[0])
+    row, col, count = (
+        context.cast(builder, value, kind, types.intp)
+        for value, kind in zip(args[1:4], sig.args[1:4], strict=True)
+    )
+    for lane in range(width):
+        at = builder.add(col, context.get_constant(types.intp, lane))
+        inside = builder.icmp_signed("<", context.get_constant(types.intp, lane), count)
+        yield lane, cgutils.get_item_pointer(context, builder, array_type, array, [row, at]), inside
+
+
+@intrinsic
+def get_lanes(typingctx, array, row, col, count, width):
+    """``array[row, col : col + count]`` (2-D float64, 1 ≤ count ≤ width) as a vector of
+    ``width`` lanes, +0.0 past ``count``; in registers, with no load past the row's end."""
+    if not (
+        isinstance(array, types.Array)
+        and array.ndim == 2
+        and array.dtype == types.float64
+        and isinstance(width, types.IntegerLiteral)
+    ):
+        return None
+    vector = LaneVector(width.literal_value)
+
+    def codegen(context, builder, sig, args):
+        lanes = cgutils.get_null_value(_llvm(vector.width))
+        first = None
+        for lane, pointer, inside in _row_lanes(context, builder, sig, args, vector.width):
+            first = first or pointer  # lane 0 is always inside: read it again past count
+            value = builder.load(builder.select(inside, pointer, first))
+            value = builder.select(inside, value, context.get_constant(types.float64, 0.0))
+            lanes = builder.insert_element(lanes, value, ir.Constant(ir.IntType(32), lane))
+        return lanes
+
+    return signature(vector, array, row, col, count, width), codegen
+
+
+@intrinsic
+def put_lanes(typingctx, array, row, col, count, value):
+    """``array[row, col : col + count] = value[:count]`` (2-D float64, not bounds checked)."""
+    if not (isinstance(array, types.Array) and array.ndim == 2 and isinstance(value, LaneVector)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        for lane, pointer, inside in _row_lanes(context, builder, sig, args, value.width):
+            with builder.if_then(inside, likely=True):
+                lane_index = ir.Constant(ir.IntType(32), lane)
+                builder.store(builder.extract_element(args[4], lane_index), pointer)
+        return context.get_dummy_value()
+
+    return signature(types.none, array, row, col, count, value), codegen

@@ -23,11 +23,11 @@ import numba
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.lanes import load, store
+from inkjet.lanes import get_lanes, load, put_lanes, store, zeros
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
-LANE_WIDTH = 5
+LANE_WIDTH = 8
 """Lanes a sweep moves as one block, one lane vector (:mod:`inkjet.lanes`): N = 5 by default.
 
 A compile-time constant, so a node's block of lanes is one SIMD value and every operation
@@ -147,17 +147,40 @@ def _droplet_weights(
     return weights
 
 
+COMMON_STENCIL = 5
+"""The stencil size (S × S) the interior steps unroll for: the model's droplet is 5 × 5."""
+
+
 @numba.njit(inline="always", **_JIT)
 def _droplet(
-    state, buffer, backward, whole, stencil, px, py, row0, row1, col0, col1, cols, blocks, block
+    state, droplet, backward, whole, stencils, st, px, py, row0, row1, col0, col1, cols,
+    blocks, block,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """Forward: state += stencil ⊗ buffer (B_k u_k). Backward: buffer += stencilᵀ state (B_kᵀ μ).
+    """Forward: state += stencil ⊗ droplet (B_k u_k). Backward: droplet + stencilᵀ state (B_kᵀ μ).
 
-    ``whole``: the stencil lies in the storage's rows and columns, so nothing is checked.
+    ``droplet`` is a lane vector; the result is the backward sum (forward: ``droplet``).
+    ``whole``: the stencil ``stencils[st]`` lies in the storage's rows and columns, so
+    nothing is checked; a whole stencil of the common size runs with a constant size.
     """
-    size = stencil.shape[0]
+    size = stencils.shape[1]
+    if whole and size == COMMON_STENCIL:
+        return _stencil(
+            state, droplet, backward, True, stencils, st, COMMON_STENCIL, px, py, row0, row1,
+            col0, col1, cols, blocks, block,
+        )  # fmt: skip
+    return _stencil(
+        state, droplet, backward, whole, stencils, st, size, px, py, row0, row1, col0, col1,
+        cols, blocks, block,
+    )  # fmt: skip
+
+
+@numba.njit(inline="always", **_JIT)
+def _stencil(
+    state, droplet, backward, whole, stencils, st, size, px, py, row0, row1, col0, col1, cols,
+    blocks, block,
+):  # fmt: skip  # pragma: no cover - compiled
+    """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one)."""
     half = size // 2
-    droplet = _get(buffer, 0)
     for dy in range(size):
         y = py + dy - half
         if whole or row0 <= y <= row1:
@@ -165,14 +188,13 @@ def _droplet(
             for dx in range(size):
                 x = px + dx - half
                 if whole or col0 <= x <= col1:
-                    w = stencil[dy, dx]
+                    w = stencils[st, dy, dx]
                     a = ((base + x) * blocks + block) * W
                     if backward:
                         droplet += w * _get(state, a)
                     else:
                         store(state, a, _get(state, a) + w * droplet)
-    if backward:
-        store(buffer, 0, droplet)
+    return droplet
 
 
 @numba.njit(**_JIT)
@@ -185,15 +207,33 @@ def _sweep(
     The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward)
     lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
     columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
-    both directions keeps them each other's exact transpose. ``general`` sends every step
-    down the general path (bounds checked, windowed flow), which the fast path must match
-    bit for bit.
+    both directions (:func:`_steps`, compiled once for each with the direction a constant)
+    keeps them each other's exact transpose. ``general`` sends every step down the general
+    path (bounds checked, windowed flow), which the fast path must match bit for bit.
     """
+    if backward:
+        _steps(
+            storage, out, volumes, True, general, row0, rows, col0, cols, radius, nozzle_x,
+            nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+        )  # fmt: skip
+    else:
+        _steps(
+            storage, out, volumes, False, general, row0, rows, col0, cols, radius, nozzle_x,
+            nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+        )  # fmt: skip
+
+
+@numba.njit(inline="always", **_JIT)
+def _steps(
+    storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+):  # fmt: skip  # pragma: no cover - compiled
+    """The sweep's steps in one direction: :func:`_sweep` with ``backward`` a constant."""
     blocks = storage.shape[1] // W
     lanes = out.shape[1] if backward else volumes.shape[1]
     state = storage.reshape(storage.size)
     flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
-    buffer = np.zeros(W)
+    zero = zeros(W)
     row1, col1 = row0 + rows - 1, col0 + cols - 1
     half = stencils.shape[1] // 2
     steps = nozzle_x.size
@@ -206,13 +246,13 @@ def _sweep(
             whole = col0 + half <= px <= col1 - half and row0 + half <= py <= row1 - half
             whole = whole and not general
             if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
-                buffer[:] = 0.0
-                _droplet(
-                    state, buffer, True, whole, stencils[st], px, py, row0, row1, col0, col1,
+                pushed = _droplet(
+                    state, zero, True, whole, stencils, st, px, py, row0, row1, col0, col1,
                     cols, blocks, block,
                 )  # fmt: skip
-                for lane in range(used):
-                    out[commanded[k], lane0 + lane] += weights[k] * buffer[lane]
+                row = commanded[k]
+                earlier = get_lanes(out, row, lane0, used, W)
+                put_lanes(out, row, lane0, used, earlier + weights[k] * pushed)
             cx, cy = nozzle_x[k], nozzle_y[k]
             x0, x1 = max(cx - radius, col0), min(cx + radius, col1)
             y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
@@ -221,12 +261,10 @@ def _sweep(
                 _flow_3x3(state, ((r * cols + c) * blocks + block) * W, r, c, cols, blocks, kh, kv)
             else:
                 _flow(state, flux, x0, x1, y0, y1, row0, col0, cols, blocks, block, kh, kv)
-            if not backward:  # h ← A_k h + B_k u_k
-                for lane in range(W):  # a padding lane gets no droplet
-                    v = volumes[commanded[k], lane0 + lane] if lane < used else 0.0
-                    buffer[lane] = weights[k] * v
+            if not backward:  # h ← A_k h + B_k u_k; a padding lane gets no droplet
+                droplet = weights[k] * get_lanes(volumes, commanded[k], lane0, used, W)
                 _droplet(
-                    state, buffer, False, whole, stencils[st], px, py, row0, row1, col0, col1,
+                    state, droplet, False, whole, stencils, st, px, py, row0, row1, col0, col1,
                     cols, blocks, block,
                 )  # fmt: skip
 
@@ -387,39 +425,52 @@ class Sweep:
             return lanes
         storage = lane_storage(*np.shape(lanes))
         storage[:] = lanes
-        sweep_in(storage.base)
+        sweep_in(_storage_of(storage))
         if overwrite:
             lanes[...] = storage
             return lanes
         return storage
 
 
+ALIGNMENT = 64
+"""Bytes a lane storage's first block is aligned to: a cache line, which a block of 8 lanes
+fills, so no block straddles two lines (a vector load or store across lines is split, and a
+split store is not forwarded to the next step's load of the same block)."""
+
+
 def lane_storage(nodes: int, lanes: int) -> np.ndarray:
     """Zeroed (nodes, lanes) float64 lanes that a sweep with ``overwrite`` runs in directly.
 
-    They are the first ``lanes`` columns of rows padded to whole blocks of LANE_WIDTH.
+    They are the first ``lanes`` columns of rows padded to whole blocks of LANE_WIDTH, in a
+    buffer of their own that starts at an :data:`ALIGNMENT` boundary.
     """
-    width = -(-lanes // LANE_WIDTH) * LANE_WIDTH
-    return np.zeros((nodes, width))[:, :lanes]
+    width = _padded(lanes)
+    buffer = np.zeros(nodes * width + ALIGNMENT // 8)
+    first = -buffer.ctypes.data % ALIGNMENT // 8
+    return buffer[first : first + nodes * width].reshape(nodes, width)[:, :lanes]
+
+
+def _padded(lanes: int) -> int:
+    return -(-lanes // LANE_WIDTH) * LANE_WIDTH
 
 
 def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
     """The padded storage whose first columns ``lanes`` are, if it is :func:`lane_storage`."""
-    base = lanes.base if isinstance(lanes, np.ndarray) else None
+    buffer = lanes.base if isinstance(lanes, np.ndarray) else None
+    if buffer is None or buffer.ndim != 1 or lanes.ndim != 2:
+        return None
+    nodes, width = lanes.shape[0], _padded(lanes.shape[1])
+    start = lanes.ctypes.data - buffer.ctypes.data
     if (
-        base is None
-        or base.ndim != 2
-        or lanes.ndim != 2
-        or base.dtype != np.float64
-        or not base.flags.c_contiguous
-        or base.shape[1] % LANE_WIDTH
-        or base.shape[0] != lanes.shape[0]
-        or base.shape[1] - lanes.shape[1] >= LANE_WIDTH
-        or lanes.strides != base.strides
-        or lanes.ctypes.data != base.ctypes.data
+        buffer.dtype != np.float64
+        or not buffer.flags.c_contiguous
+        or buffer.size != nodes * width + ALIGNMENT // 8
+        or lanes.strides != (width * 8, 8)
+        or lanes.ctypes.data % ALIGNMENT
+        or not 0 <= start < ALIGNMENT
     ):
         return None
-    return base
+    return buffer[start // 8 : start // 8 + nodes * width].reshape(nodes, width)
 
 
 def _band_links(band: Band, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
