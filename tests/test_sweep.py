@@ -6,6 +6,9 @@
 * A sweep conserves mass: what the heights gain is the droplets' volume.
 * A band widened by :func:`halo_rows` answers for its own rows as the whole grid does, to
   the documented tolerance; a narrower one does not (the probe measures something real).
+* The vectorised interior path gives the general path's bits for any lane count, lane
+  storage is aligned and swept in place, and the kernels take the storage's column origin
+  and width apart from the grid's.
 """
 
 from __future__ import annotations
@@ -14,11 +17,21 @@ from functools import cache
 
 import numpy as np
 import pytest
+from inkjet import sweep as sweep_module
 from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.model import FlowModel, LiftedModel, lift
 from inkjet.path import printing_path
-from inkjet.sweep import HALO_TOLERANCE, Band, Droplets, Sweep, halo_rows, lane_storage
+from inkjet.sweep import (
+    ALIGNMENT,
+    HALO_TOLERANCE,
+    LANE_WIDTH,
+    Band,
+    Droplets,
+    Sweep,
+    halo_rows,
+    lane_storage,
+)
 
 K = 0.1
 STENCIL = gaussian_stencil(0.45, 2)
@@ -156,7 +169,7 @@ def test_the_fast_path_is_the_general_path_bit_for_bit(count: int) -> None:
     np.testing.assert_allclose(left, np.sum(h * a + u * b, axis=0), rtol=1e-12)
 
 
-@pytest.mark.parametrize("count", [1, 5, 7])
+@pytest.mark.parametrize("count", [1, 5, 7, 8, 9])
 def test_lane_storage_is_swept_in_place(count: int) -> None:
     """Lanes from lane_storage are overwritten without a copy, with the same values."""
     grid = Grid(9, 10)
@@ -176,3 +189,39 @@ def test_lane_storage_is_swept_in_place(count: int) -> None:
     plain = h.copy()  # not lane storage: copied in and back
     assert sweep.forward(plain, u, overwrite=True) is plain
     np.testing.assert_array_equal(plain, expected_forward)
+
+
+@pytest.mark.parametrize("count", [1, 5, 9])
+def test_lane_storage_is_aligned_and_recognised(count: int) -> None:
+    """Blocks start at cache lines; a look-alike slice of a plain array is copied, not swept."""
+    state = lane_storage(11, count)
+    assert state.ctypes.data % ALIGNMENT == 0 and state.strides[1] == 8
+    assert state.strides[0] == -(-count // LANE_WIDTH) * LANE_WIDTH * 8
+    plain = np.zeros((11, state.strides[0] // 8))[:, :count]
+    assert sweep_module._storage_of(state) is not None
+    assert sweep_module._storage_of(plain) is None
+
+
+def test_the_kernels_take_the_column_origin_apart_from_the_grid() -> None:
+    """A band stored from column 3 of a wider grid, with the same links, droplets and weights,
+    sweeps as the band itself (its numbers shifted by 3 columns) bit for bit."""
+    grid = Grid(9, 12)
+    band = Band(grid, 2, 7)
+    sweep = sweep_on("serpentine", factor=1.07)(grid, band)
+    args = list(sweep._args())
+    assert args[2:4] == [0, grid.nx]  # col0, cols
+    args[2] = 3
+    for at in (5, 8):  # nozzle_x, centre_x: global columns
+        args[at] = args[at] + 3
+    rng = np.random.default_rng(9)
+    h, u, prices = (rng.standard_normal((band.n, 6)) for _ in range(3))
+    state = lane_storage(band.n, 6)
+    state[:] = h
+    sweep_module._sweep(sweep_module._storage_of(state), state[:0], u, False, False, *args)
+    np.testing.assert_array_equal(state, sweep.forward(h, u))
+    state[:] = prices
+    out = np.zeros_like(prices)
+    sweep_module._sweep(sweep_module._storage_of(state), out, u[:0], True, False, *args)
+    a, b = sweep.adjoint(prices)
+    np.testing.assert_array_equal(state, a)
+    np.testing.assert_array_equal(out, b)

@@ -17,12 +17,14 @@ file, so the caller, not this module, is where it is set.
 from __future__ import annotations
 
 import operator
+from collections.abc import Iterator
 
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
+from numba.core.base import BaseContext
 from numba.core.imputils import lower_builtin
-from numba.core.typing.templates import AbstractTemplate, infer_global, signature
+from numba.core.typing.templates import AbstractTemplate, Signature, infer_global, signature
 from numba.extending import intrinsic, models, register_model
 
 
@@ -48,7 +50,9 @@ def _flat_float64(array: types.Type) -> bool:
     return isinstance(array, types.Array) and array.ndim == 1 and array.dtype == types.float64
 
 
-def _pointer(context, builder, sig, args, width):
+def _pointer(
+    context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple, width: int
+) -> ir.Value:
     """The address of ``array[index]`` (the first two arguments) as a pointer to a vector."""
     data = context.make_array(sig.args[0])(context, builder, args[0]).data
     offset = context.cast(builder, args[1], sig.args[1], types.intp)
@@ -57,7 +61,9 @@ def _pointer(context, builder, sig, args, width):
 
 
 @intrinsic
-def load(typingctx, array, index, width):
+def load(
+    typingctx: object, array: types.Type, index: types.Type, width: types.Type
+) -> tuple | None:
     """``array[index : index + width]`` (1-D float64, not bounds checked) as a vector.
 
     ``width`` must be a compile-time constant (a literal or a module-level int).
@@ -66,19 +72,25 @@ def load(typingctx, array, index, width):
         return None
     vector = LaneVector(width.literal_value)
 
-    def codegen(context, builder, sig, args):
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
         return builder.load(_pointer(context, builder, sig, args, vector.width), align=8)
 
     return signature(vector, array, index, width), codegen
 
 
 @intrinsic
-def store(typingctx, array, index, value):
+def store(
+    typingctx: object, array: types.Type, index: types.Type, value: types.Type
+) -> tuple | None:
     """``array[index : index + width] = value`` (1-D float64, not bounds checked)."""
     if not (_flat_float64(array) and isinstance(value, LaneVector)):
         return None
 
-    def codegen(context, builder, sig, args):
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
         builder.store(args[2], _pointer(context, builder, sig, args, value.width), align=8)
         return context.get_dummy_value()
 
@@ -86,13 +98,15 @@ def store(typingctx, array, index, value):
 
 
 @intrinsic
-def zeros(typingctx, width):
+def zeros(typingctx: object, width: types.Type) -> tuple | None:
     """A vector of ``width`` lanes of +0.0 (``width`` a compile-time constant)."""
     if not isinstance(width, types.IntegerLiteral):
         return None
     vector = LaneVector(width.literal_value)
 
-    def codegen(context, builder, sig, args):
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
         return cgutils.get_null_value(_llvm(vector.width))
 
     return signature(vector, width), codegen
@@ -119,18 +133,18 @@ class _Scaled(AbstractTemplate):
 
 @lower_builtin(operator.add, LaneVector, LaneVector)
 @lower_builtin(operator.iadd, LaneVector, LaneVector)
-def _add(context, builder, sig, args):
+def _add(context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple) -> ir.Value:
     return builder.fadd(*args)
 
 
 @lower_builtin(operator.sub, LaneVector, LaneVector)
 @lower_builtin(operator.isub, LaneVector, LaneVector)
-def _sub(context, builder, sig, args):
+def _sub(context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple) -> ir.Value:
     return builder.fsub(*args)
 
 
 @lower_builtin(operator.mul, types.float64, LaneVector)
-def _scale(context, builder, sig, args):
+def _scale(context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple) -> ir.Value:
     width = sig.args[1].width
     lanes = cgutils.get_null_value(_llvm(width))
     lanes = builder.insert_element(lanes, args[0], ir.Constant(ir.IntType(32), 0))
@@ -138,7 +152,9 @@ def _scale(context, builder, sig, args):
     return builder.fmul(builder.shuffle_vector(lanes, lanes, mask), args[1])
 
 
-def _row_lanes(context, builder, sig, args, width):
+def _row_lanes(
+    context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple, width: int
+) -> Iterator[tuple[int, ir.Value, ir.Value]]:
     """The array, and per lane its element pointer and whether it is one of the ``count``."""
     array_type = sig.args[0]
     array = context.make_array(array_type)(context, builder, args[0])
@@ -153,7 +169,14 @@ def _row_lanes(context, builder, sig, args, width):
 
 
 @intrinsic
-def get_lanes(typingctx, array, row, col, count, width):
+def get_lanes(
+    typingctx: object,
+    array: types.Type,
+    row: types.Type,
+    col: types.Type,
+    count: types.Type,
+    width: types.Type,
+) -> tuple | None:
     """``array[row, col : col + count]`` (2-D float64, 1 ≤ count ≤ width) as a vector of
     ``width`` lanes, +0.0 past ``count``; in registers, with no load past the row's end."""
     if not (
@@ -165,7 +188,9 @@ def get_lanes(typingctx, array, row, col, count, width):
         return None
     vector = LaneVector(width.literal_value)
 
-    def codegen(context, builder, sig, args):
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
         lanes = cgutils.get_null_value(_llvm(vector.width))
         first = None
         for lane, pointer, inside in _row_lanes(context, builder, sig, args, vector.width):
@@ -179,12 +204,21 @@ def get_lanes(typingctx, array, row, col, count, width):
 
 
 @intrinsic
-def put_lanes(typingctx, array, row, col, count, value):
+def put_lanes(
+    typingctx: object,
+    array: types.Type,
+    row: types.Type,
+    col: types.Type,
+    count: types.Type,
+    value: types.Type,
+) -> tuple | None:
     """``array[row, col : col + count] = value[:count]`` (2-D float64, not bounds checked)."""
     if not (isinstance(array, types.Array) and array.ndim == 2 and isinstance(value, LaneVector)):
         return None
 
-    def codegen(context, builder, sig, args):
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
         for lane, pointer, inside in _row_lanes(context, builder, sig, args, value.width):
             with builder.if_then(inside, likely=True):
                 lane_index = ir.Constant(ir.IntType(32), lane)
