@@ -28,11 +28,13 @@ from inkjet.lanes import get_lanes, load, put_lanes, store, zeros
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 LANE_WIDTH = 8
-"""Lanes a sweep moves as one block, one lane vector (:mod:`inkjet.lanes`): N = 5 by default.
+"""Lanes a sweep moves as one block, one lane vector (:mod:`inkjet.lanes`): 8 float64, a cache line.
 
 A compile-time constant, so a node's block of lanes is one SIMD value and every operation
-on it one vector instruction, with no lane loop or alias checks; other lane counts run in
-blocks, the last one padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands in it).
+on it one vector instruction, with no lane loop or alias checks. Eight, not N = 5: a whole
+aligned block is what a store forwards to the next step's load (5 lanes take a vector and
+a scalar per access, and were slower). Other lane counts run in blocks, the last one
+padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands in it).
 The sweeps run in storage of whole blocks (see :func:`lane_storage`).
 """
 W = LANE_WIDTH
