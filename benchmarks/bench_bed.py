@@ -9,6 +9,7 @@ fetches the result with ``inkjet result``, reads each service's VmHWM from
     uv run python benchmarks/bench_bed.py --cold                # with an empty compile cache
     uv run python benchmarks/bench_bed.py --size 200 --workers 4 --regions 4
     uv run python benchmarks/bench_bed.py --size 200 --regions 4 --in-process
+    uv run python benchmarks/bench_bed.py --size 3000x2000 --regions 30x20  # nx × ny
 
 Set-up is the coordinator's measure from assigning the regions to every share's ready
 message: the workers build their sweeps (and, with ``--cold``, compile the kernels).
@@ -32,13 +33,20 @@ import yaml
 INKJET = str(Path(sys.executable).with_name("inkjet"))
 
 
-def job(size: int, regions: int, horizon: int, layers: int, open_loop: bool) -> dict:
+def pair(text: str) -> tuple[int, int]:
+    """``"1000"`` → (1000, 1000), ``"3000x2000"`` → (3000, 2000): along x, then y."""
+    x, _, y = text.partition("x")
+    return int(x), int(y or x)
+
+
+def job(args: argparse.Namespace) -> dict:
+    (nx, ny), (px, py) = args.size, args.regions
     return {
-        "name": f"bed-{size}",
-        "grid": {"nx": size, "ny": size},
-        "part": {"shape": "t-shape", "layers": layers},
-        "compare_open_loop": open_loop,
-        "controller": {"kind": "dmpc", "horizon": horizon, "regions": [regions, regions]},
+        "name": f"bed-{nx}x{ny}",
+        "grid": {"nx": nx, "ny": ny},
+        "part": {"shape": "t-shape", "layers": args.layers},
+        "compare_open_loop": args.open_loop,
+        "controller": {"kind": "dmpc", "horizon": args.horizon, "regions": [px, py]},
     }
 
 
@@ -62,9 +70,7 @@ def run(args: argparse.Namespace, where: Path) -> dict:
         return done.stdout if capture else ""
 
     spec = where / "job.yaml"
-    spec.write_text(
-        yaml.safe_dump(job(args.size, args.regions, args.horizon, args.layers, args.open_loop))
-    )
+    spec.write_text(yaml.safe_dump(job(args)))
     inkjet("cluster", "up", "--workers", str(args.workers), "--worker-mode", args.mode)
     state = json.loads((where / ".inkjet" / "cluster.json").read_text())
     try:
@@ -78,34 +84,47 @@ def run(args: argparse.Namespace, where: Path) -> dict:
     coordinator_log = (where / ".inkjet" / "logs" / "coordinator.log").read_text()
     setups = [float(s) for s in re.findall(r"shares ready in ([\d.]+) s", coordinator_log)]
     metrics = json.loads((where / "result" / "metrics.json").read_text())
-    return {"wall": wall, "memory": memory, "setup": setups, "metrics": metrics}
+    tiles = [
+        line.split(": ", 2)[-1]
+        for log in sorted((where / ".inkjet" / "logs").glob("worker*.log"))
+        for line in log.read_text().splitlines()
+        if "building the share" in line
+    ]
+    return {"wall": wall, "memory": memory, "setup": setups, "metrics": metrics, "tiles": tiles}
 
 
 def run_in_process(args: argparse.Namespace, where: Path) -> dict:
     """The same job by ``inkjet print`` in one process; its peak RSS from the kernel."""
     spec = where / "job.yaml"
-    spec.write_text(
-        yaml.safe_dump(job(args.size, args.regions, args.horizon, args.layers, args.open_loop))
-    )
+    spec.write_text(yaml.safe_dump(job(args)))
     start = time.perf_counter()
     subprocess.run([INKJET, "print", str(spec), "--out", str(where / "result")], check=True)
     wall = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # kB → GB
     metrics = json.loads((where / "result" / "metrics.json").read_text())
-    return {"wall": wall, "memory": {"inkjet print": peak}, "setup": [0.0], "metrics": metrics}
+    return {
+        "wall": wall,
+        "memory": {"inkjet print": peak},
+        "setup": [0.0],
+        "metrics": metrics,
+        "tiles": [],
+    }
 
 
 def report(args: argparse.Namespace, figures: dict) -> None:
     where = "in one process" if args.in_process else f"{args.workers} workers"
+    (nx, ny), (px, py) = args.size, args.regions
     print(
-        f"{args.size} × {args.size} ({args.size**2:,} nodes), N = {args.horizon}, "
-        f"{args.regions} × {args.regions} regions, {where}, {args.layers} layers, "
+        f"{nx} × {ny} ({nx * ny:,} nodes), N = {args.horizon}, "
+        f"{px} × {py} regions, {where}, {args.layers} layers, "
         f"{'cold' if args.cold else 'warm'} compile cache, {args.mode} mode; "
         f"{os.cpu_count()} cores"
     )
     print(f"  end to end (submit → result files)  {figures['wall']:8.1f} s")
     if not args.in_process:
         print(f"  set-up (assign → every share ready) {figures['setup'][0]:8.1f} s")
+        for tile in figures["tiles"]:
+            print(f"  {tile}")
     dmpc = figures["metrics"]["dmpc"]
     print(f"  {'layer':>5} {'iterations':>10} {'solve s':>9} {'converged':>9}")
     for layer in dmpc["layers"]:
@@ -122,9 +141,13 @@ def report(args: argparse.Namespace, figures: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=1000, help="nodes along x and y")
+    parser.add_argument(
+        "--size", type=pair, default=(1000, 1000), help="nodes along x and y: 1000, or 3000x2000"
+    )
     parser.add_argument("--workers", type=int, default=2, help="region workers to start")
-    parser.add_argument("--regions", type=int, default=10, help="regions along x and y")
+    parser.add_argument(
+        "--regions", type=pair, default=(10, 10), help="regions along x and y: 10, or 30x20"
+    )
     parser.add_argument("--horizon", type=int, default=5, help="prediction horizon N")
     parser.add_argument("--layers", type=int, default=3, help="layers to print")
     parser.add_argument("--cold", action="store_true", help="start with an empty compile cache")
