@@ -85,10 +85,9 @@ def run(args: argparse.Namespace, where: Path) -> dict:
     setups = [float(s) for s in re.findall(r"shares ready in ([\d.]+) s", coordinator_log)]
     metrics = json.loads((where / "result" / "metrics.json").read_text())
     tiles = [
-        line.split(": ", 2)[-1]
+        f"{log.stem}: {found.group(0)}"
         for log in sorted((where / ".inkjet" / "logs").glob("worker*.log"))
-        for line in log.read_text().splitlines()
-        if "building the share" in line
+        for found in re.finditer(r"tile rows .* nodes\)", log.read_text())
     ]
     return {"wall": wall, "memory": memory, "setup": setups, "metrics": metrics, "tiles": tiles}
 

@@ -322,7 +322,14 @@ class RegionWorker:
         self.held = held
         self._subscribe(held)
         self._send_ready(held.job, held.lead, held.epoch, share.lipschitz_factors())
-        log.info("job %s epoch %d: holding regions %s", held.job, held.epoch, body.regions)
+        log.info(
+            "job %s epoch %d: holding %d regions (%d … %d)",
+            held.job,
+            held.epoch,
+            len(body.regions),
+            min(body.regions),
+            max(body.regions),
+        )
 
     def _share_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Share:
         """The share of ``plan``'s ``index``: the one held already if its regions and tile
@@ -337,9 +344,12 @@ class RegionWorker:
             return held.share
         model = loaded.model
         log.info(
-            "job %s: building the share of regions %s, rows %d–%d × columns %d–%d (%d nodes)",
+            "job %s: building the share of %d regions (%d … %d), tile rows %d–%d × columns "
+            "%d–%d (%d nodes)",
             loaded.job,
-            regions,
+            len(regions),
+            regions[0],
+            regions[-1],
             *tile.y_range,
             *tile.x_range,
             tile.n,
