@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 
@@ -21,20 +22,9 @@ class PartialSums:
     grad_sq: float  # ‖∇g_j^s‖²
     price_sq: float  # ‖λ_j^s‖²
 
-    def __add__(self, other: PartialSums) -> PartialSums:
-        return PartialSums(
-            self.dg_dlam + other.dg_dlam,
-            self.dg_dg + other.dg_dg,
-            self.grad_sq + other.grad_sq,
-            self.price_sq + other.price_sq,
-        )
-
     @classmethod
     def from_array(cls, values: np.ndarray) -> PartialSums:
         return cls(*(float(v) for v in values))
-
-
-ZERO_SUMS = PartialSums(0.0, 0.0, 0.0, 0.0)
 
 
 def add_by_region(by_region: np.ndarray) -> PartialSums:
@@ -44,9 +34,16 @@ def add_by_region(by_region: np.ndarray) -> PartialSums:
     order does not depend on the shares either, so γ and the stopping test are the same
     for every assignment (to the last bit, where the regions' values are).
     """
-    total = ZERO_SUMS
-    for row in by_region:
-        total = total + PartialSums.from_array(row)
+    return PartialSums.from_array(_in_order(np.ascontiguousarray(by_region, dtype=float)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_order(rows):  # pragma: no cover - compiled
+    """Column sums of ``rows``, added row after row (a tray has thousands of regions)."""
+    total = np.zeros(rows.shape[1])
+    for row in range(rows.shape[0]):
+        for column in range(rows.shape[1]):
+            total[column] += rows[row, column]
     return total
 
 
