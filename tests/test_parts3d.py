@@ -12,7 +12,8 @@ from inkjet.assembly import build_control_model
 from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.grid import Grid
-from inkjet.parts import MaskError, load_part
+from inkjet.parts import SHAPES, MaskError, load_part
+from inkjet.tiles import Tile
 from matplotlib import image
 
 GRID = Grid(40, 40, 0.125)  # a 5 × 5 mm bed
@@ -69,6 +70,23 @@ def test_a_folder_of_masks_is_a_part_with_one_footprint_per_layer(tmp_path: Path
     assert r[0].sum() == pytest.approx(LAYER * 900) and r[1].sum() == pytest.approx(LAYER * 1300)
     u = model.input_references(1)  # ū over the horizon follows the slices ahead
     assert (u[0] > 0).sum() == 400 and (u[1] > 0).sum() == 100
+    # a worker reads them on its tile only, computed there: the whole grid's values
+    tile = Tile(model.grid, 3, 20, 8, 25)
+    np.testing.assert_array_equal(model.references(1, tile), r[:, tile.nodes])
+    np.testing.assert_array_equal(model.input_references(1, tile.nodes), u[:, tile.nodes])
+    assert (part.covered(4, tile.nodes) == part.covered(4)[tile.nodes]).all()
+
+
+@pytest.mark.parametrize("shape", ["t-shape", "square"])
+def test_built_in_shapes_are_the_same_masks_without_bed_sized_float_images(shape) -> None:
+    nx, ny = 37, 23
+    xx, yy = np.meshgrid((np.arange(nx) + 0.5) / nx, (np.arange(ny) + 0.5) / ny)
+    if shape == "t-shape":
+        bar = (xx > 0.15) & (xx < 0.85) & (yy > 0.15) & (yy < 0.40)
+        expected = bar | ((xx > 0.38) & (xx < 0.62) & (yy >= 0.40) & (yy < 0.85))
+    else:
+        expected = (xx > 0.15) & (xx < 0.85) & (yy > 0.15) & (yy < 0.85)
+    assert (SHAPES[shape](nx, ny) == expected).all()
 
 
 def test_a_cone_prints_closed_loop_better_than_open_loop(tmp_path: Path) -> None:

@@ -67,10 +67,10 @@ class ControlModel:
     def layer_height(self) -> float:
         return self.job.part.layer_height_mm
 
-    def reference(self, layers: int) -> np.ndarray:
+    def reference(self, layers: int, nodes: np.ndarray | slice | None = None) -> np.ndarray:
         """Desired heights (mm, by node) after ``layers`` layers: the layer height times
-        how many of them cover the node."""
-        return self.layer_height * self.part.covered(layers)
+        how many of them cover the node; on ``nodes`` only, if given."""
+        return self.layer_height * self.part.covered(layers, nodes)
 
     def references(self, layer: int, tile: Tile | None = None) -> np.ndarray:
         """r_0 … r_N for printing layer ``layer`` (0-based): h_d after ``layer + i`` layers.
@@ -79,19 +79,20 @@ class ControlModel:
         last layer as if printing went on (the last slice repeating), which keeps r and ū
         consistent.
         """
-        where = slice(None) if tile is None else tile.nodes
-        return np.stack([self.reference(layer + i)[where] for i in range(self.qp.horizon + 1)])
+        where = None if tile is None else tile.nodes  # a tile's only: a worker's memory
+        return np.stack([self.reference(layer + i, where) for i in range(self.qp.horizon + 1)])
 
-    def open_loop_pattern(self, layer: int) -> np.ndarray:
-        """The pre-planned pattern of ``layer``: the nominal volume on its footprint (pL)."""
+    def open_loop_pattern(self, layer: int, nodes: np.ndarray | slice | None = None) -> np.ndarray:
+        """The pre-planned pattern of ``layer``: the nominal volume on its footprint (pL);
+        on ``nodes`` only, if given."""
         c = self.job.controller
         footprint = self.part.footprint(layer)
+        footprint = footprint if nodes is None else footprint[nodes]
         return np.clip(footprint * self.job.nominal_volume_pl, c.v_min_pl, c.v_max_pl)
 
     def input_references(self, layer: int, nodes: np.ndarray | slice | None = None) -> np.ndarray:
         """ū_0 … ū_{N−1} for printing ``layer``: the open-loop patterns ahead (N, nodes)."""
-        where = slice(None) if nodes is None else nodes
-        return np.stack([self.open_loop_pattern(layer + i)[where] for i in range(self.qp.horizon)])
+        return np.stack([self.open_loop_pattern(layer + i, nodes) for i in range(self.qp.horizon)])
 
     def droplets(self) -> Droplets:
         return Droplets.uniform(self.stencil, self.path, self.volume_factor)

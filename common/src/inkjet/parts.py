@@ -28,19 +28,24 @@ class MaskError(ValueError):
 
 def t_shape(nx: int, ny: int) -> np.ndarray:
     """The paper's T (Fig. 6): a bar across the top and a stem down the middle."""
-    x = (np.arange(nx) + 0.5) / nx
-    y = (np.arange(ny) + 0.5) / ny
-    xx, yy = np.meshgrid(x, y)
+    xx, yy = _axes(nx, ny)
     bar = (xx > 0.15) & (xx < 0.85) & (yy > 0.15) & (yy < 0.40)
     stem = (xx > 0.38) & (xx < 0.62) & (yy >= 0.40) & (yy < 0.85)
     return bar | stem
 
 
+def _axes(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """Node centres as fractions of the bed: x as a (1, nx) row, y as a (ny, 1) column.
+
+    They broadcast to (ny, nx) in every comparison, so a mask costs its booleans only, not
+    two float images of the bed (0.85 GB on a production tray).
+    """
+    return ((np.arange(nx) + 0.5) / nx)[None, :], ((np.arange(ny) + 0.5) / ny)[:, None]
+
+
 def square(nx: int, ny: int) -> np.ndarray:
     """A centred square (rectangle on non-square grids) leaving a 15 % margin."""
-    x = (np.arange(nx) + 0.5) / nx
-    y = (np.arange(ny) + 0.5) / ny
-    xx, yy = np.meshgrid(x, y)
+    xx, yy = _axes(nx, ny)
     return (xx > 0.15) & (xx < 0.85) & (yy > 0.15) & (yy < 0.85)
 
 
@@ -86,11 +91,12 @@ class Part:
     def footprint(self, layer: int) -> np.ndarray:
         return self.slices[min(layer, len(self.slices) - 1)]
 
-    def covered(self, layers: int) -> np.ndarray:
-        """How many of the first ``layers`` layers cover each node (n,)."""
-        held = min(layers, len(self.slices))
-        count = self.slices[:held].sum(axis=0, dtype=np.int64)
-        return count + max(0, layers - held) * self.slices[-1]
+    def covered(self, layers: int, nodes: np.ndarray | slice | None = None) -> np.ndarray:
+        """How many of the first ``layers`` layers cover each node (n,), or each of ``nodes``."""
+        slices = self.slices if nodes is None else self.slices[:, nodes]
+        held = min(layers, len(slices))
+        count = slices[:held].sum(axis=0, dtype=np.int64)
+        return count + max(0, layers - held) * slices[-1]
 
 
 def load_part(shape: str, grid: Grid, layers: int, layer_height: float) -> Part:
