@@ -272,3 +272,28 @@ def test_the_kernels_take_the_column_origin_apart_from_the_grid() -> None:
     a, b = sweep.adjoint(prices)
     np.testing.assert_array_equal(state, a)
     np.testing.assert_array_equal(out, b)
+
+
+@pytest.mark.parametrize("kind", ["raster", "serpentine"])
+def test_a_tiles_steps_are_found_chunk_by_chunk_as_in_one_pass(kind: str) -> None:
+    grid = Grid(23, 17, 0.1)
+    path = printing_path(kind, grid)
+    tile = Tile(grid, 4, 9, 6, 11)
+    whole = np.flatnonzero(tile.contains(path))
+    for chunk in (1, 7, 64, grid.n, 10 * grid.n):
+        np.testing.assert_array_equal(sweep_module._steps_in(tile, path, chunk), whole)
+
+
+def test_link_flowability_weights_each_axis_by_the_pitches() -> None:
+    from inkjet.model import link_flowability
+
+    grid = Grid(5, 4, 0.0423, 0.0847)
+    k = link_flowability(grid, 0.1)
+    along_x = np.arange(grid.n_links) < grid.n_horizontal_links
+    expected = 0.1 * np.where(along_x, grid.pitch_y / grid.pitch_x, grid.pitch_x / grid.pitch_y)
+    np.testing.assert_array_equal(k, expected)
+    per_link = np.linspace(0.01, 0.1, grid.n_links)
+    np.testing.assert_array_equal(
+        link_flowability(grid, per_link),
+        per_link * np.where(along_x, grid.pitch_y / grid.pitch_x, grid.pitch_x / grid.pitch_y),
+    )

@@ -41,8 +41,11 @@ def link_flowability(grid: Grid, flowability: float | np.ndarray) -> np.ndarray:
     along y ``K p_x / p_y``; on a square grid every link keeps K exactly.
     """
     k = np.broadcast_to(np.asarray(flowability, dtype=float), (grid.n_links,))
-    along_x = np.arange(grid.n_links) < grid.n_horizontal_links
-    return k * np.where(along_x, grid.pitch_y / grid.pitch_x, grid.pitch_x / grid.pitch_y)
+    # filled in place, without link-sized temporaries (2.5 GB of them on a production tray)
+    links, along_x = np.empty(grid.n_links), grid.n_horizontal_links
+    np.multiply(k[:along_x], grid.pitch_y / grid.pitch_x, out=links[:along_x])
+    np.multiply(k[along_x:], grid.pitch_x / grid.pitch_y, out=links[along_x:])
+    return links
 
 
 def max_stable_flowability(grid: Grid) -> float:

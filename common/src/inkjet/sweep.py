@@ -316,7 +316,7 @@ class Sweep:
         grid = tile.grid
         self.tile, self.radius, self.scale = tile, int(flow_radius), float(scale)
         path = np.asarray(path, dtype=np.int64)
-        steps = np.flatnonzero(tile.contains(path))  # in path order
+        steps = _steps_in(tile, path)
         nodes = path[steps]
         self.nozzle_x, self.nozzle_y = (np.ascontiguousarray(c) for c in grid.coords(nodes))
         self.commanded = tile.local(nodes)
@@ -397,6 +397,19 @@ class Sweep:
             lanes[...] = storage
             return lanes
         return storage
+
+
+def _steps_in(tile: Tile, path: np.ndarray, chunk: int = 1 << 22) -> np.ndarray:
+    """The steps whose nozzle lies in ``tile``, in path order.
+
+    Taken a chunk of the path at a time: the test's temporaries (node coordinates) are then
+    chunk-sized, not path-sized (0.85 GB on a production tray).
+    """
+    found = [
+        np.flatnonzero(tile.contains(path[first : first + chunk])) + first
+        for first in range(0, path.size, chunk)
+    ]
+    return np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
 
 
 ALIGNMENT = 64
