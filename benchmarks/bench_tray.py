@@ -13,12 +13,11 @@ machine, so the script measures what a layer is made of:
    traffic goes through a Zenoh router on loopback, without shared memory (as between
    hosts), optionally through a TCP relay that delays the tile's link each way. The
    neighbours and the coordinator are stand-ins in this process that read the tile's sums
-   and exports: the coordinator answers the sums of iteration s with the step γ^s, and
-   the neighbours publish their gradient exports of iteration s + 1 (every neighbour region
-   the tile reads, of the plan's shapes) as soon as step s is out, as neighbours that
-   compute iteration s + 1 beside the tile would (no slower than it). The tile's
-   critical path is then what a cluster's is: its sums out, the step back (k = 2 link
-   traversals), the halos decoded;
+   and exports: when the tile's sums of iteration s arrive, the neighbours publish their
+   gradient exports of iteration s (every neighbour region the tile reads, of the plan's
+   shapes, encoded ahead), as neighbours that finish iteration s with the tile would, and
+   the coordinator its step γ^s. Both cross the tile's link once on the way out and once
+   back (k = 2), as on a cluster with the coordinator beside the router;
 3. **the iterations a layer takes**: closed-loop DMPC prints of the T-shape on square node
    grids of the tray's pitch and settings (one process), warm-started from layer to layer;
 4. **the projection**: s per layer = iterations × per-iteration time, against the 5 s goal,
@@ -310,7 +309,7 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
     from inkjet.mpc.price_step import PriceStep
     from inkjet.runtime.inbox import SolveId
     from inkjet.runtime.keys import Keys, decode_job_sample
-    from inkjet.runtime.links import Outbox
+    from inkjet.runtime.links import Outbox, array_names
     from inkjet.runtime.local import free_port
     from inkjet.runtime.messages import AssignBody, Kind, ReadyBody, StartBody, StepBody
     from inkjet.runtime.session import SessionSettings, close, open_session, publish
@@ -431,20 +430,35 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
             outbox.send(Kind.START, j, 0, scan, prices, body=StartBody(epoch=1))
         halo_values = {p: rng.normal(0, 1e-3, (plan.exports[p].size, big_n)) for p in sources}
 
-        def neighbours(s: int) -> None:
-            """The neighbours' exports of iteration s: they compute it beside the tile."""
+        def neighbours(s: int) -> list[tuple[str, bytes]]:
+            """The neighbours' exports of iteration s, encoded ahead (they are other hosts')."""
+            frames = []
             for q in sources:
-                outbox.send(Kind.GRADIENT, q, s, halo_values[q])
+                message = Message(
+                    Kind.GRADIENT,
+                    job=job,
+                    layer=layer,
+                    attempt=0,
+                    iteration=s,
+                    region=q,
+                    sender="standin",
+                    arrays={array_names(Kind.GRADIENT)[0]: halo_values[q]},
+                )
+                frames.append((keys.of(Kind.GRADIENT, **message.ids()), encode(message)))
+            return frames
 
-        neighbours(1)
-        answered = []
+        answered, ahead = [], neighbours(1)
         for s in range(1, iterations + 1):
             expect(Kind.SUMS, s)
             t0 = time.perf_counter()
+            if s < iterations:  # they finish iteration s as the tile does, then the step
+                for key, frame in ahead:
+                    sent[s] += len(frame)
+                    session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK)
             outbox.send(Kind.STEP, -1, s, body=StepBody(gamma=gamma * 0.5, stop=s == iterations))
             answered.append(time.perf_counter() - t0)
             if s < iterations:
-                neighbours(s + 1)
+                ahead = neighbours(s + 1)
         expect(Kind.FINAL, iterations)
         deadline = time.monotonic() + 30
         while not stats_path.exists() and time.monotonic() < deadline:
@@ -502,7 +516,7 @@ def show_tile(run: TileRun, p: Planned) -> None:
     print(
         f"    messaging and waiting        {messaging * 1e3:8.1f} ms  (publishing "
         f"{m['publish'] * 1e3:.1f}, decoding {m['receive'] * 1e3:.1f}, waiting "
-        f"{m['wait'] * 1e3:.1f}; the stand-in coordinator's step took {run.standin_s * 1e3:.2f})"
+        f"{m['wait'] * 1e3:.1f}; the stand-ins' answer took {run.standin_s * 1e3:.1f})"
     )
     print(
         f"    traffic: {run.bytes_in / 1e6:.2f} MB in, {run.bytes_out / 1e6:.2f} MB out "
