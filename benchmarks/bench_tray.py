@@ -25,7 +25,7 @@ machine, so the script measures what a layer is made of:
 
 ::
 
-    uv run python benchmarks/bench_tray.py                          # everything, ~6 min
+    uv run python benchmarks/bench_tray.py                          # everything, about 2.5 min
     uv run python benchmarks/bench_tray.py --sizes 200 400 --layers 4
     uv run python benchmarks/bench_tray.py --tile-workers 128 --latencies 0 0.1 --sizes
 """
