@@ -9,10 +9,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
+from inkjet.config import JobConfig
 from inkjet.grid import Grid
 from inkjet.mpc.algorithm import PriceRun, ShareRun
 from inkjet.mpc.exchange import ExchangePlan
@@ -25,8 +26,17 @@ from inkjet.regions import Region
 from inkjet.runtime.links import MemoryTransport
 from inkjet.tiles import Halo, Tile
 
-if TYPE_CHECKING:
-    from inkjet.assembly import ControlModel
+
+class JobModel(Protocol):
+    """What a DMPC is built from: a job's model (:class:`inkjet.assembly.ControlModel`)."""
+
+    job: JobConfig
+    qp: LayerQP
+    grid: Grid
+    regions: list[Region]
+    halo: Halo
+
+    def operator(self, tile: Tile) -> LayerOperator: ...
 
 
 class DistributedMPC:
@@ -66,7 +76,7 @@ class DistributedMPC:
 
     @classmethod
     def from_model(
-        cls, model: ControlModel, shares: list[list[int]] | None = None, wire: bool = False
+        cls, model: JobModel, shares: list[list[int]] | None = None, wire: bool = False
     ) -> DistributedMPC:
         """The job's DMPC: its QP, regions, sweeps, halo and settings; the rest as above."""
         settings = DMPCSettings.of(model.job.controller)
