@@ -35,12 +35,13 @@ def sweeps_ns(size: int, repeats: int) -> float:
     import numpy as np
     from inkjet import sweep as module
     from inkjet.assembly import build_control_model, build_library
+    from inkjet.tiles import Tile
 
     from common import job_at
 
     job = job_at(size, 5)
     model = build_control_model(job, build_library(job))
-    sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
+    sweep = model.operator(Tile.whole(model.grid))
     rng = np.random.default_rng(0)
     start, volumes = rng.random((model.grid.n, 5)), rng.random((model.grid.n, 5))
     state = module.lane_storage(model.grid.n, 5)
