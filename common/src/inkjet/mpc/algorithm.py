@@ -7,9 +7,9 @@ line  what                                                   where
 ====  =====================================================  ==========================
 3     λ^0 = the previous layer's prices                     :class:`PriceRun` (starts)
 6     x_j^{s+1} = argmin L_j(x_j, λ^s), box-bounded         :meth:`Share.local_minimum`
-8     ∇g^s = F x^s − z, the share's block                   :meth:`Share.gradient`
+8     ∇g^s = F x^s − z, the share's block (and the sums)    :meth:`Share.gradient`
 9     γ^s by Barzilai–Borwein (eq. 19), from partial sums   :meth:`PriceStep.next_step`
-10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's tile          :class:`ShareRun` (on the step)
+10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's tile          :meth:`Share.ascend`
 11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :meth:`PriceStep.converged`
 13    u_L = clip(u_0 · v_nominal) from the last iterate     :class:`PriceRun` (finish)
 ====  =====================================================  ==========================
@@ -39,7 +39,7 @@ from inkjet.mpc.price_step import PriceStep, add_by_region
 from inkjet.mpc.problem import LayerQP
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
-from inkjet.mpc.share import Share, ascend
+from inkjet.mpc.share import Share
 from inkjet.regions import Region
 
 StopReason = Literal["converged", "iteration limit", "deadline"]
@@ -118,6 +118,8 @@ class ShareRun:
         big_n, tile = share.qp.horizon, share.tile.n
         self.prices = np.zeros((tile, big_n))  # λ^s on the tile
         self.gradient = np.zeros((tile, big_n))  # ∇g^s on the tile: own, then imported
+        # the tile rows of each own region's exported nodes
+        self.exports = {j: share.own_rows[rows] for j, rows in exchange.exports.items()}
         self.step_size = 0.0
 
     @property
@@ -151,19 +153,20 @@ class ShareRun:
             scan[place.positions] = region_scan[place.picks]
             self.prices[place.positions] = region_prices[place.picks]
         share.start_layer(*share.layer_data(scan, self.references, self.u_ref))
-        self._iterate(link)
+        self._iterate(link, staged=False)
         return True
 
-    def _iterate(self, link: ShareLink) -> None:
-        """Lines 6 and 8 on the tile, then the sums out and the gradient exports beside."""
-        share, s, big_n = self.share, self.iteration, self.share.qp.horizon
-        primal = share.primal
-        share.local_minimum(self.prices)  # line 6
-        own_gradient = share.gradient(primal[:, :big_n], primal[:, big_n:])  # line 8
-        self.gradient[share.own] = own_gradient
-        for region, rows in self.exchange.exports.items():
-            link.send_gradient(region, s, own_gradient[rows])
-        link.send_sums(self.lead, s, share.partial_sums(own_gradient, self.prices[share.own]))
+    def _iterate(self, link: ShareLink, staged: bool) -> None:
+        """Lines 6 and 8 on the tile, then the sums out and the gradient exports beside.
+
+        ``staged``: line 10 has left λ^s where line 6's adjoint sweep runs.
+        """
+        share, s = self.share, self.iteration
+        share.local_minimum(self.prices, staged)  # line 6
+        sums = share.gradient(self.prices, self.gradient)  # line 8, and line 9's partial sums
+        for region, rows in self.exports.items():
+            link.send_gradient(region, s, self.gradient[rows])
+        link.send_sums(self.lead, s, sums)
         self.phase = Phase.STEP
 
     def _on_step(self, link: ShareLink) -> bool:
@@ -173,8 +176,7 @@ class ShareRun:
         self.step_size, stop = step
         if stop:  # line 10 on the own nodes is all the final values need
             own = self.share.own
-            prices = self.prices[own]
-            ascend(prices, self.step_size, self.gradient[own])
+            prices = self.prices[own] + self.step_size * self.gradient[own]
             u0 = self.primal[own, self.share.qp.horizon]
             link.send_final(self.lead, self.iteration, u0, prices)
             self.phase = Phase.DONE
@@ -191,9 +193,9 @@ class ShareRun:
         for p, values in zip(self.exchange.sources, received, strict=True):
             place = self.exchange.imports[p]
             self.gradient[place.positions] = values[place.picks]  # type: ignore[index]
-        ascend(self.prices, self.step_size, self.gradient)
+        self.share.ascend(self.prices, self.step_size, self.gradient)  # line 10
         self.iteration = s + 1
-        self._iterate(link)
+        self._iterate(link, staged=True)
         return True
 
 

@@ -77,25 +77,30 @@ class Share:
         self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
         if not tile.contains(self.nodes).all():
             raise ValueError("the operator's tile does not cover the share's nodes")
-        self.own = as_slice(tile.local(self.nodes))  # the own rows of tile vectors
+        self.own_rows = tile.local(self.nodes)  # the own rows of tile vectors, as indices
+        self.own = as_slice(self.own_rows)  # the same, as a slice where they are one run
         self.where = as_slice(self.nodes)  # and of whole-grid vectors
-        # Each region's rows of the share's vectors, in node order, for its partial sums.
+        # The share's vectors' rows (node order) region by region, in the order the partial
+        # sums add them; the tile's rows in the same order.
         self._region_rows = np.concatenate([np.searchsorted(self.nodes, r.nodes) for r in regions])
         self._region_starts = np.cumsum([0] + [r.nodes.size for r in regions])
+        self._tile_rows = self.own_rows[self._region_rows]
         big_n = qp.horizon
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
-        self.z = np.zeros((self.nodes.size, big_n))
-        self.c_u = np.zeros((tile.n, big_n))
-        self._previous: tuple[np.ndarray, np.ndarray] | None = None
-        # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
         own_count = self.nodes.size
-        self._rows = np.arange(tile.n)[self.own]  # the own rows of tile vectors, as indices
+        self.z = np.zeros((own_count, big_n))
+        self.c_u = np.zeros((tile.n, big_n))
+        # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
         self.primal = np.zeros((tile.n, 2 * big_n))  # [e | u] of the last local minimum
         self._moved = lane_storage(tile.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
         self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ
         self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
-        self._gradient = np.zeros((own_count, big_n))
+        # z and the previous iteration's ∇g and λ on the own nodes, in the sums' row order
+        self._z_by_region = np.zeros((own_count, big_n))
+        self._previous_gradient = np.zeros((own_count, big_n))
+        self._previous_prices = np.zeros((own_count, big_n))
+        self._first = True  # no previous iteration yet in this layer
 
     @property
     def size(self) -> int:
@@ -122,24 +127,31 @@ class Share:
     def start_layer(self, z: np.ndarray, c_u: np.ndarray) -> None:
         """Take this layer's z_j and c_j and forget the previous layer's iterates."""
         self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
-        self._previous = None
+        self._z_by_region[:] = self.z[self._region_rows]
+        self._first = True
 
-    def local_minimum(self, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def local_minimum(
+        self, prices: np.ndarray, staged: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(e, u) = argmin L for the tile's prices λ (tile nodes, N): Alg. 1 line 6.
 
         On the whole tile, exact on the own nodes and the forward reach around them. e and u are
-        the halves of :attr:`primal`, overwritten by the next call.
+        the halves of :attr:`primal`, overwritten by the next call. ``staged``: the last
+        :meth:`ascend` moved these prices and left a copy where the adjoint sweeps (it
+        sweeps in place), so they need not be copied again.
         """
         big_n = self.qp.horizon
         # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
-        np.copyto(self._moved, prices)
+        if not staged:
+            np.copyto(self._moved, prices)
         a, b = self.operator.adjoint(self._moved, overwrite=True, out=self._pushed)
         errors, inputs = self.primal[:, :big_n], self.primal[:, big_n:]
         if self.solver == "closed_form":
-            # H diagonal and a box: the minimiser is the clipped stationary point.
+            # H diagonal and a box: the minimiser is the clipped stationary point; e_{i−1}
+            # goes straight where the gradient's forward sweep starts from.
             _clipped_stationary_point(
                 prices, a, b, self.c_u, -2.0 * self.error_weight, -2.0 * self.qp.weights.r,
-                self.lower, self.upper, errors, inputs,
+                self.lower, self.upper, errors, inputs, self._previous_errors,
             )  # fmt: skip
             return errors, inputs
         dual_e = prices.copy()
@@ -157,31 +169,38 @@ class Share:
         )
         errors[:] = x[: m * big_n].reshape(m, big_n)
         inputs[:] = x[m * big_n :].reshape(m, big_n)
+        previous = self._previous_errors  # e_{i−1}, e_0 = 0
+        previous[:, 0] = 0.0
+        previous[:, 1:] = errors[:, :-1]
         return errors, inputs
 
-    def gradient(self, errors: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∇g_j = (F x − z)_j from the tile's e and u (tile nodes, N): Alg. 1 line 8.
+    def gradient(self, prices: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """∇g_j = (F x − z)_j of the last local minimum into the own rows of ``out``: line 8.
 
-        The result is overwritten by the next call.
+        ``prices`` are the λ that minimum was for and ``out`` the tile's gradient (tile
+        nodes, N each). The same pass over the own rows forms each held region's part of
+        the BB step (eq. 19) and the stopping test, returned: one row (Δgᵀ Δλ, ‖Δg‖², ‖g‖²,
+        ‖λ‖²) per region, in region order (the first iteration has no differences yet).
         """
-        previous = self._previous_errors  # e_{i−1}, e_0 = 0
-        _shift_lanes(errors, previous)
-        predicted = self.operator.forward(previous, inputs, overwrite=True)
-        _residual(errors, predicted, self.z, self._rows, self._gradient)
-        return self._gradient
-
-    def partial_sums(self, gradient: np.ndarray, prices: np.ndarray) -> np.ndarray:
-        """Each held region's part of the BB step (eq. 19) and the stopping test, then remember.
-
-        One row (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) per region, in region order; the first
-        iteration has no differences yet.
-        """
-        if self._previous is None:
-            self._previous = (gradient.copy(), prices.copy())
-        # the sums pass also keeps this iteration's values for the next one's differences
-        return _region_sums(
-            gradient, prices, *self._previous, self._region_rows, self._region_starts
+        big_n = self.qp.horizon
+        predicted = self.operator.forward(
+            self._previous_errors, self.primal[:, big_n:], overwrite=True
         )
+        sums = _gradient_and_sums(
+            self.primal[:, :big_n], predicted, self._z_by_region, prices, self._tile_rows,
+            self._region_starts, self._previous_gradient, self._previous_prices, self._first,
+            out,
+        )  # fmt: skip
+        self._first = False
+        return sums
+
+    def ascend(self, prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
+        """λ ← λ + γ ∇g in place on the tile (Alg. 1 line 10), no temporary.
+
+        The same pass copies the new λ where the next :meth:`local_minimum` (with
+        ``staged``) sweeps it.
+        """
+        _ascend(prices, step, gradient, self._moved)
 
     def lipschitz_factors(self) -> tuple[float, float, float]:
         """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
@@ -226,74 +245,69 @@ def share_bytes(tile_nodes: int, horizon: int) -> int:
     return tile_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
 
 
-def ascend(prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
-    """λ ← λ + γ ∇g in place (Alg. 1 line 10), with no temporary."""
-    _add_scaled(prices, step, gradient)
-
-
 @numba.njit(cache=True, nogil=True)
-def _add_scaled(prices, step, gradient):  # pragma: no cover - compiled
+def _ascend(prices, step, gradient, staged):  # pragma: no cover - compiled
+    """Alg. 1 line 10, λ ← λ + γ ∇g, and the new λ into ``staged`` (the adjoint's lanes)."""
     for i in range(prices.shape[0]):
         for j in range(prices.shape[1]):
-            prices[i, j] += step * gradient[i, j]
+            price = prices[i, j] + step * gradient[i, j]
+            prices[i, j] = price
+            staged[i, j] = price
 
 
 @numba.njit(cache=True, nogil=True)
 def _clipped_stationary_point(
-    prices, moved, pushed, c_u, e_scale, u_scale, lower, upper, errors, inputs
+    prices, moved, pushed, c_u, e_scale, u_scale, lower, upper, errors, inputs, previous
 ):  # pragma: no cover - compiled
-    """e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box).
+    """Alg. 1 line 6 in closed form, and the lanes the gradient's forward sweep starts from.
 
-    The same operations in the same order as the array expressions they replace.
+    e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box), and
+    previous_i = e_{i−1}, previous_0 = 0, in one pass: the same operations in the same
+    order as the array expressions they replace.
     """
     lanes = errors.shape[1]
     for i in range(errors.shape[0]):
+        previous[i, 0] = 0.0
         for j in range(lanes):
             dual = prices[i, j]
             if j + 1 < lanes:
                 dual -= moved[i, j + 1]
-            errors[i, j] = dual / e_scale[j]
+            error = dual / e_scale[j]
+            errors[i, j] = error
+            if j + 1 < lanes:
+                previous[i, j + 1] = error
             inputs[i, j] = min(max((c_u[i, j] - pushed[i, j]) / u_scale, lower), upper)
 
 
 @numba.njit(cache=True, nogil=True)
-def _shift_lanes(errors, previous):  # pragma: no cover - compiled
-    """previous_i = e_{i−1}, previous_0 = 0: the states the forward sweep starts from."""
-    for i in range(errors.shape[0]):
-        previous[i, 0] = 0.0
-        for j in range(1, errors.shape[1]):
-            previous[i, j] = errors[i, j - 1]
+def _gradient_and_sums(
+    errors, predicted, z, prices, rows, starts, previous_gradient, previous_prices, first,
+    gradient,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Alg. 1 line 8 on the own rows, and the partial sums of line 9, in one pass.
 
-
-@numba.njit(cache=True, nogil=True)
-def _residual(errors, predicted, z, rows, gradient):  # pragma: no cover - compiled
-    """∇g = (e − predicted) − z on the own ``rows`` of the tile arrays."""
-    for i in range(rows.size):
-        row = rows[i]
-        for j in range(gradient.shape[1]):
-            gradient[i, j] = (errors[row, j] - predicted[row, j]) - z[i, j]
-
-
-@numba.njit(cache=True, nogil=True)
-def _region_sums(
-    gradient, prices, previous_gradient, previous_prices, rows, starts
-):  # pragma: no cover - compiled
-    """Per region: (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its ``rows`` of the (nodes, N) arrays.
-
-    Then the previous arrays take this iteration's values, in the same pass.
+    ∇g = (e − predicted) − z into ``gradient``'s tile ``rows`` (the own nodes region by
+    region: ``starts`` cut them into regions; ``z`` and the previous arrays are in the same
+    order), and per region (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its rows, after which the
+    previous arrays take this iteration's values. ``first``: no previous values, Δ = 0.
     """
     sums = np.zeros((starts.size - 1, 4))
     for region in range(starts.size - 1):
         dg_dlam = dg_dg = grad_sq = price_sq = 0.0
-        for i in rows[starts[region] : starts[region + 1]]:
+        for k in range(starts[region], starts[region + 1]):
+            row = rows[k]
             for j in range(gradient.shape[1]):
-                g, lam = gradient[i, j], prices[i, j]
-                dg, dlam = g - previous_gradient[i, j], lam - previous_prices[i, j]
+                g = (errors[row, j] - predicted[row, j]) - z[k, j]
+                lam = prices[row, j]
+                gradient[row, j] = g
+                before_g = g if first else previous_gradient[k, j]
+                before_lam = lam if first else previous_prices[k, j]
+                dg, dlam = g - before_g, lam - before_lam
                 dg_dlam += dg * dlam
                 dg_dg += dg * dg
                 grad_sq += g * g
                 price_sq += lam * lam
-                previous_gradient[i, j], previous_prices[i, j] = g, lam
+                previous_gradient[k, j], previous_prices[k, j] = g, lam
         sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
     return sums
 
