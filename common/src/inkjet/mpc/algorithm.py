@@ -122,11 +122,6 @@ class ShareRun:
         self.exports = {j: share.own_rows[rows] for j, rows in exchange.exports.items()}
         self.step_size = 0.0
 
-    @property
-    def primal(self) -> np.ndarray:
-        """[e | u] of the last local minimum on the tile (tile nodes, 2N)."""
-        return self.share.primal
-
     def advance(self, link: ShareLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""
         if self.phase is Phase.STARTS:
@@ -177,7 +172,7 @@ class ShareRun:
         if stop:  # line 10 on the own nodes is all the final values need
             own = self.share.own
             prices = self.prices[own] + self.step_size * self.gradient[own]
-            u0 = self.primal[own, self.share.qp.horizon]
+            u0 = self.share.inputs[own, 0]
             link.send_final(self.lead, self.iteration, u0, prices)
             self.phase = Phase.DONE
         else:

@@ -121,6 +121,6 @@ class DistributedMPC:
         big_n, n = self.qp.horizon, self.prices.shape[0]
         e, u = np.empty((n, big_n)), np.empty((n, big_n))
         for run in runs:
-            own = run.primal[run.share.own]
-            e[run.share.where], u[run.share.where] = own[:, :big_n], own[:, big_n:]
+            share = run.share
+            e[share.where], u[share.where] = share.errors[share.own], share.inputs[share.own]
         return replace(result, x=np.concatenate([stacked(e), stacked(u)]))

@@ -92,7 +92,8 @@ class Share:
         self.z = np.zeros((own_count, big_n))
         self.c_u = np.zeros((tile.n, big_n))
         # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
-        self.primal = np.zeros((tile.n, 2 * big_n))  # [e | u] of the last local minimum
+        # e and u of the last local minimum, apart: the forward sweep reads u, ∇g reads e
+        self.errors, self.inputs = np.zeros((tile.n, big_n)), np.zeros((tile.n, big_n))
         self._moved = lane_storage(tile.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
         self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ
         self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
@@ -126,7 +127,7 @@ class Share:
 
     def start_layer(self, z: np.ndarray, c_u: np.ndarray) -> None:
         """Take this layer's z_j and c_j and forget the previous layer's iterates."""
-        self.z, self.c_u = np.asarray(z, dtype=float), np.asarray(c_u, dtype=float)
+        self.z, self.c_u = np.asarray(z, dtype=float), np.ascontiguousarray(c_u, dtype=float)
         self._z_by_region[:] = self.z[self._region_rows]
         self._first = True
 
@@ -136,7 +137,7 @@ class Share:
         """(e, u) = argmin L for the tile's prices λ (tile nodes, N): Alg. 1 line 6.
 
         On the whole tile, exact on the own nodes and the forward reach around them. e and u are
-        the halves of :attr:`primal`, overwritten by the next call. ``staged``: the last
+        :attr:`errors` and :attr:`inputs`, overwritten by the next call. ``staged``: the last
         :meth:`ascend` moved these prices and left a copy where the adjoint sweeps (it
         sweeps in place), so they need not be copied again.
         """
@@ -145,13 +146,14 @@ class Share:
         if not staged:
             np.copyto(self._moved, prices)
         a, b = self.operator.adjoint(self._moved, overwrite=True, out=self._pushed)
-        errors, inputs = self.primal[:, :big_n], self.primal[:, big_n:]
+        errors, inputs = self.errors, self.inputs
         if self.solver == "closed_form":
             # H diagonal and a box: the minimiser is the clipped stationary point; e_{i−1}
             # goes straight where the gradient's forward sweep starts from.
             _clipped_stationary_point(
-                prices, a, b, self.c_u, -2.0 * self.error_weight, -2.0 * self.qp.weights.r,
-                self.lower, self.upper, errors, inputs, self._previous_errors,
+                prices, a, -2.0 * self.error_weight, b.reshape(-1), self.c_u.reshape(-1),
+                -2.0 * self.qp.weights.r, self.lower, self.upper, errors, inputs.reshape(-1),
+                self._previous_errors,
             )  # fmt: skip
             return errors, inputs
         dual_e = prices.copy()
@@ -182,12 +184,9 @@ class Share:
         the BB step (eq. 19) and the stopping test, returned: one row (Δgᵀ Δλ, ‖Δg‖², ‖g‖²,
         ‖λ‖²) per region, in region order (the first iteration has no differences yet).
         """
-        big_n = self.qp.horizon
-        predicted = self.operator.forward(
-            self._previous_errors, self.primal[:, big_n:], overwrite=True
-        )
+        predicted = self.operator.forward(self._previous_errors, self.inputs, overwrite=True)
         sums = _gradient_and_sums(
-            self.primal[:, :big_n], predicted, self._z_by_region, prices, self._tile_rows,
+            self.errors, predicted, self._z_by_region, prices, self._tile_rows,
             self._region_starts, self._previous_gradient, self._previous_prices, self._first,
             out,
         )  # fmt: skip
@@ -257,14 +256,17 @@ def _ascend(prices, step, gradient, staged):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _clipped_stationary_point(
-    prices, moved, pushed, c_u, e_scale, u_scale, lower, upper, errors, inputs, previous
+    prices, moved, e_scale, pushed, c_u, u_scale, lower, upper, errors, inputs, previous
 ):  # pragma: no cover - compiled
     """Alg. 1 line 6 in closed form, and the lanes the gradient's forward sweep starts from.
 
-    e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i), u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box), and
-    previous_i = e_{i−1}, previous_0 = 0, in one pass: the same operations in the same
-    order as the array expressions they replace.
+    u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box) on the flat arrays (one loop the compiler
+    vectorises), e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i) and previous_i = e_{i−1},
+    previous_0 = 0: the same operations in the same order as the array expressions they
+    replace, each array passed over once.
     """
+    for k in range(inputs.size):
+        inputs[k] = min(max((c_u[k] - pushed[k]) / u_scale, lower), upper)
     lanes = errors.shape[1]
     for i in range(errors.shape[0]):
         previous[i, 0] = 0.0
@@ -276,7 +278,6 @@ def _clipped_stationary_point(
             errors[i, j] = error
             if j + 1 < lanes:
                 previous[i, j + 1] = error
-            inputs[i, j] = min(max((c_u[i, j] - pushed[i, j]) / u_scale, lower), upper)
 
 
 @numba.njit(cache=True, nogil=True)
