@@ -420,6 +420,56 @@ def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve() -> 
     np.testing.assert_allclose(result.prices, expected.prices, rtol=0, atol=1e-9)
 
 
+def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:
+    """Lines 6, 8 and 10 of a share whose own nodes are not one run of its tile's rows (the
+    fused kernels) give the bits of the array expressions, and its partial sums those of
+    adding region by region in node order, over two iterations (the first has no Δ)."""
+    grid, horizon = Grid(40, 36), 3
+    qp = LayerQP(horizon, Weights(), 0.0, 2 * V0, V0, LAYER)
+    parts = partition(grid, 4, 4)
+    halo = measure_halos(operator, grid).union
+    tiles = RegionGrid.of(grid, 4, 4).tiles(Tiling(2, 2))
+    dmpc = DistributedMPC(qp, grid, parts, partial(operator, grid), halo, shares=tiles)
+    share = dmpc.shares[0]
+    assert not isinstance(share.own, slice)
+    rng = np.random.default_rng(11)
+    m = share.tile.n
+    z, c_u = rng.standard_normal((share.size, horizon)), rng.standard_normal((m, horizon))
+    share.start_layer(z, np.asfortranarray(c_u))
+    prices, out = rng.standard_normal((m, horizon)), np.zeros((m, horizon))
+    before = None
+    for iteration in range(2):
+        if iteration:
+            gradient, step = rng.standard_normal((m, horizon)), 0.3
+            expected_prices = prices + step * gradient
+            share.ascend(prices, step, gradient)
+            np.testing.assert_array_equal(prices, expected_prices)
+        errors, inputs = share.local_minimum(prices, staged=iteration > 0)
+        a, b = share.operator.adjoint(prices)
+        dual = prices.copy()
+        dual[:, :-1] -= a[:, 1:]
+        np.testing.assert_array_equal(errors, dual / (-2.0 * share.error_weight))
+        u = np.clip((c_u - b) / (-2.0 * qp.weights.r), share.lower, share.upper)
+        np.testing.assert_array_equal(inputs, u)
+        previous = np.zeros_like(errors)
+        previous[:, 1:] = errors[:, :-1]
+        sums = share.gradient(prices, out)
+        g = (errors - share.operator.forward(previous, inputs))[share.own] - z
+        np.testing.assert_array_equal(out[share.own], g)
+        lam = prices[share.own]
+        g_before, lam_before = (g, lam) if before is None else before
+        dg, dlam = g - g_before, lam - lam_before
+        for k, region in enumerate(share.regions):
+            rows = np.searchsorted(share.nodes, region.nodes)
+            expected = [0.0] * 4
+            for terms in zip(
+                *(v[rows].ravel() for v in (dg * dlam, dg * dg, g * g, lam * lam)), strict=True
+            ):
+                expected = [total + term for total, term in zip(expected, terms, strict=True)]
+            np.testing.assert_array_equal(sums[k], expected)
+        before = (g, lam)
+
+
 @pytest.mark.parametrize("horizon", [1, 3])
 def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
     c = case(horizon)
