@@ -153,6 +153,9 @@ def _droplet_weights(
 COMMON_STENCIL = 5
 """The stencil size (S × S) the interior steps unroll for: the model's droplet is 5 × 5."""
 
+_MINUS_ZERO = -0.0
+"""Where a sum of stencil terms starts: −0.0 + x is x for every x, so the start costs no add."""
+
 
 @numba.njit(inline="always", **_JIT)
 def _droplet(
@@ -182,10 +185,19 @@ def _stencil(
     state, droplet, backward, whole, stencils, st, size, px, py, row0, row1, col0, col1, cols,
     blocks, block,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one)."""
+    """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one).
+
+    B_kᵀ μ is summed in a fixed order that is not one chain: each row of the stencil left
+    to right, the even rows' sums and the odd rows' in turn, then the two. For 5 × 5 that
+    is 5 independent chains of 4 adds and 3 adds after them, not 25 adds in a row. A term
+    outside the tile is left out of its row, so a whole stencil gives the same bits here
+    with and without the range tests, whichever path or tile sweeps the step.
+    """
     half = size // 2
+    even = odd = _MINUS_ZERO * zeros(W)  # the sums of the even and of the odd rows
     for dy in range(size):
         y = py + dy - half
+        row = _MINUS_ZERO * zeros(W)
         if whole or row0 <= y <= row1:
             base = (y - row0) * cols - col0
             for dx in range(size):
@@ -194,10 +206,14 @@ def _stencil(
                     w = stencils[st, dy, dx]
                     a = ((base + x) * blocks + block) * W
                     if backward:
-                        droplet += w * _get(state, a)
+                        row += w * _get(state, a)
                     else:
                         store(state, a, _get(state, a) + w * droplet)
-    return droplet
+        if dy % 2 == 0:
+            even += row
+        else:
+            odd += row
+    return even + odd if backward else droplet
 
 
 @numba.njit(**_JIT)
