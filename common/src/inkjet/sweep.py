@@ -49,39 +49,40 @@ def _get(array, at):  # pragma: no cover - compiled
 
 @numba.njit(**_JIT)
 def _flow(
-    state, flux, x0, x1, y0, y1, row0, col0, cols, blocks, block, kh, kv
+    state, flux, x0, x1, y0, y1, row0, col0, cols, step, offset, kh, kv
 ):  # fmt: skip  # pragma: no cover - compiled
     """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows and columns).
 
-    ``state`` is the storage flattened: node (y, x)'s block is the vector at
-    ``(((y − row0) · cols + x − col0) · blocks + block) · W``. Every flux is taken from the
-    old state first, then applied link by link (horizontal, then vertical links).
+    ``state`` is the storage flattened: node n's block is the vector at ``n · step + offset``
+    (``step`` the elements per node, ``offset`` the block's first lane), node (y, x) is
+    ``n = (y − row0) · cols + x − col0``, and so is the link from it to +x in ``kh`` and to
+    +y in ``kv``. Every flux is taken from the old state first, then applied link by link
+    (horizontal, then vertical links).
     """
-    step = blocks * W  # from a node's block to the next node's
     down = cols * step  # to the node one row down
     m = 0
     for y in range(y0, y1 + 1):
         base = (y - row0) * cols - col0
         for x in range(x0, x1):
-            a = ((base + x) * blocks + block) * W
-            store(flux, m * W, kh[y - row0, x - col0] * (_get(state, a) - _get(state, a + step)))
+            a = (base + x) * step + offset
+            store(flux, m * W, kh[base + x] * (_get(state, a) - _get(state, a + step)))
             m += 1
     for y in range(y0, y1):
         base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
-            a = ((base + x) * blocks + block) * W
-            store(flux, m * W, kv[y - row0, x - col0] * (_get(state, a) - _get(state, a + down)))
+            a = (base + x) * step + offset
+            store(flux, m * W, kv[base + x] * (_get(state, a) - _get(state, a + down)))
             m += 1
     m = 0
     for y in range(y0, y1 + 1):
         base = (y - row0) * cols - col0
         for x in range(x0, x1):
-            _exchange(state, ((base + x) * blocks + block) * W, step, _get(flux, m * W))
+            _exchange(state, (base + x) * step + offset, step, _get(flux, m * W))
             m += 1
     for y in range(y0, y1):
         base = (y - row0) * cols - col0
         for x in range(x0, x1 + 1):
-            _exchange(state, ((base + x) * blocks + block) * W, down, _get(flux, m * W))
+            _exchange(state, (base + x) * step + offset, down, _get(flux, m * W))
             m += 1
 
 
@@ -92,20 +93,19 @@ def _exchange(state, a, apart, flux):  # pragma: no cover - compiled
     store(state, a + apart, _get(state, a + apart) + flux)
 
 
-@numba.njit(**_JIT)
-def _flow_3x3(state, a0, r, c, cols, blocks, kh, kv):  # pragma: no cover - compiled
+@numba.njit(inline="always", **_JIT)
+def _flow_3x3(state, node, cols, step, offset, kh, kv):  # pragma: no cover - compiled
     """One block ← A_k block on an interior 3 × 3 window (flow radius 1), in registers.
 
-    ``a0`` is the window's first block, ``r`` and ``c`` its first row and column in the
-    storage; the same sums in the same order as :func:`_flow`, so either gives the same bits.
+    ``node`` is the window's first node (storage as in :func:`_flow`); the same sums in the
+    same order as :func:`_flow`, so either gives the same bits.
     """
-    step = blocks * W
+    a0 = node * step + offset
     a1, a2 = a0 + cols * step, a0 + 2 * cols * step
-    h00, h01 = kh[r, c], kh[r, c + 1]
-    h10, h11 = kh[r + 1, c], kh[r + 1, c + 1]
-    h20, h21 = kh[r + 2, c], kh[r + 2, c + 1]
-    v00, v01, v02 = kv[r, c], kv[r, c + 1], kv[r, c + 2]
-    v10, v11, v12 = kv[r + 1, c], kv[r + 1, c + 1], kv[r + 1, c + 2]
+    n1, n2 = node + cols, node + 2 * cols
+    h00, h01, h10, h11, h20, h21 = kh[node], kh[node + 1], kh[n1], kh[n1 + 1], kh[n2], kh[n2 + 1]
+    v00, v01, v02 = kv[node], kv[node + 1], kv[node + 2]
+    v10, v11, v12 = kv[n1], kv[n1 + 1], kv[n1 + 2]
     s00, s01, s02 = _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step)
     s10, s11, s12 = _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step)
     s20, s21, s22 = _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step)
@@ -159,31 +159,33 @@ _MINUS_ZERO = -0.0
 
 @numba.njit(inline="always", **_JIT)
 def _droplet(
-    state, droplet, backward, whole, stencils, st, px, py, row0, row1, col0, col1, cols,
-    blocks, block,
+    state, droplet, backward, inner, whole, stencils, st, first, y0, x0, row0, row1, col0, col1,
+    line, step,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """Forward: state += stencil ⊗ droplet (B_k u_k). Backward: droplet + stencilᵀ state (B_kᵀ μ).
+    """Forward: state += stencil ⊗ droplet (B_k u_k). Backward: stencilᵀ state (B_kᵀ μ).
 
     ``droplet`` is a lane vector; the result is the backward sum (forward: ``droplet``).
-    ``whole``: the stencil ``stencils[st]`` lies in the storage's rows and columns, so
-    nothing is checked; a whole stencil of the common size runs with a constant size.
+    The stencil ``stencils[st]``'s first node is (y0, x0), its block at element ``first``;
+    ``line`` and ``step`` lead to the next row's block and the next column's. ``whole``: the
+    stencil lies in the storage's rows and columns, so nothing is checked; a whole stencil
+    of the common size runs with a constant size, which an ``inner`` step's is.
     """
     size = stencils.shape[1]
-    if whole and size == COMMON_STENCIL:
+    if inner or (whole and size == COMMON_STENCIL):
         return _stencil(
-            state, droplet, backward, True, stencils, st, COMMON_STENCIL, px, py, row0, row1,
-            col0, col1, cols, blocks, block,
+            state, droplet, backward, True, stencils, st, COMMON_STENCIL, first, y0, x0, row0,
+            row1, col0, col1, line, step,
         )  # fmt: skip
     return _stencil(
-        state, droplet, backward, whole, stencils, st, size, px, py, row0, row1, col0, col1,
-        cols, blocks, block,
+        state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0,
+        col1, line, step,
     )  # fmt: skip
 
 
 @numba.njit(inline="always", **_JIT)
 def _stencil(
-    state, droplet, backward, whole, stencils, st, size, px, py, row0, row1, col0, col1, cols,
-    blocks, block,
+    state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0, col1,
+    line, step,
 ):  # fmt: skip  # pragma: no cover - compiled
     """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one).
 
@@ -193,18 +195,14 @@ def _stencil(
     outside the tile is left out of its row, so a whole stencil gives the same bits here
     with and without the range tests, whichever path or tile sweeps the step.
     """
-    half = size // 2
     even = odd = _MINUS_ZERO * zeros(W)  # the sums of the even and of the odd rows
     for dy in range(size):
-        y = py + dy - half
         row = _MINUS_ZERO * zeros(W)
-        if whole or row0 <= y <= row1:
-            base = (y - row0) * cols - col0
+        if whole or row0 <= y0 + dy <= row1:
             for dx in range(size):
-                x = px + dx - half
-                if whole or col0 <= x <= col1:
+                if whole or col0 <= x0 + dx <= col1:
                     w = stencils[st, dy, dx]
-                    a = ((base + x) * blocks + block) * W
+                    a = first + dy * line + dx * step
                     if backward:
                         row += w * _get(state, a)
                     else:
@@ -219,7 +217,8 @@ def _stencil(
 @numba.njit(**_JIT)
 def _sweep(
     storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, inner,
+    window, corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
 
@@ -227,25 +226,29 @@ def _sweep(
     lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
     columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
     both directions (:func:`_steps`, compiled once for each with the direction a constant)
-    keeps them each other's exact transpose. ``general`` sends every step down the general
+    keeps them each other's exact transpose. ``inner``, ``window`` and ``corner`` are
+    :class:`Sweep`'s per-step precomputation. ``general`` sends every step down the general
     path (bounds checked, windowed flow), which the fast path must match bit for bit.
     """
     if backward:
         _steps(
             storage, out, volumes, True, general, row0, rows, col0, cols, radius, nozzle_x,
             nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+            inner, window, corner,
         )  # fmt: skip
     else:
         _steps(
             storage, out, volumes, False, general, row0, rows, col0, cols, radius, nozzle_x,
             nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+            inner, window, corner,
         )  # fmt: skip
 
 
 @numba.njit(inline="always", **_JIT)
 def _steps(
     storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, inner,
+    window, corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """The sweep's steps in one direction: :func:`_sweep` with ``backward`` a constant."""
     blocks = storage.shape[1] // W
@@ -253,38 +256,51 @@ def _steps(
     state = storage.reshape(storage.size)
     flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
     zero = zeros(W)
+    step, line = blocks * W, cols * blocks * W  # to the next column's block, the next row's
     row1, col1 = row0 + rows - 1, col0 + cols - 1
-    half = stencils.shape[1] // 2
+    size = stencils.shape[1]
     steps = nozzle_x.size
-    for lane0 in range(0, lanes, W):
-        used = min(W, lanes - lane0)  # the block's lanes that hold a right-hand side
-        block = lane0 // W
+    for offset in range(0, lanes, W):  # the first lane of a block
+        used = min(W, lanes - offset)  # the block's lanes that hold a right-hand side
         for i in range(steps):
             k = steps - 1 - i if backward else i
-            st, px, py = stencil_of[k], centre_x[k], centre_y[k]
-            whole = col0 + half <= px <= col1 - half and row0 + half <= py <= row1 - half
-            whole = whole and not general
+            st, fast = stencil_of[k], inner[k] and not general
+            if fast:  # nothing to test, every offset precomputed
+                y0 = x0 = 0  # not looked at: the stencil is whole
+                whole, first = True, corner[k] * step + offset
+            else:
+                y0, x0 = centre_y[k] - size // 2, centre_x[k] - size // 2
+                whole = (
+                    row0 <= y0 and y0 + size <= row1 + 1 and col0 <= x0 and x0 + size <= col1 + 1
+                )
+                whole = whole and not general
+                first = ((y0 - row0) * cols + x0 - col0) * step + offset
             if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
                 pushed = _droplet(
-                    state, zero, True, whole, stencils, st, px, py, row0, row1, col0, col1,
-                    cols, blocks, block,
+                    state, zero, True, fast, whole, stencils, st, first, y0, x0, row0, row1,
+                    col0, col1, line, step,
                 )  # fmt: skip
-                row = commanded[k]
-                earlier = get_lanes(out, row, lane0, used, W)
-                put_lanes(out, row, lane0, used, earlier + weights[k] * pushed)
-            cx, cy = nozzle_x[k], nozzle_y[k]
-            x0, x1 = max(cx - radius, col0), min(cx + radius, col1)
-            y0, y1 = max(cy - radius, row0), min(cy + radius, row1)
-            if radius == 1 and x1 - x0 == 2 and y1 - y0 == 2 and not general:
-                r, c = y0 - row0, x0 - col0
-                _flow_3x3(state, ((r * cols + c) * blocks + block) * W, r, c, cols, blocks, kh, kv)
+                earlier = get_lanes(out, commanded[k], offset, used, W)
+                put_lanes(out, commanded[k], offset, used, earlier + weights[k] * pushed)
+            if fast:
+                _flow_3x3(state, window[k], cols, step, offset, kh, kv)
             else:
-                _flow(state, flux, x0, x1, y0, y1, row0, col0, cols, blocks, block, kh, kv)
+                cx, cy = nozzle_x[k], nozzle_y[k]
+                left, right = max(cx - radius, col0), min(cx + radius, col1)
+                top, bottom = max(cy - radius, row0), min(cy + radius, row1)
+                if radius == 1 and right - left == 2 and bottom - top == 2 and not general:
+                    node = (top - row0) * cols + left - col0
+                    _flow_3x3(state, node, cols, step, offset, kh, kv)
+                else:
+                    _flow(
+                        state, flux, left, right, top, bottom, row0, col0, cols, step, offset,
+                        kh, kv,
+                    )  # fmt: skip
             if not backward:  # h ← A_k h + B_k u_k; a padding lane gets no droplet
-                droplet = weights[k] * get_lanes(volumes, commanded[k], lane0, used, W)
+                droplet = weights[k] * get_lanes(volumes, commanded[k], offset, used, W)
                 _droplet(
-                    state, droplet, False, whole, stencils, st, px, py, row0, row1, col0, col1,
-                    cols, blocks, block,
+                    state, droplet, False, fast, whole, stencils, st, first, y0, x0, row0, row1,
+                    col0, col1, line, step,
                 )  # fmt: skip
 
 
@@ -346,13 +362,29 @@ class Sweep:
             self.scale,
         )  # fmt: skip
         self.kh, self.kv = _tile_links(tile, flowability)
+        self.inner, self.window, self.corner = self._inner_steps()
+
+    def _inner_steps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per step, what every sweep of every layer would otherwise recompute: whether it is
+        *inner* (flow radius 1, its 3 × 3 window and its whole stencil of the common size in
+        the tile), its window's first node and its stencil's (tile-local)."""
+        t, size = self.tile, self.stencils.shape[1]
+        wx, wy = self.nozzle_x - 1 - t.col0, self.nozzle_y - 1 - t.row0
+        sx, sy = self.centre_x - size // 2 - t.col0, self.centre_y - size // 2 - t.row0
+        inner = (
+            (self.radius == 1)
+            & (size == COMMON_STENCIL)
+            & (wx >= 0) & (wx + 3 <= t.cols) & (wy >= 0) & (wy + 3 <= t.rows)
+            & (sx >= 0) & (sx + size <= t.cols) & (sy >= 0) & (sy + size <= t.rows)
+        )  # fmt: skip
+        return inner, wy * t.cols + wx, sy * t.cols + sx
 
     def _args(self) -> tuple:
         t = self.tile
         return (
             t.row0, t.rows, t.col0, t.cols, self.radius, self.nozzle_x, self.nozzle_y,
             self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
-            self.weights, self.kh, self.kv,
+            self.weights, self.kh, self.kv, self.inner, self.window, self.corner,
         )  # fmt: skip
 
     def forward(
@@ -470,13 +502,16 @@ def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
 
 
 def _tile_links(tile: Tile, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """K of the tile's horizontal (rows, cols−1) and vertical (rows−1, cols) links."""
+    """K of the links from each tile node to +x and to +y, one per node each.
+
+    A link that leaves the tile is closed, K = 0; so node n's links are element n of each.
+    """
     g = tile.grid
     k = np.broadcast_to(np.asarray(flowability, dtype=float), (g.n_links,))
     horizontal = k[: g.n_horizontal_links].reshape(g.ny, g.nx - 1)
     vertical = k[g.n_horizontal_links :].reshape(g.ny - 1, g.nx)
     rows, cols = slice(tile.row0, tile.row0 + tile.rows), slice(tile.col0, tile.col0 + tile.cols)
-    return (
-        np.ascontiguousarray(horizontal[rows, tile.col0 : tile.col0 + tile.cols - 1]),
-        np.ascontiguousarray(vertical[tile.row0 : tile.row0 + tile.rows - 1, cols]),
-    )
+    kh, kv = np.zeros((tile.rows, tile.cols)), np.zeros((tile.rows, tile.cols))
+    kh[:, :-1] = horizontal[rows, tile.col0 : tile.col0 + tile.cols - 1]
+    kv[:-1] = vertical[tile.row0 : tile.row0 + tile.rows - 1, cols]
+    return kh.reshape(tile.n), kv.reshape(tile.n)
