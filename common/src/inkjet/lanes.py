@@ -9,7 +9,7 @@ each lane rounded exactly as the scalar operation would be: plain IEEE ``fadd``,
 and ``fmul``, no fast-math flags, so no contraction into FMA and no reassociation.
 
 :func:`load` and :func:`store` move a vector between a flat float64 array and a register
-at an element offset, unchecked; ``scalar * vector`` scales every lane. The width is a
+at an element offset, unchecked (:func:`element` a single float64); ``scalar * vector`` scales every lane. The width is a
 compile-time constant of the caller: numba caches compiled code by the caller's source
 file, so the caller, not this module, is where it is set.
 """
@@ -95,6 +95,26 @@ def store(
         return context.get_dummy_value()
 
     return signature(types.none, array, index, value), codegen
+
+
+@intrinsic
+def element(typingctx: object, array: types.Type, index: types.Type) -> tuple | None:
+    """``array[index]`` (1-D float64), not bounds checked and not wrapped around.
+
+    Plain indexing with a signed index tests it for < 0 first; on a hot path with many
+    computed indices those tests cost more than the loads.
+    """
+    if not (_flat_float64(array) and isinstance(index, types.Integer)):
+        return None
+
+    def codegen(
+        context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
+    ) -> ir.Value:
+        data = context.make_array(sig.args[0])(context, builder, args[0]).data
+        offset = context.cast(builder, args[1], sig.args[1], types.intp)
+        return builder.load(builder.gep(data, [offset], inbounds=True))
+
+    return signature(types.float64, array, index), codegen
 
 
 @intrinsic

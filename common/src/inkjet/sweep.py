@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from inkjet.lanes import get_lanes, load, put_lanes, store, zeros
+from inkjet.lanes import element, get_lanes, load, put_lanes, store, zeros
 from inkjet.tiles import Tile
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
@@ -103,9 +103,11 @@ def _flow_3x3(state, node, cols, step, offset, kh, kv):  # pragma: no cover - co
     a0 = node * step + offset
     a1, a2 = a0 + cols * step, a0 + 2 * cols * step
     n1, n2 = node + cols, node + 2 * cols
-    h00, h01, h10, h11, h20, h21 = kh[node], kh[node + 1], kh[n1], kh[n1 + 1], kh[n2], kh[n2 + 1]
-    v00, v01, v02 = kv[node], kv[node + 1], kv[node + 2]
-    v10, v11, v12 = kv[n1], kv[n1 + 1], kv[n1 + 2]
+    h00, h01 = element(kh, node), element(kh, node + 1)
+    h10, h11 = element(kh, n1), element(kh, n1 + 1)
+    h20, h21 = element(kh, n2), element(kh, n2 + 1)
+    v00, v01, v02 = element(kv, node), element(kv, node + 1), element(kv, node + 2)
+    v10, v11, v12 = element(kv, n1), element(kv, n1 + 1), element(kv, n1 + 2)
     s00, s01, s02 = _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step)
     s10, s11, s12 = _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step)
     s20, s21, s22 = _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step)
