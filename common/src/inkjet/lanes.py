@@ -188,6 +188,36 @@ def _row_lanes(
         yield lane, cgutils.get_item_pointer(context, builder, array_type, array, [row, at]), inside
 
 
+def _row_block(
+    context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple, width: int
+) -> tuple[ir.Value, ir.Value]:
+    """For a C-contiguous array: ``array[row, col]`` as a pointer to a vector, and the mask
+    of the lanes that are one of the ``count``."""
+    array_type = sig.args[0]
+    array = context.make_array(array_type)(context, builder, args[0])
+    row, col, count = (
+        context.cast(builder, value, kind, types.intp)
+        for value, kind in zip(args[1:4], sig.args[1:4], strict=True)
+    )
+    pointer = cgutils.get_item_pointer(context, builder, array_type, array, [row, col])
+    lanes = ir.Constant(ir.VectorType(ir.IntType(64), width), list(range(width)))
+    counts = cgutils.get_null_value(ir.VectorType(ir.IntType(64), width))
+    counts = builder.insert_element(counts, count, ir.Constant(ir.IntType(32), 0))
+    every = ir.Constant(ir.VectorType(ir.IntType(32), width), [0] * width)
+    mask = builder.icmp_signed("<", lanes, builder.shuffle_vector(counts, counts, every))
+    return builder.bitcast(pointer, _llvm(width).as_pointer()), mask
+
+
+def _masked(
+    builder: ir.IRBuilder, name: str, width: int, result: ir.Type, operands: list
+) -> ir.Value:
+    """LLVM's ``llvm.masked.load`` or ``.store`` of ``width`` float64: one AVX-512 masked
+    move, which neither reads nor writes the lanes outside the mask."""
+    kind = ir.FunctionType(result, [operand.type for operand in operands])
+    name = f"llvm.masked.{name}.v{width}f64.p0"
+    return builder.call(cgutils.get_or_insert_function(builder.module, kind, name), operands)
+
+
 @intrinsic
 def get_lanes(
     typingctx: object,
@@ -198,7 +228,8 @@ def get_lanes(
     width: types.Type,
 ) -> tuple | None:
     """``array[row, col : col + count]`` (2-D float64, 1 ≤ count ≤ width) as a vector of
-    ``width`` lanes, +0.0 past ``count``; in registers, with no load past the row's end."""
+    ``width`` lanes, +0.0 past ``count``, with no load past the row's end: a C-contiguous
+    array's in one masked load, any other's lane by lane in registers."""
     if not (
         isinstance(array, types.Array)
         and array.ndim == 2
@@ -212,6 +243,10 @@ def get_lanes(
         context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
     ) -> ir.Value:
         lanes = cgutils.get_null_value(_llvm(vector.width))
+        if sig.args[0].layout == "C":
+            pointer, mask = _row_block(context, builder, sig, args, vector.width)
+            align = ir.Constant(ir.IntType(32), 8)
+            return _masked(builder, "load", vector.width, lanes.type, [pointer, align, mask, lanes])
         first = None
         for lane, pointer, inside in _row_lanes(context, builder, sig, args, vector.width):
             first = first or pointer  # lane 0 is always inside: read it again past count
@@ -232,13 +267,19 @@ def put_lanes(
     count: types.Type,
     value: types.Type,
 ) -> tuple | None:
-    """``array[row, col : col + count] = value[:count]`` (2-D float64, not bounds checked)."""
+    """``array[row, col : col + count] = value[:count]`` (2-D float64, not bounds checked):
+    a C-contiguous array's in one masked store, any other's lane by lane."""
     if not (isinstance(array, types.Array) and array.ndim == 2 and isinstance(value, LaneVector)):
         return None
 
     def codegen(
         context: BaseContext, builder: ir.IRBuilder, sig: Signature, args: tuple
     ) -> ir.Value:
+        if sig.args[0].layout == "C":
+            pointer, mask = _row_block(context, builder, sig, args, value.width)
+            align = ir.Constant(ir.IntType(32), 8)
+            _masked(builder, "store", value.width, ir.VoidType(), [args[4], pointer, align, mask])
+            return context.get_dummy_value()
         for lane, pointer, inside in _row_lanes(context, builder, sig, args, value.width):
             with builder.if_then(inside, likely=True):
                 lane_index = ir.Constant(ir.IntType(32), lane)
