@@ -9,8 +9,8 @@
   as the whole grid does, to the documented tolerance, each sweep with its own halo; a
   narrower one does not (the cut tests across y and across x measure something real).
 * The vectorised interior path gives the general path's bits for any lane count, lane
-  storage is aligned and swept in place, and the kernels take the storage's column origin
-  and width apart from the grid's.
+  storage is aligned and swept in place, volumes and ℬᵀλ of any memory layout move alike,
+  and the kernels take the storage's column origin and width apart from the grid's.
 """
 
 from __future__ import annotations
@@ -236,6 +236,20 @@ def test_lane_storage_is_swept_in_place(count: int) -> None:
     plain = h.copy()  # not lane storage: copied in and back
     assert sweep.forward(plain, u, overwrite=True) is plain
     np.testing.assert_array_equal(plain, expected_forward)
+
+
+@pytest.mark.parametrize("count", [1, 5, 9])
+def test_volumes_and_adjoint_rows_of_any_layout(count: int) -> None:
+    """A C-contiguous array's lanes move in masked vector moves, any other's lane by lane:
+    the same values either way, nothing written past a row's lanes."""
+    grid = Grid(9, 10)
+    sweep = sweep_on("serpentine", factor=1.07)(grid, Tile.whole(grid))
+    h, u = lanes(grid, 10, count)
+    np.testing.assert_array_equal(sweep.forward(h, np.asfortranarray(u)), sweep.forward(h, u))
+    wide = np.full((grid.n, count + 2), np.nan)
+    _, b = sweep.adjoint(h, out=wide[:, 1 : count + 1])
+    np.testing.assert_array_equal(b, sweep.adjoint(h)[1])
+    assert np.isnan(wide[:, [0, -1]]).all()
 
 
 @pytest.mark.parametrize("count", [1, 5, 9])
