@@ -7,7 +7,7 @@ the driver), at each size; the one-process s/layer at 100² (closed loop, N = 5)
 plant's layer emulation (printer and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
-    uv run python benchmarks/bench_sweep.py --baseline 51e98a9 --sizes 100 1000
+    uv run python benchmarks/bench_sweep.py --baseline 899c972 --sizes 100 1000 --rounds 3 --layers 5
 
 The baseline must have this tree's controller API (``DistributedMPC.from_model``,
 ``DMPCSettings``, ``solve(LayerInputs)``): 51e98a9 or later.
@@ -40,7 +40,10 @@ def sweeps_ns(size: int, repeats: int) -> float:
 
     job = job_at(size, 5)
     model = build_control_model(job, build_library(job))
-    sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
+    if hasattr(module, "Tile"):
+        sweep = model.operator(module.Tile.whole(model.grid))
+    else:  # a baseline from before tiles: the band of all rows
+        sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
     rng = np.random.default_rng(0)
     start, volumes = rng.random((model.grid.n, 5)), rng.random((model.grid.n, 5))
     state = module.lane_storage(model.grid.n, 5)
@@ -119,7 +122,7 @@ def run(source: Path, task: str, *args: int) -> object:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--baseline", default="51e98a9", help="git revision to compare with")
+    parser.add_argument("--baseline", default="899c972", help="git revision to compare with")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--rounds", type=int, default=3, help="alternating runs per figure")
     parser.add_argument("--layers", type=int, default=5, help="closed-loop layers at 100²")
