@@ -100,31 +100,49 @@ def _flow_3x3(state, node, cols, step, offset, kh, kv):  # pragma: no cover - co
     ``node`` is the window's first node (storage as in :func:`_flow`); the same sums in the
     same order as :func:`_flow`, so either gives the same bits.
     """
-    a0 = node * step + offset
-    a1, a2 = a0 + cols * step, a0 + 2 * cols * step
+    a0, line = node * step + offset, cols * step
+    _put_window(state, a0, line, step, _flowed(_window(state, a0, line, step), node, cols, kh, kv))
+
+
+@numba.njit(inline="always", **_JIT)
+def _window(state, a0, line, step):  # pragma: no cover - compiled
+    """The 3 × 3 blocks from element ``a0`` on, row by row (``line``, ``step`` as in _droplet)."""
+    a1, a2 = a0 + line, a0 + 2 * line
+    return (
+        _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step),
+        _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step),
+        _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step),
+    )  # fmt: skip
+
+
+@numba.njit(inline="always", **_JIT)
+def _put_window(state, a0, line, step, blocks):  # pragma: no cover - compiled
+    """Stores what :func:`_window` loads."""
+    for i in range(3):
+        for j in range(3):
+            store(state, a0 + i * line + j * step, blocks[3 * i + j])
+
+
+@numba.njit(inline="always", **_JIT)
+def _flowed(window, node, cols, kh, kv):  # pragma: no cover - compiled
+    """A_k on a 3 × 3 window's blocks (:func:`_window`) whose first node is ``node``."""
     n1, n2 = node + cols, node + 2 * cols
     h00, h01 = element(kh, node), element(kh, node + 1)
     h10, h11 = element(kh, n1), element(kh, n1 + 1)
     h20, h21 = element(kh, n2), element(kh, n2 + 1)
     v00, v01, v02 = element(kv, node), element(kv, node + 1), element(kv, node + 2)
     v10, v11, v12 = element(kv, n1), element(kv, n1 + 1), element(kv, n1 + 2)
-    s00, s01, s02 = _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step)
-    s10, s11, s12 = _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step)
-    s20, s21, s22 = _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step)
+    s00, s01, s02, s10, s11, s12, s20, s21, s22 = window
     f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
     f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
     f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
     g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
     g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
-    store(state, a0, s00 - f0 - g0)
-    store(state, a0 + step, s01 + f0 - f1 - g1)
-    store(state, a0 + 2 * step, s02 + f1 - g2)
-    store(state, a1, s10 - f2 + g0 - g3)
-    store(state, a1 + step, s11 + f2 - f3 + g1 - g4)
-    store(state, a1 + 2 * step, s12 + f3 + g2 - g5)
-    store(state, a2, s20 - f4 + g3)
-    store(state, a2 + step, s21 + f4 - f5 + g4)
-    store(state, a2 + 2 * step, s22 + f5 + g5)
+    return (
+        s00 - f0 - g0, s01 + f0 - f1 - g1, s02 + f1 - g2,
+        s10 - f2 + g0 - g3, s11 + f2 - f3 + g1 - g4, s12 + f3 + g2 - g5,
+        s20 - f4 + g3, s21 + f4 - f5 + g4, s22 + f5 + g5,
+    )  # fmt: skip
 
 
 @numba.njit(**_JIT)
@@ -161,8 +179,8 @@ _MINUS_ZERO = -0.0
 
 @numba.njit(inline="always", **_JIT)
 def _droplet(
-    state, droplet, backward, inner, whole, stencils, st, first, y0, x0, row0, row1, col0, col1,
-    line, step,
+    state, droplet, backward, whole, stencils, st, first, y0, x0, row0, row1, col0, col1, line,
+    step,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state += stencil ⊗ droplet (B_k u_k). Backward: stencilᵀ state (B_kᵀ μ).
 
@@ -170,24 +188,31 @@ def _droplet(
     The stencil ``stencils[st]``'s first node is (y0, x0), its block at element ``first``;
     ``line`` and ``step`` lead to the next row's block and the next column's. ``whole``: the
     stencil lies in the storage's rows and columns, so nothing is checked; a whole stencil
-    of the common size runs with a constant size, which an ``inner`` step's is.
+    of the common size runs with a constant size.
     """
     size = stencils.shape[1]
-    if inner or (whole and size == COMMON_STENCIL):
+    if whole and size == COMMON_STENCIL:
         return _stencil(
             state, droplet, backward, True, stencils, st, COMMON_STENCIL, first, y0, x0, row0,
-            row1, col0, col1, line, step,
+            row1, col0, col1, line, step, _nothing_held(), False,
         )  # fmt: skip
     return _stencil(
         state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0,
-        col1, line, step,
+        col1, line, step, _nothing_held(), False,
     )  # fmt: skip
+
+
+@numba.njit(inline="always", **_JIT)
+def _nothing_held():  # pragma: no cover - compiled
+    """What :func:`_stencil` is given as ``held`` when it loads every block."""
+    z = zeros(W)
+    return (z, z, z, z, z, z, z, z, z)
 
 
 @numba.njit(inline="always", **_JIT)
 def _stencil(
     state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0, col1,
-    line, step,
+    line, step, held, centred,
 ):  # fmt: skip  # pragma: no cover - compiled
     """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one).
 
@@ -195,8 +220,10 @@ def _stencil(
     to right, the even rows' sums and the odd rows' in turn, then the two. For 5 × 5 that
     is 5 independent chains of 4 adds and 3 adds after them, not 25 adds in a row. A term
     outside the tile is left out of its row, so a whole stencil gives the same bits here
-    with and without the range tests, whichever path or tile sweeps the step.
+    with and without the range tests, whichever path or tile sweeps the step. ``centred``:
+    the 3 × 3 blocks around the centre are ``held``, not loaded (the same values).
     """
+    half = size // 2
     even = odd = _MINUS_ZERO * zeros(W)  # the sums of the even and of the odd rows
     for dy in range(size):
         row = _MINUS_ZERO * zeros(W)
@@ -205,10 +232,14 @@ def _stencil(
                 if whole or col0 <= x0 + dx <= col1:
                     w = stencils[st, dy, dx]
                     a = first + dy * line + dx * step
-                    if backward:
-                        row += w * _get(state, a)
+                    if centred and abs(dy - half) <= 1 and abs(dx - half) <= 1:
+                        value = held[3 * (dy - half + 1) + dx - half + 1]
                     else:
-                        store(state, a, _get(state, a) + w * droplet)
+                        value = _get(state, a)
+                    if backward:
+                        row += w * value
+                    else:
+                        store(state, a, value + w * droplet)
         if dy % 2 == 0:
             even += row
         else:
@@ -220,7 +251,7 @@ def _stencil(
 def _sweep(
     storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
     nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, inner,
-    window, corner,
+    corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
 
@@ -228,35 +259,53 @@ def _sweep(
     lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
     columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
     both directions (:func:`_steps`, compiled once for each with the direction a constant)
-    keeps them each other's exact transpose. ``inner``, ``window`` and ``corner`` are
-    :class:`Sweep`'s per-step precomputation. ``general`` sends every step down the general
-    path (bounds checked, windowed flow), which the fast path must match bit for bit.
+    keeps them each other's exact transpose. ``inner`` and ``corner`` are :class:`Sweep`'s
+    per-step precomputation. ``general`` sends every step down the general path (bounds
+    checked, windowed flow), which the fast path must match bit for bit.
+    """
+    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
+    _swept(
+        storage.reshape(storage.size), flux, storage.shape[1] // W, out, volumes, backward,
+        general, row0, rows, col0, cols, radius, nozzle_x, nozzle_y, commanded, centre_x,
+        centre_y, stencil_of, stencils, weights, kh, kv, inner, corner,
+    )  # fmt: skip
+
+
+@numba.njit(_nrt=False, **_JIT)
+def _swept(
+    state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
+    nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    inner, corner,
+):  # fmt: skip  # pragma: no cover - compiled
+    """:func:`_sweep` on the flat storage, with its flux buffer.
+
+    Compiled without the runtime's reference counting (numba's ``_nrt`` option): nothing
+    here allocates or keeps an array, and the counts numba leaves on the arrays handed to
+    inlined helpers in branches (calls into the runtime, each a ``vzeroupper``) cost more
+    than a step's arithmetic.
     """
     if backward:
         _steps(
-            storage, out, volumes, True, general, row0, rows, col0, cols, radius, nozzle_x,
-            nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-            inner, window, corner,
+            state, flux, blocks, out, volumes, True, general, row0, rows, col0, cols, radius,
+            nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
+            kh, kv, inner, corner,
         )  # fmt: skip
     else:
         _steps(
-            storage, out, volumes, False, general, row0, rows, col0, cols, radius, nozzle_x,
-            nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-            inner, window, corner,
+            state, flux, blocks, out, volumes, False, general, row0, rows, col0, cols, radius,
+            nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
+            kh, kv, inner, corner,
         )  # fmt: skip
 
 
 @numba.njit(inline="always", **_JIT)
 def _steps(
-    storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, inner,
-    window, corner,
+    state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
+    nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
+    inner, corner,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """The sweep's steps in one direction: :func:`_sweep` with ``backward`` a constant."""
-    blocks = storage.shape[1] // W
+    """The sweep's steps in one direction: :func:`_swept` with ``backward`` a constant."""
     lanes = out.shape[1] if backward else volumes.shape[1]
-    state = storage.reshape(storage.size)
-    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
     zero = zeros(W)
     step, line = blocks * W, cols * blocks * W  # to the next column's block, the next row's
     row1, col1 = row0 + rows - 1, col0 + cols - 1
@@ -266,10 +315,16 @@ def _steps(
         used = min(W, lanes - offset)  # the block's lanes that hold a right-hand side
         for i in range(steps):
             k = steps - 1 - i if backward else i
-            st, fast = stencil_of[k], inner[k] and not general
-            if fast:  # nothing to test, every offset precomputed
-                y0 = x0 = 0  # not looked at: the stencil is whole
-                whole, first = True, corner[k] * step + offset
+            st = stencil_of[k]
+            if backward:
+                droplet = zero
+            else:  # a padding lane gets no droplet
+                droplet = weights[k] * get_lanes(volumes, commanded[k], offset, used, W)
+            if inner[k] and not general:
+                pushed = _inner_step(
+                    state, droplet, backward, stencils, st, corner[k], cols, line, step, offset,
+                    kh, kv,
+                )  # fmt: skip
             else:
                 y0, x0 = centre_y[k] - size // 2, centre_x[k] - size // 2
                 whole = (
@@ -277,16 +332,11 @@ def _steps(
                 )
                 whole = whole and not general
                 first = ((y0 - row0) * cols + x0 - col0) * step + offset
-            if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
-                pushed = _droplet(
-                    state, zero, True, fast, whole, stencils, st, first, y0, x0, row0, row1,
-                    col0, col1, line, step,
-                )  # fmt: skip
-                earlier = get_lanes(out, commanded[k], offset, used, W)
-                put_lanes(out, commanded[k], offset, used, earlier + weights[k] * pushed)
-            if fast:
-                _flow_3x3(state, window[k], cols, step, offset, kh, kv)
-            else:
+                if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
+                    pushed = _droplet(
+                        state, zero, True, whole, stencils, st, first, y0, x0, row0, row1, col0,
+                        col1, line, step,
+                    )  # fmt: skip
                 cx, cy = nozzle_x[k], nozzle_y[k]
                 left, right = max(cx - radius, col0), min(cx + radius, col1)
                 top, bottom = max(cy - radius, row0), min(cy + radius, row1)
@@ -298,12 +348,39 @@ def _steps(
                         state, flux, left, right, top, bottom, row0, col0, cols, step, offset,
                         kh, kv,
                     )  # fmt: skip
-            if not backward:  # h ← A_k h + B_k u_k; a padding lane gets no droplet
-                droplet = weights[k] * get_lanes(volumes, commanded[k], offset, used, W)
-                _droplet(
-                    state, droplet, False, fast, whole, stencils, st, first, y0, x0, row0, row1,
-                    col0, col1, line, step,
-                )  # fmt: skip
+                if not backward:  # h ← A_k h + B_k u_k
+                    pushed = _droplet(
+                        state, droplet, False, whole, stencils, st, first, y0, x0, row0, row1,
+                        col0, col1, line, step,
+                    )  # fmt: skip
+            if backward:
+                earlier = get_lanes(out, commanded[k], offset, used, W)
+                put_lanes(out, commanded[k], offset, used, earlier + weights[k] * pushed)
+
+
+@numba.njit(inline="always", **_JIT)
+def _inner_step(
+    state, droplet, backward, stencils, st, corner, cols, line, step, offset, kh, kv
+):  # fmt: skip  # pragma: no cover - compiled
+    """An inner step (see :meth:`Sweep._inner_steps`): as the general path, but the 3 × 3
+    window's blocks, the stencil's centre, are loaded once and stored once, and held in
+    registers between the droplet and the flow. The result is as :func:`_droplet`'s."""
+    first = corner * step + offset
+    centre = first + line + step  # the window's first block
+    held = _window(state, centre, line, step)
+    if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
+        droplet = _stencil(
+            state, droplet, True, True, stencils, st, COMMON_STENCIL, first, 0, 0, 0, 0, 0, 0,
+            line, step, held, True,
+        )  # fmt: skip
+    held = _flowed(held, corner + cols + 1, cols, kh, kv)
+    if backward:
+        _put_window(state, centre, line, step, held)
+        return droplet
+    return _stencil(
+        state, droplet, False, True, stencils, st, COMMON_STENCIL, first, 0, 0, 0, 0, 0, 0, line,
+        step, held, True,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -364,29 +441,28 @@ class Sweep:
             self.scale,
         )  # fmt: skip
         self.kh, self.kv = _tile_links(tile, flowability)
-        self.inner, self.window, self.corner = self._inner_steps()
+        self.inner, self.corner = self._inner_steps()
 
-    def _inner_steps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _inner_steps(self) -> tuple[np.ndarray, np.ndarray]:
         """Per step, what every sweep of every layer would otherwise recompute: whether it is
-        *inner* (flow radius 1, its 3 × 3 window and its whole stencil of the common size in
-        the tile), its window's first node and its stencil's (tile-local)."""
+        *inner* (flow radius 1, a whole stencil of the common size in the tile, centred on
+        the nozzle: so the 3 × 3 window is its centre), and its stencil's first node."""
         t, size = self.tile, self.stencils.shape[1]
-        wx, wy = self.nozzle_x - 1 - t.col0, self.nozzle_y - 1 - t.row0
         sx, sy = self.centre_x - size // 2 - t.col0, self.centre_y - size // 2 - t.row0
         inner = (
             (self.radius == 1)
             & (size == COMMON_STENCIL)
-            & (wx >= 0) & (wx + 3 <= t.cols) & (wy >= 0) & (wy + 3 <= t.rows)
+            & (self.centre_x == self.nozzle_x) & (self.centre_y == self.nozzle_y)
             & (sx >= 0) & (sx + size <= t.cols) & (sy >= 0) & (sy + size <= t.rows)
         )  # fmt: skip
-        return inner, wy * t.cols + wx, sy * t.cols + sx
+        return inner, sy * t.cols + sx
 
     def _args(self) -> tuple:
         t = self.tile
         return (
             t.row0, t.rows, t.col0, t.cols, self.radius, self.nozzle_x, self.nozzle_y,
             self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
-            self.weights, self.kh, self.kv, self.inner, self.window, self.corner,
+            self.weights, self.kh, self.kv, self.inner, self.corner,
         )  # fmt: skip
 
     def forward(
