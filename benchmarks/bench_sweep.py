@@ -7,7 +7,7 @@ the driver), at each size; the one-process s/layer at 100² (closed loop, N = 5)
 plant's layer emulation (printer and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
-    uv run python benchmarks/bench_sweep.py --baseline 899c972 --sizes 100 1000 --rounds 3 --layers 5
+    uv run python benchmarks/bench_sweep.py --baseline 899c972 --sizes 100 1000 --rounds 3
 
 The baseline must have this tree's controller API (``DistributedMPC.from_model``,
 ``DMPCSettings``, ``solve(LayerInputs)``): 51e98a9 or later.

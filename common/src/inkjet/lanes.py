@@ -9,9 +9,10 @@ each lane rounded exactly as the scalar operation would be: plain IEEE ``fadd``,
 and ``fmul``, no fast-math flags, so no contraction into FMA and no reassociation.
 
 :func:`load` and :func:`store` move a vector between a flat float64 array and a register
-at an element offset, unchecked (:func:`element` a single float64); ``scalar * vector`` scales every lane. The width is a
-compile-time constant of the caller: numba caches compiled code by the caller's source
-file, so the caller, not this module, is where it is set.
+at an element offset, unchecked (:func:`element` a single float64); ``scalar * vector``
+scales every lane. The width is a compile-time constant of the caller: numba caches
+compiled code by the caller's source file, so the caller, not this module, is where it is
+set (and a change here reaches a cached caller only once its cache is cleared).
 """
 
 from __future__ import annotations
