@@ -216,6 +216,24 @@ def test_the_fast_path_is_the_general_path_bit_for_bit(
     np.testing.assert_allclose(left, np.sum(h * a + u * b, axis=0), rtol=1e-12)
 
 
+def test_moved_droplets_take_the_general_paths_bits() -> None:
+    """Steps whose droplet lands off the nozzle are not inner (their stencil is not centred
+    on the flow window): unrolled or range-tested, they give the general path's bits."""
+    grid = Grid(12, 14)
+    path = printing_path("serpentine", grid)
+    rng = np.random.default_rng(11)
+    centres = np.where(rng.random(grid.n) < 0.5, path, np.clip(path + 1, 0, grid.n - 1))
+    droplets = Droplets(STENCIL[None], np.zeros(grid.n, dtype=np.int64), centres, np.ones(grid.n))
+    sweep = Sweep(Tile(grid, 3, 8, 2, 7), path, K, 1, droplets, SCALE)
+    assert 0 < sweep.inner.sum() < sweep.inner.size
+    h, u, prices = (rng.standard_normal((sweep.tile.n, 5)) for _ in range(3))
+    np.testing.assert_array_equal(sweep.forward(h, u), sweep.forward(h, u, general=True))
+    for fast, general in zip(
+        sweep.adjoint(prices), sweep.adjoint(prices, general=True), strict=True
+    ):
+        np.testing.assert_array_equal(fast, general)
+
+
 @pytest.mark.parametrize("count", [1, 5, 7, 8, 9])
 def test_lane_storage_is_swept_in_place(count: int) -> None:
     """Lanes from lane_storage are overwritten without a copy, with the same values."""
