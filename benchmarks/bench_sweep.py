@@ -35,7 +35,6 @@ def sweeps_ns(size: int, repeats: int) -> float:
     import numpy as np
     from inkjet import sweep as module
     from inkjet.assembly import build_control_model, build_library
-    from inkjet.tiles import Tile
 
     from common import job_at
 
