@@ -642,6 +642,8 @@ def test_workers_of_a_second_project_join_only_through_the_published_endpoint(
         assert networks and all(n.startswith(remote.name) for n in networks), networks
         config = fault_job("remote-workers")
         config["part"]["layers"] = 4
+        # five columns of regions: the tiling then has a tile for each of the five workers
+        config["controller"]["regions"] = [WORKERS + 2, 1]
         before = set(steady.live_workers())
         job_id = steady.submit(config)
         holders = region_holders_until_it_ends(steady, job_id)
