@@ -168,7 +168,7 @@ SPECS: dict[Kind, KindSpec] = {
         (ArrayName.VALUES,),
         LAYER_REGION_KEY,
         "worker → workers",
-        "∇g_j^s on the nodes other shares' bands hold, beside the sums",
+        "∇g_j^s on the nodes other shares' tiles hold, beside the sums",
     ),
     Kind.SUMS: KindSpec(
         Empty,
