@@ -437,13 +437,14 @@ def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:
     z, c_u = rng.standard_normal((share.size, horizon)), rng.standard_normal((m, horizon))
     share.start_layer(z, np.asfortranarray(c_u))
     prices, out = rng.standard_normal((m, horizon)), np.zeros((m, horizon))
-    before = None
+    previous_out, step, before, lam_before = np.zeros((m, horizon)), 0.3, None, None
     for iteration in range(2):
-        if iteration:
-            gradient, step = rng.standard_normal((m, horizon)), 0.3
-            expected_prices = prices + step * gradient
-            share.ascend(prices, step, gradient)
+        if iteration:  # line 10 with the last gradient, on the halo a neighbour's
+            out[~np.isin(np.arange(m), share.own_rows)] = rng.standard_normal(horizon)
+            expected_prices = prices + step * out
+            share.ascend(prices, step, out)
             np.testing.assert_array_equal(prices, expected_prices)
+            out, previous_out = previous_out, out
         errors, inputs = share.local_minimum(prices, staged=iteration > 0)
         a, b = share.operator.adjoint(prices)
         dual = prices.copy()
@@ -453,12 +454,17 @@ def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:
         np.testing.assert_array_equal(inputs, u)
         previous = np.zeros_like(errors)
         previous[:, 1:] = errors[:, :-1]
-        sums = share.gradient(prices, out)
+        sums = share.gradient(prices, out, previous_out if iteration else None, step)
         g = (errors - share.operator.forward(previous, inputs))[share.own] - z
         np.testing.assert_array_equal(out[share.own], g)
         lam = prices[share.own]
-        g_before, lam_before = (g, lam) if before is None else before
-        dg, dlam = g - g_before, lam - lam_before
+        # Δλ = λ^s − λ^{s−1} = γ ∇g^{s−1}: line 10 moved λ by exactly that
+        if before is None:
+            g_before, dlam = g, np.zeros_like(g)
+        else:
+            g_before, dlam = before, step * before
+            np.testing.assert_allclose(dlam, lam - lam_before, rtol=0, atol=1e-12)
+        dg = g - g_before
         for k, region in enumerate(share.regions):
             rows = np.searchsorted(share.nodes, region.nodes)
             expected = [0.0] * 4
@@ -467,7 +473,7 @@ def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:
             ):
                 expected = [total + term for total, term in zip(expected, terms, strict=True)]
             np.testing.assert_array_equal(sums[k], expected)
-        before = (g, lam)
+        before, lam_before = g, lam.copy()
 
 
 @pytest.mark.parametrize("horizon", [1, 3])

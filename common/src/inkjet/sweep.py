@@ -442,6 +442,7 @@ class Sweep:
         )  # fmt: skip
         self.kh, self.kv = _tile_links(tile, flowability)
         self.inner, self.corner = self._inner_steps()
+        self._storages = _RecentStorages()
 
     def _inner_steps(self) -> tuple[np.ndarray, np.ndarray]:
         """Per step, what every sweep of every layer would otherwise recompute: whether it is
@@ -488,31 +489,33 @@ class Sweep:
         overwrite: bool = False,
         out: np.ndarray | None = None,
         general: bool = False,
+        accumulate: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns.
 
         ``overwrite`` lets the sweep run in ``prices`` itself (as :meth:`forward`);
-        ``out`` (tile nodes, lanes) receives ℬᵀ λ instead of a new array.
+        ``out`` (tile nodes, lanes) receives ℬᵀ λ instead of a new array, or with
+        ``accumulate`` has it added (a caller that zeroes ``out`` as it reads it saves
+        the sweep a pass over it).
         """
         lanes = prices.shape[1]
         if out is None:
             out = np.zeros((self.tile.n, lanes))
-        else:
+        elif not accumulate:
             out.fill(0.0)
         swept = self._run(
             prices, overwrite, lambda s: _sweep(s, out, s[:0, :lanes], True, general, *self._args())
         )
         return swept, out
 
-    @staticmethod
     def _run(
-        lanes: np.ndarray, overwrite: bool, sweep_in: Callable[[np.ndarray], None]
+        self, lanes: np.ndarray, overwrite: bool, sweep_in: Callable[[np.ndarray], None]
     ) -> np.ndarray:
         """Run ``sweep_in`` on padded storage holding ``lanes`` (tile nodes, m); the result.
 
         With ``overwrite`` the result is ``lanes`` (no copy if they are lane storage).
         """
-        storage = _storage_of(lanes) if overwrite else None
+        storage = self._storages.of(lanes) if overwrite else None
         if storage is not None:
             sweep_in(storage)
             return lanes
@@ -577,6 +580,30 @@ def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
     ):
         return None
     return buffer[start // 8 : start // 8 + nodes * width].reshape(nodes, width)
+
+
+class _RecentStorages:
+    """:func:`_storage_of` for the few arrays a share sweeps in every iteration, remembered.
+
+    Finding the storage reads the arrays' addresses, which costs about as much as a small
+    tile's vector work; an array object's memory never moves, so the answer for the same
+    object holds as long as it lives, and the entries keep their arrays alive.
+    """
+
+    size = 4
+
+    def __init__(self) -> None:
+        self._known: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+
+    def of(self, lanes: np.ndarray) -> np.ndarray | None:
+        known = self._known.get(id(lanes))
+        if known is not None and known[0] is lanes:
+            return known[1]
+        storage = _storage_of(lanes)
+        if len(self._known) >= self.size:
+            self._known.pop(next(iter(self._known)))
+        self._known[id(lanes)] = (lanes, storage)
+        return storage
 
 
 def _tile_links(tile: Tile, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -118,6 +118,7 @@ class ShareRun:
         big_n, tile = share.qp.horizon, share.tile.n
         self.prices = np.zeros((tile, big_n))  # λ^s on the tile
         self.gradient = np.zeros((tile, big_n))  # ∇g^s on the tile: own, then imported
+        self.previous = np.zeros((tile, big_n))  # ∇g^{s−1}: the two swap every iteration
         # the tile rows of each own region's exported nodes
         self.exports = {j: share.own_rows[rows] for j, rows in exchange.exports.items()}
         self.step_size = 0.0
@@ -158,7 +159,9 @@ class ShareRun:
         """
         share, s = self.share, self.iteration
         share.local_minimum(self.prices, staged)  # line 6
-        sums = share.gradient(self.prices, self.gradient)  # line 8, and line 9's partial sums
+        previous = self.previous if s > 1 else None
+        # line 8, and line 9's partial sums
+        sums = share.gradient(self.prices, self.gradient, previous, self.step_size)
         for region, rows in self.exports.items():
             link.send_gradient(region, s, self.gradient[rows])
         link.send_sums(self.lead, s, sums)
@@ -190,6 +193,7 @@ class ShareRun:
             self.gradient[place.positions] = values[place.picks]  # type: ignore[index]
         self.share.ascend(self.prices, self.step_size, self.gradient)  # line 10
         self.iteration = s + 1
+        self.gradient, self.previous = self.previous, self.gradient
         self._iterate(link, staged=True)
         return True
 

@@ -42,7 +42,11 @@ class LayerOperator(Protocol):
     ) -> np.ndarray: ...
 
     def adjoint(
-        self, prices: np.ndarray, overwrite: bool = False, out: np.ndarray | None = None
+        self,
+        prices: np.ndarray,
+        overwrite: bool = False,
+        out: np.ndarray | None = None,
+        accumulate: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
@@ -95,13 +99,9 @@ class Share:
         # e and u of the last local minimum, apart: the forward sweep reads u, ∇g reads e
         self.errors, self.inputs = np.zeros((tile.n, big_n)), np.zeros((tile.n, big_n))
         self._moved = lane_storage(tile.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
-        self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ
+        self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ, zeroed again as it is read
         self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
-        # z and the previous iteration's ∇g and λ on the own nodes, in the sums' row order
-        self._z_by_region = np.zeros((own_count, big_n))
-        self._previous_gradient = np.zeros((own_count, big_n))
-        self._previous_prices = np.zeros((own_count, big_n))
-        self._first = True  # no previous iteration yet in this layer
+        self._z_by_region = np.zeros((own_count, big_n))  # z in the sums' row order
 
     @property
     def size(self) -> int:
@@ -129,7 +129,6 @@ class Share:
         """Take this layer's z_j and c_j and forget the previous layer's iterates."""
         self.z, self.c_u = np.asarray(z, dtype=float), np.ascontiguousarray(c_u, dtype=float)
         self._z_by_region[:] = self.z[self._region_rows]
-        self._first = True
 
     def local_minimum(
         self, prices: np.ndarray, staged: bool = False
@@ -145,7 +144,7 @@ class Share:
         # (Fᵀλ)_e = λ_i − 𝒜ᵀλ_{i+1} (λ_N alone), (Fᵀλ)_u = −ℬᵀλ_{i+1}
         if not staged:
             np.copyto(self._moved, prices)
-        a, b = self.operator.adjoint(self._moved, overwrite=True, out=self._pushed)
+        a, b = self.operator.adjoint(self._moved, overwrite=True, out=self._pushed, accumulate=True)
         errors, inputs = self.errors, self.inputs
         if self.solver == "closed_form":
             # H diagonal and a box: the minimiser is the clipped stationary point; e_{i−1}
@@ -159,6 +158,7 @@ class Share:
         dual_e = prices.copy()
         dual_e[:, :-1] -= a[:, 1:]
         linear_u = self.c_u - b
+        b.fill(0.0)
         m = self.tile.n
         hessian = np.concatenate(
             [np.tile(2.0 * self.error_weight, m), np.full(m * big_n, 2.0 * self.qp.weights.r)]
@@ -176,22 +176,29 @@ class Share:
         previous[:, 1:] = errors[:, :-1]
         return errors, inputs
 
-    def gradient(self, prices: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def gradient(
+        self,
+        prices: np.ndarray,
+        out: np.ndarray,
+        previous: np.ndarray | None = None,
+        step: float = 0.0,
+    ) -> np.ndarray:
         """∇g_j = (F x − z)_j of the last local minimum into the own rows of ``out``: line 8.
 
         ``prices`` are the λ that minimum was for and ``out`` the tile's gradient (tile
         nodes, N each). The same pass over the own rows forms each held region's part of
         the BB step (eq. 19) and the stopping test, returned: one row (Δgᵀ Δλ, ‖Δg‖², ‖g‖²,
-        ‖λ‖²) per region, in region order (the first iteration has no differences yet).
+        ‖λ‖²) per region, in region order. ``previous`` is the tile's gradient of the last
+        iteration and ``step`` the γ that moved λ with it, so that Δλ = γ^{s−1} ∇g^{s−1}
+        (line 10) needs no copy of the last λ; None in a layer's first iteration, which
+        has no differences.
         """
         predicted = self.operator.forward(self._previous_errors, self.inputs, overwrite=True)
-        sums = _gradient_and_sums(
+        first = previous is None
+        return _gradient_and_sums(
             self.errors, predicted, self._z_by_region, prices, self._tile_rows,
-            self._region_starts, self._previous_gradient, self._previous_prices, self._first,
-            out,
+            self._region_starts, out if first else previous, step, first, out,
         )  # fmt: skip
-        self._first = False
-        return sums
 
     def ascend(self, prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
         """λ ← λ + γ ∇g in place on the tile (Alg. 1 line 10), no temporary.
@@ -263,10 +270,12 @@ def _clipped_stationary_point(
     u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box) on the flat arrays (one loop the compiler
     vectorises), e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i) and previous_i = e_{i−1},
     previous_0 = 0: the same operations in the same order as the array expressions they
-    replace, each array passed over once.
+    replace, each array passed over once. ``pushed`` is zeroed as it is read, ready for
+    the next adjoint sweep to add ℬᵀλ into.
     """
     for k in range(inputs.size):
         inputs[k] = min(max((c_u[k] - pushed[k]) / u_scale, lower), upper)
+        pushed[k] = 0.0
     lanes = errors.shape[1]
     for i in range(errors.shape[0]):
         previous[i, 0] = 0.0
@@ -282,15 +291,14 @@ def _clipped_stationary_point(
 
 @numba.njit(cache=True, nogil=True)
 def _gradient_and_sums(
-    errors, predicted, z, prices, rows, starts, previous_gradient, previous_prices, first,
-    gradient,
-):  # fmt: skip  # pragma: no cover - compiled
+    errors, predicted, z, prices, rows, starts, previous, step, first, gradient
+):  # pragma: no cover - compiled
     """Alg. 1 line 8 on the own rows, and the partial sums of line 9, in one pass.
 
     ∇g = (e − predicted) − z into ``gradient``'s tile ``rows`` (the own nodes region by
-    region: ``starts`` cut them into regions; ``z`` and the previous arrays are in the same
-    order), and per region (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its rows, after which the
-    previous arrays take this iteration's values. ``first``: no previous values, Δ = 0.
+    region: ``starts`` cut them into regions; ``z`` is in the same order), and per region
+    (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its rows, with Δg = ∇g − ``previous`` and
+    Δλ = ``step`` · ``previous`` on the same tile rows. ``first``: no previous values, Δ = 0.
     """
     sums = np.zeros((starts.size - 1, 4))
     for region in range(starts.size - 1):
@@ -300,15 +308,14 @@ def _gradient_and_sums(
             for j in range(gradient.shape[1]):
                 g = (errors[row, j] - predicted[row, j]) - z[k, j]
                 lam = prices[row, j]
+                before = g if first else previous[row, j]
                 gradient[row, j] = g
-                before_g = g if first else previous_gradient[k, j]
-                before_lam = lam if first else previous_prices[k, j]
-                dg, dlam = g - before_g, lam - before_lam
+                dg = g - before
+                dlam = 0.0 if first else step * before
                 dg_dlam += dg * dlam
                 dg_dg += dg * dg
                 grad_sq += g * g
                 price_sq += lam * lam
-                previous_gradient[k, j], previous_prices[k, j] = g, lam
         sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
     return sums
 
