@@ -13,11 +13,14 @@ machine, so the script measures what a layer is made of:
    traffic goes through a Zenoh router on loopback, without shared memory (as between
    hosts), optionally through a TCP relay that delays the tile's link each way. The
    neighbours and the coordinator are stand-ins in this process that read the tile's sums
-   and exports: when the tile's sums of iteration s arrive, the neighbours publish their
-   gradient exports of iteration s (every neighbour region the tile reads, of the plan's
-   shapes, encoded ahead), as neighbours that finish iteration s with the tile would, and
-   the coordinator its step γ^s. Both cross the tile's link once on the way out and once
-   back (k = 2), as on a cluster with the coordinator beside the router;
+   and exports. The neighbours publish their gradient exports of iteration s (every
+   neighbour region the tile reads, of the plan's shapes, encoded ahead) when the tile's
+   first export of iteration s arrives (``--neighbours lockstep``: on a cluster the 8
+   neighbours finish iteration s with the tile and publish their exports while it
+   publishes its own), or only once its sums have arrived (``after-sums``: the stand-ins'
+   serial publishing then adds to the tile's wait, an upper bound); the coordinator sends
+   its step γ^s when the sums arrive. Both cross the tile's link once on the way out and
+   once back (k = 2), as on a cluster with the coordinator beside the router;
 3. **the iterations a layer takes**: closed-loop DMPC prints of the T-shape on square node
    grids of the tray's pitch and settings (one process), warm-started from layer to layer;
 4. **the projection**: s per layer = iterations × per-iteration time, against the 5 s goal,
@@ -297,11 +300,18 @@ class TileRun:
     medians: dict[str, float]
     bytes_in: int  # per iteration, to the tile
     bytes_out: int  # per iteration, from the tile
-    standin_s: float  # median time the stand-ins took to answer an iteration
+    standin_s: float  # median time the stand-ins took to answer an iteration's sums
     setup_s: float
+    neighbours: str  # when the stand-in neighbours published (NEIGHBOURS)
 
 
-def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int) -> TileRun:
+NEIGHBOURS = ("lockstep", "after-sums")
+"""When the stand-in neighbours publish their exports of an iteration (module docstring)."""
+
+
+def run_tile(
+    model, config: dict, p: Planned, latency_ms: float, iterations: int, neighbours: str
+) -> TileRun:
     """The tested tile in a real worker process, its neighbours and coordinator stand-ins."""
     import zenoh
     from delay_relay import DelayRelay
@@ -340,13 +350,17 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
     session = open_session(settings, "stand-ins")
     arrived: queue.Queue[Message] = queue.Queue()
     counted = defaultdict(int)  # bytes by iteration, from the tile
+    exporting: set[int] = set()  # the iterations whose first export has arrived
 
     def on_sample(sample) -> None:
         frame = sample.payload.to_bytes()
         message = decode_job_sample(keys, str(sample.key_expr), frame)
         counted[message.iteration] += len(frame)
-        if message.kind is not Kind.GRADIENT:
-            arrived.put(message)
+        if message.kind is Kind.GRADIENT:
+            if message.iteration in exporting:
+                return
+            exporting.add(message.iteration)
+        arrived.put(message)
 
     subscribers = [
         session.declare_subscriber(key, on_sample)
@@ -430,7 +444,7 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
             outbox.send(Kind.START, j, 0, scan, prices, body=StartBody(epoch=1))
         halo_values = {p: rng.normal(0, 1e-3, (plan.exports[p].size, big_n)) for p in sources}
 
-        def neighbours(s: int) -> list[tuple[str, bytes]]:
+        def exports_of(s: int) -> list[tuple[str, bytes]]:
             """The neighbours' exports of iteration s, encoded ahead (they are other hosts')."""
             frames = []
             for q in sources:
@@ -447,18 +461,26 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
                 frames.append((keys.of(Kind.GRADIENT, **message.ids()), encode(message)))
             return frames
 
-        answered, ahead = [], neighbours(1)
+        def publish_exports(s: int) -> None:
+            for key, frame in ahead:
+                sent[s] += len(frame)
+                session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        answered, ahead = [], exports_of(1)
         for s in range(1, iterations + 1):
+            last = s == iterations  # no one reads the exports of the last iteration
+            if neighbours == "lockstep" and exported:
+                expect(Kind.GRADIENT, s)
+                if not last:
+                    publish_exports(s)
             expect(Kind.SUMS, s)
             t0 = time.perf_counter()
-            if s < iterations:  # they finish iteration s as the tile does, then the step
-                for key, frame in ahead:
-                    sent[s] += len(frame)
-                    session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK)
-            outbox.send(Kind.STEP, -1, s, body=StepBody(gamma=gamma * 0.5, stop=s == iterations))
+            if neighbours == "after-sums" and not last:
+                publish_exports(s)
+            outbox.send(Kind.STEP, -1, s, body=StepBody(gamma=gamma * 0.5, stop=last))
             answered.append(time.perf_counter() - t0)
-            if s < iterations:
-                ahead = neighbours(s + 1)
+            if not last:
+                ahead = exports_of(s + 1)
         expect(Kind.FINAL, iterations)
         deadline = time.monotonic() + 30
         while not stats_path.exists() and time.monotonic() < deadline:
@@ -485,6 +507,7 @@ def run_tile(model, config: dict, p: Planned, latency_ms: float, iterations: int
         int(np.median([counted[s] for s in middle])),
         float(np.median(answered[WARM_UP:])),
         setup_s,
+        neighbours,
     )
 
 
@@ -499,6 +522,7 @@ def show_tile(run: TileRun, p: Planned) -> None:
         f"({s['own_nodes']:,.0f} own), reads {s['sources']} neighbour regions, exports "
         f"{s['exports']}; link latency {run.latency_ms:g} ms each way"
         + (" (TCP relay)" if run.latency_ms else " (loopback)")
+        + f"; neighbours {run.neighbours}"
     )
     print(
         f"  set-up: assignment to ready {run.setup_s:.1f} s (model {s['load_s']:.1f} s, "
@@ -672,6 +696,13 @@ def main() -> None:
         "--latency-ms", type=float, default=0.1, help="the link latency of the projection"
     )
     parser.add_argument("--iterations", type=int, default=30, help="per tile run")
+    parser.add_argument(
+        "--neighbours",
+        choices=NEIGHBOURS,
+        default="lockstep",
+        help="when the stand-in neighbours publish their exports of an iteration: with the "
+        "tile's (lockstep, as on a cluster) or after its sums (an upper bound)",
+    )
     parser.add_argument("--sizes", type=int, nargs="*", default=[200, 400, 800])
     parser.add_argument("--layers", type=int, default=5)
     args = parser.parse_args()
@@ -705,7 +736,7 @@ def main() -> None:
     runs = []
     for k, w in enumerate(args.tile_workers):
         for latency in args.latencies if k == 0 else [args.latency_ms]:
-            run = run_tile(model, config, plans[w], latency, args.iterations)
+            run = run_tile(model, config, plans[w], latency, args.iterations, args.neighbours)
             show_tile(run, plans[w])
             runs.append(run)
     del model

@@ -7,6 +7,7 @@ be checked against the key it came on (:func:`decode_job_sample`).
 
 from __future__ import annotations
 
+import functools
 import re
 import string
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ class KeyInfo:
     region: int = -1
 
 
+@functools.cache  # every message sent or received asks: a table lookup, not a parse
 def key_shape(kind: Kind) -> str:
     """The key of ``kind`` below ``{ns}/``, placeholders but ``{kind}`` still open."""
     shape = SPECS[kind].key
@@ -41,6 +43,7 @@ def key_shape(kind: Kind) -> str:
     return shape.replace("{kind}", kind.value)
 
 
+@functools.cache
 def placeholders(kind: Kind) -> tuple[str, ...]:
     """The ids ``kind``'s key names, e.g. ``("job", "layer", "region")``."""
     return tuple(f for _, f, _, _ in string.Formatter().parse(key_shape(kind)) if f)
@@ -132,13 +135,18 @@ class Keys:
         prefix = f"{self.ns}/"
         parts = key.removeprefix(prefix).split("/") if key.startswith(prefix) else []
         for kind in JOB_KINDS:
-            ids = _match(key_shape(kind).split("/"), parts)
+            ids = _match(_segments(kind), parts)
             if ids is not None:
                 return KeyInfo(kind, **ids)  # type: ignore[arg-type]
         raise ProtocolError(f"{key!r} is not a job key of this protocol")
 
 
-def _match(shape: list[str], parts: list[str]) -> dict[str, int | str] | None:
+@functools.cache
+def _segments(kind: Kind) -> tuple[str, ...]:
+    return tuple(key_shape(kind).split("/"))
+
+
+def _match(shape: tuple[str, ...], parts: list[str]) -> dict[str, int | str] | None:
     """The ids of ``parts`` if they have ``shape``: literal segments equal, indices numbers."""
     if len(shape) != len(parts):
         return None
