@@ -34,7 +34,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from inkjet.mpc.exchange import ShareExchange, lead, share_nodes
+from inkjet.mpc.exchange import ShareExchange, lead, share_nodes, take_rows
 from inkjet.mpc.price_step import PriceStep, add_by_region
 from inkjet.mpc.problem import LayerQP
 from inkjet.mpc.result import DMPCResult
@@ -147,7 +147,7 @@ class ShareRun:
         for j, place in self.exchange.starts.items():
             region_scan, region_prices = starts[j]  # type: ignore[misc]
             scan[place.positions] = region_scan[place.picks]
-            self.prices[place.positions] = region_prices[place.picks]
+            place.put(region_prices, self.prices)
         share.start_layer(*share.layer_data(scan, self.references, self.u_ref))
         self._iterate(link, staged=False)
         return True
@@ -163,7 +163,7 @@ class ShareRun:
         # line 8, and line 9's partial sums
         sums = share.gradient(self.prices, self.gradient, previous, self.step_size)
         for region, rows in self.exports.items():
-            link.send_gradient(region, s, self.gradient[rows])
+            link.send_gradient(region, s, take_rows(self.gradient, rows))
         link.send_sums(self.lead, s, sums)
         self.phase = Phase.STEP
 
@@ -190,7 +190,7 @@ class ShareRun:
             return False
         for p, values in zip(self.exchange.sources, received, strict=True):
             place = self.exchange.imports[p]
-            self.gradient[place.positions] = values[place.picks]  # type: ignore[index]
+            place.put(values, self.gradient)  # type: ignore[arg-type]
         self.share.ascend(self.prices, self.step_size, self.gradient)  # line 10
         self.iteration = s + 1
         self.gradient, self.previous = self.previous, self.gradient
