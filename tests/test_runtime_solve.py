@@ -174,7 +174,9 @@ def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
 
 def test_peers_that_cannot_reach_each_other_fall_back_to_the_router(network, tmp_path) -> None:
     """Without gossip the peers never learn of each other, as behind firewalls: Zenoh's
-    router does not pass their halos on, so they must go through it as clients."""
+    router does not pass halos between two peers, so one of them must go through it as a
+    client (the router passes halos between a client and a peer: once the first has gone,
+    the other may be reached before its own wait runs out)."""
     isolated = tmp_path / "no-gossip.json5"
     isolated.write_text("{ scouting: { gossip: { enabled: false } } }")
     logs = network[4]
@@ -191,8 +193,10 @@ def test_peers_that_cannot_reach_each_other_fall_back_to_the_router(network, tmp
         for ours, theirs in rest:
             assert ours.restarts == 0
             assert_same(ours, theirs)
-    for name in ("q0", "q1"):
-        assert "going through the router" in (logs / f"{name}.log").read_text()
+    fell_back = [
+        "going through the router" in (logs / f"{n}.log").read_text() for n in ("q0", "q1")
+    ]
+    assert any(fell_back)
 
 
 class FailAt(queue.Queue):
