@@ -449,7 +449,7 @@ def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:
         a, b = share.operator.adjoint(prices)
         dual = prices.copy()
         dual[:, :-1] -= a[:, 1:]
-        np.testing.assert_array_equal(errors, dual / (-2.0 * share.error_weight))
+        np.testing.assert_array_equal(errors, dual * (1.0 / (-2.0 * share.error_weight)))
         u = np.clip((c_u - b) / (-2.0 * qp.weights.r), share.lower, share.upper)
         np.testing.assert_array_equal(inputs, u)
         previous = np.zeros_like(errors)

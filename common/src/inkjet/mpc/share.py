@@ -91,6 +91,7 @@ class Share:
         self._tile_rows = self.own_rows[self._region_rows]
         big_n = qp.horizon
         self.error_weight = np.array([qp.weights.q] * (big_n - 1) + [qp.weights.p])
+        self._error_factor = 1.0 / (-2.0 * self.error_weight)  # e = dual · this (line 6)
         self.lower, self.upper = qp.v_min / qp.v_nominal, qp.v_max / qp.v_nominal
         own_count = self.nodes.size
         self.z = np.zeros((own_count, big_n))
@@ -150,7 +151,7 @@ class Share:
             # H diagonal and a box: the minimiser is the clipped stationary point; e_{i−1}
             # goes straight where the gradient's forward sweep starts from.
             _clipped_stationary_point(
-                prices, a, -2.0 * self.error_weight, b.reshape(-1), self.c_u.reshape(-1),
+                prices, a, self._error_factor, b.reshape(-1), self.c_u.reshape(-1),
                 -2.0 * self.qp.weights.r, self.lower, self.upper, errors, inputs.reshape(-1),
                 self._previous_errors,
             )  # fmt: skip
@@ -263,30 +264,27 @@ def _ascend(prices, step, gradient, staged):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _clipped_stationary_point(
-    prices, moved, e_scale, pushed, c_u, u_scale, lower, upper, errors, inputs, previous
+    prices, moved, e_factor, pushed, c_u, u_scale, lower, upper, errors, inputs, previous
 ):  # pragma: no cover - compiled
     """Alg. 1 line 6 in closed form, and the lanes the gradient's forward sweep starts from.
 
     u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box) on the flat arrays (one loop the compiler
-    vectorises), e_i = (λ_i − (𝒜ᵀλ)_{i+1}) / (−2 W_i) and previous_i = e_{i−1},
-    previous_0 = 0: the same operations in the same order as the array expressions they
-    replace, each array passed over once. ``pushed`` is zeroed as it is read, ready for
-    the next adjoint sweep to add ℬᵀλ into.
+    vectorises), e_i = (λ_i − (𝒜ᵀλ)_{i+1}) · ``e_factor``_i with e_factor = 1 / (−2 W_i)
+    (a division per lane costs more than the rest of the row) and previous_i = e_{i−1},
+    previous_0 = 0, each array passed over once. ``pushed`` is zeroed as it is read,
+    ready for the next adjoint sweep to add ℬᵀλ into.
     """
     for k in range(inputs.size):
         inputs[k] = min(max((c_u[k] - pushed[k]) / u_scale, lower), upper)
         pushed[k] = 0.0
-    lanes = errors.shape[1]
+    last = errors.shape[1] - 1
     for i in range(errors.shape[0]):
         previous[i, 0] = 0.0
-        for j in range(lanes):
-            dual = prices[i, j]
-            if j + 1 < lanes:
-                dual -= moved[i, j + 1]
-            error = dual / e_scale[j]
+        for j in range(last):
+            error = (prices[i, j] - moved[i, j + 1]) * e_factor[j]
             errors[i, j] = error
-            if j + 1 < lanes:
-                previous[i, j + 1] = error
+            previous[i, j + 1] = error
+        errors[i, last] = prices[i, last] * e_factor[last]
 
 
 @numba.njit(cache=True, nogil=True)
