@@ -65,7 +65,9 @@ class Inbox:
 
         Iteration 0 holds the solve's starts, which stay until the solve is over.
         """
-        self.floor = max(self.floor, floor)
+        if floor <= self.floor:  # nothing newly done: asked after every arrival
+            return
+        self.floor = floor
         self._held = {
             k: m
             for k, m in self._held.items()
