@@ -1,4 +1,4 @@
-"""A TCP relay on loopback that delays every chunk by a fixed time in each direction.
+"""A TCP relay that delays every chunk by a fixed time in each direction.
 
 This machine's kernel has no ``netem`` qdisc, so link latency between worker hosts is added
 in user space: workers connect to the relay, the relay connects to the router, and each
@@ -6,26 +6,86 @@ chunk read on one side is written to the other ``delay`` seconds later (order ke
 
     relay = DelayRelay(target_port=7447, delay=0.001)   # then connect to relay.port
     relay.start(); ...; relay.stop()
+
+Either side may be in a network namespace (``ip netns``; needs root): the relay listens in
+``listen_netns`` and connects out from ``target_netns``, so one relay in this process can
+sit on an emulated host's link (``tests/netns.py``) or let this process reach a host it
+has no route to.
 """
 
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import os
 import socket
 import threading
+from collections.abc import Callable
+from typing import TypeVar
+
+CLONE_NEWNET = 0x40000000
+T = TypeVar("T")
+
+
+def enter_netns(name: str) -> None:
+    """Move the calling thread (only it) into the network namespace ``name``."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = os.open(f"/run/netns/{name}", os.O_RDONLY)
+    try:
+        if libc.setns(fd, CLONE_NEWNET) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"cannot enter network namespace {name}: {os.strerror(err)}")
+    finally:
+        os.close(fd)
+
+
+def in_netns(name: str | None, make: Callable[[], T]) -> T:
+    """``make()`` run in a thread inside ``name`` (here if None): its sockets stay there."""
+    if name is None:
+        return make()
+    result: list[T] = []
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            enter_netns(name)
+            result.append(make())
+        except BaseException as err:
+            failure.append(err)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join()
+    if failure:
+        raise failure[0]
+    return result[0]
 
 
 class DelayRelay:
-    """Forwards 127.0.0.1:``port`` to 127.0.0.1:``target_port`` with ``delay`` s each way."""
+    """Forwards ``listen_host``:``port`` to ``target_host``:``target_port``, ``delay`` each way."""
 
-    def __init__(self, target_port: int, delay: float) -> None:
-        self.target_port, self.delay = target_port, delay
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            self.port = probe.getsockname()[1]
+    def __init__(
+        self,
+        target_port: int,
+        delay: float,
+        target_host: str = "127.0.0.1",
+        listen_host: str = "127.0.0.1",
+        listen_netns: str | None = None,
+        target_netns: str | None = None,
+    ) -> None:
+        self.target_port, self.delay, self.target_host = target_port, delay, target_host
+        self.target_netns = target_netns
+        self._listener = in_netns(listen_netns, lambda: socket.create_server((listen_host, 0)))
+        self.port: int = self._listener.getsockname()[1]
         self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+        self._thread = threading.Thread(target=self._run, daemon=True)
         self._server: asyncio.AbstractServer | None = None
+
+    def _run(self) -> None:
+        """The loop's thread, in ``target_netns``: the connections out are made there."""
+        if self.target_netns is not None:
+            enter_netns(self.target_netns)
+        self._loop.run_forever()
 
     def start(self) -> None:
         self._thread.start()
@@ -45,10 +105,14 @@ class DelayRelay:
         self._thread.join(timeout=10)
 
     async def _serve(self) -> asyncio.AbstractServer:
-        return await asyncio.start_server(self._connection, "127.0.0.1", self.port)
+        return await asyncio.start_server(self._connection, sock=self._listener)
 
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
-        up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        try:
+            up_reader, up_writer = await asyncio.open_connection(self.target_host, self.target_port)
+        except OSError:  # the far side is unreachable (or cut): refuse this one
+            writer.close()
+            return
         await asyncio.gather(
             self._pipe(reader, up_writer), self._pipe(up_reader, writer), return_exceptions=True
         )

@@ -30,16 +30,24 @@ def free_port() -> int:
 
 
 def spawn(
-    service: str, env: dict[str, str], log_file: Path, *args: str, detach: bool = False
+    service: str,
+    env: dict[str, str],
+    log_file: Path,
+    *args: str,
+    detach: bool = False,
+    netns: str | None = None,
 ) -> subprocess.Popen:
     """Start ``service`` with INKJET_* settings in ``env``, output appended to ``log_file``.
 
-    ``detach`` puts it in its own session, so it outlives the command that started it.
+    ``detach`` puts it in its own session, so it outlives the command that started it;
+    ``netns`` runs it in that network namespace (``ip netns exec``, which needs root and
+    execs the service, so the process id is the service's).
     """
     log_file.parent.mkdir(parents=True, exist_ok=True)
+    enter = ["ip", "netns", "exec", netns] if netns else []
     with open(log_file, "ab") as out:
         return subprocess.Popen(
-            [sys.executable, "-m", SERVICES[service], *args],
+            [*enter, sys.executable, "-m", SERVICES[service], *args],
             env={**os.environ, **env},
             stdout=out,
             stderr=subprocess.STDOUT,
