@@ -204,6 +204,7 @@ class NetnsCluster:
     hosts: Hosts
     root: Path
     env: dict[str, str]
+    settings: SessionSettings  # how this process reaches the router
     client: Client
     workers: list[str]
     processes: dict[str, subprocess.Popen] = field(default_factory=dict)
@@ -263,7 +264,7 @@ def netns_cluster(
             shared_memory=False,
         )
         session = None
-        started = NetnsCluster(hosts, root, env, None, [])  # type: ignore[arg-type]
+        started = NetnsCluster(hosts, root, env, settings, None, [])  # type: ignore[arg-type]
         try:
             started.start("router", "router")
             started.start("coordinator", "coordinator")
