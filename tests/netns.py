@@ -4,8 +4,8 @@ Each host is a network namespace with one interface, ``eth0``, an address in
 ``10.77.0.0/24`` and a veth pair to a bridge in a namespace of its own (the switch), so
 nothing of a run is in this machine's own namespace: no interface, no route, no iptables
 rule (bridged traffic meets the switch's empty tables, not the host's). Namespaces are
-named ``ijnet-<pid>-<host>``, so parallel runs never collide, and a run first removes the
-namespaces of runs whose process is gone. Closing removes every namespace — and with them
+named ``ijnet-<pid>-<run>-<host>``, so parallel runs never collide, and a run first removes
+the namespaces of runs whose process is gone. Closing removes every namespace — and with them
 their veths, bridge and iptables rules — after killing what still runs inside.
 
 A link is cut by taking its switch port down (both ways), or by iptables DROP rules in the
@@ -18,6 +18,7 @@ reaches the router through a relay (:class:`delay_relay.DelayRelay`) that listen
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import os
 import re
@@ -26,8 +27,10 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Literal
 
@@ -42,6 +45,7 @@ from delay_relay import DelayRelay
 PREFIX = "ijnet"
 SUBNET = "10.77.0"
 ROUTER_PORT = 7447
+LOG_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) \w+ [\w.]+: (.*)$", re.M)
 Cut = Literal["link", "drop-both", "drop-in", "drop-out"]
 CUTS: tuple[Cut, ...] = ("link", "drop-both", "drop-in", "drop-out")
 
@@ -91,7 +95,7 @@ def remove_leftovers() -> list[str]:
     """Remove the namespaces of earlier runs whose process is no longer alive."""
     gone = []
     for name in namespaces():
-        match = re.fullmatch(rf"{PREFIX}-(\d+)-.+", name)
+        match = re.fullmatch(rf"{PREFIX}-(\d+)-\w+-.+", name)
         if match and not alive(int(match.group(1))):
             remove_namespace(name)
             gone.append(name)
@@ -113,13 +117,12 @@ class Hosts:
     """The hosts and the switch of one run; a context manager that removes them all."""
 
     def __init__(self) -> None:
-        self.run = f"{PREFIX}-{os.getpid()}"
+        self.run = f"{PREFIX}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.switch = f"{self.run}-switch"
         self.hosts: dict[str, Host] = {}
 
     def __enter__(self) -> Hosts:
         remove_leftovers()
-        self.close()  # this process's own, from a run that could not finish
         sh("ip", "netns", "add", self.switch)
         sh("ip", "-n", self.switch, "link", "add", "br0", "type", "bridge")
         sh("ip", "-n", self.switch, "link", "set", "br0", "up")
@@ -208,6 +211,7 @@ class NetnsCluster:
     client: Client
     workers: list[str]
     processes: dict[str, subprocess.Popen] = field(default_factory=dict)
+    links: dict[str, DelayRelay] = field(default_factory=dict)  # a worker's delaying relay
 
     def log(self, name: str) -> str:
         path = self.root / "logs" / f"{name}.log"
@@ -225,13 +229,53 @@ class NetnsCluster:
         """The coordinator's view: each live worker and the regions it holds."""
         return self.client.call("workers")[0]["workers"]
 
+    def lines_since(self, name: str, since: float) -> list[tuple[float, str]]:
+        """(time, message) of the log lines ``name`` wrote at or after ``since`` (epoch s)."""
+        found = []
+        for stamp, text in LOG_LINE.findall(self.log(name)):
+            at = datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp()
+            if at >= since - 0.001:  # the log's stamps are to the millisecond
+                found.append((at, text))
+        return found
+
+    def reassigned_without(self, worker: str, since: float) -> tuple[float, float] | None:
+        """(seconds to notice, seconds to reassign), both from ``since``, once the
+        coordinator has logged ``worker`` gone and then an assignment without it."""
+        lines = self.lines_since("coordinator", since)
+        gone = first(lines, rf"worker {worker} is gone")
+        if gone is None:
+            return None
+        later = [(at, text) for at, text in lines if at >= gone[0]]
+        epoch = first(later, r"epoch \d+: regions (\{.*\})$")
+        if epoch is None or worker in ast.literal_eval(epoch[1].group(1)):
+            return None
+        return gone[0] - since, epoch[0] - since
+
+
+def first(lines: list[tuple[float, str]], pattern: str) -> tuple[float, re.Match] | None:
+    """The first of ``lines`` matching ``pattern``: its time and the match."""
+    for at, text in lines:
+        match = re.search(pattern, text)
+        if match:
+            return at, match
+    return None
+
 
 @contextlib.contextmanager
 def netns_cluster(
-    root: Path, workers: int, lease_ms: int, namespace: str = "netns"
+    root: Path,
+    workers: int,
+    lease_ms: int,
+    namespace: str = "netns",
+    worker_latency: float | None = None,
 ) -> Iterator[NetnsCluster]:
     """A secure cluster on hosts ``router``, ``coordinator``, ``plant``, ``worker-1`` …,
-    handed over once the coordinator answers and every worker has joined."""
+    handed over once the coordinator answers and every worker has joined.
+
+    ``worker_latency`` (s, one way): each worker reaches the router through a relay on its
+    own host that delays its link by that much (0 for the relay alone); the relays are
+    ``links``, whose ``delay`` may be changed between jobs.
+    """
     with Hosts() as hosts:
         router = hosts.add("router")
         for name in ("coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))):
@@ -256,7 +300,6 @@ def netns_cluster(
             "INKJET_STATE_DIR": str(root / "coordinator"),
         }
         relay = DelayRelay(ROUTER_PORT, 0.0, router.address, target_netns=client_host.netns)
-        relay.start()
         settings = SessionSettings(
             connect=[f"tls/127.0.0.1:{relay.port}"],
             namespace=namespace,
@@ -265,13 +308,23 @@ def netns_cluster(
         )
         session = None
         started = NetnsCluster(hosts, root, env, settings, None, [])  # type: ignore[arg-type]
+        relay.start()
         try:
             started.start("router", "router")
             started.start("coordinator", "coordinator")
             started.start("plant", "plant")
             for i in range(workers):
                 name = f"worker-{i + 1}"
-                started.start(name, "worker", {"INKJET_WORKER_ID": name})
+                own = {"INKJET_WORKER_ID": name}
+                if worker_latency is not None:
+                    netns = hosts.hosts[name].netns
+                    link = DelayRelay(
+                        ROUTER_PORT, worker_latency, router.address, "127.0.0.1", netns, netns
+                    )
+                    link.start()
+                    started.links[name] = link
+                    own["INKJET_CONNECT"] = f"tls/127.0.0.1:{link.port}"
+                started.start(name, "worker", own)
                 started.workers.append(name)
             session = open_session(settings, "test client")
             started.client = Client(session, settings.keys, timeout=60)
@@ -281,7 +334,8 @@ def netns_cluster(
         finally:
             if session is not None:
                 close(session, "test client")
-            relay.stop()
+            for each in [relay, *started.links.values()]:
+                each.stop()
             for process in started.processes.values():
                 process.terminate()
             for process in started.processes.values():

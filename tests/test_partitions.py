@@ -12,12 +12,9 @@ cut took to be noticed and the regions to be reassigned.
 
 from __future__ import annotations
 
-import ast
-import re
 import threading
 import time
 from collections.abc import Iterator
-from datetime import datetime
 from functools import cache
 
 import numpy as np
@@ -32,7 +29,16 @@ from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from inkjet.runtime.wire import Message
 from inkjet_coordinator.runner import CoordinatorSettings
 from inkjet_region_worker.worker import WorkerSettings
-from netns import CUTS, Cut, Hosts, NetnsCluster, namespaces, netns_cluster, unavailable
+from netns import (
+    CUTS,
+    Cut,
+    Hosts,
+    NetnsCluster,
+    first,
+    namespaces,
+    netns_cluster,
+    unavailable,
+)
 
 pytestmark = [
     pytest.mark.netns,
@@ -44,7 +50,6 @@ CUT_SECONDS = 3 * LEASE_MS / 1000  # longer than the lease: the far side gives t
 FLAP_LAYERS = 300  # at 0.1 s a layer (the fastest seen here) it outlasts 5 flaps of 4 s
 REPLAY_LAYERS = 150  # outlasts a cut, a rejoin and two replays
 VICTIM = "worker-1"
-LOG_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) \w+ [\w.]+: (.*)$", re.M)
 
 
 @pytest.fixture(scope="module")
@@ -103,40 +108,13 @@ def finished_as_in_process(c: NetnsCluster, job_id: str, layers: int) -> None:
             )
 
 
-def lines_since(c: NetnsCluster, name: str, since: float) -> list[tuple[float, str]]:
-    """(time, message) of the log lines ``name`` wrote at or after ``since`` (epoch s)."""
-    found = []
-    for stamp, text in LOG_LINE.findall(c.log(name)):
-        at = datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp()
-        if at >= since - 0.001:
-            found.append((at, text))
-    return found
-
-
-def first(lines: list[tuple[float, str]], pattern: str) -> tuple[float, re.Match] | None:
-    for at, text in lines:
-        match = re.search(pattern, text)
-        if match:
-            return at, match
-    return None
-
-
 def reassigned_without(c: NetnsCluster, worker: str, since: float) -> tuple[float, float]:
-    """Wait until the coordinator saw ``worker`` go and gave its regions to the others;
-    (seconds to notice, seconds to reassign), both from ``since``."""
-
-    def seen() -> tuple | None:
-        lines = lines_since(c, "coordinator", since)
-        gone = first(lines, rf"worker {worker} is gone")
-        if gone is None:
-            return None
-        later = [(at, text) for at, text in lines if at >= gone[0]]
-        epoch = first(later, r"epoch \d+: regions (\{.*\})$")
-        if epoch is None or worker in ast.literal_eval(epoch[1].group(1)):
-            return None
-        return gone[0] - since, epoch[0] - since
-
-    return wait_until(seen, f"the coordinator to reassign {worker}'s regions", 60)
+    """Wait until the coordinator saw ``worker`` go and gave its regions to the others."""
+    return wait_until(
+        lambda: c.reassigned_without(worker, since),
+        f"the coordinator to reassign {worker}'s regions",
+        60,
+    )
 
 
 def report(what: str, noticed: float, reassigned: float | None = None) -> None:
@@ -174,7 +152,7 @@ def test_the_coordinator_cut_off_mid_job_resumes_it(hosts: NetnsCluster, how: Cu
     hosts.hosts.cut("coordinator", how)
     try:
         lost = wait_until(
-            lambda: first(lines_since(hosts, "coordinator", cut_at), r"worker \S+ is gone"),
+            lambda: first(hosts.lines_since("coordinator", cut_at), r"worker \S+ is gone"),
             "the coordinator to lose its workers",
             60,
         )
@@ -186,7 +164,7 @@ def test_the_coordinator_cut_off_mid_job_resumes_it(hosts: NetnsCluster, how: Cu
     layers_done = status(hosts, job_id)[1]
     assert layers_done < layers, "the job ended before the cut was healed"
     finished_as_in_process(hosts, job_id, layers)
-    healed = lines_since(hosts, "coordinator", cut_at)
+    healed = hosts.lines_since("coordinator", cut_at)
     assert first(healed, rf"job {job_id} epoch \d+: regions"), "no new assignment after healing"
 
 
@@ -200,7 +178,7 @@ def test_a_worker_whose_link_flaps_is_replaced_each_time(hosts: NetnsCluster) ->
         hosts.hosts.heal(VICTIM)
         assert status(hosts, job_id)[1] < layers, f"the job ended during flap {flap + 1}"
         time.sleep(2.0)
-    lines = lines_since(hosts, "coordinator", began)
+    lines = hosts.lines_since("coordinator", began)
     losses = sum(1 for _, text in lines if f"worker {VICTIM} is gone" in text)
     print(f"\n{VICTIM} flapped 5 times (down 2 s, up 2 s): lost {losses} times")
     assert losses >= 1, "the coordinator never noticed the flapping link"
@@ -301,7 +279,7 @@ def test_messages_of_an_earlier_epoch_replayed_into_a_later_one_change_nothing(
     dropped = [
         text
         for name in ("coordinator", "worker-2")
-        for _, text in lines_since(hosts, name, replayed_at)
+        for _, text in hosts.lines_since(name, replayed_at)
         if text.startswith("dropped")
     ]
     print(f"\nreplayed {len(stale)} stale messages twice: {len(dropped)} drops logged")
