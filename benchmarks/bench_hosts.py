@@ -95,11 +95,15 @@ def latencies(args: argparse.Namespace) -> None:
             for latency_ms in args.latencies:
                 for link in c.links.values():
                     link.delay = latency_ms / 1000
+                    link.late.clear()
                 seconds, iterations = per_iteration(c, run(c, config))
                 measured[latency_ms].append(seconds)
+                late = [x for link in c.links.values() for x in link.late]
                 print(
                     f"  round {round_ + 1}, ℓ = {latency_ms:g} ms: {seconds * 1000:.1f} ms per "
-                    f"iteration (median of {args.layers - 1} layers, {iterations:g} iterations)"
+                    f"iteration (median of {args.layers - 1} layers, {iterations:g} iterations); "
+                    f"the relays wrote chunks {statistics.median(late) * 1000:.2f} ms (median), "
+                    f"{statistics.mean(late) * 1000:.2f} ms (mean) after they were due"
                 )
     medians = {latency: statistics.median(runs) for latency, runs in measured.items()}
     base = medians.get(0.0)

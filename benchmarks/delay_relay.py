@@ -16,6 +16,7 @@ has no route to.
 from __future__ import annotations
 
 import asyncio
+import collections
 import ctypes
 import os
 import socket
@@ -80,6 +81,8 @@ class DelayRelay:
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._server: asyncio.AbstractServer | None = None
+        self.late: collections.deque[float] = collections.deque(maxlen=100_000)
+        """How long after its due time each chunk was written: the relay's own delay."""
 
     def _run(self) -> None:
         """The loop's thread, in ``target_netns``: the connections out are made there."""
@@ -136,6 +139,7 @@ class DelayRelay:
                 wait = due - loop.time()
                 if wait > 0:
                     await asyncio.sleep(wait)
+                self.late.append(loop.time() - due)
                 writer.write(chunk)
                 await writer.drain()
 
