@@ -109,15 +109,37 @@ def latencies(args: argparse.Namespace) -> None:
     base = medians.get(0.0)
     if base is None:
         return
-    print("| ℓ (one way) | model | measured (median of rounds) | error | k from the run |")
-    print("|---|---|---|---|---|")
+    delayed = sorted(latency for latency in medians if latency > 0)
+    fitted = refit(medians, delayed[:-1]) if len(delayed) >= 3 else None
+    print(
+        f"| ℓ (one way) | k · ℓ model (k = {K}) | error | measured | refitted model | error |"
+        "\n|---|---|---|---|---|---|"
+    )
     for latency_ms, seconds in medians.items():
         model = base + K * latency_ms / 1000
-        fitted = f"{(seconds - base) / (latency_ms / 1000):.1f}" if latency_ms else "–"
-        print(
-            f"| {latency_ms:g} ms | {model * 1000:.1f} ms | {seconds * 1000:.1f} ms | "
-            f"{(seconds - model) / model:+.0%} | {fitted} |"
+        line = (
+            f"| {latency_ms:g} ms | {model * 1000:.1f} ms | {(seconds - model) / model:+.0%} | "
+            f"{seconds * 1000:.1f} ms |"
         )
+        if fitted is not None and latency_ms > 0:
+            a, k = fitted
+            again = base + a + k * latency_ms / 1000
+            line += f" {again * 1000:.1f} ms | {(seconds - again) / again:+.0%} |"
+        print(line)
+    if fitted is not None:
+        print(
+            f"refitted on ℓ = {', '.join(f'{x:g}' for x in delayed[:-1])} ms only: "
+            f"T(ℓ) = T(0) + a + k · ℓ with a = {fitted[0] * 1000:.1f} ms, k = {fitted[1]:.1f}; "
+            f"ℓ = {delayed[-1]:g} ms is its prediction"
+        )
+
+
+def refit(medians: dict[float, float], latencies: list[float]) -> tuple[float, float]:
+    """(a, k) of T(ℓ) − T(0) = a + k · ℓ, least squares over ``latencies`` (ms)."""
+    x = [latency / 1000 for latency in latencies]
+    y = [medians[latency] - medians[0.0] for latency in latencies]
+    k, a = statistics.linear_regression(x, y)
+    return a, k
 
 
 def cuts(args: argparse.Namespace) -> None:

@@ -40,9 +40,10 @@ from netns import (
     unavailable,
 )
 
+UNAVAILABLE = unavailable()
 pytestmark = [
     pytest.mark.netns,
-    pytest.mark.skipif(unavailable() is not None, reason=f"{unavailable()}"),
+    pytest.mark.skipif(UNAVAILABLE is not None, reason=UNAVAILABLE or ""),
 ]
 
 LEASE_MS = 1000
@@ -166,6 +167,7 @@ def test_the_coordinator_cut_off_mid_job_resumes_it(hosts: NetnsCluster, how: Cu
     finished_as_in_process(hosts, job_id, layers)
     healed = hosts.lines_since("coordinator", cut_at)
     assert first(healed, rf"job {job_id} epoch \d+: regions"), "no new assignment after healing"
+    wait_until(lambda: len(hosts.live_workers()) == 2, "both workers seen again", 60)
 
 
 def test_a_worker_whose_link_flaps_is_replaced_each_time(hosts: NetnsCluster) -> None:
