@@ -188,7 +188,7 @@ def main() -> None:
         type=float,
         nargs="*",
         default=[0.0, 1.0, 5.0],
-        help="one-way latencies of the workers' links (ms); 0 is the relay alone",
+        help="one-way latencies of the workers' links (ms); 0 is the relay alone; none: skip",
     )
     parser.add_argument("--rounds", type=int, default=3, help="rounds over the latencies")
     parser.add_argument("--size", type=int, default=60, help="grid nodes per side")
