@@ -256,36 +256,41 @@ def test_messages_of_an_earlier_epoch_replayed_into_a_later_one_change_nothing(
     wait_until(lambda: len(hosts.live_workers()) == 2, "both workers")
     recorder = Recorder(hosts)
     try:
-        time.sleep(1.0)  # the recorder's subscriptions reach the router
+        time.sleep(1.0)  # the recorder's subscriptions reach the router (checked below)
         job_id = hosts.client.call("submit", config=job(layers))[0]["job_id"]
         wait_until(lambda: status(hosts, job_id)[1] >= 2, f"job {job_id} under way")
-        stale = recorder.of(job_id)
-        assert {m.kind for _, m in stale} >= {Kind.START, Kind.STEP, Kind.SUMS, Kind.READY}
-        assert any(m.sender == VICTIM for _, m in stale)
+        first_epoch = recorder.of(job_id)
+        assert any(m.sender == VICTIM for _, m in first_epoch), "nothing of the victim recorded"
         cut_at = time.time()
         hosts.hosts.cut(VICTIM, "link")
         try:
             reassigned_without(hosts, VICTIM, cut_at)
             replayed_at = time.time()
-            recorder.replay(stale)  # into the epoch without the victim
+            recorder.replay(first_epoch)  # into the epoch without the victim
             time.sleep(max(0.0, cut_at + CUT_SECONDS - time.time()))
         finally:
             hosts.hosts.heal(VICTIM)
         assert status(hosts, job_id)[1] < layers, "the job ended before the replay"
-        wait_until(lambda: VICTIM in hosts.live_workers(), f"{VICTIM} to rejoin", 60)
-        recorder.replay(stale)  # and into the epoch it rejoined in
+        stale = recorder.of(job_id)  # the epoch without the victim too: its ready is in
+        wait_until(lambda: hosts.live_workers().get(VICTIM), f"{VICTIM} to hold regions again")
+        recorder.replay(stale)  # and all of it into the epoch the victim rejoined in
         assert status(hosts, job_id)[1] < layers, "the job ended before the second replay"
         finished_as_in_process(hosts, job_id, layers)
     finally:
         recorder.close()
+    kinds = {m.kind for _, m in stale}
+    assert kinds >= {Kind.START, Kind.STEP, Kind.GRADIENT, Kind.SUMS, Kind.FINAL, Kind.READY}
     dropped = [
         text
-        for name in ("coordinator", "worker-2")
+        for name in [*hosts.workers, "coordinator"]
         for _, text in hosts.lines_since(name, replayed_at)
         if text.startswith("dropped")
     ]
-    print(f"\nreplayed {len(stale)} stale messages twice: {len(dropped)} drops logged")
-    for kind in {m.kind for _, m in stale}:
+    print(
+        f"\nreplayed {len(first_epoch)} messages of the first epoch into the second, then "
+        f"{len(stale)} of both into the third: {len(dropped)} drops logged"
+    )
+    for kind in kinds:
         assert any(text.startswith(f"dropped {kind}") for text in dropped), kind
 
 
