@@ -1,5 +1,4 @@
-"""Hosts as network namespaces: what latency between hosts costs a DMPC iteration, and how
-soon a worker cut off the network is replaced.
+"""Between hosts (network namespaces): latency's cost per DMPC iteration, cut-to-reassign time.
 
 The cluster of ``tests/netns.py``: router, coordinator, plant-sim and the workers each on a
 host of its own (a network namespace on a veth link), mutual TLS. Needs root.
