@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from inkjet.grid import Grid
-from inkjet.scanner import Scanner, ScannerConfig, _fill
+from inkjet.scanner import Scanner, ScannerConfig, fill_dropouts
 from pydantic import ValidationError
 
 GRID = Grid(40, 30)
@@ -136,12 +136,12 @@ def test_dropouts_are_filled_never_zero() -> None:
 def test_fill_uses_neighbours() -> None:
     image = np.full((5, 6), 2.0)
     image[1:4, 2:4] = np.nan
-    np.testing.assert_allclose(_fill(image), 2.0)
+    np.testing.assert_allclose(fill_dropouts(image), 2.0)
     lone = np.full((4, 4), np.nan)
     lone[0, 0] = 7.0
-    np.testing.assert_allclose(_fill(lone), 7.0)
+    np.testing.assert_allclose(fill_dropouts(lone), 7.0)
     with pytest.raises(RuntimeError, match="no valid point"):
-        _fill(np.full((3, 3), np.nan))
+        fill_dropouts(np.full((3, 3), np.nan))
 
 
 def test_scans_are_seeded_per_layer() -> None:

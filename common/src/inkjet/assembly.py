@@ -213,7 +213,13 @@ class Plant:
             heights=np.zeros(grid.n),
         )
 
-    def print_layer(self, pattern: np.ndarray, layer: int) -> np.ndarray:
-        """Print layer ``layer`` with droplet volumes ``pattern`` (pL by node); return the scan."""
+    def print_layer(
+        self, pattern: np.ndarray, layer: int, patience: float | None = None
+    ) -> np.ndarray:
+        """Print layer ``layer`` with droplet volumes ``pattern`` (pL by node); return the scan.
+
+        ``patience`` is how long a real printer may be waited for (:mod:`inkjet.bridge`);
+        the emulator never waits.
+        """
         self.heights = self.printer.print_layer(self.heights, pattern, layer)
         return self.scanner.scan(self.heights, layer)

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from datetime import UTC, datetime
 
 import numpy as np
 
 from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
+from inkjet.bridge import BridgePlant, make_plant
 from inkjet.config import ControllerKind, JobConfig
 from inkjet.controllers import make_controller
 
@@ -76,7 +78,10 @@ LayerCallback = Callable[[str, LayerRecord], None]
 
 
 def print_part(
-    model: ControlModel, plant: Plant, kind: ControllerKind, on_layer: LayerCallback | None = None
+    model: ControlModel,
+    plant: Plant | BridgePlant,
+    kind: ControllerKind,
+    on_layer: LayerCallback | None = None,
 ) -> PrintRun:
     """Print all layers of the job with controller ``kind`` on ``plant``."""
     controller = make_controller(kind, model)
@@ -100,11 +105,21 @@ def print_part(
     return PrintRun(kind, model.reference(model.job.part.layers), records)
 
 
-def run_job(job: JobConfig, on_layer: LayerCallback | None = None) -> dict[str, PrintRun]:
-    """Print the job with its controller and, if asked, open loop on the same plant draws."""
+def run_job(
+    job: JobConfig, on_layer: LayerCallback | None = None, run: str | None = None
+) -> dict[str, PrintRun]:
+    """Print the job with its controller and, if asked, open loop on the same plant draws.
+
+    ``run`` names this print's files at a printer bridge (``<run>_<controller>_layer_NNN…``);
+    default: the job's name and the time now, so a print never takes an older one's scans.
+    """
+    run = run or f"{job.name}-{datetime.now(UTC):%Y%m%dT%H%M%S}"
     library = build_library(job)
     model = build_control_model(job, library)
     kinds: list[ControllerKind] = [job.controller.kind]
     if job.compare_open_loop and job.controller.kind != "ol":
         kinds.insert(0, "ol")
-    return {kind: print_part(model, Plant.from_job(job, library), kind, on_layer) for kind in kinds}
+    return {
+        kind: print_part(model, make_plant(job, f"{run}_{kind}", library), kind, on_layer)
+        for kind in kinds
+    }

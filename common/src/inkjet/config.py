@@ -192,12 +192,57 @@ class ControllerConfig(_Section):
         return self
 
 
-class PlantConfig(_Section):
-    """The emulated printer and scanner: how reality differs from the model."""
+class BridgeConfig(_Section):
+    """Where a real printer and scanner meet the job: an outbox and an inbox (docs/printers.md)."""
 
+    dir: Path | None = Field(
+        None,
+        description="the folder shared with the printer: layers go to <dir>/outbox/, scans "
+        "come back in <dir>/inbox/",
+    )
+    timeout_s: float = Field(
+        600.0,
+        gt=0,
+        description="seconds after sending a layer past which the job's status says no scan "
+        "came; the job goes on waiting",
+    )
+    max_dropout: float = Field(
+        0.05,
+        ge=0,
+        lt=1,
+        description="largest share of a scan's points that may be missing (NaN or empty); "
+        "below it they are filled from their neighbours, above it the scan is refused",
+    )
+
+
+class PlantConfig(_Section):
+    """The plant: the printer and scanner emulation (sim), or a real printer (bridge)."""
+
+    kind: Literal["sim", "bridge"] = Field(
+        "sim",
+        description="sim: the emulated printer and scanner below; bridge: a real printer "
+        "through the files of plant.bridge",
+    )
     library: DropletLibraryConfig = DropletLibraryConfig()
     printer: PrinterConfig = PrinterConfig()
     scanner: ScannerConfig = ScannerConfig()
+    bridge: BridgeConfig = BridgeConfig()
+
+    @model_validator(mode="after")
+    def _bridge_complete(self) -> PlantConfig:
+        if self.kind != "bridge":
+            return self
+        if self.bridge.dir is None:
+            raise field_error(
+                "bridge.dir", "kind 'bridge' needs the folder shared with the printer"
+            )
+        if self.printer.drop_levels_pl is None:
+            raise field_error(
+                "printer.drop_levels_pl",
+                "kind 'bridge' needs the head's drop levels; a real printer "
+                "jets whole drops, and its layers are level bitmaps",
+            )
+        return self
 
 
 class JobConfig(_Section):

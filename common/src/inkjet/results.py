@@ -14,33 +14,20 @@ Layout::
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
 from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, dump_job
+from inkjet.files import atomic_write
 from inkjet.grid import Grid
 from inkjet.parts import load_part
 
 
 def layer_file(directory: Path, controller: str, layer: int) -> Path:
     return directory / controller / f"layer_{layer:03d}.npz"
-
-
-def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
-    """Write to a temporary sibling and rename, so a crash never leaves a half file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    with open(temporary, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
 
 
 def write_layer(
@@ -59,7 +46,7 @@ def write_layer(
         "pattern": record.pattern,
         "reference": reference,
     }
-    _atomic_write(
+    atomic_write(
         path,
         lambda f: np.savez_compressed(
             f,
@@ -88,7 +75,7 @@ def read_layer(directory: Path, controller: str, layer: int) -> LayerRecord:
 
 
 def write_job(directory: Path, job: JobConfig) -> None:
-    _atomic_write(directory / "job.yaml", lambda f: f.write(dump_job(job).encode()))
+    atomic_write(directory / "job.yaml", lambda f: f.write(dump_job(job).encode()))
 
 
 def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, object]:
@@ -98,7 +85,7 @@ def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, objec
         for kind, run in runs.items():
             if kind != "ol":
                 metrics[kind]["improvement_over_ol"] = 1.0 - run.tracking_error() / ol  # type: ignore[index]
-    _atomic_write(
+    atomic_write(
         directory / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode())
     )
     return metrics

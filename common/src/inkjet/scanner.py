@@ -145,7 +145,7 @@ class Scanner:
         count = np.bincount(cell[valid], minlength=g.n).astype(float)
         total = np.bincount(cell[valid], z[valid], minlength=g.n)
         mean = np.divide(total, count, out=np.full(g.n, np.nan), where=count > 0)
-        return _fill(g.to_map(mean)).ravel()
+        return fill_dropouts(g.to_map(mean)).ravel()
 
     def scan(self, heights_by_node: np.ndarray, layer: int) -> np.ndarray:
         """Measured heights (mm) by node of the true height map after printing ``layer``."""
@@ -163,7 +163,7 @@ def _cell(pos: np.ndarray, pitch: float, n: int) -> tuple[np.ndarray, np.ndarray
     return u - left, left
 
 
-def _fill(image: np.ndarray) -> np.ndarray:
+def fill_dropouts(image: np.ndarray) -> np.ndarray:
     """Fill NaN cells by normalised convolution with their 8 neighbours, growing inwards."""
     image = image.copy()
     known = np.isfinite(image)

@@ -118,7 +118,8 @@ def jobs(connection: Connection) -> None:
 @app.command()
 @connects()
 def status(job_id: JobId, connection: Connection) -> None:
-    """Show a job's status and how many layers of each controller are printed."""
+    """Show a job's status, how many layers of each controller are printed and, on a
+    printer bridge, which scan file the running layer waits for and why the last was refused."""
     data, _ = connection.request("status", job_id=job_id)
     state = data["job"]
     done = ", ".join(f"{c} {n}/{state['layers']}" for c, n in data["layers_done"].items())
@@ -126,6 +127,8 @@ def status(job_id: JobId, connection: Connection) -> None:
         f"{state['id']}: {state['status']} ({done})"
         + (f" — {state['reason']}" if state["reason"] else "")
     )
+    if state.get("waiting"):
+        typer.echo(f"  {state['waiting']}")
 
 
 @app.command()

@@ -138,6 +138,52 @@ def print_command(
     console.print(f"results in {out}/ (final_profile.png, metrics.json)")
 
 
+@app.command("test-printer")
+def test_printer(
+    directory: Annotated[
+        Path,
+        typer.Argument(
+            help="The bridge folder of the job (plant.bridge.dir): layers are read from its "
+            "outbox/, scans written to its inbox/."
+        ),
+    ],
+    job_file: Annotated[
+        Path,
+        typer.Option(
+            "--job",
+            help="The job being printed: its grid, printer, scanner and seed make the same "
+            "draws as the plant-sim.",
+        ),
+    ],
+    scan_format: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="What the scans are written as: csv (the profile export), npy or tiff "
+            "(a height map with a JSON sidecar).",
+        ),
+    ] = "csv",
+) -> None:
+    """Stand in for a printer and scanner at a printer bridge: print each layer of the outbox
+    with the emulator and write its scan to the inbox, until interrupted (Ctrl-C)."""
+    import logging
+    import threading
+
+    from inkjet.testprinter import FORMATS, TestPrinter
+
+    logging.getLogger("inkjet.testprinter").setLevel(logging.INFO)  # say what it printed
+
+    if scan_format not in FORMATS:
+        raise typer.BadParameter(f"{scan_format!r} is not one of {', '.join(FORMATS)}")
+    with reported():
+        printer = TestPrinter(directory, load_job(job_file), scan_format)
+    console.print(f"test printer: printing {directory}/outbox/ into {directory}/inbox/")
+    try:
+        printer.run(threading.Event())
+    except KeyboardInterrupt:
+        console.print(f"stopped; {sum(printer.printed.values())} layers printed")
+
+
 @app.command()
 def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to check.")]) -> None:
     """Check a job file and report every problem, without running anything.

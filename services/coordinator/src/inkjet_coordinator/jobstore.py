@@ -4,7 +4,8 @@ Layout under the state directory (one directory per job, the same result layout 
 ``inkjet print`` plus the coordinator's bookkeeping)::
 
     jobs/<job-id>/state.json              status (queued, running, done, failed, cancelled),
-                                          queue position, timestamps, failure reason
+                                          queue position, timestamps, failure reason, what
+                                          a bridged layer waits for
     jobs/<job-id>/job.yaml                the validated job (inkjet.results.write_job)
     jobs/<job-id>/<controller>/layer_NNN.npz
                                           heights (true), scan, pattern (pL), reference,
@@ -53,6 +54,7 @@ class JobState(BaseModel):
     started: str | None = None
     finished: str | None = None
     reason: str = ""
+    waiting: str = ""  # while a printer bridge's scan is awaited: for which file, and why
     owner: str = DEFAULT_USER  # the user who submitted it (their certificate's name)
 
 

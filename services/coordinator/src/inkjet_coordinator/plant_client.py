@@ -2,6 +2,8 @@
 
 The request carries the droplet pattern and the true heights the layer is printed on, so
 the plant-sim is stateless and a repeated request prints exactly the same layer again.
+A plant bridged to a real printer may answer that the layer still waits for its scan
+(``data["waiting"]`` says for which file and why); the client hands that on and asks again.
 """
 
 from __future__ import annotations
@@ -45,8 +47,10 @@ class PlantClient:
         pattern: np.ndarray,
         heights: np.ndarray,
         aborted: Callable[[], bool],
+        on_wait: Callable[[str], None] = lambda status: None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(true heights, scan) after printing ``pattern`` on ``heights``."""
+        """(true heights, scan) after printing ``pattern`` on ``heights``; while a bridged
+        printer's scan is awaited, ``on_wait`` gets what the layer waits for."""
         frame = encode(
             Message(
                 Kind.PLANT_PRINT,
@@ -66,6 +70,7 @@ class PlantClient:
                 timeout=self.timeout,
                 cancellation_token=self._token,
             )
+            waiting = None
             for reply in replies:
                 if reply.ok is None:
                     log.warning("plant-sim error reply: %s", reply.err)
@@ -81,8 +86,13 @@ class PlantClient:
                     continue
                 if not body.ok:
                     raise PlantError(body.reason)
-                return answer.arrays[ArrayName.HEIGHTS], answer.arrays[ArrayName.SCAN]
-            if not aborted():
+                if "waiting" not in body.data:
+                    return answer.arrays[ArrayName.HEIGHTS], answer.arrays[ArrayName.SCAN]
+                waiting = str(body.data["waiting"])
+                break
+            if waiting is not None:
+                on_wait(waiting)
+            elif not aborted():
                 log.warning(
                     "no plant-sim answered on %s for job %s layer %d; retrying in 1 s",
                     self.keys.plant_print,

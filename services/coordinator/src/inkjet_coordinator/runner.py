@@ -151,7 +151,9 @@ class JobRunner:
             self.current = None
 
     def _finish(self, state: JobState, status: str, reason: str) -> None:
-        state = self.store.update(state.id, status=status, finished=now(), reason=reason)
+        state = self.store.update(
+            state.id, status=status, finished=now(), reason=reason, waiting=""
+        )
         log.info("job %s %s%s", state.id, status, f": {reason}" if reason else "")
         self._progress(state, status, reason)
 
@@ -186,8 +188,16 @@ class JobRunner:
             for layer in range(done, layers):
                 plan = (self.solver or OpenLoop(model)).plan(measured, layer)
                 heights, measured = self.plant.print_layer(
-                    state.id, config, controller, layer, plan.pattern, heights, self.aborted
+                    state.id,
+                    config,
+                    controller,
+                    layer,
+                    plan.pattern,
+                    heights,
+                    self.aborted,
+                    lambda status: self._waiting(state, status),
                 )
+                self._waiting(state, "")
                 if heights.shape != (n,) or measured.shape != (n,):
                     raise PlantError(f"the plant replied with maps of shape {heights.shape}")
                 record = LayerRecord(
@@ -224,6 +234,16 @@ class JobRunner:
                 self.solver.close()
                 self.solver = None
         return PrintRun(controller, model.reference(layers), records)
+
+    def _waiting(self, state: JobState, status: str) -> None:
+        """Keep what a bridged layer waits for in the job's status ("" once it came)."""
+        stored = self.store.get(state.id)
+        if stored is None or stored.waiting == status:
+            return
+        self.store.update(state.id, waiting=status)
+        if status:
+            log.info("job %s: %s", state.id, status)
+            self._progress(state, "running", status)
 
     def _progress(
         self, state: JobState, status: str, message: str, iterations: int = 0, seconds: float = 0.0

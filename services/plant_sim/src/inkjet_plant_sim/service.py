@@ -5,6 +5,12 @@ layer is printed on; the plant-sim prints (seeded printer draws), scans and repl
 the new true heights and the scan. Carrying the heights makes the simulator stateless, so
 a repeated request (after a coordinator restart) prints exactly the same layer again, and
 the plant-sim itself can be restarted at any time.
+
+A job with ``plant.kind: bridge`` is printed by a real printer instead
+(:mod:`inkjet.bridge`): the query sends the layer to its outbox and waits up to
+``PATIENCE`` seconds for the scan; without one the reply says what the layer waits for and
+the coordinator asks again. The bridge keeps its state in its folder, so the plant-sim stays
+restartable, and a cancelled job simply stops being asked for.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from typing import ClassVar
 
 import zenoh
 from inkjet.assembly import Plant
+from inkjet.bridge import BridgePlant, Waiting, make_plant
 from inkjet.config import ConfigError, parse_job
 from inkjet.runtime.keys import Keys
 from inkjet.runtime.messages import ArrayName, Kind, PlantPrintBody, ReplyBody
@@ -27,6 +34,8 @@ from pydantic import Field
 
 log = logging.getLogger("inkjet.plant")
 PLANT = "plant-sim"
+PATIENCE = 2.0
+"""Seconds a bridged layer's query waits for the scan before replying that it still waits."""
 
 
 class PlantSettings(SessionSettings):
@@ -35,7 +44,11 @@ class PlantSettings(SessionSettings):
     certificate_role: ClassVar[str] = "plant-sim"
 
     cached_jobs: int = Field(
-        2, ge=1, le=100, description="Plants (printer + scanner models) kept built, one per job"
+        2,
+        ge=1,
+        le=100,
+        description="Plants (printer + scanner models, or printer bridges) kept built, one per "
+        "job and controller",
     )
 
 
@@ -51,7 +64,7 @@ class PlantSim:
     ) -> None:
         self.session, self.keys, self.limits = session, keys, limits
         self.cached_jobs = cached_jobs
-        self.plants: OrderedDict[tuple[str, str], Plant] = OrderedDict()
+        self.plants: OrderedDict[tuple[str, str, str], Plant | BridgePlant] = OrderedDict()
         self.queries: queue.Queue[zenoh.Query] = queue.Queue()
 
     def run(self, stop: threading.Event) -> None:
@@ -79,7 +92,7 @@ class PlantSim:
                 raise ProtocolError(f"{request.kind} sent to the plant")
             body = request.body
             assert isinstance(body, PlantPrintBody)
-            plant = self._plant(request.job, body.config)
+            plant = self._plant(request.job, body.config, body.controller)
             n = plant.heights.size
             pattern, heights = request.arrays[ArrayName.PATTERN], request.arrays[ArrayName.HEIGHTS]
             if pattern.shape != (n,) or heights.shape != (n,):
@@ -88,7 +101,15 @@ class PlantSim:
                     f"{pattern.shape} and {heights.shape}"
                 )
             plant.heights = heights.astype(float)
-            scan = plant.print_layer(pattern, request.layer)
+            scan = plant.print_layer(pattern, request.layer, PATIENCE)
+        except Waiting as waiting:
+            return Message(
+                Kind.REPLY,
+                job=request.job,
+                layer=request.layer,
+                sender=PLANT,
+                body=ReplyBody(ok=True, data={"waiting": str(waiting)}),
+            )
         except (ProtocolError, ConfigError, ValueError) as err:
             log.warning("refused a print request: %s", err)
             return Message(Kind.REPLY, sender=PLANT, body=ReplyBody(ok=False, reason=str(err)))
@@ -104,11 +125,11 @@ class PlantSim:
             arrays={ArrayName.HEIGHTS: plant.heights, ArrayName.SCAN: scan},
         )
 
-    def _plant(self, job: str, config: dict) -> Plant:
-        key = (job, json.dumps(config, sort_keys=True))
+    def _plant(self, job: str, config: dict, controller: str) -> Plant | BridgePlant:
+        key = (job, controller, json.dumps(config, sort_keys=True))
         if key not in self.plants:
-            log.info("building the plant of job %s", job)
-            self.plants[key] = Plant.from_job(parse_job(config))
+            log.info("building the plant of job %s %s", job, controller)
+            self.plants[key] = make_plant(parse_job(config), f"{job}_{controller}")
             while len(self.plants) > self.cached_jobs:
                 self.plants.popitem(last=False)
         self.plants.move_to_end(key)
