@@ -121,8 +121,10 @@ class Bridge:
             key=lambda p: p.stat().st_mtime,
         )
         if reasons:
-            refused = reasons[-1].name.removesuffix(".reason.txt")
-            text += f"; {refused} was refused: {reasons[-1].read_text().strip()}"
+            moved = reasons[-1].with_name(reasons[-1].name.removesuffix(".reason.txt"))
+            text += (
+                f"; the last one was refused, moved to {moved}: {reasons[-1].read_text().strip()}"
+            )
         waited = time.time() - sent
         if waited > self.timeout_s:
             text += f"; no scan within plant.bridge.timeout_s = {self.timeout_s:g} s"

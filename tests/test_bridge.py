@@ -1,0 +1,169 @@
+"""The printer bridge in one process: `inkjet print` on a bridge with the test printer equals
+the emulator's print; bad scans are refused and set aside, the layer waits and says why."""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from helpers import wait_until
+from inkjet.bridge import BridgePlant, Waiting, make_plant, stem
+from inkjet.cli import app
+from inkjet.closed_loop import run_job
+from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.results import read_layer
+from inkjet.scans import Scan, from_grid, write_array, write_csv
+from inkjet.testprinter import TestPrinter
+from typer.testing import CliRunner
+
+LEVELS = {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}}
+
+
+def job(directory: Path | None = None, **changes) -> JobConfig:
+    """A small job, on the emulator or, given ``directory``, on a bridge there."""
+    plant = {"printer": LEVELS}
+    if directory is not None:
+        plant |= {"kind": "bridge", "bridge": {"dir": str(directory), **changes}}
+    return parse_job(
+        {
+            "name": "bridged",
+            "seed": 5,
+            "grid": {"nx": 12, "ny": 10},
+            "part": {"shape": "square", "layers": 3},
+            "controller": {"regions": [2, 2], "horizon": 2},
+            "plant": plant,
+        }
+    )
+
+
+def test_inkjet_print_on_a_bridge_with_the_test_printer_equals_the_emulators_print(
+    tmp_path: Path,
+) -> None:
+    bridged = job(tmp_path / "printer")
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(bridged.model_dump(mode="json")))
+    stop = threading.Event()
+    printer = TestPrinter(tmp_path / "printer", bridged)
+    thread = threading.Thread(target=printer.run, args=(stop,))
+    thread.start()
+    try:
+        result = CliRunner().invoke(
+            app, ["print", str(tmp_path / "job.yaml"), "--out", str(tmp_path / "out")]
+        )
+    finally:
+        stop.set()
+        thread.join()
+    assert result.exit_code == 0, result.output
+    for controller, run in run_job(job()).items():
+        assert printer.printed[next(r for r in printer.printed if r.endswith(controller))] == 3
+        for record in run.layers:
+            stored = read_layer(tmp_path / "out", controller, record.layer)
+            np.testing.assert_allclose(stored.pattern, record.pattern, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(stored.scan, record.scan, rtol=0, atol=1e-9)
+            # the bridge has no true heights: the scan stands for them
+            np.testing.assert_array_equal(stored.heights, stored.scan)
+    sent = sorted(p.name for p in (tmp_path / "printer" / "outbox" / "printed").glob("*.png"))
+    assert len(sent) == 6 and all(n.startswith("bridged-") for n in sent)
+
+
+def bridged_plant(directory: Path, **changes) -> tuple[BridgePlant, JobConfig]:
+    config = job(directory, **changes)
+    plant = make_plant(config, "run")
+    assert isinstance(plant, BridgePlant)
+    return plant, config
+
+
+def scan_path(directory: Path, suffix: str = ".csv") -> Path:
+    return directory / "inbox" / f"{stem('run', 0)}_scan{suffix}"
+
+
+def test_a_layer_waits_names_its_file_refuses_bad_scans_and_takes_a_good_one(
+    tmp_path: Path,
+) -> None:
+    plant, _ = bridged_plant(tmp_path)
+    grid, pattern = plant.bridge.grid, np.full(120, 300.0)
+    with pytest.raises(Waiting, match=rf"layer 0: waiting for {scan_path(tmp_path)} \(or"):
+        plant.print_layer(pattern, 0, patience=0.0)
+    outbox = tmp_path / "outbox" / f"{stem('run', 0)}_levels.json"
+    assert json.loads(outbox.read_text())["layer"] == 0 and outbox.with_suffix(".png").is_file()
+    sent_at = outbox.stat().st_mtime_ns
+
+    good = np.linspace(0.0, 0.05, grid.n)
+    bad = {
+        "NaN": (".csv", Scan(np.full((10, 12), np.nan), (0.125, 0.125)), "100.0% of the points"),
+        "shape": (".npy", Scan(np.zeros((10, 5)), (0.125, 0.125)), "wrong shape"),
+        "units": (".csv", Scan(np.zeros((10, 12)), (0.125, 0.125), "in"), "units must be"),
+        "not a scan": (".csv", None, "not a scan"),
+    }
+    for what, (suffix, scan, reason) in bad.items():
+        path = scan_path(tmp_path, suffix)
+        if scan is None:
+            path.write_text("x,y\n1,2\n")
+        elif suffix == ".csv":
+            write_csv(path, scan)
+        else:
+            write_array(path, scan)
+        with pytest.raises(
+            Waiting, match=f"was refused, moved to .*refused/{stem('run', 0)}_scan.*{reason}"
+        ) as waiting:
+            plant.print_layer(pattern, 0, patience=0.0)
+        assert not path.exists(), what  # set aside, never deleted
+        assert "timeout_s" not in str(waiting.value)
+    refused = sorted(p.name for p in (tmp_path / "inbox" / "refused").iterdir())
+    assert len([n for n in refused if n.endswith(".reason.txt")]) == 4
+    assert len(refused) == 4 + 4 + 1  # each file, its reason, and the .npy's sidecar
+
+    write_csv(scan_path(tmp_path), from_grid(good, grid))
+    np.testing.assert_array_equal(plant.print_layer(pattern, 0, patience=0.0), good)
+    np.testing.assert_array_equal(plant.heights, good)
+    assert (tmp_path / "inbox" / "done" / scan_path(tmp_path).name).is_file()
+    assert outbox.stat().st_mtime_ns == sent_at  # sent once, however often it was asked
+
+    # a restarted bridge on the same folder sends nothing again and gets the same scan
+    again, _ = bridged_plant(tmp_path)
+    np.testing.assert_array_equal(again.print_layer(pattern, 0, patience=0.0), good)
+    assert outbox.stat().st_mtime_ns == sent_at
+
+
+def test_no_scan_within_the_timeout_is_said_and_the_layer_goes_on_waiting(
+    tmp_path: Path,
+) -> None:
+    plant, _ = bridged_plant(tmp_path, timeout_s=0.2)
+
+    def overdue() -> str:
+        try:
+            plant.print_layer(np.zeros(120), 0, patience=0.0)
+        except Waiting as waiting:
+            return "no scan within plant.bridge.timeout_s = 0.2 s" in str(waiting) and str(waiting)
+        raise AssertionError("a layer without a scan came back")
+
+    assert "waiting for" in wait_until(overdue, "the timeout to be reported", limit=10)
+    write_array(scan_path(tmp_path, ".tif"), from_grid(np.full(120, 0.03), plant.bridge.grid))
+    np.testing.assert_allclose(plant.print_layer(np.zeros(120), 0), 0.03, atol=1e-9)
+
+
+def test_a_height_map_counts_once_its_sidecar_is_in(tmp_path: Path) -> None:
+    plant, _ = bridged_plant(tmp_path)
+    path = scan_path(tmp_path, ".npy")
+    write_array(path, from_grid(np.full(120, 0.01), plant.bridge.grid))
+    sidecar = path.with_suffix(".json")
+    sidecar.rename(tmp_path / "held.json")
+    with pytest.raises(Waiting):
+        plant.print_layer(np.zeros(120), 0, patience=0.0)
+    assert path.is_file()  # not refused: still being written
+    (tmp_path / "held.json").rename(sidecar)
+    np.testing.assert_allclose(plant.print_layer(np.zeros(120), 0, patience=0.0), 0.01)
+
+
+def test_the_bridge_settings_are_checked() -> None:
+    with pytest.raises(ConfigError, match=r"plant\.bridge\.dir: kind 'bridge' needs the folder"):
+        parse_job({"plant": {"kind": "bridge", "printer": LEVELS}})
+    with pytest.raises(ConfigError, match=r"plant\.printer\.drop_levels_pl: kind 'bridge' needs"):
+        parse_job({"plant": {"kind": "bridge", "bridge": {"dir": "/tmp/x"}}})
+    with pytest.raises(ConfigError, match=r"plant\.kind: Input should be 'sim' or 'bridge'"):
+        parse_job({"plant": {"kind": "real"}})
+    with pytest.raises(ConfigError, match=r"plant\.bridge\.max_dropout"):
+        parse_job({"plant": {"bridge": {"max_dropout": 1.5}}})
