@@ -34,7 +34,7 @@ from inkjet.scans import SUFFIXES, ScanError, on_grid, read, sidecar
 
 log = logging.getLogger("inkjet.bridge")
 
-POLL_SECONDS = 0.05
+POLL_SECONDS = 0.02
 """How often the inbox is looked at while a layer waits."""
 
 

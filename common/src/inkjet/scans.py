@@ -103,30 +103,38 @@ def _numbers(value: object) -> float | tuple[float, float]:
 
 def read_csv(path: Path) -> Scan:
     """A profile export: ``# key: value`` header lines, then one profile per line."""
+    meta = {}
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if not line.startswith("#"):
+                    break
+                key, sep, value = line[1:].partition(":")
+                if sep:
+                    meta[key.strip()] = value.strip()
     except UnicodeDecodeError:
         raise ScanError(f"{path}: not a text file, so not a CSV scan") from None
-    lines = text.splitlines()
-    header = next((i for i, line in enumerate(lines) if not line.startswith("#")), len(lines))
-    meta = {}
-    for line in lines[:header]:
-        key, sep, value = line[1:].partition(":")
-        if sep:
-            meta[key.strip()] = value.strip()
     if meta.get("format") != FORMAT:
         raise ScanError(f"{path}: not a scan: the header has no '# format: {FORMAT}' line")
-    body = "\n".join(line for line in lines[header:] if line.strip())
-    body = body.replace(",,", ",nan,").replace(",,", ",nan,")  # empty fields are dropouts
-    body = "\n".join(
-        ("nan" + row if row.startswith(",") else row) + ("nan" if row.endswith(",") else "")
-        for row in body.splitlines()
-    )
     try:
-        z = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2)
+        try:  # the parser reads the file itself: the fast path, with no empty field
+            z = np.loadtxt(path, delimiter=",", comments="#", ndmin=2, encoding="utf-8")
+        except ValueError:
+            text = path.read_text(encoding="utf-8").splitlines()
+            body = [line for line in text if line.strip() and not line.startswith("#")]
+            z = np.loadtxt(_empty_fields_as_nan(body), delimiter=",", ndmin=2)
     except ValueError as err:
         raise ScanError(f"{path}: not a scan: {err}") from None
     return _meta(path, meta, z)
+
+
+def _empty_fields_as_nan(rows: list[str]) -> list[str]:
+    """An empty field is a dropout: ``nan`` for the parser (leading, inner and trailing)."""
+    rows = [row.replace(",,", ",nan,").replace(",,", ",nan,") for row in rows]
+    return [
+        ("nan" + row if row.startswith(",") else row) + ("nan" if row.endswith(",") else "")
+        for row in rows
+    ]
 
 
 def sidecar(path: Path) -> Path:
