@@ -1,7 +1,9 @@
-"""Commands that run in this process, no cluster: print, validate, example-job, reproduce."""
+"""Commands that run in this process, no cluster: print, test-printer, validate, example-job,
+reproduce."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated, Any, get_args
 
@@ -113,6 +115,8 @@ def print_command(
                 "compare_open_loop": compare_open_loop,
             },
         )
+    if job.plant.kind == "bridge":  # say what each layer waits for, not only what went wrong
+        logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
     console.print(
         f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
         f"layers, {job.controller.kind.upper()} N={job.controller.horizon}"
@@ -166,7 +170,6 @@ def test_printer(
 ) -> None:
     """Stand in for a printer and scanner at a printer bridge: print each layer of the outbox
     with the emulator and write its scan to the inbox, until interrupted (Ctrl-C)."""
-    import logging
     import threading
 
     from inkjet.testprinter import FORMATS, TestPrinter
