@@ -15,12 +15,14 @@ from inkjet.bridge import BridgePlant, Waiting, make_plant, stem
 from inkjet.cli import app
 from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.grid import Grid
 from inkjet.results import read_layer
 from inkjet.scans import Scan, from_grid, write_array, write_csv
 from inkjet.testprinter import TestPrinter
 from typer.testing import CliRunner
 
 LEVELS = {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}}
+GRID = Grid(12, 10, 0.125)
 
 
 def job(directory: Path | None = None, **changes) -> JobConfig:
@@ -167,3 +169,31 @@ def test_the_bridge_settings_are_checked() -> None:
         parse_job({"plant": {"kind": "real"}})
     with pytest.raises(ConfigError, match=r"plant\.bridge\.max_dropout"):
         parse_job({"plant": {"bridge": {"max_dropout": 1.5}}})
+
+
+def test_the_plant_sim_answers_a_bridged_layer_with_what_it_waits_for_then_its_scan(
+    tmp_path: Path,
+) -> None:
+    from inkjet.runtime.messages import ArrayName, Kind, PlantPrintBody
+    from inkjet.runtime.wire import Message, decode, encode
+    from inkjet_plant_sim.service import PlantSim
+
+    def ask(config: JobConfig) -> Message:
+        body = PlantPrintBody(config=config.model_dump(mode="json"), controller="ol")
+        arrays = {ArrayName.PATTERN: np.zeros(120), ArrayName.HEIGHTS: np.zeros(120)}
+        query = Message(Kind.PLANT_PRINT, job="j1", layer=0, body=body, arrays=arrays)
+        return decode(encode(PlantSim(None, None).answer(encode(query))))  # type: ignore[arg-type]
+
+    config = job(tmp_path)
+    waiting = ask(config)
+    assert waiting.body.ok and "layer 0: waiting for" in waiting.body.data["waiting"]
+    assert not waiting.arrays
+    scan = np.full(120, 0.02)
+    write_csv(tmp_path / "inbox" / f"{stem('j1_ol', 0)}_scan.csv", from_grid(scan, GRID))
+    answer = ask(config)
+    np.testing.assert_array_equal(answer.arrays[ArrayName.SCAN], scan)
+    np.testing.assert_array_equal(answer.arrays[ArrayName.HEIGHTS], scan)
+
+    (tmp_path / "file").write_text("")  # a bridge folder that cannot be one
+    refused = ask(job(tmp_path / "file"))
+    assert not refused.body.ok and "file" in refused.body.reason

@@ -110,7 +110,12 @@ class PlantSim:
                 sender=PLANT,
                 body=ReplyBody(ok=True, data={"waiting": str(waiting)}),
             )
-        except (ProtocolError, ConfigError, ValueError) as err:
+        except (
+            ProtocolError,
+            ConfigError,
+            ValueError,
+            OSError,
+        ) as err:  # OSError: the bridge folder
             log.warning("refused a print request: %s", err)
             return Message(Kind.REPLY, sender=PLANT, body=ReplyBody(ok=False, reason=str(err)))
         log.info(
