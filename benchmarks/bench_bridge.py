@@ -5,9 +5,11 @@ column is the emulator's print and scan (:meth:`inkjet.assembly.Plant.print_laye
 one plant-sim query computes); the bridge column is a bridged layer with the test printer
 in a thread of the same process — bitmap and sidecar to the outbox, the test printer's read,
 the same emulator print and scan, its CSV export to the inbox, the bridge's read and check.
-The difference is what the bridge adds. The parts of it are timed on their own too, and the
-resampling of a scan at a pitch other than the grid's. Medians over ``--layers`` layers,
-after one to warm up::
+What the bridge adds to a layer is the bridged layer's time less the test printer's
+emulator time of that same layer (paired, so the emulator's own spread on a busy machine
+cancels); the plain difference of the two medians is printed too. The parts of the
+bridge's cost are timed on their own, and the resampling of a scan at a pitch other than
+the grid's. Medians over ``--layers`` layers, after one to warm up::
 
     uv run python benchmarks/bench_bridge.py
     uv run python benchmarks/bench_bridge.py --size 200 --layers 5
@@ -74,7 +76,7 @@ def main() -> None:
         printer = TestPrinter(root, job, args.format)
         thread = threading.Thread(target=printer.run, args=(stop,))
         thread.start()
-        sim, bridged = [], []
+        sim, bridged, added = [], [], []
         try:
             for layer in range(args.layers + 1):
                 pattern = model.open_loop_pattern(layer)
@@ -83,6 +85,7 @@ def main() -> None:
                 if layer:
                     sim.append(s)
                     bridged.append(b)
+                    added.append(b - printer.print_seconds[-1])
                 gap = np.abs(bridged_scan - scan).max()
                 assert gap <= 1e-9, f"layer {layer}: the bridge's scan is {gap} mm off"
         finally:
@@ -108,10 +111,10 @@ def main() -> None:
         }
     print(f"# bench_bridge: {args.size} × {args.size} nodes, {machine_line()}")
     print(f"# medians over {args.layers} layers (s per layer), scans as {args.format}\n")
-    print("| plant-sim (emulator) | bridge + test printer | bridge adds |")
-    print("|---|---|---|")
+    print("| plant-sim (emulator) | bridge + test printer | difference | bridge adds (paired) |")
+    print("|---|---|---|---|")
     s, b = statistics.median(sim), statistics.median(bridged)
-    print(f"| {s:.3f} | {b:.3f} | {b - s:.3f} |\n")
+    print(f"| {s:.3f} | {b:.3f} | {b - s:.3f} | {statistics.median(added):.3f} |\n")
     print("| part | s |")
     print("|---|---|")
     for name, seconds in part_seconds.items():

@@ -17,6 +17,7 @@ import logging
 import os
 import re
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +44,8 @@ class TestPrinter:
     scan_format: str = "csv"
     plants: dict[str, Plant] = field(default_factory=dict)
     printed: dict[str, int] = field(default_factory=dict)  # layers printed, by print
+    print_seconds: list[float] = field(default_factory=list)
+    """What the emulator took per layer printed: the printer's own time, apart from the files'."""
 
     def __post_init__(self) -> None:
         if self.scan_format not in FORMATS:
@@ -77,7 +80,10 @@ class TestPrinter:
             self._set_aside(png, "skipped")
             return
         plant = self.plants.setdefault(run, Plant.from_job(self.job, self.library))
-        scan = plant.print_layer(volumes(png).ravel(), layer)
+        pattern = volumes(png).ravel()
+        start = time.perf_counter()
+        scan = plant.print_layer(pattern, layer)
+        self.print_seconds.append(time.perf_counter() - start)
         name = f"{run}_layer_{layer:03d}_scan{FORMATS[self.scan_format]}"
         path = self.root / "inbox" / name
         if self.scan_format == "csv":
@@ -86,7 +92,7 @@ class TestPrinter:
             write_array(path, from_grid(scan, self.grid))
         self.printed[run] = layer + 1
         self._set_aside(png, "printed")
-        log.info("printed %s, scan in %s", png.name, path)
+        log.info("printed %s in %.2f s, scan in %s", png.name, self.print_seconds[-1], path)
 
     @staticmethod
     def _set_aside(png: Path, folder: str) -> None:
