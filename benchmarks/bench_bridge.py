@@ -30,7 +30,7 @@ from inkjet.assembly import Plant, build_control_model, build_library
 from inkjet.bitmaps import volumes
 from inkjet.bridge import BridgePlant, make_plant
 from inkjet.config import JobConfig, parse_job
-from inkjet.scans import Scan, from_grid, on_grid, read, write_csv
+from inkjet.scans import Scan, from_grid, on_grid, read, write_array, write_csv
 from inkjet.testprinter import TestPrinter
 
 from common import job_at, machine_line
@@ -96,11 +96,23 @@ def main() -> None:
                 root / "part" / "p_levels.png", pattern, 0
             ),
             "bitmap read (test printer)": lambda: volumes(root / "part" / "p_levels.png"),
-            "CSV export (test printer)": lambda: write_csv(
+            "CSV export, 17 digits (test printer)": lambda: write_csv(
                 root / "part" / "s.csv", from_grid(bridge.heights, grid)
             ),
-            "CSV read and check (bridge)": lambda: on_grid(
+            "that CSV read and check (bridge)": lambda: on_grid(
                 read(root / "part" / "s.csv"), grid, 0.05, "s.csv"
+            ),
+            "CSV export in µm to 0.1 (as a scanner's)": lambda: write_csv(
+                root / "part" / "um.csv", from_grid(bridge.heights, grid, "um"), decimals=1
+            ),
+            "that µm CSV read and check (bridge)": lambda: on_grid(
+                read(root / "part" / "um.csv"), grid, 0.05, "um.csv"
+            ),
+            ".npy height map written (test printer)": lambda: write_array(
+                root / "part" / "s.npy", from_grid(bridge.heights, grid)
+            ),
+            ".npy read and check (bridge)": lambda: on_grid(
+                read(root / "part" / "s.npy"), grid, 0.05, "s.npy"
             ),
         }
         fine = Scan(np.zeros((2 * grid.ny, 2 * grid.nx)), (grid.pitch_x / 2, grid.pitch_y / 2))

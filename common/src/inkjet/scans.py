@@ -177,9 +177,12 @@ def read(path: Path) -> Scan:
     return read_csv(path) if path.suffix == ".csv" else read_array(path)
 
 
-def write_csv(path: Path, scan: Scan, layer: int | None = None) -> None:
-    """The CSV export, written atomically; 17 significant digits, so a height in the scan's
-    units reads back as the very same double."""
+def write_csv(
+    path: Path, scan: Scan, layer: int | None = None, decimals: int | None = None
+) -> None:
+    """The CSV export, written atomically. By default 17 significant digits, so a height in
+    the scan's units reads back as the very same double; ``decimals`` rounds as a scanner's
+    export does (e.g. 1 for 0.1 µm)."""
     header = [f"format: {FORMAT}", f"units: {scan.units}"]
     header += [f"pitch_mm: {scan.pitch_mm[0]!r}, {scan.pitch_mm[1]!r}"]
     header += [f"origin_mm: {scan.origin[0]!r}, {scan.origin[1]!r}"]
@@ -188,7 +191,7 @@ def write_csv(path: Path, scan: Scan, layer: int | None = None) -> None:
     np.savetxt(
         buffer,
         scan.z,
-        fmt="%.17g",
+        fmt="%.17g" if decimals is None else f"%.{decimals}f",
         delimiter=",",
         header="\n".join(header),
         comments="# ",
