@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from scipy.interpolate import RegularGridInterpolator
 
 from inkjet.files import atomic_write
 from inkjet.grid import Grid, per_axis
-from inkjet.scanner import fill_dropouts
+from inkjet.scanner import Scanner, fill_dropouts
 
 FORMAT = "inkjet-dmpc scan v1"
 UNITS = {"mm": 1.0, "um": 1e-3, "µm": 1e-3}
@@ -228,6 +227,8 @@ def on_grid(scan: Scan, grid: Grid, max_dropout: float, where: Path | str) -> np
     same = np.allclose([px, py, ox, oy], [gx, gy, gx / 2, gy / 2], rtol=0, atol=ON_GRID_MM)
     if same and z.shape == (grid.ny, grid.nx):
         return z.ravel()
+    if min(z.shape) < 2:
+        raise ScanError(f"{where}: wrong shape: {z.shape}; resampling needs 2 × 2 points or more")
     xs, ys = ox + px * np.arange(z.shape[1]), oy + py * np.arange(z.shape[0])
     nodes_x, nodes_y = gx * (np.arange(grid.nx) + 0.5), gy * (np.arange(grid.ny) + 0.5)
     reach = (xs[0] - px / 2, xs[-1] + px / 2, ys[0] - py / 2, ys[-1] + py / 2)
@@ -243,8 +244,6 @@ def on_grid(scan: Scan, grid: Grid, max_dropout: float, where: Path | str) -> np
             f"mm; the {grid.ny} × {grid.nx} nodes need x {nodes_x[0]:g}…{nodes_x[-1]:g}, "
             f"y {nodes_y[0]:g}…{nodes_y[-1]:g} mm"
         )
-    if min(z.shape) < 2:
-        raise ScanError(f"{where}: wrong shape: {z.shape}; resampling needs 2 × 2 points or more")
-    interpolate = RegularGridInterpolator((ys, xs), z, bounds_error=False, fill_value=None)
-    yy, xx = np.meshgrid(nodes_y, nodes_x, indexing="ij")
-    return interpolate(np.stack([yy.ravel(), xx.ravel()], axis=1))
+    # the surface between the scan's points is the bilinear one the scanner emulation samples
+    points = Scanner(Grid(z.shape[1], z.shape[0], px, py))
+    return points.true_surface(z.ravel(), nodes_x - (ox - px / 2), nodes_y - (oy - py / 2)).ravel()
