@@ -198,7 +198,7 @@ class BridgeConfig(_Section):
     dir: Path | None = Field(
         None,
         description="the folder shared with the printer: layers go to <dir>/outbox/, scans "
-        "come back in <dir>/inbox/",
+        "come back in <dir>/inbox/; on a cluster an absolute path, as the plant-sim sees it",
     )
     timeout_s: float = Field(
         600.0,
