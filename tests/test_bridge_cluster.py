@@ -46,19 +46,17 @@ def job(directory: Path | None, **changes) -> dict:
     return JobConfig.model_validate(config | changes).model_dump(mode="json")
 
 
-def test_printer(directory: Path, config: dict) -> subprocess.Popen:
-    """`inkjet test-printer` in its own process, on the job's folder."""
-    (directory / "job.yaml").parent.mkdir(parents=True, exist_ok=True)
+def start_test_printer(directory: Path, config: dict) -> subprocess.Popen:
+    """`inkjet test-printer` in its own process, on the job's folder; its log beside it."""
+    directory.mkdir(parents=True, exist_ok=True)
     (directory / "job.yaml").write_text(yaml.safe_dump(config))
     inkjet = Path(sys.executable).with_name("inkjet")
-    return subprocess.Popen(
-        [str(inkjet), "test-printer", str(directory), "--job", str(directory / "job.yaml")],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-
-
-test_printer.__test__ = False  # type: ignore[attr-defined]
+    with open(directory.parent / "test-printer.log", "ab") as log:
+        return subprocess.Popen(
+            [str(inkjet), "test-printer", str(directory), "--job", str(directory / "job.yaml")],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
 
 
 def status(cluster: LocalCluster, job_id: str) -> dict:
@@ -85,7 +83,7 @@ def test_a_bridged_cluster_print_with_the_test_printer_equals_the_plant_sims(
     running: LocalCluster, tmp_path: Path
 ) -> None:
     config = job(tmp_path / "printer")
-    printer = test_printer(tmp_path / "printer", config)
+    printer = start_test_printer(tmp_path / "printer", config)
     try:
         job_id = running.client.call("submit", config=config)[0]["job_id"]
         assert finished(running, job_id)["status"] == "done"
@@ -120,7 +118,7 @@ def test_a_refused_scan_makes_the_job_wait_and_say_why_then_a_good_one_lets_it_g
     refused = directory / "inbox" / "refused" / expected.name
     assert refused.is_file() and "max_dropout" in Path(f"{refused}.reason.txt").read_text()
 
-    printer = test_printer(directory, config)  # the good scans, from the same emulator
+    printer = start_test_printer(directory, config)  # the good scans, from the same emulator
     try:
         assert finished(running, job_id)["status"] == "done"
     finally:
