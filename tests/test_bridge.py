@@ -91,6 +91,7 @@ def test_a_layer_waits_names_its_file_refuses_bad_scans_and_takes_a_good_one(
         plant.print_layer(pattern, 0, patience=0.0)
     outbox = tmp_path / "outbox" / f"{stem('run', 0)}_levels.json"
     assert json.loads(outbox.read_text())["layer"] == 0 and outbox.with_suffix(".png").is_file()
+    assert (tmp_path / "inbox").is_dir()  # ready for the printer's scan
     sent_at = outbox.stat().st_mtime_ns
 
     good = np.linspace(0.0, 0.05, grid.n)

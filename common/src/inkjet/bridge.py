@@ -79,6 +79,7 @@ class Bridge:
         partial = self.root / ".partial" / name
         self.bitmap.write(partial, pattern, layer)
         self.outbox.mkdir(parents=True, exist_ok=True)
+        self.inbox.mkdir(parents=True, exist_ok=True)  # where the printer puts the scan
         os.replace(partial, self.outbox / name)
         os.replace(sidecar(partial), sidecar(self.outbox / name))
         sent = time.time()

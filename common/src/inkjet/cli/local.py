@@ -131,8 +131,12 @@ def print_command(
             progress.update(tasks[kind], advance=1, status=status)
 
         progress.console.print("building the lifted model …")
-        with reported():
-            runs = run_job(job, on_layer)
+        try:
+            with reported():
+                runs = run_job(job, on_layer)
+        except KeyboardInterrupt:  # the way to cancel, e.g. while a bridged layer waits
+            console.print("interrupted: nothing written")
+            raise typer.Exit(130) from None
     metrics = write_results(out, job, runs, job_grid(job))
     for kind, values in metrics.items():
         line = f"{kind.upper():5s} ‖e‖₂ = {values['tracking_error_l2_mm']:.4f} mm"
