@@ -198,3 +198,29 @@ def test_the_plant_sim_answers_a_bridged_layer_with_what_it_waits_for_then_its_s
     (tmp_path / "file").write_text("")  # a bridge folder that cannot be one
     refused = ask(job(tmp_path / "file"))
     assert not refused.body.ok and "file" in refused.body.reason
+
+
+def test_ctrl_c_cancels_inkjet_print_while_a_layer_waits(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    config = job(tmp_path / "printer").model_dump(mode="json")
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(config))
+    log = tmp_path / "print.log"
+    inkjet = Path(sys.executable).with_name("inkjet")
+    with open(log, "w") as out:
+        printing = subprocess.Popen(
+            [str(inkjet), "print", str(tmp_path / "job.yaml"), "--out", str(tmp_path / "out")],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+    try:
+        wait_until(lambda: "layer 0: waiting for" in log.read_text(), "the first layer to wait")
+        printing.send_signal(signal.SIGINT)
+        assert printing.wait(timeout=60) == 130
+    finally:
+        printing.kill()
+    assert "interrupted: nothing written" in log.read_text()
+    assert "Traceback" not in log.read_text() and not (tmp_path / "out").exists()
