@@ -1,7 +1,9 @@
-"""Commands that run in this process, no cluster: print, validate, example-job, reproduce."""
+"""Commands that run in this process, no cluster: print, test-printer, validate, example-job,
+reproduce."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated, Any, get_args
 
@@ -113,6 +115,8 @@ def print_command(
                 "compare_open_loop": compare_open_loop,
             },
         )
+    if job.plant.kind == "bridge":  # say what each layer waits for, not only what went wrong
+        logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
     console.print(
         f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
         f"layers, {job.controller.kind.upper()} N={job.controller.horizon}"
@@ -127,8 +131,12 @@ def print_command(
             progress.update(tasks[kind], advance=1, status=status)
 
         progress.console.print("building the lifted model …")
-        with reported():
-            runs = run_job(job, on_layer)
+        try:
+            with reported():
+                runs = run_job(job, on_layer)
+        except KeyboardInterrupt:  # the way to cancel, e.g. while a bridged layer waits
+            console.print("interrupted: nothing written")
+            raise typer.Exit(130) from None
     metrics = write_results(out, job, runs, job_grid(job))
     for kind, values in metrics.items():
         line = f"{kind.upper():5s} ‖e‖₂ = {values['tracking_error_l2_mm']:.4f} mm"
@@ -136,6 +144,51 @@ def print_command(
             line += f"  ({values['improvement_over_ol']:.1%} below open loop)"
         console.print(line)
     console.print(f"results in {out}/ (final_profile.png, metrics.json)")
+
+
+@app.command("test-printer")
+def test_printer(
+    directory: Annotated[
+        Path,
+        typer.Argument(
+            help="The bridge folder of the job (plant.bridge.dir): layers are read from its "
+            "outbox/, scans written to its inbox/."
+        ),
+    ],
+    job_file: Annotated[
+        Path,
+        typer.Option(
+            "--job",
+            help="The job being printed: its grid, printer, scanner and seed make the same "
+            "draws as the plant-sim.",
+        ),
+    ],
+    scan_format: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="What the scans are written as: csv (the profile export), npy or tiff "
+            "(a height map with a JSON sidecar).",
+        ),
+    ] = "csv",
+) -> None:
+    """Stand in for a printer and scanner at a printer bridge: print each layer of the outbox
+    with the emulator and write its scan to the inbox, until interrupted (Ctrl-C)."""
+    import threading
+
+    from inkjet.testprinter import FORMATS, TestPrinter
+
+    logging.getLogger("inkjet.testprinter").setLevel(logging.INFO)  # say what it printed
+
+    if scan_format not in FORMATS:
+        raise typer.BadParameter(f"{scan_format!r} is not one of {', '.join(FORMATS)}")
+    with reported():
+        printer = TestPrinter(directory, load_job(job_file), scan_format)
+    console.print(f"test printer: printing {directory}/outbox/ into {directory}/inbox/")
+    try:
+        printer.run(threading.Event())
+    except KeyboardInterrupt:
+        console.print(f"stopped; {sum(printer.printed.values())} layers printed")
 
 
 @app.command()
