@@ -221,6 +221,7 @@ class PriceRun:
         self.share_nodes = [share_nodes(regions, s) for s in shares]
         self.iteration = 1
         self.residuals: list[float] = []
+        self.price_changes: list[float] = []
         self.stop: StopReason | None = None
         self.result: DMPCResult | None = None
         self._began = time.perf_counter()
@@ -258,6 +259,7 @@ class PriceRun:
         sums = add_by_region(by_region)
         gamma = self.price_step.next_step(sums, first=s == 1)  # eq. 19
         self.residuals.append(float(np.sqrt(sums.grad_sq)))
+        self.price_changes.append(gamma * self.residuals[-1])
         self.stop = self._stop_reason(s > 1 and bool(self.price_step.converged(gamma, sums)))
         link.send_step(s, gamma, self.stop is not None)
         if self.stop is None:
@@ -291,5 +293,6 @@ class PriceRun:
             seconds=time.perf_counter() - self._began,
             prices=prices,
             residuals=self.residuals,
+            price_changes=self.price_changes,
         )
         return True

@@ -6,7 +6,7 @@ about a solve (its convergence least of all) is made up on the way to the record
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,4 +30,6 @@ class DMPCResult(MPCResult):
 
     prices: np.ndarray  # λ by node and horizon step (n, N): the next layer's warm start
     residuals: list[float]  # ‖∇g^s‖ per iteration
+    price_changes: list[float] = field(default_factory=list)
+    """‖λ^{s+1} − λ^s‖ = γ^s ‖∇g^s‖ per iteration, the convergence a viewer plots."""
     restarts: int = 0  # solves begun again after a worker was lost (cluster only)

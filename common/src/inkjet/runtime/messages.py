@@ -82,7 +82,7 @@ class StepBody(Body):
     stop: bool = Field(description="the solve is over: send `final` instead of the next prices")
 
 
-Action = Literal["submit", "jobs", "status", "result", "cancel", "workers"]
+Action = Literal["submit", "jobs", "status", "result", "cancel", "workers", "preview"]
 
 
 class RequestBody(Body):
@@ -90,8 +90,8 @@ class RequestBody(Body):
     job_id: str | None = Field(
         None,
         pattern=NAME_PATTERN,
-        description="the job of status, result and cancel; leave it out (or null) otherwise, "
-        'never `""`. The header\'s `job` stays empty',
+        description="the job of status, result, cancel and preview; leave it out (or null) "
+        'otherwise, never `""`. The header\'s `job` stays empty',
     )
     config: dict[str, Any] | None = Field(None, description="submit only: the job document")
 
@@ -120,6 +120,11 @@ class ProgressBody(Body):
     seconds: float = Field(0.0, description="planning time of the layer just printed")
     message: str = Field(
         "", description="what happened (`dmpc layer 2/3: …`), or why the job failed or stopped"
+    )
+    price_changes: list[float] = Field(
+        default_factory=list,
+        max_length=100_000,
+        description="DMPC: ‖λ^{s+1} − λ^s‖ per iteration of the layer just printed; else empty",
     )
 
 

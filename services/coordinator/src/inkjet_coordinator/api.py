@@ -1,4 +1,4 @@
-"""The coordinator's request/reply API: submit, jobs, status, result, cancel, workers.
+"""The coordinator's request/reply API: submit, jobs, status, result, cancel, workers, preview.
 
 Each action is a Zenoh query on ``{ns}/coordinator/api/{action}`` carrying a REQUEST
 message; the answer is one REPLY message (``ok``, a ``reason`` when not, ``data``, and for
@@ -20,6 +20,8 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
 from inkjet.mpc.exchange import share_tile
 from inkjet.mpc.share import share_bytes
+from inkjet.previews import downsample
+from inkjet.regions import cuts
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
 from inkjet.runtime.messages import TERMINAL, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
@@ -33,6 +35,7 @@ from inkjet_coordinator.solver import COORDINATOR
 
 log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
+PREVIEW_MAPS = ("heights", "reference", "pattern")
 PROCESS_BASE_GB = 0.35
 """A worker's memory before any job: interpreter, numpy, scipy, numba, Zenoh."""
 
@@ -221,7 +224,35 @@ class CoordinatorApi:
         if body.action == "status":
             done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
             return reply(True, job=state.model_dump(), layers_done=done)
+        if body.action == "preview":
+            return self._preview(state)
         return self._cancel(state.id, state.status)
+
+    def _preview(self, state: JobState) -> Message:
+        """The newest stored layer's maps, downsampled, and every stored layer's figures:
+        what a viewer shows of a job without fetching its result."""
+        config = self.store.config(state.id)
+        px, py = config.controller.regions
+        history = [s for c in state.controllers for s in self.store.layer_stats(state.id, c)]
+        bed = {
+            "job": state.model_dump(),
+            "history": history,
+            "grid": [config.grid.nx, config.grid.ny],
+            "regions": [
+                [*x, *y] for y in cuts(config.grid.ny, py) for x in cuts(config.grid.nx, px)
+            ],
+        }
+        if not history:
+            return reply(True, controller=None, layer=None, **bed)
+        newest = history[-1]
+        controller, layer = str(newest["controller"]), int(newest["layer"])
+        maps = self.store.layer_maps(state.id, controller, layer, PREVIEW_MAPS)
+        arrays = {
+            "heights": downsample(maps["heights"]),
+            "error": downsample(maps["heights"] - maps["reference"]),
+            "pattern": downsample(maps["pattern"]),
+        }
+        return reply(True, arrays=arrays, controller=controller, layer=layer, **bed)
 
     def _submit(self, config: dict | None, user: str) -> Message:
         try:

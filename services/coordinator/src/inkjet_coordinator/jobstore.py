@@ -179,6 +179,29 @@ class JobStore:
     def load_layer(self, job_id: str, controller: str, layer: int) -> LayerRecord:
         return read_layer(self.directory(job_id), controller, layer)
 
+    def layer_maps(
+        self, job_id: str, controller: str, layer: int, names: tuple[str, ...]
+    ) -> dict[str, np.ndarray]:
+        """Some of one layer's maps (ny, nx), read without the others."""
+        with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
+            return {name: data[name] for name in names}
+
+    def layer_stats(self, job_id: str, controller: str) -> list[dict[str, object]]:
+        """Per stored layer of ``controller``: its index, iterations, seconds, converged."""
+        stats = []
+        for layer in range(self.layers_done(job_id, controller)):
+            with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
+                stats.append(
+                    {
+                        "controller": controller,
+                        "layer": layer,
+                        "iterations": int(data["iterations"]),
+                        "seconds": float(data["seconds"]),
+                        "converged": bool(data["converged"]),
+                    }
+                )
+        return stats
+
     def load_prices(self, job_id: str, layer: int) -> np.ndarray:
         return np.load(self.prices_file(job_id, layer))
 

@@ -218,6 +218,7 @@ class JobRunner:
                     f"{plan.iterations} iterations, {plan.seconds:.2f} s",
                     plan.iterations,
                     plan.seconds,
+                    self.solver.last.price_changes if self.solver and self.solver.last else [],
                 )
         finally:
             if self.solver is not None:
@@ -226,7 +227,13 @@ class JobRunner:
         return PrintRun(controller, model.reference(layers), records)
 
     def _progress(
-        self, state: JobState, status: str, message: str, iterations: int = 0, seconds: float = 0.0
+        self,
+        state: JobState,
+        status: str,
+        message: str,
+        iterations: int = 0,
+        seconds: float = 0.0,
+        price_changes: list[float] | None = None,
     ) -> None:
         done = sum(self.store.layers_done(state.id, c) for c in state.controllers)
         publish(
@@ -243,6 +250,7 @@ class JobRunner:
                     iterations=iterations,
                     seconds=seconds,
                     message=message,
+                    price_changes=price_changes or [],
                 ),
             ),
         )

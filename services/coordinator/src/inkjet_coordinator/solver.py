@@ -109,6 +109,7 @@ class DistributedSolver:
         self.factors: dict[int, tuple[float, float, float]] = {}  # by a share's first region
         self.ids = Ids()
         self.epoch = 0
+        self.last: DMPCResult | None = None  # the newest layer's solve, for its progress
         self.inbox = Inbox(job, self._check, lookahead=1)
         self._subscribers = [
             session.declare_subscriber(key, self._on_sample)
@@ -156,7 +157,8 @@ class DistributedSolver:
                 )
                 self.factors = {}
         self.prices = result.prices  # the warm start, read-only from here on
-        return replace(result, restarts=restarts)
+        self.last = replace(result, restarts=restarts)
+        return self.last
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
         """The controller interface of :mod:`inkjet.controllers`, on the cluster."""
