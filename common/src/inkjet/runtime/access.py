@@ -77,10 +77,33 @@ def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list
             ("ingress", "liveliness_token", [keys.plant_alive]),
         ],
     }
+    roles["viewer"] = viewer(keys, progress, liveliness)
     for user in dict.fromkeys(users):
         roles[check_user(user)] = client(keys.coordinator_api(user, "*"))
     roles[ADMIN] = client(api)
     return roles
+
+
+VIEWER_ACTIONS = ("jobs", "status", "preview", "workers", "cancel")
+"""What the dashboard asks on a browser's user's behalf: reading, and cancelling; never
+``submit`` or ``result``."""
+
+
+def viewer(keys: Keys, progress: str, liveliness: list[Grant]) -> list[Grant]:
+    """The dashboard's role: it reads what it shows, and cancels for the user it names.
+
+    It asks under any user's name (``{ns}/coordinator/api/*/{action}``), as the admin may,
+    because it acts for the browser whose certificate it checked; the coordinator then
+    applies that user's ownership, so the dashboard sees no more than the user would.
+    """
+    api = [keys.coordinator_api("*", action) for action in VIEWER_ACTIONS]
+    return [
+        ("ingress", "query", api),
+        ("egress", "reply", api),
+        ("ingress", "declare_subscriber", [progress]),
+        ("egress", "put", [progress]),
+        *liveliness,
+    ]
 
 
 MESSAGES = (

@@ -2,7 +2,8 @@
 
 Every link is mutual TLS: each side shows a certificate the cluster's CA signed, and the
 router's access control grants what a role may do by the certificate's common name
-(``coordinator``, ``worker``, ``plant-sim``; the router's own is ``router``). A client's
+(``coordinator``, ``worker``, ``plant-sim``, ``viewer`` for the dashboard; the router's own
+is ``router``). A client's
 certificate is named by its user (``client`` by default, ``admin`` for the one who may act
 on every job). A directory holds ``ca.pem`` and, per name it serves, ``{name}.pem`` and
 ``{name}.key``; ``ca.key`` stays only where certificates are issued. Revoking means a new
@@ -22,9 +23,10 @@ from pathlib import Path
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.serialization import pkcs12
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-SERVICES = ("router", "coordinator", "worker", "plant-sim")
+SERVICES = ("router", "coordinator", "worker", "plant-sim", "viewer")
 ROLES = (*SERVICES, "client")
 _USER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 VALID_DAYS = 825  # the longest validity common TLS stacks accept for a leaf
@@ -211,6 +213,27 @@ def hand_over(identities: Sequence[Identity], owner: str) -> None:
         ) from None
 
 
+def export_browser(identity: Identity, password: bytes) -> Path:
+    """The user's certificate and key as PKCS#12 beside them (``{user}.p12``), for a
+    browser to import and show the dashboard; ``password`` protects the file."""
+    if not password:
+        raise CertificateError("a browser's certificate file needs a password to protect its key")
+    key = serialization.load_pem_private_key(identity.key.read_bytes(), None)
+    certificate = x509.load_pem_x509_certificate(identity.certificate.read_bytes())
+    ca = x509.load_pem_x509_certificate(identity.ca.read_bytes())
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise CertificateError(f"{identity.key} is not this tool's kind of key")
+    name = identity.certificate.stem
+    data = pkcs12.serialize_key_and_certificates(
+        name.encode(), key, certificate, [ca], serialization.BestAvailableEncryption(password)
+    )
+    path = identity.certificate.with_suffix(".p12")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as out:
+        out.write(data)
+    return path
+
+
 def users_in(directory: Path) -> list[str]:
     """The client users whose certificates ``directory`` holds (every name but the services')."""
     names = sorted(p.stem for p in directory.glob("*.pem") if p.stem != "ca")
@@ -218,10 +241,15 @@ def users_in(directory: Path) -> list[str]:
 
 
 def ensure_cluster(directory: Path) -> bool:
-    """Create the cluster's certificates unless every role's are there; True if created."""
-    if (directory / "ca.key").is_file() and all(
-        (directory / f"{role}.pem").is_file() for role in ROLES
-    ):
-        return False
-    create_cluster(directory)
-    return True
+    """Create the cluster's certificates unless every role's are there; True if any made.
+
+    With a CA already there only the missing roles' are issued (a role added in a newer
+    version, say), so the certificates handed out before keep working.
+    """
+    if not (directory / "ca.key").is_file():
+        create_cluster(directory)
+        return True
+    missing = [role for role in ROLES if not (directory / f"{role}.pem").is_file()]
+    for role in missing:
+        issue(directory, role)
+    return bool(missing)
