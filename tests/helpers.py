@@ -44,20 +44,30 @@ class LocalCluster:
 
 @contextmanager
 def local_cluster(
-    root: Path, namespace: str, users: tuple[str, ...] = (), worker_mode: str = "client"
+    root: Path,
+    namespace: str,
+    users: tuple[str, ...] = (),
+    worker_mode: str = "client",
+    dashboard: bool = False,
 ) -> Iterator[LocalCluster]:
     """A secure cluster of two workers in ``root``, as ``inkjet cluster up`` starts it,
     handed over once the coordinator answers and both workers have joined.
 
     ``users`` are issued certificates besides the default ``client``; ``worker_mode`` is
-    "client" or "peer".
+    "client" or "peer"; ``dashboard`` also starts the dashboard on a free port.
     """
     if users:
         create_cluster(root / "certs")
         for user in users:
             issue(root / "certs", user)
     state = cluster.up(
-        root, workers=2, port=None, namespace=namespace, lease_ms=2000, worker_mode=worker_mode
+        root,
+        workers=2,
+        port=None,
+        namespace=namespace,
+        lease_ms=2000,
+        worker_mode=worker_mode,
+        dashboard_port=0 if dashboard else None,
     )
     settings = SessionSettings(connect=[state.endpoint], namespace=namespace, certs=state.certs)
     session = open_session(settings, "test client")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -12,7 +13,14 @@ import zenoh
 
 from inkjet.cli.common import LOCAL_CLUSTER, console, fail, reported
 from inkjet.runtime import cluster as local_cluster
-from inkjet.runtime.certs import ROLES, CertificateError, check_user, create_cluster, hand_over
+from inkjet.runtime.certs import (
+    ROLES,
+    CertificateError,
+    check_user,
+    create_cluster,
+    export_browser,
+    hand_over,
+)
 from inkjet.runtime.certs import issue as issue_certificate
 from inkjet.runtime.session import SessionSettings, close, open_session
 
@@ -55,9 +63,21 @@ def cluster_up(
         bool,
         typer.Option(
             help="Plain TCP with no certificates and no access control: anyone who reaches "
-            "the port can watch, submit and disturb jobs. For experiments only.",
+            "the port can watch, submit and disturb jobs. For experiments only (no dashboard).",
         ),
     ] = False,
+    dashboard: Annotated[
+        bool,
+        typer.Option(
+            help="Start the dashboard, a live web view on https://127.0.0.1:DASHBOARD_PORT/ "
+            "for browsers showing a user's certificate (docs/dashboard.md); off with "
+            "--insecure.",
+        ),
+    ] = True,
+    dashboard_port: Annotated[
+        int,
+        typer.Option(min=0, max=65535, help="The dashboard's HTTPS port; 0 picks a free one."),
+    ] = 8443,
 ) -> None:
     """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1.
 
@@ -73,6 +93,7 @@ def cluster_up(
             lease_ms,
             worker_mode.value,
             not insecure,
+            dashboard_port if dashboard and not insecure else None,
         )
     console.print(
         f"starting a cluster on {state.endpoint}: {', '.join(state.processes)} (logs in {LOGS})"
@@ -93,12 +114,21 @@ def cluster_up(
         missing = _wait_ready(session, settings, workers, wait)
     finally:
         close(session, "inkjet cli")
+    if state.dashboard and not local_cluster.wait_listening(
+        int(state.dashboard.rstrip("/").rsplit(":", 1)[1]), wait
+    ):
+        missing.append("the dashboard")
     if missing:
         raise fail(f"not ready after {wait:g} s: {', '.join(missing)}; see the logs in {LOGS}", 1)
     console.print(
         f"cluster up: coordinator, plant-sim and {workers} workers on "
         f"{state.endpoint}, namespace {namespace!r}"
     )
+    if state.dashboard:
+        console.print(
+            f"dashboard: {state.dashboard} (import a user's certificate into the browser: "
+            "`inkjet cluster certs .inkjet/certs --user NAME --browser`)"
+        )
 
 
 def _wait_ready(
@@ -172,6 +202,13 @@ def cluster_certs(
     force: Annotated[
         bool, typer.Option(help="Make a new CA even if DIRECTORY has one (revokes all others).")
     ] = False,
+    browser: Annotated[
+        bool,
+        typer.Option(
+            help="With --user: also write USER.p12 (PKCS#12) for a browser to import, to show "
+            "the dashboard; its password comes from INKJET_P12_PASSWORD or is asked for.",
+        ),
+    ] = False,
 ) -> None:
     """Create the cluster's CA and one certificate per role (router, coordinator, worker,
     plant-sim, client), or issue one more with --issue.
@@ -180,6 +217,8 @@ def cluster_certs(
     Keys are written readable by their owner only; keep ca.key off the cluster's hosts.
     """
     with reported(CertificateError):
+        if browser and not user:
+            raise CertificateError("--browser exports a user's certificate: give --user NAME")
         if issue or user:
             name = check_user(user) if user else issue
             if name not in ROLES and not user:
@@ -188,6 +227,12 @@ def cluster_certs(
             if owner:
                 hand_over([identity], owner)
             console.print(f"issued {identity.certificate} and {identity.key} (CA {identity.ca})")
+            if browser:
+                password = os.environ.get("INKJET_P12_PASSWORD") or typer.prompt(
+                    f"password for {name}.p12", hide_input=True, confirmation_prompt=True
+                )
+                p12 = export_browser(identity, password.encode())
+                console.print(f"wrote {p12}: import it into the browser to open the dashboard")
             return
         if (directory / "ca.key").exists() and not force:
             raise fail(

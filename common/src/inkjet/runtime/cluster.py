@@ -1,4 +1,5 @@
-"""A whole cluster on this machine, on loopback: router, coordinator, plant-sim, workers.
+"""A whole cluster on this machine, on loopback: router, coordinator, plant-sim, workers,
+and (secure clusters) the dashboard on https://127.0.0.1.
 
 ``inkjet cluster up`` starts them as detached processes and records their ids in
 ``.inkjet/cluster.json``. It is secure unless told otherwise: certificates are made in
@@ -31,6 +32,7 @@ class ClusterState(BaseModel):
     state_dir: str
     processes: dict[str, int]  # name (router, coordinator, plant, worker-1 …) → pid
     certs: str | None = None  # the certificates' directory, if the cluster is secure
+    dashboard: str | None = None  # the dashboard's address, if one was started
 
 
 def state_file(root: Path) -> Path:
@@ -72,13 +74,27 @@ def up(
     lease_ms: int,
     worker_mode: str = "client",
     secure: bool = True,
+    dashboard_port: int | None = None,
 ) -> ClusterState:
     """Start router, coordinator, plant-sim and ``workers`` workers on 127.0.0.1.
 
     ``worker_mode`` "peer" lets the workers exchange halos directly (the router still
     introduces them); the other services stay clients of the router. ``secure`` (mutual
     TLS and access control) makes the certificates in ``root/certs`` if they are missing.
+    ``dashboard_port`` (0: a free one) also starts the dashboard on https://127.0.0.1;
+    it needs a secure cluster, since it admits browsers by their client certificates.
     """
+    if dashboard_port is not None and not secure:
+        raise RuntimeError(
+            "the dashboard needs a secure cluster (it admits browsers by the cluster's client "
+            "certificates): leave out --insecure, or start without the dashboard"
+        )
+    if dashboard_port == 0:
+        dashboard_port = free_port()
+    if dashboard_port is not None and not port_free(dashboard_port):
+        raise RuntimeError(
+            f"port {dashboard_port} on 127.0.0.1 is in use; pick another with --dashboard-port"
+        )
     existing = read_state(root)
     if existing is not None and running(existing):
         raise RuntimeError(
@@ -108,14 +124,18 @@ def up(
             "INKJET_ROUTER_USERS": ",".join(users_in(certs)),
         }
     logs = root / "logs"
-    names = ["router", "coordinator", "plant", *(f"worker-{i + 1}" for i in range(workers))]
+    worker_names = [f"worker-{i + 1}" for i in range(workers)]
+    names = ["router", "coordinator", "plant", *worker_names]
+    own = {n: {"INKJET_WORKER_ID": n, "INKJET_MODE": worker_mode} for n in worker_names}
+    if dashboard_port is not None:
+        names.append("dashboard")
+        own["dashboard"] = {
+            "INKJET_HTTP_HOST": "127.0.0.1",
+            "INKJET_HTTP_PORT": str(dashboard_port),
+        }
     processes = {}
     for name in names:
-        extra = (
-            {"INKJET_WORKER_ID": name, "INKJET_MODE": worker_mode}
-            if name.startswith("worker-")
-            else {}
-        )
+        extra = own.get(name, {})
         processes[name] = spawn(
             _service(name), {**env, **extra}, logs / f"{name}.log", detach=True
         ).pid  # the others retry until the router is up
@@ -125,6 +145,7 @@ def up(
         state_dir=str(state_dir),
         processes=processes,
         certs=str(certs) if certs else None,
+        dashboard=f"https://127.0.0.1:{dashboard_port}/" if dashboard_port else None,
     )
     root.mkdir(parents=True, exist_ok=True)
     state_file(root).write_text(state.model_dump_json(indent=2))
@@ -173,7 +194,7 @@ def down(root: Path, grace: float = 20.0) -> list[str]:
 
 
 def _stop_rank(name: str) -> int:
-    return {"coordinator": 1, "plant": 2, "router": 3}.get(name, 0)
+    return {"dashboard": 0, "coordinator": 1, "plant": 2, "router": 3}.get(name, 0)
 
 
 def _wait_gone(pids: list[int], grace: float) -> None:

@@ -19,6 +19,7 @@ SERVICES = {
     "coordinator": "inkjet_coordinator.main",
     "plant": "inkjet_plant_sim.main",
     "worker": "inkjet_region_worker.main",
+    "dashboard": "inkjet_dashboard.main",
 }
 
 

@@ -1,0 +1,1 @@
+"""inkjet-dashboard: a live web view of the cluster, over HTTPS with client certificates."""

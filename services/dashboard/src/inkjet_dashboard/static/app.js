@@ -1,0 +1,109 @@
+// The dashboard page: the jobs table, the selected job's pictures, live through /events.
+"use strict";
+const MAPS = ["heights", "error", "pattern", "bed", "convergence"];
+let selected = null;
+let busy = Promise.resolve();
+
+async function getJSON(url, options) {
+  const response = await fetch(url, options);
+  if (!response.ok) throw new Error(`${url}: ${response.status} ${await response.text()}`);
+  return response.json();
+}
+
+function cell(row, text) {
+  const td = row.insertCell();
+  td.textContent = text;
+  return td;
+}
+
+async function refreshJobs() {
+  const { jobs } = await getJSON("/api/jobs");
+  const body = document.querySelector("#jobs tbody");
+  body.replaceChildren();
+  for (const job of jobs) {
+    const row = body.insertRow();
+    row.dataset.job = job.id;
+    row.classList.toggle("selected", job.id === selected);
+    cell(row, job.id);
+    cell(row, job.owner);
+    cell(row, job.status).className = "status";
+    const progress = document.createElement("progress");
+    progress.max = job.layers_total;
+    progress.value = job.layers_done;
+    const layers = cell(row, ` ${job.layers_done}/${job.layers_total}`);
+    layers.className = "layers";
+    layers.prepend(progress);
+    cell(row, job.last_seconds === null ? "" : `${job.last_seconds.toFixed(2)} s`);
+    cell(row, job.message);
+    const actions = row.insertCell();
+    if (!["done", "failed", "cancelled"].includes(job.status)) {
+      const button = document.createElement("button");
+      button.textContent = "cancel";
+      button.className = "cancel";
+      button.addEventListener("click", (event) => { event.stopPropagation(); cancel(job.id); });
+      actions.append(button);
+    }
+    row.addEventListener("click", () => { selected = job.id; queue(refreshAll); });
+  }
+  if (!selected && jobs.length) {
+    const running = jobs.find((job) => job.status === "running");
+    selected = (running || jobs[jobs.length - 1]).id;
+  }
+}
+
+function loaded(image, url) {
+  return new Promise((resolve) => {
+    image.onload = image.onerror = () => resolve();
+    image.src = url;
+  });
+}
+
+async function refreshDetail() {
+  if (!selected) return;
+  const id = selected;
+  const data = await getJSON(`/api/jobs/${encodeURIComponent(id)}`);
+  const done = data.history.length;
+  document.getElementById("detail").hidden = false;
+  document.getElementById("title").textContent = `${id} (${data.job.owner}, ${data.job.status})`;
+  document.getElementById("layer").textContent = data.layer === null
+    ? "no layer printed yet"
+    : `${data.controller} layer ${data.layer + 1}: ${done} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
+  const version = `${done}-${data.job.status}-${Object.keys(data.holders).length}`;
+  await Promise.all(MAPS.filter((name) => data.pictures.includes(name)).map((name) =>
+    loaded(document.getElementById(name), `/jobs/${encodeURIComponent(id)}/${name}.png?v=${version}`)));
+  document.body.dataset.job = id;
+  document.body.dataset.layersShown = String(done);
+  document.body.dataset.shownAt = String(Date.now());
+}
+
+async function refreshAll() {
+  await refreshJobs();
+  await refreshDetail();
+}
+
+function queue(task) {  // one refresh at a time, in order
+  busy = busy.then(task).catch((error) => { document.getElementById("live").textContent = String(error); });
+  return busy;
+}
+
+async function cancel(id) {
+  await queue(() => getJSON(`/api/jobs/${encodeURIComponent(id)}/cancel`,
+    { method: "POST", headers: { "X-Inkjet-Dashboard": "cancel" } }));
+  queue(refreshAll);
+}
+
+async function start() {
+  const me = await getJSON("/api/me");
+  document.getElementById("who").textContent = `signed in as ${me.user}${me.admin ? " (every job)" : ""}`;
+  const events = new EventSource("/events");
+  events.onopen = () => { document.getElementById("live").textContent = "live"; };
+  events.onerror = () => { document.getElementById("live").textContent = "reconnecting…"; };
+  events.addEventListener("progress", (event) => {
+    const change = JSON.parse(event.data);
+    queue(change.job === selected || !selected ? refreshAll : refreshJobs);
+  });
+  events.addEventListener("workers", () => queue(refreshDetail));
+  queue(refreshAll);
+}
+
+start();

@@ -1,0 +1,245 @@
+"""The dashboard's HTTPS application: a page, its JSON, its pictures and an event stream.
+
+Every request is from a browser that showed a client certificate of the cluster's CA (the
+TLS layer refuses anyone else); its common name is the user, the same name the CLI's
+certificate carries. Every answer is asked of the coordinator under that name, so a user
+sees and cancels only their own jobs, and ``admin`` all of them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import re
+import time
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+from aiohttp import web
+from inkjet.runtime.certs import SERVICES
+from inkjet.runtime.client import NoCoordinator, Refused
+from inkjet.runtime.keys import ADMIN
+from inkjet.runtime.messages import NAME_PATTERN
+
+from inkjet_dashboard import render
+from inkjet_dashboard.feed import Feed
+
+log = logging.getLogger("inkjet.dashboard")
+USER = web.AppKey("user", str)
+FEED = web.AppKey("feed", Feed)
+PREVIEWS = web.AppKey("previews", dict)
+MAPS = tuple(render.MAP_COLOURS)
+PICTURES = (*MAPS, "convergence", "bed")
+HEARTBEAT_SECONDS = 15.0
+CANCEL_HEADER = "X-Inkjet-Dashboard"
+"""A header every cancel must carry: a page of another site cannot send it without this
+server's consent (CORS), so a forged form post is refused even with the browser's
+certificate."""
+STATIC = {"app.js": "text/javascript", "style.css": "text/css"}
+
+
+@dataclass
+class Preview:
+    """One job's page as last drawn, and what it was drawn from."""
+
+    owner: str
+    version: tuple[Any, ...]
+    data: dict[str, Any]
+    pictures: dict[str, bytes]
+
+
+def user_of(request: web.Request) -> str:
+    """The common name of the browser's client certificate; 403 for a service's."""
+    certificate = request.transport.get_extra_info("peercert") if request.transport else None
+    names = [
+        v for rdn in (certificate or {}).get("subject", ()) for k, v in rdn if k == "commonName"
+    ]
+    if len(names) != 1 or names[0] in SERVICES:
+        raise web.HTTPForbidden(text="a user's client certificate of this cluster is required")
+    return names[0]
+
+
+@web.middleware
+async def identify(request: web.Request, handler: Any) -> web.StreamResponse:
+    request[USER] = user_of(request)
+    response = await handler(request)
+    response.headers.setdefault("Cache-Control", "no-store")
+    response.headers["Content-Security-Policy"] = "default-src 'self'; img-src 'self'"
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    return response
+
+
+def job_id_of(request: web.Request) -> str:
+    job_id = request.match_info["job"]
+    if not re.match(NAME_PATTERN, job_id):
+        raise web.HTTPNotFound(text=f"no job {job_id!r}")
+    return job_id
+
+
+async def asked(feed: Feed, user: str, action: str, job_id: str | None = None) -> dict[str, Any]:
+    """An API call for ``user``; the coordinator's refusal is a 403/404, its absence a 503."""
+    try:
+        return (await feed.call(user, action, job_id))[0]
+    except Refused as refusal:
+        reason = str(refusal)
+        status = (
+            web.HTTPForbidden
+            if "not yours" in reason
+            else web.HTTPNotFound
+            if reason.startswith("no job")
+            else web.HTTPConflict
+        )
+        raise status(text=reason) from None
+    except NoCoordinator as err:
+        raise web.HTTPServiceUnavailable(text=str(err)) from None
+
+
+async def index(request: web.Request) -> web.Response:
+    page = resources.files("inkjet_dashboard").joinpath("static/index.html").read_text()
+    return web.Response(text=page, content_type="text/html")
+
+
+async def static(request: web.Request) -> web.Response:
+    name = request.match_info["name"]
+    if name not in STATIC:
+        raise web.HTTPNotFound()
+    body = resources.files("inkjet_dashboard").joinpath(f"static/{name}").read_text()
+    return web.Response(text=body, content_type=STATIC[name])
+
+
+async def me(request: web.Request) -> web.Response:
+    return web.json_response({"user": request[USER], "admin": request[USER] == ADMIN})
+
+
+async def jobs(request: web.Request) -> web.Response:
+    """The user's jobs with owner, state, layers done and the newest layer's time."""
+    feed = request.app[FEED]
+    listed = (await asked(feed, request[USER], "jobs"))["jobs"]
+    for job in listed:
+        seen = feed.progress.get(job["id"])
+        total = job["layers"] * len(job["controllers"])
+        job["layers_total"] = seen.latest.layers if seen else total
+        job["layers_done"] = seen.latest.layers_done if seen else None
+        if job["layers_done"] is None and job["status"] != "queued":
+            done = (await asked(feed, request[USER], "status", job["id"]))["layers_done"]
+            job["layers_done"] = sum(done.values())
+        job["layers_done"] = job["layers_done"] or 0
+        layers = seen.layers if seen else {}
+        job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
+        job["message"] = seen.latest.message if seen else job["reason"]
+    return web.json_response({"jobs": listed})
+
+
+async def preview_of(request: web.Request, job_id: str) -> Preview:
+    """The job's page for this user, drawn again only when something new was published."""
+    feed, user = request.app[FEED], request[USER]
+    previews: dict[str, Preview] = request.app[PREVIEWS]
+    seen = feed.progress.get(job_id)
+    version = (seen.latest.layers_done, seen.latest.status) if seen else None
+    cached = previews.get(job_id)
+    if cached is not None and user in (cached.owner, ADMIN) and cached.version == version:
+        return cached
+    try:
+        data, arrays = await feed.call(user, "preview", job_id)
+        workers = (await feed.call(user, "workers"))[0]
+    except Refused as refusal:
+        raise web.HTTPForbidden(text=str(refusal)) from None
+    except NoCoordinator as err:
+        raise web.HTTPServiceUnavailable(text=str(err)) from None
+    holders = {}
+    if workers["job"] == job_id:
+        holders = {r: w for w, regions in workers["workers"].items() for r in regions}
+    changes = {
+        done: layer["price_changes"] for done, layer in (seen.layers if seen else {}).items()
+    }
+    pictures = await asyncio.to_thread(draw, data, arrays, holders, changes)
+    data |= {"holders": holders, "price_changes": changes, "pictures": sorted(pictures)}
+    preview = Preview(data["job"]["owner"], version, data, pictures)
+    previews[job_id] = preview
+    return preview
+
+
+def draw(
+    data: dict[str, Any],
+    arrays: dict[str, Any],
+    holders: dict[int, str],
+    changes: dict[int, list[float]],
+) -> dict[str, bytes]:
+    """Every picture of a job's page (the maps only once a layer is stored)."""
+    pictures = {name: render.map_png(name, arrays[name]) for name in MAPS if name in arrays}
+    pictures["convergence"] = render.convergence_png(data["history"], changes)
+    pictures["bed"] = render.bed_png(data["grid"], data["regions"], holders)
+    return pictures
+
+
+async def job(request: web.Request) -> web.Response:
+    preview = await preview_of(request, job_id_of(request))
+    return web.json_response(preview.data)
+
+
+async def picture(request: web.Request) -> web.Response:
+    name = request.match_info["name"]
+    if name not in PICTURES:
+        raise web.HTTPNotFound()
+    preview = await preview_of(request, job_id_of(request))
+    if name not in preview.pictures:
+        raise web.HTTPNotFound(text="no layer of this job is stored yet")
+    return web.Response(body=preview.pictures[name], content_type="image/png")
+
+
+async def cancel(request: web.Request) -> web.Response:
+    if request.headers.get(CANCEL_HEADER) != "cancel":
+        raise web.HTTPForbidden(text=f"a cancel must carry the header {CANCEL_HEADER}: cancel")
+    job_id = job_id_of(request)
+    answer = await asked(request.app[FEED], request[USER], "cancel", job_id)
+    log.info("job %s: cancel asked by %s: %s", job_id, request[USER], answer["status"])
+    return web.json_response(answer)
+
+
+async def events(request: web.Request) -> web.StreamResponse:
+    """Server-sent events: a job of this user changed, or workers came or went."""
+    feed, user = request.app[FEED], request[USER]
+    response = web.StreamResponse(
+        headers={"Content-Type": "text/event-stream", "Cache-Control": "no-store"}
+    )
+    await response.prepare(request)
+    queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+    feed.streams.add(queue)
+    try:
+        await response.write(b"retry: 2000\n\n")
+        while True:
+            try:
+                event = await asyncio.wait_for(queue.get(), HEARTBEAT_SECONDS)
+            except TimeoutError:
+                await response.write(b": still here\n\n")
+                continue
+            if "job" in event and not await feed.may_see(user, event["job"]):
+                continue
+            event["sent"] = time.time()
+            payload = json.dumps(event)
+            await response.write(f"event: {event['event']}\ndata: {payload}\n\n".encode())
+    except (ConnectionResetError, asyncio.CancelledError):
+        pass
+    finally:
+        feed.streams.discard(queue)
+    return response
+
+
+def application(feed: Feed) -> web.Application:
+    app = web.Application(middlewares=[identify])
+    app[FEED], app[PREVIEWS] = feed, {}
+    app.add_routes(
+        [
+            web.get("/", index),
+            web.get("/static/{name}", static),
+            web.get("/api/me", me),
+            web.get("/api/jobs", jobs),
+            web.get("/api/jobs/{job}", job),
+            web.post("/api/jobs/{job}/cancel", cancel),
+            web.get("/jobs/{job}/{name}.png", picture),
+            web.get("/events", events),
+        ]
+    )
+    return app
