@@ -202,6 +202,55 @@ def test_a_job_is_its_owner_s_and_the_admin_s_only(secure) -> None:
         )
 
 
+def test_the_viewer_reads_and_cancels_for_users_but_cannot_drive_a_job(secure) -> None:
+    """The dashboard's role asks under any user's name what it shows (jobs, status,
+    preview, workers) and cancels; it cannot submit, fetch results, or touch the solve."""
+    state, _ = secure
+    with (
+        session_as(state, "alice") as alice_session,
+        session_as(state, "viewer") as viewer,
+        session_as(state, "viewer") as viewer_spy,
+        session_as(state, "worker") as spy_session,
+    ):
+        alice = Client(alice_session, KEYS, timeout=30, user="alice")
+        job_id = alice.call("submit", config=job(name="watched", part={"layers": 40}))[0]["job_id"]
+        for_alice = Client(viewer, KEYS, timeout=30, user="alice")
+        progress = Spy(viewer_spy, KEYS.progress(job_id))
+        steps_seen_by_viewer = Spy(viewer_spy, KEYS.layer_key(Kind.STEP, job_id, "*"))
+        steps = Spy(spy_session, KEYS.layer_key(Kind.STEP, job_id, "*"))
+        wait_until(
+            lambda: for_alice.call("status", job_id=job_id)[0]["layers_done"]["dmpc"] >= 2,
+            "the job to run, as the viewer sees it",
+        )
+        assert job_id in {j["id"] for j in for_alice.call("jobs")[0]["jobs"]}
+        data, arrays = for_alice.call("preview", job_id=job_id)
+        assert data["job"]["owner"] == "alice" and data["layer"] is not None
+        assert set(arrays) == {"heights", "error", "pattern"} and arrays["heights"].std() > 0
+        assert for_alice.call("workers")[0]["job"] == job_id
+        # the coordinator applies the named user's ownership to the viewer too
+        with pytest.raises(Refused, match="is not yours"):
+            Client(viewer, KEYS, timeout=30, user="bob").call("preview", job_id=job_id)
+        denied = Client(viewer, KEYS, timeout=2.0, user="alice")
+        for action, kwargs in (
+            ("submit", {"config": job(name="from-viewer")}),
+            ("result", {"job_id": job_id}),
+        ):
+            with pytest.raises(NoCoordinator):
+                denied.call(action, **kwargs)
+        for layer in range(40):
+            viewer.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
+            viewer.put(KEYS.layer_key(Kind.GRADIENT, job_id, layer, 0), forged_step(job_id, layer))
+        wait_until(lambda: len(steps.senders) > 3, "steps for the worker spy")
+        assert for_alice.call("cancel", job_id=job_id)[0]["status"] == "cancelling"
+        wait_until(
+            lambda: alice.call("status", job_id=job_id)[0]["job"]["status"] == "cancelled",
+            "the cancel the viewer asked for alice",
+        )
+    assert progress.senders and set(progress.senders) == {"coordinator"}
+    assert steps_seen_by_viewer.senders == [], "the viewer may not read the solve's steps"
+    assert set(steps.senders) == {"coordinator"}, "the viewer's forged steps reached a worker"
+
+
 def test_a_stream_of_bad_handshakes_neither_stops_a_job_nor_locks_out_a_client(
     secure,
 ) -> None:
