@@ -76,8 +76,10 @@ def cluster_up(
     ] = True,
     dashboard_port: Annotated[
         int,
-        typer.Option(min=0, max=65535, help="The dashboard's HTTPS port; 0 picks a free one."),
-    ] = 8443,
+        typer.Option(
+            min=0, max=65535, help="The dashboard's HTTPS port on 127.0.0.1; 0 picks a free one."
+        ),
+    ] = 0,
 ) -> None:
     """Start router, coordinator, plant-sim and WORKERS region workers on 127.0.0.1.
 
