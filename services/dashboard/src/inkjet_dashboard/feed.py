@@ -51,6 +51,7 @@ class Feed:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.streams: set[asyncio.Queue[dict[str, Any]]] = set()
         self.seen_by: dict[str, dict[str, bool]] = defaultdict(dict)  # user → job → may see
+        self.workers_changed = 0  # counts workers joining and leaving
         self._subscribers: list[Any] = []
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -82,7 +83,11 @@ class Feed:
         self._hand_over(self._record, message.job, body)
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
-        self._hand_over(self._broadcast, {"event": "workers"})
+        self._hand_over(self._worker_changed)
+
+    def _worker_changed(self) -> None:
+        self.workers_changed += 1
+        self._broadcast({"event": "workers"})
 
     def _hand_over(self, callback: Any, *args: Any) -> None:
         if self.loop is not None and not self.loop.is_closed():

@@ -30,6 +30,7 @@ log = logging.getLogger("inkjet.dashboard")
 USER = web.AppKey("user", str)
 FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
+LOCKS = web.AppKey("locks", dict)
 MAPS = tuple(render.MAP_COLOURS)
 PICTURES = (*MAPS, "convergence", "bed")
 HEARTBEAT_SECONDS = 15.0
@@ -109,6 +110,10 @@ async def static(request: web.Request) -> web.Response:
     return web.Response(text=body, content_type=STATIC[name])
 
 
+async def no_icon(request: web.Request) -> web.Response:
+    return web.Response(status=204)
+
+
 async def me(request: web.Request) -> web.Response:
     return web.json_response({"user": request[USER], "admin": request[USER] == ADMIN})
 
@@ -132,33 +137,39 @@ async def jobs(request: web.Request) -> web.Response:
     return web.json_response({"jobs": listed})
 
 
-async def preview_of(request: web.Request, job_id: str) -> Preview:
-    """The job's page for this user, drawn again only when something new was published."""
+async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
+    """The job's page for this user. ``fresh``: drawn again if something was published
+    since (the page's JSON asks so); otherwise the last drawing (its pictures, asked right
+    after the JSON, match it or are newer)."""
     feed, user = request.app[FEED], request[USER]
     previews: dict[str, Preview] = request.app[PREVIEWS]
-    seen = feed.progress.get(job_id)
-    version = (seen.latest.layers_done, seen.latest.status) if seen else None
-    cached = previews.get(job_id)
-    if cached is not None and user in (cached.owner, ADMIN) and cached.version == version:
-        return cached
-    try:
-        data, arrays = await feed.call(user, "preview", job_id)
-        workers = (await feed.call(user, "workers"))[0]
-    except Refused as refusal:
-        raise web.HTTPForbidden(text=str(refusal)) from None
-    except NoCoordinator as err:
-        raise web.HTTPServiceUnavailable(text=str(err)) from None
-    holders = {}
-    if workers["job"] == job_id:
-        holders = {r: w for w, regions in workers["workers"].items() for r in regions}
-    changes = {
-        done: layer["price_changes"] for done, layer in (seen.layers if seen else {}).items()
-    }
-    pictures = await asyncio.to_thread(draw, data, arrays, holders, changes)
-    data |= {"holders": holders, "price_changes": changes, "pictures": sorted(pictures)}
-    preview = Preview(data["job"]["owner"], version, data, pictures)
-    previews[job_id] = preview
-    return preview
+    locks: dict[str, asyncio.Lock] = request.app[LOCKS]
+    async with locks.setdefault(job_id, asyncio.Lock()):  # one drawing of a job at a time
+        seen = feed.progress.get(job_id)
+        version = (
+            (seen.latest.layers_done, seen.latest.status, feed.workers_changed) if seen else None
+        )
+        cached = previews.get(job_id)
+        mine = cached is not None and user in (cached.owner, ADMIN)
+        if mine and (not fresh or cached.version == version):  # type: ignore[union-attr]
+            return cached  # type: ignore[return-value]
+        try:
+            data, arrays = await feed.call(user, "preview", job_id)
+            workers = (await feed.call(user, "workers"))[0]
+        except Refused as refusal:
+            raise web.HTTPForbidden(text=str(refusal)) from None
+        except NoCoordinator as err:
+            raise web.HTTPServiceUnavailable(text=str(err)) from None
+        holders = {}
+        if workers["job"] == job_id:
+            holders = {r: w for w, regions in workers["workers"].items() for r in regions}
+        layers = seen.layers if seen else {}
+        changes = {done: layer["price_changes"] for done, layer in layers.items()}
+        pictures = await asyncio.to_thread(draw, data, arrays, holders, changes)
+        data |= {"holders": holders, "price_changes": changes, "pictures": sorted(pictures)}
+        preview = Preview(data["job"]["owner"], version, data, pictures)
+        previews[job_id] = preview
+        return preview
 
 
 def draw(
@@ -175,7 +186,7 @@ def draw(
 
 
 async def job(request: web.Request) -> web.Response:
-    preview = await preview_of(request, job_id_of(request))
+    preview = await preview_of(request, job_id_of(request), fresh=True)
     return web.json_response(preview.data)
 
 
@@ -183,7 +194,7 @@ async def picture(request: web.Request) -> web.Response:
     name = request.match_info["name"]
     if name not in PICTURES:
         raise web.HTTPNotFound()
-    preview = await preview_of(request, job_id_of(request))
+    preview = await preview_of(request, job_id_of(request), fresh=False)
     if name not in preview.pictures:
         raise web.HTTPNotFound(text="no layer of this job is stored yet")
     return web.Response(body=preview.pictures[name], content_type="image/png")
@@ -229,11 +240,12 @@ async def events(request: web.Request) -> web.StreamResponse:
 
 def application(feed: Feed) -> web.Application:
     app = web.Application(middlewares=[identify])
-    app[FEED], app[PREVIEWS] = feed, {}
+    app[FEED], app[PREVIEWS], app[LOCKS] = feed, {}, {}
     app.add_routes(
         [
             web.get("/", index),
             web.get("/static/{name}", static),
+            web.get("/favicon.ico", no_icon),
             web.get("/api/me", me),
             web.get("/api/jobs", jobs),
             web.get("/api/jobs/{job}", job),

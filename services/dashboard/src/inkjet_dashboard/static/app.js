@@ -81,8 +81,13 @@ async function refreshAll() {
   await refreshDetail();
 }
 
+const waiting = new Set();  // refreshes queued and not begun: the same one is not queued twice
+
 function queue(task) {  // one refresh at a time, in order
-  busy = busy.then(task).catch((error) => { document.getElementById("live").textContent = String(error); });
+  if (waiting.has(task)) return busy;
+  waiting.add(task);
+  busy = busy.then(() => { waiting.delete(task); return task(); })
+    .catch((error) => { document.getElementById("live").textContent = String(error); });
   return busy;
 }
 

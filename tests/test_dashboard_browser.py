@@ -1,0 +1,167 @@
+"""The dashboard in a real browser (Debian's headless Chromium, driven by Playwright),
+during a running job on a secure local cluster.
+
+Alice's browser shows her certificate: the page must list her job and not Bob's, show the
+layers advance without a reload (server-sent events), draw maps and plots with real
+pixels, and cancel her job. A browser without a certificate gets no page at all.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from helpers import LocalCluster, StartCluster, wait_until
+from inkjet.config import JobConfig
+from inkjet.runtime.client import Client
+from inkjet.runtime.session import SessionSettings, close, open_session
+
+CHROMIUM = Path("/usr/bin/chromium")
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+PICTURES = ("heights", "error", "pattern", "bed", "convergence")
+
+if not CHROMIUM.is_file() and os.environ.get("CI") != "true":
+    pytest.skip(
+        f"no {CHROMIUM}: install Debian's chromium (apt-get install chromium; .ci/run does)",
+        allow_module_level=True,
+    )
+playwright = pytest.importorskip("playwright.sync_api", reason="playwright is a dev dependency")
+pytestmark = [pytest.mark.browser, pytest.mark.cluster]
+
+
+def job(name: str, layers: int) -> dict:
+    return JobConfig.model_validate(
+        {
+            "name": name,
+            "seed": 3,
+            "grid": {"nx": 48, "ny": 48},
+            "part": {"shape": "t-shape", "layers": layers},
+            "controller": {"regions": [3, 3], "horizon": 3},
+            "compare_open_loop": False,
+        }
+    ).model_dump(mode="json")
+
+
+@pytest.fixture(scope="module")
+def cluster(start_cluster: StartCluster) -> Iterator[LocalCluster]:
+    with start_cluster("dashbrowser", users=("alice", "bob"), dashboard=True) as running:
+        yield running
+
+
+def client_as(running: LocalCluster, user: str):
+    settings = SessionSettings(
+        connect=[running.state.endpoint],
+        namespace="dashbrowser",
+        certs=running.state.certs,
+        user=user,
+    )
+    session = open_session(settings, user)
+    return session, Client(session, settings.keys, timeout=30, user=user)
+
+
+PIXELS_JS = """(id) => {
+  const image = document.getElementById(id);
+  if (!image.complete || image.naturalWidth === 0) return null;
+  const canvas = document.createElement("canvas");
+  canvas.width = image.naturalWidth;
+  canvas.height = image.naturalHeight;
+  const context = canvas.getContext("2d");
+  context.drawImage(image, 0, 0);
+  const data = context.getImageData(0, 0, canvas.width, canvas.height).data;
+  const colours = new Set();
+  let sum = 0, squares = 0;
+  for (let i = 0; i < data.length; i += 4) {
+    const grey = (data[i] + data[i + 1] + data[i + 2]) / 3;
+    sum += grey; squares += grey * grey;
+    if (colours.size < 1000) colours.add(`${data[i]},${data[i + 1]},${data[i + 2]}`);
+  }
+  const n = data.length / 4, mean = sum / n;
+  const std = Math.sqrt(squares / n - mean * mean);
+  return {width: image.naturalWidth, colours: colours.size, std: std};
+}"""
+
+
+def on_page(page, expression: str, what: str, limit: float = 60.0):
+    """Poll ``expression`` in the page until it is truthy (from outside: the page's
+    content security policy forbids the string evaluation Playwright's own wait uses)."""
+    return wait_until(lambda: page.evaluate(expression), what, limit, pause=0.05)
+
+
+def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) -> None:
+    alice_session, alice = client_as(cluster, "alice")
+    bob_session, bob = client_as(cluster, "bob")
+    certs = Path(cluster.state.certs)
+    url = cluster.state.dashboard
+    assert url is not None and url.startswith("https://127.0.0.1:")
+    origin = url.rstrip("/")
+    try:
+        mine = alice.call("submit", config=job("alices", 400))[0]["job_id"]
+        theirs = bob.call("submit", config=job("bobs", 3))[0]["job_id"]
+        wait_until(
+            lambda: alice.call("status", job_id=mine)[0]["layers_done"]["dmpc"] >= 1,
+            "alice's first layer",
+        )
+        with playwright.sync_playwright() as driver:
+            browser = driver.chromium.launch(
+                executable_path=str(CHROMIUM), args=["--no-sandbox", "--disable-gpu"]
+            )
+            try:
+                anonymous = browser.new_context(ignore_https_errors=True).new_page()
+                with pytest.raises(playwright.Error):
+                    anonymous.goto(url, timeout=10_000)
+                context = browser.new_context(
+                    ignore_https_errors=True,  # the cluster's CA is not the browser's
+                    viewport={"width": 1400, "height": 1000},
+                    client_certificates=[
+                        {
+                            "origin": origin,
+                            "certPath": str(certs / "alice.pem"),
+                            "keyPath": str(certs / "alice.key"),
+                        }
+                    ],
+                )
+                page = context.new_page()
+                page.goto(url)
+                on_page(page, "Number(document.body.dataset.layersShown) >= 1", "a layer")
+                assert page.inner_text("#who") == "signed in as alice"
+                first = int(page.evaluate("document.body.dataset.layersShown"))
+                on_page(  # no reload: the next layers come by events
+                    page,
+                    f"Number(document.body.dataset.layersShown) >= {first + 2}",
+                    "two more layers on the page",
+                )
+                rows = page.locator("#jobs tbody tr")
+                ids = [rows.nth(i).get_attribute("data-job") for i in range(rows.count())]
+                assert mine in ids and theirs not in ids
+                assert page.inner_text(f'tr[data-job="{mine}"] td:nth-child(2)') == "alice"
+                for name in PICTURES:
+                    pixels = page.evaluate(PIXELS_JS, name)
+                    assert pixels is not None, f"{name} did not load"
+                    assert pixels["width"] > 0 and pixels["colours"] > 8, (name, pixels)
+                    assert pixels["std"] > 5, (name, pixels)
+                layers = page.inner_text(f'tr[data-job="{mine}"] td.layers')
+                assert int(layers.split("/")[0]) >= first + 2
+                page.screenshot(path=str(DOCS / "dashboard.png"), full_page=True)
+                page.click(f'tr[data-job="{mine}"] button.cancel')
+                on_page(
+                    page,
+                    f"document.querySelector('tr[data-job=\"{mine}\"] td.status')"
+                    "?.textContent === 'cancelled'",
+                    "the job cancelled on the page",
+                )
+            finally:
+                browser.close()
+        assert alice.call("status", job_id=mine)[0]["job"]["status"] == "cancelled"
+        assert bob.call("status", job_id=theirs)[0]["job"]["status"] != "cancelled"
+    finally:
+        close(alice_session, "alice")
+        close(bob_session, "bob")
+
+
+def test_the_screenshot_is_in_the_docs() -> None:
+    assert shutil.which(str(CHROMIUM)) or os.environ.get("CI") == "true"
+    assert (DOCS / "dashboard.png").is_file()
+    assert "dashboard.png" in (DOCS / "dashboard.md").read_text()
