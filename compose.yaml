@@ -14,6 +14,10 @@
 # ${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}. That endpoint is the only way
 # in: the host's CLI, or workers of another machine or another compose project, connect to it.
 #
+# The dashboard, a live web view of the jobs, is published on the host at
+# https://${INKJET_DASHBOARD_BIND:-127.0.0.1}:${INKJET_DASHBOARD_PORT:-8443}/ for browsers that
+# show a user's certificate (docs/dashboard.md); it is on `edge` too, for that port only.
+#
 # Settings (environment or an .env file next to this one):
 #   INKJET_IMAGE         image of every service (default inkjet-dmpc:latest)
 #   INKJET_CERTS_DIR     the certificates from `inkjet cluster certs` (default ./.inkjet/certs),
@@ -21,6 +25,9 @@
 #   INKJET_ROUTER_BIND   host address the router's port is published on (default 127.0.0.1;
 #                        0.0.0.0 or a LAN address to let other machines' workers join)
 #   INKJET_ROUTER_PORT   host port of the router (default 7447)
+#   INKJET_DASHBOARD_BIND  host address the dashboard's HTTPS port is published on
+#                        (default 127.0.0.1: browsers on this machine only)
+#   INKJET_DASHBOARD_PORT  host port of the dashboard (default 8443)
 #   INKJET_NAMESPACE     key-expression prefix, so clusters can share a router (default inkjet)
 #   INKJET_LOG_LEVEL     DEBUG, INFO (default), WARNING
 #   INKJET_LEASE_MS      Zenoh link lease: a vanished worker is noticed after about this long
@@ -137,11 +144,34 @@ services:
         condition: service_healthy
     healthcheck: *client-healthcheck
 
+  dashboard:
+    <<: *service
+    command: ["inkjet-dashboard"]
+    environment:
+      <<: *common-env
+      # every address inside its container, so the published port reaches it; the host
+      # side is bound to INKJET_DASHBOARD_BIND
+      INKJET_HTTP_HOST: 0.0.0.0
+      INKJET_HTTP_PORT: "8443"
+    volumes:
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.pem:/run/inkjet/certs/viewer.pem:ro
+      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.key:/run/inkjet/certs/viewer.key:ro
+    ports:
+      - "${INKJET_DASHBOARD_BIND:-127.0.0.1}:${INKJET_DASHBOARD_PORT:-8443}:8443"
+    networks:
+      - cluster
+      - edge
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck: *client-healthcheck
+
 networks:
   # The services' own network: internal, so nothing in it can reach beyond the machine.
   cluster:
     internal: true
-  # The router's second network, only for its published port.
+  # The second network of the router and the dashboard, only for their published ports.
   edge: {}
 
 volumes:

@@ -342,6 +342,7 @@ def cluster(images: None) -> Iterator[Project]:
         env={
             "INKJET_ROUTER_BIND": gateway,
             "INKJET_ROUTER_PORT": str(port),
+            "INKJET_DASHBOARD_PORT": str(free_port()),
             "INKJET_LEASE_MS": "3000",
             "INKJET_CERTS_DIR": str(certs),
         },
