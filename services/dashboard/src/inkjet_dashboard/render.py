@@ -1,22 +1,21 @@
 """The pictures of a job's page, drawn on the server as PNG: no script library in the
 browser, and a bed of any size arrives as a few hundred kB.
 
-Maps come downsampled by the coordinator (:mod:`inkjet.previews`) and are coloured with
-Pillow, like the bed; the convergence plots are matplotlib figures drawn without pyplot, so
-threads can draw side by side.
+Maps come downsampled by the coordinator (:mod:`inkjet.previews`) and are coloured by
+matplotlib's colour maps; everything is drawn with Pillow, which takes milliseconds where a
+matplotlib figure takes a fifth of a second, and the page is drawn again every layer.
 """
 
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib import colormaps
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator, NullLocator
+from matplotlib.ticker import MaxNLocator
 from PIL import Image, ImageDraw
 
 MAP_COLOURS = {"heights": "viridis", "error": "RdBu_r", "pattern": "magma"}
@@ -43,51 +42,112 @@ def map_png(name: str, values: np.ndarray) -> bytes:
     return out.getvalue()
 
 
-def _png(figure: Figure) -> bytes:
-    out = io.BytesIO()
-    FigureCanvasAgg(figure).print_png(out)
-    return out.getvalue()
-
-
 CURVES = 12
 """Price-change curves drawn: the newest layers'; older ones add nothing to read."""
+PANEL = (300, 200)  # pixels of one chart
+MARGIN = (46, 22, 10, 30)  # left, top, right, bottom: room for ticks and titles
+
+
+class Panel:
+    """One chart drawn with Pillow: a title, axes with ticks from matplotlib's locators
+    (its layout engine costs ~0.2 s a figure, far too much per layer), and data."""
+
+    def __init__(self, image: Image.Image, left: int, title: str, label: str) -> None:
+        self.draw = ImageDraw.Draw(image)
+        self.box = (left + MARGIN[0], MARGIN[1], left + PANEL[0] - MARGIN[2], PANEL[1] - MARGIN[3])
+        self.draw.text((left + PANEL[0] // 2, 4), title, fill="black", anchor="mt")
+        self.draw.text((left + PANEL[0] // 2, PANEL[1] - 12), label, fill="#444444", anchor="mt")
+        self.x = self.y = (0.0, 1.0)
+        self.log = False
+
+    def scale(self, x: tuple[float, float], y: tuple[float, float], log: bool = False) -> None:
+        """Set the axes' ranges and draw the frame and ticks."""
+        self.log = log
+        if log:
+            y = (math.log10(y[0]), math.log10(y[1]))
+        pad = (y[1] - y[0]) * 0.05 or 0.5
+        self.x = x if x[1] > x[0] else (x[0] - 0.5, x[0] + 0.5)
+        self.y = (y[0] - pad, y[1] + pad)
+        left, _, right, bottom = self.box
+        self.draw.rectangle(self.box, outline="#888888")
+        for value in MaxNLocator(5, integer=True).tick_values(*self.x):
+            if self.x[0] <= value <= self.x[1]:
+                px = self._px(value)
+                self.draw.line((px, bottom, px, bottom + 3), fill="#888888")
+                self.draw.text((px, bottom + 4), f"{value:g}", fill="#444444", anchor="mt")
+        ticks = (
+            [t for t in range(math.floor(self.y[0]), math.ceil(self.y[1]) + 1)]
+            if log
+            else MaxNLocator(5).tick_values(*self.y)
+        )
+        for value in ticks:
+            if self.y[0] <= value <= self.y[1]:
+                py = self._py(value)
+                self.draw.line((left - 3, py, left, py), fill="#888888")
+                self.draw.line((left, py, right, py), fill="#eeeeee")
+                text = f"1e{value:g}" if log else f"{value:g}"
+                self.draw.text((left - 5, py), text, fill="#444444", anchor="rm")
+
+    def _px(self, x: float) -> float:
+        left, _, right, _ = self.box
+        return left + (x - self.x[0]) / (self.x[1] - self.x[0]) * (right - left)
+
+    def _py(self, y: float) -> float:
+        _, top, _, bottom = self.box
+        return bottom - (y - self.y[0]) / (self.y[1] - self.y[0]) * (bottom - top)
+
+    def points(self, xs: Sequence[float], ys: Sequence[float]) -> list[tuple[float, float]]:
+        values = [math.log10(max(y, 1e-300)) if self.log else y for y in ys]
+        return [(self._px(x), self._py(y)) for x, y in zip(xs, values, strict=True)]
+
+    def line(self, xs: Sequence[float], ys: Sequence[float], colour: str, width: int) -> None:
+        points = self.points(xs, ys)
+        if len(points) > 1:
+            self.draw.line(points, fill=colour, width=width)
+        for px, py in points if len(points) < 40 and width > 1 else []:
+            self.draw.ellipse((px - 2, py - 2, px + 2, py + 2), fill=colour)
+
+    def bars(self, xs: Sequence[float], ys: Sequence[float], colour: str) -> None:
+        half = max(1.0, (self._px(1) - self._px(0)) * 0.4)
+        for px, py in self.points(xs, ys):
+            self.draw.rectangle(
+                (px - half, py, px + half, self._py(max(self.y[0], 0))), fill=colour
+            )
 
 
 def convergence_png(history: Sequence[dict[str, Any]], changes: dict[int, list[float]]) -> bytes:
     """Iterations and planning time per layer, and the price change per iteration of the
     newest layers seen (the newest drawn strongest)."""
-    figure = Figure(figsize=(9, 2.6), dpi=80)
-    figure.subplots_adjust(left=0.06, right=0.99, bottom=0.17, top=0.89, wspace=0.25)
-    iterations, seconds, prices = figure.subplots(1, 3)
-    layers = np.arange(1, len(history) + 1)
-    iterations.bar(layers, [h["iterations"] for h in history], color="#4c72b0")
-    seconds.plot(layers, [h["seconds"] for h in history], ".-", color="#dd8452")
-    newest = max(changes, default=None)
-    for done in sorted(changes)[-CURVES:]:
+    image = Image.new("RGB", (3 * PANEL[0], PANEL[1]), "white")
+    layers = list(range(1, len(history) + 1))
+    span = (0.5, len(history) + 0.5)
+    iterations = Panel(image, 0, "DMPC iterations per layer", "layer (all controllers)")
+    counts = [h["iterations"] for h in history]
+    iterations.scale(span, (0, max(counts, default=1)))
+    iterations.bars(layers, counts, "#4c72b0")
+    seconds = Panel(image, PANEL[0], "planning time per layer (s)", "layer (all controllers)")
+    times = [h["seconds"] for h in history]
+    seconds.scale(span, (min(times, default=0), max(times, default=1)))
+    seconds.line(layers, times, "#dd8452", 2)
+    prices = Panel(image, 2 * PANEL[0], "price change |dλ| per iteration", "iteration")
+    shown = [done for done in sorted(changes)[-CURVES:] if changes[done]]
+    drawn = [v for done in shown for v in changes[done] if v > 0]
+    prices.scale(
+        (1, max((len(changes[d]) for d in shown), default=2)),
+        (min(drawn, default=1e-6), max(drawn, default=1.0)),
+        log=True,
+    )
+    for done in shown:
+        strong = done == shown[-1]
         values = changes[done]
-        if values:
-            strong = done == newest
-            prices.semilogy(
-                np.arange(1, len(values) + 1),
-                np.maximum(values, 1e-300),
-                color="#55a868" if strong else "#bbbbbb",
-                linewidth=2 if strong else 0.8,
-                label=f"layer {done}" if strong else None,
-            )
-    titles = {
-        iterations: ("DMPC iterations per layer", "layer (all controllers)"),
-        seconds: ("planning time per layer (s)", "layer (all controllers)"),
-        prices: ("price change ‖Δλ‖ per iteration", "iteration"),
-    }
-    for axes, (title, label) in titles.items():
-        axes.set_title(title, y=1.0, fontsize=10)  # a set place: no layout pass per draw
-        axes.set_xlabel(label, fontsize=9)
-        axes.xaxis.set_major_locator(MaxNLocator(5, integer=True))
-        axes.yaxis.set_minor_locator(NullLocator())
-        axes.tick_params(labelsize=8)
-    if newest is not None and changes[newest]:
-        prices.legend(loc="upper right", fontsize=8)
-    return _png(figure)
+        prices.line(range(1, len(values) + 1), values, "#55a868" if strong else "#bbbbbb",
+                    2 if strong else 1)  # fmt: skip
+    if shown:
+        prices.draw.text((prices.box[2] - 4, prices.box[1] + 4), f"layer {shown[-1]}",
+                         fill="#55a868", anchor="rt")  # fmt: skip
+    out = io.BytesIO()
+    image.save(out, format="PNG", compress_level=1)
+    return out.getvalue()
 
 
 BED_PIXELS = 320

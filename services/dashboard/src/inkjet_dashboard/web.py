@@ -153,8 +153,10 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
         mine = cached is not None and user in (cached.owner, ADMIN)
         if mine and (not fresh or cached.version == version):  # type: ignore[union-attr]
             return cached  # type: ignore[return-value]
+        began = time.perf_counter()
         try:
             data, arrays = await feed.call(user, "preview", job_id)
+            asked_at = time.perf_counter()
             workers = (await feed.call(user, "workers"))[0]
         except Refused as refusal:
             raise web.HTTPForbidden(text=str(refusal)) from None
@@ -165,7 +167,16 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
             holders = {r: w for w, regions in workers["workers"].items() for r in regions}
         layers = seen.layers if seen else {}
         changes = {done: layer["price_changes"] for done, layer in layers.items()}
+        drawing = time.perf_counter()
         pictures = await asyncio.to_thread(draw, data, arrays, holders, changes)
+        log.debug(
+            "job %s for %s: preview %.3f s, workers %.3f s, drawn in %.3f s",
+            job_id,
+            user,
+            asked_at - began,
+            drawing - asked_at,
+            time.perf_counter() - drawing,
+        )
         data |= {"holders": holders, "price_changes": changes, "pictures": sorted(pictures)}
         preview = Preview(data["job"]["owner"], version, data, pictures)
         previews[job_id] = preview

@@ -77,8 +77,8 @@ async function refreshDetail() {
 }
 
 async function refreshAll() {
-  await refreshJobs();
-  await refreshDetail();
+  if (!selected) await refreshJobs();  // it picks the job to show
+  await Promise.all([refreshJobs(), refreshDetail()]);
 }
 
 const waiting = new Set();  // refreshes queued and not begun: the same one is not queued twice
