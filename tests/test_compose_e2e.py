@@ -15,10 +15,13 @@ them with ``-m "not docker"``. INKJET_E2E_KEEP=1 leaves the project running afte
 
 from __future__ import annotations
 
+import http.client
 import io
+import json
 import os
 import re
 import shutil
+import ssl
 import subprocess
 import sys
 import tempfile
@@ -666,3 +669,40 @@ def test_services_stop_cleanly_on_sigterm(steady: Project) -> None:
     assert state == "0", f"exit code {state}: the worker ignored SIGTERM until SIGKILL"
     logs = docker_logs(victim)
     assert "received SIGTERM, shutting down" in logs and "Zenoh session closed" in logs
+
+
+def dashboard_get(project: Project, path: str, user: str | None) -> tuple[int, bytes]:
+    """GET ``path`` from the compose dashboard on the host, showing ``user``'s certificate."""
+    assert project.certs is not None
+    context = ssl.create_default_context(cafile=str(project.certs / "ca.pem"))
+    if user is not None:
+        context.load_cert_chain(project.certs / f"{user}.pem", project.certs / f"{user}.key")
+    port = int(project.env["INKJET_DASHBOARD_PORT"])
+    connection = http.client.HTTPSConnection("127.0.0.1", port, context=context, timeout=10)
+    try:
+        connection.request("GET", path)
+        response = connection.getresponse()
+        return response.status, response.read()
+    finally:
+        connection.close()
+
+
+def test_the_dashboard_container_serves_users_by_their_certificates(steady: Project) -> None:
+    """The dashboard's container, with only the viewer's certificate, answers the host's
+    127.0.0.1 over HTTPS (its certificate checked against the cluster's CA) for a user's
+    certificate, and refuses a connection without one."""
+
+    def answered() -> tuple[int, bytes] | None:
+        try:
+            return dashboard_get(steady, "/api/jobs", "client")
+        except (OSError, http.client.HTTPException):
+            return None
+
+    status, body = wait_until(answered, "the dashboard", 120, pause=1.0)
+    assert status == 200 and "jobs" in json.loads(body)
+    assert dashboard_get(steady, "/api/me", "client") == (
+        200,
+        b'{"user": "client", "admin": false}',
+    )
+    with pytest.raises((ssl.SSLError, ConnectionResetError)):
+        dashboard_get(steady, "/api/me", None)

@@ -62,6 +62,20 @@ def client_as(running: LocalCluster, user: str):
     return session, Client(session, settings.keys, timeout=30, user=user)
 
 
+def as_user(origin: str, certs: Path, name: str) -> dict:
+    """Browser context options showing the certificate ``name`` to the dashboard."""
+    return {
+        "ignore_https_errors": True,  # the cluster's CA is not one the browser trusts
+        "client_certificates": [
+            {
+                "origin": origin,
+                "certPath": str(certs / f"{name}.pem"),
+                "keyPath": str(certs / f"{name}.key"),
+            }
+        ],
+    }
+
+
 PIXELS_JS = """(id) => {
   const image = document.getElementById(id);
   if (!image.complete || image.naturalWidth === 0) return null;
@@ -112,16 +126,12 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 anonymous = browser.new_context(ignore_https_errors=True).new_page()
                 with pytest.raises(playwright.Error):
                     anonymous.goto(url, timeout=10_000)
+                worker = browser.new_context(**as_user(origin, certs, "worker"))
+                refused = worker.new_page().goto(url)
+                assert refused is not None and refused.status == 403, "a service is no user"
+                worker.close()
                 context = browser.new_context(
-                    ignore_https_errors=True,  # the cluster's CA is not the browser's
-                    viewport={"width": 1400, "height": 1000},
-                    client_certificates=[
-                        {
-                            "origin": origin,
-                            "certPath": str(certs / "alice.pem"),
-                            "keyPath": str(certs / "alice.key"),
-                        }
-                    ],
+                    viewport={"width": 1400, "height": 1000}, **as_user(origin, certs, "alice")
                 )
                 page = context.new_page()
                 page.goto(url)
@@ -145,6 +155,8 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 layers = page.inner_text(f'tr[data-job="{mine}"] td.layers')
                 assert int(layers.split("/")[0]) >= first + 2
                 page.screenshot(path=str(DOCS / "dashboard.png"), full_page=True)
+                forged = page.request.post(f"{origin}/api/jobs/{mine}/cancel")  # no header
+                assert forged.status == 403, forged.text()
                 page.click(f'tr[data-job="{mine}"] button.cancel')
                 on_page(
                     page,

@@ -98,7 +98,10 @@ class Panel:
 
     def points(self, xs: Sequence[float], ys: Sequence[float]) -> list[tuple[float, float]]:
         values = [math.log10(max(y, 1e-300)) if self.log else y for y in ys]
-        return [(self._px(x), self._py(y)) for x, y in zip(xs, values, strict=True)]
+        low, high = self.y  # a zero on a log axis sits on the frame
+        return [
+            (self._px(x), self._py(min(max(y, low), high))) for x, y in zip(xs, values, strict=True)
+        ]
 
     def line(self, xs: Sequence[float], ys: Sequence[float], colour: str, width: int) -> None:
         points = self.points(xs, ys)

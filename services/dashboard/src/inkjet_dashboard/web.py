@@ -21,7 +21,7 @@ from aiohttp import web
 from inkjet.runtime.certs import SERVICES
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
-from inkjet.runtime.messages import NAME_PATTERN
+from inkjet.runtime.messages import NAME_PATTERN, TERMINAL
 
 from inkjet_dashboard import render
 from inkjet_dashboard.feed import Feed
@@ -31,6 +31,7 @@ USER = web.AppKey("user", str)
 FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
 LOCKS = web.AppKey("locks", dict)
+FINISHED = web.AppKey("finished", dict)  # job → layers done, for jobs that ended unseen
 MAPS = tuple(render.MAP_COLOURS)
 PICTURES = (*MAPS, "convergence", "bed")
 HEARTBEAT_SECONDS = 15.0
@@ -124,17 +125,30 @@ async def jobs(request: web.Request) -> web.Response:
     listed = (await asked(feed, request[USER], "jobs"))["jobs"]
     for job in listed:
         seen = feed.progress.get(job["id"])
-        total = job["layers"] * len(job["controllers"])
-        job["layers_total"] = seen.latest.layers if seen else total
-        job["layers_done"] = seen.latest.layers_done if seen else None
-        if job["layers_done"] is None and job["status"] != "queued":
-            done = (await asked(feed, request[USER], "status", job["id"]))["layers_done"]
-            job["layers_done"] = sum(done.values())
-        job["layers_done"] = job["layers_done"] or 0
         layers = seen.layers if seen else {}
+        job["layers_total"] = job["layers"] * len(job["controllers"])
+        job["layers_done"] = seen.latest.layers_done if seen else await unseen_layers(request, job)
         job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
         job["message"] = seen.latest.message if seen else job["reason"]
     return web.json_response({"jobs": listed})
+
+
+async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:
+    """Layers done of a job whose progress the dashboard has not seen (it ended, or began,
+    before the dashboard started): asked of the coordinator, and remembered once it ended."""
+    finished: dict[str, int] = request.app[FINISHED]
+    if job["status"] == "queued":
+        return 0
+    if job["id"] not in finished:
+        done = sum(
+            (await asked(request.app[FEED], request[USER], "status", job["id"]))[
+                "layers_done"
+            ].values()
+        )
+        if job["status"] not in TERMINAL:
+            return done
+        finished[job["id"]] = done
+    return finished[job["id"]]
 
 
 async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
@@ -251,7 +265,7 @@ async def events(request: web.Request) -> web.StreamResponse:
 
 def application(feed: Feed) -> web.Application:
     app = web.Application(middlewares=[identify])
-    app[FEED], app[PREVIEWS], app[LOCKS] = feed, {}, {}
+    app[FEED], app[PREVIEWS], app[LOCKS], app[FINISHED] = feed, {}, {}, {}
     app.add_routes(
         [
             web.get("/", index),
