@@ -8,13 +8,13 @@ Each round runs the same DMPC job (T-shape, N = 5, 10 × 10 regions, 2 workers, 
 * ``idle``: the dashboard running, nobody watching;
 * ``watched``: the dashboard and headless Chromium (/usr/bin/chromium) showing the job.
 
-and prints, side by side, the median DMPC solve per layer (the coordinator's own figure),
-and for ``watched``: the first contentful paint of the page (fresh browser contexts on
-loopback), the delay from a layer's file being stored by the coordinator to the page having
-drawn that layer (the page's clock against the file's time: one machine), and the
-dashboard's VmHWM::
+and prints, side by side, the median DMPC solve per layer (the coordinator's own figure)
+and the CPU time the dashboard process used per layer; for ``watched``, the first
+contentful paint of the page (fresh browser contexts on loopback) and the delay from a
+layer's file being stored by the coordinator to the page having drawn that layer (the
+page's clock against the file's time: one machine); and the dashboard's VmHWM::
 
-    uv run python benchmarks/bench_dashboard.py                    # 1000 × 1000, 4 layers, 2 rounds
+    uv run python benchmarks/bench_dashboard.py          # 1000 × 1000, 4 layers, 2 rounds
     uv run python benchmarks/bench_dashboard.py --size 200 --layers 6 --rounds 1
 """
 
@@ -59,6 +59,12 @@ def job(size: int, layers: int) -> dict:
 def peak_rss_gb(pid: int) -> float:
     status = Path(f"/proc/{pid}/status").read_text()
     return int(re.search(r"^VmHWM:\s+(\d+) kB", status, re.MULTILINE).group(1)) / 2**20
+
+
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time a process has used."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Watcher:
@@ -144,6 +150,7 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
         figures["status"] = client.call("status", job_id=job_id)[0]["job"]["status"]
         if "dashboard" in state.processes:
             figures["dashboard_gb"] = peak_rss_gb(state.processes["dashboard"])
+            figures["dashboard_cpu"] = [cpu_seconds(state.processes["dashboard"]) / args.layers]
     finally:
         if watcher:
             watcher.close()
@@ -192,6 +199,8 @@ def main() -> None:
     print(f"  first contentful paint (s)       {median('watched', 'first_paint'):9.3f}")
     print(f"  layer stored → on the page (s)   {median('watched', 'to_page'):9.3f}"
           f"   (max {max(v for f in results['watched'] for v in f['to_page']):.3f})")  # fmt: skip
+    cpu = [median(way, "dashboard_cpu") for way in ("idle", "watched")]
+    print(f"  dashboard CPU per layer (s)      {'':>9} {cpu[0]:9.3f} {cpu[1]:9.3f}")
     peak = max(f["dashboard_gb"] for way in ("idle", "watched") for f in results[way])
     print(f"  dashboard VmHWM (GB)             {peak:9.3f}")
 

@@ -9,10 +9,10 @@ pixels, and cancel her job. A browser without a certificate gets no page at all.
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
+import playwright.sync_api as playwright
 import pytest
 from helpers import LocalCluster, StartCluster, wait_until
 from inkjet.config import JobConfig
@@ -28,7 +28,6 @@ if not CHROMIUM.is_file() and os.environ.get("CI") != "true":
         f"no {CHROMIUM}: install Debian's chromium (apt-get install chromium; .ci/run does)",
         allow_module_level=True,
     )
-playwright = pytest.importorskip("playwright.sync_api", reason="playwright is a dev dependency")
 pytestmark = [pytest.mark.browser, pytest.mark.cluster]
 
 
@@ -174,6 +173,5 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
 
 
 def test_the_screenshot_is_in_the_docs() -> None:
-    assert shutil.which(str(CHROMIUM)) or os.environ.get("CI") == "true"
     assert (DOCS / "dashboard.png").is_file()
     assert "dashboard.png" in (DOCS / "dashboard.md").read_text()
