@@ -41,6 +41,10 @@ from inkjet.runtime.session import SessionSettings, close, open_session
 
 CHROMIUM = "/usr/bin/chromium"
 WAYS = ("off", "idle", "watched")
+COMPLETE_JS = (
+    "document.body.dataset.shownAt ? "
+    "Number(document.body.dataset.shownAt) - performance.timeOrigin : null"
+)
 FIRST_PAINT_JS = "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? null"
 
 
@@ -96,15 +100,18 @@ class Watcher:
         page.goto(self.url)
         return page
 
-    def first_paints(self, count: int) -> list[float]:
-        """First contentful paint (s) of ``count`` fresh contexts' page loads."""
-        paints = []
+    def first_paints(self, count: int) -> tuple[list[float], list[float]]:
+        """First contentful paint, and every picture drawn, in seconds from navigation, of
+        ``count`` fresh contexts' page loads."""
+        paints, complete = [], []
         for _ in range(count):
             page = self.open()
             paint = wait_until(lambda p=page: p.evaluate(FIRST_PAINT_JS), "a first paint", 30)
+            drawn = wait_until(lambda p=page: p.evaluate(COMPLETE_JS), "the pictures", 30)
             paints.append(paint / 1000)
+            complete.append(drawn / 1000)
             page.context.close()
-        return paints
+        return paints, complete
 
     def look(self) -> None:
         shown = self.page.evaluate(
@@ -137,7 +144,7 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
             port = int(state.dashboard.rstrip("/").rsplit(":", 1)[1])
             cluster.wait_listening(port, 60)
             watcher = Watcher(state.dashboard, Path(state.certs))
-            figures["first_paint"] = watcher.first_paints(args.paints)
+            figures["first_paint"], figures["complete"] = watcher.first_paints(args.paints)
         job_id = client.call("submit", config=job(args.size, args.layers))[0]["job_id"]
         while client.call("status", job_id=job_id)[0]["job"]["status"] not in (
             "done", "failed", "cancelled",
@@ -197,6 +204,7 @@ def main() -> None:
     print(f"  {'median solve per layer (s)':<32} " + " ".join(f"{s:9.3f}" for s in solves))
     print(f"  {'against off':<32} " + " ".join(f"{s / base:9.3f}" for s in solves))
     print(f"  first contentful paint (s)       {median('watched', 'first_paint'):9.3f}")
+    print(f"  page with every picture (s)      {median('watched', 'complete'):9.3f}")
     print(f"  layer stored → on the page (s)   {median('watched', 'to_page'):9.3f}"
           f"   (max {max(v for f in results['watched'] for v in f['to_page']):.3f})")  # fmt: skip
     cpu = [median(way, "dashboard_cpu") for way in ("idle", "watched")]
