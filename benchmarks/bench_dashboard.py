@@ -144,13 +144,16 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
             port = int(state.dashboard.rstrip("/").rsplit(":", 1)[1])
             cluster.wait_listening(port, 60)
             watcher = Watcher(state.dashboard, Path(state.certs))
-            figures["first_paint"], figures["complete"] = watcher.first_paints(args.paints)
         job_id = client.call("submit", config=job(args.size, args.layers))[0]["job_id"]
-        while client.call("status", job_id=job_id)[0]["job"]["status"] not in (
-            "done", "failed", "cancelled",
-        ):  # fmt: skip
+        while True:
+            status = client.call("status", job_id=job_id)[0]
+            if status["job"]["status"] in ("done", "failed", "cancelled"):
+                break
             if watcher:
                 watcher.look()
+                if "first_paint" not in figures and status["layers_done"]["dmpc"]:
+                    # fresh page loads while a layer is there to draw
+                    figures["first_paint"], figures["complete"] = watcher.first_paints(args.paints)
             time.sleep(0.2)
         if watcher:
             wait_until(lambda: watcher.look() or args.layers in watcher.shown, "the last layer")
