@@ -9,6 +9,9 @@ import numpy as np
 import pytest
 from cryptography.hazmat.primitives.serialization import Encoding, pkcs12
 from cryptography.x509.oid import NameOID
+from inkjet.closed_loop import LayerRecord
+from inkjet.config import JobConfig
+from inkjet.grid import Grid
 from inkjet.previews import downsample
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import (
@@ -18,6 +21,7 @@ from inkjet.runtime.certs import (
     export_browser,
     issue,
 )
+from inkjet_coordinator.jobstore import JobStore
 from inkjet_dashboard import render
 from inkjet_dashboard.service import DashboardSettings
 from PIL import Image
@@ -103,3 +107,20 @@ def test_a_missing_role_is_issued_under_the_ca_already_there(tmp_path: Path) -> 
     assert (tmp_path / "ca.pem").read_bytes() == ca, "the CA stays"
     assert (tmp_path / "client.pem").read_bytes() == client, "handed-out certificates stay"
     assert ensure_cluster(tmp_path) is False
+
+
+def test_the_newest_layer_s_maps_come_from_memory_and_equal_the_file(tmp_path: Path) -> None:
+    store = JobStore(tmp_path)
+    state = store.create(JobConfig.model_validate({"grid": {"nx": 6, "ny": 4}}))
+    grid, rng = Grid(6, 4), np.random.default_rng(1)
+    for layer in range(2):
+        record = LayerRecord(layer, rng.random(24), rng.random(24), rng.random(24), 0.1, 3, True)
+        store.save_layer(state.id, "dmpc", record, rng.random(24), grid, None)
+    names = ("heights", "reference", "pattern")
+    remembered = store.layer_maps(state.id, "dmpc", 1, names)
+    on_disk = JobStore(tmp_path).layer_maps(state.id, "dmpc", 1, names)  # no memory: the file
+    older = store.layer_maps(state.id, "dmpc", 0, names)
+    for name in names:
+        np.testing.assert_array_equal(remembered[name], on_disk[name])
+        assert remembered[name].shape == (4, 6)
+        assert not np.array_equal(older[name], on_disk[name])

@@ -83,6 +83,9 @@ class JobStore:
         self.root = root / "jobs"
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._newest: tuple[str, str, int, dict[str, np.ndarray]] | None = None
+        """The newest saved layer's maps (job, controller, layer, maps), so a preview of
+        the running job reads no file: decompressing a 1000 × 1000 layer takes ~0.5 s."""
 
     def directory(self, job_id: str) -> Path:
         return self.root / job_id
@@ -170,6 +173,13 @@ class JobStore:
         if prices is not None:
             _atomic_save(self.prices_file(job_id, record.layer), prices)
         write_layer(directory, controller, record, reference, grid, bitmap)
+        maps = {"heights": record.heights, "reference": reference, "pattern": record.pattern}
+        self._newest = (
+            job_id,
+            controller,
+            record.layer,
+            {k: grid.to_map(v) for k, v in maps.items()},
+        )
         if prices is not None and record.layer > 0:
             self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)
 
@@ -182,7 +192,11 @@ class JobStore:
     def layer_maps(
         self, job_id: str, controller: str, layer: int, names: tuple[str, ...]
     ) -> dict[str, np.ndarray]:
-        """Some of one layer's maps (ny, nx), read without the others."""
+        """Some of one layer's maps (ny, nx), read without the others (the newest saved
+        layer's from memory)."""
+        newest = self._newest
+        if newest is not None and newest[:3] == (job_id, controller, layer):
+            return {name: newest[3][name] for name in names}
         with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
             return {name: data[name] for name in names}
 
