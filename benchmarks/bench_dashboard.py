@@ -9,7 +9,7 @@ Each round runs the same DMPC job (T-shape, N = 5, 10 × 10 regions, 2 workers, 
 * ``watched``: the dashboard and headless Chromium (/usr/bin/chromium) showing the job.
 
 and prints, side by side, the median DMPC solve per layer (the coordinator's own figure)
-and the CPU time the dashboard process used per layer; for ``watched``, the first
+and the CPU time the dashboard process used per layer of the job; for ``watched``, the first
 contentful paint of the page (fresh browser contexts on loopback) and the delay from a
 layer's file being stored by the coordinator to the page having drawn that layer (the
 page's clock against the file's time: one machine); and the dashboard's VmHWM::
@@ -144,6 +144,8 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
             port = int(state.dashboard.rstrip("/").rsplit(":", 1)[1])
             cluster.wait_listening(port, 60)
             watcher = Watcher(state.dashboard, Path(state.certs))
+        dashboard = state.processes.get("dashboard")
+        cpu_before = cpu_seconds(dashboard) if dashboard else 0.0  # after its start-up
         job_id = client.call("submit", config=job(args.size, args.layers))[0]["job_id"]
         while True:
             status = client.call("status", job_id=job_id)[0]
@@ -158,9 +160,9 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
         if watcher:
             wait_until(lambda: watcher.look() or args.layers in watcher.shown, "the last layer")
         figures["status"] = client.call("status", job_id=job_id)[0]["job"]["status"]
-        if "dashboard" in state.processes:
-            figures["dashboard_gb"] = peak_rss_gb(state.processes["dashboard"])
-            figures["dashboard_cpu"] = [cpu_seconds(state.processes["dashboard"]) / args.layers]
+        if dashboard:
+            figures["dashboard_gb"] = peak_rss_gb(dashboard)
+            figures["dashboard_cpu"] = [(cpu_seconds(dashboard) - cpu_before) / args.layers]
     finally:
         if watcher:
             watcher.close()
