@@ -27,7 +27,7 @@ from inkjet_dashboard import render
 from inkjet_dashboard.feed import Feed
 
 log = logging.getLogger("inkjet.dashboard")
-USER = web.AppKey("user", str)
+USER = web.RequestKey("user", str)
 FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
 LOCKS = web.AppKey("locks", dict)
