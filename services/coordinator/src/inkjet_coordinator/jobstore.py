@@ -85,6 +85,9 @@ class JobStore:
         self.root = root / "jobs"
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._newest: tuple[str, str, int, dict[str, np.ndarray]] | None = None
+        """The newest saved layer's maps (job, controller, layer, maps), so a preview of
+        the running job reads no file: decompressing a 1000 × 1000 layer takes ~0.5 s."""
 
     def directory(self, job_id: str) -> Path:
         return self.root / job_id
@@ -172,6 +175,13 @@ class JobStore:
         if prices is not None:
             _atomic_save(self.prices_file(job_id, record.layer), prices)
         write_layer(directory, controller, record, reference, grid, bitmap)
+        maps = {"heights": record.heights, "reference": reference, "pattern": record.pattern}
+        self._newest = (
+            job_id,
+            controller,
+            record.layer,
+            {k: grid.to_map(v) for k, v in maps.items()},
+        )
         if prices is not None and record.layer > 0:
             self.prices_file(job_id, record.layer - 1).unlink(missing_ok=True)
 
@@ -180,6 +190,33 @@ class JobStore:
 
     def load_layer(self, job_id: str, controller: str, layer: int) -> LayerRecord:
         return read_layer(self.directory(job_id), controller, layer)
+
+    def layer_maps(
+        self, job_id: str, controller: str, layer: int, names: tuple[str, ...]
+    ) -> dict[str, np.ndarray]:
+        """Some of one layer's maps (ny, nx), read without the others (the newest saved
+        layer's from memory)."""
+        newest = self._newest
+        if newest is not None and newest[:3] == (job_id, controller, layer):
+            return {name: newest[3][name] for name in names}
+        with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
+            return {name: data[name] for name in names}
+
+    def layer_stats(self, job_id: str, controller: str) -> list[dict[str, object]]:
+        """Per stored layer of ``controller``: its index, iterations, seconds, converged."""
+        stats = []
+        for layer in range(self.layers_done(job_id, controller)):
+            with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
+                stats.append(
+                    {
+                        "controller": controller,
+                        "layer": layer,
+                        "iterations": int(data["iterations"]),
+                        "seconds": float(data["seconds"]),
+                        "converged": bool(data["converged"]),
+                    }
+                )
+        return stats
 
     def load_prices(self, job_id: str, layer: int) -> np.ndarray:
         return np.load(self.prices_file(job_id, layer))
