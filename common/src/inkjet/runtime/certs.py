@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -59,7 +60,65 @@ class Identity:
                 f"no {name} certificate in {directory}: missing {', '.join(missing)}; "
                 f"create them with `inkjet cluster certs {directory}`"
             )
+        check_identity(identity, name)
         return identity
+
+
+def _load_certificate(path: Path) -> x509.Certificate:
+    try:
+        return x509.load_pem_x509_certificate(path.read_bytes())
+    except (OSError, ValueError) as err:
+        raise CertificateError(f"{path} is not a readable PEM certificate ({err})") from None
+
+
+def _common_name(certificate: x509.Certificate) -> str:
+    names = certificate.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else "(none)"
+
+
+def _check_dates(path: Path, certificate: x509.Certificate, now: datetime.datetime) -> None:
+    start, end = certificate.not_valid_before_utc, certificate.not_valid_after_utc
+    when = f"this host's clock says {now:%Y-%m-%d %H:%M} UTC"
+    if now > end:
+        raise CertificateError(
+            f"{path} expired on {end:%Y-%m-%d %H:%M} UTC ({when}); issue a new one"
+        )
+    if now < start:
+        raise CertificateError(
+            f"{path} is not valid before {start:%Y-%m-%d %H:%M} UTC ({when}): check the clock"
+        )
+
+
+def check_identity(identity: Identity, name: str, now: datetime.datetime | None = None) -> None:
+    """Refuse at start, naming the file and the fault, what the TLS handshake would refuse
+    later with an opaque error on every link: a certificate of another role, expired or not
+    yet valid, not signed by the CA beside it, or a key that is not its own."""
+    now = now or _now()
+    ca = _load_certificate(identity.ca)
+    _check_dates(identity.ca, ca, now)
+    certificate = _load_certificate(identity.certificate)
+    holder = _common_name(certificate)
+    if holder != name:
+        raise CertificateError(
+            f"{identity.certificate} is the certificate of {holder!r}, not of {name!r}: "
+            f"issue one with `inkjet cluster certs CA_DIR --issue {name}`"
+        )
+    _check_dates(identity.certificate, certificate, now)
+    try:
+        certificate.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature):
+        raise CertificateError(
+            f"{identity.certificate} was not issued by the CA in {identity.ca} "
+            "(certificates of another cluster?)"
+        ) from None
+    try:
+        key = serialization.load_pem_private_key(identity.key.read_bytes(), None)
+    except (OSError, ValueError, TypeError) as err:
+        raise CertificateError(
+            f"{identity.key} is not a readable PEM private key ({err})"
+        ) from None
+    if key.public_key() != certificate.public_key():
+        raise CertificateError(f"{identity.key} is not the key of {identity.certificate}")
 
 
 def check_name(name: str) -> str:

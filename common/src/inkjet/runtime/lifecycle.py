@@ -12,6 +12,8 @@ from typing import TypeVar
 
 from pydantic import ValidationError
 
+from inkjet.config import describe
+
 Settings = TypeVar("Settings")
 
 
@@ -58,10 +60,7 @@ def run_service(
             _cli_parse_args=argv if argv is not None else True, _cli_prog_name=name
         )
     except ValidationError as err:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()
-        )
-        log.error("%s: bad settings: %s", name, problems)
+        log.error("%s: bad settings: %s", name, "; ".join(describe(err).splitlines()))
         sys.exit(2)
     try:
         serve(settings, install_stop_handlers())
