@@ -5,8 +5,10 @@
 #   docker compose up -d --scale region_worker=6      # or docker-compose (v1.29+)
 #   INKJET_CERTS=.inkjet/certs uv run inkjet submit --endpoint tls/127.0.0.1:7447 job.yaml
 #
-# Every link is mutual TLS: each service holds only its own certificate and key (mounted
-# read-only, never the CA's key) and the router grants each role what it needs. The
+# Every link is mutual TLS: each service holds only its own certificate and key (compose
+# secrets, mounted read-only; never the CA's key) and the router grants each role what it
+# needs. The same file is the base of the Swarm stack (docker/stack.yaml, docs/deploy.md),
+# so it keeps to what `docker stack deploy` also reads: depends_on as a list only. The
 # services share the private network `cluster`, which is internal (no route out of the
 # machine). Multicast scouting is off in every session (inkjet.runtime.session), and every
 # service connects to the router by its name, tls/router:7447. The router alone is also on
@@ -77,10 +79,10 @@ services:
       INKJET_ROUTER_NAMESPACE: ${INKJET_NAMESPACE:-inkjet}
       INKJET_ROUTER_LEASE_MS: ${INKJET_LEASE_MS:-3000}
       INKJET_LOG_LEVEL: ${INKJET_LOG_LEVEL:-INFO}
-    volumes:
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/router.pem:/run/inkjet/certs/router.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/router.key:/run/inkjet/certs/router.key:ro
+    secrets:
+      - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { source: router.pem, target: /run/inkjet/certs/router.pem }
+      - { source: router.key, target: /run/inkjet/certs/router.key }
     ports:
       - "${INKJET_ROUTER_BIND:-127.0.0.1}:${INKJET_ROUTER_PORT:-7447}:7447"
     networks:
@@ -101,12 +103,11 @@ services:
       INKJET_STATE_DIR: /var/lib/inkjet/state
     volumes:
       - jobs:/var/lib/inkjet/state
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.pem:/run/inkjet/certs/coordinator.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.key:/run/inkjet/certs/coordinator.key:ro
-    depends_on:
-      router:
-        condition: service_healthy
+    secrets:
+      - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { source: coordinator.pem, target: /run/inkjet/certs/coordinator.pem }
+      - { source: coordinator.key, target: /run/inkjet/certs/coordinator.key }
+    depends_on: [router]
     healthcheck: *client-healthcheck
 
   plant_sim:
@@ -114,13 +115,11 @@ services:
     command: ["inkjet-plant-sim"]
     environment:
       <<: *common-env
-    volumes:
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.pem:/run/inkjet/certs/plant-sim.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.key:/run/inkjet/certs/plant-sim.key:ro
-    depends_on:
-      router:
-        condition: service_healthy
+    secrets:
+      - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { source: plant-sim.pem, target: /run/inkjet/certs/plant-sim.pem }
+      - { source: plant-sim.key, target: /run/inkjet/certs/plant-sim.key }
+    depends_on: [router]
     healthcheck: *client-healthcheck
 
   region_worker:
@@ -128,13 +127,11 @@ services:
     command: ["inkjet-region-worker"]
     environment:
       <<: *common-env
-    volumes:
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.pem:/run/inkjet/certs/worker.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.key:/run/inkjet/certs/worker.key:ro
-    depends_on:
-      router:
-        condition: service_healthy
+    secrets:
+      - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { source: worker.pem, target: /run/inkjet/certs/worker.pem }
+      - { source: worker.key, target: /run/inkjet/certs/worker.key }
+    depends_on: [router]
     healthcheck: *client-healthcheck
 
 networks:
@@ -148,3 +145,16 @@ volumes:
   # The coordinator's job store (jobs, layers, prices, results): survives restarts and
   # `docker compose down`; `down -v` deletes it.
   jobs: {}
+
+secrets:
+  # Each service's certificate and key, and the CA's certificate (never its key), from
+  # INKJET_CERTS_DIR; docker/stack.yaml makes them Swarm secrets of the same names.
+  ca.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem" }
+  router.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/router.pem" }
+  router.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/router.key" }
+  coordinator.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.pem" }
+  coordinator.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/coordinator.key" }
+  plant-sim.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.pem" }
+  plant-sim.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.key" }
+  worker.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.pem" }
+  worker.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.key" }

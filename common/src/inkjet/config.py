@@ -29,6 +29,7 @@ from inkjet.levels import as_array
 from inkjet.library import DropletLibraryConfig
 from inkjet.path import PATHS
 from inkjet.printer import PrinterConfig
+from inkjet.problems import describe
 from inkjet.scanner import ScannerConfig
 from inkjet.tiling import Tiling, count_refusal
 
@@ -282,16 +283,6 @@ def stable_flowability(grid: GridConfig) -> float:
     from inkjet.model import max_stable_flowability
 
     return max_stable_flowability(Grid(grid.nx, grid.ny, *grid.pitch_xy))
-
-
-def describe(error: ValidationError) -> str:
-    """One line per problem: ``field.path: what is wrong``."""
-    lines = []
-    for item in error.errors():
-        where = ".".join(str(part) for part in item["loc"])
-        message = item["msg"].removeprefix("Value error, ")
-        lines.append(f"{where}: {message}" if where else message)
-    return "\n".join(lines)
 
 
 def parse_job(data: Any) -> JobConfig:

@@ -12,7 +12,7 @@ from typing import TypeVar
 
 from pydantic import ValidationError
 
-from inkjet.config import describe
+from inkjet.problems import describe
 
 Settings = TypeVar("Settings")
 
