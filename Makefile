@@ -45,11 +45,18 @@ format: setup
 clean:
 	rm -rf results .pytest_cache .ruff_cache
 
-# --- containers (docs/containers.md) ---------------------------------------------------------
-.PHONY: images e2e
+# --- containers (docs/containers.md, docs/deploy.md) --------------------------------------------
+.PHONY: images e2e stack swarm-test
 
 images: setup  ## base image (mmdebstrap), wheelhouse and app image; reuses what is up to date
 	PATH="$(dir $(UV)):$$PATH" bash docker/build-images.sh
 
 e2e: setup  ## builds the images if needed, then the compose end-to-end tests
 	$(UV) run pytest -q -m docker tests/test_compose_e2e.py
+
+stack:  ## the Swarm stack on this manager: secrets from INKJET_CERTS_DIR (default .inkjet/certs), then deploy
+	bash docker/stack.sh secrets
+	bash docker/stack.sh deploy
+
+swarm-test: setup  ## builds the images if needed, then the Swarm stack tests on a single-node swarm
+	$(UV) run pytest -q -m swarm tests/test_swarm.py

@@ -51,6 +51,15 @@ x-tmp: &tmp
   type: tmpfs
   target: /tmp
 
+x-compiled: &compiled
+  # The compiled sweeps, shared by every task on a node: compiling them takes a new
+  # container from seconds to more than a minute on a busy node, and a task started by
+  # scaling, a rolling restart or a restart would pay it mid-job. In memory, owned by the
+  # services' user; gone when no task on the node uses it.
+  type: volume
+  source: numba-cache
+  target: /var/cache/inkjet/numba
+
 x-secret: &secret
   # Swarm's default is root:root 0444; the key is for the services' user alone.
   uid: "10001"
@@ -78,7 +87,8 @@ services:
       restart_policy: *restart
 
   coordinator:
-    volumes: [*tmp]
+    volumes: [*tmp, *compiled]
+    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: coordinator.pem, target: /run/inkjet/certs/coordinator.pem }
@@ -91,7 +101,8 @@ services:
       update_config: { order: stop-first }
 
   plant_sim:
-    volumes: [*tmp]
+    volumes: [*tmp, *compiled]
+    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: plant-sim.pem, target: /run/inkjet/certs/plant-sim.pem }
@@ -102,7 +113,8 @@ services:
       restart_policy: *restart
 
   region_worker:
-    volumes: [*tmp]
+    volumes: [*tmp, *compiled]
+    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: worker.pem, target: /run/inkjet/certs/worker.pem }
@@ -130,3 +142,7 @@ secrets:
   plant-sim.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-plant-sim.key" }
   worker.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-worker.pem" }
   worker.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-worker.key" }
+
+volumes:
+  numba-cache:
+    driver_opts: { type: tmpfs, device: tmpfs, o: "uid=10001,gid=10001,mode=0700" }

@@ -52,6 +52,7 @@ LOG_DIR = REPO / "build" / "logs"
 INKJET = str(Path(sys.executable).with_name("inkjet"))
 NAMESPACE = "inkjet"
 CONTAINER_USER = "10001"  # the image's user, who must read its key
+IMAGE = os.environ.get("INKJET_IMAGE", "inkjet-dmpc:latest")  # what `make images` builds
 WORKERS = 3
 # Containers run their own BLAS build, and a worker's sweeps cover its band, which changes
 # with the assignment: equal to rounding, not to the last bit. The DMPC's Barzilai–Borwein
@@ -159,17 +160,85 @@ def docker_logs(container: str) -> str:
 
 
 @dataclass
-class Project:
-    """One compose project, its published router endpoint and an API client on the host."""
+class ClusterApi:
+    """A containerised cluster's published router endpoint and an API client on the host."""
 
-    name: str
-    files: list[Path]
-    env: dict[str, str]
     endpoint: str = ""
     certs: Path | None = None  # the client's certificate is here
     session: Any = None
     client: Client | None = None
     progress: list[tuple[float, str, ProgressBody]] = field(default_factory=list)
+
+    def connect(self, timeout: float = 30.0) -> None:
+        """The API client; ``timeout`` bounds each call (a cold coordinator compiles first)."""
+        settings = SessionSettings(
+            connect=[self.endpoint],
+            namespace=NAMESPACE,
+            open_attempts=60,
+            retry_seconds=1.0,
+            certs=self.certs,
+        )
+        self.session = open_session(settings, "e2e client")
+        self.client = Client(self.session, settings.keys, timeout=timeout)
+        self.session.declare_subscriber(settings.keys.progress(), self._on_progress)
+
+    def _on_progress(self, sample: Any) -> None:
+        try:
+            message = decode(sample.payload.to_bytes(), DEFAULT_LIMITS)
+        except ProtocolError:
+            return
+        if message.kind is Kind.PROGRESS and isinstance(message.body, ProgressBody):
+            self.progress.append((time.monotonic(), message.job or "", message.body))
+
+    def api(self) -> Client:
+        assert self.client is not None
+        return self.client
+
+    def live_workers(self) -> dict[str, list[int]]:
+        try:
+            return self.api().call("workers")[0]["workers"]
+        except (Refused, ConnectionError):
+            return {}
+
+    def coordinator_alive(self) -> bool:
+        return self.api().coordinator_alive()
+
+    def status(self, job_id: str) -> dict[str, Any]:
+        return self.api().call("status", job_id=job_id)[0]
+
+    def submit(self, config: dict[str, Any]) -> str:
+        return str(self.api().call("submit", config=config)[0]["job_id"])
+
+    def wait_done(self, job_id: str, limit: float = 300.0) -> dict[str, Any]:
+        def finished() -> dict[str, Any] | None:
+            data = self.status(job_id)
+            return data if data["job"]["status"] in ("done", "failed", "cancelled") else None
+
+        data = wait_until(finished, f"job {job_id} to finish", limit, pause=1.0)
+        assert data["job"]["status"] == "done", data
+        return data
+
+    def wait_layers(self, job_id: str, controller: str, layers: int) -> int:
+        return wait_until(
+            lambda: (n := self.status(job_id)["layers_done"][controller]) >= layers and n,
+            f"{layers} {controller} layers of {job_id}",
+            limit=180,
+            pause=0.3,
+        )
+
+    def result_files(self, job_id: str) -> dict[str, bytes]:
+        data, arrays = self.api().call("result", job_id=job_id)
+        assert data["status"] == "done"
+        return {name: array.tobytes() for name, array in arrays.items()}
+
+
+@dataclass
+class Project(ClusterApi):
+    """One compose project, its published router endpoint and an API client on the host."""
+
+    name: str = ""
+    files: list[Path] = field(default_factory=list)
+    env: dict[str, str] = field(default_factory=dict)
 
     def compose(
         self,
@@ -231,69 +300,6 @@ class Project:
         )
         for container in leftovers.stdout.split():
             run("docker", "rm", "-f", "-v", container, check=False)
-
-    # -- API ---------------------------------------------------------------------------------
-
-    def connect(self) -> None:
-        settings = SessionSettings(
-            connect=[self.endpoint],
-            namespace=NAMESPACE,
-            open_attempts=60,
-            retry_seconds=1.0,
-            certs=self.certs,
-        )
-        self.session = open_session(settings, "e2e client")
-        self.client = Client(self.session, settings.keys, timeout=30)
-        self.session.declare_subscriber(settings.keys.progress(), self._on_progress)
-
-    def _on_progress(self, sample: Any) -> None:
-        try:
-            message = decode(sample.payload.to_bytes(), DEFAULT_LIMITS)
-        except ProtocolError:
-            return
-        if message.kind is Kind.PROGRESS and isinstance(message.body, ProgressBody):
-            self.progress.append((time.monotonic(), message.job or "", message.body))
-
-    def api(self) -> Client:
-        assert self.client is not None
-        return self.client
-
-    def live_workers(self) -> dict[str, list[int]]:
-        try:
-            return self.api().call("workers")[0]["workers"]
-        except (Refused, ConnectionError):
-            return {}
-
-    def coordinator_alive(self) -> bool:
-        return self.api().coordinator_alive()
-
-    def status(self, job_id: str) -> dict[str, Any]:
-        return self.api().call("status", job_id=job_id)[0]
-
-    def submit(self, config: dict[str, Any]) -> str:
-        return str(self.api().call("submit", config=config)[0]["job_id"])
-
-    def wait_done(self, job_id: str, limit: float = 300.0) -> dict[str, Any]:
-        def finished() -> dict[str, Any] | None:
-            data = self.status(job_id)
-            return data if data["job"]["status"] in ("done", "failed", "cancelled") else None
-
-        data = wait_until(finished, f"job {job_id} to finish", limit, pause=1.0)
-        assert data["job"]["status"] == "done", data
-        return data
-
-    def wait_layers(self, job_id: str, controller: str, layers: int) -> int:
-        return wait_until(
-            lambda: (n := self.status(job_id)["layers_done"][controller]) >= layers and n,
-            f"{layers} {controller} layers of {job_id}",
-            limit=180,
-            pause=0.3,
-        )
-
-    def result_files(self, job_id: str) -> dict[str, bytes]:
-        data, arrays = self.api().call("result", job_id=job_id)
-        assert data["status"] == "done"
-        return {name: array.tobytes() for name, array in arrays.items()}
 
     def ensure_workers(self, count: int = WORKERS) -> None:
         """Exactly ``count`` worker containers, all running, all live at the coordinator."""
@@ -412,7 +418,7 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
                     )
 
 
-def fault_job_under_way(project: Project, name: str) -> tuple[dict[str, PrintRun], str]:
+def fault_job_under_way(project: ClusterApi, name: str) -> tuple[dict[str, PrintRun], str]:
     """The fault job ``name`` printed here, then submitted and run for two layers: the
     in-process print and the job's id."""
     config = fault_job(name)
@@ -422,7 +428,7 @@ def fault_job_under_way(project: Project, name: str) -> tuple[dict[str, PrintRun
     return reference, job_id
 
 
-def region_holders_until_it_ends(project: Project, job_id: str) -> set[str]:
+def region_holders_until_it_ends(project: ClusterApi, job_id: str) -> set[str]:
     """Every worker seen holding a region while ``job_id`` runs, watched until it ends."""
     holders: set[str] = set()
 
@@ -434,7 +440,7 @@ def region_holders_until_it_ends(project: Project, job_id: str) -> set[str]:
     return holders
 
 
-def progress_of(project: Project, job_id: str, since: float) -> list[ProgressBody]:
+def progress_of(project: ClusterApi, job_id: str, since: float) -> list[ProgressBody]:
     return [body for t, job, body in list(project.progress) if job == job_id and t >= since]
 
 
@@ -499,7 +505,7 @@ def test_a_coordinator_stopped_mid_job_resumes_from_its_last_completed_layer(
         "none",
         "-v",
         f"{steady.volume('jobs')}:/state:ro",
-        "inkjet-dmpc:latest",
+        IMAGE,
         "ls",
         f"/state/jobs/{job_id}/dmpc",
     ).stdout.split()
