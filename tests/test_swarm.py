@@ -21,25 +21,26 @@ import sys
 import tempfile
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 from helpers import wait_until
+from inkjet.closed_loop import PrintRun
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.local import free_port
 from inkjet.runtime.session import close
 from test_compose_e2e import (
     CONTAINER_USER,
-    FAULT_LAYERS,
     IMAGE,
     LOG_DIR,
     REPO,
     ClusterApi,
     assert_same_print,
-    fault_job_under_way,
+    fault_job,
     images,  # noqa: F401 (the fixture)
-    region_holders_until_it_ends,
+    in_process,
     run,
 )
 
@@ -49,6 +50,11 @@ STACK_SH = REPO / "docker" / "stack.sh"
 WORKERS = 3
 PRINTER_LABEL = "inkjet.printer"
 MAX_ATTEMPTS = 3  # docker/stack.yaml's restart_policy
+LAYERS = 60
+"""Layers of a job changed mid-way: at one to two seconds a layer, longer than a container
+takes to start and join on a busy node (up to a minute here)."""
+REFERENCE = ThreadPoolExecutor(max_workers=1)
+"""Prints the in-process reference while the stack prints the job."""
 DONE = ("Failed", "Shutdown", "Complete", "Rejected", "Orphaned", "Remove")
 """The states `docker service ps` shows for a task that will not run again."""
 
@@ -200,10 +206,21 @@ def steady(stack: Stack) -> Stack:
     return stack
 
 
+def job_under_way(stack: Stack, name: str) -> tuple[Future[dict[str, PrintRun]], str]:
+    """A long fault job submitted and run for two layers: the in-process print (computed
+    meanwhile, once for every test: the name does not enter it) and the job's id."""
+    config = fault_job(name)
+    config["part"]["layers"] = LAYERS
+    reference = REFERENCE.submit(in_process, config)
+    job_id = stack.submit(config)
+    stack.wait_layers(job_id, "dmpc", 2)
+    return reference, job_id
+
+
 def running(stack: Stack, job_id: str) -> bool:
     """The job has layers left to print (so a change seen now landed mid-job)."""
     data = stack.status(job_id)
-    return data["job"]["status"] == "running" and data["layers_done"]["dmpc"] < FAULT_LAYERS
+    return data["job"]["status"] == "running" and data["layers_done"]["dmpc"] < LAYERS
 
 
 # --- orchestrated changes during a job ------------------------------------------------------------
@@ -211,7 +228,7 @@ def running(stack: Stack, job_id: str) -> bool:
 
 def test_workers_scaled_up_then_down_mid_job_and_the_print_is_unchanged(steady: Stack) -> None:
     before = set(steady.live_workers())
-    reference, job_id = fault_job_under_way(steady, "swarm-scale")
+    reference, job_id = job_under_way(steady, "swarm-scale")
     workers = steady.service("region_worker")
     run("docker", "service", "scale", "--detach", f"{workers}=5")
 
@@ -223,37 +240,43 @@ def test_workers_scaled_up_then_down_mid_job_and_the_print_is_unchanged(steady: 
     run("docker", "service", "scale", "--detach", f"{workers}=2")
     steady.live_count(2, "two workers after the scale-down")
     assert running(steady, job_id), "the job ended before the scale-down landed"
-    steady.wait_done(job_id)
-    assert_same_print(steady.result_files(job_id), reference)
+    steady.wait_done(job_id, limit=600)
+    assert_same_print(steady.result_files(job_id), reference.result())
 
 
 def test_a_rolling_restart_of_the_workers_mid_job_leaves_the_print_unchanged(
     steady: Stack,
 ) -> None:
+    """`docker service update --force` replaces the workers one at a time, each successor
+    healthy before its predecessor stops; on a busy node the last may come after the job."""
     before = set(steady.live_workers())
-    reference, job_id = fault_job_under_way(steady, "swarm-rolling")
+    reference, job_id = job_under_way(steady, "swarm-rolling")
     workers = steady.service("region_worker")
     run("docker", "service", "update", "--force", "--detach", workers)
+
+    def replaced_mid_job() -> bool:
+        live = steady.live_workers()
+        return bool(before - set(live)) and any(w not in before and r for w, r in live.items())
+
+    wait_until(replaced_mid_job, "a worker replaced, its successor holding regions", 240, 0.5)
+    assert running(steady, job_id), "the job ended before the rolling restart replaced a worker"
+    steady.wait_done(job_id, limit=600)
+    assert_same_print(steady.result_files(job_id), reference.result())
 
     def update_state() -> str:
         return run(
             "docker", "service", "inspect", "-f", "{{.UpdateStatus.State}}", workers
         ).stdout.strip()
 
-    wait_until(lambda: update_state() == "completed", "the rolling restart to complete", 240, 1)
-    assert running(steady, job_id), "the job ended before the rolling restart completed"
+    wait_until(lambda: update_state() == "completed", "the rolling restart to complete", 300, 1)
     after = set(steady.live_workers())
     assert len(after) == WORKERS and not after & before, (before, after)
-    holders = region_holders_until_it_ends(steady, job_id)
-    assert holders <= after, "a worker stopped by the restart still held regions"
-    steady.wait_done(job_id)
-    assert_same_print(steady.result_files(job_id), reference)
 
 
 def test_the_coordinator_s_task_killed_mid_job_is_restarted_and_resumes_from_its_store(
     steady: Stack,
 ) -> None:
-    reference, job_id = fault_job_under_way(steady, "swarm-kill-coordinator")
+    reference, job_id = job_under_way(steady, "swarm-kill-coordinator")
     (victim,) = steady.containers("coordinator")
     assert running(steady, job_id), "the job ended before the coordinator was killed"
     run("docker", "kill", victim)
@@ -263,12 +286,12 @@ def test_the_coordinator_s_task_killed_mid_job_is_restarted_and_resumes_from_its
         120,
         1.0,
     )
-    wait_until(steady.coordinator_alive, "the restarted coordinator", 120)
-    steady.wait_done(job_id)
+    wait_until(steady.coordinator_alive, "the restarted coordinator", 180)
+    steady.wait_done(job_id, limit=600)
     tasks = steady.tasks("coordinator")
     assert any("non-zero exit (137)" in t["Error"] for t in tasks), tasks
     assert f"job {job_id}: resuming" in steady.logs("coordinator")
-    assert_same_print(steady.result_files(job_id), reference)
+    assert_same_print(steady.result_files(job_id), reference.result())
 
 
 # --- bad input ------------------------------------------------------------------------------------
