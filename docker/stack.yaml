@@ -9,7 +9,7 @@
 # is loaded on each node (`docker load`), there is no registry to ask for its digest.
 #
 # What Swarm does not take from compose.yaml, and what stands for it here:
-#   restart             Swarm says "Ignoring unsupported options: restart": deploy.restart_policy
+#   restart             "Ignoring unsupported options: restart": deploy.restart_policy here
 #   security_opt        (no-new-privileges) not in Swarm 20.10, also reported as ignored; the
 #                       services still run as uid 10001 with every capability dropped
 #   depends_on          ignored: the services retry the router (INKJET_OPEN_ATTEMPTS)
@@ -24,10 +24,10 @@
 #   INKJET_WORKERS   region workers at deploy (default 3); `docker service scale` changes it
 #
 # compose.yaml's networks become overlay networks, `cluster` still internal. It is not
-# IPsec-encrypted here: `encrypted` needs the kernel's ESP
-# (CONFIG_INET_ESP), which not every host has, and an encrypted overlay between nodes
-# without it drops every packet. The links are mutual TLS in any case; where every node has
-# ESP, add -c docker/stack.ipsec.yaml to the deploy (INKJET_IPSEC=1 for docker/stack.sh).
+# IPsec-encrypted here: `encrypted` needs the kernel's ESP (CONFIG_INET_ESP), which not
+# every host has (this project's test machine has none), and an encrypted overlay between
+# nodes without it drops every packet. The links are mutual TLS in any case; where every
+# node has ESP, add -c docker/stack.ipsec.yaml (INKJET_IPSEC=1 for docker/stack.sh).
 
 x-restart: &restart
   # A task that ends (a wrong certificate exits 2; an unhealthy one is stopped and exits 0)

@@ -50,9 +50,9 @@ STACK_SH = REPO / "docker" / "stack.sh"
 WORKERS = 3
 PRINTER_LABEL = "inkjet.printer"
 MAX_ATTEMPTS = 3  # docker/stack.yaml's restart_policy
-LAYERS = 60
-"""Layers of a job changed mid-way: at one to two seconds a layer, longer than a container
-takes to start and join on a busy node (up to a minute here)."""
+LAYERS = 90
+"""Layers of a job changed mid-way: at one to two seconds a layer, longer than containers
+take to start and join on a busy node (over a minute here)."""
 REFERENCE = ThreadPoolExecutor(max_workers=1)
 """Prints the in-process reference while the stack prints the job."""
 DONE = ("Failed", "Shutdown", "Complete", "Rejected", "Orphaned", "Remove")
@@ -230,7 +230,9 @@ def test_workers_scaled_up_then_down_mid_job_and_the_print_is_unchanged(steady: 
     before = set(steady.live_workers())
     reference, job_id = job_under_way(steady, "swarm-scale")
     workers = steady.service("region_worker")
-    run("docker", "service", "scale", "--detach", f"{workers}=5")
+    # six: the 3 × 3 regions then make tiles of two regions, where five would still make
+    # three columns and leave the newcomers idle
+    run("docker", "service", "scale", "--detach", f"{workers}=6")
 
     def a_newcomer_holds_regions() -> bool:
         return any(w not in before and r for w, r in steady.live_workers().items())
