@@ -22,7 +22,7 @@ FILES=(ca.pem)
 for role in router coordinator worker plant-sim; do FILES+=("$role.pem" "$role.key"); done
 LABEL=org.inkjet.sha256
 
-usage() { sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; }
 
 need_manager() {
     need docker
