@@ -76,6 +76,8 @@ def swarm(images: None) -> Iterator[str]:  # noqa: F811 (the fixture imported ab
     Only what this fixture changed is undone: the label if it added it, the swarm if it
     created it."""
     state, manager = swarm_state()
+    if state not in ("inactive", "active"):
+        pytest.skip(f"this engine's swarm is {state}: the stack needs a working swarm")
     if state == "active" and not manager:
         pytest.skip("this engine is a swarm worker: a stack is deployed from a manager")
     initialised = state == "inactive"
