@@ -150,18 +150,16 @@ services:
       # side is bound to INKJET_DASHBOARD_BIND
       INKJET_HTTP_HOST: 0.0.0.0
       INKJET_HTTP_PORT: "8443"
-    volumes:
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/ca.pem:/run/inkjet/certs/ca.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.pem:/run/inkjet/certs/viewer.pem:ro
-      - ${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.key:/run/inkjet/certs/viewer.key:ro
+    secrets:
+      - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { source: viewer.pem, target: /run/inkjet/certs/viewer.pem }
+      - { source: viewer.key, target: /run/inkjet/certs/viewer.key }
     ports:
       - "${INKJET_DASHBOARD_BIND:-127.0.0.1}:${INKJET_DASHBOARD_PORT:-8443}:8443"
     networks:
       - cluster
       - edge
-    depends_on:
-      router:
-        condition: service_healthy
+    depends_on: [router]
     healthcheck: *client-healthcheck
 
 networks:
@@ -188,3 +186,5 @@ secrets:
   plant-sim.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/plant-sim.key" }
   worker.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.pem" }
   worker.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/worker.key" }
+  viewer.pem: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.pem" }
+  viewer.key: { file: "${INKJET_CERTS_DIR:-./.inkjet/certs}/viewer.key" }

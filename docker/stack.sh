@@ -19,7 +19,7 @@ source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
 PREFIX="${INKJET_SECRETS:-inkjet}"
 FILES=(ca.pem)
-for role in router coordinator worker plant-sim; do FILES+=("$role.pem" "$role.key"); done
+for role in router coordinator worker plant-sim viewer; do FILES+=("$role.pem" "$role.key"); done
 LABEL=org.inkjet.sha256
 
 usage() { sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; }

@@ -14,7 +14,8 @@
 #                       services still run as uid 10001 with every capability dropped
 #   depends_on          ignored: the services retry the router (INKJET_OPEN_ATTEMPTS)
 #   the port's address  Swarm warns "ignoring IP-address": host mode publishes the router
-#                       on every address of its node, so firewall it (docs/deploy.md)
+#                       and the dashboard on every address of their node, so firewall them
+#                       (docs/deploy.md)
 #   secrets' files      the certificates are external Swarm secrets, made by docker/stack.sh
 #   tmpfs               not read by Swarm 20.10: a tmpfs mount on /tmp instead
 #
@@ -132,6 +133,23 @@ services:
         parallelism: 1
         order: start-first
 
+  dashboard:
+    volumes: [*tmp]
+    ports:
+      - target: 8443
+        published: ${INKJET_DASHBOARD_PORT:-8443}
+        protocol: tcp
+        mode: host
+    secrets:
+      - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
+      - { <<: *secret, source: viewer.pem, target: /run/inkjet/certs/viewer.pem }
+      - { <<: *secret, source: viewer.key, target: /run/inkjet/certs/viewer.key }
+    deploy:
+      replicas: 1
+      # beside the router, whose node is the one the lab's browsers already reach
+      placement: *printer-host
+      restart_policy: *restart
+
 secrets:
   ca.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-ca.pem" }
   router.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-router.pem" }
@@ -142,6 +160,8 @@ secrets:
   plant-sim.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-plant-sim.key" }
   worker.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-worker.pem" }
   worker.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-worker.key" }
+  viewer.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-viewer.pem" }
+  viewer.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-viewer.key" }
 
 volumes:
   numba-cache:
