@@ -8,7 +8,8 @@
 * A band or tile widened by the halo :func:`measure_halos` finds answers for its own nodes
   as the whole grid does, to the documented tolerance, each sweep with its own halo; a
   narrower one does not (the cut tests across y and across x measure something real).
-* The vectorised interior path gives the general path's bits for any lane count, lane
+* The vectorised interior path gives the general path's bits for any lane count, and so
+  do the edge steps (clipped stencil and window) on tiles of any size; lane
   storage is aligned and swept in place, volumes and ℬᵀλ of any memory layout move alike,
   and the kernels take the storage's column origin and width apart from the grid's.
 """
@@ -216,6 +217,54 @@ def test_the_fast_path_is_the_general_path_bit_for_bit(
     np.testing.assert_allclose(left, np.sum(h * a + u * b, axis=0), rtol=1e-12)
 
 
+def bits(values: np.ndarray) -> np.ndarray:
+    """The float64s' bit patterns: −0.0 and +0.0 apart, as a sign of zero would come out."""
+    return np.ascontiguousarray(values).view(np.uint64)
+
+
+@pytest.mark.parametrize("kind", PATHS)
+@pytest.mark.parametrize(
+    "box",
+    [
+        (0, 14, 0, 12),  # the whole grid: its four edges and corners
+        (3, 8, 2, 7),  # edges inside the grid on all four sides
+        (5, 3, 4, 2),  # smaller than the stencil both ways
+        (0, 1, 0, 12),  # one row: no window row above or below
+        (6, 4, 11, 1),  # one column at the grid's edge
+        (13, 1, 11, 1),  # one node, the grid's last
+    ],
+)
+def test_edge_steps_are_the_general_path_bit_for_bit(
+    kind: str, box: tuple[int, int, int, int]
+) -> None:
+    """Steps within 2 of the tile's border clip the held stencil and 3 × 3 window: both
+    directions give the general path's bits, signed zeros included, with a K per link of
+    an anisotropic grid (a wrong link shows), in one block of lanes and in two."""
+    from inkjet.model import link_flowability
+
+    grid = Grid(12, 14, 0.0423, 0.0847)
+    tile = Tile(grid, *box)
+    path = printing_path(kind, grid)
+    rng = np.random.default_rng(sum(box))
+    k = link_flowability(grid, rng.uniform(0.02, 0.12, grid.n_links))
+    sweep = Sweep(tile, path, k, 1, Droplets.uniform(STENCIL, path, 1.07), SCALE)
+    kinds = set(sweep.kind.tolist())
+    assert sweep_module.EDGE in kinds and sweep_module.GENERAL not in kinds
+    assert (sweep_module.INNER in kinds) is (min(tile.rows, tile.cols) >= 5)
+    for count in (5, 9):
+        h, u, prices = (rng.standard_normal((tile.n, count)) for _ in range(3))
+        for values in (h, prices):
+            values[rng.random(values.shape) < 0.2] = -0.0
+            values[rng.random(values.shape) < 0.2] = 0.0
+        u[rng.random(u.shape) < 0.3] = 0.0
+        fast, general = sweep.forward(h, u), sweep.forward(h, u, general=True)
+        np.testing.assert_array_equal(bits(fast), bits(general))
+        for fast, general in zip(
+            sweep.adjoint(prices), sweep.adjoint(prices, general=True), strict=True
+        ):
+            np.testing.assert_array_equal(bits(fast), bits(general))
+
+
 def test_moved_droplets_take_the_general_paths_bits() -> None:
     """Steps whose droplet lands off the nozzle are not inner (their stencil is not centred
     on the flow window): unrolled or range-tested, they give the general path's bits."""
@@ -225,7 +274,7 @@ def test_moved_droplets_take_the_general_paths_bits() -> None:
     centres = np.where(rng.random(grid.n) < 0.5, path, np.clip(path + 1, 0, grid.n - 1))
     droplets = Droplets(STENCIL[None], np.zeros(grid.n, dtype=np.int64), centres, np.ones(grid.n))
     sweep = Sweep(Tile(grid, 3, 8, 2, 7), path, K, 1, droplets, SCALE)
-    assert 0 < sweep.inner.sum() < sweep.inner.size
+    assert 0 < (sweep.kind == sweep_module.INNER).sum() < sweep.kind.size
     h, u, prices = (rng.standard_normal((sweep.tile.n, 5)) for _ in range(3))
     np.testing.assert_array_equal(sweep.forward(h, u), sweep.forward(h, u, general=True))
     for fast, general in zip(

@@ -100,38 +100,56 @@ def _flow_3x3(state, node, cols, step, offset, kh, kv):  # pragma: no cover - co
     ``node`` is the window's first node (storage as in :func:`_flow`); the same sums in the
     same order as :func:`_flow`, so either gives the same bits.
     """
-    a0, line = node * step + offset, cols * step
-    _put_window(state, a0, line, step, _flowed(_window(state, a0, line, step), node, cols, kh, kv))
+    centre, line = (node + cols + 1) * step + offset, cols * step
+    window = _window(state, centre, line, step, True, True, True, True)
+    window = _flowed(window, node, cols, kh, kv, True, True, True, True)
+    _put_window(state, centre, line, step, window, True, True, True, True)
 
 
 @numba.njit(inline="always", **_JIT)
-def _window(state, a0, line, step):  # pragma: no cover - compiled
-    """The 3 × 3 blocks from element ``a0`` on, row by row (``line``, ``step`` as in _droplet)."""
-    a1, a2 = a0 + line, a0 + 2 * line
+def _window(state, centre, line, step, top, bottom, left, right):  # pragma: no cover - compiled
+    """The 3 × 3 blocks around the block at element ``centre``, row by row (``line``, ``step``
+    as in :func:`_droplet`). ``top``, ``bottom``, ``left``, ``right``: whether that side's row
+    or column is in the tile; one that is not loads the centre's row or column again (in the
+    storage, and never used)."""
+    up, down = line if top else 0, line if bottom else 0
+    back, on = step if left else 0, step if right else 0
+    a0, a2 = centre - up, centre + down
     return (
-        _get(state, a0), _get(state, a0 + step), _get(state, a0 + 2 * step),
-        _get(state, a1), _get(state, a1 + step), _get(state, a1 + 2 * step),
-        _get(state, a2), _get(state, a2 + step), _get(state, a2 + 2 * step),
+        _get(state, a0 - back), _get(state, a0), _get(state, a0 + on),
+        _get(state, centre - back), _get(state, centre), _get(state, centre + on),
+        _get(state, a2 - back), _get(state, a2), _get(state, a2 + on),
     )  # fmt: skip
 
 
 @numba.njit(inline="always", **_JIT)
-def _put_window(state, a0, line, step, blocks):  # pragma: no cover - compiled
-    """Stores what :func:`_window` loads."""
+def _put_window(
+    state, centre, line, step, blocks, top, bottom, left, right
+):  # fmt: skip  # pragma: no cover - compiled
+    """Stores what :func:`_window` loads, the blocks in the tile only."""
     for i in range(3):
-        for j in range(3):
-            store(state, a0 + i * line + j * step, blocks[3 * i + j])
+        if (i != 0 or top) and (i != 2 or bottom):
+            for j in range(3):
+                if (j != 0 or left) and (j != 2 or right):
+                    store(state, centre + (i - 1) * line + (j - 1) * step, blocks[3 * i + j])
 
 
 @numba.njit(inline="always", **_JIT)
-def _flowed(window, node, cols, kh, kv):  # pragma: no cover - compiled
-    """A_k on a 3 × 3 window's blocks (:func:`_window`) whose first node is ``node``."""
+def _flowed(window, node, cols, kh, kv, top, bottom, left, right):  # pragma: no cover - compiled
+    """A_k on a 3 × 3 window's blocks (:func:`_window`) whose first node is ``node``.
+
+    A side outside the tile (its flag False) takes its links out of every sum and leaves
+    the other terms in their order, which is :func:`_flow` on the window clipped to the tile;
+    its blocks come back as they are, unused.
+    """
     n1, n2 = node + cols, node + 2 * cols
-    h00, h01 = element(kh, node), element(kh, node + 1)
-    h10, h11 = element(kh, n1), element(kh, n1 + 1)
-    h20, h21 = element(kh, n2), element(kh, n2 + 1)
-    v00, v01, v02 = element(kv, node), element(kv, node + 1), element(kv, node + 2)
-    v10, v11, v12 = element(kv, n1), element(kv, n1 + 1), element(kv, n1 + 2)
+    h00, h01 = _link(kh, node, top and left), _link(kh, node + 1, top and right)
+    h10, h11 = _link(kh, n1, left), _link(kh, n1 + 1, right)
+    h20, h21 = _link(kh, n2, bottom and left), _link(kh, n2 + 1, bottom and right)
+    v00, v01 = _link(kv, node, top and left), _link(kv, node + 1, top)
+    v02 = _link(kv, node + 2, top and right)
+    v10, v11 = _link(kv, n1, bottom and left), _link(kv, n1 + 1, bottom)
+    v12 = _link(kv, n1 + 2, bottom and right)
     s00, s01, s02, s10, s11, s12, s20, s21, s22 = window
     f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
     f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
@@ -139,10 +157,34 @@ def _flowed(window, node, cols, kh, kv):  # pragma: no cover - compiled
     g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
     g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
     return (
-        s00 - f0 - g0, s01 + f0 - f1 - g1, s02 + f1 - g2,
-        s10 - f2 + g0 - g3, s11 + f2 - f3 + g1 - g4, s12 + f3 + g2 - g5,
-        s20 - f4 + g3, s21 + f4 - f5 + g4, s22 + f5 + g5,
-    )  # fmt: skip
+        s00 - f0 - g0,
+        _minus(_plus(s01, f0, left), f1, right) - g1,
+        s02 + f1 - g2,
+        _minus(_plus(s10 - f2, g0, top), g3, bottom),
+        _minus(_plus(_minus(_plus(s11, f2, left), f3, right), g1, top), g4, bottom),
+        _minus(_plus(s12 + f3, g2, top), g5, bottom),
+        s20 - f4 + g3,
+        _minus(_plus(s21, f4, left), f5, right) + g4,
+        s22 + f5 + g5,
+    )
+
+
+@numba.njit(inline="always", **_JIT)
+def _link(k, at, inside):  # pragma: no cover - compiled
+    """K of the link at element ``at`` of ``k``, read only if it is ``inside`` the tile."""
+    return element(k, at) if inside else 0.0
+
+
+@numba.njit(inline="always", **_JIT)
+def _plus(value, term, inside):  # pragma: no cover - compiled
+    """``value + term`` if the term's link is ``inside`` the tile, else ``value`` itself."""
+    return value + term if inside else value
+
+
+@numba.njit(inline="always", **_JIT)
+def _minus(value, term, inside):  # pragma: no cover - compiled
+    """``value - term`` if the term's link is ``inside`` the tile, else ``value`` itself."""
+    return value - term if inside else value
 
 
 @numba.njit(**_JIT)
@@ -172,6 +214,9 @@ def _droplet_weights(
 
 COMMON_STENCIL = 5
 """The stencil size (S × S) the interior steps unroll for: the model's droplet is 5 × 5."""
+
+GENERAL, INNER, EDGE = 0, 1, 2
+"""The paths a step takes (:meth:`Sweep._step_kinds`)."""
 
 _MINUS_ZERO = -0.0
 """Where a sum of stencil terms starts: −0.0 + x is x for every x, so the start costs no add."""
@@ -250,7 +295,7 @@ def _stencil(
 @numba.njit(**_JIT)
 def _sweep(
     storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, inner,
+    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
     corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
@@ -259,7 +304,7 @@ def _sweep(
     lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
     columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
     both directions (:func:`_steps`, compiled once for each with the direction a constant)
-    keeps them each other's exact transpose. ``inner`` and ``corner`` are :class:`Sweep`'s
+    keeps them each other's exact transpose. ``kind`` and ``corner`` are :class:`Sweep`'s
     per-step precomputation. ``general`` sends every step down the general path (bounds
     checked, windowed flow), which the fast path must match bit for bit.
     """
@@ -267,7 +312,7 @@ def _sweep(
     _swept(
         storage.reshape(storage.size), flux, storage.shape[1] // W, out, volumes, backward,
         general, row0, rows, col0, cols, radius, nozzle_x, nozzle_y, commanded, centre_x,
-        centre_y, stencil_of, stencils, weights, kh, kv, inner, corner,
+        centre_y, stencil_of, stencils, weights, kh, kv, kind, corner,
     )  # fmt: skip
 
 
@@ -275,7 +320,7 @@ def _sweep(
 def _swept(
     state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
     nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-    inner, corner,
+    kind, corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """:func:`_sweep` on the flat storage, with its flux buffer.
 
@@ -288,13 +333,13 @@ def _swept(
         _steps(
             state, flux, blocks, out, volumes, True, general, row0, rows, col0, cols, radius,
             nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
-            kh, kv, inner, corner,
+            kh, kv, kind, corner,
         )  # fmt: skip
     else:
         _steps(
             state, flux, blocks, out, volumes, False, general, row0, rows, col0, cols, radius,
             nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
-            kh, kv, inner, corner,
+            kh, kv, kind, corner,
         )  # fmt: skip
 
 
@@ -302,7 +347,7 @@ def _swept(
 def _steps(
     state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
     nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-    inner, corner,
+    kind, corner,
 ):  # fmt: skip  # pragma: no cover - compiled
     """The sweep's steps in one direction: :func:`_swept` with ``backward`` a constant."""
     lanes = out.shape[1] if backward else volumes.shape[1]
@@ -320,10 +365,17 @@ def _steps(
                 droplet = zero
             else:  # a padding lane gets no droplet
                 droplet = weights[k] * get_lanes(volumes, commanded[k], offset, used, W)
-            if inner[k] and not general:
-                pushed = _inner_step(
-                    state, droplet, backward, stencils, st, corner[k], cols, line, step, offset,
-                    kh, kv,
+            path = GENERAL if general else kind[k]
+            if path == INNER:
+                pushed = _held_step(
+                    state, droplet, backward, True, stencils, st, corner[k], 0, 0, 0, 0, 0, 0,
+                    cols, line, step, offset, kh, kv,
+                )  # fmt: skip
+            elif path == EDGE:
+                pushed = _held_step(
+                    state, droplet, backward, False, stencils, st, corner[k],
+                    centre_y[k] - COMMON_STENCIL // 2, centre_x[k] - COMMON_STENCIL // 2, row0,
+                    row1, col0, col1, cols, line, step, offset, kh, kv,
                 )  # fmt: skip
             else:
                 y0, x0 = centre_y[k] - size // 2, centre_x[k] - size // 2
@@ -359,27 +411,37 @@ def _steps(
 
 
 @numba.njit(inline="always", **_JIT)
-def _inner_step(
-    state, droplet, backward, stencils, st, corner, cols, line, step, offset, kh, kv
+def _held_step(
+    state, droplet, backward, whole, stencils, st, corner, y0, x0, row0, row1, col0, col1, cols,
+    line, step, offset, kh, kv,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """An inner step (see :meth:`Sweep._inner_steps`): as the general path, but the 3 × 3
-    window's blocks, the stencil's centre, are loaded once and stored once, and held in
-    registers between the droplet and the flow. The result is as :func:`_droplet`'s."""
+    """An inner or an edge step (see :meth:`Sweep._step_kinds`): as the general path, but the
+    3 × 3 window's blocks, the stencil's centre, are loaded once and stored once, and held
+    in registers between the droplet and the flow. The result is as :func:`_droplet`'s.
+
+    ``whole`` (a constant): an inner step, nothing checked. Else an edge step: the stencil
+    is clipped to the tile's rows [row0, row1] and columns [col0, col1] as in
+    :func:`_stencil` (its first node (y0, x0)), and so is the window, as in :func:`_flowed`.
+    """
+    half = COMMON_STENCIL // 2
+    top, bottom = whole or row0 < y0 + half, whole or y0 + half < row1
+    left, right = whole or col0 < x0 + half, whole or x0 + half < col1
     first = corner * step + offset
-    centre = first + line + step  # the window's first block
-    held = _window(state, centre, line, step)
+    centre = first + half * (line + step)  # the window's centre block
+    held = _window(state, centre, line, step, top, bottom, left, right)
     if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
         droplet = _stencil(
-            state, droplet, True, True, stencils, st, COMMON_STENCIL, first, 0, 0, 0, 0, 0, 0,
-            line, step, held, True,
+            state, droplet, True, whole, stencils, st, COMMON_STENCIL, first, y0, x0, row0, row1,
+            col0, col1, line, step, held, True,
         )  # fmt: skip
-    held = _flowed(held, corner + cols + 1, cols, kh, kv)
+    node = corner + (half - 1) * (cols + 1)  # the window's first node
+    held = _flowed(held, node, cols, kh, kv, top, bottom, left, right)
     if backward:
-        _put_window(state, centre, line, step, held)
+        _put_window(state, centre, line, step, held, top, bottom, left, right)
         return droplet
     return _stencil(
-        state, droplet, False, True, stencils, st, COMMON_STENCIL, first, 0, 0, 0, 0, 0, 0, line,
-        step, held, True,
+        state, droplet, False, whole, stencils, st, COMMON_STENCIL, first, y0, x0, row0, row1,
+        col0, col1, line, step, held, True,
     )  # fmt: skip
 
 
@@ -441,29 +503,35 @@ class Sweep:
             self.scale,
         )  # fmt: skip
         self.kh, self.kv = _tile_links(tile, flowability)
-        self.inner, self.corner = self._inner_steps()
+        self.kind, self.corner = self._step_kinds()
         self._storages = _RecentStorages()
 
-    def _inner_steps(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per step, what every sweep of every layer would otherwise recompute: whether it is
-        *inner* (flow radius 1, a whole stencil of the common size in the tile, centred on
-        the nozzle: so the 3 × 3 window is its centre), and its stencil's first node."""
+    def _step_kinds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per step, what every sweep of every layer would otherwise recompute: its path, and
+        its stencil's first node (tile-local, possibly outside the tile).
+
+        A step with flow radius 1 and a stencil of the common size centred on the nozzle
+        (so the 3 × 3 window is its centre) is *inner* if the whole stencil lies in the
+        tile, else an *edge* step (the nozzle within 2 of the tile's border: stencil and
+        window clipped, each point or side tested); every other step is *general*.
+        """
         t, size = self.tile, self.stencils.shape[1]
         sx, sy = self.centre_x - size // 2 - t.col0, self.centre_y - size // 2 - t.row0
-        inner = (
+        held = (
             (self.radius == 1)
             & (size == COMMON_STENCIL)
             & (self.centre_x == self.nozzle_x) & (self.centre_y == self.nozzle_y)
-            & (sx >= 0) & (sx + size <= t.cols) & (sy >= 0) & (sy + size <= t.rows)
         )  # fmt: skip
-        return inner, sy * t.cols + sx
+        whole = (sx >= 0) & (sx + size <= t.cols) & (sy >= 0) & (sy + size <= t.rows)
+        kind = np.where(held, np.where(whole, INNER, EDGE), GENERAL).astype(np.int8)
+        return kind, sy * t.cols + sx
 
     def _args(self) -> tuple:
         t = self.tile
         return (
             t.row0, t.rows, t.col0, t.cols, self.radius, self.nozzle_x, self.nozzle_y,
             self.commanded, self.centre_x, self.centre_y, self.stencil_of, self.stencils,
-            self.weights, self.kh, self.kv, self.inner, self.corner,
+            self.weights, self.kh, self.kv, self.kind, self.corner,
         )  # fmt: skip
 
     def forward(
