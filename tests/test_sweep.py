@@ -251,12 +251,13 @@ def test_edge_steps_are_the_general_path_bit_for_bit(
     kinds = set(sweep.kind.tolist())
     assert sweep_module.EDGE in kinds and sweep_module.GENERAL not in kinds
     assert (sweep_module.INNER in kinds) is (min(tile.rows, tile.cols) >= 5)
-    for count in (5, 9):
-        h, u, prices = (rng.standard_normal((tile.n, count)) for _ in range(3))
-        for values in (h, prices):
-            values[rng.random(values.shape) < 0.2] = -0.0
-            values[rng.random(values.shape) < 0.2] = 0.0
-        u[rng.random(u.shape) < 0.3] = 0.0
+    for count, dense in ((5, 1.0), (9, 1.0), (5, 0.1)):
+        # sparse: mostly zeros of either sign (0.0 · a negative draw is −0.0), which a sum
+        # that skipped a term or added one zero too many would flip
+        h, u, prices = (
+            rng.standard_normal((tile.n, count)) * (rng.random((tile.n, count)) < dense)
+            for _ in range(3)
+        )
         fast, general = sweep.forward(h, u), sweep.forward(h, u, general=True)
         np.testing.assert_array_equal(bits(fast), bits(general))
         for fast, general in zip(
