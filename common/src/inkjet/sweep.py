@@ -213,7 +213,7 @@ def _droplet_weights(
 
 
 COMMON_STENCIL = 5
-"""The stencil size (S × S) the interior steps unroll for: the model's droplet is 5 × 5."""
+"""The stencil size (S × S) inner and edge steps unroll for: the model's droplet is 5 × 5."""
 
 GENERAL, INNER, EDGE = 0, 1, 2
 """The paths a step takes (:meth:`Sweep._step_kinds`)."""
@@ -306,7 +306,7 @@ def _sweep(
     both directions (:func:`_steps`, compiled once for each with the direction a constant)
     keeps them each other's exact transpose. ``kind`` and ``corner`` are :class:`Sweep`'s
     per-step precomputation. ``general`` sends every step down the general path (bounds
-    checked, windowed flow), which the fast path must match bit for bit.
+    checked, windowed flow), which the inner and edge paths must match bit for bit.
     """
     flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
     _swept(
