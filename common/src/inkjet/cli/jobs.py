@@ -25,7 +25,7 @@ JobId = Annotated[
 
 
 @app.command()
-@connects()
+@connects(timeout=300.0)  # admission builds the job's model and tiling; a cold one compiles
 def submit(
     job_file: Annotated[Path, typer.Argument(help="Job YAML file (see `inkjet example-job`).")],
     connection: Connection,
