@@ -48,7 +48,7 @@ pytestmark = [
 
 LEASE_MS = 1000
 CUT_SECONDS = 3 * LEASE_MS / 1000  # longer than the lease: the far side gives the link up
-FLAP_LAYERS = 300  # at 0.1 s a layer (the fastest seen here) it outlasts 5 flaps of 4 s
+FLAP_LAYERS = 600  # 300 took under 20 s here: at 0.04 s a layer this still outlasts 5 flaps
 REPLAY_LAYERS = 150  # outlasts a cut, a rejoin and two replays
 VICTIM = "worker-1"
 
@@ -177,8 +177,10 @@ def test_a_worker_whose_link_flaps_is_replaced_each_time(hosts: NetnsCluster) ->
     for flap in range(5):
         hosts.hosts.cut(VICTIM, "link")
         time.sleep(2.0)
-        hosts.hosts.heal(VICTIM)
-        assert status(hosts, job_id)[1] < layers, f"the job ended during flap {flap + 1}"
+        try:
+            assert status(hosts, job_id)[1] < layers, f"the job ended during flap {flap + 1}"
+        finally:
+            hosts.hosts.heal(VICTIM)
         time.sleep(2.0)
     lines = hosts.lines_since("coordinator", began)
     losses = sum(1 for _, text in lines if f"worker {VICTIM} is gone" in text)
