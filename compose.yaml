@@ -33,6 +33,9 @@
 #   INKJET_NAMESPACE     key-expression prefix, so clusters can share a router (default inkjet)
 #   INKJET_LOG_LEVEL     DEBUG, INFO (default), WARNING
 #   INKJET_LEASE_MS      Zenoh link lease: a vanished worker is noticed after about this long
+#   INKJET_PRINTER_DIR   host folder shared with a real printer, mounted in the plant-sim at
+#                        /srv/printer: a bridged job's plant.bridge.dir (docs/printers.md);
+#                        by default the named volume `printer`
 
 x-common-env: &common-env
   INKJET_CONNECT: tls/router:7447
@@ -122,6 +125,8 @@ services:
     command: ["inkjet-plant-sim"]
     environment:
       <<: *common-env
+    volumes:
+      - ${INKJET_PRINTER_DIR:-printer}:/srv/printer
     secrets:
       - { source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { source: plant-sim.pem, target: /run/inkjet/certs/plant-sim.pem }
@@ -173,6 +178,8 @@ volumes:
   # The coordinator's job store (jobs, layers, prices, results): survives restarts and
   # `docker compose down`; `down -v` deletes it.
   jobs: {}
+  # The printer bridge's folder (outbox and inbox) when INKJET_PRINTER_DIR names none.
+  printer: {}
 
 secrets:
   # Each service's certificate and key, and the CA's certificate (never its key), from

@@ -7,6 +7,14 @@ chunk read on one side is written to the other ``delay`` seconds later (order ke
     relay = DelayRelay(target_port=7447, delay=0.001)   # then connect to relay.port
     relay.start(); ...; relay.stop()
 
+Each direction of a connection has a reader thread and a writer thread: the reader takes
+what arrived (up to 1 MiB at a time) and stamps it, the writer sleeps until the oldest chunk
+is due and then sends every chunk that is due in one call. Blocking sockets and sleeps with
+a 1 µs timer slack keep the added delay within tens of microseconds of ``delay`` even at
+0.1 ms, and copy at memory speed, so the relay itself neither rounds a short delay up to
+an event loop's millisecond nor caps a tile's megabytes per iteration (``late`` records how
+far behind its due time each chunk went out).
+
 Either side may be in a network namespace (``ip netns``; needs root): the relay listens in
 ``listen_netns`` and connects out from ``target_netns``, so one relay in this process can
 sit on an emulated host's link (``tests/netns.py``) or let this process reach a host it
@@ -15,25 +23,32 @@ has no route to.
 
 from __future__ import annotations
 
-import asyncio
 import collections
+import contextlib
 import ctypes
 import os
 import socket
 import threading
+import time
 from collections.abc import Callable
 from typing import TypeVar
 
 CLONE_NEWNET = 0x40000000
+PR_SET_TIMERSLACK = 29
+CHUNK_BYTES = 1 << 20
+CONNECT_TIMEOUT_S = 10.0
 T = TypeVar("T")
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
 
 
 def enter_netns(name: str) -> None:
     """Move the calling thread (only it) into the network namespace ``name``."""
-    libc = ctypes.CDLL(None, use_errno=True)
     fd = os.open(f"/run/netns/{name}", os.O_RDONLY)
     try:
-        if libc.setns(fd, CLONE_NEWNET) != 0:
+        if _libc().setns(fd, CLONE_NEWNET) != 0:
             err = ctypes.get_errno()
             raise OSError(err, f"cannot enter network namespace {name}: {os.strerror(err)}")
     finally:
@@ -62,6 +77,106 @@ def in_netns(name: str | None, make: Callable[[], T]) -> T:
     return result[0]
 
 
+def _close(sock: socket.socket) -> None:
+    """Wake whoever blocks on ``sock`` and close it; it may be closed already."""
+    with contextlib.suppress(OSError):
+        sock.shutdown(socket.SHUT_RDWR)
+    sock.close()
+
+
+class _Pipe:
+    """One direction of a connection: chunks read from ``source`` go to ``sink`` ``delay``
+    seconds after they arrived."""
+
+    def __init__(
+        self,
+        source: socket.socket,
+        sink: socket.socket,
+        delay: float,
+        late: collections.deque,
+        ended: Callable[[bool], None],
+    ) -> None:
+        self.source, self.sink, self.delay, self.late = source, sink, delay, late
+        self._ended = ended  # called once by the writer: True if the link broke
+        self._chunks: collections.deque[tuple[float, bytes | None]] = collections.deque()
+        self._ready = threading.Condition()
+        self.threads = [
+            threading.Thread(target=self._read, daemon=True),
+            threading.Thread(target=self._write, daemon=True),
+        ]
+        for thread in self.threads:
+            thread.start()
+
+    def _put(self, chunk: bytes | None) -> None:
+        with self._ready:
+            self._chunks.append((time.monotonic() + self.delay, chunk))
+            self._ready.notify()
+
+    def _read(self) -> None:
+        buffer = bytearray(CHUNK_BYTES)
+        with contextlib.suppress(OSError):
+            while n := self.source.recv_into(buffer):
+                self._put(bytes(buffer[:n]))
+        self._put(None)  # the end: the far side is told once everything before it is out
+
+    def _write(self) -> None:
+        _libc().prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0)  # ns: sleeps wake on time
+        while True:
+            with self._ready:
+                while not self._chunks:
+                    self._ready.wait()
+                due = self._chunks[0][0]
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            now = time.monotonic()
+            out, end = [], False
+            with self._ready:
+                while self._chunks and self._chunks[0][0] <= now:
+                    stamp, chunk = self._chunks.popleft()
+                    self.late.append(now - stamp)
+                    if chunk is None:
+                        end = True
+                        break
+                    out.append(chunk)
+            try:
+                if out:
+                    self.sink.sendall(b"".join(out) if len(out) > 1 else out[0])
+                if end:
+                    self.sink.shutdown(socket.SHUT_WR)
+            except OSError:
+                self._ended(True)
+                return
+            if end:
+                self._ended(False)
+                return
+
+
+class _Connection:
+    """A relayed connection: its two pipes; both sockets closed when both ends are done or
+    either breaks, so nothing blocks on a dead link."""
+
+    def __init__(self, downstream: socket.socket, upstream: socket.socket, relay: DelayRelay):
+        self.sockets = (downstream, upstream)
+        self._lock = threading.Lock()
+        self._open = 2
+        self.pipes = [
+            _Pipe(downstream, upstream, relay.delay, relay.late, self._ended),
+            _Pipe(upstream, downstream, relay.delay, relay.late, self._ended),
+        ]
+
+    def _ended(self, broken: bool) -> None:
+        with self._lock:
+            self._open -= 1
+            done = broken or self._open == 0
+        if done:
+            self.close()
+
+    def close(self) -> None:
+        for sock in self.sockets:
+            _close(sock)
+
+
 class DelayRelay:
     """Forwards ``listen_host``:``port`` to ``target_host``:``target_port``, ``delay`` each way."""
 
@@ -78,75 +193,49 @@ class DelayRelay:
         self.target_netns = target_netns
         self._listener = in_netns(listen_netns, lambda: socket.create_server((listen_host, 0)))
         self.port: int = self._listener.getsockname()[1]
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._server: asyncio.AbstractServer | None = None
+        self._accepting = threading.Thread(target=self._accept, daemon=True)
+        self._lock = threading.Lock()
+        self._connections: list[_Connection] = []
+        self._stopping = False
         self.late: collections.deque[float] = collections.deque(maxlen=100_000)
         """How long after its due time each chunk was written: the relay's own delay."""
 
-    def _run(self) -> None:
-        """The loop's thread, in ``target_netns``: the connections out are made there."""
-        if self.target_netns is not None:
-            enter_netns(self.target_netns)
-        self._loop.run_forever()
-
     def start(self) -> None:
-        self._thread.start()
-        future = asyncio.run_coroutine_threadsafe(self._serve(), self._loop)
-        self._server = future.result(timeout=10)
+        self._accepting.start()
 
     def stop(self) -> None:
-        async def shut() -> None:
-            assert self._server is not None
-            self._server.close()
-            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+        with self._lock:
+            self._stopping = True
+        _close(self._listener)
+        self._accepting.join(timeout=10)
+        for connection in self._connections:
+            connection.close()
+            for pipe in connection.pipes:
+                for thread in pipe.threads:
+                    thread.join(timeout=10)
 
-        asyncio.run_coroutine_threadsafe(shut(), self._loop).result(timeout=10)
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=10)
-
-    async def _serve(self) -> asyncio.AbstractServer:
-        return await asyncio.start_server(self._connection, sock=self._listener)
-
-    async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
-        try:
-            up_reader, up_writer = await asyncio.open_connection(self.target_host, self.target_port)
-        except OSError:  # the far side is unreachable (or cut): refuse this one
-            writer.close()
-            return
-        try:
-            await asyncio.gather(
-                self._pipe(reader, up_writer), self._pipe(up_reader, writer), return_exceptions=True
-            )
-        except asyncio.CancelledError:  # stopping: end quietly, the sockets are closed below
-            up_writer.close()
-            writer.close()
-
-    async def _pipe(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        """Copy chunks, each written ``delay`` after it was read; a queue keeps their order."""
-        loop = asyncio.get_running_loop()
-        queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
-
-        async def send() -> None:
-            while True:
-                due, chunk = await queue.get()
-                if not chunk:
-                    writer.close()
+    def _accept(self) -> None:
+        """The accepting thread, in ``target_netns``: the connections out are made there."""
+        if self.target_netns is not None:
+            enter_netns(self.target_netns)
+        while True:
+            try:
+                downstream, _ = self._listener.accept()
+            except OSError:  # stopped
+                return
+            try:
+                upstream = socket.create_connection(
+                    (self.target_host, self.target_port), timeout=CONNECT_TIMEOUT_S
+                )
+            except OSError:  # the far side is unreachable (or cut): refuse this one
+                _close(downstream)
+                continue
+            upstream.settimeout(None)
+            for sock in (downstream, upstream):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                if self._stopping:
+                    _close(downstream)
+                    _close(upstream)
                     return
-                wait = due - loop.time()
-                if wait > 0:
-                    await asyncio.sleep(wait)
-                self.late.append(loop.time() - due)
-                writer.write(chunk)
-                await writer.drain()
-
-        sender = asyncio.create_task(send())
-        try:
-            while chunk := await reader.read(1 << 16):
-                queue.put_nowait((loop.time() + self.delay, chunk))
-        finally:
-            queue.put_nowait((loop.time(), b""))
-            await sender
+                self._connections.append(_Connection(downstream, upstream, self))

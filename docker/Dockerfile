@@ -3,7 +3,7 @@
 # `inkjet` under tini. Built by docker/build-app.sh from a context it assembles:
 #   deps/    third-party wheels + requirements.txt with hashes (docker/build-wheelhouse.sh)
 #   local/   wheels of the workspace packages
-#   healthcheck.py
+#   healthcheck.py, entrypoint.sh, fill-cache.sh
 # Nothing is fetched during the build: pip runs with --no-index. Written for the classic
 # builder too (no RUN --mount), so the wheels are installed in a first stage and only the
 # venv is copied into the image.
@@ -25,10 +25,13 @@ ARG INKJET_UID=10001
 RUN groupadd --system --gid "${INKJET_UID}" inkjet \
     && useradd --system --uid "${INKJET_UID}" --gid inkjet --home-dir /var/lib/inkjet \
         --shell /usr/sbin/nologin inkjet \
-    && install -d -o inkjet -g inkjet -m 0750 /var/lib/inkjet /var/lib/inkjet/state
+    && install -d -o inkjet -g inkjet -m 0750 /var/lib/inkjet /var/lib/inkjet/state \
+    && install -d -o inkjet -g inkjet -m 0770 /srv/printer
 COPY --from=deps /opt/inkjet /opt/inkjet
 # (mode 0755 comes from the context: the classic builder has no COPY --chmod)
 COPY healthcheck.py /usr/local/bin/inkjet-healthcheck
+COPY entrypoint.sh /usr/local/bin/inkjet-entrypoint
+COPY fill-cache.sh /usr/local/bin/inkjet-fill-cache
 ENV PATH=/opt/inkjet/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     VIRTUAL_ENV=/opt/inkjet \
     PYTHONUNBUFFERED=1 \
@@ -41,8 +44,9 @@ ENV PATH=/opt/inkjet/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin
     HOME=/var/lib/inkjet \
     INKJET_STATE_DIR=/var/lib/inkjet/state
 WORKDIR /var/lib/inkjet
-# tini is PID 1: it forwards SIGTERM to the service and reaps zombies.
-ENTRYPOINT ["/usr/bin/tini", "--"]
+# tini is PID 1: it forwards SIGTERM to the service and reaps zombies; the entrypoint puts
+# the compiled-code cache in place first.
+ENTRYPOINT ["/usr/bin/tini", "--", "/usr/local/bin/inkjet-entrypoint"]
 CMD ["inkjet", "--help"]
 
 # The workspace wheels: small and changed by every source edit, so last, and only the
@@ -50,8 +54,11 @@ CMD ["inkjet", "--help"]
 COPY local/ /wheels/local/
 RUN /opt/inkjet/bin/pip install --no-index --no-deps --no-cache-dir --disable-pip-version-check \
         --no-input --progress-bar off /wheels/local/*.whl \
-    && rm -rf /wheels
+    && rm -rf /wheels \
+    && install -d -o inkjet -g inkjet -m 0755 /opt/inkjet/numba-cache
 USER inkjet:inkjet
+# The kernels compiled here once, not in every new container (docker/fill-cache.sh).
+RUN /usr/local/bin/inkjet-fill-cache /opt/inkjet/numba-cache
 # Last, so a new key costs one metadata step: build-app.sh compares it to skip builds.
 ARG INKJET_KEY=unset
 LABEL org.opencontainers.image.title=inkjet-dmpc org.inkjet.key=${INKJET_KEY}

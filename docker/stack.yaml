@@ -48,18 +48,9 @@ x-printer-host: &printer-host
 
 x-tmp: &tmp
   # compose.yaml's `tmpfs: [/tmp]` is not read by Swarm (the root filesystem stays read-only;
-  # the compiled sweeps are cached in /tmp): the same as a mount
+  # the compiled code's cache, shipped in the image, is put in /tmp): the same as a mount
   type: tmpfs
   target: /tmp
-
-x-compiled: &compiled
-  # The compiled sweeps, shared by every task on a node: compiling them takes a new
-  # container from seconds to more than a minute on a busy node, and a task started by
-  # scaling, a rolling restart or a restart would pay it mid-job. In memory, owned by the
-  # services' user; gone when no task on the node uses it.
-  type: volume
-  source: numba-cache
-  target: /var/cache/inkjet/numba
 
 x-secret: &secret
   # Swarm's default is root:root 0444; the key is for the services' user alone.
@@ -88,8 +79,7 @@ services:
       restart_policy: *restart
 
   coordinator:
-    volumes: [*tmp, *compiled]
-    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
+    volumes: [*tmp]
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: coordinator.pem, target: /run/inkjet/certs/coordinator.pem }
@@ -102,8 +92,7 @@ services:
       update_config: { order: stop-first }
 
   plant_sim:
-    volumes: [*tmp, *compiled]
-    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
+    volumes: [*tmp]
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: plant-sim.pem, target: /run/inkjet/certs/plant-sim.pem }
@@ -114,8 +103,7 @@ services:
       restart_policy: *restart
 
   region_worker:
-    volumes: [*tmp, *compiled]
-    environment: { NUMBA_CACHE_DIR: /var/cache/inkjet/numba }
+    volumes: [*tmp]
     secrets:
       - { <<: *secret, source: ca.pem, target: /run/inkjet/certs/ca.pem }
       - { <<: *secret, source: worker.pem, target: /run/inkjet/certs/worker.pem }
@@ -162,7 +150,3 @@ secrets:
   worker.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-worker.key" }
   viewer.pem: { external: true, name: "${INKJET_SECRETS:-inkjet}-viewer.pem" }
   viewer.key: { external: true, name: "${INKJET_SECRETS:-inkjet}-viewer.key" }
-
-volumes:
-  numba-cache:
-    driver_opts: { type: tmpfs, device: tmpfs, o: "uid=10001,gid=10001,mode=0700" }

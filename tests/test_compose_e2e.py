@@ -170,6 +170,7 @@ class ClusterApi:
     certs: Path | None = None  # the client's certificate is here
     session: Any = None
     client: Client | None = None
+    printer: Path | None = None  # the printer bridge's folder on the host (INKJET_PRINTER_DIR)
     progress: list[tuple[float, str, ProgressBody]] = field(default_factory=list)
 
     def connect(self, timeout: float = 30.0) -> None:
@@ -345,6 +346,8 @@ def cluster(images: None) -> Iterator[Project]:
     port = free_port()
     certs = Path(tempfile.mkdtemp(prefix="inkjet-e2e-certs-"))
     hand_over(create_cluster(certs, hosts=[gateway]), CONTAINER_USER)
+    printer = Path(tempfile.mkdtemp(prefix="inkjet-e2e-printer-"))
+    printer.chmod(0o777)  # the containers' user writes there, as a printer's share allows
     project = Project(
         name=f"inkjete2e{uuid.uuid4().hex[:8]}",
         files=[COMPOSE_FILE],
@@ -354,9 +357,11 @@ def cluster(images: None) -> Iterator[Project]:
             "INKJET_DASHBOARD_PORT": str(free_port()),
             "INKJET_LEASE_MS": "3000",
             "INKJET_CERTS_DIR": str(certs),
+            "INKJET_PRINTER_DIR": str(printer),
         },
         endpoint=f"tls/{gateway}:{port}",
         certs=certs,
+        printer=printer,
     )
     try:
         project.compose("up", "-d", "--scale", f"region_worker={WORKERS}")
@@ -371,6 +376,7 @@ def cluster(images: None) -> Iterator[Project]:
         print(f"\ncompose logs of {project.name}: {saved}", file=sys.stderr)
         if os.environ.get("INKJET_E2E_KEEP") != "1":
             project.down()
+            shutil.rmtree(printer, ignore_errors=True)
 
 
 @pytest.fixture
@@ -712,3 +718,43 @@ def test_the_dashboard_container_serves_users_by_their_certificates(steady: Proj
     )
     with pytest.raises((ssl.SSLError, ConnectionResetError)):
         dashboard_get(steady, "/api/me", None)
+
+
+def test_a_bridged_print_on_the_cluster_with_a_test_printer_container_equals_the_plant_sims(
+    steady: Project,
+) -> None:
+    """The plant-sim bridges to the printer's folder (INKJET_PRINTER_DIR, /srv/printer in
+    its container); the test printer runs in a container of its own with no network, sharing
+    only that folder. The print equals the plant-sim's emulator print of the same job."""
+    config = JobConfig.model_validate(
+        {
+            "name": "bridged",
+            "seed": 7,
+            "grid": {"nx": 24, "ny": 20},
+            "part": {"shape": "square", "layers": 3},
+            "controller": {"regions": [2, 2], "horizon": 2},
+            "plant": {"kind": "bridge", "bridge": {"dir": "/srv/printer", "timeout_s": 300}},
+        }
+    ).model_dump(mode="json")
+    emulated = {**config, "plant": {**config["plant"], "kind": "sim"}}
+    reference = in_process(emulated)
+    assert steady.printer is not None
+    (steady.printer / "job.yaml").write_text(yaml.safe_dump(config))
+    printer = f"{steady.name}-test-printer"
+    run(
+        "docker", "run", "-d", "--name", printer, "--user", CONTAINER_USER,
+        "--network", "none", "--read-only", "--tmpfs", "/tmp", "--cap-drop", "ALL",
+        "-v", f"{steady.printer}:/srv/printer", IMAGE,
+        "inkjet", "test-printer", "/srv/printer", "--job", "/srv/printer/job.yaml",
+    )  # fmt: skip
+    try:
+        job_id = steady.submit(config)
+        steady.wait_done(job_id)
+        logs = run("docker", "logs", printer)
+        printed = logs.stdout + logs.stderr
+    finally:
+        run("docker", "rm", "-f", printer, check=False)
+    assert_same_print(steady.result_files(job_id), reference)
+    for controller in ("ol", "dmpc"):
+        for layer in range(3):
+            assert f"{job_id}_{controller}_layer_{layer:03d}_levels.png" in printed, printed

@@ -156,7 +156,7 @@ class Stack(ClusterApi):
                 pause=1.0,
             )
         volumes = run("docker", "volume", "ls", "-q", "--filter", label).stdout.split()
-        if volumes:  # the job store and the compiled sweeps
+        if volumes:  # the job store
             run("docker", "volume", "rm", *volumes, check=False)
         secrets = run("docker", "secret", "ls", "-q", "--filter", f"name={self.prefix}-").stdout
         if secrets.split():
