@@ -146,9 +146,10 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 ids = [rows.nth(i).get_attribute("data-job") for i in range(rows.count())]
                 assert mine in ids and theirs not in ids
                 assert page.inner_text(f'tr[data-job="{mine}"] td:nth-child(2)') == "alice"
-                for name in PICTURES:
-                    pixels = page.evaluate(PIXELS_JS, name)
-                    assert pixels is not None, f"{name} did not load"
+                for name in PICTURES:  # a newer layer's picture may be on its way in
+                    pixels = wait_until(
+                        lambda name=name: page.evaluate(PIXELS_JS, name), f"{name} drawn", 30
+                    )
                     assert pixels["width"] > 0 and pixels["colours"] > 8, (name, pixels)
                     assert pixels["std"] > 5, (name, pixels)
                 layers = page.inner_text(f'tr[data-job="{mine}"] td.layers')
