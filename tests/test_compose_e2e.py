@@ -411,7 +411,11 @@ def in_process(config: dict[str, Any]) -> dict[str, PrintRun]:
     return printed_here(yaml.safe_dump({**config, "name": "reference"}))
 
 
-def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> None:
+def assert_same_print(
+    files: dict[str, bytes], runs: dict[str, PrintRun], bridged: bool = False
+) -> None:
+    """Every layer's pattern, heights and scan as in ``runs``; a bridged print knows no true
+    heights, so its heights are its scans (docs/printers.md)."""
     for controller, run_ in runs.items():
         names = sorted(n for n in files if re.fullmatch(rf"{controller}/layer_\d+\.npz", n))
         assert len(names) == len(run_.layers), (controller, names)
@@ -419,9 +423,10 @@ def assert_same_print(files: dict[str, bytes], runs: dict[str, PrintRun]) -> Non
             with np.load(io.BytesIO(files[name])) as layer:
                 iterations = f"{int(layer['iterations'])} iterations, here {record.iterations}"
                 for what in ("pattern", "heights", "scan"):
+                    expected = "scan" if bridged and what == "heights" else what
                     np.testing.assert_allclose(
                         layer[what].ravel(),
-                        getattr(record, what),
+                        getattr(record, expected),
                         rtol=0,
                         atol=ATOL[what],
                         err_msg=f"{name} ({iterations}): {what} differs from the in-process print",
@@ -733,7 +738,11 @@ def test_a_bridged_print_on_the_cluster_with_a_test_printer_container_equals_the
             "grid": {"nx": 24, "ny": 20},
             "part": {"shape": "square", "layers": 3},
             "controller": {"regions": [2, 2], "horizon": 2},
-            "plant": {"kind": "bridge", "bridge": {"dir": "/srv/printer", "timeout_s": 300}},
+            "plant": {
+                "kind": "bridge",
+                "bridge": {"dir": "/srv/printer", "timeout_s": 300},
+                "printer": {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}},
+            },
         }
     ).model_dump(mode="json")
     emulated = {**config, "plant": {**config["plant"], "kind": "sim"}}
@@ -754,7 +763,7 @@ def test_a_bridged_print_on_the_cluster_with_a_test_printer_container_equals_the
         printed = logs.stdout + logs.stderr
     finally:
         run("docker", "rm", "-f", printer, check=False)
-    assert_same_print(steady.result_files(job_id), reference)
+    assert_same_print(steady.result_files(job_id), reference, bridged=True)
     for controller in ("ol", "dmpc"):
         for layer in range(3):
             assert f"{job_id}_{controller}_layer_{layer:03d}_levels.png" in printed, printed
