@@ -5,8 +5,8 @@ not timed), then times docker/stack.sh deploy until the coordinator answers and 
 worker has joined, and from there the default job (the paper's T-shape, 60 × 60, 5 layers,
 open loop and DMPC) submitted from the host until it is done; the stack, its volume and its
 secrets are removed before the next run. Warm means the image is built and the engine is
-a swarm manager; without a swarm it is initialised on loopback and left afterwards. Every
-container compiles its sweeps once (the cache is its own /tmp), so every run pays that.
+a swarm manager; without a swarm it is initialised on loopback and left afterwards. The
+image ships its compiled code (docker/fill-cache.sh), so new containers start warm.
 Medians over ``--runs``::
 
     INKJET_IMAGE=inkjet-dmpc:latest uv run python benchmarks/bench_stack.py --runs 3
