@@ -92,11 +92,10 @@ class _Pipe:
         self,
         source: socket.socket,
         sink: socket.socket,
-        delay: float,
-        late: collections.deque,
+        relay: DelayRelay,
         ended: Callable[[bool], None],
     ) -> None:
-        self.source, self.sink, self.delay, self.late = source, sink, delay, late
+        self.source, self.sink, self.relay = source, sink, relay  # relay.delay may change
         self._ended = ended  # called once by the writer: True if the link broke
         self._chunks: collections.deque[tuple[float, bytes | None]] = collections.deque()
         self._ready = threading.Condition()
@@ -109,7 +108,7 @@ class _Pipe:
 
     def _put(self, chunk: bytes | None) -> None:
         with self._ready:
-            self._chunks.append((time.monotonic() + self.delay, chunk))
+            self._chunks.append((time.monotonic() + self.relay.delay, chunk))
             self._ready.notify()
 
     def _read(self) -> None:
@@ -134,7 +133,7 @@ class _Pipe:
             with self._ready:
                 while self._chunks and self._chunks[0][0] <= now:
                     stamp, chunk = self._chunks.popleft()
-                    self.late.append(now - stamp)
+                    self.relay.late.append(now - stamp)
                     if chunk is None:
                         end = True
                         break
@@ -161,8 +160,8 @@ class _Connection:
         self._lock = threading.Lock()
         self._open = 2
         self.pipes = [
-            _Pipe(downstream, upstream, relay.delay, relay.late, self._ended),
-            _Pipe(upstream, downstream, relay.delay, relay.late, self._ended),
+            _Pipe(downstream, upstream, relay, self._ended),
+            _Pipe(upstream, downstream, relay, self._ended),
         ]
 
     def _ended(self, broken: bool) -> None:
@@ -178,7 +177,8 @@ class _Connection:
 
 
 class DelayRelay:
-    """Forwards ``listen_host``:``port`` to ``target_host``:``target_port``, ``delay`` each way."""
+    """Forwards ``listen_host``:``port`` to ``target_host``:``target_port``, ``delay`` each way
+    (which may be changed while it runs: it applies to the chunks read from then on)."""
 
     def __init__(
         self,

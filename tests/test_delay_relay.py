@@ -81,3 +81,19 @@ def test_a_connection_to_nothing_is_refused_and_the_relay_goes_on(echo: int) -> 
             assert client.recv(2) == b"ok"
     finally:
         relay.stop()
+
+
+def test_a_new_delay_applies_to_an_open_connection(echo: int) -> None:
+    relay = DelayRelay(echo, 0.0)
+    relay.start()
+    try:
+        with socket.create_connection(("127.0.0.1", relay.port)) as client:
+            client.sendall(b"a")
+            assert client.recv(1) == b"a"
+            relay.delay = 5 * DELAY  # as a benchmark changes it between jobs
+            started = time.monotonic()
+            client.sendall(b"b")
+            assert client.recv(1) == b"b"
+            assert time.monotonic() - started >= 10 * DELAY
+    finally:
+        relay.stop()
