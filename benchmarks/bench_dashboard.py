@@ -8,11 +8,13 @@ Each round runs the same DMPC job (T-shape, N = 5, 10 × 10 regions, 2 workers, 
 * ``idle``: the dashboard running, nobody watching;
 * ``watched``: the dashboard and headless Chromium (/usr/bin/chromium) showing the job.
 
-and prints, side by side, the median DMPC solve per layer (the coordinator's own figure)
-and the CPU time the dashboard process used per layer of the job; for ``watched``, the first
-contentful paint of the page (fresh browser contexts on loopback) and the delay from a
-layer's file being stored by the coordinator to the page having drawn that layer (the
-page's clock against the file's time: one machine); and the dashboard's VmHWM::
+and prints, side by side, the median DMPC solve per layer from the second layer on (the
+coordinator's own figure; a job's first layer also builds its model) and the CPU time the
+dashboard process used per layer of the job; for ``watched``, the delay from a layer's file
+being stored by the coordinator to the page having drawn that layer (the page's clock
+against the file's time: one machine) and, once the job is done so that they do not weigh
+on its solve, the first contentful paint of fresh page loads (new browser contexts on
+loopback); and the dashboard's VmHWM::
 
     uv run python benchmarks/bench_dashboard.py          # 1000 × 1000, 4 layers, 2 rounds
     uv run python benchmarks/bench_dashboard.py --size 200 --layers 6 --rounds 1
@@ -69,6 +71,18 @@ def cpu_seconds(pid: int) -> float:
     """User and system CPU time a process has used."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def browser_cpu_seconds() -> float:
+    """CPU time used so far by the live Chromium processes (browser, renderers, GPU)."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if "chromium" in stat.with_name("cmdline").read_bytes().split(b"\0")[0].decode():
+                total += cpu_seconds(int(stat.parent.name))
+        except (OSError, UnicodeDecodeError, IndexError):
+            continue  # gone meanwhile
+    return total
 
 
 class Watcher:
@@ -146,6 +160,7 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
             watcher = Watcher(state.dashboard, Path(state.certs))
         dashboard = state.processes.get("dashboard")
         cpu_before = cpu_seconds(dashboard) if dashboard else 0.0  # after its start-up
+        browser_before = browser_cpu_seconds() if watcher else 0.0
         job_id = client.call("submit", config=job(args.size, args.layers))[0]["job_id"]
         while True:
             status = client.call("status", job_id=job_id)[0]
@@ -153,16 +168,18 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
                 break
             if watcher:
                 watcher.look()
-                if "first_paint" not in figures and status["layers_done"]["dmpc"]:
-                    # fresh page loads while a layer is there to draw
-                    figures["first_paint"], figures["complete"] = watcher.first_paints(args.paints)
             time.sleep(0.2)
         if watcher:
             wait_until(lambda: watcher.look() or args.layers in watcher.shown, "the last layer")
         figures["status"] = client.call("status", job_id=job_id)[0]["job"]["status"]
         if dashboard:
-            figures["dashboard_gb"] = peak_rss_gb(dashboard)
             figures["dashboard_cpu"] = [(cpu_seconds(dashboard) - cpu_before) / args.layers]
+        if watcher:
+            figures["browser_cpu"] = [(browser_cpu_seconds() - browser_before) / args.layers]
+        if watcher:  # fresh page loads, once the solve is timed: the last layer to draw
+            figures["first_paint"], figures["complete"] = watcher.first_paints(args.paints)
+        if dashboard:
+            figures["dashboard_gb"] = peak_rss_gb(dashboard)
     finally:
         if watcher:
             watcher.close()
@@ -196,17 +213,17 @@ def main() -> None:
                 solves = ", ".join(f"{s:.2f}" for s in figures["solve"])
                 print(f"round {number + 1} {way:>7}: solve per layer {solves} s", flush=True)
 
-    def median(way: str, key: str) -> float:
-        return statistics.median(v for f in results[way] for v in f.get(key, []))
+    def median(way: str, key: str, skip: int = 0) -> float:
+        return statistics.median(v for f in results[way] for v in f.get(key, [])[skip:])
 
     print(
         f"\n{args.size} × {args.size}, N = 5, 10 × 10 regions, 2 workers, {args.layers} layers, "
         f"{args.rounds} rounds; {os.cpu_count()} cores"
     )
-    base = median("off", "solve")
     print(f"  {'':<32} {'off':>9} {'idle':>9} {'watched':>9}")
-    solves = [median(way, "solve") for way in WAYS]
-    print(f"  {'median solve per layer (s)':<32} " + " ".join(f"{s:9.3f}" for s in solves))
+    solves = [median(way, "solve", skip=1) for way in WAYS]  # the first also loads the model
+    base = solves[0]
+    print(f"  {'median solve, layers 2 on (s)':<32} " + " ".join(f"{s:9.3f}" for s in solves))
     print(f"  {'against off':<32} " + " ".join(f"{s / base:9.3f}" for s in solves))
     print(f"  first contentful paint (s)       {median('watched', 'first_paint'):9.3f}")
     print(f"  page with every picture (s)      {median('watched', 'complete'):9.3f}")
@@ -214,6 +231,8 @@ def main() -> None:
           f"   (max {max(v for f in results['watched'] for v in f['to_page']):.3f})")  # fmt: skip
     cpu = [median(way, "dashboard_cpu") for way in ("idle", "watched")]
     print(f"  dashboard CPU per layer (s)      {'':>9} {cpu[0]:9.3f} {cpu[1]:9.3f}")
+    browser = median("watched", "browser_cpu")
+    print(f"  Chromium's CPU per layer (s)     {'':>9} {'':>9} {browser:9.3f}")
     peak = max(f["dashboard_gb"] for way in ("idle", "watched") for f in results[way])
     print(f"  dashboard VmHWM (GB)             {peak:9.3f}")
 
