@@ -14,7 +14,13 @@ dashboard process used per layer of the job; for ``watched``, the delay from a l
 being stored by the coordinator to the page having drawn that layer (the page's clock
 against the file's time: one machine) and, once the job is done so that they do not weigh
 on its solve, the first contentful paint of fresh page loads (new browser contexts on
-loopback); and the dashboard's VmHWM::
+loopback); and the dashboard's VmHWM.
+
+On a lab's cluster the browser runs on the operator's computer, not on the workers' cores.
+Here it has to share the cluster's two cores, so by default it runs at the idle scheduling
+priority (``chrt --idle``: it gets only the CPU the solve leaves), and the web view's cost
+is that of its server and of the page's requests; ``--browser-priority normal`` lets
+Chromium compete with the solve as an equal::
 
     uv run python benchmarks/bench_dashboard.py          # 1000 × 1000, 4 layers, 2 rounds
     uv run python benchmarks/bench_dashboard.py --size 200 --layers 6 --rounds 1
@@ -88,13 +94,13 @@ def browser_cpu_seconds() -> float:
 class Watcher:
     """Chromium showing the dashboard with the default user's certificate."""
 
-    def __init__(self, url: str, certs: Path) -> None:
+    def __init__(self, url: str, certs: Path, executable: Path) -> None:
         from playwright.sync_api import sync_playwright
 
         self.url, self.certs = url, certs
         self.driver = sync_playwright().start()
         self.browser = self.driver.chromium.launch(
-            executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
+            executable_path=str(executable), args=["--no-sandbox", "--disable-gpu"]
         )
         self.page = self.open()
         self.shown: dict[int, float] = {}  # layers shown → the page's clock (s) then
@@ -140,6 +146,18 @@ class Watcher:
         self.driver.stop()
 
 
+def browser(args: argparse.Namespace, where: Path) -> Path:
+    """Chromium, or a launcher that starts it (and so every process it forks) at the idle
+    scheduling priority."""
+    if args.browser_priority == "normal":
+        return Path(CHROMIUM)
+    where.mkdir(parents=True, exist_ok=True)
+    launcher = where / "chromium-idle"
+    launcher.write_text(f'#!/bin/sh\nexec chrt --idle 0 {CHROMIUM} "$@"\n')
+    launcher.chmod(0o755)
+    return launcher
+
+
 def run(way: str, args: argparse.Namespace, where: Path) -> dict:
     root = where / way / ".inkjet"
     state = cluster.up(
@@ -157,7 +175,7 @@ def run(way: str, args: argparse.Namespace, where: Path) -> dict:
         if way == "watched":
             port = int(state.dashboard.rstrip("/").rsplit(":", 1)[1])
             cluster.wait_listening(port, 60)
-            watcher = Watcher(state.dashboard, Path(state.certs))
+            watcher = Watcher(state.dashboard, Path(state.certs), browser(args, where))
         dashboard = state.processes.get("dashboard")
         cpu_before = cpu_seconds(dashboard) if dashboard else 0.0  # after its start-up
         browser_before = browser_cpu_seconds() if watcher else 0.0
@@ -203,6 +221,12 @@ def main() -> None:
     parser.add_argument("--layers", type=int, default=4, help="layers per job")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of the three ways")
     parser.add_argument("--paints", type=int, default=5, help="page loads for the first paint")
+    parser.add_argument(
+        "--browser-priority",
+        choices=["idle", "normal"],
+        default="idle",
+        help="Chromium's scheduling: idle, as if on another computer (default), or normal",
+    )
     args = parser.parse_args()
     results: dict[str, list[dict]] = {way: [] for way in WAYS}
     with tempfile.TemporaryDirectory(prefix="bench-dashboard-") as where:
@@ -218,7 +242,7 @@ def main() -> None:
 
     print(
         f"\n{args.size} × {args.size}, N = 5, 10 × 10 regions, 2 workers, {args.layers} layers, "
-        f"{args.rounds} rounds; {os.cpu_count()} cores"
+        f"{args.rounds} rounds; {os.cpu_count()} cores; browser at {args.browser_priority} priority"
     )
     print(f"  {'':<32} {'off':>9} {'idle':>9} {'watched':>9}")
     solves = [median(way, "solve", skip=1) for way in WAYS]  # the first also loads the model
