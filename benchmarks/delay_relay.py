@@ -175,6 +175,9 @@ class _Connection:
         for sock in self.sockets:
             _close(sock)
 
+    def alive(self) -> bool:
+        return any(thread.is_alive() for pipe in self.pipes for thread in pipe.threads)
+
 
 class DelayRelay:
     """Forwards ``listen_host``:``port`` to ``target_host``:``target_port``, ``delay`` each way
@@ -238,4 +241,6 @@ class DelayRelay:
                     _close(downstream)
                     _close(upstream)
                     return
+                # a link that flaps reconnects each time: forget the connections that ended
+                self._connections = [c for c in self._connections if c.alive()]
                 self._connections.append(_Connection(downstream, upstream, self))

@@ -765,5 +765,5 @@ def test_a_bridged_print_on_the_cluster_with_a_test_printer_container_equals_the
         run("docker", "rm", "-f", printer, check=False)
     assert_same_print(steady.result_files(job_id), reference, bridged=True)
     for controller in ("ol", "dmpc"):
-        for layer in range(3):
+        for layer in range(config["part"]["layers"]):
             assert f"{job_id}_{controller}_layer_{layer:03d}_levels.png" in printed, printed
