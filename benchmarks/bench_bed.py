@@ -6,13 +6,12 @@ fetches the result with ``inkjet result``, reads each service's VmHWM from
 /proc/PID/status before ``inkjet cluster down``, and prints the figures::
 
     uv run python benchmarks/bench_bed.py                       # 1000 × 1000 on 2 workers
-    uv run python benchmarks/bench_bed.py --cold                # with an empty compile cache
     uv run python benchmarks/bench_bed.py --size 200 --workers 4 --regions 4
     uv run python benchmarks/bench_bed.py --size 200 --regions 4 --in-process
     uv run python benchmarks/bench_bed.py --size 3000x2000 --regions 30x20  # nx × ny
 
 Set-up is the coordinator's measure from assigning the regions to every share's ready
-message: the workers build their sweeps (and, with ``--cold``, compile the kernels).
+message: the workers build their sweeps.
 """
 
 from __future__ import annotations
@@ -59,8 +58,6 @@ def peak_rss_gb(pid: int) -> float:
 
 def run(args: argparse.Namespace, where: Path) -> dict:
     env = dict(os.environ, INKJET_LOG_LEVEL="INFO")
-    if args.cold:  # numba compiles the sweeps again, into an empty cache
-        env["NUMBA_CACHE_DIR"] = str(where / "numba-cache")
 
     def inkjet(*words: str, capture: bool = False) -> str:
         done = subprocess.run(
@@ -116,7 +113,7 @@ def report(args: argparse.Namespace, figures: dict) -> None:
     print(
         f"{nx} × {ny} ({nx * ny:,} nodes), N = {args.horizon}, "
         f"{px} × {py} regions, {where}, {args.layers} layers, "
-        f"{'cold' if args.cold else 'warm'} compile cache, {args.mode} mode; "
+        f"{args.mode} mode; "
         f"{os.cpu_count()} cores"
     )
     print(f"  end to end (submit → result files)  {figures['wall']:8.1f} s")
@@ -149,7 +146,6 @@ def main() -> None:
     )
     parser.add_argument("--horizon", type=int, default=5, help="prediction horizon N")
     parser.add_argument("--layers", type=int, default=3, help="layers to print")
-    parser.add_argument("--cold", action="store_true", help="start with an empty compile cache")
     parser.add_argument(
         "--mode",
         choices=["client", "peer"],

@@ -3,7 +3,7 @@
 # `inkjet` under tini. Built by docker/build-app.sh from a context it assembles:
 #   deps/    third-party wheels + requirements.txt with hashes (docker/build-wheelhouse.sh)
 #   local/   wheels of the workspace packages
-#   healthcheck.py, entrypoint.sh, fill-cache.sh
+#   healthcheck.py
 # Nothing is fetched during the build: pip runs with --no-index. Written for the classic
 # builder too (no RUN --mount), so the wheels are installed in a first stage and only the
 # venv is copied into the image.
@@ -30,35 +30,29 @@ RUN groupadd --system --gid "${INKJET_UID}" inkjet \
 COPY --from=deps /opt/inkjet /opt/inkjet
 # (mode 0755 comes from the context: the classic builder has no COPY --chmod)
 COPY healthcheck.py /usr/local/bin/inkjet-healthcheck
-COPY entrypoint.sh /usr/local/bin/inkjet-entrypoint
-COPY fill-cache.sh /usr/local/bin/inkjet-fill-cache
 ENV PATH=/opt/inkjet/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     VIRTUAL_ENV=/opt/inkjet \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib \
-    NUMBA_CACHE_DIR=/tmp/numba-cache \
     OPENBLAS_NUM_THREADS=1 \
     OMP_NUM_THREADS=1 \
     HOME=/var/lib/inkjet \
     INKJET_STATE_DIR=/var/lib/inkjet/state
 WORKDIR /var/lib/inkjet
-# tini is PID 1: it forwards SIGTERM to the service and reaps zombies; the entrypoint puts
-# the compiled-code cache in place first.
-ENTRYPOINT ["/usr/bin/tini", "--", "/usr/local/bin/inkjet-entrypoint"]
+# tini is PID 1: it forwards SIGTERM to the service and reaps zombies.
+ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["inkjet", "--help"]
 
-# The workspace wheels: small and changed by every source edit, so last, and only the
-# steps from here on are rebuilt then.
+# The workspace wheels (inkjet-common's with its compiled kernels): small and changed by
+# every source edit, so last, and only the steps from here on are rebuilt then.
 COPY local/ /wheels/local/
 RUN /opt/inkjet/bin/pip install --no-index --no-deps --no-cache-dir --disable-pip-version-check \
         --no-input --progress-bar off /wheels/local/*.whl \
     && rm -rf /wheels \
-    && install -d -o inkjet -g inkjet -m 0755 /opt/inkjet/numba-cache
+    && /opt/inkjet/bin/python -c "import inkjet._kernels"
 USER inkjet:inkjet
-# The kernels compiled here once, not in every new container (docker/fill-cache.sh).
-RUN /usr/local/bin/inkjet-fill-cache /opt/inkjet/numba-cache
 # Last, so a new key costs one metadata step: build-app.sh compares it to skip builds.
 ARG INKJET_KEY=unset
 LABEL org.opencontainers.image.title=inkjet-dmpc org.inkjet.key=${INKJET_KEY}

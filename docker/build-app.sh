@@ -20,8 +20,7 @@ image_exists "$BASE_IMAGE" || die "base image $BASE_IMAGE is missing: run docker
     || die "no wheelhouse in $WHEELHOUSE: run docker/build-wheelhouse.sh"
 
 base_id=$(docker image inspect -f '{{.Id}}' "$BASE_IMAGE")
-key=$( { echo "app v1 $base_id"; cat "$DOCKER_DIR/Dockerfile" "$DOCKER_DIR/healthcheck.py" \
-    "$DOCKER_DIR/entrypoint.sh" "$DOCKER_DIR/fill-cache.sh" \
+key=$( { echo "app v2 $base_id"; cat "$DOCKER_DIR/Dockerfile" "$DOCKER_DIR/healthcheck.py" \
     "$WHEELHOUSE/manifest.sha256" "$WHEELHOUSE/deps/requirements.txt"; } | sha256sum | cut -c1-16)
 old_id=$(docker image inspect -f '{{.Id}}' "$APP_IMAGE" 2>/dev/null || true)
 old_key=$(docker image inspect -f '{{index .Config.Labels "org.inkjet.key"}}' "$APP_IMAGE" \
@@ -39,9 +38,7 @@ CONTEXT="$BUILD_DIR/context"
 rm -rf "$CONTEXT"; mkdir -p "$CONTEXT" "$BUILD_DIR/logs"
 cp -al "$WHEELHOUSE/deps" "$CONTEXT/deps" 2>/dev/null || cp -a "$WHEELHOUSE/deps" "$CONTEXT/deps"
 cp -al "$WHEELHOUSE/local" "$CONTEXT/local" 2>/dev/null || cp -a "$WHEELHOUSE/local" "$CONTEXT/local"
-for script in healthcheck.py entrypoint.sh fill-cache.sh; do
-    install -m 0755 "$DOCKER_DIR/$script" "$CONTEXT/$script"
-done
+install -m 0755 "$DOCKER_DIR/healthcheck.py" "$CONTEXT/healthcheck.py"
 
 # Without the buildx plugin the docker CLI falls back to the classic builder; say so
 # explicitly rather than let it print a deprecation notice. The Dockerfile suits both.

@@ -59,7 +59,8 @@ local_key=$(
     { echo "wheelhouse-local v1"; cat pyproject.toml;
       find "${members[@]}" -type f \
           ! -path '*/__pycache__/*' ! -name '*.pyc' ! -path '*/.venv/*' \
-          ! -path '*/dist/*' ! -path '*/build/*' ! -path '*.egg-info/*' -print0 \
+          ! -path '*/dist/*' ! -path '*/build/*' ! -path '*.egg-info/*' \
+          ! -path '*/kernels/target/*' ! -name '*.so' -print0 \
           | LC_ALL=C sort -z | xargs -0 sha256sum; } | sha256sum | cut -c1-16)
 local_stamp="$STAMP_DIR/wheelhouse-local.key"
 if [ "$force" = 0 ] && [ -f "$local_stamp" ] && [ "$(cat "$local_stamp")" = "$local_key" ] \

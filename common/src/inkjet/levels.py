@@ -10,9 +10,10 @@ whatever rounding left.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from inkjet import _kernels
 
 
 class DropSizes(BaseModel):
@@ -54,26 +55,10 @@ def as_array(levels: Levels) -> np.ndarray:
 
 def diffuse(pattern: np.ndarray, levels: np.ndarray, path: np.ndarray) -> np.ndarray:
     """``pattern`` (pL by node) on ``levels``, by error diffusion in ``path`` order."""
-    return _diffuse(
-        np.asarray(pattern, dtype=float), np.asarray(levels, dtype=float), np.asarray(path)
-    )
-
-
-@numba.njit(cache=True)
-def _diffuse(pattern, levels, path):  # pragma: no cover - compiled
+    pattern = np.ascontiguousarray(pattern, dtype=float)
     out = np.empty_like(pattern)
-    carry = 0.0
-    for node in path:
-        wanted = pattern[node] + carry
-        k = np.searchsorted(levels, wanted)
-        if k == 0:
-            level = levels[0]
-        elif k == levels.size:
-            level = levels[-1]
-        elif wanted - levels[k - 1] <= levels[k] - wanted:
-            level = levels[k - 1]
-        else:
-            level = levels[k]
-        out[node] = level
-        carry = wanted - level
+    _kernels.diffuse(
+        pattern, np.ascontiguousarray(levels, dtype=float),
+        np.ascontiguousarray(path, dtype=np.int64), out,
+    )  # fmt: skip
     return out

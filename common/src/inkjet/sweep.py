@@ -12,7 +12,8 @@ droplet share that lands outside it dropped. A tile's nodes then equal the whole
 to what crosses its edges, which decays geometrically with the distance (see
 :mod:`inkjet.halo`); the tile of the whole grid is exact.
 
-The kernels are compiled by numba, release the GIL and are cached on disk.
+The kernels are compiled ahead of time (``common/kernels``, Rust, built at install) and
+release the GIL.
 """
 
 from __future__ import annotations
@@ -20,429 +21,58 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
-from inkjet.lanes import element, get_lanes, load, put_lanes, store, zeros
+from inkjet import _kernels
 from inkjet.tiles import Tile
 
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+LANE_WIDTH = _kernels.LANE_WIDTH
+"""Lanes a sweep moves as one block: 8 float64, a cache line (``kernels/src/lanes.rs``).
 
-LANE_WIDTH = 8
-"""Lanes a sweep moves as one block, one lane vector (:mod:`inkjet.lanes`): 8 float64, a cache line.
-
-A compile-time constant, so a node's block of lanes is one SIMD value and every operation
-on it one vector instruction, with no lane loop or alias checks. Eight, not N = 5: a whole
-aligned block is what a store forwards to the next step's load (5 lanes take a vector and
-a scalar per access, and were slower). Other lane counts run in blocks, the last one
-padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands in it).
+A compile-time constant of the kernels, so a node's block of lanes is one vector value and
+every operation on it a few vector instructions, with no lane loop. Eight, not N = 5: a
+whole aligned block is what a store forwards to the next step's load. Other lane counts run
+in blocks, the last one padded (a padding lane stays zero: 𝒜 0 = 0, no droplet lands in it).
 The sweeps run in storage of whole blocks (see :func:`lane_storage`).
 """
-W = LANE_WIDTH
+
+COMMON_STENCIL = 5
+"""The stencil size (S × S) inner and edge steps unroll for: the model's droplet is 5 × 5."""
+
+GENERAL, INNER, EDGE = 0, 1, 2
+"""The paths a step takes (:meth:`Sweep._step_kinds`); the kernels read them by number."""
+
+_sweep = _kernels.sweep
+"""``_sweep(storage, out, volumes, backward, general, *Sweep._args())``.
+
+Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
+The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward) lanes
+of ``storage``, whose rows are the tile's nodes, row-major, each in whole blocks of
+LANE_WIDTH lanes. ``general`` sends every step down the general path (bounds checked,
+windowed flow), which the inner and edge paths match bit for bit.
+"""
 
 
-@numba.njit(inline="always", **_JIT)
-def _get(array, at):  # pragma: no cover - compiled
-    """The block of W lanes at element ``at`` of a flat array, as one vector."""
-    return load(array, at, W)
-
-
-@numba.njit(**_JIT)
-def _flow(
-    state, flux, x0, x1, y0, y1, row0, col0, cols, step, offset, kh, kv
-):  # fmt: skip  # pragma: no cover - compiled
-    """One block ← A_k block on the window [x0, x1] × [y0, y1] (global rows and columns).
-
-    ``state`` is the storage flattened: node n's block is the vector at ``n · step + offset``
-    (``step`` the elements per node, ``offset`` the block's first lane), node (y, x) is
-    ``n = (y − row0) · cols + x − col0``, and so is the link from it to +x in ``kh`` and to
-    +y in ``kv``. Every flux is taken from the old state first, then applied link by link
-    (horizontal, then vertical links).
-    """
-    down = cols * step  # to the node one row down
-    m = 0
-    for y in range(y0, y1 + 1):
-        base = (y - row0) * cols - col0
-        for x in range(x0, x1):
-            a = (base + x) * step + offset
-            store(flux, m * W, kh[base + x] * (_get(state, a) - _get(state, a + step)))
-            m += 1
-    for y in range(y0, y1):
-        base = (y - row0) * cols - col0
-        for x in range(x0, x1 + 1):
-            a = (base + x) * step + offset
-            store(flux, m * W, kv[base + x] * (_get(state, a) - _get(state, a + down)))
-            m += 1
-    m = 0
-    for y in range(y0, y1 + 1):
-        base = (y - row0) * cols - col0
-        for x in range(x0, x1):
-            _exchange(state, (base + x) * step + offset, step, _get(flux, m * W))
-            m += 1
-    for y in range(y0, y1):
-        base = (y - row0) * cols - col0
-        for x in range(x0, x1 + 1):
-            _exchange(state, (base + x) * step + offset, down, _get(flux, m * W))
-            m += 1
-
-
-@numba.njit(inline="always", **_JIT)
-def _exchange(state, a, apart, flux):  # pragma: no cover - compiled
-    """The flux leaves the node whose block is at ``a`` for the one ``apart`` further on."""
-    store(state, a, _get(state, a) - flux)
-    store(state, a + apart, _get(state, a + apart) + flux)
-
-
-@numba.njit(inline="always", **_JIT)
-def _flow_3x3(state, node, cols, step, offset, kh, kv):  # pragma: no cover - compiled
-    """One block ← A_k block on an interior 3 × 3 window (flow radius 1), in registers.
-
-    ``node`` is the window's first node (storage as in :func:`_flow`); the same sums in the
-    same order as :func:`_flow`, so either gives the same bits.
-    """
-    centre, line = (node + cols + 1) * step + offset, cols * step
-    window = _window(state, centre, line, step, True, True, True, True)
-    window = _flowed(window, node, cols, kh, kv, True, True, True, True)
-    _put_window(state, centre, line, step, window, True, True, True, True)
-
-
-@numba.njit(inline="always", **_JIT)
-def _window(state, centre, line, step, top, bottom, left, right):  # pragma: no cover - compiled
-    """The 3 × 3 blocks around the block at element ``centre``, row by row (``line``, ``step``
-    as in :func:`_droplet`). ``top``, ``bottom``, ``left``, ``right``: whether that side's row
-    or column is in the tile; one that is not loads the centre's row or column again (in the
-    storage, and never used)."""
-    up, down = line if top else 0, line if bottom else 0
-    back, on = step if left else 0, step if right else 0
-    a0, a2 = centre - up, centre + down
-    return (
-        _get(state, a0 - back), _get(state, a0), _get(state, a0 + on),
-        _get(state, centre - back), _get(state, centre), _get(state, centre + on),
-        _get(state, a2 - back), _get(state, a2), _get(state, a2 + on),
-    )  # fmt: skip
-
-
-@numba.njit(inline="always", **_JIT)
-def _put_window(
-    state, centre, line, step, blocks, top, bottom, left, right
-):  # fmt: skip  # pragma: no cover - compiled
-    """Stores what :func:`_window` loads, the blocks in the tile only."""
-    for i in range(3):
-        if (i != 0 or top) and (i != 2 or bottom):
-            for j in range(3):
-                if (j != 0 or left) and (j != 2 or right):
-                    store(state, centre + (i - 1) * line + (j - 1) * step, blocks[3 * i + j])
-
-
-@numba.njit(inline="always", **_JIT)
-def _flowed(window, node, cols, kh, kv, top, bottom, left, right):  # pragma: no cover - compiled
-    """A_k on a 3 × 3 window's blocks (:func:`_window`) whose first node is ``node``.
-
-    A side outside the tile (its flag False) takes its links out of every sum and leaves
-    the other terms in their order, which is :func:`_flow` on the window clipped to the tile;
-    its blocks come back as they are, unused.
-    """
-    n1, n2 = node + cols, node + 2 * cols
-    h00, h01 = _link(kh, node, top and left), _link(kh, node + 1, top and right)
-    h10, h11 = _link(kh, n1, left), _link(kh, n1 + 1, right)
-    h20, h21 = _link(kh, n2, bottom and left), _link(kh, n2 + 1, bottom and right)
-    v00, v01 = _link(kv, node, top and left), _link(kv, node + 1, top)
-    v02 = _link(kv, node + 2, top and right)
-    v10, v11 = _link(kv, n1, bottom and left), _link(kv, n1 + 1, bottom)
-    v12 = _link(kv, n1 + 2, bottom and right)
-    s00, s01, s02, s10, s11, s12, s20, s21, s22 = window
-    f0, f1 = h00 * (s00 - s01), h01 * (s01 - s02)
-    f2, f3 = h10 * (s10 - s11), h11 * (s11 - s12)
-    f4, f5 = h20 * (s20 - s21), h21 * (s21 - s22)
-    g0, g1, g2 = v00 * (s00 - s10), v01 * (s01 - s11), v02 * (s02 - s12)
-    g3, g4, g5 = v10 * (s10 - s20), v11 * (s11 - s21), v12 * (s12 - s22)
-    return (
-        s00 - f0 - g0,
-        _minus(_plus(s01, f0, left), f1, right) - g1,
-        s02 + f1 - g2,
-        _minus(_plus(s10 - f2, g0, top), g3, bottom),
-        _minus(_plus(_minus(_plus(s11, f2, left), f3, right), g1, top), g4, bottom),
-        _minus(_plus(s12 + f3, g2, top), g5, bottom),
-        s20 - f4 + g3,
-        _minus(_plus(s21, f4, left), f5, right) + g4,
-        s22 + f5 + g5,
-    )
-
-
-@numba.njit(inline="always", **_JIT)
-def _link(k, at, inside):  # pragma: no cover - compiled
-    """K of the link at element ``at`` of ``k``, read only if it is ``inside`` the tile."""
-    return element(k, at) if inside else 0.0
-
-
-@numba.njit(inline="always", **_JIT)
-def _plus(value, term, inside):  # pragma: no cover - compiled
-    """``value + term`` if the term's link is ``inside`` the tile, else ``value`` itself."""
-    return value + term if inside else value
-
-
-@numba.njit(inline="always", **_JIT)
-def _minus(value, term, inside):  # pragma: no cover - compiled
-    """``value - term`` if the term's link is ``inside`` the tile, else ``value`` itself."""
-    return value - term if inside else value
-
-
-@numba.njit(**_JIT)
 def _droplet_weights(
-    centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale
-):  # pragma: no cover
+    centre_x: np.ndarray,
+    centre_y: np.ndarray,
+    stencil_of: np.ndarray,
+    stencils: np.ndarray,
+    factors: np.ndarray,
+    nx: int,
+    ny: int,
+    scale: float,
+) -> np.ndarray:
     """Height units per volume unit of each step's stencil, renormalised on the grid.
 
     Near the grid's edge a stencil is cut and renormalised, so every droplet keeps all of
     its volume on the grid (the column sums of ℬ equal the droplet volume).
     """
     weights = np.empty(centre_x.size)
-    half = stencils.shape[1] // 2
-    for k in range(centre_x.size):
-        stencil = stencils[stencil_of[k]]
-        total = 0.0
-        for dy in range(stencil.shape[0]):
-            y = centre_y[k] + dy - half
-            if 0 <= y < ny:
-                for dx in range(stencil.shape[1]):
-                    x = centre_x[k] + dx - half
-                    if 0 <= x < nx:
-                        total += stencil[dy, dx]
-        weights[k] = scale * factors[k] / total
+    _kernels.droplet_weights(
+        centre_x, centre_y, stencil_of, stencils, factors, int(nx), int(ny), float(scale), weights
+    )
     return weights
-
-
-COMMON_STENCIL = 5
-"""The stencil size (S × S) inner and edge steps unroll for: the model's droplet is 5 × 5."""
-
-GENERAL, INNER, EDGE = 0, 1, 2
-"""The paths a step takes (:meth:`Sweep._step_kinds`)."""
-
-_MINUS_ZERO = -0.0
-"""Where a sum of stencil terms starts: −0.0 + x is x for every x, so the start costs no add."""
-
-
-@numba.njit(inline="always", **_JIT)
-def _droplet(
-    state, droplet, backward, whole, stencils, st, first, y0, x0, row0, row1, col0, col1, line,
-    step,
-):  # fmt: skip  # pragma: no cover - compiled
-    """Forward: state += stencil ⊗ droplet (B_k u_k). Backward: stencilᵀ state (B_kᵀ μ).
-
-    ``droplet`` is a lane vector; the result is the backward sum (forward: ``droplet``).
-    The stencil ``stencils[st]``'s first node is (y0, x0), its block at element ``first``;
-    ``line`` and ``step`` lead to the next row's block and the next column's. ``whole``: the
-    stencil lies in the storage's rows and columns, so nothing is checked; a whole stencil
-    of the common size runs with a constant size.
-    """
-    size = stencils.shape[1]
-    if whole and size == COMMON_STENCIL:
-        return _stencil(
-            state, droplet, backward, True, stencils, st, COMMON_STENCIL, first, y0, x0, row0,
-            row1, col0, col1, line, step, _nothing_held(), False,
-        )  # fmt: skip
-    return _stencil(
-        state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0,
-        col1, line, step, _nothing_held(), False,
-    )  # fmt: skip
-
-
-@numba.njit(inline="always", **_JIT)
-def _nothing_held():  # pragma: no cover - compiled
-    """What :func:`_stencil` is given as ``held`` when it loads every block."""
-    z = zeros(W)
-    return (z, z, z, z, z, z, z, z, z)
-
-
-@numba.njit(inline="always", **_JIT)
-def _stencil(
-    state, droplet, backward, whole, stencils, st, size, first, y0, x0, row0, row1, col0, col1,
-    line, step, held, centred,
-):  # fmt: skip  # pragma: no cover - compiled
-    """:func:`_droplet` for a stencil of ``size`` × ``size`` (a constant when inlined with one).
-
-    B_kᵀ μ is summed in a fixed order that is not one chain: each row of the stencil left
-    to right, the even rows' sums and the odd rows' in turn, then the two. For 5 × 5 that
-    is 5 independent chains of 4 adds and 3 adds after them, not 25 adds in a row. A term
-    outside the tile is left out of its row, so a whole stencil gives the same bits here
-    with and without the range tests, whichever path or tile sweeps the step. ``centred``:
-    the 3 × 3 blocks around the centre are ``held``, not loaded (the same values).
-    """
-    half = size // 2
-    even = odd = _MINUS_ZERO * zeros(W)  # the sums of the even and of the odd rows
-    for dy in range(size):
-        row = _MINUS_ZERO * zeros(W)
-        if whole or row0 <= y0 + dy <= row1:
-            for dx in range(size):
-                if whole or col0 <= x0 + dx <= col1:
-                    w = stencils[st, dy, dx]
-                    a = first + dy * line + dx * step
-                    if centred and abs(dy - half) <= 1 and abs(dx - half) <= 1:
-                        value = held[3 * (dy - half + 1) + dx - half + 1]
-                    else:
-                        value = _get(state, a)
-                    if backward:
-                        row += w * value
-                    else:
-                        store(state, a, value + w * droplet)
-        if dy % 2 == 0:
-            even += row
-        else:
-            odd += row
-    return even + odd if backward else droplet
-
-
-@numba.njit(**_JIT)
-def _sweep(
-    storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-    nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
-    corner,
-):  # fmt: skip  # pragma: no cover - compiled
-    """Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state.
-
-    The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward)
-    lanes of ``storage``, whose rows are the nodes of grid rows [row0, row0 + rows) and
-    columns [col0, col0 + cols), row-major, each in whole blocks of W lanes. One body for
-    both directions (:func:`_steps`, compiled once for each with the direction a constant)
-    keeps them each other's exact transpose. ``kind`` and ``corner`` are :class:`Sweep`'s
-    per-step precomputation. ``general`` sends every step down the general path (bounds
-    checked, windowed flow), which the inner and edge paths must match bit for bit.
-    """
-    flux = np.empty((2 * (2 * radius + 1) * (2 * radius) + 1) * W)
-    _swept(
-        storage.reshape(storage.size), flux, storage.shape[1] // W, out, volumes, backward,
-        general, row0, rows, col0, cols, radius, nozzle_x, nozzle_y, commanded, centre_x,
-        centre_y, stencil_of, stencils, weights, kh, kv, kind, corner,
-    )  # fmt: skip
-
-
-@numba.njit(_nrt=False, **_JIT)
-def _swept(
-    state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
-    nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-    kind, corner,
-):  # fmt: skip  # pragma: no cover - compiled
-    """:func:`_sweep` on the flat storage, with its flux buffer.
-
-    Compiled without the runtime's reference counting (numba's ``_nrt`` option): nothing
-    here allocates or keeps an array, and the counts numba leaves on the arrays handed to
-    inlined helpers in branches (calls into the runtime, each a ``vzeroupper``) cost more
-    than a step's arithmetic.
-    """
-    if backward:
-        _steps(
-            state, flux, blocks, out, volumes, True, general, row0, rows, col0, cols, radius,
-            nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
-            kh, kv, kind, corner,
-        )  # fmt: skip
-    else:
-        _steps(
-            state, flux, blocks, out, volumes, False, general, row0, rows, col0, cols, radius,
-            nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights,
-            kh, kv, kind, corner,
-        )  # fmt: skip
-
-
-@numba.njit(inline="always", **_JIT)
-def _steps(
-    state, flux, blocks, out, volumes, backward, general, row0, rows, col0, cols, radius,
-    nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv,
-    kind, corner,
-):  # fmt: skip  # pragma: no cover - compiled
-    """The sweep's steps in one direction: :func:`_swept` with ``backward`` a constant."""
-    lanes = out.shape[1] if backward else volumes.shape[1]
-    zero = zeros(W)
-    step, line = blocks * W, cols * blocks * W  # to the next column's block, the next row's
-    row1, col1 = row0 + rows - 1, col0 + cols - 1
-    size = stencils.shape[1]
-    steps = nozzle_x.size
-    for offset in range(0, lanes, W):  # the first lane of a block
-        used = min(W, lanes - offset)  # the block's lanes that hold a right-hand side
-        for i in range(steps):
-            k = steps - 1 - i if backward else i
-            st = stencil_of[k]
-            if backward:
-                droplet = zero
-            else:  # a padding lane gets no droplet
-                droplet = weights[k] * get_lanes(volumes, commanded[k], offset, used, W)
-            path = GENERAL if general else kind[k]
-            if path == INNER:
-                pushed = _held_step(
-                    state, droplet, backward, True, stencils, st, corner[k], 0, 0, 0, 0, 0, 0,
-                    cols, line, step, offset, kh, kv,
-                )  # fmt: skip
-            elif path == EDGE:
-                pushed = _held_step(
-                    state, droplet, backward, False, stencils, st, corner[k],
-                    centre_y[k] - COMMON_STENCIL // 2, centre_x[k] - COMMON_STENCIL // 2, row0,
-                    row1, col0, col1, cols, line, step, offset, kh, kv,
-                )  # fmt: skip
-            else:
-                y0, x0 = centre_y[k] - size // 2, centre_x[k] - size // 2
-                whole = (
-                    row0 <= y0 and y0 + size <= row1 + 1 and col0 <= x0 and x0 + size <= col1 + 1
-                )
-                whole = whole and not general
-                first = ((y0 - row0) * cols + x0 - col0) * step + offset
-                if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
-                    pushed = _droplet(
-                        state, zero, True, whole, stencils, st, first, y0, x0, row0, row1, col0,
-                        col1, line, step,
-                    )  # fmt: skip
-                cx, cy = nozzle_x[k], nozzle_y[k]
-                left, right = max(cx - radius, col0), min(cx + radius, col1)
-                top, bottom = max(cy - radius, row0), min(cy + radius, row1)
-                if radius == 1 and right - left == 2 and bottom - top == 2 and not general:
-                    node = (top - row0) * cols + left - col0
-                    _flow_3x3(state, node, cols, step, offset, kh, kv)
-                else:
-                    _flow(
-                        state, flux, left, right, top, bottom, row0, col0, cols, step, offset,
-                        kh, kv,
-                    )  # fmt: skip
-                if not backward:  # h ← A_k h + B_k u_k
-                    pushed = _droplet(
-                        state, droplet, False, whole, stencils, st, first, y0, x0, row0, row1,
-                        col0, col1, line, step,
-                    )  # fmt: skip
-            if backward:
-                earlier = get_lanes(out, commanded[k], offset, used, W)
-                put_lanes(out, commanded[k], offset, used, earlier + weights[k] * pushed)
-
-
-@numba.njit(inline="always", **_JIT)
-def _held_step(
-    state, droplet, backward, whole, stencils, st, corner, y0, x0, row0, row1, col0, col1, cols,
-    line, step, offset, kh, kv,
-):  # fmt: skip  # pragma: no cover - compiled
-    """An inner or an edge step (see :meth:`Sweep._step_kinds`): as the general path, but the
-    3 × 3 window's blocks, the stencil's centre, are loaded once and stored once, and held
-    in registers between the droplet and the flow. The result is as :func:`_droplet`'s.
-
-    ``whole`` (a constant): an inner step, nothing checked. Else an edge step: the stencil
-    is clipped to the tile's rows [row0, row1] and columns [col0, col1] as in
-    :func:`_stencil` (its first node (y0, x0)), and so is the window, as in :func:`_flowed`.
-    """
-    half = COMMON_STENCIL // 2
-    top, bottom = whole or row0 < y0 + half, whole or y0 + half < row1
-    left, right = whole or col0 < x0 + half, whole or x0 + half < col1
-    first = corner * step + offset
-    centre = first + half * (line + step)  # the window's centre block
-    held = _window(state, centre, line, step, top, bottom, left, right)
-    if backward:  # (ℬᵀ μ)_k = B_kᵀ μ before A_k acts
-        droplet = _stencil(
-            state, droplet, True, whole, stencils, st, COMMON_STENCIL, first, y0, x0, row0, row1,
-            col0, col1, line, step, held, True,
-        )  # fmt: skip
-    node = corner + (half - 1) * (cols + 1)  # the window's first node
-    held = _flowed(held, node, cols, kh, kv, top, bottom, left, right)
-    if backward:
-        _put_window(state, centre, line, step, held, top, bottom, left, right)
-        return droplet
-    return _stencil(
-        state, droplet, False, whole, stencils, st, COMMON_STENCIL, first, y0, x0, row0, row1,
-        col0, col1, line, step, held, True,
-    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from inkjet import _kernels
 from inkjet.grid import Grid
 from inkjet.regions import Region
 from inkjet.tiles import Halo, Tile
@@ -41,27 +41,13 @@ class Placement:
         Compiled: numpy's fancy indexing takes a temporary and costs several times as much,
         and a tray tile places about 86,000 halo rows per iteration.
         """
-        _put_rows(values, self.picks, tile_values, self.positions)
+        _kernels.put_rows(values, self.picks, tile_values, self.positions)
 
 
 def take_rows(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """``values[rows]`` for (nodes, lanes) values, compiled as :meth:`Placement.put` is."""
-    return _take_rows(values, rows)
-
-
-@numba.njit(cache=True, nogil=True)
-def _put_rows(source, picks, target, positions):  # pragma: no cover - compiled
-    for i in range(positions.size):
-        for j in range(target.shape[1]):
-            target[positions[i], j] = source[picks[i], j]
-
-
-@numba.njit(cache=True, nogil=True)
-def _take_rows(source, rows):  # pragma: no cover - compiled
-    taken = np.empty((rows.size, source.shape[1]))
-    for i in range(rows.size):
-        for j in range(source.shape[1]):
-            taken[i, j] = source[rows[i], j]
+    taken = np.empty((rows.size, values.shape[1]))
+    _kernels.take_rows(values, rows, taken)
     return taken
 
 

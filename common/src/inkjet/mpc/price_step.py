@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
+
+from inkjet import _kernels
 
 
 @dataclass(frozen=True)
@@ -34,17 +35,10 @@ def add_by_region(by_region: np.ndarray) -> PartialSums:
     order does not depend on the shares either, so γ and the stopping test are the same
     for every assignment (to the last bit, where the regions' values are).
     """
-    return PartialSums.from_array(_in_order(np.ascontiguousarray(by_region, dtype=float)))
-
-
-@numba.njit(cache=True, nogil=True)
-def _in_order(rows):  # pragma: no cover - compiled
-    """Column sums of ``rows``, added row after row (a tray has thousands of regions)."""
-    total = np.zeros(rows.shape[1])
-    for row in range(rows.shape[0]):
-        for column in range(rows.shape[1]):
-            total[column] += rows[row, column]
-    return total
+    by_region = np.asarray(by_region, dtype=float)
+    total = np.empty(by_region.shape[1])
+    _kernels.column_sums(by_region, total)  # row after row: a tray has thousands of regions
+    return PartialSums.from_array(total)
 
 
 @dataclass

@@ -16,11 +16,11 @@ from __future__ import annotations
 
 from typing import Literal, Protocol
 
-import numba
 import numpy as np
 import piqp
 import scipy.sparse as sp
 
+from inkjet import _kernels
 from inkjet.mpc.problem import LayerQP
 from inkjet.regions import Region
 from inkjet.sweep import lane_storage
@@ -150,7 +150,7 @@ class Share:
         if self.solver == "closed_form":
             # H diagonal and a box: the minimiser is the clipped stationary point; e_{i−1}
             # goes straight where the gradient's forward sweep starts from.
-            _clipped_stationary_point(
+            _kernels.clipped_stationary_point(
                 prices, a, self._error_factor, b.reshape(-1), self.c_u.reshape(-1),
                 -2.0 * self.qp.weights.r, self.lower, self.upper, errors, inputs.reshape(-1),
                 self._previous_errors,
@@ -196,10 +196,12 @@ class Share:
         """
         predicted = self.operator.forward(self._previous_errors, self.inputs, overwrite=True)
         first = previous is None
-        return _gradient_and_sums(
+        sums = np.empty((self._region_starts.size - 1, 4))
+        _kernels.gradient_and_sums(
             self.errors, predicted, self._z_by_region, prices, self._tile_rows,
-            self._region_starts, out if first else previous, step, first, out,
+            self._region_starts, out if first else previous, step, first, out, sums,
         )  # fmt: skip
+        return sums
 
     def ascend(self, prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
         """λ ← λ + γ ∇g in place on the tile (Alg. 1 line 10), no temporary.
@@ -207,7 +209,7 @@ class Share:
         The same pass copies the new λ where the next :meth:`local_minimum` (with
         ``staged``) sweeps it.
         """
-        _ascend(prices, step, gradient, self._moved)
+        _kernels.ascend(prices, step, gradient, self._moved)
 
     def lipschitz_factors(self) -> tuple[float, float, float]:
         """(max column 1-norm, max row 1-norm of F, min of H) over the share's blocks.
@@ -250,72 +252,6 @@ Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
 def share_bytes(tile_nodes: int, horizon: int) -> int:
     """Estimated peak memory (bytes) of a share whose tile holds ``tile_nodes`` nodes."""
     return tile_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
-
-
-@numba.njit(cache=True, nogil=True)
-def _ascend(prices, step, gradient, staged):  # pragma: no cover - compiled
-    """Alg. 1 line 10, λ ← λ + γ ∇g, and the new λ into ``staged`` (the adjoint's lanes)."""
-    for i in range(prices.shape[0]):
-        for j in range(prices.shape[1]):
-            price = prices[i, j] + step * gradient[i, j]
-            prices[i, j] = price
-            staged[i, j] = price
-
-
-@numba.njit(cache=True, nogil=True)
-def _clipped_stationary_point(
-    prices, moved, e_factor, pushed, c_u, u_scale, lower, upper, errors, inputs, previous
-):  # pragma: no cover - compiled
-    """Alg. 1 line 6 in closed form, and the lanes the gradient's forward sweep starts from.
-
-    u_i = clip((c_u − ℬᵀλ)_i / (−2 R), box) on the flat arrays (one loop the compiler
-    vectorises), e_i = (λ_i − (𝒜ᵀλ)_{i+1}) · ``e_factor``_i with e_factor = 1 / (−2 W_i)
-    (a division per lane costs more than the rest of the row) and previous_i = e_{i−1},
-    previous_0 = 0, each array passed over once. ``pushed`` is zeroed as it is read,
-    ready for the next adjoint sweep to add ℬᵀλ into.
-    """
-    for k in range(inputs.size):
-        inputs[k] = min(max((c_u[k] - pushed[k]) / u_scale, lower), upper)
-        pushed[k] = 0.0
-    last = errors.shape[1] - 1
-    for i in range(errors.shape[0]):
-        previous[i, 0] = 0.0
-        for j in range(last):
-            error = (prices[i, j] - moved[i, j + 1]) * e_factor[j]
-            errors[i, j] = error
-            previous[i, j + 1] = error
-        errors[i, last] = prices[i, last] * e_factor[last]
-
-
-@numba.njit(cache=True, nogil=True)
-def _gradient_and_sums(
-    errors, predicted, z, prices, rows, starts, previous, step, first, gradient
-):  # pragma: no cover - compiled
-    """Alg. 1 line 8 on the own rows, and the partial sums of line 9, in one pass.
-
-    ∇g = (e − predicted) − z into ``gradient``'s tile ``rows`` (the own nodes region by
-    region: ``starts`` cut them into regions; ``z`` is in the same order), and per region
-    (Δgᵀ Δλ, ‖Δg‖², ‖g‖², ‖λ‖²) over its rows, with Δg = ∇g − ``previous`` and
-    Δλ = ``step`` · ``previous`` on the same tile rows. ``first``: no previous values, Δ = 0.
-    """
-    sums = np.zeros((starts.size - 1, 4))
-    for region in range(starts.size - 1):
-        dg_dlam = dg_dg = grad_sq = price_sq = 0.0
-        for k in range(starts[region], starts[region + 1]):
-            row = rows[k]
-            for j in range(gradient.shape[1]):
-                g = (errors[row, j] - predicted[row, j]) - z[k, j]
-                lam = prices[row, j]
-                before = g if first else previous[row, j]
-                gradient[row, j] = g
-                dg = g - before
-                dlam = 0.0 if first else step * before
-                dg_dlam += dg * dlam
-                dg_dg += dg * dg
-                grad_sq += g * g
-                price_sq += lam * lam
-        sums[region] = (dg_dlam, dg_dg, grad_sq, price_sq)
-    return sums
 
 
 def as_slice(indices: np.ndarray) -> slice | np.ndarray:

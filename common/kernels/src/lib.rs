@@ -1,0 +1,493 @@
+//! `inkjet._kernels`: the compiled kernels of inkjet-dmpc, built ahead of time at install.
+//!
+//! Each function takes numpy arrays and scalars positionally, checks them, and runs without
+//! the GIL. The Python side (`inkjet/sweep.py`, `inkjet/mpc/*`, `inkjet/levels.py`) builds
+//! the arrays; these functions only compute.
+
+mod args;
+mod dual;
+mod lanes;
+mod levels;
+mod sweep;
+
+use args::{without_gil, Args, Dtype, Fail, NDARRAY};
+use pyo3_ffi::*;
+use std::ffi::c_char;
+use std::ptr;
+use std::sync::atomic::Ordering;
+
+type Result<T> = std::result::Result<T, Fail>;
+
+unsafe fn none() -> *mut PyObject {
+    let none = Py_None();
+    Py_IncRef(none);
+    none
+}
+
+unsafe fn finish(result: Result<()>) -> *mut PyObject {
+    match result {
+        Ok(()) => none(),
+        Err(()) => ptr::null_mut(),
+    }
+}
+
+const F64: Dtype = Dtype::F64;
+const I64: Dtype = Dtype::I64;
+
+/// sweep(storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
+/// nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
+/// corner)
+unsafe extern "C" fn py_sweep(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("sweep", items, count, 22)?;
+        let storage = a.array(0, "storage", 2, F64, true, true)?;
+        let backward = a.flag(3, "backward")?;
+        let general = a.flag(4, "general")?;
+        let rhs = if backward {
+            a.array(1, "out", 2, F64, false, true)?
+        } else {
+            a.array(2, "volumes", 2, F64, false, false)?
+        };
+        let (row0, rows, col0, cols) = (
+            a.int(5, "row0")?,
+            a.int(6, "rows")?,
+            a.int(7, "col0")?,
+            a.int(8, "cols")?,
+        );
+        let radius = a.int(9, "radius")?;
+        let int = |at: isize, name: &str| a.array(at, name, 1, I64, true, false);
+        let (nozzle_x, nozzle_y, commanded) = (
+            int(10, "nozzle_x")?,
+            int(11, "nozzle_y")?,
+            int(12, "commanded")?,
+        );
+        let (centre_x, centre_y, stencil_of) = (
+            int(13, "centre_x")?,
+            int(14, "centre_y")?,
+            int(15, "stencil_of")?,
+        );
+        let stencils = a.array(16, "stencils", 3, F64, true, false)?;
+        let weights = a.array(17, "weights", 1, F64, true, false)?;
+        let kh = a.array(18, "kh", 1, F64, true, false)?;
+        let kv = a.array(19, "kv", 1, F64, true, false)?;
+        let kind = a.array(20, "kind", 1, Dtype::I8, true, false)?;
+        let corner = int(21, "corner")?;
+        let steps = nozzle_x.len();
+        let nodes = rows * cols;
+        a.require(
+            storage.shape[1] % lanes::W as isize == 0,
+            "storage rows must be whole blocks of 8 lanes",
+        )?;
+        a.require(
+            storage.shape[0] == nodes && rhs.shape[1] <= storage.shape[1],
+            "storage must hold the tile's nodes and lanes",
+        )?;
+        a.require(
+            rhs.shape[1] == 0 || rhs.shape[0] == nodes,
+            "out or volumes must have a row per tile node",
+        )?;
+        a.require(
+            kh.len() == nodes && kv.len() == nodes,
+            "kh and kv must have one link per tile node",
+        )?;
+        a.require(
+            stencils.shape[1] == stencils.shape[2],
+            "stencils must be square",
+        )?;
+        for (array, name) in [
+            (&nozzle_y, "nozzle_y"),
+            (&commanded, "commanded"),
+            (&centre_x, "centre_x"),
+            (&centre_y, "centre_y"),
+            (&stencil_of, "stencil_of"),
+            (&weights, "weights"),
+            (&kind, "kind"),
+            (&corner, "corner"),
+        ] {
+            a.require(
+                array.len() == steps,
+                &format!("{name} must have one entry per step"),
+            )?;
+        }
+        let steps_of = sweep::Steps {
+            row0,
+            rows,
+            col0,
+            cols,
+            radius,
+            count: steps,
+            nozzle_x: nozzle_x.i64(),
+            nozzle_y: nozzle_y.i64(),
+            commanded: commanded.i64(),
+            centre_x: centre_x.i64(),
+            centre_y: centre_y.i64(),
+            stencil_of: stencil_of.i64(),
+            stencils: stencils.f64(),
+            size: stencils.shape[1],
+            weights: weights.f64(),
+            kh: kh.f64(),
+            kv: kv.f64(),
+            kind: kind.data as *const i8,
+            corner: corner.i64(),
+        };
+        let lanes_of = sweep::Lanes {
+            state: storage.f64(),
+            step: storage.shape[1],
+            rows: rhs.f64(),
+            row_stride: rhs.strides[0],
+            lane_stride: rhs.strides[1],
+            lanes: rhs.shape[1],
+        };
+        without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
+        Ok(())
+    })())
+}
+
+/// droplet_weights(centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale, out)
+unsafe extern "C" fn py_droplet_weights(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("droplet_weights", items, count, 9)?;
+        let centre_x = a.array(0, "centre_x", 1, I64, true, false)?;
+        let centre_y = a.array(1, "centre_y", 1, I64, true, false)?;
+        let stencil_of = a.array(2, "stencil_of", 1, I64, true, false)?;
+        let stencils = a.array(3, "stencils", 3, F64, true, false)?;
+        let factors = a.array(4, "factors", 1, F64, true, false)?;
+        let (nx, ny, scale) = (a.int(5, "nx")?, a.int(6, "ny")?, a.float(7, "scale")?);
+        let out = a.array(8, "out", 1, F64, true, true)?;
+        let steps = centre_x.len();
+        for array in [&centre_y, &stencil_of, &factors, &out] {
+            a.require(
+                array.len() == steps,
+                "every array must have one entry per step",
+            )?;
+        }
+        let size = stencils.shape[1];
+        without_gil(|| {
+            sweep::droplet_weights(
+                centre_x.i64(),
+                centre_y.i64(),
+                stencil_of.i64(),
+                stencils.f64(),
+                size,
+                factors.f64(),
+                nx,
+                ny,
+                scale,
+                out.f64(),
+                steps,
+            )
+        });
+        Ok(())
+    })())
+}
+
+/// ascend(prices, step, gradient, staged)
+unsafe extern "C" fn py_ascend(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("ascend", items, count, 4)?;
+        let prices = a.array(0, "prices", 2, F64, false, true)?;
+        let step = a.float(1, "step")?;
+        let gradient = a.array(2, "gradient", 2, F64, false, false)?;
+        let staged = a.array(3, "staged", 2, F64, false, true)?;
+        a.require(
+            gradient.shape[..2] == prices.shape[..2] && staged.shape[..2] == prices.shape[..2],
+            "prices, gradient and staged must have one shape",
+        )?;
+        without_gil(|| dual::ascend(&prices, step, &gradient, &staged));
+        Ok(())
+    })())
+}
+
+/// clipped_stationary_point(prices, moved, e_factor, pushed, c_u, u_scale, lower, upper,
+/// errors, inputs, previous)
+unsafe extern "C" fn py_clipped_stationary_point(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("clipped_stationary_point", items, count, 11)?;
+        let prices = a.array(0, "prices", 2, F64, false, false)?;
+        let moved = a.array(1, "moved", 2, F64, false, false)?;
+        let e_factor = a.array(2, "e_factor", 1, F64, true, false)?;
+        let pushed = a.array(3, "pushed", 1, F64, true, true)?;
+        let c_u = a.array(4, "c_u", 1, F64, true, false)?;
+        let (u_scale, lower, upper) = (
+            a.float(5, "u_scale")?,
+            a.float(6, "lower")?,
+            a.float(7, "upper")?,
+        );
+        let errors = a.array(8, "errors", 2, F64, false, true)?;
+        let inputs = a.array(9, "inputs", 1, F64, true, true)?;
+        let previous = a.array(10, "previous", 2, F64, false, true)?;
+        let shape = &errors.shape[..2];
+        a.require(
+            shape[1] >= 1
+                && &prices.shape[..2] == shape
+                && &moved.shape[..2] == shape
+                && &previous.shape[..2] == shape,
+            "prices, moved, errors and previous must have one shape",
+        )?;
+        a.require(
+            e_factor.len() == shape[1],
+            "e_factor must have one entry per horizon step",
+        )?;
+        a.require(
+            pushed.len() == inputs.len() && c_u.len() == inputs.len(),
+            "pushed, c_u and inputs must have one length",
+        )?;
+        without_gil(|| {
+            dual::clipped_stationary_point(
+                &prices,
+                &moved,
+                e_factor.f64(),
+                pushed.f64(),
+                c_u.f64(),
+                u_scale,
+                lower,
+                upper,
+                &errors,
+                inputs.f64(),
+                inputs.len(),
+                &previous,
+            )
+        });
+        Ok(())
+    })())
+}
+
+/// gradient_and_sums(errors, predicted, z, prices, rows, starts, previous, step, first,
+/// gradient, sums)
+unsafe extern "C" fn py_gradient_and_sums(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("gradient_and_sums", items, count, 11)?;
+        let errors = a.array(0, "errors", 2, F64, false, false)?;
+        let predicted = a.array(1, "predicted", 2, F64, false, false)?;
+        let z = a.array(2, "z", 2, F64, false, false)?;
+        let prices = a.array(3, "prices", 2, F64, false, false)?;
+        let rows = a.array(4, "rows", 1, I64, true, false)?;
+        let starts = a.array(5, "starts", 1, I64, true, false)?;
+        let previous = a.array(6, "previous", 2, F64, false, false)?;
+        let step = a.float(7, "step")?;
+        let first = a.flag(8, "first")?;
+        let gradient = a.array(9, "gradient", 2, F64, false, true)?;
+        let sums = a.array(10, "sums", 2, F64, true, true)?;
+        let regions = starts.len() - 1;
+        a.require(
+            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 4,
+            "sums must be (regions, 4)",
+        )?;
+        let shape = &gradient.shape[..2];
+        a.require(
+            &errors.shape[..2] == shape
+                && &predicted.shape[..2] == shape
+                && &prices.shape[..2] == shape
+                && &previous.shape[..2] == shape,
+            "errors, predicted, prices, previous and gradient must have one shape",
+        )?;
+        a.require(
+            z.shape[0] == rows.len() && z.shape[1] == shape[1],
+            "z must have a row per own row",
+        )?;
+        let (starts_at, rows_at) = (starts.i64(), rows.i64());
+        let mut last = 0;
+        for region in 0..=regions {
+            let start = *starts_at.offset(region);
+            a.require(
+                start >= last && start <= rows.len() as i64,
+                "starts must rise within the rows",
+            )?;
+            last = start;
+        }
+        for k in 0..rows.len() {
+            let row = *rows_at.offset(k);
+            a.require(
+                0 <= row && (row as isize) < shape[0],
+                "rows must be rows of the tile",
+            )?;
+        }
+        without_gil(|| {
+            dual::gradient_and_sums(
+                &errors, &predicted, &z, &prices, rows_at, starts_at, regions, &previous, step,
+                first, &gradient, &sums,
+            )
+        });
+        Ok(())
+    })())
+}
+
+/// column_sums(rows, total)
+unsafe extern "C" fn py_column_sums(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("column_sums", items, count, 2)?;
+        let rows = a.array(0, "rows", 2, F64, false, false)?;
+        let total = a.array(1, "total", 1, F64, true, true)?;
+        a.require(
+            total.len() == rows.shape[1],
+            "total must have one entry per column",
+        )?;
+        without_gil(|| dual::column_sums(&rows, total.f64()));
+        Ok(())
+    })())
+}
+
+unsafe fn rows_in(a: &Args, indices: &args::Array, bound: isize, name: &str) -> Result<()> {
+    for i in 0..indices.len() {
+        let row = *indices.i64().offset(i);
+        a.require(
+            0 <= row && (row as isize) < bound,
+            &format!("{name} must index rows of their array"),
+        )?;
+    }
+    Ok(())
+}
+
+/// put_rows(source, picks, target, positions)
+unsafe extern "C" fn py_put_rows(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("put_rows", items, count, 4)?;
+        let source = a.array(0, "source", 2, F64, false, false)?;
+        let picks = a.array(1, "picks", 1, I64, true, false)?;
+        let target = a.array(2, "target", 2, F64, false, true)?;
+        let positions = a.array(3, "positions", 1, I64, true, false)?;
+        a.require(
+            picks.len() == positions.len() && source.shape[1] >= target.shape[1],
+            "picks and positions must pair up",
+        )?;
+        rows_in(&a, &picks, source.shape[0], "picks")?;
+        rows_in(&a, &positions, target.shape[0], "positions")?;
+        without_gil(|| dual::put_rows(&source, picks.i64(), &target, positions.i64(), picks.len()));
+        Ok(())
+    })())
+}
+
+/// take_rows(source, rows, out)
+unsafe extern "C" fn py_take_rows(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("take_rows", items, count, 3)?;
+        let source = a.array(0, "source", 2, F64, false, false)?;
+        let rows = a.array(1, "rows", 1, I64, true, false)?;
+        let out = a.array(2, "out", 2, F64, false, true)?;
+        a.require(
+            out.shape[0] == rows.len() && out.shape[1] <= source.shape[1],
+            "out must have a row per index",
+        )?;
+        rows_in(&a, &rows, source.shape[0], "rows")?;
+        without_gil(|| dual::take_rows(&source, rows.i64(), &out));
+        Ok(())
+    })())
+}
+
+/// diffuse(pattern, levels, path, out)
+unsafe extern "C" fn py_diffuse(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("diffuse", items, count, 4)?;
+        let pattern = a.array(0, "pattern", 1, F64, true, false)?;
+        let levels = a.array(1, "levels", 1, F64, true, false)?;
+        let path = a.array(2, "path", 1, I64, true, false)?;
+        let out = a.array(3, "out", 1, F64, true, true)?;
+        a.require(levels.len() >= 1, "levels must not be empty")?;
+        a.require(out.len() == pattern.len(), "out must be as long as pattern")?;
+        rows_in(&a, &path, pattern.len(), "path")?;
+        let levels = std::slice::from_raw_parts(levels.f64(), levels.len() as usize);
+        without_gil(|| levels::diffuse(pattern.f64(), levels, path.i64(), path.len(), out.f64()));
+        Ok(())
+    })())
+}
+
+macro_rules! method {
+    ($name:literal, $function:ident, $doc:literal) => {
+        PyMethodDef {
+            ml_name: concat!($name, "\0").as_ptr() as *const c_char,
+            ml_meth: PyMethodDefPointer {
+                PyCFunctionFast: $function,
+            },
+            ml_flags: METH_FASTCALL,
+            ml_doc: concat!($doc, "\0").as_ptr() as *const c_char,
+        }
+    };
+}
+
+static mut METHODS: [PyMethodDef; 10] = [
+    method!("sweep", py_sweep, "Forward: storage <- A storage + B volumes. Backward: out += B^T storage, storage <- A^T storage."),
+    method!("droplet_weights", py_droplet_weights, "Each step's stencil weight, renormalised on the grid, into out."),
+    method!("ascend", py_ascend, "prices += step * gradient, the new prices also into staged."),
+    method!("clipped_stationary_point", py_clipped_stationary_point, "Algorithm 1 line 6 in closed form."),
+    method!("gradient_and_sums", py_gradient_and_sums, "Algorithm 1 line 8 on the own rows and each region's partial sums."),
+    method!("column_sums", py_column_sums, "Column sums of rows, added row after row, into total."),
+    method!("put_rows", py_put_rows, "target[positions] = source[picks], row by row."),
+    method!("take_rows", py_take_rows, "out = source[rows], row by row."),
+    method!("diffuse", py_diffuse, "pattern on the drop levels by error diffusion along path, into out."),
+    PyMethodDef::zeroed(),
+];
+
+static mut MODULE: PyModuleDef = PyModuleDef {
+    m_base: PyModuleDef_HEAD_INIT,
+    m_name: c"inkjet._kernels".as_ptr(),
+    m_doc: c"The compiled kernels of inkjet-dmpc.".as_ptr(),
+    m_size: 0,
+    m_methods: ptr::null_mut(),
+    m_slots: ptr::null_mut(),
+    m_traverse: None,
+    m_clear: None,
+    m_free: None,
+};
+
+#[allow(non_snake_case)]
+#[no_mangle]
+pub unsafe extern "C" fn PyInit__kernels() -> *mut PyObject {
+    let numpy = PyImport_ImportModule(c"numpy".as_ptr());
+    if numpy.is_null() {
+        return ptr::null_mut();
+    }
+    let ndarray = PyObject_GetAttrString(numpy, c"ndarray".as_ptr());
+    Py_DecRef(numpy);
+    if ndarray.is_null() {
+        return ptr::null_mut();
+    }
+    NDARRAY.store(ndarray as *mut PyTypeObject, Ordering::Relaxed); // kept for the process
+    MODULE.m_methods = ptr::addr_of_mut!(METHODS) as *mut PyMethodDef;
+    let module = PyModule_Create(ptr::addr_of_mut!(MODULE));
+    if module.is_null() {
+        return module;
+    }
+    let lanes = PyLong_FromSsize_t(lanes::W as isize);
+    if PyModule_AddObject(module, c"LANE_WIDTH".as_ptr(), lanes) < 0 {
+        Py_DecRef(lanes);
+        Py_DecRef(module);
+        return ptr::null_mut();
+    }
+    module
+}
