@@ -121,7 +121,7 @@ def coordinator_pid(state: cluster.ClusterState) -> int:
 
 def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(running) -> None:
     root, state, client = running
-    long = job(name="long", compare_open_loop=False, part={"shape": "square", "layers": 10})
+    long = job(name="long", compare_open_loop=False, part={"shape": "square", "layers": 40})
     first = client.call("submit", config=long)[0]["job_id"]
     second = client.call("submit", config=job(name="next", compare_open_loop=False))[0]["job_id"]
     wait_until(

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
+
+if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every command
+    import scipy.sparse as sp
 
 PitchMM = float | tuple[float, float]
 """A grid pitch (mm): one number for both axes, or (x, y)."""
@@ -103,6 +106,8 @@ class Grid:
 
     def incidence(self) -> sp.csc_matrix:
         """Incidence matrix D (n × l), eq. 2: +1 where a link ends, −1 where it starts."""
+        import scipy.sparse as sp
+
         start, end = self.link_ends
         links = np.arange(self.n_links)
         rows = np.concatenate([end, start])

@@ -27,7 +27,6 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
-from scipy.special import erf
 
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
 from inkjet.grid import PitchMM, nodes_per_mean_pitch, per_axis
@@ -275,11 +274,13 @@ def _gaussian_stencils(
 ) -> np.ndarray:
     """Vectorised :func:`gaussian_stencil`: one (2r+1)² stencil per width (x, y, in nodes) and
     (x, y) shift."""
+    from scipy import special
+
     edges = np.arange(-radius, radius + 2) - 0.5
 
     def cell_mass(shift: np.ndarray, widths: np.ndarray) -> np.ndarray:
         cdf = 0.5 * (
-            1.0 + erf((edges[None, :] - shift[:, None]) / (np.sqrt(2.0) * widths[:, None]))
+            1.0 + special.erf((edges[None, :] - shift[:, None]) / (np.sqrt(2.0) * widths[:, None]))
         )
         return np.diff(cdf, axis=1)
 

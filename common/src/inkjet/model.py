@@ -11,9 +11,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
+
+if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every command
+    import scipy.sparse as sp
 
 from inkjet.droplet import Footprints
 from inkjet.grid import Grid
@@ -144,6 +147,8 @@ class FlowModel:
 
     def step_matrix(self, k: int) -> sp.csr_matrix:
         """A_k = I − D K_k Dᵀ as a sparse n × n matrix (for tests and small grids)."""
+        import scipy.sparse as sp
+
         w = self.windows[k]
         delta = sp.coo_matrix(w.a_local - np.eye(w.nodes.size))
         rows, cols = w.nodes[delta.row], w.nodes[delta.col]
@@ -189,6 +194,8 @@ def _truncate_columns(m: sp.spmatrix, tolerance: float, mass: np.ndarray) -> sp.
     largest entry of each column takes up the difference, which covers both what this
     truncation drops and what the pruning inside :func:`lift` dropped before.
     """
+    import scipy.sparse as sp
+
     m = sp.csc_matrix(m, copy=True)
     m.sum_duplicates()
     col = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
@@ -226,6 +233,8 @@ def lift(
 
     ``footprints`` are the controller's droplets in time-step order.
     """
+    import scipy.sparse as sp
+
     grid, n = flow.grid, flow.grid.n
     chunk = chunk or max(grid.nx, grid.ny)
     inner_tol = tolerance * 1e-3

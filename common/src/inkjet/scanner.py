@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
-from scipy.ndimage import convolve
 
 from inkjet.grid import Grid
 
@@ -165,6 +164,8 @@ def _cell(pos: np.ndarray, pitch: float, n: int) -> tuple[np.ndarray, np.ndarray
 
 def fill_dropouts(image: np.ndarray) -> np.ndarray:
     """Fill NaN cells by normalised convolution with their 8 neighbours, growing inwards."""
+    from scipy.ndimage import convolve
+
     image = image.copy()
     known = np.isfinite(image)
     if not known.any():

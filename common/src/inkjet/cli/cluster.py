@@ -6,23 +6,17 @@ import os
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-import zenoh
 
 from inkjet.cli.common import LOCAL_CLUSTER, console, fail, reported
-from inkjet.runtime import cluster as local_cluster
-from inkjet.runtime.certs import (
-    ROLES,
-    CertificateError,
-    check_user,
-    create_cluster,
-    export_browser,
-    hand_over,
-)
-from inkjet.runtime.certs import issue as issue_certificate
-from inkjet.runtime.session import SessionSettings, close, open_session
+from inkjet.runtime.roles import ROLES
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from inkjet.runtime.session import SessionSettings
 
 app = typer.Typer(
     help="Start or stop a local cluster on loopback (state in .inkjet/).", no_args_is_help=True
@@ -86,6 +80,9 @@ def cluster_up(
     Secure by default: mutual TLS on every link with certificates from .inkjet/certs
     (made on first use), and the router grants each role only what it needs.
     """
+    from inkjet.runtime import cluster as local_cluster
+    from inkjet.runtime.session import SessionSettings, close, open_session
+
     with reported(RuntimeError, ValueError):
         state = local_cluster.up(
             LOCAL_CLUSTER,
@@ -160,6 +157,8 @@ def cluster_down(
     ] = 20.0,
 ) -> None:
     """Stop the processes `inkjet cluster up` started (recorded in .inkjet/cluster.json)."""
+    from inkjet.runtime import cluster as local_cluster
+
     stopped = local_cluster.down(LOCAL_CLUSTER, grace)
     console.print(f"stopped {', '.join(stopped)}" if stopped else "no local cluster is running")
 
@@ -218,6 +217,15 @@ def cluster_certs(
     Each certificate's common name is its role, which the router's access control reads.
     Keys are written readable by their owner only; keep ca.key off the cluster's hosts.
     """
+    from inkjet.runtime.certs import (
+        CertificateError,
+        check_user,
+        create_cluster,
+        export_browser,
+        hand_over,
+    )
+    from inkjet.runtime.certs import issue as issue_certificate
+
     with reported(CertificateError):
         if browser and not user:
             raise CertificateError("--browser exports a user's certificate: give --user NAME")

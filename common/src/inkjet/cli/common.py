@@ -16,15 +16,14 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from inkjet.config import ConfigError
-
 console = Console(stderr=True)
 
 LOCAL_CLUSTER = Path(".inkjet")
 """Where `inkjet cluster up` records the local cluster, its certificates and its logs."""
 
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, ValueError, OSError)
-"""What a bad job file, option or path raises: reported, not a traceback."""
+USER_ERRORS: tuple[type[Exception], ...] = (ValueError, OSError)
+"""What a bad job file (a ConfigError is a ValueError), option or path raises: reported, not
+a traceback."""
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:

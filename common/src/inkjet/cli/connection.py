@@ -13,16 +13,17 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-import zenoh
 
 from inkjet.cli.common import LOCAL_CLUSTER, fail, reported
-from inkjet.runtime.client import Client, NoCoordinator, Refused
-from inkjet.runtime.cluster import read_state
-from inkjet.runtime.keys import DEFAULT_USER
-from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings, close, open_session
+
+if TYPE_CHECKING:  # loaded when a command connects, not for --help
+    import zenoh
+
+    from inkjet.runtime.client import Client
+    from inkjet.runtime.session import SessionSettings
 
 OPTIONS: dict[str, Any] = {
     "endpoint": Annotated[
@@ -77,6 +78,10 @@ class Connection:
 
     def settings(self) -> SessionSettings:
         """Explicit option or env first, then the local cluster's record, then the defaults."""
+        from inkjet.runtime.cluster import read_state
+        from inkjet.runtime.keys import DEFAULT_USER
+        from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings
+
         recorded = read_state(LOCAL_CLUSTER)
         certs = self.certs
         if recorded is not None and not self.endpoint:
@@ -94,6 +99,9 @@ class Connection:
     @contextmanager
     def api(self) -> Iterator[tuple[zenoh.Session, Client, SessionSettings]]:
         """A session and API client; a clear error if no router or coordinator is there."""
+        from inkjet.runtime.client import Client
+        from inkjet.runtime.session import close, open_session
+
         settings = self.settings()
         with reported(ConnectionError):
             session = open_session(settings, "inkjet cli")
@@ -116,6 +124,8 @@ class Connection:
 
 def call(client: Client, action: str, **kwargs: Any) -> tuple[dict, dict]:
     """One API call; the coordinator's refusal or absence is the user's error message."""
+    from inkjet.runtime.client import NoCoordinator, Refused
+
     with reported(Refused, NoCoordinator):
         return client.call(action, **kwargs)
 

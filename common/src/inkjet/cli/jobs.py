@@ -3,19 +3,22 @@
 from __future__ import annotations
 
 import queue
+import time
+import uuid
 from pathlib import Path, PurePosixPath
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-import zenoh
 from rich.table import Table
 
 from inkjet.cli.common import console, fail, print_table, progress_bar, reported
 from inkjet.cli.connection import Connection, call, connects
-from inkjet.config import ConfigError, load_job
-from inkjet.runtime.client import Client
-from inkjet.runtime.messages import EXIT_CODES, TERMINAL, Kind, ProgressBody
-from inkjet.runtime.wire import DEFAULT_LIMITS, ProtocolError, decode
+
+if TYPE_CHECKING:  # loaded when a command connects, not for --help
+    import zenoh
+
+    from inkjet.runtime.client import Client
+    from inkjet.runtime.messages import ProgressBody
 
 app = typer.Typer()
 
@@ -25,7 +28,7 @@ JobId = Annotated[
 
 
 @app.command()
-@connects(timeout=300.0)  # admission builds the job's model and tiling; a cold one compiles
+@connects()
 def submit(
     job_file: Annotated[Path, typer.Argument(help="Job YAML file (see `inkjet example-job`).")],
     connection: Connection,
@@ -38,7 +41,17 @@ def submit(
         ),
     ] = True,
 ) -> None:
-    """Validate JOB_FILE here, queue it on the cluster and follow its progress."""
+    """Validate JOB_FILE here, queue it on the cluster and follow its progress.
+
+    The coordinator admits a job (checks its model, tiling and memory) before it queues it.
+    The request carries an id of its own: when no answer comes within --timeout, the same
+    request is asked again, which answers with the first one's job, never a second job.
+    """
+
+    from inkjet.config import ConfigError, load_job
+    from inkjet.runtime.messages import EXIT_CODES, Kind, ProgressBody
+    from inkjet.runtime.wire import DEFAULT_LIMITS, ProtocolError, decode
+
     with reported(ConfigError, prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
     with connection.api() as (session, client, settings):
@@ -59,7 +72,7 @@ def submit(
                 updates.put(message.body)
 
         subscriber = session.declare_subscriber(settings.keys.progress(), on_progress)
-        data, _ = call(client, "submit", config=job.model_dump(mode="json"))
+        data = _admitted(client, job.model_dump(mode="json"), uuid.uuid4().hex)
         job_id.append(data["job_id"])
         typer.echo(data["job_id"])
         console.print(f"queued {data['job_id']}")
@@ -79,8 +92,40 @@ def submit(
     raise typer.Exit(EXIT_CODES.get(final["status"], 1))
 
 
+def _admitted(client: Client, config: dict[str, Any], request_id: str) -> dict[str, Any]:
+    """The coordinator's answer to the submit ``request_id``, asked until it is final.
+
+    Admission may take longer than one call's timeout (a large bed's model and tiling):
+    the request is then asked again, and a job still being admitted is shown as such.
+    """
+    from inkjet.runtime.client import NoCoordinator, Refused
+
+    began = time.monotonic()
+    waiting = "submitting: the coordinator admits the job (model, tiling, memory) …"
+    with console.status(waiting) as shown:
+        while True:
+            try:
+                data = client.call("submit", config=config, request_id=request_id)[0]
+            except Refused as err:
+                raise fail(str(err)) from None
+            except NoCoordinator as err:  # no answer in time: ask the same request again
+                if not client.coordinator_alive():
+                    raise fail(f"{err}, and the coordinator has gone") from None
+                data = {"status": "admitting", "job_id": None}
+            if data.get("status") != "admitting":
+                return data
+            what = f"job {data['job_id']}" if data.get("job_id") else "the job"
+            shown.update(
+                f"{what} is still being admitted ({time.monotonic() - began:.0f} s): the "
+                "coordinator checks its model, tiling and memory …"
+            )
+            time.sleep(1.0)
+
+
 def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[ProgressBody]) -> dict:
     """Progress bar from PROGRESS messages, and a status poll now and then as a backstop."""
+    from inkjet.runtime.messages import TERMINAL
+
     with progress_bar() as progress:
         task = progress.add_task(job_id, total=layers, status="queued")
         while True:

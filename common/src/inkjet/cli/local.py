@@ -5,20 +5,22 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Annotated, Any, get_args
+from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 import typer
 
 from inkjet.cli.common import console, progress_bar, reported
-from inkjet.config import ControllerKind, JobConfig, dump_job, load_job, parse_job
+
+if TYPE_CHECKING:  # the job model is loaded by the commands that read a job, not for --help
+    from inkjet.config import JobConfig
 
 app = typer.Typer()
-
-BUILTIN_CONTROLLERS = get_args(ControllerKind)
 
 
 def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobConfig:
     """The job file (or the default job) with command-line overrides, validated as a whole."""
+    from inkjet.config import JobConfig, load_job, parse_job
+
     job = load_job(job_file) if job_file else JobConfig()
     data = job.model_dump(mode="json")
     for dotted, value in overrides.items():
@@ -34,12 +36,15 @@ def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobC
 
 def check_controller(choice: str | None) -> str | None:
     """``--controller`` is a built-in kind or ``module:Class``; anything else is refused here."""
-    if choice is None or choice in BUILTIN_CONTROLLERS:
+    from inkjet.config import ControllerKind
+
+    builtin = get_args(ControllerKind)
+    if choice is None or choice in builtin:
         return choice
     module, _, name = choice.partition(":")
     if not (module and name.isidentifier() and all(p.isidentifier() for p in module.split("."))):
         raise typer.BadParameter(
-            f"{choice!r} is neither {', '.join(BUILTIN_CONTROLLERS)} nor module:Class "
+            f"{choice!r} is neither {', '.join(builtin)} nor module:Class "
             "(e.g. mymodule:MyController)"
         )
     return choice
@@ -176,6 +181,7 @@ def test_printer(
     with the emulator and write its scan to the inbox, until interrupted (Ctrl-C)."""
     import threading
 
+    from inkjet.config import load_job
     from inkjet.testprinter import FORMATS, TestPrinter
 
     logging.getLogger("inkjet.testprinter").setLevel(logging.INFO)  # say what it printed
@@ -199,6 +205,7 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
     there fails here.
     """
     from inkjet.assembly import build_library
+    from inkjet.config import load_job
 
     with reported(prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
@@ -212,6 +219,8 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
 @app.command("example-job")
 def example_job() -> None:
     """Print the default job as YAML, every setting spelled out: a template to edit."""
+    from inkjet.config import JobConfig, dump_job
+
     typer.echo(dump_job(JobConfig()), nl=False)
 
 

@@ -27,8 +27,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.serialization import pkcs12
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-SERVICES = ("router", "coordinator", "worker", "plant-sim", "viewer")
-ROLES = (*SERVICES, "client")
+from inkjet.runtime.roles import ROLES, SERVICES
+
 _USER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 VALID_DAYS = 825  # the longest validity common TLS stacks accept for a leaf
 CA_VALID_DAYS = 3650

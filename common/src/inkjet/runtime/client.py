@@ -40,13 +40,20 @@ class Client:
         return any(reply.ok is not None for reply in replies)
 
     def call(
-        self, action: Action, job_id: str | None = None, config: dict[str, Any] | None = None
+        self,
+        action: Action,
+        job_id: str | None = None,
+        config: dict[str, Any] | None = None,
+        request_id: str | None = None,
     ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        """(data, arrays) of a successful reply; :class:`Refused` with the reason otherwise."""
+        """(data, arrays) of a successful reply; :class:`Refused` with the reason otherwise.
+
+        ``request_id`` (submit): the same id asked again answers with the first request's job.
+        """
         request = Message(
             Kind.REQUEST,
             sender="cli",
-            body=RequestBody(action=action, job_id=job_id, config=config),
+            body=RequestBody(action=action, job_id=job_id, config=config, request_id=request_id),
         )
         key = self.keys.coordinator_api(self.user, action)
         data: dict[str, Any] | None = None

@@ -94,6 +94,13 @@ class RequestBody(Body):
         'otherwise, never `""`. The header\'s `job` stays empty',
     )
     config: dict[str, Any] | None = Field(None, description="submit only: the job document")
+    request_id: str | None = Field(
+        None,
+        pattern=NAME_PATTERN,
+        description="submit only: an id the client chose for this submission; the same id "
+        "asked again (after a timeout) answers with the first request's job, or its refusal, "
+        "and makes no second job",
+    )
 
 
 class ReplyBody(Body):
@@ -104,7 +111,7 @@ class ReplyBody(Body):
     )
 
 
-JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+JobStatus = Literal["admitting", "queued", "running", "done", "failed", "cancelled"]
 TERMINAL: frozenset[str] = frozenset({"done", "failed", "cancelled"})
 EXIT_CODES = {"done": 0, "failed": 1, "cancelled": 3}
 """Exit code of ``inkjet submit`` per final job status."""

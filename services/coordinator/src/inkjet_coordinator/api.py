@@ -4,12 +4,20 @@ Each action is a Zenoh query on ``{ns}/coordinator/api/{action}`` carrying a REQ
 message; the answer is one REPLY message (``ok``, a ``reason`` when not, ``data``, and for
 ``result`` the job's files as byte arrays). Submitted jobs are validated again here: the
 client's check is a convenience, this one is the rule.
+
+Admitting a job (building its model and tiling to check the memory it needs) takes from
+milliseconds to seconds, so submissions are admitted one at a time on a thread of their
+own and answered from there; every other call is answered at once meanwhile, and a job
+being admitted is listed with the status ``admitting``. A submit's ``request_id`` makes it
+idempotent: asked again, it answers with the first request's job or refusal.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -29,7 +37,7 @@ from inkjet.runtime.wire import Message, ProtocolError, decode, encode
 from inkjet.tiling import Tiling, deal, tiling_refusal
 
 from inkjet_coordinator.assign import regions_of
-from inkjet_coordinator.jobstore import JobState, JobStore
+from inkjet_coordinator.jobstore import JobState, JobStore, now
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.solver import COORDINATOR
 
@@ -37,7 +45,9 @@ log = logging.getLogger("inkjet.coordinator.api")
 CLUSTER_CONTROLLERS = ("dmpc", "ol")
 PREVIEW_MAPS = ("heights", "reference", "pattern")
 PROCESS_BASE_GB = 0.35
-"""A worker's memory before any job: interpreter, numpy, scipy, numba, Zenoh."""
+"""A worker's memory before any job: interpreter, numpy, scipy, the kernels, Zenoh."""
+REMEMBERED_REFUSALS = 1000
+"""Refused submissions whose answer a repeated request id gets again, newest kept."""
 
 
 def worker_memory_gb(job: JobConfig, workers: int, model: ControlModel | None = None) -> float:
@@ -90,6 +100,10 @@ class Admission:
 
     def refusal(self, job: JobConfig, queued: int, workers: int) -> str:
         """Why ``job`` is not admitted with ``queued`` jobs waiting and ``workers`` live, or ""."""
+        return self.immediate_refusal(job, queued) or self.fitting_refusal(job, workers)
+
+    def immediate_refusal(self, job: JobConfig, queued: int) -> str:
+        """What refuses ``job`` without building anything: controller, size, a full queue."""
         unsupported = controller_refusal(job.controller)
         if unsupported:
             return unsupported
@@ -104,6 +118,10 @@ class Admission:
                 f"queue full: {queued} jobs are waiting, the limit is {self.max_queued} "
                 "(coordinator setting max_queued); submit again when one has started"
             )
+        return ""
+
+    def fitting_refusal(self, job: JobConfig, workers: int) -> str:
+        """Whether ``job``'s tiling works and fits ``workers`` workers' memory: builds its model."""
         if job.controller.kind != "dmpc":
             return ""
         model = build_control_model(job)
@@ -134,6 +152,18 @@ class Runner(Protocol):
     def cancel(self, job_id: str) -> bool: ...
 
 
+@dataclass(frozen=True)
+class Submission:
+    """A submit waiting for the admission thread, and where its answer goes (``query`` None:
+    a job stored as admitting when the coordinator last stopped, ``job_id``)."""
+
+    query: zenoh.Query | None
+    key: str
+    body: RequestBody | None
+    user: str
+    job_id: str | None = None
+
+
 class CoordinatorApi:
     """Answers API queries from Zenoh threads; the job store does the locking."""
 
@@ -152,12 +182,21 @@ class CoordinatorApi:
             runner,
         )
         self.admission = admission or Admission()
+        self._submissions: queue.Queue[Submission | None] = queue.Queue()
+        self._refused: OrderedDict[tuple[str, str], str] = OrderedDict()
+        for state in store.all():  # admitting when the coordinator stopped: admit again
+            if state.status == "admitting":
+                self._submissions.put(Submission(None, "", None, state.owner, state.id))
+        self._admitter = threading.Thread(target=self._admit, name="admission", daemon=True)
+        self._admitter.start()
         self._queryable = session.declare_queryable(
             self.keys.coordinator_api("*", "*"), self._on_query
         )
 
     def close(self) -> None:
         self._queryable.undeclare()
+        self._submissions.put(None)
+        self._admitter.join(timeout=10.0)
 
     def _on_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -169,6 +208,9 @@ class CoordinatorApi:
             user = self.keys.user_of(key)
             if key != self.keys.coordinator_api(user, body.action):
                 raise ProtocolError(f"action {body.action!r} asked on {key}")
+            if body.action == "submit" and self._earlier_submission(body, user) is None:
+                self._submissions.put(Submission(query, key, body, user))  # answered there
+                return
             answers = self.handle(body, user)
             for answer in answers:  # one reply, or one per file of a result
                 query.reply(key, encode(answer))
@@ -203,7 +245,7 @@ class CoordinatorApi:
 
     def _answer(self, body: RequestBody, user: str) -> Message:
         if body.action == "submit":
-            return self._submit(body.config, user)
+            return self._earlier_submission(body, user) or self._submit(body, user)
         if body.action == "jobs":
             mine = [s.model_dump() for s in self.store.all() if self._may(user, s)]
             return reply(True, jobs=mine)
@@ -254,17 +296,50 @@ class CoordinatorApi:
         }
         return reply(True, arrays=arrays, controller=controller, layer=layer, **bed)
 
-    def _submit(self, config: dict | None, user: str) -> Message:
-        try:
-            job = parse_job(config)
-        except ConfigError as err:
-            return reply(False, f"invalid job:\n{err}")
-        refusal = self._refusal(job)
-        if refusal:
+    def _admit(self) -> None:
+        """The admission thread: each submission in turn, answered when it is decided."""
+        while (submission := self._submissions.get()) is not None:
+            try:
+                if submission.body is None:
+                    self._admit_stored(submission.user, submission.job_id)
+                    continue
+                answer = self._answer(submission.body, submission.user)
+            except Exception as err:  # an admission bug must answer, not leave the client waiting
+                log.exception("admitting a job failed")
+                answer = reply(False, f"coordinator error: {err}")
+            if submission.query is not None:
+                submission.query.reply(submission.key, encode(answer))
+                submission.query.drop()  # the query ends here, not when the next one comes
+
+    def _earlier_submission(self, body: RequestBody, user: str) -> Message | None:
+        """The answer a submit with the same ``request_id`` of ``user`` got, if one came."""
+        if body.request_id is None:
+            return None
+        refusal = self._refused.get((user, body.request_id))
+        if refusal is not None:
             return reply(False, refusal)
-        state = self.store.create(job, user)
+        for state in self.store.all():
+            if state.request_id == body.request_id and state.owner == user:
+                return self._submitted(state)
+        return None
+
+    @staticmethod
+    def _submitted(state: JobState) -> Message:
+        layers = state.layers * len(state.controllers)
+        return reply(True, job_id=state.id, layers=layers, status=state.status)
+
+    def _submit(self, body: RequestBody, user: str) -> Message:
+        try:
+            job = parse_job(body.config)
+        except ConfigError as err:
+            return self._refuse(body, user, f"invalid job:\n{err}")
+        queued = sum(1 for state in self.store.all() if state.status == "queued")
+        refusal = self.admission.immediate_refusal(job, queued)
+        if refusal:
+            return self._refuse(body, user, refusal)
+        state = self.store.create(job, user, status="admitting", request_id=body.request_id)
         log.info(
-            "job %s queued for %s (%s, %d×%d, %d layers)",
+            "job %s admitting for %s (%s, %d×%d, %d layers)",
             state.id,
             user,
             job.controller.kind,
@@ -272,21 +347,56 @@ class CoordinatorApi:
             job.grid.ny,
             job.part.layers,
         )
-        self.runner.wakeup.set()
-        return reply(True, job_id=state.id, layers=state.layers * len(state.controllers))
+        return self._decide(state, job, body)
 
-    def _refusal(self, job: JobConfig) -> str:
-        queued = sum(1 for state in self.store.all() if state.status == "queued")
+    def _admit_stored(self, user: str, job_id: str | None) -> None:
+        """Admit a job the coordinator stored as admitting before it stopped; nobody waits."""
+        state = self.store.get(job_id) if job_id else None
+        if state is not None and state.status == "admitting":
+            body = RequestBody(action="submit", request_id=state.request_id)
+            self._decide(state, self.store.config(state.id), body)
+
+    def _decide(self, state: JobState, job: JobConfig, body: RequestBody) -> Message:
+        """Queue the admitting ``state`` if ``job`` fits the cluster, else forget it."""
         workers = max(1, len(self.runner.membership.live()))
-        return self.admission.refusal(job, queued, workers)
+        try:
+            refusal = self.admission.fitting_refusal(job, workers)
+        except (ConfigError, ValueError) as err:
+            refusal = f"invalid job: {err}"
+        except BaseException:
+            self.store.discard_admitting(state.id)
+            raise
+        if refusal:
+            self.store.discard_admitting(state.id)
+            log.info("job %s refused: %s", state.id, refusal)
+            return self._refuse(body, state.owner, refusal)
+        queued = self.store.update_if(state.id, "admitting", status="queued")
+        if queued is None:
+            return reply(False, f"job {state.id} was cancelled while it was being admitted")
+        log.info("job %s queued", state.id)
+        self.runner.wakeup.set()
+        return self._submitted(queued)
+
+    def _refuse(self, body: RequestBody, user: str, reason: str) -> Message:
+        """A refusal, remembered under the request's id for a repeated request."""
+        if body.request_id is not None:
+            self._refused[(user, body.request_id)] = reason
+            while len(self._refused) > REMEMBERED_REFUSALS:
+                self._refused.popitem(last=False)
+        return reply(False, reason)
 
     def _cancel(self, job_id: str, status: str) -> Message:
         if status in TERMINAL:
             return reply(False, f"job {job_id} is already {status}")
-        if status == "queued":
-            self.store.update(job_id, status="cancelled", reason="cancelled on request")
-            log.info("job %s cancelled before it started", job_id)
-            return reply(True, status="cancelled")
+        if status in ("admitting", "queued"):
+            cancelled = self.store.update_if(
+                job_id, status, status="cancelled", reason="cancelled on request", finished=now()
+            )
+            if cancelled is not None:
+                log.info("job %s cancelled before it started", job_id)
+                return reply(True, status="cancelled")
+            state = self.store.get(job_id)
+            return self._cancel(job_id, state.status if state else "cancelled")
         if self.runner.cancel(job_id):
             return reply(True, status="cancelling")
         return reply(False, f"job {job_id} is {status} but not the one running")

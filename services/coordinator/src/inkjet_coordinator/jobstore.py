@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import shutil
 import threading
 import uuid
 from datetime import UTC, datetime
@@ -56,6 +57,7 @@ class JobState(BaseModel):
     reason: str = ""
     waiting: str = ""  # while a printer bridge's scan is awaited: for which file, and why
     owner: str = DEFAULT_USER  # the user who submitted it (their certificate's name)
+    request_id: str | None = None  # the submit request's own id, which a repeat answers to
 
 
 def now() -> str:
@@ -92,8 +94,14 @@ class JobStore:
     def directory(self, job_id: str) -> Path:
         return self.root / job_id
 
-    def create(self, job: JobConfig, owner: str = DEFAULT_USER) -> JobState:
-        """Queue a validated job under a new id, owned by ``owner``."""
+    def create(
+        self,
+        job: JobConfig,
+        owner: str = DEFAULT_USER,
+        status: JobStatus = "queued",
+        request_id: str | None = None,
+    ) -> JobState:
+        """Store a validated job under a new id, owned by ``owner``, with ``status``."""
         with self._lock:
             seq = max((s.seq for s in self._all()), default=0) + 1
             name = job.name[:40] if job.name[0].isalnum() else f"job{job.name[:40]}"
@@ -106,6 +114,8 @@ class JobStore:
                 controllers=controllers_of(job),
                 submitted=now(),
                 owner=owner,
+                status=status,
+                request_id=request_id,
             )
             write_job(self.directory(job_id), job)
             self._write(state)
@@ -132,6 +142,29 @@ class JobStore:
             state = JobState.model_validate_json(path.read_bytes()).model_copy(update=changes)
             self._write(state)
         return state
+
+    def update_if(self, job_id: str, expected: str, **changes: object) -> JobState | None:
+        """:meth:`update` if the job's status is still ``expected``; else None, nothing changed."""
+        with self._lock:
+            path = self.directory(job_id) / "state.json"
+            if not path.is_file():
+                return None
+            state = JobState.model_validate_json(path.read_bytes())
+            if state.status != expected:
+                return None
+            state = state.model_copy(update=changes)
+            self._write(state)
+        return state
+
+    def discard_admitting(self, job_id: str) -> None:
+        """Forget a job refused at admission (its folder holds only its job and state);
+        one cancelled meanwhile stays, as the user was told."""
+        with self._lock:
+            path = self.directory(job_id) / "state.json"
+            if path.is_file() and JobState.model_validate_json(path.read_bytes()).status == (
+                "admitting"
+            ):
+                shutil.rmtree(self.directory(job_id), ignore_errors=True)
 
     def _write(self, state: JobState) -> None:
         _atomic_write(

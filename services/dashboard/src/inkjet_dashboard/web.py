@@ -18,10 +18,10 @@ from importlib import resources
 from typing import Any
 
 from aiohttp import web
-from inkjet.runtime.certs import SERVICES
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
 from inkjet.runtime.messages import NAME_PATTERN, TERMINAL
+from inkjet.runtime.roles import SERVICES
 
 from inkjet_dashboard import render
 from inkjet_dashboard.feed import Feed
