@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -111,3 +114,74 @@ def test_unknown_jobs_and_missing_routers_are_clear_errors(workdir: Path) -> Non
     result = invoke("jobs", "--endpoint", nowhere)
     assert result.exit_code == 2
     assert f"no Zenoh router at {nowhere}" in result.output
+
+
+def test_a_user_made_after_cluster_up_is_told_to_restart_and_is_admitted_after_it(
+    workdir: Path,
+) -> None:
+    """The router admits the users it found at start: a later one hears why it sees no
+    coordinator and what to do, and after a restart on the same ports it is in."""
+    before = json.loads(Path(".inkjet/cluster.json").read_text())
+    made = invoke("cluster", "certs", ".inkjet/certs", "--user", "latecomer")
+    assert made.exit_code == 0 and "admits 'latecomer' once restarted" in made.output
+    refused = invoke("jobs", "--user", "latecomer")
+    assert refused.exit_code == 2
+    assert "'latecomer' is not admitted by the local cluster" in refused.output
+    assert "inkjet cluster down && inkjet cluster up" in refused.output
+    assert invoke("cluster", "down").exit_code == 0
+    restarted = invoke("cluster", "up", "--workers", "2", "--namespace", "clitest")
+    assert restarted.exit_code == 0, restarted.output
+    after = json.loads(Path(".inkjet/cluster.json").read_text())
+    assert (after["endpoint"], after["dashboard"]) == (before["endpoint"], before["dashboard"])
+    admitted = invoke("jobs", "--user", "latecomer")
+    assert admitted.exit_code == 0, admitted.output
+
+
+def test_a_submit_that_outwaits_its_timeout_asks_again_and_makes_one_job(workdir: Path) -> None:
+    """With a timeout shorter than the admission, submit says the job is still being admitted,
+    asks the same request again and follows the one job it made."""
+    big = {**JOB, "name": "bigjob", "grid": {"nx": 7000, "ny": 7000}}
+    big["controller"] = {"regions": [4, 4], "horizon": 1}
+    Path("big.yaml").write_text(yaml.safe_dump(big))
+    result = invoke("submit", "big.yaml", "--timeout", "0.5", "--no-wait")
+    assert "still being admitted" in result.output, result.output
+    listing = invoke("jobs").output
+    assert listing.count("bigjob") <= 1
+    if result.exit_code == 0:  # admitted: one job, cancel it before it prints
+        job_id = re.search(r"(bigjob-\S+)", result.output).group(1)
+        assert listing.count("bigjob") == 1
+        assert invoke("cancel", job_id).exit_code == 0
+    else:  # refused for its memory, once, and nothing stored
+        assert "too large" in result.output and "bigjob" not in listing
+
+
+HEAVY = {"scipy", "matplotlib", "piqp", "clarabel", "numba", "trimesh"}
+"""What a command that neither solves nor plots must not load (seconds of imports)."""
+
+
+def loaded_by(*args: str) -> set[str]:
+    """The heavy packages ``inkjet ARGS`` imported, run in a process of its own."""
+    code = (
+        "import sys\nfrom inkjet.cli import main\nsys.argv = ['inkjet', *sys.argv[1:]]\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        f"print('LOADED', *sorted({{m.split('.')[0] for m in sys.modules}} & set({sorted(HEAVY)})))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, check=True
+    )
+    line = next(x for x in done.stdout.splitlines() if x.startswith("LOADED"))
+    return set(line.split()[1:])
+
+
+def test_the_quick_commands_load_no_solver_plot_or_scipy(workdir: Path) -> None:
+    job_id = re.search(r"(clijob-\S+)", invoke("submit", "job.yaml").output).group(1)
+    for args in (
+        ["--help"],
+        ["submit", "--help"],
+        ["example-job"],
+        ["validate", "job.yaml"],
+        ["jobs"],
+        ["status", job_id],
+    ):
+        assert loaded_by(*args) == set(), args
+    assert "scipy" in loaded_by("print", "--nx", "10", "--ny", "10", "--layers", "1", "--out", "o")

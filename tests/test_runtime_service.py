@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -170,3 +172,49 @@ def test_cancel_a_queued_and_a_running_job(running) -> None:
     assert finished(client, queued_id)["status"] == "cancelled"
     with pytest.raises(Refused, match="already cancelled"):
         client.call("cancel", job_id=queued_id)
+
+
+def test_every_call_is_answered_at_once_while_a_job_is_admitted(running) -> None:
+    """A large bed's admission (model, tiling, memory) takes seconds on the admission thread;
+    meanwhile `jobs` answers within a second and lists the job as admitting."""
+    _, _, client = running
+    big = job(name="bigbed", grid={"nx": 7000, "ny": 7000}, controller={"regions": [4, 4]})
+    answer: dict = {}
+    submitting = threading.Thread(
+        target=lambda: answer.update(outcome=_outcome(client, big, "bigbed-request"))
+    )
+    submitting.start()
+    seen, slowest = set(), 0.0
+    while submitting.is_alive():
+        began = time.perf_counter()
+        listed = client.call("jobs")[0]["jobs"]
+        slowest = max(slowest, time.perf_counter() - began)
+        seen |= {j["status"] for j in listed if j["name"] == "bigbed"}
+    submitting.join()
+    assert "admitting" in seen, "the admission ended before a listing saw it"
+    assert slowest < 1.0, f"a listing took {slowest:.2f} s during the admission"
+    again = _outcome(client, big, "bigbed-request")
+    assert again == answer["outcome"], "the same request id answers as the first time"
+    names = [j["name"] for j in client.call("jobs")[0]["jobs"]]
+    assert names.count("bigbed") == (0 if answer["outcome"].startswith("refused") else 1)
+
+
+def _outcome(client: Client, config: dict, request_id: str) -> str:
+    """A submit's answer as text: the job id, or the refusal."""
+    try:
+        return client.call("submit", config=config, request_id=request_id)[0]["job_id"]
+    except Refused as refused:
+        return f"refused: {refused}"
+
+
+def test_a_repeated_submit_request_returns_the_first_job(running) -> None:
+    _, _, client = running
+    first = client.call("submit", config=job(name="once"), request_id="once-request")[0]
+    again = client.call("submit", config=job(name="once"), request_id="once-request")[0]
+    assert again["job_id"] == first["job_id"] and again["layers"] == first["layers"]
+    other = client.call("submit", config=job(name="once"), request_id="another-request")[0]
+    assert other["job_id"] != first["job_id"]
+    names = [j["name"] for j in client.call("jobs")[0]["jobs"]]
+    assert names.count("once") == 2
+    finished(client, first["job_id"])
+    finished(client, other["job_id"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -97,7 +98,7 @@ def cluster_up(
     console.print(
         f"starting a cluster on {state.endpoint}: {', '.join(state.processes)} (logs in {LOGS})"
     )
-    if not local_cluster.wait_listening(int(state.endpoint.rsplit(":", 1)[1]), wait):
+    if not local_cluster.wait_listening(state.port, wait):
         raise fail(
             f"the router did not start listening on {state.endpoint}; see {LOGS / 'router.log'}",
             1,
@@ -110,12 +111,19 @@ def cluster_up(
     except ConnectionError as err:
         raise fail(f"{err}; see {LOGS / 'router.log'}") from None
     try:
-        missing = _wait_ready(session, settings, workers, wait)
+        with console.status("waiting for the services to report in …") as shown:
+            began = time.monotonic()
+
+            def waiting_for(missing: list[str]) -> None:
+                shown.update(
+                    f"waiting for {', '.join(missing)} to report in "
+                    f"({time.monotonic() - began:.0f} s) …"
+                )
+
+            missing = _wait_ready(session, settings, workers, wait, waiting_for)
     finally:
         close(session, "inkjet cli")
-    if state.dashboard and not local_cluster.wait_listening(
-        int(state.dashboard.rstrip("/").rsplit(":", 1)[1]), wait
-    ):
+    if state.dashboard and not local_cluster.wait_listening(state.dashboard_port, wait):
         missing.append("the dashboard")
     if missing:
         raise fail(f"not ready after {wait:g} s: {', '.join(missing)}; see the logs in {LOGS}", 1)
@@ -131,9 +139,14 @@ def cluster_up(
 
 
 def _wait_ready(
-    session: zenoh.Session, settings: SessionSettings, workers: int, wait: float
+    session: zenoh.Session,
+    settings: SessionSettings,
+    workers: int,
+    wait: float,
+    waiting_for: Callable[[list[str]], None],
 ) -> list[str]:
-    """What has not reported in (liveliness tokens) when ready or after ``wait`` seconds."""
+    """What has not reported in (liveliness tokens) when ready or after ``wait`` seconds;
+    ``waiting_for`` hears what is still missing after each look."""
     keys = settings.keys
     deadline = time.monotonic() + wait
     while True:
@@ -146,6 +159,7 @@ def _wait_ready(
             missing.append(f"{workers - live} of {workers} workers")
         if not missing or time.monotonic() > deadline:
             return missing
+        waiting_for(missing)
         time.sleep(0.5)
 
 
@@ -237,6 +251,8 @@ def cluster_certs(
             if owner:
                 hand_over([identity], owner)
             console.print(f"issued {identity.certificate} and {identity.key} (CA {identity.ca})")
+            if user:
+                _note_restart(directory, name)
             if browser:
                 password = os.environ.get("INKJET_P12_PASSWORD") or typer.prompt(
                     f"password for {name}.p12", hide_input=True, confirmation_prompt=True
@@ -255,4 +271,24 @@ def cluster_certs(
     console.print(
         f"created a CA and {len(made)} certificates in {directory}: "
         + ", ".join(p.certificate.name for p in made)
+    )
+
+
+def _note_restart(directory: Path, user: str) -> None:
+    """Say so when the local cluster running on ``directory``'s certificates cannot admit
+    ``user`` yet: its router admits the users it found at start."""
+    from inkjet.runtime import cluster as local_cluster
+
+    state = local_cluster.read_state(LOCAL_CLUSTER)
+    if (
+        state is None
+        or not state.certs
+        or Path(state.certs).resolve() != directory.resolve()
+        or user in state.users
+        or not local_cluster.running(state)
+    ):
+        return
+    console.print(
+        f"[yellow]note:[/yellow] the local cluster admits {user!r} once restarted: "
+        "`inkjet cluster down && inkjet cluster up` (its ports stay the same)"
     )

@@ -109,12 +109,39 @@ class Connection:
             client = Client(session, settings.keys, self.timeout, settings.limits, settings.user)
             if not client.coordinator_alive():
                 raise fail(
-                    f"no coordinator is running on {', '.join(settings.connect)} (namespace "
-                    f"{settings.namespace!r}); start a cluster with `inkjet cluster up`"
+                    self._not_admitted(settings)
+                    or (
+                        f"no coordinator is running on {', '.join(settings.connect)} (namespace "
+                        f"{settings.namespace!r}); start a cluster with `inkjet cluster up`"
+                    )
                 )
             yield session, client, settings
         finally:
             close(session, "inkjet cli")
+
+    def _not_admitted(self, settings: SessionSettings) -> str:
+        """Why the local cluster's router may not let this user in, if that is the reason.
+
+        The router admits the users whose certificates it found when it started; a user
+        made later sees nothing at all, which looks like a stopped cluster.
+        """
+        from inkjet.runtime.cluster import read_state, running
+
+        recorded = read_state(LOCAL_CLUSTER)
+        if (
+            self.endpoint
+            or recorded is None
+            or not recorded.users
+            or settings.user in recorded.users
+            or not running(recorded)
+        ):
+            return ""
+        return (
+            f"user {settings.user!r} is not admitted by the local cluster: its router admits "
+            f"the users whose certificates were in {recorded.certs} when it started "
+            f"({', '.join(recorded.users)}). Restart it to admit {settings.user!r}: "
+            "`inkjet cluster down && inkjet cluster up` (its ports stay the same)"
+        )
 
     def request(self, action: str, **kwargs: Any) -> tuple[dict, dict]:
         """One API call in a session of its own, for the commands that need no more."""

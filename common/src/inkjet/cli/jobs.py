@@ -100,7 +100,7 @@ def _admitted(client: Client, config: dict[str, Any], request_id: str) -> dict[s
     """
     from inkjet.runtime.client import NoCoordinator, Refused
 
-    began = time.monotonic()
+    began, asked_again = time.monotonic(), False
     waiting = "submitting: the coordinator admits the job (model, tiling, memory) …"
     with console.status(waiting) as shown:
         while True:
@@ -115,6 +115,9 @@ def _admitted(client: Client, config: dict[str, Any], request_id: str) -> dict[s
             if data.get("status") != "admitting":
                 return data
             what = f"job {data['job_id']}" if data.get("job_id") else "the job"
+            if not asked_again:  # a line of its own too, where no status line is drawn
+                console.print(f"{what} is still being admitted; asking again …")
+                asked_again = True
             shown.update(
                 f"{what} is still being admitted ({time.monotonic() - began:.0f} s): the "
                 "coordinator checks its model, tiling and memory …"

@@ -201,15 +201,16 @@ def test_printer(
 def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to check.")]) -> None:
     """Check a job file and report every problem, without running anything.
 
-    Opens the droplet library the job names, as `print` does, so a file that would fail
-    there fails here.
+    Opens the droplet library file the job names, as `print` does, so a file that would
+    fail there fails here (a synthetic library is made from settings already checked).
     """
     from inkjet.assembly import build_library
     from inkjet.config import load_job
 
     with reported(prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
-        build_library(job)
+        if job.plant.library.source != "synthetic":
+            build_library(job)
     console.print(
         f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "
         f"{job.part.layers} layers, {job.controller.kind})"

@@ -22,9 +22,12 @@ height and volumes in units of the nominal droplet volume, so every block is O(1
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
+
+if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every command
+    import scipy.sparse as sp
 
 from inkjet.model import LiftedModel
 
@@ -141,6 +144,8 @@ class MPCProblem:
         return slice(start, start + self.n)
 
     def _dynamics_matrix(self) -> sp.csr_matrix:
+        import scipy.sparse as sp
+
         big_n, n = self.horizon, self.n
         shift = sp.diags(np.ones(big_n - 1), -1, shape=(big_n, big_n))
         e_part = sp.kron(sp.identity(big_n), sp.identity(n)) - sp.kron(shift, self.A)

@@ -12,6 +12,7 @@ so every service closes its Zenoh session on the way out. Logs go to ``.inkjet/l
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -33,10 +34,36 @@ class ClusterState(BaseModel):
     processes: dict[str, int]  # name (router, coordinator, plant, worker-1 …) → pid
     certs: str | None = None  # the certificates' directory, if the cluster is secure
     dashboard: str | None = None  # the dashboard's address, if one was started
+    users: list[str] = []  # the users whose certificates the router admits (found at start)
+
+    @property
+    def port(self) -> int:
+        return int(self.endpoint.rsplit(":", 1)[1])
+
+    @property
+    def dashboard_port(self) -> int | None:
+        return int(self.dashboard.rstrip("/").rsplit(":", 1)[1]) if self.dashboard else None
 
 
 def state_file(root: Path) -> Path:
     return root / "cluster.json"
+
+
+def _ports_file(root: Path) -> Path:
+    """The last cluster's router and dashboard ports, kept after ``down`` for the next ``up``."""
+    return root / "ports.json"
+
+
+def _last_ports(root: Path) -> dict[str, int]:
+    try:
+        return {k: int(v) for k, v in json.loads(_ports_file(root).read_text()).items()}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def _reuse(last: int | None) -> int:
+    """The port ``last`` if it is free again, else a free one."""
+    return last if last and port_free(last) else free_port()
 
 
 def read_state(root: Path) -> ClusterState | None:
@@ -83,25 +110,27 @@ def up(
     TLS and access control) makes the certificates in ``root/certs`` if they are missing.
     ``dashboard_port`` (0: a free one) also starts the dashboard on https://127.0.0.1;
     it needs a secure cluster, since it admits browsers by their client certificates.
+    Ports not given keep the last cluster's in ``root`` while they are free, so a restart
+    leaves the addresses a user has (a browser's bookmark, an endpoint) as they were.
     """
+    existing, last = read_state(root), _last_ports(root)
     if dashboard_port is not None and not secure:
         raise RuntimeError(
             "the dashboard needs a secure cluster (it admits browsers by the cluster's client "
             "certificates): leave out --insecure, or start without the dashboard"
         )
     if dashboard_port == 0:
-        dashboard_port = free_port()
+        dashboard_port = _reuse(last.get("dashboard"))
     if dashboard_port is not None and not port_free(dashboard_port):
         raise RuntimeError(
             f"port {dashboard_port} on 127.0.0.1 is in use; pick another with --dashboard-port"
         )
-    existing = read_state(root)
     if existing is not None and running(existing):
         raise RuntimeError(
             f"a cluster is already up at {existing.endpoint} (processes "
             f"{sorted(running(existing))}); run `inkjet cluster down` first"
         )
-    port = port or free_port()
+    port = port or _reuse(last.get("router"))
     if not port_free(port):
         raise RuntimeError(f"port {port} on 127.0.0.1 is in use; pick another with --port")
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
@@ -116,12 +145,14 @@ def up(
         "INKJET_STATE_DIR": str(state_dir),
     }
     certs = (root / "certs").resolve() if secure else None
+    users: list[str] = []
     if certs is not None:
         ensure_cluster(certs)
+        users = users_in(certs)
         env |= {
             "INKJET_CERTS": str(certs),
             "INKJET_ROUTER_CERTS": str(certs),
-            "INKJET_ROUTER_USERS": ",".join(users_in(certs)),
+            "INKJET_ROUTER_USERS": ",".join(users),
         }
     logs = root / "logs"
     worker_names = [f"worker-{i + 1}" for i in range(workers)]
@@ -146,14 +177,20 @@ def up(
         processes=processes,
         certs=str(certs) if certs else None,
         dashboard=f"https://127.0.0.1:{dashboard_port}/" if dashboard_port else None,
+        users=users,
     )
     root.mkdir(parents=True, exist_ok=True)
     state_file(root).write_text(state.model_dump_json(indent=2))
+    ports = {"router": port} | ({"dashboard": dashboard_port} if dashboard_port else {})
+    _ports_file(root).write_text(json.dumps(ports))
     return state
 
 
 def port_free(port: int) -> bool:
+    """Nothing listens on 127.0.0.1:``port`` (connections of a stopped cluster still closing,
+    in TIME_WAIT, do not count: the services bind with SO_REUSEADDR)."""
     with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             probe.bind(("127.0.0.1", port))
         except OSError:
