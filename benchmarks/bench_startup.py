@@ -26,10 +26,13 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+SHOW_GAPS = False
 
 
 def on_terminal(command: list[str], cwd: Path) -> tuple[float, float, str]:
-    """Run ``command`` on a pty: (wall s, longest s without output, the output)."""
+    """Run ``command`` on a pty: (wall s, longest s without output, the output).
+
+    With ``--gaps`` the longest silences are printed with what ended each."""
     primary, secondary = os.openpty()
     env = dict(os.environ, TERM="xterm-256color", COLUMNS="100")
     began = time.perf_counter()
@@ -38,6 +41,7 @@ def on_terminal(command: list[str], cwd: Path) -> tuple[float, float, str]:
     )
     os.close(secondary)
     last, longest, chunks = began, 0.0, []
+    gaps: list[tuple[float, float, str]] = []
     while True:
         ready, _, _ = select.select([primary], [], [], 0.05)
         if ready:
@@ -48,6 +52,7 @@ def on_terminal(command: list[str], cwd: Path) -> tuple[float, float, str]:
             if not data:
                 break
             now = time.perf_counter()
+            gaps.append((now - last, now - began, data.decode(errors="replace")[:60]))
             longest, last = max(longest, now - last), now
             chunks.append(data)
         elif process.poll() is not None:
@@ -57,6 +62,9 @@ def on_terminal(command: list[str], cwd: Path) -> tuple[float, float, str]:
     longest = max(longest, end - last)
     os.close(primary)
     output = b"".join(chunks).decode(errors="replace")
+    if SHOW_GAPS:
+        for gap, at, text in sorted(gaps, reverse=True)[:4]:
+            print(f"    {' '.join(command)}: {gap:.2f} s silent until {at:.1f} s, then {text!r}")
     if process.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed ({process.returncode}):\n{output[-3000:]}")
     return end - began, longest, output
@@ -92,7 +100,10 @@ def one_run(where: Path) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=3, help="clean clones, one after another")
+    parser.add_argument("--gaps", action="store_true", help="print the longest silences")
     args = parser.parse_args()
+    global SHOW_GAPS
+    SHOW_GAPS = args.gaps
     runs = []
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="inkjet-startup-") as tmp:
