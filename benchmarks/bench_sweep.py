@@ -1,13 +1,15 @@
 """The sweeps near the core's limit: this tree against a baseline revision, side by side.
 
-Each implementation runs in its own child process (the baseline's ``common/src`` taken from
-git), alternating, and prints medians: ns per band node and iteration of the two sweeps
-alone (N = 5 lanes) and of a whole DMPC iteration in one process (sweeps, vector work and
-the driver), at each size; the one-process s/layer at 100² (closed loop, N = 5); and the
-plant's layer emulation (printer and scanner) at the largest size beside the solve's::
+Each implementation runs in its own child process, alternating: the baseline in a checkout
+of its revision with its own locked environment (``uv sync`` there, which builds its
+compiled kernels, or keeps numba for a revision from before them). It prints medians: ns
+per band node and iteration of the two sweeps alone (N = 5 lanes) and of a whole DMPC
+iteration in one process (sweeps, vector work and the driver), at each size; the
+one-process s/layer at 100² (closed loop, N = 5); and the plant's layer emulation (printer
+and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
-    uv run python benchmarks/bench_sweep.py --baseline 899c972 --sizes 100 1000 --rounds 3
+    uv run python benchmarks/bench_sweep.py --baseline 3b4589c --sizes 100 1000 --rounds 3
 
 The baseline must have this tree's controller API (``DistributedMPC.from_model``,
 ``DMPCSettings``, ``solve(LayerInputs)``): 51e98a9 or later.
@@ -20,7 +22,6 @@ import json
 import os
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -112,17 +113,22 @@ def child(task: str, args: list[int]) -> None:
     print(json.dumps(functions[task](*args)))
 
 
-def run(source: Path, task: str, *args: int) -> object:
-    """``task`` in a child process that imports the package from ``source``."""
-    env = dict(os.environ, PYTHONPATH=f"{source}{os.pathsep}{HERE}")
-    command = [sys.executable, __file__, "--child", task, *map(str, args)]
+def run(tree: Path, task: str, *args: int) -> object:
+    """``task`` in a child process with the environment and package of checkout ``tree``."""
+    env = dict(os.environ, PYTHONPATH=f"{tree / 'common' / 'src'}{os.pathsep}{HERE}")
+    python = tree / ".venv" / "bin" / "python"
+    command = [str(python), __file__, "--child", task, *map(str, args)]
     out = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--baseline", default="899c972", help="git revision to compare with")
+    parser.add_argument(
+        "--baseline",
+        default="3b4589c",
+        help="git revision to compare with (default: the last numba one)",
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--rounds", type=int, default=3, help="alternating runs per figure")
     parser.add_argument("--layers", type=int, default=5, help="closed-loop layers at 100²")
@@ -131,50 +137,56 @@ def main() -> None:
     if args.child:
         child(args.child[0], [int(a) for a in args.child[1:]])
         return
+    with tempfile.TemporaryDirectory() as tmp:
+        baseline = Path(tmp) / "baseline"
+        git = ["git", "-C", str(ROOT)]
+        subprocess.run(
+            [*git, "worktree", "add", "-q", "--detach", str(baseline), args.baseline], check=True
+        )
+        try:
+            subprocess.run(["uv", "sync", "--frozen", "-q"], cwd=baseline, check=True)
+            compare(args, {"baseline": baseline, "this tree": ROOT})
+        finally:
+            subprocess.run([*git, "worktree", "remove", "--force", str(baseline)], check=False)
+
+
+def compare(args: argparse.Namespace, sources: dict[str, Path]) -> None:
+    """The figures of each checkout in ``sources``, side by side."""
     from common import machine_line
 
-    with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(ROOT), "archive", args.baseline, "common/src"],
-            check=True, capture_output=True,
-        ).stdout  # fmt: skip
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        sources = {"baseline": Path(tmp) / "common/src", "this tree": ROOT / "common/src"}
-        print(f"baseline {args.baseline} against this tree, {machine_line()}")
+    print(f"baseline {args.baseline} against this tree, {machine_line()}")
 
-        def side_by_side(
-            label: str, task: str, *task_args: int, unit: str = "", key: str = ""
-        ) -> dict[str, list]:
-            """Runs of ``task`` alternating between the sources; prints the medians' line."""
-            runs: dict[str, list] = {name: [] for name in sources}
-            for _ in range(args.rounds):
-                for name, source in sources.items():
-                    runs[name].append(run(source, task, *task_args))
-            old, new = (
-                statistics.median(r[key] if key else r for r in runs[name]) for name in sources
-            )
-            print(f"{label:<44} {old:10.3f} {new:10.3f} {old / new:7.2f}× {unit}", flush=True)
-            return runs
+    def side_by_side(
+        label: str, task: str, *task_args: int, unit: str = "", key: str = ""
+    ) -> dict[str, list]:
+        """Runs of ``task`` alternating between the sources; prints the medians' line."""
+        runs: dict[str, list] = {name: [] for name in sources}
+        for _ in range(args.rounds):
+            for name, source in sources.items():
+                runs[name].append(run(source, task, *task_args))
+        old, new = (statistics.median(r[key] if key else r for r in runs[name]) for name in sources)
+        print(f"{label:<44} {old:10.3f} {new:10.3f} {old / new:7.2f}× {unit}", flush=True)
+        return runs
 
-        print(f"{'':<44} {'baseline':>10} {'this tree':>10} {'ratio':>8}")
-        for size in args.sizes:
-            side_by_side(
-                f"both sweeps, {size}²", "sweeps", size, 9 if size < 500 else 3, unit="ns/node"
-            )
-        for size in args.sizes:
-            iterations = 40 if size < 500 else 6
-            side_by_side(f"DMPC iteration, {size}²", "iteration", size, iterations, unit="ns/node")
-        loops = side_by_side(
-            "solve s/layer, 100², N = 5, closed loop", "layers", 100, args.layers, key="solve"
+    print(f"{'':<44} {'baseline':>10} {'this tree':>10} {'ratio':>8}")
+    for size in args.sizes:
+        side_by_side(
+            f"both sweeps, {size}²", "sweeps", size, 9 if size < 500 else 3, unit="ns/node"
         )
-        patterns = {json.dumps(r["pattern"]) for runs in loops.values() for r in runs}
-        print(f"closed-loop patterns {'identical' if len(patterns) == 1 else 'DIFFERENT'}")
-        big = max(args.sizes)
-        figures = run(sources["this tree"], "layers", big, 1)
-        print(
-            f"this tree at {big}², one layer: solve {figures['solve']:.2f} s, printer "
-            f"{figures['printer']:.2f} s, scanner {figures['scanner']:.2f} s"
-        )
+    for size in args.sizes:
+        iterations = 40 if size < 500 else 6
+        side_by_side(f"DMPC iteration, {size}²", "iteration", size, iterations, unit="ns/node")
+    loops = side_by_side(
+        "solve s/layer, 100², N = 5, closed loop", "layers", 100, args.layers, key="solve"
+    )
+    patterns = {json.dumps(r["pattern"]) for runs in loops.values() for r in runs}
+    print(f"closed-loop patterns {'identical' if len(patterns) == 1 else 'DIFFERENT'}")
+    big = max(args.sizes)
+    figures = run(sources["this tree"], "layers", big, 1)
+    print(
+        f"this tree at {big}², one layer: solve {figures['solve']:.2f} s, printer "
+        f"{figures['printer']:.2f} s, scanner {figures['scanner']:.2f} s"
+    )
 
 
 if __name__ == "__main__":
