@@ -7,6 +7,8 @@ progress bars draw as they would for a person):
 * ``make run`` again in the same clone;
 * ``uv run inkjet print`` (the default job in one process), warm;
 * ``inkjet --help`` and ``inkjet validate job.yaml``, through ``uv run`` as the README does;
+* on a cluster of the clone's, the slowest ``jobs`` call while a 7000 × 7000 job (4.9e7
+  nodes) is admitted, and whether a listing saw it ``admitting``;
 
 then prints each figure's median over the runs. uv's package cache is used as it is (warm
 after the first ``make setup`` on a machine)::
@@ -17,6 +19,7 @@ after the first ``make setup`` on a machine)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import select
 import statistics
@@ -94,7 +97,52 @@ def one_run(where: Path) -> dict[str, float]:
     figures["inkjet validate"] = statistics.median(
         timed([*uv, "inkjet", "validate", "results/t-shape.yaml"], clone) for _ in range(3)
     )
+    figures["jobs during an admission"] = jobs_during_admission(clone)
     return figures
+
+
+def jobs_during_admission(clone: Path) -> float:
+    """The slowest ``jobs`` answer while the clone's cluster admits a large bed."""
+    import threading
+
+    from inkjet.config import JobConfig
+    from inkjet.runtime.client import Client, Refused
+    from inkjet.runtime.cluster import read_state
+    from inkjet.runtime.session import SessionSettings, close, open_session
+
+    inkjet = [str(clone / ".venv" / "bin" / "inkjet")]
+    subprocess.run([*inkjet, "cluster", "up", "--workers", "2"], cwd=clone, check=True,
+                   capture_output=True)  # fmt: skip
+    try:
+        state = read_state(clone / ".inkjet")
+        assert state is not None
+        settings = SessionSettings(connect=[state.endpoint], namespace=state.namespace,
+                                   certs=state.certs)  # fmt: skip
+        session = open_session(settings, "bench")
+        client = Client(session, settings.keys, 60.0, settings.limits, settings.user)
+        big = JobConfig.model_validate(
+            {"name": "tray", "grid": {"nx": 7000, "ny": 7000}, "controller": {"regions": [4, 4]}}
+        ).model_dump(mode="json")
+
+        def submit() -> None:  # too large for two workers: refused after its admission
+            with contextlib.suppress(Refused):
+                client.call("submit", config=big, request_id="bench-tray")
+
+        submitting = threading.Thread(target=submit)
+        submitting.start()
+        slowest, seen = 0.0, False
+        while submitting.is_alive():
+            began = time.perf_counter()
+            listed = client.call("jobs")[0]["jobs"]
+            slowest = max(slowest, time.perf_counter() - began)
+            seen |= any(j["status"] == "admitting" for j in listed)
+        submitting.join()
+        close(session, "bench")
+        if not seen:
+            raise SystemExit("no listing saw the job admitting: the admission was too quick")
+        return slowest
+    finally:
+        subprocess.run([*inkjet, "cluster", "down"], cwd=clone, check=True, capture_output=True)
 
 
 def main() -> None:
