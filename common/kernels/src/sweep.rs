@@ -129,38 +129,32 @@ unsafe fn run<const BACKWARD: bool>(s: &Steps, lanes: &Lanes, general: bool) {
                 weight * lanes.get(commanded, offset, used)
             };
             let kind = if general { 0 } else { *s.kind.offset(k) };
+            // The stencil's first node, tile-local (`corner`), and its place; a held step's
+            // stencil is of the common size, so `size` is COMMON there.
             let corner = *s.corner.offset(k) as isize;
+            let y0 = *s.centre_y.offset(k) as isize - size / 2;
+            let x0 = *s.centre_x.offset(k) as isize - size / 2;
+            let place = Place {
+                first: corner * step + offset,
+                y0,
+                x0,
+                row0: s.row0,
+                row1,
+                col0: s.col0,
+                col1,
+                line,
+                step,
+            };
             let pushed = if kind == INNER {
-                held_step::<BACKWARD, true>(
-                    s, state, droplet, st, corner, 0, 0, 0, 0, 0, 0, line, step, offset,
-                )
+                held_step::<BACKWARD, true>(s, state, droplet, st, corner, &place)
             } else if kind == EDGE {
-                let y0 = *s.centre_y.offset(k) as isize - COMMON / 2;
-                let x0 = *s.centre_x.offset(k) as isize - COMMON / 2;
-                held_step::<BACKWARD, false>(
-                    s, state, droplet, st, corner, y0, x0, s.row0, row1, s.col0, col1, line, step,
-                    offset,
-                )
+                held_step::<BACKWARD, false>(s, state, droplet, st, corner, &place)
             } else {
-                let y0 = *s.centre_y.offset(k) as isize - size / 2;
-                let x0 = *s.centre_x.offset(k) as isize - size / 2;
                 let whole = !general
                     && s.row0 <= y0
                     && y0 + size <= row1 + 1
                     && s.col0 <= x0
                     && x0 + size <= col1 + 1;
-                let first = ((y0 - s.row0) * s.cols + x0 - s.col0) * step + offset;
-                let place = Place {
-                    first,
-                    y0,
-                    x0,
-                    row0: s.row0,
-                    row1,
-                    col0: s.col0,
-                    col1,
-                    line,
-                    step,
-                };
                 let mut pushed = droplet;
                 if BACKWARD {
                     pushed = droplet_step::<true>(s, state, V::zero(), whole, st, &place);
@@ -283,55 +277,37 @@ unsafe fn stencil<const BACKWARD: bool, const WHOLE: bool, const CENTRED: bool>(
 
 /// An inner (`WHOLE`) or an edge step: as the general path, but the 3 × 3 window's blocks,
 /// the stencil's centre, are loaded once and stored once, and held in registers between
-/// the droplet and the flow. An edge step's stencil and window are clipped to the tile.
+/// the droplet and the flow. An edge step's stencil and window are clipped to the tile;
+/// `corner` is the stencil's first node (tile-local), whose block `p.first` is; an inner
+/// step reads only `first`, `line` and `step` of its place `p`.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn held_step<const BACKWARD: bool, const WHOLE: bool>(
     s: &Steps,
     state: *mut f64,
     droplet: V,
     st: i64,
     corner: isize,
-    y0: isize,
-    x0: isize,
-    row0: isize,
-    row1: isize,
-    col0: isize,
-    col1: isize,
-    line: isize,
-    step: isize,
-    offset: isize,
+    p: &Place,
 ) -> V {
     let half = COMMON / 2;
     let sides = Sides {
-        top: WHOLE || row0 < y0 + half,
-        bottom: WHOLE || y0 + half < row1,
-        left: WHOLE || col0 < x0 + half,
-        right: WHOLE || x0 + half < col1,
+        top: WHOLE || p.row0 < p.y0 + half,
+        bottom: WHOLE || p.y0 + half < p.row1,
+        left: WHOLE || p.col0 < p.x0 + half,
+        right: WHOLE || p.x0 + half < p.col1,
     };
-    let first = corner * step + offset;
-    let centre = first + half * (line + step); // the window's centre block
-    let p = Place {
-        first,
-        y0,
-        x0,
-        row0,
-        row1,
-        col0,
-        col1,
-        line,
-        step,
-    };
+    let (line, step) = (p.line, p.step);
+    let centre = p.first + half * (line + step); // the window's centre block
     let held = window(state, centre, line, step, &sides);
     let node = corner + (half - 1) * (s.cols + 1); // the window's first node
     if BACKWARD {
-        let pushed = stencil::<true, WHOLE, true>(s, state, droplet, st, COMMON, &p, &held);
+        let pushed = stencil::<true, WHOLE, true>(s, state, droplet, st, COMMON, p, &held);
         let flowed = flowed(s, &held, node, &sides);
         put_window(state, centre, line, step, &flowed, &sides);
         return pushed;
     }
     let flowed = flowed(s, &held, node, &sides);
-    stencil::<false, WHOLE, true>(s, state, droplet, st, COMMON, &p, &flowed)
+    stencil::<false, WHOLE, true>(s, state, droplet, st, COMMON, p, &flowed)
 }
 
 /// Which sides of a 3 × 3 window lie in the tile.
