@@ -1,17 +1,18 @@
 """PNG figures: final height profiles against the reference (Fig. 6), the profile of every
-layer of a 3-D part, and solve times (Fig. 7)."""
+layer of a 3-D part, and solve times (Fig. 7).
+
+Drawn on matplotlib's :class:`~matplotlib.figure.Figure` directly, not through pyplot: files
+only, no display or global figure state, and half a second less to import.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only; never needs a display
-
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
 
 from inkjet.closed_loop import PrintRun
 from inkjet.grid import Grid
@@ -26,7 +27,7 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     reference = grid.to_map(next(iter(runs.values())).reference)
     finals = {kind: grid.to_map(run.layers[-1].heights) for kind, run in runs.items()}
     top = max([reference.max(), *(m.max() for m in finals.values())]) * 1e3
-    fig = plt.figure(figsize=(4 * (len(finals) + 1), 7.5), layout="constrained")
+    fig = Figure(figsize=(4 * (len(finals) + 1), 7.5), layout="constrained")
     grid_spec = fig.add_gridspec(2, len(finals) + 1, height_ratios=[1.3, 1])
     extent = (0, grid.nx * grid.pitch_x, grid.ny * grid.pitch_y, 0)
     panels = {"reference": reference, **finals}
@@ -55,7 +56,6 @@ def final_profile_figure(runs: Mapping[str, PrintRun], grid: Grid, path: Path) -
     cut.legend()
     cut.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def layer_profiles_figure(
@@ -63,12 +63,11 @@ def layer_profiles_figure(
 ) -> None:
     """The cut along x through the middle row after every layer, one panel per controller,
     with each layer's reference dashed: how a part that changes shape is followed."""
-    fig, axes = plt.subplots(
-        1, len(runs), figsize=(5.5 * len(runs), 4), sharey=True, layout="constrained", squeeze=False
-    )
+    fig = Figure(figsize=(5.5 * len(runs), 4), layout="constrained")
+    axes = fig.subplots(1, len(runs), sharey=True, squeeze=False)
     x = (np.arange(grid.nx) + 0.5) * grid.pitch_x
     middle = grid.ny // 2
-    colours = plt.cm.viridis(np.linspace(0, 0.9, len(references)))
+    colours = colormaps["viridis"](np.linspace(0, 0.9, len(references)))
     for ax, (kind, run) in zip(axes[0], runs.items(), strict=True):
         for record, reference, colour in zip(run.layers, references, colours, strict=False):
             ax.plot(x, grid.to_map(reference)[middle] * 1e3, "--", color=colour, linewidth=0.8)
@@ -78,7 +77,6 @@ def layer_profiles_figure(
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("height (µm); dashed: reference after each layer")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def timing_figure(
@@ -96,7 +94,8 @@ def timing_figure(
     budget allows (a lower bound of the true time). Cells in ``partial`` (kind, N, size) ran
     out of budget after some layers: their time, over those layers, is drawn hollow.
     """
-    fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.subplots()
     for kind, by_horizon in seconds.items():
         for horizon in horizons:
             values = [np.nan if v is None else v for v in by_horizon[horizon]]
@@ -129,4 +128,3 @@ def timing_figure(
     ax.grid(alpha=0.3, which="both")
     ax.legend(ncols=2, loc="lower right")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
