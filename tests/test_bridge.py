@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import threading
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -148,17 +150,58 @@ def test_no_scan_within_the_timeout_is_said_and_the_layer_goes_on_waiting(
     np.testing.assert_allclose(plant.print_layer(np.zeros(120), 0), 0.03, atol=1e-9)
 
 
-def test_a_height_map_counts_once_its_sidecar_is_in(tmp_path: Path) -> None:
+def test_a_height_map_counts_once_its_sidecar_is_in_and_waits_saying_so(tmp_path: Path) -> None:
     plant, _ = bridged_plant(tmp_path)
+    with pytest.raises(Waiting):
+        plant.print_layer(np.zeros(120), 0, patience=0.0)  # sent
     path = scan_path(tmp_path, ".npy")
     write_array(path, from_grid(np.full(120, 0.01), plant.bridge.grid))
     sidecar = path.with_suffix(".json")
     sidecar.rename(tmp_path / "held.json")
-    with pytest.raises(Waiting):
+    with pytest.raises(Waiting, match=r"_scan\.npy is in without its sidecar run_layer_000_scan"):
         plant.print_layer(np.zeros(120), 0, patience=0.0)
     assert path.is_file()  # not refused: still being written
     (tmp_path / "held.json").rename(sidecar)
     np.testing.assert_allclose(plant.print_layer(np.zeros(120), 0, patience=0.0), 0.01)
+
+
+def test_a_scan_of_another_layer_or_print_or_from_before_the_sending_is_never_taken(
+    tmp_path: Path,
+) -> None:
+    """Stale: written before its layer was sent (a file for layer 1 already in while layer 0
+    waits). Mislabelled: its header or sidecar names another layer or run. Each is refused
+    with its reason and set aside, and the layer takes the right scan after it."""
+    plant, _ = bridged_plant(tmp_path)
+    grid = plant.bridge.grid
+    early, right = np.full(120, 0.04), np.full(120, 0.01)
+    with pytest.raises(Waiting):
+        plant.print_layer(np.zeros(120), 0, patience=0.0)  # layer 0 sent
+    write_csv(tmp_path / "inbox" / f"{stem('run', 1)}_scan.csv", from_grid(early, grid))
+    write_csv(scan_path(tmp_path), from_grid(right, grid))
+    np.testing.assert_array_equal(plant.print_layer(np.zeros(120), 0, patience=0.0), right)
+    time.sleep(0.02)  # the folder's clock moves on before layer 1 is sent
+    with pytest.raises(Waiting, match=r"refused.*stale: written [\d.]+ s before layer 1 was sent"):
+        plant.print_layer(np.zeros(120), 1, patience=0.0)
+    name = f"{stem('run', 1)}_scan"
+    mislabelled = {
+        ".csv": (replace(from_grid(early, grid), layer=2), "it says layer 2, its name layer 1"),
+        ".npy": (replace(from_grid(early, grid), run="other"), "it says run 'other'"),
+    }
+    for suffix, (scan, reason) in mislabelled.items():
+        path = tmp_path / "inbox" / f"{name}{suffix}"
+        write_csv(path, scan) if suffix == ".csv" else write_array(path, scan)
+        with pytest.raises(Waiting, match=f"refused.*mislabelled: {reason}"):
+            plant.print_layer(np.zeros(120), 1, patience=0.0)
+        assert not path.exists()
+    refused = tmp_path / "inbox" / "refused"
+    assert len(list(refused.glob("*.reason.txt"))) == 3
+    write_csv(tmp_path / "inbox" / f"{name}.csv", from_grid(right, grid))
+    np.testing.assert_array_equal(plant.print_layer(np.zeros(120), 1, patience=0.0), right)
+    # written before its layer was sent, but naming its run and layer: that vouches for it
+    vouched = replace(from_grid(early, grid), run="run", layer=2)
+    write_csv(tmp_path / "inbox" / f"{stem('run', 2)}_scan.csv", vouched)
+    time.sleep(0.02)
+    np.testing.assert_array_equal(plant.print_layer(np.zeros(120), 2, patience=0.0), early)
 
 
 def test_the_bridge_settings_are_checked() -> None:

@@ -4,6 +4,7 @@ refused naming the file and the fault."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -144,7 +145,7 @@ def test_an_integer_tiff_and_infinite_heights_are_refused(tmp_path: Path) -> Non
 def test_a_csv_rounded_as_a_scanner_exports_reads_back_rounded(tmp_path: Path) -> None:
     heights = np.random.default_rng(2).uniform(0.0, 0.2, GRID.n)
     path = tmp_path / "rounded.csv"
-    write_csv(path, from_grid(heights, GRID, "um"), layer=4, decimals=1)
+    write_csv(path, replace(from_grid(heights, GRID, "um"), layer=4), decimals=1)
     assert "# layer: 4" in path.read_text()
     back = on_grid(read(path), GRID, 0.0, path)
     np.testing.assert_allclose(back, np.round(heights * 1000, 1) / 1000, rtol=0, atol=1e-15)

@@ -7,6 +7,9 @@ so a restarted bridge never sends a layer twice and knows how long it has waited
 of that layer is then looked for in ``<dir>/inbox/`` under the layer's stem
 (:meth:`Bridge.scan_names`). A good scan is moved to ``inbox/done/`` and handed on; a bad
 one is moved to ``inbox/refused/`` beside a ``.reason.txt`` and the layer goes on waiting.
+A scan cannot be another layer's: one that names another run or layer (its CSV header or
+sidecar) is refused as mislabelled, and one written before its layer was sent is refused
+as stale unless it names this run and layer (:meth:`Bridge.identity_refusal`).
 Nothing is deleted. Everything the bridge knows is in these folders, so any number of
 :class:`Bridge` objects on the same folder (a restarted plant-sim, a repeated query) agree.
 
@@ -30,7 +33,7 @@ from inkjet.bitmaps import LevelBitmap
 from inkjet.config import JobConfig
 from inkjet.grid import Grid
 from inkjet.library import DropletLibrary
-from inkjet.scans import SUFFIXES, ScanError, on_grid, read, sidecar
+from inkjet.scans import SUFFIXES, Scan, ScanError, on_grid, read, sidecar
 
 log = logging.getLogger("inkjet.bridge")
 
@@ -72,7 +75,7 @@ class Bridge:
 
     def send(self, pattern: np.ndarray, layer: int) -> float:
         """Put the layer in the outbox unless it was sent before; when it was sent (epoch s)."""
-        note = self.root / "sent" / f"{stem(self.run, layer)}.json"
+        note = self._sent_note(layer)
         if note.is_file():
             return float(json.loads(note.read_text())["sent_epoch"])
         name = f"{stem(self.run, layer)}_levels.png"
@@ -90,6 +93,9 @@ class Bridge:
         log.info("sent %s to %s", name, self.outbox)
         return sent
 
+    def _sent_note(self, layer: int) -> Path:
+        return self.root / "sent" / f"{stem(self.run, layer)}.json"
+
     def take(self, layer: int) -> np.ndarray | None:
         """The layer's scan on the grid (mm, by node), if a good one is in; refuse bad ones."""
         done = self.inbox / "done"
@@ -99,9 +105,14 @@ class Bridge:
         for name in self.scan_names(layer):
             path = self.inbox / name
             if not path.is_file() or (path.suffix != ".csv" and not sidecar(path).is_file()):
-                continue  # a height map counts once its sidecar is in
+                continue  # a height map counts once its sidecar is in (said by waiting())
             try:
-                heights = on_grid(read(path), self.grid, self.max_dropout, path.name)
+                scan = read(path)
+                refusal = self.identity_refusal(path, scan, layer)
+                if refusal:
+                    self._refuse(path, f"{path.name}: {refusal}")
+                    continue
+                heights = on_grid(scan, self.grid, self.max_dropout, path.name)
             except (ScanError, OSError) as err:
                 self._refuse(path, str(err))
                 continue
@@ -110,13 +121,43 @@ class Bridge:
             return heights
         return None
 
+    def identity_refusal(self, path: Path, scan: Scan, layer: int) -> str:
+        """Why ``scan`` (read from ``path``) cannot be layer ``layer``'s of this run, or "".
+
+        Mislabelled: its header or sidecar names another run or layer. Stale: it was
+        written before the layer was sent (by the folder's clock: its file times against the
+        sent note's), and it does not name this run and layer, which would vouch for it.
+        """
+        if scan.run is not None and scan.run != self.run:
+            return f"mislabelled: it says run {scan.run!r}, its name run {self.run!r}"
+        if scan.layer is not None and scan.layer != layer:
+            return f"mislabelled: it says layer {scan.layer}, its name layer {layer}"
+        if scan.run == self.run and scan.layer == layer:
+            return ""
+        written = max(p.stat().st_mtime_ns for p in (path, sidecar(path)) if p.is_file())
+        sent = self._sent_note(layer).stat().st_mtime_ns
+        if written < sent:
+            return (
+                f"stale: written {(sent - written) / 1e9:.3f} s before layer {layer} was sent "
+                "(a scan is written after its layer is sent, or names its run and layer)"
+            )
+        return ""
+
     def waiting(self, layer: int, sent: float) -> str:
-        """Which file the layer waits for and why the last one (if any) was refused."""
+        """Which file the layer waits for, why the last one (if any) was refused, and any
+        height map that is in without its sidecar."""
         names = self.scan_names(layer)
         text = (
             f"layer {layer}: waiting for {self.inbox / names[0]} (or {', '.join(names[1:])} "
             "with a .json sidecar)"
         )
+        for name in names[1:]:
+            path = self.inbox / name
+            if path.is_file() and not sidecar(path).is_file():
+                text += (
+                    f"; {name} is in without its sidecar {sidecar(path).name} (units, "
+                    "pitch_mm): it is taken once that is there"
+                )
         reasons = sorted(
             (self.inbox / "refused").glob(f"{stem(self.run, layer)}_scan*.reason.txt"),
             key=lambda p: p.stat().st_mtime,

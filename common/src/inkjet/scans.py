@@ -50,6 +50,8 @@ class Scan:
     pitch_mm: tuple[float, float]  # (x, y) between points
     units: str = "mm"
     origin_mm: tuple[float, float] | None = None  # centre of point (0, 0); None: half a pitch in
+    layer: int | None = None  # the layer the file says it is of, if it says
+    run: str | None = None  # the print (``<run>`` of the bridge's files) it says it is of
 
     @property
     def origin(self) -> tuple[float, float]:
@@ -85,7 +87,13 @@ def _meta(where: Path, meta: dict, z: np.ndarray) -> Scan:
         raise ScanError(f"{where}: a scan is a 2-D height map, got shape {z.shape}")
     if np.isinf(z).any():
         raise ScanError(f"{where}: infinite heights; a missing point is NaN or an empty field")
-    return Scan(z.astype(float), pitch, units, origin)
+    layer = meta.get("layer")
+    try:
+        layer = None if layer is None else int(layer)
+    except (TypeError, ValueError):
+        raise ScanError(f"{where}: layer must be a whole number, got {layer!r}") from None
+    run = meta.get("run")
+    return Scan(z.astype(float), pitch, units, origin, layer, None if run is None else str(run))
 
 
 def _numbers(value: object) -> float | tuple[float, float]:
@@ -176,16 +184,15 @@ def read(path: Path) -> Scan:
     return read_csv(path) if path.suffix == ".csv" else read_array(path)
 
 
-def write_csv(
-    path: Path, scan: Scan, layer: int | None = None, decimals: int | None = None
-) -> None:
+def write_csv(path: Path, scan: Scan, decimals: int | None = None) -> None:
     """The CSV export, written atomically. By default 17 significant digits, so a height in
     the scan's units reads back as the very same double; ``decimals`` rounds as a scanner's
-    export does (e.g. 1 for 0.1 µm)."""
+    export does (e.g. 1 for 0.1 µm). The scan's ``run`` and ``layer`` go in the header."""
     header = [f"format: {FORMAT}", f"units: {scan.units}"]
     header += [f"pitch_mm: {scan.pitch_mm[0]!r}, {scan.pitch_mm[1]!r}"]
     header += [f"origin_mm: {scan.origin[0]!r}, {scan.origin[1]!r}"]
-    header += [] if layer is None else [f"layer: {layer}"]
+    header += [] if scan.run is None else [f"run: {scan.run}"]
+    header += [] if scan.layer is None else [f"layer: {scan.layer}"]
     buffer = io.BytesIO()
     np.savetxt(
         buffer,
@@ -208,6 +215,8 @@ def write_array(path: Path, scan: Scan) -> None:
         Image.fromarray(scan.z.astype(np.float32), mode="F").save(buffer, format="TIFF")
     atomic_write(path, lambda f: f.write(buffer.getbuffer()))
     meta = {"units": scan.units, "pitch_mm": list(scan.pitch_mm), "origin_mm": list(scan.origin)}
+    meta |= {} if scan.run is None else {"run": scan.run}
+    meta |= {} if scan.layer is None else {"layer": scan.layer}
     atomic_write(sidecar(path), lambda f: f.write(json.dumps(meta).encode()))
 
 

@@ -18,7 +18,7 @@ import os
 import re
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from inkjet.assembly import Plant, build_library, job_grid
@@ -86,10 +86,11 @@ class TestPrinter:
         self.print_seconds.append(time.perf_counter() - start)
         name = f"{run}_layer_{layer:03d}_scan{FORMATS[self.scan_format]}"
         path = self.root / "inbox" / name
+        scanned = replace(from_grid(scan, self.grid), run=run, layer=layer)  # what it is of
         if self.scan_format == "csv":
-            write_csv(path, from_grid(scan, self.grid), layer)
+            write_csv(path, scanned)
         else:
-            write_array(path, from_grid(scan, self.grid))
+            write_array(path, scanned)
         self.printed[run] = layer + 1
         self._set_aside(png, "printed")
         log.info("printed %s in %.2f s, scan in %s", png.name, self.print_seconds[-1], path)
