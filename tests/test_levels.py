@@ -102,3 +102,9 @@ def test_printer_ready_bitmaps_round_trip(tmp_path) -> None:
             assert (sidecar["nx"], sidecar["ny"]) == (14, 9) and len(sidecar["levels_pl"]) == 25
             printed = plant.printer.printed_volumes(record.pattern)
             np.testing.assert_array_equal(bitmaps.volumes(png), Grid(14, 9).to_map(printed))
+            with np.load(tmp_path / kind / f"layer_{record.layer:03d}.npz") as stored:
+                # what was jetted, on the levels, beside the continuous command
+                np.testing.assert_array_equal(stored["jetted"], Grid(14, 9).to_map(printed))
+                assert np.isin(stored["jetted"], sidecar["levels_pl"]).all()
+                if kind != "ol":  # open loop's nominal drops are on the levels already
+                    assert not np.isin(stored["pattern"], sidecar["levels_pl"]).all()

@@ -50,6 +50,10 @@ class LevelBitmap:
         printed = diffuse(np.clip(pattern, 0.0, None), self.levels, self.path)
         return np.searchsorted(self.levels, printed)
 
+    def jetted(self, pattern: np.ndarray) -> np.ndarray:
+        """The volumes (pL by node) the head jets for ``pattern``: each node's level."""
+        return self.levels[self.indices(pattern)]
+
     def write(self, png: Path, pattern: np.ndarray, layer: int) -> None:
         """The PNG and, beside it, its JSON sidecar."""
         image = self.grid.to_map(self.indices(pattern))

@@ -4,7 +4,8 @@ Layout::
 
     job.yaml                      the validated job, every setting spelled out
     metrics.json                  per controller: ‖e‖₂, RMS, max error, per-layer time/iterations
-    <controller>/layer_NNN.npz    heights (true), scan (measured), pattern (pL), reference;
+    <controller>/layer_NNN.npz    heights (true), scan (measured), pattern (pL, the command),
+                                  reference and, with drop levels, jetted (pL on the levels);
                                   each an (ny, nx) map; written as the layer completes
     <controller>/layer_NNN_levels.png, .json
                                   with drop levels: the printer-ready layer (inkjet.bitmaps)
@@ -38,7 +39,11 @@ def write_layer(
     grid: Grid,
     bitmap: LevelBitmap | None = None,
 ) -> Path:
-    """Store one completed layer, and its printer-ready bitmap if the head has levels."""
+    """Store one completed layer, and its printer-ready bitmap if the head has levels.
+
+    With levels the map ``jetted`` (what the head jets, pL by node) goes beside ``pattern``
+    (the controller's command); without, the head jets the command itself.
+    """
     path = layer_file(directory, controller, record.layer)
     maps = {
         "heights": record.heights,
@@ -46,6 +51,8 @@ def write_layer(
         "pattern": record.pattern,
         "reference": reference,
     }
+    if bitmap is not None:
+        maps["jetted"] = bitmap.jetted(record.pattern)
     atomic_write(
         path,
         lambda f: np.savez_compressed(
