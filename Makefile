@@ -8,8 +8,8 @@ PYTHON_VERSION ?= 3.11
 # and command would, where PYTHONDONTWRITEBYTECODE is set); the kernels are built by uv.
 setup:
 	@command -v uv >/dev/null 2>&1 || test -x "$(UV)" || python3 -m pip install --quiet --user uv
-	$(UV) sync --frozen --compile-bytecode --python $(PYTHON_VERSION)
-	@$(UV) run --frozen python -m compileall -q common/src services
+	$(UV) sync --frozen --python $(PYTHON_VERSION)
+	@$(UV) run --frozen python -m inkjet.bytecode common/src services
 
 run: setup  ## the paper's T-shape job (60×60, 5 layers, N = 5, DMPC, open loop beside it) on a local cluster
 	@mkdir -p results

@@ -12,6 +12,7 @@ from functools import cached_property
 
 import numpy as np
 
+from inkjet.bitmaps import LevelBitmap
 from inkjet.config import JobConfig
 from inkjet.droplet import PICOLITRE_MM3, Footprints, place
 from inkjet.grid import Grid
@@ -107,6 +108,29 @@ class ControlModel:
         m = self.job.model
         scale = PICOLITRE_MM3 / self.grid.cell_area * self.qp.volume_scale
         return Sweep(tile, self.path, self.flowability, m.flow_radius, self.droplets(), scale)
+
+    @cached_property
+    def _one_layer(self) -> Sweep:
+        """𝒜 and ℬ on the whole grid in mm and pL: one layer as the printer should print it."""
+        m = self.job.model
+        scale = PICOLITRE_MM3 / self.grid.cell_area
+        tile = Tile.whole(self.grid)
+        return Sweep(tile, self.path, self.flowability, m.flow_radius, self.droplets(), scale)
+
+    def predict(self, heights: np.ndarray, volumes: np.ndarray) -> np.ndarray:
+        """The model's heights (mm by node) after ``volumes`` (pL by node) are jetted on
+        ``heights``: ĥ = 𝒜 h + ℬ u for one layer (:mod:`inkjet.model_check`)."""
+        return self._one_layer.forward(heights[:, None], volumes[:, None])[:, 0]
+
+    @cached_property
+    def bitmap(self) -> LevelBitmap | None:
+        """The printer-ready layers of a head with drop levels; None for any volume."""
+        return LevelBitmap.of(self.job)
+
+    def jetted(self, pattern: np.ndarray) -> np.ndarray:
+        """What the head jets for the command ``pattern`` (pL by node): on its drop levels."""
+        bitmap = self.bitmap
+        return np.clip(pattern, 0.0, None) if bitmap is None else bitmap.jetted(pattern)
 
     @cached_property
     def halos(self) -> Halos:

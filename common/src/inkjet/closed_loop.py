@@ -7,7 +7,7 @@ loop and MPC meet exactly the same droplets, placement errors and scanner noise.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 
 import numpy as np
@@ -16,6 +16,7 @@ from inkjet.assembly import ControlModel, Plant, build_control_model, build_libr
 from inkjet.bridge import BridgePlant, make_plant
 from inkjet.config import ControllerKind, JobConfig
 from inkjet.controllers import make_controller
+from inkjet.model_check import LayerFit, checked_fit
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,7 @@ class LayerRecord:
     seconds: float
     iterations: int
     converged: bool
+    fit: LayerFit | None = None  # the model's prediction of the layer against its scan
 
     def without_maps(self) -> LayerRecord:
         """The record without its maps, for a layer whose maps are on disk already.
@@ -68,6 +70,7 @@ class PrintRun:
                     "seconds": r.seconds,
                     "iterations": r.iterations,
                     "converged": r.converged,
+                    **({"model_error": asdict(r.fit)} if r.fit else {}),
                 }
                 for r in self.layers
             ],
@@ -89,7 +92,7 @@ def print_part(
     records = []
     for layer in range(model.job.part.layers):
         plan = controller.plan(measured, layer)
-        measured = plant.print_layer(plan.pattern, layer)
+        before, measured = measured, plant.print_layer(plan.pattern, layer)
         record = LayerRecord(
             layer,
             plan.pattern,
@@ -98,6 +101,7 @@ def print_part(
             plan.seconds,
             plan.iterations,
             plan.converged,
+            checked_fit(model, before, plan.pattern, measured, layer),
         )
         records.append(record)
         if on_layer:

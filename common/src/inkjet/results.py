@@ -15,6 +15,7 @@ Layout::
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, dump_job
 from inkjet.files import atomic_write
 from inkjet.grid import Grid
+from inkjet.model_check import LayerFit
 from inkjet.parts import load_part
 
 
@@ -61,6 +63,7 @@ def write_layer(
             seconds=record.seconds,
             iterations=record.iterations,
             converged=record.converged,
+            **fit_fields(record.fit),
         ),
     )
     if bitmap is not None:
@@ -78,7 +81,20 @@ def read_layer(directory: Path, controller: str, layer: int) -> LayerRecord:
             float(data["seconds"]),
             int(data["iterations"]),
             bool(data["converged"]),
+            stored_fit(data),
         )
+
+
+def fit_fields(fit: LayerFit | None) -> dict[str, float]:
+    """A layer file's fields of the model's fit (:mod:`inkjet.model_check`), if known."""
+    return {} if fit is None else {"model_error_um": fit.rms_um, "model_error_share": fit.share}
+
+
+def stored_fit(data: Mapping[str, np.ndarray]) -> LayerFit | None:
+    """The fit a layer file holds; None for one written before fits were stored."""
+    if "model_error_um" not in data:
+        return None
+    return LayerFit(float(data["model_error_um"]), float(data["model_error_share"]))
 
 
 def write_job(directory: Path, job: JobConfig) -> None:

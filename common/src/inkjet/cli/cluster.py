@@ -173,7 +173,15 @@ def cluster_down(
     """Stop the processes `inkjet cluster up` started (recorded in .inkjet/cluster.json)."""
     from inkjet.runtime import cluster as local_cluster
 
-    stopped = local_cluster.down(LOCAL_CLUSTER, grace)
+    with console.status("stopping the cluster …") as shown:
+        began = time.monotonic()
+
+        def waiting(left: list[str]) -> None:
+            shown.update(
+                f"stopping: {', '.join(left)} closing ({time.monotonic() - began:.0f} s) …"
+            )
+
+        stopped = local_cluster.down(LOCAL_CLUSTER, grace, waiting)
     console.print(f"stopped {', '.join(stopped)}" if stopped else "no local cluster is running")
 
 

@@ -17,6 +17,7 @@ import os
 import signal
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import BaseModel
@@ -209,20 +210,25 @@ def wait_listening(port: int, limit: float) -> bool:
     return False
 
 
-def down(root: Path, grace: float = 20.0) -> list[str]:
-    """Stop the recorded processes (workers first, router last); the names stopped."""
+def down(
+    root: Path, grace: float = 20.0, waiting: Callable[[list[str]], None] | None = None
+) -> list[str]:
+    """Stop the recorded processes (workers first, router last); the names stopped.
+
+    ``waiting`` hears, now and then, the names of those still closing their sessions.
+    """
     state = read_state(root)
     if state is None:
         return []
     order = sorted(running(state).items(), key=lambda item: _stop_rank(item[0]))
-    for name, pid in order:
-        if name != "router":
-            terminate(pid)
-    _wait_gone([pid for name, pid in order if name != "router"], grace)
+    services = {pid: name for name, pid in order if name != "router"}
+    for pid in services:
+        terminate(pid)
+    _wait_gone(services, grace, waiting)
     for name, pid in order:
         if name == "router":
             terminate(pid)
-            _wait_gone([pid], grace)
+            _wait_gone({pid: name}, grace, waiting)
     for name, pid in order:
         if _is_service(pid, name):
             os.kill(pid, signal.SIGKILL)
@@ -234,9 +240,15 @@ def _stop_rank(name: str) -> int:
     return {"dashboard": 0, "coordinator": 1, "plant": 2, "router": 3}.get(name, 0)
 
 
-def _wait_gone(pids: list[int], grace: float) -> None:
+def _wait_gone(
+    names: dict[int, str], grace: float, waiting: Callable[[list[str]], None] | None
+) -> None:
+    """Until the processes ``names`` (pid → name) are gone or ``grace`` s have passed."""
+    pids = list(names)
     deadline = time.monotonic() + grace
-    while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
+    while (left := [names[pid] for pid in pids if alive(pid)]) and time.monotonic() < deadline:
+        if waiting:
+            waiting(left)
         _reap(pids)
         time.sleep(0.1)
     _reap(pids)

@@ -36,7 +36,15 @@ from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
 from inkjet.grid import Grid
-from inkjet.results import layer_file, read_layer, write_job, write_layer, write_metrics
+from inkjet.results import (
+    fit_fields,
+    layer_file,
+    read_layer,
+    stored_fit,
+    write_job,
+    write_layer,
+    write_metrics,
+)
 from inkjet.runtime.keys import DEFAULT_USER
 from inkjet.runtime.messages import JobStatus
 from pydantic import BaseModel
@@ -236,7 +244,8 @@ class JobStore:
             return {name: data[name] for name in names}
 
     def layer_stats(self, job_id: str, controller: str) -> list[dict[str, object]]:
-        """Per stored layer of ``controller``: its index, iterations, seconds, converged."""
+        """Per stored layer of ``controller``: its index, iterations, seconds, converged and,
+        where known, the model's one-step error (µm and share of the layer)."""
         stats = []
         for layer in range(self.layers_done(job_id, controller)):
             with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
@@ -247,6 +256,7 @@ class JobStore:
                         "iterations": int(data["iterations"]),
                         "seconds": float(data["seconds"]),
                         "converged": bool(data["converged"]),
+                        **fit_fields(stored_fit(data)),
                     }
                 )
         return stats

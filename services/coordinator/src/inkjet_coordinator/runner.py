@@ -21,6 +21,7 @@ from inkjet.assembly import ControlModel, build_control_model
 from inkjet.bitmaps import LevelBitmap
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
+from inkjet.model_check import checked_fit
 from inkjet.runtime.keys import Keys
 from inkjet.runtime.messages import Kind, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
@@ -187,6 +188,7 @@ class JobRunner:
         try:
             for layer in range(done, layers):
                 plan = (self.solver or OpenLoop(model)).plan(measured, layer)
+                before = measured
                 heights, measured = self.plant.print_layer(
                     state.id,
                     config,
@@ -208,6 +210,7 @@ class JobRunner:
                     plan.seconds,
                     plan.iterations,
                     plan.converged,
+                    checked_fit(model, before, plan.pattern, measured, layer),
                 )
                 self.store.save_layer(
                     state.id,
