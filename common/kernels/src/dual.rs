@@ -7,8 +7,24 @@ use crate::args::Array;
 
 /// Line 10, λ ← λ + γ ∇g, and the new λ into `staged` (the adjoint's lanes).
 pub unsafe fn ascend(prices: &Array, step: f64, gradient: &Array, staged: &Array) {
-    for i in 0..prices.shape[0] {
-        for j in 0..prices.shape[1] {
+    let (rows, cols) = (prices.shape[0], prices.shape[1] as usize);
+    let apart = prices.data != staged.data && prices.data != gradient.data;
+    if apart && [prices, gradient, staged].iter().all(|a| a.strides[1] == 1) {
+        // rows of unit stride (the usual case): slices, which the compiler vectorises
+        for i in 0..rows {
+            let p = std::slice::from_raw_parts_mut(prices.at2(i, 0), cols);
+            let g = std::slice::from_raw_parts(gradient.at2(i, 0) as *const f64, cols);
+            let s = std::slice::from_raw_parts_mut(staged.at2(i, 0), cols);
+            for j in 0..cols {
+                let price = p[j] + step * g[j];
+                p[j] = price;
+                s[j] = price;
+            }
+        }
+        return;
+    }
+    for i in 0..rows {
+        for j in 0..cols as isize {
             let price = *prices.at2(i, j) + step * *gradient.at2(i, j);
             *prices.at2(i, j) = price;
             *staged.at2(i, j) = price;
