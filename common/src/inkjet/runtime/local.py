@@ -64,10 +64,16 @@ def terminate(pid: int) -> None:
 
 
 def alive(pid: int) -> bool:
+    """The process runs: it exists and, where /proc tells, has not exited unreaped (a zombie
+    waits for its parent — for a detached service, whatever reaps orphans, which may be slow)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat[stat.rindex(")") + 2 :].split(" ", 1)[0] != "Z"
