@@ -9,6 +9,7 @@ pixels, and cancel her job. A browser without a certificate gets no page at all.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -154,9 +155,36 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                     assert pixels["std"] > 5, (name, pixels)
                 layers = page.inner_text(f'tr[data-job="{mine}"] td.layers')
                 assert int(layers.split("/")[0]) >= first + 2
+                assert page.inner_text("#live") == "live"
+                assert page.get_attribute("#live", "class") == "live"
+                fit = page.inner_text("#fit")  # the newest layer's one-step model error
+                assert "model error" in fit and "% of the layer" in fit and "µm" in fit, fit
                 page.screenshot(path=str(DOCS / "dashboard.png"), full_page=True)
+
+                queued = alice.call("submit", config=job("alices-next", 3))[0]["job_id"]
+                row = f'tr[data-job="{queued}"]'
+                on_page(page, f"document.querySelector('{row}')", "the queued job listed", 30)
+                page.click(f"{row} td:nth-child(1)")
+                on_page(  # no layer yet: its maps are not shown, no broken images
+                    page,
+                    f"document.body.dataset.job === '{queued}' && "
+                    "document.getElementById('heights').closest('figure').hidden && "
+                    "!document.getElementById('bed').closest('figure').hidden",
+                    "the queued job shown without maps",
+                )
+                page.click(f'tr[data-job="{mine}"] td:nth-child(1)')
+                on_page(page, f"document.body.dataset.job === '{mine}'", "alice's job again")
+
                 forged = page.request.post(f"{origin}/api/jobs/{mine}/cancel")  # no header
                 assert forged.status == 403, forged.text()
+                asked: list[str] = []
+                page.once("dialog", lambda dialog: (asked.append(dialog.message), dialog.dismiss()))
+                page.click(f'tr[data-job="{mine}"] button.cancel')
+                wait_until(lambda: asked, "the confirmation asked")
+                assert mine in asked[0]
+                time.sleep(1.0)  # a dismissed confirmation cancels nothing
+                assert alice.call("status", job_id=mine)[0]["job"]["status"] == "running"
+                page.once("dialog", lambda dialog: dialog.accept())
                 page.click(f'tr[data-job="{mine}"] button.cancel')
                 on_page(
                     page,
@@ -168,6 +196,7 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 browser.close()
         assert alice.call("status", job_id=mine)[0]["job"]["status"] == "cancelled"
         assert bob.call("status", job_id=theirs)[0]["job"]["status"] != "cancelled"
+        alice.call("cancel", job_id=queued)
     finally:
         close(alice_session, "alice")
         close(bob_session, "bob")

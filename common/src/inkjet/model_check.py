@@ -27,8 +27,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("inkjet.model")
 
-MISMATCH = 0.25
-"""``share`` above which a layer's scan says that the model does not match the printer."""
+MISMATCH = 0.4
+"""``share`` above which a layer's scan says that the model does not match the printer: the
+default emulator, whose flow is 1.2× the model's, settles at about 25 % over tens of layers."""
 
 
 @dataclass(frozen=True)

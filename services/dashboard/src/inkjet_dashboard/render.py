@@ -132,7 +132,7 @@ def convergence_png(history: Sequence[dict[str, Any]], changes: dict[int, list[f
     times = [h["seconds"] for h in history]
     seconds.scale(span, (min(times, default=0), max(times, default=1)))
     seconds.line(layers, times, "#dd8452", 2)
-    prices = Panel(image, 2 * PANEL[0], "price change |dλ| per iteration", "iteration")
+    prices = Panel(image, 2 * PANEL[0], "price change per iteration", "iteration")
     shown = [done for done in sorted(changes)[-CURVES:] if changes[done]]
     drawn = [v for done in shown for v in changes[done] if v > 0]
     prices.scale(

@@ -18,6 +18,7 @@ from importlib import resources
 from typing import Any
 
 from aiohttp import web
+from inkjet.model_check import MISMATCH
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
 from inkjet.runtime.messages import NAME_PATTERN, TERMINAL
@@ -191,7 +192,12 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
             drawing - asked_at,
             time.perf_counter() - drawing,
         )
-        data |= {"holders": holders, "price_changes": changes, "pictures": sorted(pictures)}
+        data |= {
+            "holders": holders,
+            "price_changes": changes,
+            "pictures": sorted(pictures),
+            "model_mismatch": MISMATCH,
+        }
         preview = Preview(data["job"]["owner"], version, data, pictures)
         previews[job_id] = preview
         return preview

@@ -58,6 +58,22 @@ function loaded(image, url) {
   });
 }
 
+function modelFit(data) {  // the newest layer's one-step model error, and whether it is too large
+  const newest = data.history[data.history.length - 1];
+  const fit = document.getElementById("fit");
+  if (!newest || newest.model_error_share === undefined) {
+    fit.textContent = "";
+    fit.className = "";
+    return;
+  }
+  const share = newest.model_error_share;
+  fit.textContent = `model error ${(100 * share).toFixed(0)} % of the layer ` +
+    `(RMS ${newest.model_error_um.toFixed(2)} µm)` + (share > data.model_mismatch
+      ? ": the model does not match the printer (its model.flowability or droplet library)"
+      : "");
+  fit.className = share > data.model_mismatch ? "alert" : "";
+}
+
 async function refreshDetail() {
   if (!selected) return;
   const id = selected;
@@ -68,7 +84,11 @@ async function refreshDetail() {
   document.getElementById("layer").textContent = data.layer === null
     ? "no layer printed yet"
     : `${data.controller} layer ${data.layer + 1}: ${done} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
+  modelFit(data);
   const version = `${done}-${data.job.status}-${Object.keys(data.holders).length}`;
+  for (const name of MAPS) {  // a job with no layer yet has no maps: no broken images
+    document.getElementById(name).closest("figure").hidden = !data.pictures.includes(name);
+  }
   await Promise.all(MAPS.filter((name) => data.pictures.includes(name)).map((name) =>
     loaded(document.getElementById(name), `/jobs/${encodeURIComponent(id)}/${name}.png?v=${version}`)));
   document.body.dataset.job = id;
@@ -92,6 +112,7 @@ function queue(task) {  // one refresh at a time, in order
 }
 
 async function cancel(id) {
+  if (!window.confirm(`Cancel job ${id}? Its print stops at the layer being printed.`)) return;
   await queue(() => getJSON(`/api/jobs/${encodeURIComponent(id)}/cancel`,
     { method: "POST", headers: { "X-Inkjet-Dashboard": "cancel" } }));
   queue(refreshAll);
@@ -101,8 +122,9 @@ async function start() {
   const me = await getJSON("/api/me");
   document.getElementById("who").textContent = `signed in as ${me.user}${me.admin ? " (every job)" : ""}`;
   const events = new EventSource("/events");
-  events.onopen = () => { document.getElementById("live").textContent = "live"; };
-  events.onerror = () => { document.getElementById("live").textContent = "reconnecting…"; };
+  const live = document.getElementById("live");
+  events.onopen = () => { live.textContent = "live"; live.className = "live"; };
+  events.onerror = () => { live.textContent = "reconnecting…"; live.className = "offline"; };
   events.addEventListener("progress", (event) => {
     const change = JSON.parse(event.data);
     queue(change.job === selected || !selected ? refreshAll : refreshJobs);
