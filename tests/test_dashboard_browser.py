@@ -9,6 +9,7 @@ pixels, and cancel her job. A browser without a certificate gets no page at all.
 from __future__ import annotations
 
 import os
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +23,8 @@ from inkjet.runtime.session import SessionSettings, close, open_session
 
 CHROMIUM = Path("/usr/bin/chromium")
 DOCS = Path(__file__).resolve().parent.parent / "docs"
+LEASE_S = 2.0
+"""The test cluster's Zenoh lease (tests/helpers.py local_cluster)."""
 PICTURES = ("heights", "error", "pattern", "bed", "convergence")
 
 if not CHROMIUM.is_file() and os.environ.get("CI") != "true":
@@ -174,6 +177,20 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 )
                 page.click(f'tr[data-job="{mine}"] td:nth-child(1)')
                 on_page(page, f"document.body.dataset.job === '{mine}'", "alice's job again")
+
+                # a worker dies mid-job: the page raises an alert within two leases
+                os.kill(cluster.state.processes["worker-1"], signal.SIGKILL)
+                killed = time.monotonic()
+                on_page(
+                    page,
+                    "document.querySelector('#alerts .alert[data-worker=\"worker-1\"]')",
+                    "the lost worker alerted",
+                    limit=2 * LEASE_S,
+                )
+                alerted = time.monotonic() - killed
+                assert alerted <= 2 * LEASE_S, alerted
+                assert alice.call("status", job_id=mine)[0]["job"]["status"] == "running"
+                assert "worker-1 lost at" in page.inner_text("#alerts")
 
                 forged = page.request.post(f"{origin}/api/jobs/{mine}/cancel")  # no header
                 assert forged.status == 403, forged.text()

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections import defaultdict
+import time
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +22,9 @@ from inkjet.runtime.messages import Kind, ProgressBody
 from inkjet.runtime.wire import Limits, ProtocolError, decode
 
 log = logging.getLogger("inkjet.dashboard")
+
+LOST_KEPT = 20
+"""Workers lost that a page opened later still lists (the newest)."""
 
 
 @dataclass
@@ -52,6 +56,7 @@ class Feed:
         self.streams: set[asyncio.Queue[dict[str, Any]]] = set()
         self.seen_by: dict[str, dict[str, bool]] = defaultdict(dict)  # user → job → may see
         self.workers_changed = 0  # counts workers joining and leaving
+        self.lost: deque[dict[str, Any]] = deque(maxlen=LOST_KEPT)  # newest last
         self._subscribers: list[Any] = []
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -83,11 +88,23 @@ class Feed:
         self._hand_over(self._record, message.job, body)
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
-        self._hand_over(self._worker_changed)
+        try:
+            worker = self.keys.worker_of(str(sample.key_expr))
+        except ProtocolError:
+            worker = str(sample.key_expr)
+        self._hand_over(self._worker_changed, worker, sample.kind == zenoh.SampleKind.DELETE)
 
-    def _worker_changed(self) -> None:
+    def _worker_changed(self, worker: str, gone: bool) -> None:
+        """A worker joined, or its liveliness token vanished: closed, dead or cut off for a
+        lease. A lost one is kept (:attr:`lost`) for pages opened later, and alerted."""
         self.workers_changed += 1
-        self._broadcast({"event": "workers"})
+        event: dict[str, Any] = {"event": "workers", "worker": worker, "gone": gone}
+        if gone:
+            lost = {"worker": worker, "at": time.time()}
+            self.lost.append(lost)
+            log.warning("worker %s lost", worker)
+            event |= lost
+        self._broadcast(event)
 
     def _hand_over(self, callback: Any, *args: Any) -> None:
         if self.loop is not None and not self.loop.is_closed():

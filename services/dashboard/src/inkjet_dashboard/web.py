@@ -121,7 +121,8 @@ async def me(request: web.Request) -> web.Response:
 
 
 async def jobs(request: web.Request) -> web.Response:
-    """The user's jobs with owner, state, layers done and the newest layer's time."""
+    """The user's jobs with owner, state, layers done and the newest layer's time; and the
+    workers lost lately (``lost``: worker, epoch seconds), which every user's page alerts."""
     feed = request.app[FEED]
     listed = (await asked(feed, request[USER], "jobs"))["jobs"]
     for job in listed:
@@ -131,7 +132,7 @@ async def jobs(request: web.Request) -> web.Response:
         job["layers_done"] = seen.latest.layers_done if seen else await unseen_layers(request, job)
         job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
         job["message"] = seen.latest.message if seen else job["reason"]
-    return web.json_response({"jobs": listed})
+    return web.json_response({"jobs": listed, "lost": list(feed.lost)})
 
 
 async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:

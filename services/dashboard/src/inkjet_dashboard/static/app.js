@@ -16,8 +16,31 @@ function cell(row, text) {
   return td;
 }
 
+const dismissed = new Set();  // alerts the user closed, by worker and time
+
+function showLost(lost) {  // one alert per worker lost, until dismissed
+  const alerts = document.getElementById("alerts");
+  for (const { worker, at } of lost) {
+    const key = `${worker}@${at}`;
+    if (dismissed.has(key) || alerts.querySelector(`[data-key="${CSS.escape(key)}"]`)) continue;
+    const alert = document.createElement("div");
+    alert.className = "alert";
+    alert.dataset.key = key;
+    alert.dataset.worker = worker;
+    const when = new Date(at * 1000).toLocaleTimeString();
+    alert.textContent = `worker ${worker} lost at ${when}: the coordinator moves its regions ` +
+      "to the workers left, and the layer it was solving starts again ";
+    const close = document.createElement("button");
+    close.textContent = "dismiss";
+    close.addEventListener("click", () => { dismissed.add(key); alert.remove(); });
+    alert.append(close);
+    alerts.append(alert);
+  }
+}
+
 async function refreshJobs() {
-  const { jobs } = await getJSON("/api/jobs");
+  const { jobs, lost } = await getJSON("/api/jobs");
+  showLost(lost);
   const body = document.querySelector("#jobs tbody");
   body.replaceChildren();
   for (const job of jobs) {
@@ -129,7 +152,11 @@ async function start() {
     const change = JSON.parse(event.data);
     queue(change.job === selected || !selected ? refreshAll : refreshJobs);
   });
-  events.addEventListener("workers", () => queue(refreshDetail));
+  events.addEventListener("workers", (event) => {
+    const change = JSON.parse(event.data);
+    if (change.gone) showLost([change]);
+    queue(refreshDetail);
+  });
   queue(refreshAll);
 }
 
