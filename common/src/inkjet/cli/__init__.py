@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import logging
 
-import typer
-
 from inkjet.cli import cluster, jobs, local
+from inkjet.cli.common import command_group
 
-app = typer.Typer(
+app = command_group(
     help="Closed-loop ink-jet 3D printing by distributed model predictive control.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from inkjet.cli.common import LOCAL_CLUSTER, console, fail, reported
+from inkjet.cli.common import LOCAL_CLUSTER, command_group, console, fail, reported
 from inkjet.runtime.roles import ROLES
 
 if TYPE_CHECKING:
@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
     from inkjet.runtime.session import SessionSettings
 
-app = typer.Typer(
+app = command_group(
     help="Start or stop a local cluster on loopback (state in .inkjet/).", no_args_is_help=True
 )
 LOGS = LOCAL_CLUSTER / "logs"

@@ -8,15 +8,39 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import typer
-from rich.console import Console
-from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
-console = Console(stderr=True)
+if TYPE_CHECKING:  # rich is loaded when something is printed, not for --help
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+
+def command_group(**options: Any) -> typer.Typer:
+    """A group of commands whose --help is click's plain text: drawn in milliseconds, where
+    rich's panels take a tenth of a second (and rich itself as long again to load)."""
+    return typer.Typer(rich_markup_mode=None, **options)
+
+
+@cache
+def stderr_console() -> Console:
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+class _Console:
+    """:func:`stderr_console`, made on its first use."""
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(stderr_console(), name)
+
+
+console = _Console()
 
 LOCAL_CLUSTER = Path(".inkjet")
 """Where `inkjet cluster up` records the local cluster, its certificates and its logs."""
@@ -28,6 +52,8 @@ a traceback."""
 
 def fail(message: str, code: int = 2) -> typer.Exit:
     """Report ``message`` and return the exit to raise (``raise fail(...) from None``)."""
+    from rich.markup import escape
+
     console.print(f"[red]error:[/red] {escape(message)}", highlight=False)  # "[x, y]" is text
     return typer.Exit(code)
 
@@ -46,16 +72,26 @@ def reported(*errors: type[Exception], prefix: str = "") -> Iterator[None]:
 
 def progress_bar() -> Progress:
     """A bar per task: description, bar, done/total, a status line and the time so far."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[status]}"),
         TimeElapsedColumn(),
-        console=console,
+        console=stderr_console(),
     )
 
 
 def print_table(table: Table) -> None:
     """A table on stdout, where a script reads it, unlike the messages on stderr."""
+    from rich.console import Console
+
     Console().print(table)

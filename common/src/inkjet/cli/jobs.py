@@ -9,9 +9,8 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.table import Table
 
-from inkjet.cli.common import console, fail, print_table, progress_bar, reported
+from inkjet.cli.common import command_group, console, fail, print_table, progress_bar, reported
 from inkjet.cli.connection import Connection, call, connects
 
 if TYPE_CHECKING:  # loaded when a command connects, not for --help
@@ -20,7 +19,7 @@ if TYPE_CHECKING:  # loaded when a command connects, not for --help
     from inkjet.runtime.client import Client
     from inkjet.runtime.messages import ProgressBody
 
-app = typer.Typer()
+app = command_group()
 
 JobId = Annotated[
     str, typer.Argument(help="Job id, as printed by `inkjet submit` or `inkjet jobs`.")
@@ -151,6 +150,8 @@ def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[Progr
 def jobs(connection: Connection) -> None:
     """List the cluster's jobs, oldest first."""
     data, _ = connection.request("jobs")
+    from rich.table import Table
+
     table = Table("job", "name", "status", "layers", "submitted")
     for state in data["jobs"]:
         table.add_row(
@@ -209,6 +210,8 @@ def result(
 def workers(connection: Connection) -> None:
     """List live region workers and the regions each holds."""
     data, _ = connection.request("workers")
+    from rich.table import Table
+
     table = Table("worker", f"regions of {data['job'] or 'no running job'}")
     for worker, regions in data["workers"].items():
         table.add_row(worker, " ".join(map(str, regions)) or "-")

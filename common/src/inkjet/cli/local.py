@@ -9,12 +9,12 @@ from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 import typer
 
-from inkjet.cli.common import console, progress_bar, reported
+from inkjet.cli.common import command_group, console, progress_bar, reported
 
 if TYPE_CHECKING:  # the job model is loaded by the commands that read a job, not for --help
     from inkjet.config import JobConfig
 
-app = typer.Typer()
+app = command_group()
 
 
 def job_with_overrides(job_file: Path | None, overrides: dict[str, Any]) -> JobConfig:
