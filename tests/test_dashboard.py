@@ -67,6 +67,10 @@ def test_the_convergence_and_bed_pictures_show_their_data() -> None:
     changes = {i + 1: list(np.logspace(0, -4, 15 + i)) for i in range(5)}
     plot = pixels(render.convergence_png(history, changes))
     assert (plot != 255).any(axis=2).mean() > 0.03
+    open_loop = [{"controller": "ol", "iterations": 0, "seconds": 0.0}] * 5
+    dmpc = [{"controller": "dmpc", **h} for h in history]
+    mixed = pixels(render.convergence_png(open_loop + dmpc, changes))
+    np.testing.assert_array_equal(mixed, plot)  # open loop's layers plan nothing: left out
     empty = pixels(render.convergence_png([], {}))  # before the first layer
     assert empty.shape == plot.shape
     bed = pixels(render.bed_png([40, 20], [[0, 19, 0, 19], [20, 39, 0, 19]], {0: "w1", 1: "w2"}))
@@ -124,3 +128,13 @@ def test_the_newest_layer_s_maps_come_from_memory_and_equal_the_file(tmp_path: P
         np.testing.assert_array_equal(remembered[name], on_disk[name])
         assert remembered[name].shape == (4, 6)
         assert not np.array_equal(older[name], on_disk[name])
+
+
+def test_open_loop_and_dmpc_layers_are_counted_apart() -> None:
+    from inkjet_dashboard.web import by_controller
+
+    job = {"layers": 5, "controllers": ["ol", "dmpc"]}
+    assert by_controller(0, job) == {"ol": 0, "dmpc": 0}
+    assert by_controller(3, job) == {"ol": 3, "dmpc": 0}
+    assert by_controller(7, job) == {"ol": 5, "dmpc": 2}
+    assert by_controller(10, job) == {"ol": 5, "dmpc": 5}

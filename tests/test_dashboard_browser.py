@@ -157,7 +157,7 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                     assert pixels["width"] > 0 and pixels["colours"] > 8, (name, pixels)
                     assert pixels["std"] > 5, (name, pixels)
                 layers = page.inner_text(f'tr[data-job="{mine}"] td.layers')
-                assert int(layers.split("/")[0]) >= first + 2
+                assert int(layers.split("dmpc ")[1].split("/")[0]) >= first + 2, layers
                 assert page.inner_text("#live") == "live"
                 assert page.get_attribute("#live", "class") == "live"
                 fit = page.inner_text("#fit")  # the newest layer's one-step model error

@@ -119,16 +119,18 @@ class Panel:
 
 
 def convergence_png(history: Sequence[dict[str, Any]], changes: dict[int, list[float]]) -> bytes:
-    """Iterations and planning time per layer, and the price change per iteration of the
-    newest layers seen (the newest drawn strongest)."""
+    """Iterations and planning time per layer of the planning controller (open loop plans
+    nothing, so its layers are left out), and the price change per iteration of the newest
+    layers seen (the newest drawn strongest)."""
+    history = [h for h in history if h.get("controller") != "ol"]
     image = Image.new("RGB", (3 * PANEL[0], PANEL[1]), "white")
     layers = list(range(1, len(history) + 1))
     span = (0.5, len(history) + 0.5)
-    iterations = Panel(image, 0, "DMPC iterations per layer", "layer (all controllers)")
+    iterations = Panel(image, 0, "DMPC iterations per layer", "layer")
     counts = [h["iterations"] for h in history]
     iterations.scale(span, (0, max(counts, default=1)))
     iterations.bars(layers, counts, "#4c72b0")
-    seconds = Panel(image, PANEL[0], "planning time per layer (s)", "layer (all controllers)")
+    seconds = Panel(image, PANEL[0], "planning time per layer (s)", "layer")
     times = [h["seconds"] for h in history]
     seconds.scale(span, (min(times, default=0), max(times, default=1)))
     seconds.line(layers, times, "#dd8452", 2)

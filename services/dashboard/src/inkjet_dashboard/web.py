@@ -130,9 +130,16 @@ async def jobs(request: web.Request) -> web.Response:
         layers = seen.layers if seen else {}
         job["layers_total"] = job["layers"] * len(job["controllers"])
         job["layers_done"] = seen.latest.layers_done if seen else await unseen_layers(request, job)
+        job["layers_by_controller"] = by_controller(job["layers_done"], job)
         job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
         job["message"] = seen.latest.message if seen else job["reason"]
     return web.json_response({"jobs": listed, "lost": list(feed.lost)})
+
+
+def by_controller(done: int, job: dict[str, Any]) -> dict[str, int]:
+    """Layers done per controller: they print one after the other, each all its layers."""
+    layers = job["layers"]
+    return {c: min(max(done - i * layers, 0), layers) for i, c in enumerate(job["controllers"])}
 
 
 async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:

@@ -53,7 +53,9 @@ async function refreshJobs() {
     const progress = document.createElement("progress");
     progress.max = job.layers_total;
     progress.value = job.layers_done;
-    const layers = cell(row, ` ${job.layers_done}/${job.layers_total}`);
+    const counts = Object.entries(job.layers_by_controller)  // open loop and DMPC apart
+      .map(([controller, done]) => `${controller} ${done}/${job.layers}`).join(" · ");
+    const layers = cell(row, ` ${counts}`);
     layers.className = "layers";
     layers.prepend(progress);
     cell(row, job.last_seconds === null ? "" : `${job.last_seconds.toFixed(2)} s`);
