@@ -298,5 +298,6 @@ def _note_restart(directory: Path, user: str) -> None:
         return
     console.print(
         f"[yellow]note:[/yellow] the local cluster admits {user!r} once restarted: "
-        "`inkjet cluster down && inkjet cluster up` (its ports stay the same)"
+        "`inkjet cluster down && inkjet cluster up` (its ports stay the same)",
+        soft_wrap=True,
     )

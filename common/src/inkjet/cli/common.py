@@ -54,7 +54,8 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     """Report ``message`` and return the exit to raise (``raise fail(...) from None``)."""
     from rich.markup import escape
 
-    console.print(f"[red]error:[/red] {escape(message)}", highlight=False)  # "[x, y]" is text
+    # "[x, y]" is text; soft wrap: a command in the message is never cut by a line break
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 

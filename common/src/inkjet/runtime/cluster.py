@@ -23,6 +23,7 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from inkjet.runtime.certs import ensure_cluster, users_in
+from inkjet.runtime.keys import ADMIN
 from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
 
 
@@ -178,7 +179,7 @@ def up(
         processes=processes,
         certs=str(certs) if certs else None,
         dashboard=f"https://127.0.0.1:{dashboard_port}/" if dashboard_port else None,
-        users=users,
+        users=sorted({*users, ADMIN}) if users else [],  # the router always admits the admin
     )
     root.mkdir(parents=True, exist_ok=True)
     state_file(root).write_text(state.model_dump_json(indent=2))
