@@ -14,8 +14,8 @@ import numpy as np
 
 from inkjet.bitmaps import LevelBitmap
 from inkjet.config import JobConfig
-from inkjet.droplet import PICOLITRE_MM3, Footprints, place
-from inkjet.grid import Grid
+from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
+from inkjet.grid import Grid, nodes_per_mean_pitch
 from inkjet.halo import measure_halos
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift, link_flowability
@@ -52,7 +52,8 @@ class ControlModel:
     centralized controller needs 𝒜 and ℬ as matrices (:attr:`lifted`), built on first use.
 
     The model droplet is the library's mean droplet (paper §V): its mean shape, scaled by the
-    mean volume factor, so ℬ predicts what an average droplet does.
+    mean volume factor, so ℬ predicts what an average droplet does — or, once fitted to a
+    printer (:mod:`inkjet.calibration`), ``model.droplet_width`` and ``model.volume_gain``.
     """
 
     job: JobConfig
@@ -204,9 +205,19 @@ def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -
             job.nominal_volume_pl,
             job.part.layer_height_mm,
         ),
-        stencil=library.mean_stencil(),
-        volume_factor=library.mean_volume_factor(),
+        stencil=model_stencil(job, library),
+        volume_factor=job.model.volume_gain or library.mean_volume_factor(),
     )
+
+
+def model_stencil(job: JobConfig, library: DropletLibrary | None) -> np.ndarray:
+    """The model droplet's shape: a round Gaussian of ``model.droplet_width`` mean pitches
+    (as fitted to a printer) on the library's stencil, else the library's mean droplet."""
+    width = job.model.droplet_width
+    if width is None:
+        return (library or build_library(job)).mean_stencil()
+    across, down = nodes_per_mean_pitch(job.grid.pitch_xy)
+    return gaussian_stencil((width * across, width * down), job.plant.library.stencil_radius)
 
 
 @dataclass

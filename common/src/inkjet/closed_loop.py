@@ -14,6 +14,7 @@ import numpy as np
 
 from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
 from inkjet.bridge import BridgePlant, make_plant
+from inkjet.calibration import Adaptation, LayerEvidence, refitted
 from inkjet.config import ControllerKind, JobConfig
 from inkjet.controllers import make_controller
 from inkjet.model_check import LayerFit, checked_fit
@@ -31,6 +32,7 @@ class LayerRecord:
     iterations: int
     converged: bool
     fit: LayerFit | None = None  # the model's prediction of the layer against its scan
+    adapted: dict[str, object] | None = None  # with model.adapt: the model planned the next on
 
     def without_maps(self) -> LayerRecord:
         """The record without its maps, for a layer whose maps are on disk already.
@@ -71,6 +73,7 @@ class PrintRun:
                     "iterations": r.iterations,
                     "converged": r.converged,
                     **({"model_error": asdict(r.fit)} if r.fit else {}),
+                    **({"adapted_model": r.adapted} if r.adapted else {}),
                 }
                 for r in self.layers
             ],
@@ -86,13 +89,25 @@ def print_part(
     kind: ControllerKind,
     on_layer: LayerCallback | None = None,
 ) -> PrintRun:
-    """Print all layers of the job with controller ``kind`` on ``plant``."""
+    """Print all layers of the job with controller ``kind`` on ``plant``.
+
+    With ``model.adapt`` (and a controller that plans on the model) every scan refits the
+    model (:class:`inkjet.calibration.Adaptation`) and the next layer is planned on it.
+    """
     controller = make_controller(kind, model)
+    adaptation = Adaptation.of_model(model) if model.job.model.adapt and kind != "ol" else None
     measured = plant.heights.copy()  # the substrate is flat and known before the first layer
     records = []
     for layer in range(model.job.part.layers):
         plan = controller.plan(measured, layer)
         before, measured = measured, plant.print_layer(plan.pattern, layer)
+        fit = checked_fit(model, before, plan.pattern, measured, layer)
+        adapted = None
+        if adaptation is not None:
+            evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
+            model = refitted(model, adaptation.update(evidence))
+            controller = make_controller(kind, model)
+            adapted = adaptation.parameters.as_settings()
         record = LayerRecord(
             layer,
             plan.pattern,
@@ -101,7 +116,8 @@ def print_part(
             plan.seconds,
             plan.iterations,
             plan.converged,
-            checked_fit(model, before, plan.pattern, measured, layer),
+            fit,
+            adapted,
         )
         records.append(record)
         if on_layer:

@@ -24,7 +24,7 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import per_axis
+from inkjet.grid import AxisValue, axis_value, per_axis
 from inkjet.levels import as_array
 from inkjet.library import DropletLibraryConfig
 from inkjet.path import PATHS
@@ -58,10 +58,6 @@ class _Section(BaseModel):
 MAX_PITCH_MM = 10.0
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
 class GridConfig(_Section):
     """The ``nx × ny`` node grid and its pitch, one for both axes or one per axis."""
 
@@ -74,14 +70,7 @@ class GridConfig(_Section):
     @field_validator("pitch_mm", mode="before")
     @classmethod
     def _pitch(cls, value: Any) -> float | tuple[float, float]:
-        """One number, or a pair [x, y] (kept a pair); each > 0 and ≤ MAX_PITCH_MM."""
-        pair = isinstance(value, list | tuple)
-        numbers = list(value) if pair else [value]
-        if (pair and len(numbers) != 2) or not all(_is_number(v) for v in numbers):
-            raise ValueError(f"must be one number or a pair [x, y] of numbers (mm), got {value!r}")
-        if not all(0 < v <= MAX_PITCH_MM for v in numbers):
-            raise ValueError(f"every pitch must be > 0 and ≤ {MAX_PITCH_MM:g} mm, got {value!r}")
-        return (float(numbers[0]), float(numbers[1])) if pair else float(value)
+        return axis_value(value, "pitch", 0.0, MAX_PITCH_MM, "mm")
 
     @property
     def pitch_xy(self) -> tuple[float, float]:
@@ -92,11 +81,31 @@ class GridConfig(_Section):
 class ModelConfig(_Section):
     """The controller's height model (paper §III)."""
 
-    flowability: float = Field(
+    flowability: float | tuple[float, float] = Field(
         0.1,
+        description="K on every link of a square grid, stable for K ≤ 0.25, or a pair [x, y], "
+        "one K for the links along each axis; with a pitch per axis a link gets "
+        "K · (pitch across it) / (pitch along it), docs/model.md",
+    )
+    volume_gain: float | None = Field(
+        None,
         gt=0,
-        description="K on every link of a square grid, stable for K ≤ 0.25; with a pitch per "
-        "axis a link gets K · (pitch across it) / (pitch along it), docs/model.md",
+        le=10,
+        description="the volume the model's droplet puts down per pL commanded; default: the "
+        "droplet library's mean volume factor (`inkjet calibrate` fits it)",
+    )
+    droplet_width: float | None = Field(
+        None,
+        gt=0,
+        le=5,
+        description="σ of the model's droplet, a round Gaussian spot, in mean pitches; "
+        "default: the droplet library's mean droplet (`inkjet calibrate` fits it)",
+    )
+    adapt: bool = Field(
+        False,
+        description="after every layer, refit flowability and volume_gain to the scans so far "
+        "(recursive least squares), so a job started on a wrong model converges to the "
+        "printer's, docs/model.md",
     )
     flow_radius: int = Field(
         1, ge=0, le=10, description="links within this many nodes of the nozzle flow at a time step"
@@ -105,6 +114,11 @@ class ModelConfig(_Section):
     lift_tolerance: float = Field(
         1e-5, ge=0, lt=1, description="relative truncation of the lifted 𝒜, ℬ columns"
     )
+
+    @field_validator("flowability", mode="before")
+    @classmethod
+    def _flowability(cls, value: Any) -> float | tuple[float, float]:
+        return axis_value(value, "flowability", 0.0, 1.0)
 
     @model_validator(mode="after")
     def _path_known(self) -> ModelConfig:
@@ -278,20 +292,13 @@ class JobConfig(_Section):
             refusal = count_refusal(Tiling(*self.controller.tiles), px, py)
             if refusal:
                 raise ValueError(refusal)
-        limit = stable_flowability(self.grid)
-        pitch_x, pitch_y = self.grid.pitch_xy
-        pitch = "" if pitch_x == pitch_y else f" of the {pitch_x:g} × {pitch_y:g} mm grid"
-        k = self.model.flowability
-        if k > limit:
-            raise ValueError(
-                f"model.flowability {k:g} is outside the stable range 0 < K ≤ {limit:g}{pitch}"
-            )
-        plant_k = k * self.plant.printer.flowability_factor
-        if plant_k > limit:
-            raise ValueError(
-                f"plant.printer.flowability_factor makes the printer's K "
-                f"{plant_k:g}, outside the stable range 0 < K ≤ {limit:g}{pitch}"
-            )
+        refusal = stability_refusal(self.grid, self.model.flowability, "model.flowability")
+        if refusal:
+            raise ValueError(refusal)
+        plant_k = scaled(self.model.flowability, self.plant.printer.flowability_factor)
+        refusal = stability_refusal(self.grid, plant_k, "the printer's K (model × factor)")
+        if refusal:
+            raise ValueError(f"plant.printer.flowability_factor: {refusal}")
         if self.part.shape not in BUILTIN_SHAPES:
             from inkjet.grid import Grid
             from inkjet.parts import load_part  # reads the files: a bad part fails here
@@ -321,13 +328,34 @@ class JobConfig(_Section):
         return self.part.layer_height_mm * (pitch_x * pitch_y) / PICOLITRE_MM3
 
 
-def stable_flowability(grid: GridConfig) -> float:
-    """Largest uniform square-grid K on the job's grid (see
-    :func:`inkjet.model.max_stable_flowability`)."""
-    from inkjet.grid import Grid
-    from inkjet.model import max_stable_flowability
+def scaled(value: AxisValue, factor: AxisValue) -> AxisValue:
+    """``value × factor``, axis by axis where either is a pair."""
+    if isinstance(value, tuple) or isinstance(factor, tuple):
+        (vx, vy), (fx, fy) = per_axis(value), per_axis(factor)
+        return (vx * fx, vy * fy)
+    return value * factor
 
-    return max_stable_flowability(Grid(grid.nx, grid.ny, *grid.pitch_xy))
+
+def stability_refusal(grid: GridConfig, flowability: AxisValue, what: str) -> str:
+    """Why ``flowability`` makes the step model unstable on the job's grid; "" if it does not
+    (see :func:`inkjet.model.max_stable_flowability`)."""
+    from inkjet.grid import Grid
+    from inkjet.model import busiest_degree, max_stable_flowability
+
+    shape = Grid(grid.nx, grid.ny, *grid.pitch_xy)
+    if busiest_degree(shape, flowability) <= 1.0 + 1e-12:
+        return ""
+    limit = max_stable_flowability(shape)
+    pitch_x, pitch_y = grid.pitch_xy
+    pitch = "" if pitch_x == pitch_y else f" of the {pitch_x:g} × {pitch_y:g} mm grid"
+    if not isinstance(flowability, tuple):
+        return f"{what} {flowability:g} is outside the stable range 0 < K ≤ {limit:g}{pitch}"
+    degree = busiest_degree(shape, flowability)
+    return (
+        f"{what} [{flowability[0]:g}, {flowability[1]:g}] is outside the stable range{pitch}: "
+        f"a node's links would carry {degree:.3g} in total, at most 1 (K ≤ {limit:g} for one "
+        "K on both axes)"
+    )
 
 
 def parse_job(data: Any) -> JobConfig:

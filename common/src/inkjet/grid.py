@@ -16,13 +16,35 @@ import numpy as np
 if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every command
     import scipy.sparse as sp
 
-PitchMM = float | tuple[float, float]
+AxisValue = float | tuple[float, float]
+"""A setting for both axes, or (along x, along y)."""
+
+PitchMM = AxisValue
 """A grid pitch (mm): one number for both axes, or (x, y)."""
 
 
 def per_axis(value: float | tuple[float, float]) -> tuple[float, float]:
     """(along x, along y) of one value for both axes or of a pair."""
     return (value[0], value[1]) if isinstance(value, tuple | list) else (value, value)
+
+
+def axis_value(
+    value: object, name: str, low: float, high: float, unit: str = ""
+) -> float | tuple[float, float]:
+    """A setting given for both axes or per axis, checked: one number, or a pair [x, y]
+    (kept a pair), each > ``low`` and ≤ ``high``. The message names what is allowed."""
+    pair = isinstance(value, list | tuple)
+    numbers = list(value) if isinstance(value, list | tuple) else [value]
+    if (pair and len(numbers) != 2) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in numbers
+    ):
+        kind = f" ({unit})" if unit else ""
+        raise ValueError(f"must be one number or a pair [x, y] of numbers{kind}, got {value!r}")
+    checked = [float(v) for v in numbers]  # type: ignore[arg-type]
+    if not all(low < v <= high for v in checked):
+        unit = f" {unit}" if unit else ""
+        raise ValueError(f"every {name} must be > {low:g} and ≤ {high:g}{unit}, got {value!r}")
+    return (checked[0], checked[1]) if pair else checked[0]
 
 
 def nodes_per_mean_pitch(pitch: PitchMM) -> tuple[float, float]:

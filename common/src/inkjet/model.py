@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every comma
     import scipy.sparse as sp
 
 from inkjet.droplet import Footprints
-from inkjet.grid import Grid
+from inkjet.grid import AxisValue, Grid
 
 
 class UnstableFlowError(ValueError):
@@ -34,16 +34,28 @@ class StepWindow:
     a_local: np.ndarray
 
 
-def link_flowability(grid: Grid, flowability: float | np.ndarray) -> np.ndarray:
+def along_axes(grid: Grid, value: AxisValue | np.ndarray) -> np.ndarray:
+    """One value per link: a pair gives the links along x its first, those along y its
+    second; anything else is broadcast (a scalar, or already one value per link)."""
+    if isinstance(value, tuple):
+        links = np.empty(grid.n_links)
+        links[: grid.n_horizontal_links] = value[0]
+        links[grid.n_horizontal_links :] = value[1]
+        return links
+    return np.broadcast_to(np.asarray(value, dtype=float), (grid.n_links,))
+
+
+def link_flowability(grid: Grid, flowability: AxisValue | np.ndarray) -> np.ndarray:
     """K of every link from the square-grid K: ``K · p_⊥ / p_∥`` (the job's ``flowability``).
 
     Liquid crosses the face between two cells like a diffusive flux: volume per step
     ``D Δt · (face length / link length) · Δh``. Spread over the cell area ``p_x p_y`` it
     moves the height by ``D Δt / p_∥² · Δh``. Taking ``K = D Δt / (p_x p_y)`` — the K of a
     square grid with the same cell area — a link along x gets ``K p_y / p_x`` and one
-    along y ``K p_x / p_y``; on a square grid every link keeps K exactly.
+    along y ``K p_x / p_y``; on a square grid every link keeps K exactly. A pair is a
+    square-grid K per axis (a liquid that runs more easily along one of them).
     """
-    k = np.broadcast_to(np.asarray(flowability, dtype=float), (grid.n_links,))
+    k = along_axes(grid, flowability)
     # filled in place, without link-sized temporaries (2.5 GB of them on a production tray)
     links, along_x = np.empty(grid.n_links), grid.n_horizontal_links
     np.multiply(k[:along_x], grid.pitch_y / grid.pitch_x, out=links[:along_x])
@@ -51,23 +63,33 @@ def link_flowability(grid: Grid, flowability: float | np.ndarray) -> np.ndarray:
     return links
 
 
+def busiest_degree(grid: Grid, flowability: AxisValue) -> float:
+    """The largest total K over one node's links for a uniform square-grid K (per axis).
+
+    The busiest node has up to two links along each axis, weighted by
+    :func:`link_flowability`.
+    """
+    k_x, k_y = flowability if isinstance(flowability, tuple) else (flowability, flowability)
+    along_x = min(grid.nx - 1, 2) * k_x * (grid.pitch_y / grid.pitch_x)
+    along_y = min(grid.ny - 1, 2) * k_y * (grid.pitch_x / grid.pitch_y)
+    return along_x + along_y
+
+
 def max_stable_flowability(grid: Grid) -> float:
     """Largest uniform square-grid K for which every A_k is non-negative and non-expansive.
 
     A_k = I − L_K with L_K a weighted graph Laplacian. If every node's weighted degree is at
     most 1, A_k has a non-negative diagonal (no node gives away more liquid than it has) and
-    by Gershgorin its eigenvalues lie in [−1, 1]. The busiest node has up to two links
-    along each axis, weighted by :func:`link_flowability`: K ≤ 1/4 on a square grid of at
-    least 3 × 3 nodes, K ≤ 1 / (2 p_y/p_x + 2 p_x/p_y) on an anisotropic one.
+    by Gershgorin its eigenvalues lie in [−1, 1] (:func:`busiest_degree`): K ≤ 1/4 on a
+    square grid of at least 3 × 3 nodes, K ≤ 1 / (2 p_y/p_x + 2 p_x/p_y) on an anisotropic
+    one.
     """
-    along_x = min(grid.nx - 1, 2) * (grid.pitch_y / grid.pitch_x)
-    along_y = min(grid.ny - 1, 2) * (grid.pitch_x / grid.pitch_y)
-    return 1.0 / (along_x + along_y)
+    return 1.0 / busiest_degree(grid, 1.0)
 
 
 def check_stable(grid: Grid, flowability: float | np.ndarray) -> None:
     """Refuse a K that makes some A_k unstable (see :func:`max_stable_flowability`)."""
-    k = np.broadcast_to(np.asarray(flowability, dtype=float), (grid.n_links,))
+    k = along_axes(grid, flowability)
     if np.any(k <= 0):
         raise UnstableFlowError(f"flowability K must be > 0 on every link, got min {k.min():g}")
     start, end = grid.link_ends

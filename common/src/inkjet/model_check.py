@@ -48,8 +48,9 @@ class LayerFit:
         return (
             f"layer {layer}: the scan is {self.share:.0%} of the layer away from the model's "
             f"prediction (RMS {self.rms_um:.2f} µm; above {MISMATCH:.0%} the model does not "
-            "match the printer): the job's model.flowability or its droplet library "
-            "(plant.library) is not this printer's"
+            "match the printer): the job's model (model.flowability, volume_gain, "
+            "droplet_width) is not this printer's; fit it with `inkjet calibrate JOB.yaml "
+            "--out CALIBRATED.yaml`, or print with model.adapt: true"
         )
 
 

@@ -1,5 +1,5 @@
 """PNG figures: final height profiles against the reference (Fig. 6), the profile of every
-layer of a 3-D part, and solve times (Fig. 7).
+layer of a 3-D part, solve times (Fig. 7), and a calibration's fit.
 
 Drawn on matplotlib's :class:`~matplotlib.figure.Figure` directly, not through pyplot: files
 only, no display or global figure state, and half a second less to import.
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib import colormaps
@@ -16,6 +17,9 @@ from matplotlib.figure import Figure
 
 from inkjet.closed_loop import PrintRun
 from inkjet.grid import Grid
+
+if TYPE_CHECKING:
+    from inkjet.calibration_run import Calibration
 
 LABELS = {"ol": "open loop", "cmpc": "CMPC", "dmpc": "DMPC"}
 MAP_PIXELS = 400
@@ -128,3 +132,45 @@ def timing_figure(
     ax.grid(alpha=0.3, which="both")
     ax.legend(ncols=2, loc="lower right")
     fig.savefig(path, dpi=110)
+
+
+def calibration_figure(calibration: Calibration, grid: Grid, path: Path) -> None:
+    """The last calibration layer as scanned, as the fitted model predicts it, their
+    difference, and every layer's predicted against scanned heights node by node."""
+    fit = calibration.fit
+    scanned = grid.to_map(calibration.layers[-1].scan) * 1e3
+    predicted = grid.to_map(fit.predicted[:, -1]) * 1e3
+    step = max(1, -(-max(grid.nx, grid.ny) // MAP_PIXELS))
+    extent = (0, grid.nx * grid.pitch_x, grid.ny * grid.pitch_y, 0)
+    fig = Figure(figsize=(16, 4.2), layout="constrained")
+    top = max(scanned.max(), predicted.max())
+    last = len(calibration.layers) - 1
+    for column, (title, shown) in enumerate(
+        [(f"layer {last} scanned", scanned), ("fitted model's prediction", predicted)]
+    ):
+        ax = fig.add_subplot(1, 4, column + 1)
+        image = ax.imshow(shown[::step, ::step], vmin=0, vmax=top, extent=extent, cmap="viridis")
+        ax.set_title(title)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+    fig.colorbar(image, ax=fig.axes[:2], label="height (µm)", shrink=0.8)
+    difference = scanned - predicted
+    bound = float(np.abs(difference).max()) or 1.0
+    ax = fig.add_subplot(1, 4, 3)
+    image = ax.imshow(difference[::step, ::step], vmin=-bound, vmax=bound, extent=extent,
+                      cmap="RdBu_r")  # fmt: skip
+    ax.set_title(f"scanned − predicted (RMS {fit.rms_um[-1]:.2f} µm)")
+    ax.set_xlabel("x (mm)")
+    fig.colorbar(image, ax=ax, label="µm", shrink=0.8)
+    ax = fig.add_subplot(1, 4, 4)
+    scans = np.stack([layer.scan for layer in calibration.layers], axis=1) * 1e3
+    shown_nodes = np.random.default_rng(0).permutation(grid.n)[:20_000]  # a legible cloud
+    for layer in range(scans.shape[1]):
+        ax.plot(fit.predicted[shown_nodes, layer] * 1e3, scans[shown_nodes, layer], ".",
+                markersize=1.5, alpha=0.4, label=f"layer {layer}")  # fmt: skip
+    ax.plot([0, scans.max()], [0, scans.max()], "k--", linewidth=0.8)
+    ax.set_xlabel("predicted (µm)")
+    ax.set_ylabel("scanned (µm)")
+    ax.set_title("every node, fitted model")
+    ax.legend(markerscale=6)
+    fig.savefig(path, dpi=100)

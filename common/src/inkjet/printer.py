@@ -12,15 +12,16 @@ MPC printing meet exactly the same droplets.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import Grid, nodes_per_mean_pitch
+from inkjet.grid import AxisValue, Grid, axis_value, nodes_per_mean_pitch
 from inkjet.levels import Levels, as_array, check_levels, diffuse
 from inkjet.library import DropletLibrary
-from inkjet.model import UnstableFlowError, check_stable
+from inkjet.model import UnstableFlowError, along_axes, check_stable
 from inkjet.sweep import Droplets, Sweep
 from inkjet.tiles import Tile
 
@@ -30,19 +31,21 @@ class PrinterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    flowability_factor: float = 1.2
+    flowability_factor: float | tuple[float, float] = Field(
+        1.2,
+        description="the printer's K over the model's: one factor, or a pair [x, y] for the "
+        "links along each axis",
+    )
     drop_levels_pl: Levels | None = Field(
         None,
         description="the volumes a node can receive per layer, a list from 0 pL up, or "
         "{volume_pl, max_drops}; default: any volume",
     )
 
-    @field_validator("flowability_factor")
+    @field_validator("flowability_factor", mode="before")
     @classmethod
-    def _factor(cls, v: float) -> float:
-        if not 0.0 < v <= 10.0:
-            raise ValueError(f"flowability_factor must be > 0 and ≤ 10, got {v}")
-        return v
+    def _factor(cls, v: Any) -> float | tuple[float, float]:
+        return axis_value(v, "flowability_factor", 0.0, 10.0)
 
     @field_validator("drop_levels_pl")
     @classmethod
@@ -75,7 +78,7 @@ class Printer:
     library: DropletLibrary
     placement_sigma: float
     seed: int
-    flowability_factor: float = 1.2
+    flowability_factor: AxisValue = 1.2
     levels: np.ndarray | None = None  # the head's drop levels (pL); None: any volume
     plant_flowability: np.ndarray = field(init=False, repr=False)
 
@@ -89,13 +92,14 @@ class Printer:
             raise ValueError(f"seed must be ≥ 0, got {self.seed}")
         if self.flow_radius < 0:
             raise ValueError(f"flow_radius must be ≥ 0, got {self.flow_radius}")
-        self.plant_flowability = np.asarray(self.flowability, dtype=float) * self.flowability_factor
+        factor = along_axes(self.grid, self.flowability_factor)
+        self.plant_flowability = np.asarray(self.flowability, dtype=float) * factor
         try:
             check_stable(self.grid, self.plant_flowability)
         except UnstableFlowError as err:
             raise UnstableFlowError(
                 f"the printer's flowability K × flowability_factor "
-                f"(factor {self.flowability_factor:g}) is unstable: {err}; lower "
+                f"(factor {self.flowability_factor}) is unstable: {err}; lower "
                 "flowability_factor or the model flowability"
             ) from err
 

@@ -1,5 +1,5 @@
-"""Commands that run in this process, no cluster: print, test-printer, validate, example-job,
-reproduce."""
+"""Commands that run in this process, no cluster: print, calibrate, test-printer, validate,
+example-job, reproduce."""
 
 from __future__ import annotations
 
@@ -195,6 +195,67 @@ def test_printer(
         printer.run(threading.Event())
     except KeyboardInterrupt:
         console.print(f"stopped; {sum(printer.printed.values())} layers printed")
+
+
+@app.command()
+def calibrate(
+    job_file: Annotated[
+        Path,
+        typer.Argument(
+            help="The job to calibrate for: its grid, part, "
+            "plant (printer bridge or emulator) and seed."
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(help="Where to write the calibrated copy of the job (YAML)."),
+    ],
+    layers: Annotated[
+        int, typer.Option(help="Calibration layers to print: the part's first layers.")
+    ] = 3,
+    variation: Annotated[
+        float,
+        typer.Option(
+            help="Each node's volume is the open-loop volume times a seeded factor in "
+            "[1 − variation, 1 + variation]: slopes under new droplets, which tell the "
+            "flowability from the droplet's width. 0 prints plain open loop."
+        ),
+    ] = 0.5,
+    report_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--report",
+            help="Directory for calibration.json (parameters, standard errors, residual per "
+            "layer) and calibration.png; default: OUT's name with _calibration.",
+        ),
+    ] = None,
+) -> None:
+    """Print a short calibration run on the job's printer, fit the model to its scans
+    (flowability, per axis where the pitches differ; volume gain; droplet width) and write
+    the job with the fitted model to OUT. Prints on a fresh bed: the run is scrap."""
+    from inkjet.calibration_run import calibrate, write
+    from inkjet.config import load_job
+
+    with reported(prefix=f"{job_file} is not a valid job:\n"):
+        job = load_job(job_file)
+    if job.plant.kind == "bridge":
+        logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
+    report_dir = report_dir or out.with_name(f"{out.stem}_calibration")
+    console.print(f"calibrating {job.name}: {layers} layers on the {job.plant.kind} plant")
+    with progress_bar() as progress, reported():
+        task = progress.add_task("printing", total=layers, status="")
+        calibration = calibrate(job, layers, variation, on_layer=lambda _: progress.advance(task))
+    fitted = calibration.fit
+    for name, value, error in zip(fitted.parameters.names(), fitted.parameters.vector(),
+                                  fitted.standard_errors, strict=True):  # fmt: skip
+        console.print(f"{name:>20s} = {value:.4g} ± {error:.2g}")
+    for layer, (after, before) in enumerate(zip(fitted.rms_um, fitted.start_rms_um, strict=True)):
+        console.print(
+            f"layer {layer}: scan against model {before:.2f} µm RMS, fitted {after:.2f} µm"
+        )
+    with reported():
+        write(calibration, out, report_dir)
+    console.print(f"calibrated job in {out}; report in {report_dir}/")
 
 
 @app.command()

@@ -1,0 +1,318 @@
+"""The model fitted to a printer: its parameters from the layers sent and the scans received.
+
+The model predicts a printed layer from the heights before it and the volumes the head
+jetted (one layer of eq. 6):
+
+    ĥ(θ) = 𝒜(K) h + ℬ(K, g, σ) u'
+
+with θ its free parameters: the flowability K (one per axis where the pitches differ, see
+:func:`inkjet.model.link_flowability`), the volume gain g (volume landed per pL jetted) and
+the width σ of its droplet, a round Gaussian spot in mean pitches. Each scanned layer gives
+one equation per node, scan = ĥ(θ) + e, so θ is the least-squares fit over every node of
+every layer (:func:`fit`), and its standard errors say how well the scans pin each
+parameter down (docs/model.md, "Fitting the model to a printer"):
+
+* g is fixed by the mass the scans gain, so any layer identifies it;
+* K smooths all the material under the nozzle and σ spreads only the new droplets, so they
+  are told apart by a surface with slopes under new droplets — edges, or volumes that vary
+  from node to node — and a uniform layer on a flat bed identifies neither.
+
+While printing (``model.adapt``), :class:`Adaptation` folds each new layer into the fit
+recursively (recursive least squares with a forgetting factor), keeping only θ and its
+covariance, so its cost per layer does not grow with the layers printed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
+from inkjet.grid import AxisValue, Grid, nodes_per_mean_pitch
+from inkjet.model import busiest_degree, link_flowability
+from inkjet.sweep import Droplets, Sweep
+from inkjet.tiles import Tile
+
+if TYPE_CHECKING:
+    from inkjet.assembly import ControlModel
+
+IDENTIFIED = 0.1
+"""Largest standard error, relative to its value, of a parameter the scans identify."""
+
+FLOW_FLOOR = 0.01
+"""The share of its stable limit below which a flowability counts as about zero: a fit of
+0.0003 ± 0.0001 identifies a printer whose material does not flow, not a value to 30 %."""
+
+WIDTH_RANGE = (0.05, 3.0)
+GAIN_RANGE = (0.05, 10.0)
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """The model's fitted parameters: K (per axis), volume gain, droplet width (mean pitches)."""
+
+    flowability: AxisValue
+    volume_gain: float
+    droplet_width: float
+
+    @property
+    def per_axis(self) -> bool:
+        return isinstance(self.flowability, tuple)
+
+    def names(self) -> list[str]:
+        flow = ["flowability along x", "flowability along y"] if self.per_axis else ["flowability"]
+        return [*flow, "volume gain", "droplet width"]
+
+    def vector(self) -> np.ndarray:
+        k = self.flowability
+        return np.array([*(k if isinstance(k, tuple) else (k,)), self.volume_gain,
+                         self.droplet_width])  # fmt: skip
+
+    @classmethod
+    def of_vector(cls, theta: np.ndarray, per_axis: bool) -> Parameters:
+        values = [float(v) for v in theta]
+        k: AxisValue = (values[0], values[1]) if per_axis else values[0]
+        return cls(k, values[-2], values[-1])
+
+    @classmethod
+    def of_model(cls, model: ControlModel) -> Parameters:
+        """The parameters a job's model runs on, per axis where the grid's pitches differ."""
+        k = model.job.model.flowability
+        pitch_x, pitch_y = model.grid.pitch_x, model.grid.pitch_y
+        if pitch_x != pitch_y and not isinstance(k, tuple):
+            k = (k, k)
+        width = model.job.model.droplet_width or stencil_width(model.stencil, model.grid)
+        return cls(k, model.volume_factor, width)
+
+    def as_settings(self) -> dict[str, object]:
+        """The job's ``model`` settings that hold these parameters."""
+        k = self.flowability
+        return {
+            "flowability": list(k) if isinstance(k, tuple) else k,
+            "volume_gain": self.volume_gain,
+            "droplet_width": self.droplet_width,
+        }
+
+
+def refitted(model: ControlModel, parameters: Parameters) -> ControlModel:
+    """``model`` with ``parameters`` in its job's ``model`` settings, the rest as it is."""
+    from inkjet.assembly import model_stencil
+
+    settings = model.job.model.model_copy(
+        update={
+            "flowability": parameters.flowability,
+            "volume_gain": parameters.volume_gain,
+            "droplet_width": parameters.droplet_width,
+        }
+    )
+    job = model.job.model_copy(update={"model": settings})
+    stencil = model_stencil(job, library=None)
+    return replace(model, job=job, stencil=stencil, volume_factor=parameters.volume_gain)
+
+
+def stencil_width(stencil: np.ndarray, grid: Grid) -> float:
+    """The Gaussian σ (mean pitches) with the second moment of ``stencil``, a starting guess.
+
+    A Gaussian integrated over cells has variance σ² + 1/12 node² along each axis.
+    """
+    size = stencil.shape[0]
+    offsets = np.arange(size) - size // 2
+    across, down = nodes_per_mean_pitch(grid.pitch_mm)
+    variances = []
+    for marginal, nodes_per_pitch in ((stencil.sum(axis=0), across), (stencil.sum(axis=1), down)):
+        mean = marginal @ offsets
+        variance = marginal @ (offsets - mean) ** 2 - 1.0 / 12.0
+        variances.append(max(variance, WIDTH_RANGE[0] ** 2) / nodes_per_pitch**2)
+    return float(np.sqrt(np.mean(variances)))
+
+
+@dataclass(frozen=True)
+class LayerEvidence:
+    """One printed layer: the heights it was printed on, what was jetted, and its scan."""
+
+    before: np.ndarray  # mm by node: the scan before (the flat bed before the first layer)
+    jetted: np.ndarray  # pL by node: what the head jetted (on its drop levels, if any)
+    scan: np.ndarray  # mm by node
+
+
+@dataclass(frozen=True)
+class LayerPredictor:
+    """ĥ(θ) on a job's grid and path, for any parameters θ: one forward sweep per θ, the
+    layers as lanes of it."""
+
+    grid: Grid
+    path: np.ndarray
+    flow_radius: int
+    stencil_radius: int
+
+    @classmethod
+    def of_model(cls, model: ControlModel) -> LayerPredictor:
+        return cls(model.grid, model.path, model.job.model.flow_radius, model.stencil.shape[0] // 2)
+
+    def sweep(self, parameters: Parameters) -> Sweep:
+        across, down = nodes_per_mean_pitch(self.grid.pitch_mm)
+        width = parameters.droplet_width
+        stencil = gaussian_stencil((width * across, width * down), self.stencil_radius)
+        droplets = Droplets.uniform(stencil, self.path, parameters.volume_gain)
+        k = link_flowability(self.grid, parameters.flowability)
+        scale = PICOLITRE_MM3 / self.grid.cell_area
+        return Sweep(Tile.whole(self.grid), self.path, k, self.flow_radius, droplets, scale)
+
+    def predict(self, parameters: Parameters, layers: list[LayerEvidence]) -> np.ndarray:
+        """The predicted layers, (nodes, layers) in mm."""
+        before = np.stack([layer.before for layer in layers], axis=1)
+        jetted = np.stack([layer.jetted for layer in layers], axis=1)
+        return self.sweep(parameters).forward(before, jetted)[:, : len(layers)]
+
+    def bounds(self, per_axis: bool) -> tuple[np.ndarray, np.ndarray]:
+        """A box of parameters whose step model is stable (:func:`busiest_degree` ≤ 1):
+        one K up to the stable limit, or each axis's K carrying at most half of it."""
+        ratio = self.grid.pitch_y / self.grid.pitch_x
+        if per_axis:
+            flow_low, flow_high = [1e-6, 1e-6], [0.25 / ratio, 0.25 * ratio]
+        else:
+            flow_low, flow_high = [1e-6], [0.999 / busiest_degree(self.grid, 1.0)]
+        low = [*flow_low, GAIN_RANGE[0], WIDTH_RANGE[0]]
+        high = [*flow_high, GAIN_RANGE[1], WIDTH_RANGE[1]]
+        return np.array(low), np.array(high)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Fitted parameters, their standard errors, and how well they and a start predict."""
+
+    parameters: Parameters
+    standard_errors: np.ndarray  # one per :meth:`Parameters.names`, absolute
+    correlations: np.ndarray  # (p, p)
+    rms_um: list[float]  # per layer, scan against the fitted prediction
+    start_rms_um: list[float]  # per layer, scan against the starting parameters' prediction
+    predicted: np.ndarray  # (nodes, layers) mm, the fitted prediction
+    floors: np.ndarray  # per parameter: values below it count as that small (see unidentified)
+
+    def relative_errors(self) -> np.ndarray:
+        """Standard errors over the values — over the floor where a value is below it (a
+        flowability of ~0 is identified as that, if its error is small beside the floor)."""
+        return self.standard_errors / np.maximum(np.abs(self.parameters.vector()), self.floors)
+
+    def unidentified(self) -> list[str]:
+        """Why each parameter the scans do not pin down is not: one line each; [] if none."""
+        names = self.parameters.names()
+        lines = []
+        for i, relative in enumerate(self.relative_errors()):
+            if relative <= IDENTIFIED:
+                continue
+            others = np.abs(self.correlations[i]).copy()
+            others[i] = 0.0
+            j = int(np.argmax(others))
+            correlation = self.correlations[i, j]
+            partner = (
+                f"; it trades off against the {names[j]} (correlation {correlation:+.2f})"
+                if others[j] > 0.9
+                else ""
+            )
+            lines.append(
+                f"{names[i]}: not identified by these scans — its standard error is "
+                f"{min(relative, 99.99):.0%} of its value, above {IDENTIFIED:.0%}{partner}"
+            )
+        return lines
+
+
+def fit(predictor: LayerPredictor, layers: list[LayerEvidence], start: Parameters) -> Fit:
+    """The least-squares θ over every node of ``layers``, from ``start`` (scipy's TRF)."""
+    from scipy.optimize import least_squares
+
+    scans = np.stack([layer.scan for layer in layers], axis=1)
+    per_axis = start.per_axis
+
+    def residuals(theta: np.ndarray) -> np.ndarray:
+        predicted = predictor.predict(Parameters.of_vector(theta, per_axis), layers)
+        return ((predicted - scans) * 1e3).ravel()  # µm
+
+    low, high = predictor.bounds(per_axis)
+    x0 = np.clip(start.vector(), low * 1.01, high * 0.99)
+    result = least_squares(residuals, x0, bounds=(low, high), x_scale=x0, diff_step=1e-4)
+    parameters = Parameters.of_vector(result.x, per_axis)
+    dof = max(result.fun.size - x0.size, 1)
+    variance = float(result.fun @ result.fun) / dof
+    jac = result.jac
+    covariance = variance * np.linalg.pinv(jac.T @ jac)
+    errors = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    scale = np.where(errors > 0, errors, 1.0)
+    correlations = covariance / np.outer(scale, scale)
+    predicted = predictor.predict(parameters, layers)
+    flows = x0.size - 2
+    floors = np.array([*(FLOW_FLOOR * high[:flows]), 0.0, WIDTH_RANGE[0]])
+    start_predicted = predictor.predict(Parameters.of_vector(x0, per_axis), layers)
+    return Fit(
+        parameters,
+        errors,
+        correlations,
+        _rms_um(scans - predicted),
+        _rms_um(scans - start_predicted),
+        predicted,
+        floors,
+    )
+
+
+def _rms_um(errors: np.ndarray) -> list[float]:
+    return [float(v) for v in np.sqrt(np.mean(errors**2, axis=0)) * 1e3]
+
+
+@dataclass
+class Adaptation:
+    """θ refitted after every layer (``model.adapt``): recursive least squares.
+
+    The state is θ and its covariance P. A new layer's scan is folded in by minimising
+    ‖scan − ĥ(θ)‖² / s² + (θ − θ₀)ᵀ (P / λ)⁻¹ (θ − θ₀) — the old layers' evidence as a
+    prior, discounted by the forgetting factor λ so a drifting printer is followed — by a
+    few Gauss–Newton steps, each one sweep per parameter (finite differences); s² is the
+    layer's own residual variance. P starts at 50 % of each starting value.
+    """
+
+    predictor: LayerPredictor
+    parameters: Parameters
+    forgetting: float = 0.7
+    covariance: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.covariance = np.diag((0.5 * self.parameters.vector()) ** 2)
+
+    @classmethod
+    def of_model(cls, model: ControlModel) -> Adaptation:
+        return cls(LayerPredictor.of_model(model), Parameters.of_model(model))
+
+    def update(self, layer: LayerEvidence, steps: int = 3) -> Parameters:
+        """Fold one printed layer in; the parameters the next layer is planned with."""
+        per_axis = self.parameters.per_axis
+        prior = self.parameters.vector()
+        prior_information = np.linalg.inv(self.covariance / self.forgetting)
+        low, high = self.predictor.bounds(per_axis)
+        theta, information = prior.copy(), prior_information
+        for _ in range(steps):
+            predicted, jac = self._linearised(theta, layer, per_axis)
+            residual = (layer.scan - predicted) * 1e3
+            variance = max(float(residual @ residual) / residual.size, 1e-12)
+            information = prior_information + jac.T @ jac / variance
+            gradient = jac.T @ residual / variance - prior_information @ (theta - prior)
+            theta = np.clip(theta + np.linalg.solve(information, gradient), low, high)
+        self.covariance = np.linalg.inv(information)
+        self.parameters = Parameters.of_vector(theta, per_axis)
+        return self.parameters
+
+    def _linearised(
+        self, theta: np.ndarray, layer: LayerEvidence, per_axis: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """ĥ(θ) and its Jacobian (µm per unit of each parameter), by forward differences."""
+        predicted = self._predict(theta, layer, per_axis)
+        columns = []
+        for i in range(theta.size):
+            step = 1e-4 * max(abs(theta[i]), 1e-6)
+            moved = theta.copy()
+            moved[i] += step
+            columns.append((self._predict(moved, layer, per_axis) - predicted) * 1e3 / step)
+        return predicted, np.stack(columns, axis=1)
+
+    def _predict(self, theta: np.ndarray, layer: LayerEvidence, per_axis: bool) -> np.ndarray:
+        return self.predictor.predict(Parameters.of_vector(theta, per_axis), [layer])[:, 0]
