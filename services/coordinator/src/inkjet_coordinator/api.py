@@ -271,14 +271,15 @@ class CoordinatorApi:
         return self._cancel(state.id, state.status)
 
     def _preview(self, state: JobState) -> Message:
-        """The newest stored layer's maps, downsampled, and every stored layer's figures:
-        what a viewer shows of a job without fetching its result."""
+        """The newest stored layer's maps, downsampled, every stored layer's figures and
+        where its result lies: what a viewer shows of a job without fetching its result."""
         config = self.store.config(state.id)
         px, py = config.controller.regions
         history = [s for c in state.controllers for s in self.store.layer_stats(state.id, c)]
         bed = {
             "job": state.model_dump(),
             "history": history,
+            "results": str(self.store.directory(state.id).resolve()),
             "grid": [config.grid.nx, config.grid.ny],
             "regions": [
                 [*x, *y] for y in cuts(config.grid.ny, py) for x in cuts(config.grid.nx, px)

@@ -98,6 +98,9 @@ class JobStore:
         self._newest: tuple[str, str, int, dict[str, np.ndarray]] | None = None
         """The newest saved layer's maps (job, controller, layer, maps), so a preview of
         the running job reads no file: decompressing a 1000 × 1000 layer takes ~0.5 s."""
+        self._errors: dict[tuple[str, str, int], dict[str, float]] = {}
+        """Each layer's error figures by (job, controller, layer): a stored layer never
+        changes, so each is computed once, from memory when saved, else from its file."""
 
     def directory(self, job_id: str) -> Path:
         return self.root / job_id
@@ -216,6 +219,7 @@ class JobStore:
         if prices is not None:
             _atomic_save(self.prices_file(job_id, record.layer), prices)
         write_layer(directory, controller, record, reference, grid, bitmap)
+        self._errors[(job_id, controller, record.layer)] = error_figures(record.heights, reference)
         maps = {"heights": record.heights, "reference": reference, "pattern": record.pattern}
         self._newest = (
             job_id,
@@ -244,11 +248,16 @@ class JobStore:
             return {name: data[name] for name in names}
 
     def layer_stats(self, job_id: str, controller: str) -> list[dict[str, object]]:
-        """Per stored layer of ``controller``: its index, iterations, seconds, converged and,
-        where known, the model's one-step error (µm and share of the layer)."""
+        """Per stored layer of ``controller``: its index, iterations, seconds, converged, its
+        error figures (:func:`error_figures`) and, where known, the model's one-step error
+        (µm and share of the layer)."""
         stats = []
         for layer in range(self.layers_done(job_id, controller)):
             with np.load(layer_file(self.directory(job_id), controller, layer)) as data:
+                errors = self._errors.get((job_id, controller, layer))
+                if errors is None:  # saved before this process started
+                    errors = error_figures(data["heights"], data["reference"])
+                    self._errors[(job_id, controller, layer)] = errors
                 stats.append(
                     {
                         "controller": controller,
@@ -256,6 +265,7 @@ class JobStore:
                         "iterations": int(data["iterations"]),
                         "seconds": float(data["seconds"]),
                         "converged": bool(data["converged"]),
+                        **errors,
                         **fit_fields(stored_fit(data)),
                     }
                 )
@@ -287,6 +297,17 @@ class JobStore:
         """One of :meth:`result_files`."""
         with self._lock:
             return (self.directory(job_id) / path).read_bytes()
+
+
+def error_figures(heights: np.ndarray, reference: np.ndarray) -> dict[str, float]:
+    """RMS and largest absolute error of a layer's true heights against its reference (mm),
+    over every cell: the figures of the metrics, for each layer rather than the final one
+    (a preview's block means would understate both)."""
+    error = heights - reference
+    return {
+        "rms_error_mm": float(np.sqrt(np.mean(error**2))),
+        "max_abs_error_mm": float(np.abs(error).max()),
+    }
 
 
 def _atomic_save(path: Path, array: np.ndarray) -> None:
