@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
+import time
+from datetime import UTC, datetime
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
+from aiohttp.test_utils import TestClient, TestServer
 from cryptography.hazmat.primitives.serialization import Encoding, pkcs12
 from cryptography.x509.oid import NameOID
-from inkjet.closed_loop import LayerRecord
+from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig
 from inkjet.grid import Grid
 from inkjet.previews import downsample
@@ -21,8 +27,11 @@ from inkjet.runtime.certs import (
     export_browser,
     issue,
 )
-from inkjet_coordinator.jobstore import JobStore
-from inkjet_dashboard import render
+from inkjet.runtime.messages import ProgressBody
+from inkjet_coordinator.api import CoordinatorApi
+from inkjet_coordinator.jobstore import JobState, JobStore
+from inkjet_dashboard import render, web
+from inkjet_dashboard.feed import Feed, JobProgress
 from inkjet_dashboard.service import DashboardSettings
 from PIL import Image
 from pydantic import ValidationError
@@ -51,15 +60,51 @@ def pixels(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
+def drawn(name: str, values: np.ndarray) -> tuple[np.ndarray, render.Scale]:
+    scale = render.Scale.of(name, values)
+    return pixels(render.map_png(values, scale)), scale
+
+
 def test_maps_are_drawn_bottom_row_first_and_the_error_about_zero() -> None:
     values = np.zeros((4, 8))
     values[0] = 1.0  # row 0 of the bed: the bottom of the picture
-    image = pixels(render.map_png("heights", values))
-    assert image.shape[1] == render.MAP_PIXELS and image.shape[0] == render.MAP_PIXELS // 2
-    assert (image[-1] != image[0]).any() and (image[-1] == image[-1, 0]).all()
-    error = pixels(render.map_png("error", np.array([[-1.0, 0.0, 1.0]])))
+    image, _ = drawn("heights", values)
+    map_rows = render.MAP_PIXELS // 2
+    assert image.shape == (map_rows + render.BAR_HEIGHT, render.MAP_PIXELS, 3)
+    bottom = image[map_rows - 1]
+    assert (bottom != image[0]).any() and (bottom == bottom[0]).all()
+    error, _ = drawn("error", np.array([[-1.0, 0.0, 1.0]]))
     middle = error[0, error.shape[1] // 2]
     assert abs(int(middle.max()) - int(middle.min())) < 20, "zero error is the neutral colour"
+
+
+def test_a_map_s_colour_bar_runs_over_its_range_in_its_unit() -> None:
+    heights = np.linspace(0.0, 0.12, 48).reshape(6, 8)  # mm: below a millimetre, shown in µm
+    image, scale = drawn("heights", heights)
+    assert (scale.unit, scale.factor) == ("µm", 1000.0)
+    assert scale.shown() == {
+        "label": "height",
+        "unit": "µm",
+        "low": 0.0,
+        "high": pytest.approx(120.0),
+        "text": "0 to 120 µm",
+    }
+    noise = render.Scale.of("heights", np.array([[3e-31, 0.10499]])).shown()["text"]
+    assert noise == "0 to 105 µm", "written to the digits the range has"
+    assert render.Scale.of("error", np.array([[-0.002]])).shown()["text"] == "−2 to 2 µm"
+    bar = image[image.shape[0] - render.BAR_HEIGHT + 10]  # a row through the strip
+    cells = image[: image.shape[0] - render.BAR_HEIGHT]
+    np.testing.assert_array_equal(bar[8], cells[-1, 0])  # lowest: row 0, column 0
+    np.testing.assert_array_equal(bar[image.shape[1] - 9], cells[0, -1])  # highest
+    assert len({tuple(p) for p in bar[8 : image.shape[1] - 8]}) > 100, "a gradient"
+
+    error = render.Scale.of("error", np.array([[-0.002, 0.0005]]))  # symmetric about zero
+    assert (error.low, error.high, error.unit) == (-0.002, 0.002, "µm")
+    assert render.Scale.of("heights", np.array([[0.5, 1.5]])).unit == "mm"
+    drops = render.Scale.of("pattern", np.array([[0.0, 35.0]]))
+    assert (drops.unit, drops.factor, drops.high, drops.label) == ("pL", 1.0, 35.0, "drop volume")
+    tall, _ = drawn("pattern", np.ones((40, 4)))  # narrow: the canvas keeps the bar readable
+    assert tall.shape[1] == render.BAR_WIDTH
 
 
 def test_the_convergence_and_bed_pictures_show_their_data() -> None:
@@ -73,6 +118,15 @@ def test_the_convergence_and_bed_pictures_show_their_data() -> None:
     np.testing.assert_array_equal(mixed, plot)  # open loop's layers plan nothing: left out
     empty = pixels(render.convergence_png([], {}))  # before the first layer
     assert empty.shape == plot.shape
+    errors = [  # DMPC's half open loop's: the lines apart, neither hiding the other
+        {"controller": c, "layer": i, "rms_error_mm": k * i / 100, "max_abs_error_mm": k * i / 50}
+        for c, k in (("ol", 1.0), ("dmpc", 0.5))
+        for i in range(4)
+    ]
+    lines = pixels(render.errors_png(errors))
+    blue = np.all(lines == (76, 114, 176), axis=2).sum()  # DMPC's colour, #4c72b0
+    orange = np.all(lines == (221, 132, 82), axis=2).sum()  # open loop's, #dd8452
+    assert blue > 100 and orange > 100, (blue, orange)
     bed = pixels(render.bed_png([40, 20], [[0, 19, 0, 19], [20, 39, 0, 19]], {0: "w1", 1: "w2"}))
     left, right = bed[bed.shape[0] // 4, 5], bed[bed.shape[0] // 4, -5]
     assert (left != right).any(), "two workers, two colours"
@@ -138,3 +192,157 @@ def test_open_loop_and_dmpc_layers_are_counted_apart() -> None:
     assert by_controller(3, job) == {"ol": 3, "dmpc": 0}
     assert by_controller(7, job) == {"ol": 5, "dmpc": 2}
     assert by_controller(10, job) == {"ol": 5, "dmpc": 5}
+
+
+def stored_job(tmp_path: Path) -> tuple[JobStore, JobState, dict[str, list[float]]]:
+    """A job compared with open loop, two layers of each stored, the DMPC ones closer to the
+    reference; and each layer's RMS error as numpy computes it, by controller."""
+    store = JobStore(tmp_path)
+    config = {"grid": {"nx": 8, "ny": 6}, "part": {"layers": 2}, "compare_open_loop": True}
+    state = store.create(JobConfig.model_validate(config), owner="alice")
+    grid, rng = Grid(8, 6), np.random.default_rng(4)
+    rms: dict[str, list[float]] = {"ol": [], "dmpc": []}
+    for controller, spread in (("ol", 0.02), ("dmpc", 0.005)):
+        for layer in range(2):
+            reference = np.full(48, 0.03 * (layer + 1))
+            heights = reference + spread * rng.standard_normal(48)
+            record = LayerRecord(layer, 30 * rng.random(48), heights, heights, 0.2, 7, True)
+            store.save_layer(state.id, controller, record, reference, grid, None)
+            rms[controller].append(float(np.sqrt(np.mean((heights - reference) ** 2))))
+    return store, state, rms
+
+
+def test_every_stored_layer_has_its_error_figures_from_memory_or_its_file(tmp_path: Path) -> None:
+    store, state, rms = stored_job(tmp_path)
+    remembered = store.layer_stats(state.id, "dmpc")
+    from_files = JobStore(tmp_path).layer_stats(state.id, "dmpc")  # a restarted coordinator
+    assert [s["rms_error_mm"] for s in remembered] == pytest.approx(rms["dmpc"], rel=1e-12)
+    assert [s["rms_error_mm"] for s in from_files] == pytest.approx(rms["dmpc"], rel=1e-12)
+    assert remembered == from_files
+    last = store.load_layer(state.id, "dmpc", 1)  # the final layer: the metrics' figures
+    metrics = PrintRun("dmpc", np.full(48, 0.06), [last]).metrics()
+    assert from_files[-1]["rms_error_mm"] == pytest.approx(metrics["rms_error_mm"], rel=1e-12)
+    assert from_files[-1]["max_abs_error_mm"] == pytest.approx(metrics["max_abs_error_mm"])
+
+
+def test_each_layer_is_compared_with_open_loop_s_same_layer() -> None:
+    history = [
+        {"controller": "ol", "layer": 0, "rms_error_mm": 0.02, "max_abs_error_mm": 0.05},
+        {"controller": "ol", "layer": 1, "rms_error_mm": 0.0, "max_abs_error_mm": 0.0},
+        {"controller": "dmpc", "layer": 0, "rms_error_mm": 0.005, "max_abs_error_mm": 0.01},
+        {"controller": "dmpc", "layer": 1, "rms_error_mm": 0.001, "max_abs_error_mm": 0.002},
+    ]
+    compared = web.against_open_loop(history)
+    assert compared[:2] == history[:2], "open loop's own layers are not compared"
+    assert compared[2]["rms_to_open_loop"] == pytest.approx(0.25)  # 75 % better
+    assert compared[2]["open_loop_max_abs_error_mm"] == 0.05
+    assert compared[3]["rms_to_open_loop"] is None, "no ratio to an error of zero"
+    assert "rms_to_open_loop" not in history[2], "the coordinator's reply is left as it came"
+    alone = web.against_open_loop(history[2:])  # a job that printed no open loop
+    assert all("rms_to_open_loop" not in layer for layer in alone)
+
+
+def progress(done: int, arrived: dict[int, float]) -> JobProgress:
+    seen = JobProgress(ProgressBody(status="running", layers_done=done, layers=10))
+    seen.arrived = arrived
+    return seen
+
+
+def test_the_eta_is_the_median_layer_of_the_controller_printing_now_times_those_left() -> None:
+    started = 1_000_000.0
+    job = {
+        "status": "running",
+        "layers": 10,
+        "layers_total": 10,
+        "layers_done": 3,
+        "controllers": ["dmpc"],
+        "started": datetime.fromtimestamp(started, UTC).isoformat(),
+    }
+    # layers of 10, 30 and 12 s (the first from the start): the median is 12 s
+    eta = web.eta(job, progress(3, {1: started + 10, 2: started + 40, 3: started + 52}))
+    assert eta == {"at": started + 52 + 12 * 7, "layer_seconds": 12.0, "lower_bound": False}
+
+    both = job | {"layers": 5, "controllers": ["ol", "dmpc"], "layers_done": 2}
+    # open loop prints first: its layers time DMPC's too, which take longer
+    eta = web.eta(both, progress(2, {1: started + 4, 2: started + 8}))
+    assert eta == {"at": started + 8 + 4 * 8, "layer_seconds": 4.0, "lower_bound": True}
+    turned = both | {"layers_done": 5}  # open loop done, no DMPC layer timed yet
+    assert web.eta(turned, progress(5, {k: started + 4 * k for k in range(1, 6)})) is None
+    later = both | {"layers_done": 7}  # DMPC's own layers now, after a dashboard restart
+    eta = web.eta(later, progress(7, {6: started + 100, 7: started + 120}))
+    assert eta == {"at": started + 120 + 20 * 3, "layer_seconds": 20.0, "lower_bound": False}
+    assert web.eta(job | {"status": "done"}, progress(3, {3: started})) is None
+    assert web.eta(job, None) is None, "no progress seen: no ETA"
+
+
+class StoreFeed(Feed):
+    """A feed whose coordinator is a job store in this process, asked as the real API is."""
+
+    def __init__(self, store: JobStore) -> None:
+        super().__init__(None, None, None)  # type: ignore[arg-type]
+        self.store = store
+
+    async def call(
+        self, user: str, action: str, job_id: str | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        if action == "jobs":
+            return {"jobs": [s.model_dump() for s in self.store.all()]}, {}
+        if action == "workers":
+            return {"job": None, "workers": {}}, {}
+        state = self.store.get(job_id or "")
+        assert state is not None
+        if action == "status":
+            done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
+            return {"job": state.model_dump(), "layers_done": done}, {}
+        assert action == "preview"
+        answer = CoordinatorApi._preview(SimpleNamespace(store=self.store), state)  # type: ignore[arg-type]
+        return answer.body.data, answer.arrays  # type: ignore[union-attr]
+
+
+def test_the_page_gets_times_errors_scales_and_where_the_results_are(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store, state, rms = stored_job(tmp_path)
+    started = time.time() - 30
+    begun = datetime.fromtimestamp(started, UTC).isoformat()
+    store.update(state.id, status="running", started=begun)
+    feed = StoreFeed(store)
+    body = ProgressBody(status="running", layers_done=4, layers=4, iterations=7, seconds=0.2)
+    feed.progress[state.id] = progress(3, {1: started + 5, 2: started + 10, 3: started + 20})
+    feed.progress[state.id].record(body, started + 28)
+    monkeypatch.setattr(web, "user_of", lambda request: "alice")  # TLS is not tested here
+
+    async def ask() -> tuple[dict[str, Any], dict[str, Any], bytes]:
+        async with TestClient(TestServer(web.application(feed))) as client:
+            listed = await (await client.get("/api/jobs")).json()
+            detail = await (await client.get(f"/api/jobs/{state.id}")).json()
+            picture = await (await client.get(f"/jobs/{state.id}/errors.png")).read()
+            return listed, detail, picture
+
+    listed, detail, picture = asyncio.run(ask())
+    job = listed["jobs"][0]
+    assert job["layers_done"] == 4 and job["layers_by_controller"] == {"ol": 2, "dmpc": 2}
+    assert job["started"] is not None and job["finished"] is None
+    # DMPC's layers (3 and 4 of the job): 10 and 8 s, so 9 s a layer, and none left
+    assert job["eta"] == {
+        "at": pytest.approx(started + 28),
+        "layer_seconds": 9,
+        "lower_bound": False,
+    }
+    history = detail["history"]
+    assert [h["controller"] for h in history] == ["ol", "ol", "dmpc", "dmpc"]
+    assert [h["rms_error_mm"] for h in history] == pytest.approx(rms["ol"] + rms["dmpc"])
+    for layer in (0, 1):
+        ratio = rms["dmpc"][layer] / rms["ol"][layer]
+        assert history[2 + layer]["rms_to_open_loop"] == pytest.approx(ratio)
+        assert ratio < 0.5, "DMPC's layers were printed closer to the reference"
+    newest = store.layer_maps(state.id, "dmpc", 1, ("heights", "reference", "pattern"))
+    assert detail["scales"]["heights"]["unit"] == "µm"
+    assert detail["scales"]["heights"]["high"] == pytest.approx(1000 * newest["heights"].max())
+    largest = np.abs(newest["heights"] - newest["reference"]).max()
+    assert detail["scales"]["error"]["low"] == pytest.approx(-1000 * largest)
+    drops = {"unit": "pL", "low": newest["pattern"].min(), "high": newest["pattern"].max()}
+    assert {k: detail["scales"]["pattern"][k] for k in drops} == pytest.approx(drops)
+    assert detail["results"] == str((tmp_path / "jobs" / state.id).resolve())
+    assert set(detail["pictures"]) == set(web.PICTURES)
+    assert pixels(picture).shape == (render.PANEL[1], 2 * render.PANEL[0], 3)

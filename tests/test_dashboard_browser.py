@@ -3,20 +3,27 @@ during a running job on a secure local cluster.
 
 Alice's browser shows her certificate: the page must list her job and not Bob's, show the
 layers advance without a reload (server-sent events), draw maps and plots with real
-pixels, and cancel her job. A browser without a certificate gets no page at all.
+pixels, state the times, the ETA and the error figures the layer files bear out, and cancel
+her job; a job compared with open loop, once done, gets a summary whose figures are its
+metrics'. A browser without a certificate gets no page at all.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
+import statistics
 import time
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 
+import numpy as np
 import playwright.sync_api as playwright
 import pytest
-from helpers import LocalCluster, StartCluster, wait_until
+from helpers import LocalCluster, StartCluster, layers_of, wait_until
 from inkjet.config import JobConfig
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
@@ -25,7 +32,7 @@ CHROMIUM = Path("/usr/bin/chromium")
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 LEASE_S = 2.0
 """The test cluster's Zenoh lease (tests/helpers.py local_cluster)."""
-PICTURES = ("heights", "error", "pattern", "bed", "convergence")
+PICTURES = ("heights", "error", "pattern", "bed", "errors", "convergence")
 
 if not CHROMIUM.is_file() and os.environ.get("CI") != "true":
     pytest.skip(
@@ -35,7 +42,7 @@ if not CHROMIUM.is_file() and os.environ.get("CI") != "true":
 pytestmark = [pytest.mark.browser, pytest.mark.cluster]
 
 
-def job(name: str, layers: int) -> dict:
+def job(name: str, layers: int, open_loop: bool = False) -> dict:
     return JobConfig.model_validate(
         {
             "name": name,
@@ -43,7 +50,7 @@ def job(name: str, layers: int) -> dict:
             "grid": {"nx": 48, "ny": 48},
             "part": {"shape": "t-shape", "layers": layers},
             "controller": {"regions": [3, 3], "horizon": 3},
-            "compare_open_loop": False,
+            "compare_open_loop": open_loop,
         }
     ).model_dump(mode="json")
 
@@ -99,6 +106,22 @@ PIXELS_JS = """(id) => {
   const std = Math.sqrt(squares / n - mean * mean);
   return {width: image.naturalWidth, colours: colours.size, std: std};
 }"""
+
+
+def seconds_of(text: str) -> int:
+    """The page's durations ("12 s", "4 min 07 s", "1 h 02 min") in seconds."""
+    units = {"h": 3600, "min": 60, "s": 1}
+    return sum(int(n) * units[u] for n, u in re.findall(r"(\d+) (h|min|s)\b", text))
+
+
+def rms_um(text: str, label: str = "RMS error") -> list[float]:
+    """Every "``label`` 12.3 µm" figure in ``text``, in µm."""
+    return [float(n) for n in re.findall(rf"{label} ([\d.]+) µm", text)]
+
+
+def layer_rms_um(layer: dict[str, np.ndarray]) -> float:
+    """A layer file's RMS error against its reference, in µm, computed here."""
+    return 1000 * float(np.sqrt(np.mean((layer["heights"] - layer["reference"]) ** 2)))
 
 
 def on_page(page, expression: str, what: str, limit: float = 60.0):
@@ -162,9 +185,54 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 assert page.get_attribute("#live", "class") == "live"
                 fit = page.inner_text("#fit")  # the newest layer's one-step model error
                 assert "model error" in fit and "% of the layer" in fit and "µm" in fit, fit
+
+                jobs_dir = Path(cluster.state.state_dir) / "jobs"
+                shown = page.evaluate(  # read at once: a refresh may come between two reads
+                    "({figures: document.getElementById('figures').textContent,"
+                    " picked: document.getElementById('picked').textContent,"
+                    " heights: document.getElementById('heights-scale').textContent})"
+                )
+                number = int(re.match(r"DMPC layer (\d+):", shown["figures"]).group(1))
+                assert shown["picked"].startswith(f"DMPC layer {number}/400:"), shown  # newest
+                with np.load(jobs_dir / mine / "dmpc" / f"layer_{number - 1:03d}.npz") as stored:
+                    on_disk = dict(stored)
+                assert rms_um(shown["figures"]) == pytest.approx([layer_rms_um(on_disk)], rel=5e-3)
+                assert "no open loop to compare with" in shown["figures"], shown
+                top = float(re.search(r"to ([\d.]+) µm", shown["heights"]).group(1))
+                assert top == pytest.approx(1000 * on_disk["heights"].max(), rel=5e-3), shown
+
+                status = alice.call("status", job_id=mine)[0]["job"]
+                elapsed = seconds_of(page.inner_text(f'tr[data-job="{mine}"] td.elapsed'))
+                since = time.time() - datetime.fromisoformat(status["started"]).timestamp()
+                assert abs(elapsed - since) <= 3, (elapsed, since)
+                submitted = page.evaluate(  # the submit time, as the browser writes a time
+                    "(iso) => new Date(Date.parse(iso)).toLocaleTimeString()", status["submitted"]
+                )
+                assert page.inner_text(f'tr[data-job="{mine}"] td.submitted') == submitted
+                eta_cell = f'tr[data-job="{mine}"] td.eta'
+                has_eta = f"document.querySelector('{eta_cell}').textContent.includes('left')"
+                on_page(page, has_eta, "an ETA")
+                listed = page.request.get(f"{origin}/api/jobs").json()["jobs"]
+                eta = next(j for j in listed if j["id"] == mine)["eta"]
+                stored_at = sorted(
+                    p.stat().st_mtime for p in (jobs_dir / mine / "dmpc").glob("layer_*")
+                )
+                wall = statistics.median(np.diff(stored_at))  # the layers' own wall times
+                assert 0.5 * wall - 0.2 <= eta["layer_seconds"] <= 2 * wall + 0.2, (eta, wall)
+                cell = page.evaluate(  # what the page shows, and the ETA it holds, at once
+                    f"(() => {{ const c = document.querySelector('{eta_cell}');"
+                    " return {text: c.textContent, at: Number(c.dataset.eta)}; })()"
+                )
+                left = cell["at"] - time.time()
+                assert abs(seconds_of(cell["text"].split("left")[0]) - left) <= (
+                    2 if left < 3600 else 60
+                ), (cell, left)
+                assert abs(cell["at"] - eta["at"]) <= max(5, 0.2 * left), (cell, eta)
                 page.screenshot(path=str(DOCS / "dashboard.png"), full_page=True)
 
-                queued = alice.call("submit", config=job("alices-next", 3))[0]["job_id"]
+                queued = alice.call("submit", config=job("alices-next", 3, open_loop=True))[0][
+                    "job_id"
+                ]
                 row = f'tr[data-job="{queued}"]'
                 on_page(page, f"document.querySelector('{row}')", "the queued job listed", 30)
                 page.click(f"{row} td:nth-child(1)")
@@ -209,11 +277,64 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                     "?.textContent === 'cancelled'",
                     "the job cancelled on the page",
                 )
+                on_page(page, "!document.getElementById('summary').hidden", "the summary")
+                assert page.inner_text("#summary-title") == "Job cancelled: cancelled on request"
+                assert page.inner_text("#results") == str((jobs_dir / mine).resolve())
+                assert page.inner_text("#fetch") == f"inkjet result {mine} --out results/{mine}"
+                ended = alice.call("status", job_id=mine)[0]["job"]
+                took = datetime.fromisoformat(ended["finished"]) - datetime.fromisoformat(
+                    ended["started"]
+                )
+                times = page.inner_text("#summary-times")
+                assert seconds_of(times.split(" from start")[0]) == round(took.total_seconds())
+                assert "last layer's error" in page.inner_text("#summary-errors")
+
+                # the job compared with open loop runs next (after bob's): once done, its
+                # summary states its metrics, and its earlier layers can be looked at
+                wait_until(
+                    lambda: alice.call("status", job_id=queued)[0]["job"]["status"] == "done",
+                    "alice's job with open loop done",
+                    limit=180,
+                )
+                page.click(f'tr[data-job="{queued}"] td:nth-child(1)')
+                on_page(
+                    page,
+                    f"document.body.dataset.job === '{queued}' && "
+                    "document.getElementById('summary-title').textContent === 'Job done'",
+                    "the summary of the job with open loop",
+                )
+                files = alice.call("result", job_id=queued)[1]
+                metrics = json.loads(files["metrics.json"].tobytes())
+                final = page.inner_text("#summary-errors")
+                assert final.startswith("final error against the reference, DMPC layer 3:"), final
+                dmpc, ol = metrics["dmpc"], metrics["ol"]
+                assert rms_um(final) == pytest.approx([1000 * dmpc["rms_error_mm"]], rel=5e-3)
+                assert rms_um(final, "open loop at this layer: RMS") == pytest.approx(
+                    [1000 * ol["rms_error_mm"]], rel=5e-3
+                ), final
+                better = round(100 * dmpc["improvement_over_ol"])
+                worded = f"{better} % lower" if better >= 0 else f"{-better} % higher"
+                assert f"DMPC's RMS {worded} than open loop" in final, (final, better)
+                assert "ol 3/3 · dmpc 3/3" in page.inner_text("#summary-times")
+                assert page.inner_text(f'tr[data-job="{queued}"] td.eta').startswith("done ")
+
+                page.select_option("#pick", label="open loop layer 2")
+                picked = page.inner_text("#picked")
+                assert picked.startswith("open loop layer 2/3: RMS error"), picked
+                assert rms_um(picked) == pytest.approx(
+                    [layer_rms_um(layers_of(files, "ol")[1])], rel=5e-3
+                ), picked
+                page.select_option("#pick", label="DMPC layer 1")
+                picked = page.inner_text("#picked")
+                first = [layer_rms_um(layers_of(files, c)[0]) for c in ("dmpc", "ol")]
+                assert rms_um(picked) == pytest.approx(first[:1], rel=5e-3), picked
+                assert rms_um(picked, "open loop at this layer: RMS") == pytest.approx(
+                    first[1:], rel=5e-3
+                ), picked
             finally:
                 browser.close()
         assert alice.call("status", job_id=mine)[0]["job"]["status"] == "cancelled"
         assert bob.call("status", job_id=theirs)[0]["job"]["status"] != "cancelled"
-        alice.call("cancel", job_id=queued)
     finally:
         close(alice_session, "alice")
         close(bob_session, "bob")

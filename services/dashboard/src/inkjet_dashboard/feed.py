@@ -29,13 +29,17 @@ LOST_KEPT = 20
 
 @dataclass
 class JobProgress:
-    """What the progress messages of one job said: the newest, and each layer's figures."""
+    """What the progress messages of one job said: the newest, each layer's figures, and
+    when each count of layers done was first published (epoch seconds: the coordinator
+    publishes right after storing a layer), which times the layers for an ETA."""
 
     latest: ProgressBody
     layers: dict[int, dict[str, Any]] = field(default_factory=dict)  # by layers_done
+    arrived: dict[int, float] = field(default_factory=dict)  # by layers_done
 
-    def record(self, body: ProgressBody) -> None:
+    def record(self, body: ProgressBody, at: float) -> None:
         self.latest = body
+        self.arrived.setdefault(body.layers_done, at)
         if body.iterations or body.price_changes:
             self.layers[body.layers_done] = {
                 "iterations": body.iterations,
@@ -111,11 +115,7 @@ class Feed:
             self.loop.call_soon_threadsafe(callback, *args)
 
     def _record(self, job: str, body: ProgressBody) -> None:
-        if job in self.progress:
-            self.progress[job].record(body)
-        else:
-            self.progress[job] = JobProgress(body)
-            self.progress[job].record(body)
+        self.progress.setdefault(job, JobProgress(body)).record(body, time.time())
         self._broadcast(
             {
                 "event": "progress",

@@ -11,35 +11,134 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.ticker import MaxNLocator
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
-MAP_COLOURS = {"heights": "viridis", "error": "RdBu_r", "pattern": "magma"}
-"""Colour map per map; the error's is diverging, centred on zero."""
-MAP_PIXELS = 320
-"""Maps are drawn this many pixels on their longer side, cells as blocks (nearest)."""
+FONT = ImageFont.truetype(str(Path(matplotlib.get_data_path(), "fonts/ttf/DejaVuSans.ttf")), 11)
+"""DejaVu Sans, which matplotlib ships: Pillow's own font has no µ, − or ‖."""
 
 
-def map_png(name: str, values: np.ndarray) -> bytes:
-    """One map (ny, nx) as a PNG, row 0 at the bottom like the bed, colour-scaled to its range
-    (the error symmetric about zero)."""
-    finite = values[np.isfinite(values)]
-    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-    if name == "error":
-        low, high = -max(abs(low), abs(high)), max(abs(low), abs(high))
-    scaled = (values - low) / (high - low) if high > low else np.zeros_like(values)
-    rgba = colormaps[MAP_COLOURS[name]](np.nan_to_num(scaled[::-1]), bytes=True)
-    image = Image.fromarray(rgba[..., :3])
-    factor = max(1, MAP_PIXELS // max(values.shape))
-    if factor > 1:
-        image = image.resize((image.width * factor, image.height * factor), Image.NEAREST)
+def canvas(image: Image.Image) -> ImageDraw.ImageDraw:
+    """A drawing on ``image`` in :data:`FONT`."""
+    draw = ImageDraw.Draw(image)
+    draw.font = FONT
+    return draw
+
+
+def number(value: float, spec: str = "g") -> str:
+    """``value`` with a true minus sign, as the axes of matplotlib write it."""
+    return f"{value:{spec}}".replace("-", "−")
+
+
+def png(image: Image.Image) -> bytes:
     out = io.BytesIO()
     image.save(out, format="PNG", compress_level=1)  # speed over size: it is shown once
     return out.getvalue()
+
+
+@dataclass(frozen=True)
+class MapStyle:
+    """How a map is coloured and what its values are: a length (mm) or a volume (pL)."""
+
+    colours: str
+    label: str
+    length: bool
+
+
+MAP_STYLES = {
+    "heights": MapStyle("viridis", "height", length=True),
+    "error": MapStyle("RdBu_r", "height − reference", length=True),  # diverging, about zero
+    "pattern": MapStyle("magma", "drop volume", length=False),
+}
+MAP_PIXELS = 320
+"""Maps are drawn this many pixels on their longer side, cells as blocks (nearest)."""
+BAR_WIDTH = 240
+"""A map narrower than this is drawn on a canvas this wide, so its colour bar is readable."""
+BAR_HEIGHT = 56
+"""Pixels below a map for its colour bar, its ticks and its label."""
+
+
+def length_unit(largest_mm: float) -> tuple[str, float]:
+    """The unit to show lengths up to ``largest_mm`` in, and the factor from mm to it: µm
+    below a millimetre, where a layer's heights and errors mostly are."""
+    return ("µm", 1000.0) if largest_mm < 1.0 else ("mm", 1.0)
+
+
+@dataclass(frozen=True)
+class Scale:
+    """A map's colour scale: the colours run from ``low`` to ``high`` (the map's own units,
+    mm or pL), labelled in ``unit``, which is ``factor`` times those."""
+
+    colours: str
+    label: str
+    unit: str
+    factor: float
+    low: float
+    high: float
+
+    @classmethod
+    def of(cls, name: str, values: np.ndarray) -> Scale:
+        """The range of ``values`` (the error's symmetric about zero, so white is zero)."""
+        finite = values[np.isfinite(values)]
+        low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        if name == "error":
+            low, high = -max(abs(low), abs(high)), max(abs(low), abs(high))
+        style = MAP_STYLES[name]
+        unit, factor = length_unit(max(abs(low), abs(high))) if style.length else ("pL", 1.0)
+        return cls(style.colours, style.label, unit, factor, low, high)
+
+    def shown(self) -> dict[str, Any]:
+        """The range in the bar's unit, and as the bar writes it (``text``), for the page to
+        state beside the picture."""
+        low, high = self.low * self.factor, self.high * self.factor
+        digits = 2 - math.floor(math.log10(high - low)) if high > low else 3
+        written = (number(round(value, digits), ".3g") for value in (low, high))
+        return {
+            "label": self.label,
+            "unit": self.unit,
+            "low": low,
+            "high": high,
+            "text": "{} to {} {}".format(*written, self.unit),
+        }
+
+    def colour(self, values: np.ndarray) -> np.ndarray:
+        """RGB bytes of ``values`` on this scale (NaN as the lowest colour)."""
+        span = self.high - self.low
+        scaled = (values - self.low) / span if span > 0 else np.zeros_like(values)
+        return colormaps[self.colours](np.nan_to_num(scaled), bytes=True)[..., :3]
+
+
+def map_png(values: np.ndarray, scale: Scale) -> bytes:
+    """One map (ny, nx) as a PNG, row 0 at the bottom like the bed, coloured by ``scale``,
+    with its colour bar below: ticks in the scale's unit, the label and the range."""
+    image = Image.fromarray(scale.colour(values[::-1]))
+    factor = max(1, MAP_PIXELS // max(values.shape))
+    if factor > 1:
+        image = image.resize((image.width * factor, image.height * factor), Image.NEAREST)
+    width = max(image.width, BAR_WIDTH)
+    out = Image.new("RGB", (width, image.height + BAR_HEIGHT), "white")
+    out.paste(image, (0, 0))
+    left, right, top = 8, width - 8, image.height + 6
+    shown = scale.shown()
+    low, high = shown["low"], shown["high"]
+    strip = scale.colour(np.linspace(scale.low, scale.high, right - left)[None, :].repeat(12, 0))
+    out.paste(Image.fromarray(strip), (left, top))
+    draw = canvas(out)
+    draw.rectangle((left - 1, top - 1, right, top + 12), outline="#888888")
+    for tick in MaxNLocator(5).tick_values(low, high) if high > low else [low]:
+        if low <= tick <= high:
+            x = left + ((tick - low) / (high - low) if high > low else 0) * (right - left - 1)
+            draw.line((x, top + 12, x, top + 15), fill="#444444")
+            draw.text((x, top + 16), number(tick), fill="#444444", anchor="mt")
+    draw.text((width // 2, top + 32), f"{scale.label}: {shown['text']}", fill="black", anchor="mt")
+    return png(out)
 
 
 CURVES = 12
@@ -53,7 +152,7 @@ class Panel:
     (its layout engine costs ~0.2 s a figure, far too much per layer), and data."""
 
     def __init__(self, image: Image.Image, left: int, title: str, label: str) -> None:
-        self.draw = ImageDraw.Draw(image)
+        self.draw = canvas(image)
         self.box = (left + MARGIN[0], MARGIN[1], left + PANEL[0] - MARGIN[2], PANEL[1] - MARGIN[3])
         self.draw.text((left + PANEL[0] // 2, 4), title, fill="black", anchor="mt")
         self.draw.text((left + PANEL[0] // 2, PANEL[1] - 12), label, fill="#444444", anchor="mt")
@@ -74,7 +173,7 @@ class Panel:
             if self.x[0] <= value <= self.x[1]:
                 px = self._px(value)
                 self.draw.line((px, bottom, px, bottom + 3), fill="#888888")
-                self.draw.text((px, bottom + 4), f"{value:g}", fill="#444444", anchor="mt")
+                self.draw.text((px, bottom + 4), number(value), fill="#444444", anchor="mt")
         ticks = (
             [t for t in range(math.floor(self.y[0]), math.ceil(self.y[1]) + 1)]
             if log
@@ -85,7 +184,7 @@ class Panel:
                 py = self._py(value)
                 self.draw.line((left - 3, py, left, py), fill="#888888")
                 self.draw.line((left, py, right, py), fill="#eeeeee")
-                text = f"1e{value:g}" if log else f"{value:g}"
+                text = f"1e{number(value)}" if log else number(value)
                 self.draw.text((left - 5, py), text, fill="#444444", anchor="rm")
 
     def _px(self, x: float) -> float:
@@ -150,9 +249,34 @@ def convergence_png(history: Sequence[dict[str, Any]], changes: dict[int, list[f
     if shown:
         prices.draw.text((prices.box[2] - 4, prices.box[1] + 4), f"layer {shown[-1]}",
                          fill="#55a868", anchor="rt")  # fmt: skip
-    out = io.BytesIO()
-    image.save(out, format="PNG", compress_level=1)
-    return out.getvalue()
+    return png(image)
+
+
+CONTROLLERS = {"ol": ("open loop", "#dd8452"), "dmpc": ("DMPC", "#4c72b0")}
+"""How each controller is named and drawn in the error plot."""
+
+
+def errors_png(history: Sequence[dict[str, Any]]) -> bytes:
+    """RMS and largest absolute error against the reference per layer, one line per
+    controller on the same layer axis, so DMPC reads straight against open loop."""
+    image = Image.new("RGB", (2 * PANEL[0], PANEL[1]), "white")
+    controllers = list(dict.fromkeys(h["controller"] for h in history))
+    largest = max((h["max_abs_error_mm"] for h in history), default=0.0)
+    unit, factor = length_unit(largest)
+    span = (0.5, max((h["layer"] + 1 for h in history), default=1) + 0.5)
+    for index, (key, title) in enumerate(
+        (("rms_error_mm", "RMS error"), ("max_abs_error_mm", "max |error|"))
+    ):
+        panel = Panel(image, index * PANEL[0], f"{title} per layer ({unit})", "layer")
+        values = [h[key] * factor for h in history]
+        panel.scale(span, (0.0, max(values, default=1.0)))
+        for row, controller in enumerate(controllers):
+            name, colour = CONTROLLERS.get(controller, (controller, "#55a868"))
+            mine = [h for h in history if h["controller"] == controller]
+            panel.line([h["layer"] + 1 for h in mine], [h[key] * factor for h in mine], colour, 2)
+            panel.draw.text((panel.box[0] + 4, panel.box[1] + 4 + 13 * row), name, fill=colour,
+                            anchor="lt")  # fmt: skip
+    return png(image)
 
 
 BED_PIXELS = 320
@@ -170,7 +294,7 @@ def bed_png(
     key_height = 16 * len(workers)
     width, height = round(nx * scale), round(ny * scale)
     image = Image.new("RGB", (width, height + key_height + 4), "white")
-    draw = ImageDraw.Draw(image)
+    draw = canvas(image)
     palette = colormaps["tab10"]
 
     def colour(worker: str | None) -> tuple[int, int, int]:
@@ -192,6 +316,4 @@ def bed_png(
             f"{worker}: regions {sorted(r for r, w in holders.items() if w == worker)}",
             fill="black",
         )
-    out = io.BytesIO()
-    image.save(out, format="PNG", compress_level=1)
-    return out.getvalue()
+    return png(image)

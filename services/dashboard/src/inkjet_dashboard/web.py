@@ -12,8 +12,10 @@ import asyncio
 import json
 import logging
 import re
+import statistics
 import time
 from dataclasses import dataclass
+from datetime import datetime
 from importlib import resources
 from typing import Any
 
@@ -25,7 +27,7 @@ from inkjet.runtime.messages import NAME_PATTERN, TERMINAL
 from inkjet.runtime.roles import SERVICES
 
 from inkjet_dashboard import render
-from inkjet_dashboard.feed import Feed
+from inkjet_dashboard.feed import Feed, JobProgress
 
 log = logging.getLogger("inkjet.dashboard")
 USER = web.RequestKey("user", str)
@@ -33,8 +35,8 @@ FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
 LOCKS = web.AppKey("locks", dict)
 FINISHED = web.AppKey("finished", dict)  # job → layers done, for jobs that ended unseen
-MAPS = tuple(render.MAP_COLOURS)
-PICTURES = (*MAPS, "convergence", "bed")
+MAPS = tuple(render.MAP_STYLES)
+PICTURES = (*MAPS, "errors", "convergence", "bed")
 HEARTBEAT_SECONDS = 15.0
 CANCEL_HEADER = "X-Inkjet-Dashboard"
 """A header every cancel must carry: a page of another site cannot send it without this
@@ -121,8 +123,9 @@ async def me(request: web.Request) -> web.Response:
 
 
 async def jobs(request: web.Request) -> web.Response:
-    """The user's jobs with owner, state, layers done and the newest layer's time; and the
-    workers lost lately (``lost``: worker, epoch seconds), which every user's page alerts."""
+    """The user's jobs with owner, state, times, layers done, the newest layer's time and
+    the running job's :func:`eta`; and the workers lost lately (``lost``: worker, epoch
+    seconds), which every user's page alerts."""
     feed = request.app[FEED]
     listed = (await asked(feed, request[USER], "jobs"))["jobs"]
     for job in listed:
@@ -133,6 +136,7 @@ async def jobs(request: web.Request) -> web.Response:
         job["layers_by_controller"] = by_controller(job["layers_done"], job)
         job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
         job["message"] = seen.latest.message if seen else job["reason"]
+        job["eta"] = eta(job, seen)
     return web.json_response({"jobs": listed, "lost": list(feed.lost)})
 
 
@@ -140,6 +144,34 @@ def by_controller(done: int, job: dict[str, Any]) -> dict[str, int]:
     """Layers done per controller: they print one after the other, each all its layers."""
     layers = job["layers"]
     return {c: min(max(done - i * layers, 0), layers) for i, c in enumerate(job["controllers"])}
+
+
+def eta(job: dict[str, Any], seen: JobProgress | None) -> dict[str, Any] | None:
+    """When a running job should end (``at``, epoch seconds): the median wall time of the
+    layers of the controller printing now (``layer_seconds``, between their progress
+    messages, the first layer from the job's start) times the layers left. ``lower_bound``
+    while open loop prints before DMPC, whose layers also plan and so take longer. None
+    until a layer of the controller printing now has been timed."""
+    if job["status"] != "running" or seen is None:
+        return None
+    layers, done, controllers = job["layers"], job["layers_done"], job["controllers"]
+    arrived = dict(seen.arrived)
+    if job["started"] is not None:
+        arrived[0] = datetime.fromisoformat(job["started"]).timestamp()
+    current = min(done // layers, len(controllers) - 1)
+    walls = [
+        arrived[k] - arrived[k - 1]
+        for k in range(current * layers + 1, done + 1)
+        if k in arrived and k - 1 in arrived
+    ]
+    if not walls or done not in arrived:
+        return None
+    per_layer = statistics.median(walls)
+    return {
+        "at": arrived[done] + per_layer * (job["layers_total"] - done),
+        "layer_seconds": per_layer,
+        "lower_bound": current < len(controllers) - 1,
+    }
 
 
 async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:
@@ -191,7 +223,7 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
         layers = seen.layers if seen else {}
         changes = {done: layer["price_changes"] for done, layer in layers.items()}
         drawing = time.perf_counter()
-        pictures = await asyncio.to_thread(draw, data, arrays, holders, changes)
+        pictures, scales = await asyncio.to_thread(draw, data, arrays, holders, changes)
         log.debug(
             "job %s for %s: preview %.3f s, workers %.3f s, drawn in %.3f s",
             job_id,
@@ -201,6 +233,8 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
             time.perf_counter() - drawing,
         )
         data |= {
+            "history": against_open_loop(data["history"]),
+            "scales": scales,
             "holders": holders,
             "price_changes": changes,
             "pictures": sorted(pictures),
@@ -211,17 +245,42 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
         return preview
 
 
+def against_open_loop(history: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``history`` with, on each layer of a job that also printed it open loop, open loop's
+    error figures of the same layer and DMPC's RMS error as a share of open loop's
+    (``rms_to_open_loop``: 0.4 is 60 % better). Both printed the same reference on the same
+    printer (one seed), so the layers compare one to one."""
+    open_loop = {h["layer"]: h for h in history if h["controller"] == "ol"}
+    compared = []
+    for layer in history:
+        ol = open_loop.get(layer["layer"])
+        if layer["controller"] != "ol" and ol is not None:
+            layer = layer | {
+                "open_loop_rms_error_mm": ol["rms_error_mm"],
+                "open_loop_max_abs_error_mm": ol["max_abs_error_mm"],
+                "rms_to_open_loop": layer["rms_error_mm"] / ol["rms_error_mm"]
+                if ol["rms_error_mm"] > 0
+                else None,
+            }
+        compared.append(layer)
+    return compared
+
+
 def draw(
     data: dict[str, Any],
     arrays: dict[str, Any],
     holders: dict[int, str],
     changes: dict[int, list[float]],
-) -> dict[str, bytes]:
-    """Every picture of a job's page (the maps only once a layer is stored)."""
-    pictures = {name: render.map_png(name, arrays[name]) for name in MAPS if name in arrays}
+) -> tuple[dict[str, bytes], dict[str, dict[str, Any]]]:
+    """Every picture of a job's page (maps and errors only once a layer is stored), and each
+    map's colour scale as the page states it."""
+    scales = {name: render.Scale.of(name, arrays[name]) for name in MAPS if name in arrays}
+    pictures = {name: render.map_png(arrays[name], scale) for name, scale in scales.items()}
+    if data["history"]:
+        pictures["errors"] = render.errors_png(data["history"])
     pictures["convergence"] = render.convergence_png(data["history"], changes)
     pictures["bed"] = render.bed_png(data["grid"], data["regions"], holders)
-    return pictures
+    return pictures, {name: scale.shown() for name, scale in scales.items()}
 
 
 async def job(request: web.Request) -> web.Response:

@@ -1,6 +1,8 @@
 // The dashboard page: the jobs table, the selected job's pictures, live through /events.
 "use strict";
-const MAPS = ["heights", "error", "pattern", "bed", "convergence"];
+const MAPS = ["heights", "error", "pattern", "bed", "errors", "convergence"];
+const ENDED = ["done", "failed", "cancelled"];
+const NAMES = { ol: "open loop", dmpc: "DMPC" };
 let selected = null;
 let busy = Promise.resolve();
 
@@ -10,10 +12,66 @@ async function getJSON(url, options) {
   return response.json();
 }
 
-function cell(row, text) {
+function cell(row, text, className = "") {
   const td = row.insertCell();
   td.textContent = text;
+  td.className = className;
   return td;
+}
+
+const epoch = (iso) => (iso === null ? null : Date.parse(iso) / 1000);
+
+function clock(seconds) {  // a time of day, with the date when it is not today
+  const date = new Date(seconds * 1000);
+  return date.toDateString() === new Date().toDateString()
+    ? date.toLocaleTimeString() : date.toLocaleString();
+}
+
+function duration(seconds) {
+  const s = Math.max(0, Math.round(seconds));
+  if (s < 60) return `${s} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${String(s % 60).padStart(2, "0")} s`;
+  return `${Math.floor(s / 3600)} h ${String(Math.floor(s / 60) % 60).padStart(2, "0")} min`;
+}
+
+function length(mm) {  // µm below a millimetre, where a layer's errors mostly are
+  return Math.abs(mm) < 1 ? `${(1000 * mm).toPrecision(3)} µm` : `${mm.toFixed(3)} mm`;
+}
+
+const controllerName = (controller) => NAMES[controller] || controller;
+
+function tick() {  // the clocks that run: elapsed and time left
+  const now = Date.now() / 1000;
+  for (const element of document.querySelectorAll("[data-since]")) {
+    const until = element.dataset.until ? Number(element.dataset.until) : now;
+    element.textContent = duration(until - Number(element.dataset.since));
+  }
+  for (const element of document.querySelectorAll("[data-eta]")) {
+    const at = Number(element.dataset.eta);
+    element.textContent = at <= now ? `due now (${clock(at)})`
+      : `${element.dataset.bound ? "≥ " : ""}${duration(at - now)} left, ${clock(at)}`;
+  }
+}
+
+function times(row, job) {  // submitted, elapsed, and the ETA or when it finished
+  cell(row, clock(epoch(job.submitted)), "submitted");
+  const elapsed = cell(row, "", "elapsed");
+  if (job.started !== null) {
+    elapsed.dataset.since = String(epoch(job.started));
+    if (job.finished !== null) elapsed.dataset.until = String(epoch(job.finished));
+  }
+  const end = cell(row, "", "eta");
+  if (job.finished !== null) {
+    end.textContent = `${job.status} ${clock(epoch(job.finished))}`;
+  } else if (job.eta !== null) {
+    end.dataset.eta = String(job.eta.at);
+    if (job.eta.lower_bound) end.dataset.bound = "yes";
+    end.title = `${job.eta.layer_seconds.toFixed(1)} s a layer (the median), ` +
+      `${job.layers_total - job.layers_done} layers left` +
+      (job.eta.lower_bound ? "; DMPC's layers, still to come, take longer than open loop's" : "");
+  } else if (job.status === "running") {
+    end.textContent = "known after a layer";
+  }
 }
 
 const dismissed = new Set();  // alerts the user closed, by worker and time
@@ -59,9 +117,10 @@ async function refreshJobs() {
     layers.className = "layers";
     layers.prepend(progress);
     cell(row, job.last_seconds === null ? "" : `${job.last_seconds.toFixed(2)} s`);
+    times(row, job);
     cell(row, job.message);
     const actions = row.insertCell();
-    if (!["done", "failed", "cancelled"].includes(job.status)) {
+    if (!ENDED.includes(job.status)) {
       const button = document.createElement("button");
       button.textContent = "cancel";
       button.className = "cancel";
@@ -74,6 +133,7 @@ async function refreshJobs() {
     const running = jobs.find((job) => job.status === "running");
     selected = (running || jobs[jobs.length - 1]).id;
   }
+  tick();
 }
 
 function loaded(image, url) {
@@ -99,6 +159,95 @@ function modelFit(data) {  // the newest layer's one-step model error, and wheth
   fit.className = share > data.model_mismatch ? "alert" : "";
 }
 
+function errors(layer) {  // one layer's error figures, and against open loop's same layer
+  let text = `RMS error ${length(layer.rms_error_mm)}, max |error| ${length(layer.max_abs_error_mm)}`;
+  if (layer.rms_to_open_loop !== undefined) {
+    const ratio = layer.rms_to_open_loop;
+    const against = ratio === null ? "open loop has no error to compare with"
+      : ratio <= 1 ? `${(100 * (1 - ratio)).toFixed(0)} % lower than open loop`
+        : `${(100 * (ratio - 1)).toFixed(0)} % higher than open loop`;
+    text += `; open loop at this layer: RMS ${length(layer.open_loop_rms_error_mm)}, ` +
+      `max ${length(layer.open_loop_max_abs_error_mm)}: ${controllerName(layer.controller)}'s RMS ${against}`;
+  }
+  return text;
+}
+
+function describe(layer, layers) {  // all a stored layer's figures, for the layer picker
+  let text = `${controllerName(layer.controller)} layer ${layer.layer + 1}/${layers}: ${errors(layer)}`;
+  if (layer.model_error_share !== undefined) {
+    text += `; model error ${(100 * layer.model_error_share).toFixed(0)} % ` +
+      `(RMS ${layer.model_error_um.toFixed(2)} µm)`;
+  }
+  if (layer.controller !== "ol") {
+    text += `; ${layer.iterations} iterations, ${layer.seconds.toFixed(2)} s planning` +
+      (layer.converged ? "" : ", not converged");
+  }
+  return text;
+}
+
+function compared(data) {  // the newest layer against the reference and open loop
+  const newest = data.history[data.history.length - 1];
+  if (!newest) return "";
+  let text = `${controllerName(newest.controller)} layer ${newest.layer + 1}: ${errors(newest)}`;
+  if (!data.job.controllers.includes("ol")) text += " (the job prints no open loop to compare with)";
+  else if (newest.controller === "ol") text += " (DMPC prints after open loop)";
+  return text;
+}
+
+function pickLayers(data) {  // the layer picker: every stored layer's figures, newest first
+  const pick = document.getElementById("pick");
+  if (pick.dataset.job !== data.job.id) delete pick.dataset.chosen;  // another job: its newest
+  pick.dataset.job = data.job.id;
+  pick.replaceChildren();
+  for (const [index, layer] of [...data.history.entries()].reverse()) {
+    const option = new Option(`${controllerName(layer.controller)} layer ${layer.layer + 1}`, String(index));
+    pick.add(option);
+  }
+  if (pick.dataset.chosen !== undefined) pick.value = pick.dataset.chosen;  // else the newest
+  pick.onchange = () => {  // an earlier layer stays picked; the newest follows new layers
+    if (pick.selectedIndex === 0) delete pick.dataset.chosen;
+    else pick.dataset.chosen = pick.value;
+    showPicked(data);
+  };
+  showPicked(data);
+  document.getElementById("layers").hidden = !data.history.length;
+}
+
+function showPicked(data) {
+  const layer = data.history[Number(document.getElementById("pick").value)];
+  document.getElementById("picked").textContent = layer ? describe(layer, data.job.layers) : "";
+}
+
+function summary(data) {  // once a job ended: its final figures, times and where its results are
+  const box = document.getElementById("summary");
+  box.hidden = !ENDED.includes(data.job.status);
+  if (box.hidden) return;
+  const job = data.job;
+  const last = {};  // each controller's newest layer
+  for (const layer of data.history) last[layer.controller] = layer;
+  const started = epoch(job.started), finished = epoch(job.finished);
+  document.getElementById("summary-title").textContent = `Job ${job.status}` +
+    (job.reason ? `: ${job.reason}` : "");
+  document.getElementById("summary-times").textContent = (started === null
+    ? `submitted ${clock(epoch(job.submitted))}, never started`
+    : `${duration(finished - started)} from start to end (submitted ${clock(epoch(job.submitted))}, ` +
+      `started ${clock(started)}, ended ${clock(finished)})`) + "; layers " +
+    job.controllers.map((c) => `${c} ${last[c] ? last[c].layer + 1 : 0}/${job.layers}`).join(" · ");
+  const newest = data.history[data.history.length - 1];  // DMPC's, against open loop's
+  document.getElementById("summary-errors").textContent = newest
+    ? `${job.status === "done" ? "final" : "last layer's"} error against the reference, ` +
+      `${controllerName(newest.controller)} layer ${newest.layer + 1}: ${errors(newest)}`
+    : "no layer was printed";
+  document.getElementById("results").textContent = data.results;
+  document.getElementById("fetch").textContent = `inkjet result ${job.id} --out results/${job.id}`;
+}
+
+function captions(data) {  // each map's colour scale, as its bar shows it
+  for (const [map, scale] of Object.entries(data.scales)) {
+    document.getElementById(`${map}-scale`).textContent = scale.text;
+  }
+}
+
 async function refreshDetail() {
   if (!selected) return;
   const id = selected;
@@ -108,8 +257,12 @@ async function refreshDetail() {
   document.getElementById("title").textContent = `${id} (${data.job.owner}, ${data.job.status})`;
   document.getElementById("layer").textContent = data.layer === null
     ? "no layer printed yet"
-    : `${data.controller} layer ${data.layer + 1}: ${done} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
+    : `${done} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
+  document.getElementById("figures").textContent = compared(data);
   modelFit(data);
+  summary(data);
+  pickLayers(data);
+  captions(data);
   const version = `${done}-${data.job.status}-${Object.keys(data.holders).length}`;
   for (const name of MAPS) {  // a job with no layer yet has no maps: no broken images
     document.getElementById(name).closest("figure").hidden = !data.pictures.includes(name);
@@ -160,6 +313,7 @@ async function start() {
     queue(refreshDetail);
   });
   queue(refreshAll);
+  setInterval(tick, 1000);
 }
 
 start();
