@@ -75,7 +75,7 @@ def test_the_emulators_parameters_are_recovered_within_five_per_cent() -> None:
     """The emulator's K is the model's × flowability_factor, its gain the library's mean
     volume factor; the width the scans see is the droplets' (volume-weighted RMS σ) with
     the placement error and the scanner's averaging over a cell (1/12 node²) added."""
-    config = job(grid={"nx": 60, "ny": 60}, plant={"printer": {"flowability_factor": 0.7}})
+    config = job(grid={"nx": 100, "ny": 100}, plant={"printer": {"flowability_factor": 0.7}})
     library = build_library(config)
     fitted = calibrate(config, layers=3).fit.parameters
     factors, widths = library.volume_factors, library.widths

@@ -6,6 +6,7 @@ jobs are refused with a reason; jobs queue; a coordinator stopped mid-job resume
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -78,6 +79,27 @@ def test_a_cluster_print_equals_the_in_process_print(running) -> None:
     assert {"job.yaml", "metrics.json", "final_profile.png", "state.json"} <= set(files)
     for record, layer in same_layers(files, config):
         assert int(layer["iterations"]) == record.iterations
+
+
+def test_an_adapting_job_prints_on_the_cluster_as_in_process(running) -> None:
+    """``model.adapt``: the coordinator refits the model after every scan and the workers
+    rebuild their shares on it; the maps, the iterations and each layer's refitted settings
+    are the in-process print's."""
+    _, _, client = running
+    config = job(name="svc-adapt", model={"adapt": True},
+                 plant={"printer": {"flowability_factor": 0.5}})  # fmt: skip
+    job_id = client.call("submit", config=config)[0]["job_id"]
+    assert finished(client, job_id)["status"] == "done"
+    files = client.call("result", job_id=job_id)[1]
+    pairs = same_layers(files, config)
+    adapted = [record.adapted for record, layer in pairs if layer["controller"] == "dmpc"]
+    assert len(adapted) == 3 and adapted[0] != adapted[-1], adapted
+    for record, layer in pairs:
+        assert int(layer["iterations"]) == record.iterations
+        if layer["controller"] == "dmpc":
+            stored = json.loads(str(layer["adapted_model"]))
+            np.testing.assert_allclose(stored["volume_gain"], record.adapted["volume_gain"],
+                                       rtol=1e-9)  # fmt: skip
 
 
 def test_a_cone_from_an_stl_with_drop_levels_prints_on_the_cluster_as_in_process(

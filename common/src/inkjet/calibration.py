@@ -37,6 +37,7 @@ from inkjet.tiles import Tile
 
 if TYPE_CHECKING:
     from inkjet.assembly import ControlModel
+    from inkjet.config import JobConfig
 
 IDENTIFIED = 0.1
 """Largest standard error, relative to its value, of a parameter the scans identify."""
@@ -86,6 +87,13 @@ class Parameters:
         width = model.job.model.droplet_width or stencil_width(model.stencil, model.grid)
         return cls(k, model.volume_factor, width)
 
+    @classmethod
+    def of_settings(cls, settings: dict) -> Parameters:
+        """The parameters of :meth:`as_settings`' dictionary (a stored layer's)."""
+        k = settings["flowability"]
+        flow: AxisValue = (float(k[0]), float(k[1])) if isinstance(k, list) else float(k)
+        return cls(flow, float(settings["volume_gain"]), float(settings["droplet_width"]))
+
     def as_settings(self) -> dict[str, object]:
         """The job's ``model`` settings that hold these parameters."""
         k = self.flowability
@@ -96,18 +104,38 @@ class Parameters:
         }
 
 
-def refitted(model: ControlModel, parameters: Parameters) -> ControlModel:
-    """``model`` with ``parameters`` in its job's ``model`` settings, the rest as it is."""
-    from inkjet.assembly import model_stencil
+def with_parameters(job: JobConfig, parameters: Parameters) -> JobConfig:
+    """``job`` with ``parameters`` in its ``model`` settings, not validated again.
 
-    settings = model.job.model.model_copy(
+    An emulated printer is defined relative to the model (K × ``flowability_factor``), so
+    its factor is rescaled to keep the printer's own K: a fit changes the model, never the
+    printer it was fitted to.
+    """
+    from inkjet.config import scaled
+
+    model = job.model.model_copy(
         update={
             "flowability": parameters.flowability,
             "volume_gain": parameters.volume_gain,
             "droplet_width": parameters.droplet_width,
         }
     )
-    job = model.job.model_copy(update={"model": settings})
+    printer_k = scaled(job.model.flowability, job.plant.printer.flowability_factor)
+    factor = scaled(printer_k, _reciprocal(parameters.flowability))
+    printer = job.plant.printer.model_copy(update={"flowability_factor": factor})
+    plant = job.plant.model_copy(update={"printer": printer})
+    return job.model_copy(update={"model": model, "plant": plant})
+
+
+def _reciprocal(value: AxisValue) -> AxisValue:
+    return (1 / value[0], 1 / value[1]) if isinstance(value, tuple) else 1 / value
+
+
+def refitted(model: ControlModel, parameters: Parameters) -> ControlModel:
+    """``model`` with ``parameters`` (:func:`with_parameters`), the rest as it is."""
+    from inkjet.assembly import model_stencil
+
+    job = with_parameters(model.job, parameters)
     stencil = model_stencil(job, library=None)
     return replace(model, job=job, stencil=stencil, volume_factor=parameters.volume_gain)
 

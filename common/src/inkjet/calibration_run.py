@@ -22,8 +22,15 @@ import yaml
 
 from inkjet.assembly import ControlModel, Plant, build_control_model, build_library
 from inkjet.bridge import BridgePlant, make_plant
-from inkjet.calibration import Fit, LayerEvidence, LayerPredictor, Parameters, fit
-from inkjet.config import ConfigError, JobConfig, dump_job, parse_job, scaled
+from inkjet.calibration import (
+    Fit,
+    LayerEvidence,
+    LayerPredictor,
+    Parameters,
+    fit,
+    with_parameters,
+)
+from inkjet.config import ConfigError, JobConfig, dump_job, parse_job
 
 CALIBRATION_STREAM = 0xCA1
 """Seed word of the calibration run's volume variation, apart from the plant's streams."""
@@ -42,27 +49,13 @@ class Calibration:
     fit: Fit
 
     def calibrated_job(self) -> JobConfig:
-        """The job with the fitted model; an emulated printer keeps its own K, so its
-        ``flowability_factor`` becomes the old model K × factor over the fitted K."""
-        data = self.job.model_dump(mode="json")
-        fitted = self.fit.parameters
-        data["model"].update(fitted.as_settings())
-        if self.job.plant.kind == "sim":
-            printer_k = scaled(
-                self.job.model.flowability, self.job.plant.printer.flowability_factor
-            )
-            factor = scaled(printer_k, _reciprocal(fitted.flowability))
-            data["plant"]["printer"]["flowability_factor"] = (
-                list(factor) if isinstance(factor, tuple) else factor
-            )
+        """The job with the fitted model (:func:`inkjet.calibration.with_parameters`),
+        validated as a whole."""
+        fitted = with_parameters(self.job, self.fit.parameters)
         try:
-            return parse_job(data)
+            return parse_job(fitted.model_dump(mode="json"))
         except ConfigError as err:
             raise CalibrationError(f"the fitted model makes an invalid job: {err}") from None
-
-
-def _reciprocal(value: float | tuple[float, float]) -> float | tuple[float, float]:
-    return (1 / value[0], 1 / value[1]) if isinstance(value, tuple) else 1 / value
 
 
 def calibration_pattern(model: ControlModel, layer: int, variation: float) -> np.ndarray:
@@ -77,7 +70,7 @@ def calibration_pattern(model: ControlModel, layer: int, variation: float) -> np
 def calibrate(
     job: JobConfig,
     layers: int = 3,
-    variation: float = 0.5,
+    variation: float = 0.9,
     plant: Plant | BridgePlant | None = None,
     on_layer: Callable[[int], None] | None = None,
 ) -> Calibration:

@@ -16,7 +16,7 @@ from inkjet.assembly import ControlModel, Plant, build_control_model, build_libr
 from inkjet.bridge import BridgePlant, make_plant
 from inkjet.calibration import Adaptation, LayerEvidence, refitted
 from inkjet.config import ControllerKind, JobConfig
-from inkjet.controllers import make_controller
+from inkjet.controllers import make_controller, remodelled
 from inkjet.model_check import LayerFit, checked_fit
 
 
@@ -106,7 +106,7 @@ def print_part(
         if adaptation is not None:
             evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
             model = refitted(model, adaptation.update(evidence))
-            controller = make_controller(kind, model)
+            controller = remodelled(controller, kind, model)
             adapted = adaptation.parameters.as_settings()
         record = LayerRecord(
             layer,

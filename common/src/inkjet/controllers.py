@@ -92,6 +92,17 @@ def make_controller(kind: ControllerKind, model: ControlModel) -> Controller:
     return BUILT_IN[kind](model)
 
 
+def remodelled(controller: Controller, kind: ControllerKind, model: ControlModel) -> Controller:
+    """A controller of ``kind`` planning on ``model`` (refitted while printing) that goes on
+    where ``controller`` was: DMPC keeps its prices, the next layer's warm start, as the
+    cluster's solver does."""
+    fresh = make_controller(kind, model)
+    old, new = getattr(controller, "mpc", None), getattr(fresh, "mpc", None)
+    if isinstance(old, DistributedMPC) and isinstance(new, DistributedMPC):
+        new.prices = old.prices
+    return fresh
+
+
 def custom_class(config: ControllerConfig) -> ControllerFactory:
     """The class ``controller.class`` names; every way it cannot be used is a ConfigError."""
     spec = config.controller_class

@@ -64,6 +64,7 @@ def write_layer(
             iterations=record.iterations,
             converged=record.converged,
             **fit_fields(record.fit),
+            **({"adapted_model": json.dumps(record.adapted)} if record.adapted else {}),
         ),
     )
     if bitmap is not None:
@@ -82,6 +83,7 @@ def read_layer(directory: Path, controller: str, layer: int) -> LayerRecord:
             int(data["iterations"]),
             bool(data["converged"]),
             stored_fit(data),
+            json.loads(str(data["adapted_model"])) if "adapted_model" in data else None,
         )
 
 

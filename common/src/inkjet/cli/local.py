@@ -220,7 +220,7 @@ def calibrate(
             "[1 − variation, 1 + variation]: slopes under new droplets, which tell the "
             "flowability from the droplet's width. 0 prints plain open loop."
         ),
-    ] = 0.5,
+    ] = 0.9,
     report_dir: Annotated[
         Path | None,
         typer.Option(

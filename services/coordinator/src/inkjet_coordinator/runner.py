@@ -19,6 +19,7 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.bitmaps import LevelBitmap
+from inkjet.calibration import Adaptation, LayerEvidence, Parameters, refitted
 from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
 from inkjet.model_check import checked_fit
@@ -169,6 +170,11 @@ class JobRunner:
         measured = records[-1].scan if records else heights.copy()
         records = [r.without_maps() for r in records[:-1]] + records[-1:]
         self.solver = None
+        adaptation = None
+        if model.job.model.adapt and controller == "dmpc":  # on from the newest fit stored
+            fitted = records[-1].adapted if records else None
+            model = refitted(model, Parameters.of_settings(fitted)) if fitted else model
+            adaptation = Adaptation.of_model(model)
         if controller == "dmpc":
             prices = self.store.load_prices(state.id, done - 1) if done else None
             self.solver = DistributedSolver(
@@ -202,6 +208,13 @@ class JobRunner:
                 self._waiting(state, "")
                 if heights.shape != (n,) or measured.shape != (n,):
                     raise PlantError(f"the plant replied with maps of shape {heights.shape}")
+                fit = checked_fit(model, before, plan.pattern, measured, layer)
+                adapted = None
+                if adaptation is not None and self.solver is not None:
+                    evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
+                    model = refitted(model, adaptation.update(evidence))
+                    self.solver.remodel(model)
+                    adapted = adaptation.parameters.as_settings()
                 record = LayerRecord(
                     layer,
                     plan.pattern,
@@ -210,7 +223,8 @@ class JobRunner:
                     plan.seconds,
                     plan.iterations,
                     plan.converged,
-                    checked_fit(model, before, plan.pattern, measured, layer),
+                    fit,
+                    adapted,
                 )
                 self.store.save_layer(
                     state.id,

@@ -120,6 +120,12 @@ class DistributedSolver:
             )
         ]
 
+    def remodel(self, model: ControlModel) -> None:
+        """Plan the next layers on ``model`` (refitted, ``model.adapt``): the workers are
+        assigned again with its settings and rebuild their shares; the prices stay."""
+        self.model, self.config = model, model.job.model_dump(mode="json")
+        self.factors = {}
+
     def close(self) -> None:
         for subscriber in self._subscribers:
             subscriber.undeclare()
