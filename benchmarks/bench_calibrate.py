@@ -33,11 +33,11 @@ UNLIKE = {
 }
 
 
-def recovery(seed: int, size: int = 100) -> tuple[list[float], float]:
+def recovery(seed: int, factor: float, size: int = 100) -> tuple[list[float], float]:
     """Per parameter, fitted over true − 1 on the emulator; and the calibration's seconds."""
     job = JobConfig.model_validate(
         {"seed": seed, "grid": {"nx": size, "ny": size},
-         "plant": {"printer": {"flowability_factor": 0.7}}}
+         "plant": {"printer": {"flowability_factor": factor}}}
     )  # fmt: skip
     library = build_library(job)
     begun = time.process_time()
@@ -47,7 +47,7 @@ def recovery(seed: int, size: int = 100) -> tuple[list[float], float]:
     assert w is not None
     sigma_p = job.plant.library.placement_sigma
     width = np.sqrt((f * w**2).sum() / f.sum() + sigma_p**2 + 1 / 12)
-    truth = np.array([0.1 * 0.7, library.mean_volume_factor(), width])
+    truth = np.array([job.model.flowability * factor, library.mean_volume_factor(), width])
     return list(fitted.vector() / truth - 1), seconds
 
 
@@ -82,13 +82,15 @@ def main() -> None:
     print(machine_line())
     seeds = range(args.seeds)
 
-    results = [recovery(seed) for seed in seeds]
-    print("\nemulator 100 × 100, flowability_factor 0.7, 3 layers: fitted / true − 1")
-    for i, name in enumerate(["flowability", "volume gain", "droplet width"]):
-        values = [r[0][i] for r in results]
-        worst = max(values, key=abs)
-        print(f"  {name:14s} median {statistics.median(values):+.2%}, worst {worst:+.2%}")
-    seconds = [r[1] for r in results]
+    seconds = []
+    for factor in (0.7, 1.2):
+        results = [recovery(seed, factor) for seed in seeds]
+        print(f"\nemulator 100 × 100, flowability_factor {factor}, 3 layers: fitted / true − 1")
+        for i, name in enumerate(["flowability", "volume gain", "droplet width"]):
+            values = [r[0][i] for r in results]
+            worst = max(values, key=abs)
+            print(f"  {name:14s} median {statistics.median(values):+.2%}, worst {worst:+.2%}")
+        seconds += [r[1] for r in results]
     print(
         "  calibration compute (3 layers printed and fitted): "
         f"median {statistics.median(seconds):.2f} s, max {max(seconds):.2f} s"
