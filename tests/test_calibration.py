@@ -38,11 +38,11 @@ def job(**sections: object) -> JobConfig:
 
 def test_a_fit_to_the_models_own_predictions_recovers_its_parameters_per_axis() -> None:
     """Scans made by ĥ(θ) itself, on a grid whose pitches differ: the fit from another
-    start finds θ, each axis's K apart, to the solver's tolerance."""
+    start finds θ, each axis's K and width apart, to the solver's tolerance."""
     config = job(grid={"nx": 30, "ny": 24, "pitch_mm": [0.1, 0.16]}, part={"layers": 3})
     model = build_control_model(config)
     predictor = LayerPredictor.of_model(model)
-    truth = Parameters((0.03, 0.12), 0.9, 0.6)
+    truth = Parameters((0.03, 0.12), 0.9, (0.6, 0.45))
     rng = np.random.default_rng(3)
     layers, before = [], np.zeros(model.grid.n)
     for layer in range(3):
@@ -51,7 +51,7 @@ def test_a_fit_to_the_models_own_predictions_recovers_its_parameters_per_axis() 
         scan = predictor.predict(truth, [evidence])[:, 0]
         layers.append(LayerEvidence(before, jetted, scan))
         before = scan
-    fitted = fit(predictor, layers, Parameters((0.1, 0.1), 1.0, 0.4))
+    fitted = fit(predictor, layers, Parameters((0.1, 0.1), 1.0, (0.4, 0.4)))
     np.testing.assert_allclose(fitted.parameters.vector(), truth.vector(), rtol=1e-5)
     assert max(fitted.rms_um) < 1e-4 < min(fitted.start_rms_um)
     assert fitted.unidentified() == []

@@ -28,7 +28,7 @@ def error_of(data: dict) -> str:
         ({"model": {"flowability": [0.2, 0.4]}}, "model.flowability [0.2, 0.4] is outside the"),
         ({"model": {"flowability": 0.24}}, "plant.printer.flowability_factor: the printer's K"),
         ({"plant": {"printer": {"flowability_factor": [1, 4.5]}}}, "the printer's K (model × f"),
-        ({"model": {"droplet_width": 0}}, "model.droplet_width: Input should be greater than 0"),
+        ({"model": {"droplet_width": 0}}, "model.droplet_width: every droplet_width must be > 0"),
         ({"model": {"volume_gain": 11}}, "model.volume_gain: Input should be less than or equal"),
         ({"grid": {"nx": 3, "ny": 3}, "controller": {"regions": [4, 3]}}, "more regions than"),
         ({"grid": {"nx": 10, "ny": 3}, "controller": {"regions": [1, 4]}}, "does not fit the 10"),

@@ -15,7 +15,7 @@ import numpy as np
 from inkjet.bitmaps import LevelBitmap
 from inkjet.config import JobConfig
 from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
-from inkjet.grid import Grid, nodes_per_mean_pitch
+from inkjet.grid import Grid, nodes_per_mean_pitch, per_axis
 from inkjet.halo import measure_halos
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift, link_flowability
@@ -211,13 +211,15 @@ def build_control_model(job: JobConfig, library: DropletLibrary | None = None) -
 
 
 def model_stencil(job: JobConfig, library: DropletLibrary | None) -> np.ndarray:
-    """The model droplet's shape: a round Gaussian of ``model.droplet_width`` mean pitches
-    (as fitted to a printer) on the library's stencil, else the library's mean droplet."""
+    """The model droplet's shape: a Gaussian of ``model.droplet_width`` mean pitches (one, or
+    one per axis; as fitted to a printer) on the library's stencil, else the library's mean
+    droplet."""
     width = job.model.droplet_width
     if width is None:
         return (library or build_library(job)).mean_stencil()
     across, down = nodes_per_mean_pitch(job.grid.pitch_xy)
-    return gaussian_stencil((width * across, width * down), job.plant.library.stencil_radius)
+    width_x, width_y = per_axis(width)
+    return gaussian_stencil((width_x * across, width_y * down), job.plant.library.stencil_radius)
 
 
 @dataclass

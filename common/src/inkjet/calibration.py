@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
-from inkjet.grid import AxisValue, Grid, nodes_per_mean_pitch
+from inkjet.grid import AxisValue, Grid, nodes_per_mean_pitch, per_axis
 from inkjet.model import busiest_degree, link_flowability
 from inkjet.sweep import Droplets, Sweep
 from inkjet.tiles import Tile
@@ -52,56 +52,71 @@ GAIN_RANGE = (0.05, 10.0)
 
 @dataclass(frozen=True)
 class Parameters:
-    """The model's fitted parameters: K (per axis), volume gain, droplet width (mean pitches)."""
+    """The model's fitted parameters: K, volume gain, droplet width (mean pitches); K and the
+    width per axis (pairs) where the grid's pitches differ."""
 
     flowability: AxisValue
     volume_gain: float
-    droplet_width: float
+    droplet_width: AxisValue
 
     @property
     def per_axis(self) -> bool:
         return isinstance(self.flowability, tuple)
 
     def names(self) -> list[str]:
-        flow = ["flowability along x", "flowability along y"] if self.per_axis else ["flowability"]
-        return [*flow, "volume gain", "droplet width"]
+        if not self.per_axis:
+            return ["flowability", "volume gain", "droplet width"]
+        return ["flowability along x", "flowability along y", "volume gain",
+                "droplet width along x", "droplet width along y"]  # fmt: skip
 
     def vector(self) -> np.ndarray:
-        k = self.flowability
-        return np.array([*(k if isinstance(k, tuple) else (k,)), self.volume_gain,
-                         self.droplet_width])  # fmt: skip
+        return np.array([*_values(self.flowability), self.volume_gain,
+                         *_values(self.droplet_width)])  # fmt: skip
 
     @classmethod
     def of_vector(cls, theta: np.ndarray, per_axis: bool) -> Parameters:
-        values = [float(v) for v in theta]
-        k: AxisValue = (values[0], values[1]) if per_axis else values[0]
-        return cls(k, values[-2], values[-1])
+        v = [float(x) for x in theta]
+        if per_axis:
+            return cls((v[0], v[1]), v[2], (v[3], v[4]))
+        return cls(v[0], v[1], v[2])
 
     @classmethod
     def of_model(cls, model: ControlModel) -> Parameters:
         """The parameters a job's model runs on, per axis where the grid's pitches differ."""
-        k = model.job.model.flowability
-        pitch_x, pitch_y = model.grid.pitch_x, model.grid.pitch_y
-        if pitch_x != pitch_y and not isinstance(k, tuple):
-            k = (k, k)
-        width = model.job.model.droplet_width or stencil_width(model.stencil, model.grid)
+        k, width = model.job.model.flowability, model.job.model.droplet_width
+        if width is None:
+            width = stencil_width(model.stencil, model.grid)
+        if model.grid.pitch_x != model.grid.pitch_y:
+            return cls(per_axis(k), model.volume_factor, per_axis(width))
+        if isinstance(k, tuple) or isinstance(width, tuple):  # a pair on a square grid
+            return cls(per_axis(k), model.volume_factor, per_axis(width))
         return cls(k, model.volume_factor, width)
 
     @classmethod
     def of_settings(cls, settings: dict) -> Parameters:
         """The parameters of :meth:`as_settings`' dictionary (a stored layer's)."""
-        k = settings["flowability"]
-        flow: AxisValue = (float(k[0]), float(k[1])) if isinstance(k, list) else float(k)
-        return cls(flow, float(settings["volume_gain"]), float(settings["droplet_width"]))
+
+        def axis(value: object) -> AxisValue:
+            return (float(value[0]), float(value[1])) if isinstance(value, list) else float(value)  # type: ignore[arg-type, index]
+
+        return cls(axis(settings["flowability"]), float(settings["volume_gain"]),
+                   axis(settings["droplet_width"]))  # fmt: skip
 
     def as_settings(self) -> dict[str, object]:
         """The job's ``model`` settings that hold these parameters."""
-        k = self.flowability
+
+        def axis(value: AxisValue) -> object:
+            return list(value) if isinstance(value, tuple) else value
+
         return {
-            "flowability": list(k) if isinstance(k, tuple) else k,
+            "flowability": axis(self.flowability),
             "volume_gain": self.volume_gain,
-            "droplet_width": self.droplet_width,
+            "droplet_width": axis(self.droplet_width),
         }
+
+
+def _values(value: AxisValue) -> tuple[float, ...]:
+    return value if isinstance(value, tuple) else (value,)
 
 
 def with_parameters(job: JobConfig, parameters: Parameters) -> JobConfig:
@@ -140,20 +155,23 @@ def refitted(model: ControlModel, parameters: Parameters) -> ControlModel:
     return replace(model, job=job, stencil=stencil, volume_factor=parameters.volume_gain)
 
 
-def stencil_width(stencil: np.ndarray, grid: Grid) -> float:
-    """The Gaussian σ (mean pitches) with the second moment of ``stencil``, a starting guess.
+def stencil_width(stencil: np.ndarray, grid: Grid) -> AxisValue:
+    """The Gaussian σ (mean pitches) with the second moment of ``stencil``, a starting guess:
+    one for both axes on a square grid, (along x, along y) on another.
 
     A Gaussian integrated over cells has variance σ² + 1/12 node² along each axis.
     """
     size = stencil.shape[0]
     offsets = np.arange(size) - size // 2
     across, down = nodes_per_mean_pitch(grid.pitch_mm)
-    variances = []
+    widths = []
     for marginal, nodes_per_pitch in ((stencil.sum(axis=0), across), (stencil.sum(axis=1), down)):
         mean = marginal @ offsets
         variance = marginal @ (offsets - mean) ** 2 - 1.0 / 12.0
-        variances.append(max(variance, WIDTH_RANGE[0] ** 2) / nodes_per_pitch**2)
-    return float(np.sqrt(np.mean(variances)))
+        widths.append(float(np.sqrt(max(variance, WIDTH_RANGE[0] ** 2)) / nodes_per_pitch))
+    if grid.pitch_x != grid.pitch_y:
+        return (widths[0], widths[1])
+    return float(np.sqrt(np.mean(np.square(widths))))
 
 
 @dataclass(frozen=True)
@@ -181,8 +199,8 @@ class LayerPredictor:
 
     def sweep(self, parameters: Parameters) -> Sweep:
         across, down = nodes_per_mean_pitch(self.grid.pitch_mm)
-        width = parameters.droplet_width
-        stencil = gaussian_stencil((width * across, width * down), self.stencil_radius)
+        width_x, width_y = per_axis(parameters.droplet_width)
+        stencil = gaussian_stencil((width_x * across, width_y * down), self.stencil_radius)
         droplets = Droplets.uniform(stencil, self.path, parameters.volume_gain)
         k = link_flowability(self.grid, parameters.flowability)
         scale = PICOLITRE_MM3 / self.grid.cell_area
@@ -202,8 +220,9 @@ class LayerPredictor:
             flow_low, flow_high = [1e-6, 1e-6], [0.25 / ratio, 0.25 * ratio]
         else:
             flow_low, flow_high = [1e-6], [0.999 / busiest_degree(self.grid, 1.0)]
-        low = [*flow_low, GAIN_RANGE[0], WIDTH_RANGE[0]]
-        high = [*flow_high, GAIN_RANGE[1], WIDTH_RANGE[1]]
+        axes = 2 if per_axis else 1
+        low = [*flow_low, GAIN_RANGE[0], *[WIDTH_RANGE[0]] * axes]
+        high = [*flow_high, GAIN_RANGE[1], *[WIDTH_RANGE[1]] * axes]
         return np.array(low), np.array(high)
 
 
@@ -270,8 +289,8 @@ def fit(predictor: LayerPredictor, layers: list[LayerEvidence], start: Parameter
     scale = np.where(errors > 0, errors, 1.0)
     correlations = covariance / np.outer(scale, scale)
     predicted = predictor.predict(parameters, layers)
-    flows = x0.size - 2
-    floors = np.array([*(FLOW_FLOOR * high[:flows]), 0.0, WIDTH_RANGE[0]])
+    axes = 2 if per_axis else 1
+    floors = np.array([*(FLOW_FLOOR * high[:axes]), 0.0, *[WIDTH_RANGE[0]] * axes])
     start_predicted = predictor.predict(Parameters.of_vector(x0, per_axis), layers)
     return Fit(
         parameters,

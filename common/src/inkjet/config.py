@@ -94,12 +94,10 @@ class ModelConfig(_Section):
         description="the volume the model's droplet puts down per pL commanded; default: the "
         "droplet library's mean volume factor (`inkjet calibrate` fits it)",
     )
-    droplet_width: float | None = Field(
+    droplet_width: float | tuple[float, float] | None = Field(
         None,
-        gt=0,
-        le=5,
-        description="σ of the model's droplet, a round Gaussian spot, in mean pitches; "
-        "default: the droplet library's mean droplet (`inkjet calibrate` fits it)",
+        description="σ of the model's droplet, a Gaussian spot, in mean pitches: one, or a "
+        "pair [x, y]; default: the droplet library's mean droplet (`inkjet calibrate` fits it)",
     )
     adapt: bool = Field(
         False,
@@ -119,6 +117,11 @@ class ModelConfig(_Section):
     @classmethod
     def _flowability(cls, value: Any) -> float | tuple[float, float]:
         return axis_value(value, "flowability", 0.0, 1.0)
+
+    @field_validator("droplet_width", mode="before")
+    @classmethod
+    def _width(cls, value: Any) -> float | tuple[float, float] | None:
+        return None if value is None else axis_value(value, "droplet_width", 0.0, 5.0)
 
     @model_validator(mode="after")
     def _path_known(self) -> ModelConfig:
