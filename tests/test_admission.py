@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet.mpc.share import share_bytes
+from inkjet.resources import share_bytes
 from inkjet.tiling import Tiling
 from inkjet_coordinator.api import PROCESS_BASE_GB, Admission, worker_memory_gb
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 import typer
 
-from inkjet.cli.common import command_group, console, progress_bar, reported
+from inkjet.cli.common import command_group, console, fail, progress_bar, reported
 
 if TYPE_CHECKING:  # the job model is loaded by the commands that read a job, not for --help
     from inkjet.config import JobConfig
@@ -104,6 +104,7 @@ def print_command(
     """Print a part closed loop in this process and write the results to OUT."""
     from inkjet.assembly import job_grid
     from inkjet.closed_loop import run_job
+    from inkjet.resources import memory_refusal
     from inkjet.results import write_results
 
     with reported():
@@ -120,6 +121,9 @@ def print_command(
                 "compare_open_loop": compare_open_loop,
             },
         )
+    refusal = memory_refusal(job)
+    if refusal:
+        raise fail(refusal)
     if job.plant.kind == "bridge":  # say what each layer waits for, not only what went wrong
         logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
     console.print(
@@ -268,10 +272,15 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
     from inkjet.assembly import build_library
     from inkjet.config import load_job
 
+    from inkjet.resources import memory_refusal
+
     with reported(prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
         if job.plant.library.source != "synthetic":
             build_library(job)
+    refusal = memory_refusal(job)
+    if refusal:
+        raise fail(f"{job_file}: valid, but too large to print here: {refusal}")
     console.print(
         f"{job_file}: valid job {job.name!r} ({job.grid.nx}×{job.grid.ny}, "
         f"{job.part.layers} layers, {job.controller.kind})"

@@ -242,18 +242,6 @@ def solve_box_qp(
     return np.asarray(solver.result.x)
 
 
-SHARE_BYTES_PER_NODE = 120
-SHARE_BYTES_PER_NODE_AND_STEP = 160
-"""Peak memory of a share per node of its tile, fixed and per horizon step: the sweep's
-per-step arrays, the iterates kept between iterations and one iteration's temporaries.
-Measured on a 1000 × 1000 bed (docs/benchmarks.md), rounded up."""
-
-
-def share_bytes(tile_nodes: int, horizon: int) -> int:
-    """Estimated peak memory (bytes) of a share whose tile holds ``tile_nodes`` nodes."""
-    return tile_nodes * (SHARE_BYTES_PER_NODE + SHARE_BYTES_PER_NODE_AND_STEP * horizon)
-
-
 def as_slice(indices: np.ndarray) -> slice | np.ndarray:
     """Sorted indices as a slice when they are a contiguous run (views instead of copies)."""
     if indices.size and indices[-1] - indices[0] + 1 == indices.size:

@@ -27,7 +27,7 @@ import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
 from inkjet.mpc.exchange import share_tile
-from inkjet.mpc.share import share_bytes
+from inkjet.resources import share_bytes
 from inkjet.previews import downsample
 from inkjet.regions import cuts
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
