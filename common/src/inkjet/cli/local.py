@@ -271,7 +271,6 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
     """
     from inkjet.assembly import build_library
     from inkjet.config import load_job
-
     from inkjet.resources import memory_refusal
 
     with reported(prefix=f"{job_file} is not a valid job:\n"):
