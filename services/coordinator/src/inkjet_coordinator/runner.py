@@ -129,6 +129,7 @@ class JobRunner:
             return
         state = self.store.update(state.id, status="running", started=state.started or now())
         log.info("job %s: %s", state.id, "resuming" if resumed else "starting")
+        self._progress(state, "running", "resumed" if resumed else "started")
         try:
             config = self.store.config(state.id)
             model = build_control_model(config)
