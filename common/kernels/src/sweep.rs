@@ -85,6 +85,13 @@ impl Lanes {
 pub unsafe fn sweep(steps: &Steps, lanes: &Lanes, backward: bool, general: bool) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::is_x86_feature_detected!("avx512f") {
+            return if backward {
+                sweep_avx512::<true>(steps, lanes, general)
+            } else {
+                sweep_avx512::<false>(steps, lanes, general)
+            };
+        }
         if std::is_x86_feature_detected!("avx2") {
             return if backward {
                 sweep_avx2::<true>(steps, lanes, general)
@@ -98,6 +105,13 @@ pub unsafe fn sweep(steps: &Steps, lanes: &Lanes, backward: bool, general: bool)
     } else {
         run::<false>(steps, lanes, general)
     }
+}
+
+/// Eight float64 lanes in one zmm register: a block is one vector value.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sweep_avx512<const BACKWARD: bool>(steps: &Steps, lanes: &Lanes, general: bool) {
+    run::<BACKWARD>(steps, lanes, general)
 }
 
 #[cfg(target_arch = "x86_64")]
