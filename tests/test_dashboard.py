@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import io
+import json
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -27,7 +27,8 @@ from inkjet.runtime.certs import (
     export_browser,
     issue,
 )
-from inkjet.runtime.messages import ProgressBody
+from inkjet.runtime.client import Refused
+from inkjet.runtime.messages import ProgressBody, ReplyBody, RequestBody
 from inkjet_coordinator.api import CoordinatorApi
 from inkjet_coordinator.jobstore import JobState, JobStore
 from inkjet_dashboard import render, web
@@ -276,27 +277,30 @@ def test_the_eta_is_the_median_layer_of_the_controller_printing_now_times_those_
 
 
 class StoreFeed(Feed):
-    """A feed whose coordinator is a job store in this process, asked as the real API is."""
+    """A feed whose coordinator is the real API over a job store in this process (without
+    Zenoh): every call it was asked is noted in ``asked``."""
 
     def __init__(self, store: JobStore) -> None:
         super().__init__(None, None, None)  # type: ignore[arg-type]
-        self.store = store
+        self.api = CoordinatorApi.__new__(CoordinatorApi)  # no session, no runner: no workers
+        self.api.store = store
+        self.asked: list[tuple[str, str, dict[str, Any]]] = []
 
     async def call(
-        self, user: str, action: str, job_id: str | None = None
+        self, user: str, action: str, job_id: str | None = None, **fields: Any
     ) -> tuple[dict[str, Any], dict[str, Any]]:
-        if action == "jobs":
-            return {"jobs": [s.model_dump() for s in self.store.all()]}, {}
+        self.asked.append((user, action, fields))
         if action == "workers":
             return {"job": None, "workers": {}}, {}
-        state = self.store.get(job_id or "")
-        assert state is not None
-        if action == "status":
-            done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
-            return {"job": state.model_dump(), "layers_done": done}, {}
-        assert action == "preview"
-        answer = CoordinatorApi._preview(SimpleNamespace(store=self.store), state)  # type: ignore[arg-type]
-        return answer.body.data, answer.arrays  # type: ignore[union-attr]
+        body = RequestBody(action=action, job_id=job_id, **fields)  # type: ignore[arg-type]
+        answers = [answer for answer in self.api.handle(body, user)]
+        arrays: dict[str, Any] = {}
+        for answer in answers:
+            assert isinstance(answer.body, ReplyBody)
+            if not answer.body.ok:
+                raise Refused(answer.body.reason)
+            arrays |= answer.arrays
+        return answers[0].body.data, arrays  # type: ignore[union-attr]
 
 
 def test_the_page_gets_times_errors_scales_and_where_the_results_are(
@@ -346,3 +350,100 @@ def test_the_page_gets_times_errors_scales_and_where_the_results_are(
     assert detail["results"] == str((tmp_path / "jobs" / state.id).resolve())
     assert set(detail["pictures"]) == set(web.PICTURES)
     assert pixels(picture).shape == (render.PANEL[1], 2 * render.PANEL[0], 3)
+
+
+def layer_file(store: JobStore, state: JobState, controller: str, layer: int) -> dict[str, Any]:
+    """A layer file as ``np.load`` reads it from the job's directory."""
+    path = store.directory(state.id) / controller / f"layer_{layer:03d}.npz"
+    with np.load(path) as data:
+        return dict(data)
+
+
+def test_a_preview_sends_any_stored_layer_s_maps_and_refuses_one_not_stored(
+    tmp_path: Path,
+) -> None:
+    store, state, _ = stored_job(tmp_path)
+    api = StoreFeed(JobStore(tmp_path)).api  # a restarted coordinator: no layer in memory
+
+    def preview(**fields: Any) -> tuple[ReplyBody, dict[str, np.ndarray]]:
+        body = RequestBody(action="preview", job_id=state.id, **fields)
+        (answer,) = api.handle(body, "alice")
+        assert isinstance(answer.body, ReplyBody)
+        return answer.body, answer.arrays
+
+    newest, arrays = preview()  # nothing asked: the newest, as before the fields existed
+    assert (newest.data["controller"], newest.data["layer"]) == ("dmpc", 1)
+    np.testing.assert_array_equal(arrays["pattern"], layer_file(store, state, "dmpc", 1)["pattern"])
+    for fields, shown in (
+        ({"controller": "ol", "layer": 0}, ("ol", 0)),
+        ({"controller": "ol"}, ("ol", 1)),  # open loop's newest
+        ({"layer": 0}, ("dmpc", 0)),  # the newest layer's controller, its first layer
+    ):
+        answer, arrays = preview(**fields)
+        assert answer.ok and (answer.data["controller"], answer.data["layer"]) == shown, fields
+        stored = layer_file(store, state, *shown)
+        np.testing.assert_array_equal(arrays["heights"], stored["heights"])
+        np.testing.assert_array_equal(arrays["error"], stored["heights"] - stored["reference"])
+        np.testing.assert_array_equal(arrays["pattern"], stored["pattern"])
+        assert answer.data["history"] == newest.data["history"], "every layer's figures still"
+    for fields, reason in (
+        ({"layer": 2}, f"no dmpc layer 2 in job {state.id}: 2 are stored, 0 to 1"),
+        ({"controller": "cmpc"}, f"no cmpc layers in job {state.id}: it prints ol, dmpc"),
+    ):
+        answer, arrays = preview(**fields)
+        assert (answer.ok, answer.reason, arrays) == (False, reason, {}), fields
+    empty = store.create(JobConfig.model_validate({"grid": {"nx": 6, "ny": 4}}), owner="alice")
+    (answer,) = api.handle(RequestBody(action="preview", job_id=empty.id, layer=0), "alice")
+    assert answer.body.reason == f"no layer of job {empty.id} is stored yet"  # type: ignore[union-attr]
+    (answer,) = api.handle(RequestBody(action="preview", job_id=state.id, layer=0), "bob")
+    assert "is not yours" in answer.body.reason  # type: ignore[union-attr]
+
+
+def test_the_layer_picker_gets_an_earlier_layer_s_maps_drawn_once_for_its_owner_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store, state, _ = stored_job(tmp_path)
+    feed = StoreFeed(store)
+    users = iter(["alice", "alice", "alice", "alice", "alice", "bob", "admin"])
+    monkeypatch.setattr(web, "user_of", lambda request: next(users))
+    base = f"/api/jobs/{state.id}/layers"
+
+    async def ask() -> list[tuple[int, Any]]:
+        async with TestClient(TestServer(web.application(feed))) as client:
+            answers = []
+            for path in (
+                f"{base}/ol/0",
+                f"/jobs/{state.id}/layers/ol/0/heights.png",
+                f"/api/jobs/{state.id}",  # the newest layer's page is another drawing
+                f"{base}/ol/0",  # again: drawn already
+                f"{base}/dmpc/5",
+                f"{base}/ol/0",  # bob: not his job, though it is drawn
+                f"/jobs/{state.id}/layers/ol/0/error.png",  # the admin's: all jobs
+            ):
+                response = await client.get(path)
+                body = await response.read()
+                answers.append((response.status, body))
+            return answers
+
+    answers = asyncio.run(ask())
+    assert [status for status, _ in answers] == [200, 200, 200, 200, 404, 403, 200]
+    first = json.loads(answers[0][1])
+    stored = layer_file(store, state, "ol", 0)
+    error = stored["heights"] - stored["reference"]
+    assert (first["controller"], first["layer"]) == ("ol", 0)
+    assert first["scales"]["heights"]["high"] == pytest.approx(1000 * stored["heights"].max())
+    assert first["scales"]["error"]["high"] == pytest.approx(1000 * np.abs(error).max())
+    assert first["scales"]["pattern"]["high"] == pytest.approx(stored["pattern"].max())
+    assert first["pictures"] == ["error", "heights", "pattern"]
+    newest = json.loads(answers[2][1])  # the live page: the newest layer, DMPC's, unchanged
+    assert newest["scales"]["heights"]["high"] != first["scales"]["heights"]["high"]
+    assert json.loads(answers[3][1]) == first
+    image, _ = drawn("heights", stored["heights"])  # the map the file's heights make
+    np.testing.assert_array_equal(pixels(answers[1][1]), image)
+    assert answers[4][1].decode() == f"no dmpc layer 5 in job {state.id}: 2 are stored, 0 to 1"
+    layer_previews = [(user, f) for user, action, f in feed.asked if action == "preview" and f]
+    assert layer_previews == [  # bob is asked as bob, and the coordinator refuses him
+        ("alice", {"controller": "ol", "layer": 0}),
+        ("alice", {"controller": "dmpc", "layer": 5}),
+        ("bob", {"controller": "ol", "layer": 0}),
+    ]

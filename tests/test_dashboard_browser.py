@@ -124,6 +124,33 @@ def layer_rms_um(layer: dict[str, np.ndarray]) -> float:
     return 1000 * float(np.sqrt(np.mean((layer["heights"] - layer["reference"]) ** 2)))
 
 
+def scale_tops(layer: dict[str, np.ndarray]) -> list[float]:
+    """The tops of a layer file's height, error and drop scales, in µm and pL, computed
+    here: the error's is its largest absolute value (the scale is symmetric about zero)."""
+    error = np.abs(layer["heights"] - layer["reference"]).max()
+    return [
+        1000 * float(layer["heights"].max()),
+        1000 * float(error),
+        float(layer["pattern"].max()),
+    ]
+
+
+def map_tops(page) -> list[float]:
+    """The tops of the three maps' scales as the page writes them under the pictures."""
+    texts = page.evaluate(
+        "['heights', 'error', 'pattern'].map((m) => "
+        "document.getElementById(`${m}-scale`).textContent)"
+    )
+    return [scale_top(text) for text in texts]
+
+
+def scale_top(text: str) -> float:
+    """The top of a scale the page writes ("0 to 667 µm", "0 to 1.02 mm", "0 to 938 pL"),
+    lengths in µm."""
+    top, unit = re.search(r"to ([\d.]+) (µm|mm|pL)", text).groups()
+    return float(top) * (1000 if unit == "mm" else 1)
+
+
 def on_page(page, expression: str, what: str, limit: float = 60.0):
     """Poll ``expression`` in the page until it is truthy (from outside: the page's
     content security policy forbids the string evaluation Playwright's own wait uses)."""
@@ -198,7 +225,7 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                     on_disk = dict(stored)
                 assert rms_um(shown["figures"]) == pytest.approx([layer_rms_um(on_disk)], rel=5e-3)
                 assert "no open loop to compare with" in shown["figures"], shown
-                top = float(re.search(r"to ([\d.]+) µm", shown["heights"]).group(1))
+                top = scale_top(shown["heights"])
                 assert top == pytest.approx(1000 * on_disk["heights"].max(), rel=5e-3), shown
 
                 status = alice.call("status", job_id=mine)[0]["job"]
@@ -229,6 +256,29 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 ), (cell, left)
                 assert abs(cell["at"] - eta["at"]) <= max(5, 0.2 * left), (cell, eta)
                 page.screenshot(path=str(DOCS / "dashboard.png"), full_page=True)
+
+                # an earlier layer picked shows its own maps, and the rest stays live
+                page.select_option("#pick", label="DMPC layer 1")
+                on_page(page, "document.body.dataset.mapsOf === 'dmpc/0'", "layer 1's maps")
+                with np.load(jobs_dir / mine / "dmpc" / "layer_000.npz") as stored:
+                    first_layer = dict(stored)
+                assert map_tops(page) == pytest.approx(scale_tops(first_layer), rel=5e-3)
+                assert "/layers/dmpc/0/heights.png" in page.get_attribute("#heights", "src")
+                assert page.inner_text("#maps-of").startswith("maps of DMPC layer 1 (picked")
+                shown_then = int(page.evaluate("document.body.dataset.layersShown"))
+                on_page(
+                    page,
+                    f"Number(document.body.dataset.layersShown) > {shown_then} && "
+                    "document.body.dataset.mapsOf === 'dmpc/0'",
+                    "a new layer while layer 1 stays picked",
+                )
+                assert map_tops(page) == pytest.approx(scale_tops(first_layer), rel=5e-3)
+                assert page.input_value("#pick") == "dmpc/0"
+                missing = page.request.get(f"{origin}/api/jobs/{mine}/layers/dmpc/399")
+                assert missing.status == 404 and "no dmpc layer 399" in missing.text()
+                page.select_option("#pick", index=0)  # the newest again: it follows the print
+                on_page(page, "document.body.dataset.mapsOf === 'newest'", "the newest maps")
+                assert page.inner_text("#maps-of").startswith("maps of the newest layer, DMPC")
 
                 queued = alice.call("submit", config=job("alices-next", 3, open_loop=True))[0][
                     "job_id"
@@ -324,6 +374,10 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 assert rms_um(picked) == pytest.approx(
                     [layer_rms_um(layers_of(files, "ol")[1])], rel=5e-3
                 ), picked
+                on_page(page, "document.body.dataset.mapsOf === 'ol/1'", "open loop's maps")
+                assert map_tops(page) == pytest.approx(
+                    scale_tops(layers_of(files, "ol")[1]), rel=5e-3
+                )
                 page.select_option("#pick", label="DMPC layer 1")
                 picked = page.inner_text("#picked")
                 first = [layer_rms_um(layers_of(files, c)[0]) for c in ("dmpc", "ol")]

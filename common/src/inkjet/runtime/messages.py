@@ -101,6 +101,18 @@ class RequestBody(Body):
         "asked again (after a timeout) answers with the first request's job, or its refusal, "
         "and makes no second job",
     )
+    controller: str | None = Field(
+        None,
+        pattern=NAME_PATTERN,
+        description="preview only: whose stored layer's maps to send (`ol`, `dmpc`); left out, "
+        "the controller of the job's newest stored layer",
+    )
+    layer: int | None = Field(
+        None,
+        ge=0,
+        description="preview only: which of that controller's stored layers (0 is the first); "
+        "left out, its newest. A layer not stored is refused",
+    )
 
 
 class ReplyBody(Body):

@@ -27,9 +27,9 @@ import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
 from inkjet.mpc.exchange import share_tile
-from inkjet.resources import share_bytes
 from inkjet.previews import downsample
 from inkjet.regions import cuts
+from inkjet.resources import share_bytes
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
 from inkjet.runtime.messages import TERMINAL, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
@@ -76,6 +76,31 @@ def controller_refusal(controller: ControllerConfig) -> str:
         f"controller.kind {controller.kind!r}: {runs}; print {controller.kind} in one process "
         "with `inkjet print`"
     )
+
+
+def stored_layer(
+    state: JobState, history: list[dict[str, Any]], controller: str | None, layer: int | None
+) -> tuple[str, int]:
+    """The (controller, layer) of ``state``'s job a preview asked for: ``controller`` (None:
+    the newest stored layer's) and its ``layer`` (None: its newest). :class:`LookupError`,
+    saying what is stored, when that layer is not."""
+    if controller is not None and controller not in state.controllers:
+        raise LookupError(
+            f"no {controller} layers in job {state.id}: it prints {', '.join(state.controllers)}"
+        )
+    if controller is None:
+        if not history:
+            raise LookupError(f"no layer of job {state.id} is stored yet")
+        controller = str(history[-1]["controller"])
+    stored = sum(1 for s in history if s["controller"] == controller)
+    if stored == 0:
+        raise LookupError(f"no {controller} layer of job {state.id} is stored yet")
+    if layer is not None and layer >= stored:
+        raise LookupError(
+            f"no {controller} layer {layer} in job {state.id}: {stored} are stored, "
+            f"0 to {stored - 1}"
+        )
+    return controller, stored - 1 if layer is None else layer
 
 
 def reply(
@@ -267,12 +292,15 @@ class CoordinatorApi:
             done = {c: self.store.layers_done(state.id, c) for c in state.controllers}
             return reply(True, job=state.model_dump(), layers_done=done)
         if body.action == "preview":
-            return self._preview(state)
+            return self._preview(state, body.controller, body.layer)
         return self._cancel(state.id, state.status)
 
-    def _preview(self, state: JobState) -> Message:
-        """The newest stored layer's maps, downsampled, every stored layer's figures and
-        where its result lies: what a viewer shows of a job without fetching its result."""
+    def _preview(
+        self, state: JobState, controller: str | None = None, layer: int | None = None
+    ) -> Message:
+        """One stored layer's maps, downsampled (the newest unless ``controller`` or ``layer``
+        names another), every stored layer's figures and where the result lies: what a viewer
+        shows of a job without fetching its result."""
         config = self.store.config(state.id)
         px, py = config.controller.regions
         history = [s for c in state.controllers for s in self.store.layer_stats(state.id, c)]
@@ -285,10 +313,12 @@ class CoordinatorApi:
                 [*x, *y] for y in cuts(config.grid.ny, py) for x in cuts(config.grid.nx, px)
             ],
         }
-        if not history:
+        if not history and controller is None and layer is None:
             return reply(True, controller=None, layer=None, **bed)
-        newest = history[-1]
-        controller, layer = str(newest["controller"]), int(newest["layer"])
+        try:
+            controller, layer = stored_layer(state, history, controller, layer)
+        except LookupError as missing:
+            return reply(False, str(missing))
         maps = self.store.layer_maps(state.id, controller, layer, PREVIEW_MAPS)
         arrays = {
             "heights": downsample(maps["heights"]),

@@ -14,6 +14,7 @@ import logging
 import re
 import statistics
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import datetime
 from importlib import resources
@@ -23,7 +24,7 @@ from aiohttp import web
 from inkjet.model_check import MISMATCH
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
-from inkjet.runtime.messages import NAME_PATTERN, TERMINAL
+from inkjet.runtime.messages import NAME_PATTERN, TERMINAL, Action
 from inkjet.runtime.roles import SERVICES
 
 from inkjet_dashboard import render
@@ -35,6 +36,10 @@ FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
 LOCKS = web.AppKey("locks", dict)
 FINISHED = web.AppKey("finished", dict)  # job → layers done, for jobs that ended unseen
+LAYERS = web.AppKey("layers", OrderedDict)  # (job, controller, layer) → LayerMaps, newest last
+LAYERS_KEPT = 32
+"""Stored layers whose drawn maps are kept (about 0.5 MB each): a stored layer never
+changes, so going back and forth in the layer picker asks the coordinator once a layer."""
 MAPS = tuple(render.MAP_STYLES)
 PICTURES = (*MAPS, "errors", "convergence", "bed")
 HEARTBEAT_SECONDS = 15.0
@@ -51,6 +56,15 @@ class Preview:
 
     owner: str
     version: tuple[Any, ...]
+    data: dict[str, Any]
+    pictures: dict[str, bytes]
+
+
+@dataclass(frozen=True)
+class LayerMaps:
+    """One stored layer's maps as drawn for the layer picker: its owner's, and the admin's."""
+
+    owner: str
     data: dict[str, Any]
     pictures: dict[str, bytes]
 
@@ -83,17 +97,20 @@ def job_id_of(request: web.Request) -> str:
     return job_id
 
 
-async def asked(feed: Feed, user: str, action: str, job_id: str | None = None) -> dict[str, Any]:
-    """An API call for ``user``; the coordinator's refusal is a 403/404, its absence a 503."""
+async def asked(
+    feed: Feed, user: str, action: Action, job_id: str | None = None, **fields: Any
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """An API call for ``user``, its data and arrays; the coordinator's refusal is a 403
+    (another's job), a 404 (no such job or layer) or a 409, its absence a 503."""
     try:
-        return (await feed.call(user, action, job_id))[0]
+        return await feed.call(user, action, job_id, **fields)
     except Refused as refusal:
         reason = str(refusal)
         status = (
             web.HTTPForbidden
             if "not yours" in reason
             else web.HTTPNotFound
-            if reason.startswith("no job")
+            if reason.startswith("no ")
             else web.HTTPConflict
         )
         raise status(text=reason) from None
@@ -127,7 +144,7 @@ async def jobs(request: web.Request) -> web.Response:
     the running job's :func:`eta`; and the workers lost lately (``lost``: worker, epoch
     seconds), which every user's page alerts."""
     feed = request.app[FEED]
-    listed = (await asked(feed, request[USER], "jobs"))["jobs"]
+    listed = (await asked(feed, request[USER], "jobs"))[0]["jobs"]
     for job in listed:
         seen = feed.progress.get(job["id"])
         layers = seen.layers if seen else {}
@@ -182,7 +199,7 @@ async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:
         return 0
     if job["id"] not in finished:
         done = sum(
-            (await asked(request.app[FEED], request[USER], "status", job["id"]))[
+            (await asked(request.app[FEED], request[USER], "status", job["id"]))[0][
                 "layers_done"
             ].values()
         )
@@ -209,14 +226,9 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
         if mine and (not fresh or cached.version == version):  # type: ignore[union-attr]
             return cached  # type: ignore[return-value]
         began = time.perf_counter()
-        try:
-            data, arrays = await feed.call(user, "preview", job_id)
-            asked_at = time.perf_counter()
-            workers = (await feed.call(user, "workers"))[0]
-        except Refused as refusal:
-            raise web.HTTPForbidden(text=str(refusal)) from None
-        except NoCoordinator as err:
-            raise web.HTTPServiceUnavailable(text=str(err)) from None
+        data, arrays = await asked(feed, user, "preview", job_id)
+        asked_at = time.perf_counter()
+        workers = (await asked(feed, user, "workers"))[0]
         holders = {}
         if workers["job"] == job_id:
             holders = {r: w for w, regions in workers["workers"].items() for r in regions}
@@ -274,13 +286,47 @@ def draw(
 ) -> tuple[dict[str, bytes], dict[str, dict[str, Any]]]:
     """Every picture of a job's page (maps and errors only once a layer is stored), and each
     map's colour scale as the page states it."""
-    scales = {name: render.Scale.of(name, arrays[name]) for name in MAPS if name in arrays}
-    pictures = {name: render.map_png(arrays[name], scale) for name, scale in scales.items()}
+    pictures, scales = draw_maps(arrays)
     if data["history"]:
         pictures["errors"] = render.errors_png(data["history"])
     pictures["convergence"] = render.convergence_png(data["history"], changes)
     pictures["bed"] = render.bed_png(data["grid"], data["regions"], holders)
+    return pictures, scales
+
+
+def draw_maps(arrays: dict[str, Any]) -> tuple[dict[str, bytes], dict[str, dict[str, Any]]]:
+    """The maps a preview carried, each with its colour bar, and their scales as stated."""
+    scales = {name: render.Scale.of(name, arrays[name]) for name in MAPS if name in arrays}
+    pictures = {name: render.map_png(arrays[name], scale) for name, scale in scales.items()}
     return pictures, {name: scale.shown() for name, scale in scales.items()}
+
+
+async def layer_maps_of(request: web.Request) -> LayerMaps:
+    """A stored layer's maps for this user, drawn once and kept (:data:`LAYERS_KEPT`): the
+    coordinator sends an earlier layer's from its layer file. The newest layer's page
+    (:func:`preview_of`) is left as it is, so the live view goes on beside a picked layer."""
+    feed, user, job_id = request.app[FEED], request[USER], job_id_of(request)
+    controller, layer = request.match_info["controller"], int(request.match_info["layer"])
+    if not re.match(NAME_PATTERN, controller):
+        raise web.HTTPNotFound(text=f"no controller {controller!r}")
+    kept: OrderedDict[tuple[str, str, int], LayerMaps] = request.app[LAYERS]
+    key = (job_id, controller, layer)
+    async with request.app[LOCKS].setdefault(job_id, asyncio.Lock()):
+        cached = kept.get(key)
+        if cached is None or user not in (cached.owner, ADMIN):
+            data, arrays = await asked(
+                feed, user, "preview", job_id, controller=controller, layer=layer
+            )
+            pictures, scales = await asyncio.to_thread(draw_maps, arrays)
+            shown = {"controller": controller, "layer": layer, "scales": scales}
+            cached = LayerMaps(
+                data["job"]["owner"], shown | {"pictures": sorted(pictures)}, pictures
+            )
+            kept[key] = cached
+            while len(kept) > LAYERS_KEPT:
+                kept.popitem(last=False)
+        kept.move_to_end(key)
+        return cached
 
 
 async def job(request: web.Request) -> web.Response:
@@ -298,11 +344,23 @@ async def picture(request: web.Request) -> web.Response:
     return web.Response(body=preview.pictures[name], content_type="image/png")
 
 
+async def layer_view(request: web.Request) -> web.Response:
+    return web.json_response((await layer_maps_of(request)).data)
+
+
+async def layer_picture(request: web.Request) -> web.Response:
+    name = request.match_info["name"]
+    drawn = await layer_maps_of(request)
+    if name not in drawn.pictures:
+        raise web.HTTPNotFound(text=f"no map {name!r}")
+    return web.Response(body=drawn.pictures[name], content_type="image/png")
+
+
 async def cancel(request: web.Request) -> web.Response:
     if request.headers.get(CANCEL_HEADER) != "cancel":
         raise web.HTTPForbidden(text=f"a cancel must carry the header {CANCEL_HEADER}: cancel")
     job_id = job_id_of(request)
-    answer = await asked(request.app[FEED], request[USER], "cancel", job_id)
+    answer = (await asked(request.app[FEED], request[USER], "cancel", job_id))[0]
     log.info("job %s: cancel asked by %s: %s", job_id, request[USER], answer["status"])
     return web.json_response(answer)
 
@@ -339,6 +397,7 @@ async def events(request: web.Request) -> web.StreamResponse:
 def application(feed: Feed) -> web.Application:
     app = web.Application(middlewares=[identify])
     app[FEED], app[PREVIEWS], app[LOCKS], app[FINISHED] = feed, {}, {}, {}
+    app[LAYERS] = OrderedDict()
     app.add_routes(
         [
             web.get("/", index),
@@ -347,8 +406,10 @@ def application(feed: Feed) -> web.Application:
             web.get("/api/me", me),
             web.get("/api/jobs", jobs),
             web.get("/api/jobs/{job}", job),
+            web.get("/api/jobs/{job}/layers/{controller}/{layer:\\d+}", layer_view),
             web.post("/api/jobs/{job}/cancel", cancel),
             web.get("/jobs/{job}/{name}.png", picture),
+            web.get("/jobs/{job}/layers/{controller}/{layer:\\d+}/{name}.png", layer_picture),
             web.get("/events", events),
         ]
     )

@@ -1,6 +1,7 @@
 // The dashboard page: the jobs table, the selected job's pictures, live through /events.
 "use strict";
 const MAPS = ["heights", "error", "pattern", "bed", "errors", "convergence"];
+const LAYER_MAPS = ["heights", "error", "pattern"];  // what a picked layer shows of its own
 const ENDED = ["done", "failed", "cancelled"];
 const NAMES = { ol: "open loop", dmpc: "DMPC" };
 let selected = null;
@@ -194,28 +195,33 @@ function compared(data) {  // the newest layer against the reference and open lo
   return text;
 }
 
+const layerKey = (layer) => `${layer.controller}/${layer.layer}`;
+const done = (data) => data.history.length;  // layers stored
+
 function pickLayers(data) {  // the layer picker: every stored layer's figures, newest first
   const pick = document.getElementById("pick");
   if (pick.dataset.job !== data.job.id) delete pick.dataset.chosen;  // another job: its newest
   pick.dataset.job = data.job.id;
   pick.replaceChildren();
-  for (const [index, layer] of [...data.history.entries()].reverse()) {
-    const option = new Option(`${controllerName(layer.controller)} layer ${layer.layer + 1}`, String(index));
-    pick.add(option);
+  for (const layer of [...data.history].reverse()) {
+    pick.add(new Option(`${controllerName(layer.controller)} layer ${layer.layer + 1}`, layerKey(layer)));
   }
   if (pick.dataset.chosen !== undefined) pick.value = pick.dataset.chosen;  // else the newest
   pick.onchange = () => {  // an earlier layer stays picked; the newest follows new layers
     if (pick.selectedIndex === 0) delete pick.dataset.chosen;
     else pick.dataset.chosen = pick.value;
     showPicked(data);
+    queue(refreshDetail);  // its maps
   };
-  showPicked(data);
   document.getElementById("layers").hidden = !data.history.length;
+  return showPicked(data);
 }
 
-function showPicked(data) {
-  const layer = data.history[Number(document.getElementById("pick").value)];
+function showPicked(data) {  // the picked layer's figures; that layer, or null for the newest
+  const pick = document.getElementById("pick");
+  const layer = data.history.find((h) => layerKey(h) === pick.value);
   document.getElementById("picked").textContent = layer ? describe(layer, data.job.layers) : "";
+  return pick.dataset.chosen === undefined ? null : layer;
 }
 
 function summary(data) {  // once a job ended: its final figures, times and where its results are
@@ -242,35 +248,54 @@ function summary(data) {  // once a job ended: its final figures, times and wher
   document.getElementById("fetch").textContent = `inkjet result ${job.id} --out results/${job.id}`;
 }
 
-function captions(data) {  // each map's colour scale, as its bar shows it
-  for (const [map, scale] of Object.entries(data.scales)) {
+function captions(scales) {  // each map's colour scale, as its bar shows it
+  for (const [map, scale] of Object.entries(scales)) {
     document.getElementById(`${map}-scale`).textContent = scale.text;
   }
+}
+
+async function mapsShown(id, data, chosen) {  // the newest layer's maps, or those of a picked one
+  const newest = data.history[data.history.length - 1];
+  const live = `${done(data)}-${data.job.status}-${Object.keys(data.holders).length}`;
+  const urls = {};
+  for (const name of MAPS) urls[name] = `/jobs/${encodeURIComponent(id)}/${name}.png?v=${live}`;
+  if (!chosen) {
+    captions(data.scales);
+    document.getElementById("maps-of").textContent = newest
+      ? `maps of the newest layer, ${controllerName(newest.controller)} layer ${newest.layer + 1}` : "";
+    return { urls, shown: "newest" };
+  }
+  const path = `${encodeURIComponent(id)}/layers/${encodeURIComponent(chosen.controller)}/${chosen.layer}`;
+  const picked = await getJSON(`/api/jobs/${path}`);  // drawn once by the dashboard, then kept
+  captions(picked.scales);
+  for (const name of LAYER_MAPS) urls[name] = `/jobs/${path}/${name}.png`;
+  document.getElementById("maps-of").textContent =
+    `maps of ${controllerName(chosen.controller)} layer ${chosen.layer + 1} (picked below; ` +
+    "pick the newest to follow the print again)";
+  return { urls, shown: layerKey(chosen) };
 }
 
 async function refreshDetail() {
   if (!selected) return;
   const id = selected;
   const data = await getJSON(`/api/jobs/${encodeURIComponent(id)}`);
-  const done = data.history.length;
   document.getElementById("detail").hidden = false;
   document.getElementById("title").textContent = `${id} (${data.job.owner}, ${data.job.status})`;
   document.getElementById("layer").textContent = data.layer === null
     ? "no layer printed yet"
-    : `${done} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
+    : `${done(data)} layers stored, grid ${data.grid[0]} × ${data.grid[1]}`;
   document.getElementById("figures").textContent = compared(data);
   modelFit(data);
   summary(data);
-  pickLayers(data);
-  captions(data);
-  const version = `${done}-${data.job.status}-${Object.keys(data.holders).length}`;
+  const { urls, shown } = await mapsShown(id, data, pickLayers(data));
   for (const name of MAPS) {  // a job with no layer yet has no maps: no broken images
     document.getElementById(name).closest("figure").hidden = !data.pictures.includes(name);
   }
   await Promise.all(MAPS.filter((name) => data.pictures.includes(name)).map((name) =>
-    loaded(document.getElementById(name), `/jobs/${encodeURIComponent(id)}/${name}.png?v=${version}`)));
+    loaded(document.getElementById(name), urls[name])));
   document.body.dataset.job = id;
-  document.body.dataset.layersShown = String(done);
+  document.body.dataset.layersShown = String(done(data));
+  document.body.dataset.mapsOf = shown;
   document.body.dataset.shownAt = String(Date.now());
 }
 
