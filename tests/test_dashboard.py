@@ -6,6 +6,7 @@ import asyncio
 import io
 import json
 import time
+import zipfile
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -447,3 +448,106 @@ def test_the_layer_picker_gets_an_earlier_layer_s_maps_drawn_once_for_its_owner_
         ("alice", {"controller": "dmpc", "layer": 5}),
         ("bob", {"controller": "ol", "layer": 0}),
     ]
+
+
+def finished_job(tmp_path: Path) -> tuple[JobStore, JobState, dict[str, bytes]]:
+    """:func:`stored_job` done, with its metrics and final profile; and every file of its
+    directory but the warm-start prices, read here: what its result is."""
+    store, state, _ = stored_job(tmp_path)
+    runs = {
+        c: PrintRun(c, np.full(48, 0.06), [store.load_layer(state.id, c, k) for k in (0, 1)])
+        for c in ("ol", "dmpc")
+    }
+    store.finish(state.id, runs, Grid(8, 6))
+    store.update(state.id, status="done")
+    directory = store.directory(state.id)
+    files = {
+        str(p.relative_to(directory)): p.read_bytes()
+        for p in directory.rglob("*")
+        if p.is_file() and not p.name.startswith("prices_")
+    }
+    return store, state, files
+
+
+def test_a_result_sends_the_files_asked_for_and_refuses_one_not_in_it(tmp_path: Path) -> None:
+    store, state, files = finished_job(tmp_path)
+    api = StoreFeed(store).api
+    asked = RequestBody(action="result", job_id=state.id, paths=["metrics.json", "job.yaml"])
+    answers = list(api.handle(asked, "alice"))
+    assert [sorted(a.arrays) for a in answers] == [["job.yaml"], ["metrics.json"]]
+    for answer in answers:
+        assert answer.body.data == {"status": "done", "files": 2}  # type: ignore[union-attr]
+        ((path, content),) = answer.arrays.items()
+        assert content.tobytes() == files[path]
+    everything = list(api.handle(RequestBody(action="result", job_id=state.id), "alice"))
+    assert {path for a in everything for path in a.arrays} == set(files) and len(files) == 8
+    for paths in (["dmpc/prices_000.npy"], ["../state.json"], ["metrics.json", "nothing"]):
+        body = RequestBody(action="result", job_id=state.id, paths=paths)
+        (answer,) = api.handle(body, "alice")
+        assert answer.body.reason == f"no file {paths[-1]!r} in job {state.id}'s result"  # type: ignore[union-attr]
+    (answer,) = api.handle(RequestBody(action="result", job_id=state.id, paths=[]), "bob")
+    assert "is not yours" in answer.body.reason  # type: ignore[union-attr]
+
+
+def test_the_page_downloads_a_finished_job_s_files_and_all_of_them_as_a_zip(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store, state, files = finished_job(tmp_path)
+    feed = StoreFeed(store)
+    user = {"name": "alice"}
+    monkeypatch.setattr(web, "user_of", lambda request: user["name"])
+    monkeypatch.setattr(web, "ZIP_BATCH_BYTES", 40_000)  # a zip in several parts
+    base = f"/jobs/{state.id}"
+
+    async def ask() -> dict[str, Any]:
+        async with TestClient(TestServer(web.application(feed))) as client:
+
+            async def get(path: str, **headers: str) -> tuple[int, Any, bytes]:
+                response = await client.get(path, headers=headers)
+                return response.status, response.headers, await response.read()
+
+            got = {
+                "detail": await get(f"/api/jobs/{state.id}"),
+                "metrics": await get(f"{base}/files/metrics.json", **{"Sec-Fetch-Site": "none"}),
+                "profile": await get(f"{base}/files/final_profile.png"),
+                "layer": await get(f"{base}/files/dmpc/layer_001.npz"),
+                "missing": await get(f"{base}/files/metrics.yaml"),
+                "zip": await get(f"{base}/results.zip", **{"Sec-Fetch-Site": "same-origin"}),
+            }
+            for site in ("cross-site", "same-site"):  # another site's page, or another port
+                got[site] = await get(f"{base}/files/metrics.json", **{"Sec-Fetch-Site": site})
+            user["name"] = "bob"
+            got["bob"] = await get(f"{base}/files/metrics.json")
+            return got
+
+    got = asyncio.run(ask())
+    detail = json.loads(got["detail"][2])
+    assert detail["result_files"] == {path: len(content) for path, content in files.items()}
+    status, headers, body = got["metrics"]
+    assert (status, body, headers["Content-Type"]) == (
+        200,
+        files["metrics.json"],
+        "application/json",
+    )
+    assert headers["Content-Disposition"] == 'attachment; filename="metrics.json"'
+    status, headers, body = got["profile"]
+    assert (status, body, headers["Content-Type"]) == (200, files["final_profile.png"], "image/png")
+    assert headers["Content-Disposition"].startswith("inline")
+    assert got["layer"][2] == files["dmpc/layer_001.npz"]
+    assert got["layer"][1]["Content-Type"] == "application/octet-stream"
+    assert got["missing"][:1] == (404,)
+    assert got["missing"][2].decode() == f"no file 'metrics.yaml' in job {state.id}'s result"
+    status, headers, body = got["zip"]
+    assert (
+        status == 200 and headers["Content-Disposition"] == f'attachment; filename="{state.id}.zip"'
+    )
+    with zipfile.ZipFile(io.BytesIO(body)) as archive:
+        assert archive.testzip() is None
+        unpacked = {name: archive.read(name) for name in archive.namelist()}
+    assert unpacked == {f"{state.id}/{path}": content for path, content in files.items()}
+    parts = [f["paths"] for u, action, f in feed.asked if action == "result" and u == "alice"]
+    zipped = parts[4:]  # after the four single files
+    assert len(zipped) > 2 and [p for part in zipped for p in part] == list(detail["result_files"])
+    for site in ("cross-site", "same-site"):
+        assert got[site][0] == 403 and b"another site" in got[site][2]
+    assert got["bob"][0] == 403 and b"is not yours" in got["bob"][2]

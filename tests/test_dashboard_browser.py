@@ -16,6 +16,7 @@ import re
 import signal
 import statistics
 import time
+import zipfile
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
@@ -367,6 +368,22 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 assert f"DMPC's RMS {worded} than open loop" in final, (final, better)
                 assert "ol 3/3 · dmpc 3/3" in page.inner_text("#summary-times")
                 assert page.inner_text(f'tr[data-job="{queued}"] td.eta').startswith("done ")
+
+                # its results from the page: the final profile shown, files and a zip
+                profile = wait_until(
+                    lambda: page.evaluate(PIXELS_JS, "profile"), "the final profile", 30
+                )
+                assert profile["colours"] > 8 and profile["std"] > 5, profile
+                with page.expect_download() as fetched:
+                    page.click("#downloads a:text('metrics.json')")
+                assert Path(fetched.value.path()).read_bytes() == files["metrics.json"].tobytes()
+                with page.expect_download() as fetched:
+                    page.click("#downloads a.zip")
+                assert fetched.value.suggested_filename == f"{queued}.zip"
+                with zipfile.ZipFile(fetched.value.path()) as archive:
+                    zipped = {name: archive.read(name) for name in archive.namelist()}
+                assert zipped == {f"{queued}/{p}": c.tobytes() for p, c in files.items()}
+                assert f"all {len(files)} files as a zip" in page.inner_text("#downloads a.zip")
 
                 page.select_option("#pick", label="open loop layer 2")
                 picked = page.inner_text("#picked")

@@ -16,10 +16,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
-from helpers import StartCluster, layers_of, wait_until
+from helpers import StartCluster, assert_same_maps, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
@@ -170,8 +169,7 @@ def test_each_role_does_only_its_part_during_a_running_job(secure) -> None:
     stored = layers_of(files, "dmpc")
     assert len(stored) == len(expected.layers)
     for record, layer in zip(expected.layers, stored, strict=True):
-        np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)
+        assert_same_maps(layer, record)
 
 
 def test_a_job_is_its_owner_s_and_the_admin_s_only(secure) -> None:
@@ -204,7 +202,8 @@ def test_a_job_is_its_owner_s_and_the_admin_s_only(secure) -> None:
 
 def test_the_viewer_reads_and_cancels_for_users_but_cannot_drive_a_job(secure) -> None:
     """The dashboard's role asks under any user's name what it shows (jobs, status,
-    preview, workers) and cancels; it cannot submit, fetch results, or touch the solve."""
+    preview, workers), the results it hands on, and cancels; it cannot submit or touch the
+    solve, and the coordinator gives it only what the user it names may have."""
     state, _ = secure
     with (
         session_as(state, "alice") as alice_session,
@@ -227,16 +226,19 @@ def test_the_viewer_reads_and_cancels_for_users_but_cannot_drive_a_job(secure) -
         assert data["job"]["owner"] == "alice" and data["layer"] is not None
         assert set(arrays) == {"heights", "error", "pattern"} and arrays["heights"].std() > 0
         assert for_alice.call("workers")[0]["job"] == job_id
+        fetched = for_alice.call("result", job_id=job_id)[1]  # what the dashboard hands on
+        own = alice.call("result", job_id=job_id)[1]
+        for path in ("job.yaml", "dmpc/layer_000.npz", "dmpc/layer_001.npz"):
+            assert fetched[path].tobytes() == own[path].tobytes(), path
         # the coordinator applies the named user's ownership to the viewer too
-        with pytest.raises(Refused, match="is not yours"):
-            Client(viewer, KEYS, timeout=30, user="bob").call("preview", job_id=job_id)
-        denied = Client(viewer, KEYS, timeout=2.0, user="alice")
-        for action, kwargs in (
-            ("submit", {"config": job(name="from-viewer")}),
-            ("result", {"job_id": job_id}),
-        ):
-            with pytest.raises(NoCoordinator):
-                denied.call(action, **kwargs)
+        as_bob = Client(viewer, KEYS, timeout=30, user="bob")
+        for action in ("preview", "result"):
+            with pytest.raises(Refused, match="is not yours"):
+                as_bob.call(action, job_id=job_id)
+        with pytest.raises(NoCoordinator):
+            Client(viewer, KEYS, timeout=2.0, user="alice").call(
+                "submit", config=job(name="from-viewer")
+            )
         for layer in range(40):
             viewer.put(KEYS.layer_key(Kind.STEP, job_id, layer), forged_step(job_id, layer))
             viewer.put(KEYS.layer_key(Kind.GRADIENT, job_id, layer, 0), forged_step(job_id, layer))
@@ -303,4 +305,4 @@ def test_secure_peers_link_directly_and_print_as_one_process(
     assert "peer mode" in logs and "going through the router" not in logs
     expected = run_job(JobConfig.model_validate(config))["dmpc"]
     for record, layer in zip(expected.layers, layers_of(files, "dmpc"), strict=True):
-        np.testing.assert_allclose(layer["heights"].ravel(), record.heights, rtol=0, atol=1e-9)
+        assert_same_maps(layer, record)

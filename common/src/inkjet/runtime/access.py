@@ -84,13 +84,14 @@ def grants(keys: Keys, users: Sequence[str] = (DEFAULT_USER,)) -> dict[str, list
     return roles
 
 
-VIEWER_ACTIONS = ("jobs", "status", "preview", "workers", "cancel")
-"""What the dashboard asks on a browser's user's behalf: reading, and cancelling; never
-``submit`` or ``result``."""
+VIEWER_ACTIONS = ("jobs", "status", "preview", "workers", "cancel", "result")
+"""What the dashboard asks on a browser's user's behalf: reading (a result too, which it
+hands to that user's browser), and cancelling; never ``submit``."""
 
 
 def viewer(keys: Keys, progress: str, liveliness: list[Grant]) -> list[Grant]:
-    """The dashboard's role: it reads what it shows, and cancels for the user it names.
+    """The dashboard's role: it reads what it shows and the results it hands on, and
+    cancels, for the user it names.
 
     It asks under any user's name (``{ns}/coordinator/api/*/{action}``), as the admin may,
     because it acts for the browser whose certificate it checked; the coordinator then

@@ -113,6 +113,13 @@ class RequestBody(Body):
         description="preview only: which of that controller's stored layers (0 is the first); "
         "left out, its newest. A layer not stored is refused",
     )
+    paths: list[str] | None = Field(
+        None,
+        max_length=10_000,
+        description="result only: send just these files of the result (paths as its replies "
+        "name them, e.g. `metrics.json`); left out, every file. A path not in the result is "
+        "refused",
+    )
 
 
 class ReplyBody(Body):

@@ -250,11 +250,19 @@ class CoordinatorApi:
 
     def handle(self, body: RequestBody, user: str = DEFAULT_USER) -> Iterator[Message]:
         """The replies to ``user``'s request: one, except for ``result``, which sends one per
-        file so no reply holds the whole job (a 1000 × 1000 job's layers are ~100 MB)."""
+        file (of ``paths``, if given) so no reply holds the whole job (a 1000 × 1000 job's
+        layers are ~100 MB)."""
         if body.action == "result" and body.job_id is not None:
             state = self.store.get(body.job_id)
             if state is not None and self._may(user, state):
                 paths = self.store.result_files(state.id)
+                if body.paths is not None:  # some files only, in the result's order
+                    wanted = set(body.paths)
+                    missing = sorted(wanted - set(paths))
+                    if missing:
+                        yield reply(False, f"no file {missing[0]!r} in job {state.id}'s result")
+                        return
+                    paths = [path for path in paths if path in wanted]
                 if not paths:
                     yield reply(True, status=state.status, files=0)
                 for path in paths:
@@ -299,8 +307,8 @@ class CoordinatorApi:
         self, state: JobState, controller: str | None = None, layer: int | None = None
     ) -> Message:
         """One stored layer's maps, downsampled (the newest unless ``controller`` or ``layer``
-        names another), every stored layer's figures and where the result lies: what a viewer
-        shows of a job without fetching its result."""
+        names another), every stored layer's figures, and where the result lies and what it
+        holds: what a viewer shows of a job without fetching its result."""
         config = self.store.config(state.id)
         px, py = config.controller.regions
         history = [s for c in state.controllers for s in self.store.layer_stats(state.id, c)]
@@ -308,6 +316,7 @@ class CoordinatorApi:
             "job": state.model_dump(),
             "history": history,
             "results": str(self.store.directory(state.id).resolve()),
+            "result_files": self.store.result_sizes(state.id),
             "grid": [config.grid.nx, config.grid.ny],
             "regions": [
                 [*x, *y] for y in cuts(config.grid.ny, py) for x in cuts(config.grid.nx, px)

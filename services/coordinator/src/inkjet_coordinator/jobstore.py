@@ -293,6 +293,12 @@ class JobStore:
                 if p.is_file() and not p.name.endswith(".tmp") and not p.name.startswith("prices_")
             ]
 
+    def result_sizes(self, job_id: str) -> dict[str, int]:
+        """:meth:`result_files` with their sizes in bytes: what a viewer says the result
+        weighs, and fetches in parts of bounded size."""
+        directory = self.directory(job_id)
+        return {path: (directory / path).stat().st_size for path in self.result_files(job_id)}
+
     def read(self, job_id: str, path: str) -> bytes:
         """One of :meth:`result_files`."""
         with self._lock:

@@ -135,7 +135,7 @@ class Feed:
     ) -> tuple[dict[str, Any], dict[str, Any]]:
         """``action`` asked under ``user``'s name, in a worker thread; the coordinator
         applies that user's ownership. ``fields``: the request body's others (a preview's
-        ``controller`` and ``layer``). Raises :class:`Refused` or
+        ``controller`` and ``layer``, a result's ``paths``). Raises :class:`Refused` or
         :class:`NoCoordinator`."""
         body = RequestBody(action=action, job_id=job_id, **fields)
         return await asyncio.to_thread(self._ask, user, body)

@@ -9,15 +9,19 @@ sees and cancels only their own jobs, and ``admin`` all of them.
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import logging
 import re
 import statistics
 import time
+import zipfile
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime
 from importlib import resources
+from pathlib import PurePosixPath
 from typing import Any
 
 from aiohttp import web
@@ -48,6 +52,16 @@ CANCEL_HEADER = "X-Inkjet-Dashboard"
 server's consent (CORS), so a forged form post is refused even with the browser's
 certificate."""
 STATIC = {"app.js": "text/javascript", "style.css": "text/css"}
+SITES = (None, "same-origin", "none")
+"""The ``Sec-Fetch-Site`` a request may carry (none: typed, or a bookmark; no header: not a
+browser's fetch, or an old browser): another site's page cannot make the browser ask this
+server anything but the page itself, nor tell from a picture's loading whether a job is
+the user's."""
+FILE_TYPES = {".png": "image/png", ".json": "application/json", ".yaml": "application/yaml"}
+"""Content types of a result's files by suffix; any other is served as bytes (layer files)."""
+ZIP_BATCH_BYTES = 32 * 2**20
+"""A zip of a result is asked of the coordinator in parts of about this size (a file larger
+than this alone), so the dashboard holds only one part of it at a time."""
 
 
 @dataclass
@@ -83,6 +97,8 @@ def user_of(request: web.Request) -> str:
 @web.middleware
 async def identify(request: web.Request, handler: Any) -> web.StreamResponse:
     request[USER] = user_of(request)
+    if request.path != "/" and request.headers.get("Sec-Fetch-Site") not in SITES:
+        raise web.HTTPForbidden(text="asked from another site's page: open the dashboard itself")
     response = await handler(request)
     response.headers.setdefault("Cache-Control", "no-store")
     response.headers["Content-Security-Policy"] = "default-src 'self'; img-src 'self'"
@@ -101,7 +117,7 @@ async def asked(
     feed: Feed, user: str, action: Action, job_id: str | None = None, **fields: Any
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """An API call for ``user``, its data and arrays; the coordinator's refusal is a 403
-    (another's job), a 404 (no such job or layer) or a 409, its absence a 503."""
+    (another's job), a 404 (no such job, layer or file) or a 409, its absence a 503."""
     try:
         return await feed.call(user, action, job_id, **fields)
     except Refused as refusal:
@@ -356,6 +372,82 @@ async def layer_picture(request: web.Request) -> web.Response:
     return web.Response(body=drawn.pictures[name], content_type="image/png")
 
 
+async def result_file(request: web.Request) -> web.Response:
+    """One file of the job's result, fetched for this user (the coordinator refuses another
+    user's job and a path not in the result): a picture shown, anything else downloaded."""
+    job_id, path = job_id_of(request), request.match_info["path"]
+    arrays = (await asked(request.app[FEED], request[USER], "result", job_id, paths=[path]))[1]
+    file = PurePosixPath(path)
+    shown = "inline" if file.suffix == ".png" else "attachment"
+    return web.Response(
+        body=arrays[path].tobytes(),
+        content_type=FILE_TYPES.get(file.suffix, "application/octet-stream"),
+        headers={"Content-Disposition": f'{shown}; filename="{file.name}"'},
+    )
+
+
+def batches(sizes: dict[str, int], limit: int) -> Iterator[list[str]]:
+    """The result's paths in order, in runs of at most ``limit`` bytes (a larger file alone)."""
+    batch: list[str] = []
+    total = 0
+    for path, size in sizes.items():
+        if batch and total + size > limit:
+            yield batch
+            batch, total = [], 0
+        batch.append(path)
+        total += size
+    if batch:
+        yield batch
+
+
+class Chunks(io.RawIOBase):
+    """A write-only stream that keeps what was written until taken: a zip written into it
+    goes to the browser file by file."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        self.chunks.append(bytes(data))
+        return len(self.chunks[-1])
+
+    def take(self) -> bytes:
+        taken, self.chunks = b"".join(self.chunks), []
+        return taken
+
+
+async def result_zip(request: web.Request) -> web.StreamResponse:
+    """Every file of the job's result as one zip (``JOB/…``, the layout ``inkjet result``
+    writes), streamed as the parts arrive: stored, not compressed again (the layer files
+    and pictures are compressed already)."""
+    feed, user, job_id = request.app[FEED], request[USER], job_id_of(request)
+    sizes = (await preview_of(request, job_id, fresh=True)).data["result_files"]
+    parts = list(batches(sizes, ZIP_BATCH_BYTES))
+    paths = parts[0] if parts else []
+    arrays = (await asked(feed, user, "result", job_id, paths=paths))[1]  # refused: a status
+    response = web.StreamResponse(
+        headers={
+            "Content-Type": "application/zip",
+            "Content-Disposition": f'attachment; filename="{job_id}.zip"',
+        }
+    )
+    await response.prepare(request)
+    sink = Chunks()
+    with zipfile.ZipFile(sink, "w", zipfile.ZIP_STORED) as archive:
+        for number, paths in enumerate(parts):
+            if number:
+                arrays = (await asked(feed, user, "result", job_id, paths=paths))[1]
+            for path in paths:
+                archive.writestr(f"{job_id}/{path}", arrays[path].tobytes())
+                await response.write(sink.take())
+    await response.write(sink.take())  # the zip's directory
+    await response.write_eof()
+    return response
+
+
 async def cancel(request: web.Request) -> web.Response:
     if request.headers.get(CANCEL_HEADER) != "cancel":
         raise web.HTTPForbidden(text=f"a cancel must carry the header {CANCEL_HEADER}: cancel")
@@ -410,6 +502,8 @@ def application(feed: Feed) -> web.Application:
             web.post("/api/jobs/{job}/cancel", cancel),
             web.get("/jobs/{job}/{name}.png", picture),
             web.get("/jobs/{job}/layers/{controller}/{layer:\\d+}/{name}.png", layer_picture),
+            web.get("/jobs/{job}/results.zip", result_zip),
+            web.get("/jobs/{job}/files/{path:.+}", result_file),
             web.get("/events", events),
         ]
     )

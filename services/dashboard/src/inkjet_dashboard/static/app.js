@@ -246,6 +246,39 @@ function summary(data) {  // once a job ended: its final figures, times and wher
     : "no layer was printed";
   document.getElementById("results").textContent = data.results;
   document.getElementById("fetch").textContent = `inkjet result ${job.id} --out results/${job.id}`;
+  downloads(job.id, data.result_files);
+}
+
+function size(bytes) {
+  return bytes < 1e3 ? `${bytes} B` : bytes < 1e6 ? `${(bytes / 1e3).toFixed(1)} kB`
+    : `${(bytes / 1e6).toFixed(1)} MB`;
+}
+
+function downloads(id, files) {  // links to the result's files, and its final profile shown
+  const base = `/jobs/${encodeURIComponent(id)}`;
+  const links = document.getElementById("downloads");
+  links.replaceChildren();
+  const link = (href, text, className) => {
+    const a = document.createElement("a");
+    a.href = href;
+    a.textContent = text;
+    a.className = className;
+    a.download = "";
+    links.append(a, " ");
+  };
+  for (const name of ["final_profile.png", "metrics.json", "job.yaml"]) {
+    if (name in files) link(`${base}/files/${name}`, `${name} (${size(files[name])})`, "file");
+  }
+  const all = Object.values(files);
+  link(`${base}/results.zip`, `all ${all.length} files as a zip ` +
+    `(${size(all.reduce((a, b) => a + b, 0))})`, "zip");
+  const profile = document.getElementById("profile");
+  const shown = "final_profile.png" in files;
+  document.getElementById("profile-figure").hidden = !shown;
+  if (shown && profile.dataset.job !== id) {  // loaded once a job: a finished result stays
+    profile.dataset.job = id;
+    profile.src = `${base}/files/final_profile.png`;
+  }
 }
 
 function captions(scales) {  // each map's colour scale, as its bar shows it
