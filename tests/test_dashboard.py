@@ -551,3 +551,59 @@ def test_the_page_downloads_a_finished_job_s_files_and_all_of_them_as_a_zip(
     for site in ("cross-site", "same-site"):
         assert got[site][0] == 403 and b"another site" in got[site][2]
     assert got["bob"][0] == 403 and b"is not yours" in got["bob"][2]
+
+
+def test_queued_jobs_get_an_eta_from_the_layers_timed_on_jobs_with_their_settings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = JobStore(tmp_path)
+    grid = {"nx": 8, "ny": 6}
+
+    def submitted(owner: str = "alice", layers: int = 2, ol: bool = False, **more: Any) -> str:
+        config = {"grid": grid, "part": {"layers": layers}, "compare_open_loop": ol, **more}
+        return store.create(JobConfig.model_validate(config), owner=owner).id
+
+    def iso(at: float) -> str:
+        return datetime.fromtimestamp(at, UTC).isoformat()
+
+    t0 = 1_000_000.0
+    done = submitted(ol=True, name="first", seed=9)  # open loop 1 s a layer, DMPC 5 and 6 s
+    store.update(done, status="done", started=iso(t0), finished=iso(t0 + 13))
+    running = submitted(layers=4)  # DMPC 3 s a layer so far, two left: ends at t0 + 112
+    store.update(running, status="running", started=iso(t0 + 100))
+    after = submitted(layers=5, ol=True)  # after the running one: 5 × (1 + 4) s
+    bobs = submitted(owner="bob")  # a job alice cannot see, queued between
+    last = submitted(layers=1)  # 4 s, but bob's job may be ahead of it
+    other = submitted(grid={"nx": 10, "ny": 6})  # never timed: no ETA, nor after it
+    behind = submitted()
+    feed = StoreFeed(store)
+    feed.progress[done] = progress(4, {1: t0 + 1, 2: t0 + 2, 3: t0 + 7, 4: t0 + 13})
+    feed.progress[running] = progress(2, {1: t0 + 103, 2: t0 + 106})
+    monkeypatch.setattr(web, "user_of", lambda request: "alice")
+
+    async def ask() -> list[dict[str, Any]]:
+        async with TestClient(TestServer(web.application(feed))) as client:
+            first = await (await client.get("/api/jobs")).json()
+            again = await (await client.get("/api/jobs")).json()
+            assert again == first
+            return first["jobs"]
+
+    etas = {job["id"]: job["eta"] for job in asyncio.run(ask())}
+    assert bobs not in etas
+    assert etas[running] == {"at": t0 + 112, "layer_seconds": 3.0, "lower_bound": False}
+    per_layer = {"ol": 1.0, "dmpc": 4.0}  # the medians of (1, 1) and of (5, 6, 3, 3)
+    assert etas[after] == {
+        "at": t0 + 137,
+        "starts": t0 + 112,
+        "per_layer": per_layer,
+        "lower_bound": False,
+    }
+    assert etas[last] == {
+        "at": t0 + 141,
+        "starts": t0 + 137,
+        "per_layer": {"dmpc": 4.0},
+        "lower_bound": True,
+    }
+    assert etas[other] is None and etas[behind] is None and etas[done] is None
+    documents = [job for user, action, f in feed.asked if action == "result" for job in f["paths"]]
+    assert documents == ["job.yaml"] * 5, "each job's document fetched once: done to other"

@@ -281,11 +281,28 @@ def test_the_owner_watches_her_job_live_and_cancels_it(cluster: LocalCluster) ->
                 on_page(page, "document.body.dataset.mapsOf === 'newest'", "the newest maps")
                 assert page.inner_text("#maps-of").startswith("maps of the newest layer, DMPC")
 
+                more = alice.call("submit", config=job("alices-more", 2))[0]["job_id"]
                 queued = alice.call("submit", config=job("alices-next", 3, open_loop=True))[0][
                     "job_id"
                 ]
                 row = f'tr[data-job="{queued}"]'
                 on_page(page, f"document.querySelector('{row}')", "the queued job listed", 30)
+                # a queued job of the running one's settings: its ETA follows the running
+                # job's, from DMPC's median layer; bob's job lies between, unseen by alice
+                on_page(
+                    page,
+                    f"document.querySelector('tr[data-job=\"{more}\"] td.eta')"
+                    "?.textContent.startsWith('≥ ')",
+                    "the queued job's ETA",
+                    30,
+                )
+                listed = {j["id"]: j for j in page.request.get(f"{origin}/api/jobs").json()["jobs"]}
+                ahead, waiting = listed[mine]["eta"], listed[more]["eta"]
+                assert waiting["starts"] == ahead["at"] and waiting["lower_bound"], waiting
+                per_layer = waiting["per_layer"]["dmpc"]
+                assert waiting["at"] - waiting["starts"] == pytest.approx(2 * per_layer)
+                assert 0.5 * wall - 0.2 <= per_layer <= 2 * wall + 0.2, (waiting, wall)
+                assert listed[queued]["eta"] is None, "its open loop was never timed"
                 page.click(f"{row} td:nth-child(1)")
                 on_page(  # no layer yet: its maps are not shown, no broken images
                     page,

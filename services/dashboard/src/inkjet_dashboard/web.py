@@ -24,7 +24,9 @@ from importlib import resources
 from pathlib import PurePosixPath
 from typing import Any
 
+import yaml
 from aiohttp import web
+from inkjet.config import parse_job
 from inkjet.model_check import MISMATCH
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
@@ -40,6 +42,8 @@ FEED = web.AppKey("feed", Feed)
 PREVIEWS = web.AppKey("previews", dict)
 LOCKS = web.AppKey("locks", dict)
 FINISHED = web.AppKey("finished", dict)  # job → layers done, for jobs that ended unseen
+SETTINGS = web.AppKey("settings", dict)  # job → what sets its layers' time (settings_of)
+JOB = "job.yaml"
 LAYERS = web.AppKey("layers", OrderedDict)  # (job, controller, layer) → LayerMaps, newest last
 LAYERS_KEPT = 32
 """Stored layers whose drawn maps are kept (about 0.5 MB each): a stored layer never
@@ -156,9 +160,9 @@ async def me(request: web.Request) -> web.Response:
 
 
 async def jobs(request: web.Request) -> web.Response:
-    """The user's jobs with owner, state, times, layers done, the newest layer's time and
-    the running job's :func:`eta`; and the workers lost lately (``lost``: worker, epoch
-    seconds), which every user's page alerts."""
+    """The user's jobs with owner, state, times, layers done, the newest layer's time, the
+    running job's :func:`eta` and the queued ones' (:func:`queue_etas`); and the workers
+    lost lately (``lost``: worker, epoch seconds), which every user's page alerts."""
     feed = request.app[FEED]
     listed = (await asked(feed, request[USER], "jobs"))[0]["jobs"]
     for job in listed:
@@ -170,6 +174,7 @@ async def jobs(request: web.Request) -> web.Response:
         job["last_seconds"] = layers[max(layers)]["seconds"] if layers else None
         job["message"] = seen.latest.message if seen else job["reason"]
         job["eta"] = eta(job, seen)
+    await queue_etas(request, listed)
     return web.json_response({"jobs": listed, "lost": list(feed.lost)})
 
 
@@ -177,6 +182,21 @@ def by_controller(done: int, job: dict[str, Any]) -> dict[str, int]:
     """Layers done per controller: they print one after the other, each all its layers."""
     layers = job["layers"]
     return {c: min(max(done - i * layers, 0), layers) for i, c in enumerate(job["controllers"])}
+
+
+def arrivals(job: dict[str, Any], seen: JobProgress) -> dict[int, float]:
+    """When each count of the job's layers done was first published (epoch seconds), and
+    0 at the job's start."""
+    arrived = dict(seen.arrived)
+    if job["started"] is not None:
+        arrived[0] = datetime.fromisoformat(job["started"]).timestamp()
+    return arrived
+
+
+def walls(arrived: dict[int, float], counts: range) -> list[float]:
+    """The wall times of the layers that brought the layers done to each of ``counts``,
+    between their progress messages (those seen)."""
+    return [arrived[k] - arrived[k - 1] for k in counts if k in arrived and k - 1 in arrived]
 
 
 def eta(job: dict[str, Any], seen: JobProgress | None) -> dict[str, Any] | None:
@@ -188,23 +208,78 @@ def eta(job: dict[str, Any], seen: JobProgress | None) -> dict[str, Any] | None:
     if job["status"] != "running" or seen is None:
         return None
     layers, done, controllers = job["layers"], job["layers_done"], job["controllers"]
-    arrived = dict(seen.arrived)
-    if job["started"] is not None:
-        arrived[0] = datetime.fromisoformat(job["started"]).timestamp()
+    arrived = arrivals(job, seen)
     current = min(done // layers, len(controllers) - 1)
-    walls = [
-        arrived[k] - arrived[k - 1]
-        for k in range(current * layers + 1, done + 1)
-        if k in arrived and k - 1 in arrived
-    ]
-    if not walls or done not in arrived:
+    timed = walls(arrived, range(current * layers + 1, done + 1))
+    if not timed or done not in arrived:
         return None
-    per_layer = statistics.median(walls)
+    per_layer = statistics.median(timed)
     return {
         "at": arrived[done] + per_layer * (job["layers_total"] - done),
         "layer_seconds": per_layer,
         "lower_bound": current < len(controllers) - 1,
     }
+
+
+async def queue_etas(request: web.Request, listed: list[dict[str, Any]]) -> None:
+    """The listed queued jobs' ETAs, one after the other from the running job's: each
+    job's layers times the median layer wall time of each of its controllers (``per_layer``)
+    over the listed jobs with its settings (:func:`settings_of`) that this dashboard saw
+    print; ``starts`` when the job before it ends. ``lower_bound`` when the running job's
+    is, or a job the user cannot see lies between in the queue (a ``seq`` not listed: it
+    waits there, or was cancelled). None from the first job whose settings were never timed
+    on, and for all while the running job is not the user's or has no ETA yet."""
+    running = [job for job in listed if job["status"] == "running"]
+    queued = sorted((job for job in listed if job["status"] == "queued"), key=lambda j: j["seq"])
+    if len(running) != 1 or running[0]["eta"] is None or not queued:
+        return
+    medians = await layer_medians(request, listed)
+    listed_seqs = {job["seq"] for job in listed}
+    ahead, at, bound = running[0], running[0]["eta"]["at"], running[0]["eta"]["lower_bound"]
+    for job in queued:
+        settings = await settings_of(request, job["id"])
+        per_layer = {c: medians.get((settings, c)) for c in job["controllers"]}
+        if None in per_layer.values():
+            return
+        bound = bound or not set(range(ahead["seq"] + 1, job["seq"])) <= listed_seqs
+        starts, at = at, at + job["layers"] * sum(per_layer.values())  # type: ignore[arg-type]
+        job["eta"] = {"at": at, "starts": starts, "per_layer": per_layer, "lower_bound": bound}
+        ahead = job
+
+
+async def layer_medians(
+    request: web.Request, listed: list[dict[str, Any]]
+) -> dict[tuple[str, str], float]:
+    """The median layer wall time by (settings, controller) over the listed jobs whose
+    layers this dashboard saw printed."""
+    feed = request.app[FEED]
+    timed: dict[tuple[str, str], list[float]] = {}
+    for job in listed:
+        seen = feed.progress.get(job["id"])
+        if seen is None or job["status"] == "queued":
+            continue
+        arrived, layers = arrivals(job, seen), job["layers"]
+        for index, controller in enumerate(job["controllers"]):
+            found = walls(arrived, range(index * layers + 1, (index + 1) * layers + 1))
+            if found:
+                key = (await settings_of(request, job["id"]), controller)
+                timed.setdefault(key, []).extend(found)
+    return {key: statistics.median(found) for key, found in timed.items()}
+
+
+async def settings_of(request: web.Request, job_id: str) -> str:
+    """What sets how long a job's layers take: its document (from its result's
+    ``job.yaml``, for this user) but for its name, seed, layer count and whether it also
+    prints open loop, as canonical JSON. Fetched once a job: a job's document never changes."""
+    known: dict[str, str] = request.app[SETTINGS]
+    if job_id not in known:
+        arrays = (await asked(request.app[FEED], request[USER], "result", job_id, paths=[JOB]))[1]
+        document = parse_job(yaml.safe_load(arrays[JOB].tobytes())).model_dump(mode="json")
+        for name in ("name", "seed", "compare_open_loop"):
+            del document[name]
+        del document["part"]["layers"]
+        known[job_id] = json.dumps(document, sort_keys=True)
+    return known[job_id]
 
 
 async def unseen_layers(request: web.Request, job: dict[str, Any]) -> int:
@@ -489,7 +564,7 @@ async def events(request: web.Request) -> web.StreamResponse:
 def application(feed: Feed) -> web.Application:
     app = web.Application(middlewares=[identify])
     app[FEED], app[PREVIEWS], app[LOCKS], app[FINISHED] = feed, {}, {}, {}
-    app[LAYERS] = OrderedDict()
+    app[LAYERS], app[SETTINGS] = OrderedDict(), {}
     app.add_routes(
         [
             web.get("/", index),

@@ -67,12 +67,23 @@ function times(row, job) {  // submitted, elapsed, and the ETA or when it finish
   } else if (job.eta !== null) {
     end.dataset.eta = String(job.eta.at);
     if (job.eta.lower_bound) end.dataset.bound = "yes";
-    end.title = `${job.eta.layer_seconds.toFixed(1)} s a layer (the median), ` +
-      `${job.layers_total - job.layers_done} layers left` +
-      (job.eta.lower_bound ? "; DMPC's layers, still to come, take longer than open loop's" : "");
+    end.title = job.status === "queued" ? queuedEta(job)
+      : `${job.eta.layer_seconds.toFixed(1)} s a layer (the median), ` +
+        `${job.layers_total - job.layers_done} layers left` +
+        (job.eta.lower_bound ? "; DMPC's layers, still to come, take longer than open loop's" : "");
   } else if (job.status === "running") {
     end.textContent = "known after a layer";
   }
+}
+
+function queuedEta(job) {  // how a queued job's ETA was reckoned, for its tooltip
+  const layers = Object.entries(job.eta.per_layer)
+    .map(([controller, seconds]) => `${seconds.toFixed(1)} s (${controllerName(controller)})`);
+  return `starts ${job.eta.lower_bound ? "at the earliest " : ""}${clock(job.eta.starts)}, ` +
+    `when the jobs before it end; then ${job.layers} layers × ${layers.join(" + ")}, the ` +
+    "median layer of the jobs with its settings timed here" + (job.eta.lower_bound
+    ? "; a lower bound: DMPC's layers of the running job are still to come, or a job " +
+      "you cannot see waits ahead" : "");
 }
 
 const dismissed = new Set();  // alerts the user closed, by worker and time
