@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from inkjet.halo import HALO_TOLERANCE
 from inkjet.library import DropletLibrary, DropletLibraryConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import create_cluster, issue
@@ -94,3 +95,25 @@ StartCluster = Callable[..., AbstractContextManager[LocalCluster]]
 def synthetic_library(seed: int = 0, **config: Any) -> DropletLibrary:
     """The synthetic droplet library of ``DropletLibraryConfig(**config)``, drawn from ``seed``."""
     return DropletLibrary.synthetic(DropletLibraryConfig(**config), np.random.default_rng(seed))
+
+
+HEIGHTS_ACROSS_TILINGS_MM = 1e-8
+"""How far a cluster's heights may be from one process's: tiles see the grid through halos
+cut at HALO_TOLERANCE (docs/model.md, "How far a halo reaches")."""
+
+
+def assert_same_maps(
+    layer: dict[str, np.ndarray],
+    record: Any,
+    names: tuple[str, ...] = ("pattern", "heights", "scan"),
+    v_max: float = 937.5,
+) -> None:
+    """A cluster's stored layer against the same layer printed in one process: heights and
+    scan within HEIGHTS_ACROSS_TILINGS_MM, the pattern within 10 τ of the largest volume."""
+    tolerances = {"heights": HEIGHTS_ACROSS_TILINGS_MM, "scan": HEIGHTS_ACROSS_TILINGS_MM,
+                  "pattern": 10 * HALO_TOLERANCE * v_max}  # fmt: skip
+    for name in names:
+        atol = tolerances[name]
+        np.testing.assert_allclose(
+            layer[name].ravel(), getattr(record, name), rtol=0, atol=atol, err_msg=name
+        )

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from helpers import LocalCluster, StartCluster, layers_of, wait_until
+from helpers import LocalCluster, StartCluster, assert_same_maps, layers_of, wait_until
 from inkjet.bridge import stem
 from inkjet.cli import app
 from inkjet.closed_loop import run_job
@@ -95,8 +95,7 @@ def test_a_bridged_cluster_print_with_the_test_printer_equals_the_plant_sims(
         stored = layers_of(files, controller)
         assert len(stored) == len(run.layers)
         for record, layer in zip(run.layers, stored, strict=True):
-            np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, atol=1e-9)
-            np.testing.assert_allclose(layer["scan"].ravel(), record.scan, rtol=0, atol=1e-9)
+            assert_same_maps(layer, record, ("pattern", "scan"))
             np.testing.assert_array_equal(layer["heights"], layer["scan"])
 
 
@@ -128,7 +127,7 @@ def test_a_refused_scan_makes_the_job_wait_and_say_why_then_a_good_one_lets_it_g
     _, files = running.client.call("result", job_id=job_id)
     sim = run_job(JobConfig.model_validate(job(None, compare_open_loop=False, controller=OL)))
     for record, layer in zip(sim["ol"].layers, layers_of(files, "ol"), strict=True):
-        np.testing.assert_allclose(layer["scan"].ravel(), record.scan, rtol=0, atol=1e-9)
+        assert_same_maps(layer, record, ("scan",))
 
 
 def test_a_job_past_its_timeout_says_so_and_can_be_cancelled_while_it_waits(

@@ -25,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
-from inkjet.halo import measure_halos
+from inkjet.halo import HALO_TOLERANCE, measure_halos
 from inkjet.model import FlowModel, lift, link_flowability
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC
@@ -327,7 +327,7 @@ def test_dmpc_iterates_do_not_depend_on_the_split() -> None:
     ]
     for result in results[1:]:
         assert result.iterations == results[0].iterations
-        np.testing.assert_allclose(result.x, results[0].x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(result.x, results[0].x, rtol=0, atol=10 * HALO_TOLERANCE)
 
 
 def test_the_split_into_shares_does_not_change_a_bit() -> None:
@@ -382,7 +382,7 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve(
     ]
     one, split = (run.solve(c.inputs) for run in runs)
     assert split.iterations == one.iterations
-    np.testing.assert_allclose(split.x, one.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(split.x, one.x, rtol=0, atol=10 * HALO_TOLERANCE)
     # every message through the wire format: the frames carry the values exactly
     wired = DistributedMPC(
         problem.qp, grid, parts, c.operator, halo, DMPCSettings(1e-6), [[0, 1], [2, 3], [4, 5]],
@@ -394,8 +394,8 @@ def test_shares_that_see_only_their_rows_and_the_halo_give_the_same_solve(
 
 def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve() -> None:
     """3 × 3 tiles of 6 × 6 regions, each smaller than the grid both ways and widened by
-    the halo on all four sides, are the whole grid to rounding; the middle one reads its
-    eight neighbours."""
+    the halo on all four sides, are the whole grid to within the halo's tolerance (about
+    C τ, C ≤ 10: docs/model.md); the middle one reads its eight neighbours."""
     grid, horizon = Grid(150, 140), 3
     qp = LayerQP(horizon, Weights(), 0.0, 2 * V0, V0, LAYER)
     rng = np.random.default_rng(5)
@@ -416,8 +416,8 @@ def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve() -> 
     assert len(neighbours) == 8
     expected, result = one.solve(inputs), tiled.solve(inputs)
     assert result.iterations == expected.iterations
-    np.testing.assert_allclose(result.x, expected.x, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(result.prices, expected.prices, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(result.x, expected.x, rtol=0, atol=10 * HALO_TOLERANCE)
+    np.testing.assert_allclose(result.prices, expected.prices, rtol=0, atol=10 * HALO_TOLERANCE)
 
 
 def test_the_fused_iteration_is_the_array_expressions_bit_for_bit() -> None:

@@ -17,10 +17,9 @@ import time
 from collections.abc import Iterator
 from functools import cache
 
-import numpy as np
 import pytest
 import zenoh
-from helpers import layers_of, wait_until
+from helpers import assert_same_maps, layers_of, wait_until
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import JobConfig
 from inkjet.runtime.keys import decode_job_sample
@@ -103,10 +102,7 @@ def finished_as_in_process(c: NetnsCluster, job_id: str, layers: int) -> None:
     stored = layers_of(files, "dmpc")
     assert len(stored) == layers
     for record, layer in zip(reference(layers).layers, stored, strict=True):
-        for name in ("pattern", "heights", "scan"):
-            np.testing.assert_allclose(
-                layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9, err_msg=name
-            )
+        assert_same_maps(layer, record)
 
 
 def reassigned_without(c: NetnsCluster, worker: str, since: float) -> tuple[float, float]:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import StartCluster, layers_of, wait_until
+from helpers import StartCluster, assert_same_maps, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
@@ -61,10 +61,7 @@ def same_layers(files: dict, config: dict) -> list[tuple]:
         stored = layers_of(files, controller)
         assert len(stored) == len(run.layers)
         for record, layer in zip(run.layers, stored, strict=True):
-            for name in ("pattern", "heights", "scan"):
-                np.testing.assert_allclose(
-                    layer[name].ravel(), getattr(record, name), rtol=0, atol=1e-9
-                )
+            assert_same_maps(layer, record)
             pairs.append((record, {**layer, "controller": controller}))
     return pairs
 
@@ -173,8 +170,7 @@ def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(runni
     _, files = client.call("result", job_id=first)
     expected = run_job(JobConfig.model_validate(long))["dmpc"]
     for record, layer in zip(expected.layers, layers_of(files, "dmpc"), strict=True):
-        np.testing.assert_allclose(layer["pattern"].ravel(), record.pattern, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(layer["scan"].ravel(), record.scan, rtol=0, atol=1e-9)
+        assert_same_maps(layer, record)
     log = (root / "logs" / "coordinator.log").read_text()
     assert f"job {first}: resuming" in log
 

@@ -21,6 +21,7 @@ import pytest
 from helpers import wait_until
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
+from inkjet.halo import HALO_TOLERANCE
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.runtime.local import free_port, spawn
@@ -121,8 +122,10 @@ def solve_layers(network, config: JobConfig, use: list[str], events=None, layers
     return results
 
 
-def assert_same(ours, theirs, atol: float = 1e-9) -> None:
-    np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=atol)
+def assert_same(ours, theirs, atol: float = 10 * HALO_TOLERANCE) -> None:
+    """The cluster's solve against one process's: within the halo's tolerance (the pattern
+    in pL, so against the largest volume; docs/model.md)."""
+    np.testing.assert_allclose(ours.u, theirs.u, rtol=0, atol=atol * 937.5)
     np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=atol)
 
 
@@ -303,7 +306,7 @@ def failing_run(network, names, act_on, victim: str):
 
 def check_after_failure(results) -> None:
     for layer, (ours, theirs) in enumerate(results):
-        assert_same(ours, theirs, atol=1e-6)
+        assert_same(ours, theirs)
         assert ours.restarts == (1 if layer == 1 else 0)
 
 

@@ -23,12 +23,15 @@ from inkjet.grid import Grid
 from inkjet.sweep import Sweep
 from inkjet.tiles import Halo, Halos, Tile
 
-HALO_TOLERANCE = 1e-15
+HALO_TOLERANCE = 1e-9
 """What a tile may miss at the nodes it answers for, relative to the largest value.
 
-A few units in the last place: what crosses a tile's edge has then shrunk into the
-rounding noise, so a solve does not depend, beyond rounding, on how the regions are dealt
-out to workers.
+Set from the accuracy a cluster's solve must keep (docs/model.md, "How far a halo
+reaches"): the heights printed on any tiling within 1e-8 mm of one process's. A tile's
+error of τ per sweep moves the printed heights by about C τ h_layer with C ≤ 10 measured
+(the T-shape, N = 1 to 5, square and tray pitch), so τ = 1e-9 keeps them within 3e-10 mm
+at a 0.03 mm layer, 30 times inside the target, with halos a third shorter than at the
+rounding noise (1e-15).
 """
 
 PROBE_NORMAL, PROBE_ALONG = 256, 64
