@@ -74,8 +74,12 @@ def job(**changes) -> dict:
 def test_the_router_listens_on_tls_only(secure) -> None:
     state, _ = secure
     assert state.endpoint.startswith("tls/")
-    router_log = (Path(state.certs).parent / "logs" / "router.log").read_text()
-    assert "mutual TLS, access control by role" in router_log
+    router_log = Path(state.certs).parent / "logs" / "router.log"
+    # the router logs its listener just after it opens it, which is what `up` waits for
+    wait_until(
+        lambda: "mutual TLS, access control by role" in router_log.read_text(),
+        "the router to log its listener",
+    )
 
 
 @pytest.mark.parametrize("who", ["no certificate", "another CA's certificate", "plain tcp"])
