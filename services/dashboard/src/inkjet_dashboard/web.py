@@ -489,8 +489,8 @@ class Chunks(io.RawIOBase):
         self.chunks.append(bytes(data))
         return len(self.chunks[-1])
 
-    def take(self) -> bytes:
-        taken, self.chunks = b"".join(self.chunks), []
+    def take(self) -> list[bytes]:
+        taken, self.chunks = self.chunks, []
         return taken
 
 
@@ -515,10 +515,12 @@ async def result_zip(request: web.Request) -> web.StreamResponse:
         for number, paths in enumerate(parts):
             if number:
                 arrays = (await asked(feed, user, "result", job_id, paths=paths))[1]
-            for path in paths:
-                archive.writestr(f"{job_id}/{path}", arrays[path].tobytes())
-                await response.write(sink.take())
-    await response.write(sink.take())  # the zip's directory
+            for path in paths:  # each file copied once, into the stream
+                archive.writestr(f"{job_id}/{path}", memoryview(arrays[path]))
+                for chunk in sink.take():
+                    await response.write(chunk)
+    for chunk in sink.take():  # the zip's directory
+        await response.write(chunk)
     await response.write_eof()
     return response
 
