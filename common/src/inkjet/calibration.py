@@ -96,8 +96,8 @@ class Parameters:
     def of_settings(cls, settings: dict) -> Parameters:
         """The parameters of :meth:`as_settings`' dictionary (a stored layer's)."""
 
-        def axis(value: object) -> AxisValue:
-            return (float(value[0]), float(value[1])) if isinstance(value, list) else float(value)  # type: ignore[arg-type, index]
+        def axis(value: float | list[float]) -> AxisValue:
+            return (float(value[0]), float(value[1])) if isinstance(value, list) else float(value)
 
         return cls(axis(settings["flowability"]), float(settings["volume_gain"]),
                    axis(settings["droplet_width"]))  # fmt: skip

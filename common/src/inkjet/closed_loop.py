@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +57,7 @@ class PrintRun:
         """‖e‖₂ (mm): 2-norm over the whole grid of final heights minus the reference."""
         return float(np.linalg.norm(self.layers[-1].heights - self.reference))
 
-    def metrics(self) -> dict[str, object]:
+    def metrics(self) -> dict[str, Any]:
         error = self.layers[-1].heights - self.reference
         seconds = [r.seconds for r in self.layers]
         return {

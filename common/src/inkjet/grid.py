@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
@@ -108,9 +108,17 @@ class Grid:
     def n_links(self) -> int:
         return self.n_horizontal_links + (self.ny - 1) * self.nx
 
+    @overload
+    def node(self, ix: int, iy: int) -> int: ...
+    @overload
+    def node(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray: ...
     def node(self, ix: np.ndarray | int, iy: np.ndarray | int) -> np.ndarray | int:
         return iy * self.nx + ix
 
+    @overload
+    def coords(self, node: int) -> tuple[int, int]: ...
+    @overload
+    def coords(self, node: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
     def coords(self, node: np.ndarray | int) -> tuple[np.ndarray | int, np.ndarray | int]:
         """(ix, iy) of a node index."""
         return node % self.nx, node // self.nx

@@ -347,7 +347,7 @@ def _check_heights(path: Path, heights: np.ndarray) -> np.ndarray:
         raise DropletLibraryError(
             f"{path}: heights contain NaN or infinite values in droplet(s) {_first(bad)}"
         )
-    negative = (heights < 0).any(axis=(1, 2))
+    negative = np.asarray((heights < 0).any(axis=(1, 2)))
     if negative.any():
         raise DropletLibraryError(
             f"{path}: heights must be ≥ 0 mm (min {heights.min():g} mm, droplet(s) "

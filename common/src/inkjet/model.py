@@ -143,8 +143,8 @@ class FlowModel:
         windows: list[StepWindow | None] = [None] * g.n
         for width, height in set(zip(widths.tolist(), heights.tolist(), strict=True)):
             steps = np.flatnonzero((widths == width) & (heights == height))
-            lx, ly = np.meshgrid(np.arange(width), np.arange(height), indexing="xy")
-            lx, ly = lx.ravel(), ly.ravel()
+            grid_x, grid_y = np.meshgrid(np.arange(width), np.arange(height), indexing="xy")
+            lx, ly = grid_x.ravel(), grid_y.ravel()
             gx, gy = x0[steps, None] + lx, y0[steps, None] + ly  # (steps, m) node coordinates
             nodes = gy * g.nx + gx
             m = width * height

@@ -28,7 +28,7 @@ def partition(grid: Grid, px: int, py: int) -> list[Region]:
             f"partition {px} × {py} does not fit the {grid.nx} × {grid.ny} grid: "
             f"at most {grid.nx} regions across and {grid.ny} down"
         )
-    regions = []
+    regions: list[Region] = []
     for y_range in cuts(grid.ny, py):
         for x_range in cuts(grid.nx, px):
             nodes = grid.nodes_in_box(*x_range, *y_range)

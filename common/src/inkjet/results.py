@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ def write_layer(
     (the controller's command); without, the head jets the command itself.
     """
     path = layer_file(directory, controller, record.layer)
-    maps = {
+    maps: dict[str, Any] = {
         "heights": record.heights,
         "scan": record.scan,
         "pattern": record.pattern,
@@ -55,17 +56,14 @@ def write_layer(
     }
     if bitmap is not None:
         maps["jetted"] = bitmap.jetted(record.pattern)
+    fields: dict[str, Any] = {k: grid.to_map(v) for k, v in maps.items()}
+    fields |= {"seconds": record.seconds, "iterations": record.iterations,
+               "converged": record.converged, **fit_fields(record.fit)}  # fmt: skip
+    if record.adapted:
+        fields["adapted_model"] = json.dumps(record.adapted)
     atomic_write(
         path,
-        lambda f: np.savez_compressed(
-            f,
-            **{k: grid.to_map(v) for k, v in maps.items()},
-            seconds=record.seconds,
-            iterations=record.iterations,
-            converged=record.converged,
-            **fit_fields(record.fit),
-            **({"adapted_model": json.dumps(record.adapted)} if record.adapted else {}),
-        ),
+        lambda f: np.savez_compressed(f, **fields),
     )
     if bitmap is not None:
         bitmap.write(path.with_name(f"{path.stem}_levels.png"), record.pattern, record.layer)
@@ -103,13 +101,13 @@ def write_job(directory: Path, job: JobConfig) -> None:
     atomic_write(directory / "job.yaml", lambda f: f.write(dump_job(job).encode()))
 
 
-def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, object]:
-    metrics: dict[str, object] = {kind: run.metrics() for kind, run in runs.items()}
+def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, dict[str, Any]]:
+    metrics = {kind: run.metrics() for kind, run in runs.items()}
     if "ol" in runs and len(runs) > 1:
         ol = runs["ol"].tracking_error()
         for kind, run in runs.items():
             if kind != "ol":
-                metrics[kind]["improvement_over_ol"] = 1.0 - run.tracking_error() / ol  # type: ignore[index]
+                metrics[kind]["improvement_over_ol"] = 1.0 - run.tracking_error() / ol
     atomic_write(
         directory / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode())
     )
@@ -118,7 +116,7 @@ def write_metrics(directory: Path, runs: dict[str, PrintRun]) -> dict[str, objec
 
 def write_results(
     directory: Path, job: JobConfig, runs: dict[str, PrintRun], grid: Grid
-) -> dict[str, object]:
+) -> dict[str, dict[str, Any]]:
     """Write everything: job, every layer of every controller, metrics and the profile plot."""
     from inkjet.plots import final_profile_figure
 

@@ -214,7 +214,11 @@ def write_array(path: Path, scan: Scan) -> None:
     else:
         Image.fromarray(scan.z.astype(np.float32), mode="F").save(buffer, format="TIFF")
     atomic_write(path, lambda f: f.write(buffer.getbuffer()))
-    meta = {"units": scan.units, "pitch_mm": list(scan.pitch_mm), "origin_mm": list(scan.origin)}
+    meta: dict[str, object] = {
+        "units": scan.units,
+        "pitch_mm": list(scan.pitch_mm),
+        "origin_mm": list(scan.origin),
+    }
     meta |= {} if scan.run is None else {"run": scan.run}
     meta |= {} if scan.layer is None else {"layer": scan.layer}
     atomic_write(sidecar(path), lambda f: f.write(json.dumps(meta).encode()))

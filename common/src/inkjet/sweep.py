@@ -219,7 +219,9 @@ class Sweep:
             return lanes
         storage = lane_storage(*np.shape(lanes))
         storage[:] = lanes
-        sweep_in(_storage_of(storage))
+        padded = _storage_of(storage)
+        assert padded is not None, "lane_storage's own layout"
+        sweep_in(padded)
         if overwrite:
             lanes[...] = storage
             return lanes

@@ -123,7 +123,8 @@ def cluster_up(
             missing = _wait_ready(session, settings, workers, wait, waiting_for)
     finally:
         close(session, "inkjet cli")
-    if state.dashboard and not local_cluster.wait_listening(state.dashboard_port, wait):
+    page_port = state.dashboard_port
+    if page_port is not None and not local_cluster.wait_listening(page_port, wait):
         missing.append("the dashboard")
     if missing:
         raise fail(f"not ready after {wait:g} s: {', '.join(missing)}; see the logs in {LOGS}", 1)
@@ -251,8 +252,8 @@ def cluster_certs(
     with reported(CertificateError):
         if browser and not user:
             raise CertificateError("--browser exports a user's certificate: give --user NAME")
-        if issue or user:
-            name = check_user(user) if user else issue
+        name = check_user(user) if user else issue
+        if name:
             if name not in ROLES and not user:
                 raise CertificateError(f"--issue {name!r}: a role is one of {', '.join(ROLES)}")
             identity = issue_certificate(directory, name, out, host or ())

@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # loaded when a command connects, not for --help
     import zenoh
 
     from inkjet.runtime.client import Client
+    from inkjet.runtime.messages import Action
     from inkjet.runtime.session import SessionSettings
 
 OPTIONS: dict[str, Any] = {
@@ -143,13 +144,13 @@ class Connection:
             "`inkjet cluster down && inkjet cluster up` (its ports stay the same)"
         )
 
-    def request(self, action: str, **kwargs: Any) -> tuple[dict, dict]:
+    def request(self, action: Action, **kwargs: Any) -> tuple[dict, dict]:
         """One API call in a session of its own, for the commands that need no more."""
         with self.api() as (_, client, _settings):
             return call(client, action, **kwargs)
 
 
-def call(client: Client, action: str, **kwargs: Any) -> tuple[dict, dict]:
+def call(client: Client, action: Action, **kwargs: Any) -> tuple[dict, dict]:
     """One API call; the coordinator's refusal or absence is the user's error message."""
     from inkjet.runtime.client import NoCoordinator, Refused
 

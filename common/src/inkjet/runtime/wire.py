@@ -157,7 +157,7 @@ def encode(message: Message) -> bytes:
                 f"array {name!r}: dtype {array.dtype} is not one of {sorted(DTYPES)}"
             )
         chunks.append(np.ascontiguousarray(array, dtype=DTYPES[dtype_name]).tobytes())
-        layouts.append(ArrayLayout(name=name, dtype=dtype_name, shape=array.shape))  # type: ignore[arg-type]
+        layouts.append(ArrayLayout(name=name, dtype=dtype_name, shape=array.shape))
     header = Header(
         version=PROTOCOL_VERSION,
         kind=message.kind,

@@ -30,6 +30,7 @@ import threading
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from inkjet.bitmaps import LevelBitmap
@@ -274,7 +275,7 @@ class JobStore:
     def load_prices(self, job_id: str, layer: int) -> np.ndarray:
         return np.load(self.prices_file(job_id, layer))
 
-    def finish(self, job_id: str, runs: dict[str, PrintRun], grid: Grid) -> dict[str, object]:
+    def finish(self, job_id: str, runs: dict[str, PrintRun], grid: Grid) -> dict[str, dict[str, Any]]:
         """Metrics and the final profile plot, as ``inkjet print`` writes them."""
         from inkjet.plots import final_profile_figure
 

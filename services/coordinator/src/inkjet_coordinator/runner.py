@@ -303,7 +303,11 @@ def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:
         admission = Admission(settings.worker_memory_gb, settings.max_nodes, settings.max_queued)
         api = CoordinatorApi(session, settings, store, runner, admission)
         token = session.liveliness().declare_token(settings.keys.coordinator_alive)
-        threading.Thread(target=lambda: (stop.wait(), runner.stop()), daemon=True).start()
+        def stop_runner() -> None:
+            stop.wait()
+            runner.stop()
+
+        threading.Thread(target=stop_runner, daemon=True).start()
         log.info("coordinator ready: %d jobs on disk in %s", len(store.all()), store.root)
         try:
             runner.run()
