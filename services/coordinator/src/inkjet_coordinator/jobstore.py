@@ -275,7 +275,9 @@ class JobStore:
     def load_prices(self, job_id: str, layer: int) -> np.ndarray:
         return np.load(self.prices_file(job_id, layer))
 
-    def finish(self, job_id: str, runs: dict[str, PrintRun], grid: Grid) -> dict[str, dict[str, Any]]:
+    def finish(
+        self, job_id: str, runs: dict[str, PrintRun], grid: Grid
+    ) -> dict[str, dict[str, Any]]:
         """Metrics and the final profile plot, as ``inkjet print`` writes them."""
         from inkjet.plots import final_profile_figure
 
