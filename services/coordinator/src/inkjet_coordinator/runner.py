@@ -303,6 +303,7 @@ def serve(settings: CoordinatorSettings, stop: threading.Event) -> None:
         admission = Admission(settings.worker_memory_gb, settings.max_nodes, settings.max_queued)
         api = CoordinatorApi(session, settings, store, runner, admission)
         token = session.liveliness().declare_token(settings.keys.coordinator_alive)
+
         def stop_runner() -> None:
             stop.wait()
             runner.stop()
