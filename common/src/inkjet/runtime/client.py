@@ -45,17 +45,26 @@ class Client:
         job_id: str | None = None,
         config: dict[str, Any] | None = None,
         request_id: str | None = None,
+        **fields: Any,
     ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """(data, arrays) of a successful reply; :class:`Refused` with the reason otherwise.
 
-        ``request_id`` (submit): the same id asked again answers with the first request's job.
+        ``request_id`` (submit): the same id asked again answers with the first request's
+        job. ``fields``: the request body's others (a preview's ``controller`` and
+        ``layer``, a result's ``paths``).
         """
-        request = Message(
-            Kind.REQUEST,
-            sender="cli",
-            body=RequestBody(action=action, job_id=job_id, config=config, request_id=request_id),
+        body = RequestBody(
+            action=action, job_id=job_id, config=config, request_id=request_id, **fields
         )
-        key = self.keys.coordinator_api(self.user, action)
+        return self.ask(body)
+
+    def ask(
+        self, body: RequestBody, user: str | None = None, sender: str = "cli"
+    ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """One query of ``body`` under ``user``'s name (default: the session's) and its
+        replies: one, or one per file of a result."""
+        request = Message(Kind.REQUEST, sender=sender, body=body)
+        key = self.keys.coordinator_api(user or self.user, body.action)
         data: dict[str, Any] | None = None
         arrays: dict[str, np.ndarray] = {}
         replies = self.session.get(
@@ -71,12 +80,12 @@ class Client:
                 answer = decode(reply.ok.payload.to_bytes(), self.limits)
             except ProtocolError as err:
                 raise NoCoordinator(f"unreadable reply on {key}: {err}") from None
-            body = answer.body
-            if answer.kind is not Kind.REPLY or not isinstance(body, ReplyBody):
+            answered = answer.body
+            if answer.kind is not Kind.REPLY or not isinstance(answered, ReplyBody):
                 raise NoCoordinator(f"a {answer.kind} message answered on {key}")
-            if not body.ok:
-                raise Refused(body.reason)
-            data = body.data if data is None else data
+            if not answered.ok:
+                raise Refused(answered.reason)
+            data = answered.data if data is None else data
             arrays.update(answer.arrays)  # a result comes as one reply per file
         if data is None:
             raise NoCoordinator(f"no coordinator answered on {key} within {self.timeout:g} s")

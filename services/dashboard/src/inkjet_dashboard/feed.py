@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
-from inkjet.runtime.client import NoCoordinator, Refused
+from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.keys import Keys
-from inkjet.runtime.messages import Action, Kind, ProgressBody, ReplyBody, RequestBody
-from inkjet.runtime.wire import Limits, Message, ProtocolError, decode, encode
+from inkjet.runtime.messages import Action, Kind, ProgressBody, RequestBody
+from inkjet.runtime.wire import Limits, ProtocolError, decode
 
 log = logging.getLogger("inkjet.dashboard")
 
@@ -55,6 +55,7 @@ class Feed:
         self, session: zenoh.Session, keys: Keys, limits: Limits, timeout: float = 30.0
     ) -> None:
         self.session, self.keys, self.limits, self.timeout = session, keys, limits, timeout
+        self.client = Client(session, keys, timeout, limits)  # asks under each browser's user
         self.progress: dict[str, JobProgress] = {}
         self.loop: asyncio.AbstractEventLoop | None = None
         self.streams: set[asyncio.Queue[dict[str, Any]]] = set()
@@ -138,43 +139,7 @@ class Feed:
         ``controller`` and ``layer``, a result's ``paths``). Raises :class:`Refused` or
         :class:`NoCoordinator`."""
         body = RequestBody(action=action, job_id=job_id, **fields)
-        return await asyncio.to_thread(self._ask, user, body)
-
-    def _ask(self, user: str, body: RequestBody) -> tuple[dict[str, Any], dict[str, Any]]:
-        """One query and its replies, as :meth:`inkjet.runtime.client.Client.call` asks,
-        for any request body: that client names only the fields the CLI sends."""
-        key = self.keys.coordinator_api(user, body.action)
-        request = Message(Kind.REQUEST, sender="viewer", body=body)
-        data: dict[str, Any] | None = None
-        arrays: dict[str, Any] = {}
-        replies = self.session.get(
-            key,
-            payload=encode(request),
-            timeout=self.timeout,
-            consolidation=zenoh.ConsolidationMode.NONE,  # every reply of a result
-        )
-        for answered in replies:
-            if answered.ok is None:
-                continue
-            try:
-                answer = decode(answered.ok.payload.to_bytes(), self.limits)
-            except ProtocolError as err:
-                raise NoCoordinator(f"unreadable reply on {key}: {err}") from None
-            reply = answer.body
-            if answer.kind is not Kind.REPLY or not isinstance(reply, ReplyBody):
-                raise NoCoordinator(f"a {answer.kind} message answered on {key}")
-            if not reply.ok:
-                raise Refused(reply.reason)
-            data = reply.data if data is None else data
-            arrays.update(answer.arrays)  # a result comes as one reply per file
-        if data is None:
-            raise NoCoordinator(f"no coordinator answered on {key} within {self.timeout:g} s")
-        if "files" in data and len(arrays) != data["files"]:
-            raise NoCoordinator(
-                f"{len(arrays)} of the {data['files']} files of the result arrived within "
-                f"{self.timeout:g} s"
-            )
-        return data, arrays
+        return await asyncio.to_thread(self.client.ask, body, user, "viewer")
 
     async def may_see(self, user: str, job: str) -> bool:
         """Whether ``user`` may see ``job``: asked once, as that user, then remembered."""
