@@ -22,6 +22,7 @@ from inkjet.config import JobConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import spawn
+from inkjet.runtime.wire import decode
 
 pytestmark = pytest.mark.cluster
 
@@ -173,6 +174,32 @@ def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(runni
         assert_same_maps(layer, record)
     log = (root / "logs" / "coordinator.log").read_text()
     assert f"job {first}: resuming" in log
+
+
+def test_progress_says_queued_running_each_layer_and_done(running) -> None:
+    """The progress messages docs/protocol.md promises, in order: queued when admitted,
+    running when started (no layer yet), one per layer, done."""
+    _, _, client = running
+    seen: list[tuple[str, str, int]] = []
+    subscriber = client.session.declare_subscriber(
+        client.keys.progress(),
+        lambda sample: seen.append(
+            (lambda m: (m.job, m.body.status, m.body.layers_done))(
+                decode(sample.payload.to_bytes())
+            )
+        ),
+    )
+    try:
+        job_id = client.call("submit", config=job(name="told", compare_open_loop=False))[0][
+            "job_id"
+        ]
+        assert finished(client, job_id)["status"] == "done"
+        wait_until(lambda: any(s == "done" for j, s, _ in seen if j == job_id), "the done message")
+    finally:
+        subscriber.undeclare()
+    mine = [(status, done) for j, status, done in seen if j == job_id]
+    assert mine[:2] == [("queued", 0), ("running", 0)], mine
+    assert mine[2:] == [("running", 1), ("running", 2), ("running", 3), ("done", 3)], mine
 
 
 def test_cancel_a_queued_and_a_running_job(running) -> None:

@@ -31,7 +31,7 @@ from inkjet.previews import downsample
 from inkjet.regions import cuts
 from inkjet.resources import share_bytes
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
-from inkjet.runtime.messages import TERMINAL, Kind, ReplyBody, RequestBody
+from inkjet.runtime.messages import TERMINAL, JobStatus, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
 from inkjet.runtime.wire import Message, ProtocolError, decode, encode
 from inkjet.tiling import Tiling, deal, tiling_refusal
@@ -176,6 +176,8 @@ class Runner(Protocol):
 
     def cancel(self, job_id: str) -> bool: ...
 
+    def progress(self, state: JobState, status: JobStatus, message: str) -> None: ...
+
 
 @dataclass(frozen=True)
 class Submission:
@@ -312,7 +314,7 @@ class CoordinatorApi:
         config = self.store.config(state.id)
         px, py = config.controller.regions
         history = [s for c in state.controllers for s in self.store.layer_stats(state.id, c)]
-        bed = {
+        bed: dict[str, Any] = {
             "job": state.model_dump(),
             "history": history,
             "results": str(self.store.directory(state.id).resolve()),
@@ -414,6 +416,7 @@ class CoordinatorApi:
         if queued is None:
             return reply(False, f"job {state.id} was cancelled while it was being admitted")
         log.info("job %s queued", state.id)
+        self.runner.progress(queued, "queued", "admitted")
         self.runner.wakeup.set()
         return self._submitted(queued)
 

@@ -24,7 +24,7 @@ from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.controllers import OpenLoop
 from inkjet.model_check import checked_fit
 from inkjet.runtime.keys import Keys
-from inkjet.runtime.messages import Kind, ProgressBody
+from inkjet.runtime.messages import JobStatus, Kind, ProgressBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from inkjet.runtime.wire import Message
 from pydantic import Field
@@ -129,7 +129,7 @@ class JobRunner:
             return
         state = self.store.update(state.id, status="running", started=state.started or now())
         log.info("job %s: %s", state.id, "resuming" if resumed else "starting")
-        self._progress(state, "running", "resumed" if resumed else "started")
+        self.progress(state, "running", "resumed" if resumed else "started")
         try:
             config = self.store.config(state.id)
             model = build_control_model(config)
@@ -153,12 +153,12 @@ class JobRunner:
         finally:
             self.current = None
 
-    def _finish(self, state: JobState, status: str, reason: str) -> None:
+    def _finish(self, state: JobState, status: JobStatus, reason: str) -> None:
         state = self.store.update(
             state.id, status=status, finished=now(), reason=reason, waiting=""
         )
         log.info("job %s %s%s", state.id, status, f": {reason}" if reason else "")
-        self._progress(state, status, reason)
+        self.progress(state, status, reason)
 
     def _print(
         self, state: JobState, config: dict, model: ControlModel, controller: str
@@ -239,7 +239,7 @@ class JobRunner:
                 if records:  # its maps are on disk: keep the newest layer's only
                     records[-1] = records[-1].without_maps()
                 records.append(record)
-                self._progress(
+                self.progress(
                     state,
                     "running",
                     f"{controller} layer {layer + 1}/{layers}: "
@@ -262,17 +262,18 @@ class JobRunner:
         self.store.update(state.id, waiting=status)
         if status:
             log.info("job %s: %s", state.id, status)
-            self._progress(state, "running", status)
+            self.progress(state, "running", status)
 
-    def _progress(
+    def progress(
         self,
         state: JobState,
-        status: str,
+        status: JobStatus,
         message: str,
         iterations: int = 0,
         seconds: float = 0.0,
         price_changes: list[float] | None = None,
     ) -> None:
+        """Publish the job's progress: every change of its status, and every layer."""
         done = sum(self.store.layers_done(state.id, c) for c in state.controllers)
         publish(
             self.session,
