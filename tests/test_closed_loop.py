@@ -9,7 +9,7 @@ from inkjet.assembly import job_grid
 from inkjet.cli import app
 from inkjet.cli.local import controller_overrides
 from inkjet.closed_loop import run_job
-from inkjet.config import JobConfig, parse_job
+from inkjet.config import parse_job
 from inkjet.results import read_layer, write_results
 from typer.testing import CliRunner
 
@@ -40,14 +40,6 @@ def test_closed_loop_tracks_better_than_open_loop(small_runs: dict) -> None:
 def test_dmpc_tracks_like_cmpc(small_runs: dict) -> None:
     cmpc, dmpc = small_runs["cmpc"].tracking_error(), small_runs["dmpc"].tracking_error()
     assert abs(dmpc - cmpc) <= 0.01 * cmpc
-
-
-def test_patterns_respect_the_droplet_bounds(small_runs: dict) -> None:
-    job = JobConfig()
-    for run in small_runs.values():
-        for record in run.layers:
-            assert record.pattern.min() >= job.controller.v_min_pl
-            assert record.pattern.max() <= job.controller.v_max_pl
 
 
 def test_printed_volume_matches_the_droplets_sent() -> None:

@@ -1,8 +1,8 @@
 """Holding iteration messages until they are used, and dropping the ones that must not be.
 
 Messages of one job arrive from many senders in no particular order: a fast neighbour's
-price for iteration s+1, or the first prices of the next solve attempt, can come before
-this side has finished iteration s. The inbox keeps those, and drops — with a log line —
+gradient export for iteration s+1, or the starts of the next solve attempt, can come
+before this side has finished iteration s. The inbox keeps those, and drops — with a log line —
 anything foreign (another job), late (an older solve or an iteration already done),
 duplicated, implausibly far ahead, or of the wrong size. A dropped message can therefore
 never be mixed into the wrong iteration.
@@ -41,10 +41,12 @@ Check = Callable[[Message], str | None]
 
 
 class Inbox:
-    """Messages of the current solve (and the first iteration of a newer one), by slot.
+    """Messages of the current solve (and the starts and first iteration of a newer one),
+    by slot.
 
-    A slot is (kind, region, iteration). ``lookahead`` is how many iterations past the floor
-    a sender can legitimately be.
+    A slot is (solve, kind, region, iteration). ``lookahead`` is how many iterations past
+    the floor a sender can legitimately be: a share one step ahead of this side sends its
+    next iteration's exports while this side still needs the current one's.
     """
 
     def __init__(self, job: str, check: Check, lookahead: int = 2) -> None:
