@@ -128,8 +128,9 @@ def write(calibration: Calibration, out: Path, report_dir: Path) -> None:
     (report_dir / "calibration.json").write_text(json.dumps(report(calibration), indent=2))
     from inkjet.plots import calibration_figure
 
-    model = build_control_model(calibration.job)
-    calibration_figure(calibration, model.grid, report_dir / "calibration.png")
+    fitted, grid = calibration.fit, build_control_model(calibration.job).grid
+    scans = np.stack([layer.scan for layer in calibration.layers], axis=1)
+    calibration_figure(scans, fitted.predicted, fitted.rms_um, grid, report_dir / "calibration.png")
     unidentified = calibration.fit.unidentified()
     if unidentified:
         raise CalibrationError(

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib import colormaps
@@ -17,9 +16,6 @@ from matplotlib.figure import Figure
 
 from inkjet.closed_loop import PrintRun
 from inkjet.grid import Grid
-
-if TYPE_CHECKING:
-    from inkjet.calibration_run import Calibration
 
 LABELS = {"ol": "open loop", "cmpc": "CMPC", "dmpc": "DMPC"}
 MAP_PIXELS = 400
@@ -134,19 +130,24 @@ def timing_figure(
     fig.savefig(path, dpi=110)
 
 
-def calibration_figure(calibration: Calibration, grid: Grid, path: Path) -> None:
+def calibration_figure(
+    scans: np.ndarray, predicted: np.ndarray, rms_um: Sequence[float], grid: Grid, path: Path
+) -> None:
     """The last calibration layer as scanned, as the fitted model predicts it, their
-    difference, and every layer's predicted against scanned heights node by node."""
-    fit = calibration.fit
-    scanned = grid.to_map(calibration.layers[-1].scan) * 1e3
-    predicted = grid.to_map(fit.predicted[:, -1]) * 1e3
+    difference, and every layer's predicted against scanned heights node by node.
+
+    ``scans`` and ``predicted`` are (nodes, layers) in mm; ``rms_um`` their RMS difference
+    per layer.
+    """
+    scanned = grid.to_map(scans[:, -1]) * 1e3
+    last_predicted = grid.to_map(predicted[:, -1]) * 1e3
     step = max(1, -(-max(grid.nx, grid.ny) // MAP_PIXELS))
     extent = (0, grid.nx * grid.pitch_x, grid.ny * grid.pitch_y, 0)
     fig = Figure(figsize=(16, 4.2), layout="constrained")
-    top = max(scanned.max(), predicted.max())
-    last = len(calibration.layers) - 1
+    top = max(scanned.max(), last_predicted.max())
+    last = scans.shape[1] - 1
     for column, (title, shown) in enumerate(
-        [(f"layer {last} scanned", scanned), ("fitted model's prediction", predicted)]
+        [(f"layer {last} scanned", scanned), ("fitted model's prediction", last_predicted)]
     ):
         ax = fig.add_subplot(1, 4, column + 1)
         image = ax.imshow(shown[::step, ::step], vmin=0, vmax=top, extent=extent, cmap="viridis")
@@ -154,21 +155,21 @@ def calibration_figure(calibration: Calibration, grid: Grid, path: Path) -> None
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
     fig.colorbar(image, ax=fig.axes[:2], label="height (µm)", shrink=0.8)
-    difference = scanned - predicted
+    difference = scanned - last_predicted
     bound = float(np.abs(difference).max()) or 1.0
     ax = fig.add_subplot(1, 4, 3)
     image = ax.imshow(difference[::step, ::step], vmin=-bound, vmax=bound, extent=extent,
                       cmap="RdBu_r")  # fmt: skip
-    ax.set_title(f"scanned − predicted (RMS {fit.rms_um[-1]:.2f} µm)")
+    ax.set_title(f"scanned − predicted (RMS {rms_um[-1]:.2f} µm)")
     ax.set_xlabel("x (mm)")
     fig.colorbar(image, ax=ax, label="µm", shrink=0.8)
     ax = fig.add_subplot(1, 4, 4)
-    scans = np.stack([layer.scan for layer in calibration.layers], axis=1) * 1e3
     shown_nodes = np.random.default_rng(0).permutation(grid.n)[:20_000]  # a legible cloud
     for layer in range(scans.shape[1]):
-        ax.plot(fit.predicted[shown_nodes, layer] * 1e3, scans[shown_nodes, layer], ".",
+        ax.plot(predicted[shown_nodes, layer] * 1e3, scans[shown_nodes, layer] * 1e3, ".",
                 markersize=1.5, alpha=0.4, label=f"layer {layer}")  # fmt: skip
-    ax.plot([0, scans.max()], [0, scans.max()], "k--", linewidth=0.8)
+    top_um = float(scans.max()) * 1e3
+    ax.plot([0, top_um], [0, top_um], "k--", linewidth=0.8)
     ax.set_xlabel("predicted (µm)")
     ax.set_ylabel("scanned (µm)")
     ax.set_title("every node, fitted model")
