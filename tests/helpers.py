@@ -5,19 +5,52 @@ from __future__ import annotations
 
 import io
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from inkjet.config import JobConfig
 from inkjet.halo import HALO_TOLERANCE
 from inkjet.library import DropletLibrary, DropletLibraryConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import create_cluster, issue
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
+
+SMALL_JOB: dict[str, Any] = {
+    "seed": 3,
+    "grid": {"nx": 12, "ny": 12},
+    "part": {"shape": "square", "layers": 3},
+    "controller": {"regions": [2, 2], "horizon": 2},
+}
+"""The small DMPC job most cluster tests print: 12 × 12, a square, 3 layers, N = 2."""
+
+
+def merged(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``changes``, sections (dicts) merged key by key rather than replaced."""
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def job_config(*documents: Mapping[str, Any], **changes: Any) -> JobConfig:
+    """The tests' one job builder: ``documents`` merged in order, then ``changes``, validated."""
+    data: dict[str, Any] = {}
+    for document in (*documents, changes):
+        data = merged(data, document)
+    return JobConfig.model_validate(data)
+
+
+def job_document(*documents: Mapping[str, Any], **changes: Any) -> dict[str, Any]:
+    """:func:`job_config` as the JSON document a cluster is sent."""
+    return job_config(*documents, **changes).model_dump(mode="json")
 
 
 def wait_until(

@@ -6,6 +6,7 @@ when the tiling it forces cannot work."""
 from __future__ import annotations
 
 import pytest
+from helpers import job_config
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
 from inkjet.resources import share_bytes
@@ -14,7 +15,7 @@ from inkjet_coordinator.api import PROCESS_BASE_GB, Admission, worker_memory_gb
 
 
 def job(nx: int = 60, ny: int = 60, kind: str = "dmpc") -> JobConfig:
-    return JobConfig.model_validate({"grid": {"nx": nx, "ny": ny}, "controller": {"kind": kind}})
+    return job_config(grid={"nx": nx, "ny": ny}, controller={"kind": kind})
 
 
 def test_a_job_within_every_limit_is_admitted() -> None:
@@ -73,11 +74,11 @@ def test_memory_per_worker_goes_with_the_largest_tile_with_its_halo() -> None:
 
 
 def test_a_forced_tiling_narrower_than_its_halo_is_refused() -> None:
-    """Regions of 20 columns: a tile of one is narrower than the 22-column halo."""
-    forced = JobConfig.model_validate({"controller": {"regions": [3, 3], "tiles": [3, 1]}})
-    reason = Admission().refusal(forced, queued=0, workers=3)
-    assert "controller.tiles [3, 1]" in reason and "20 columns wide" in reason
+    """Regions of 15 columns: a tile of one is narrower than the 20-column halo."""
+    forced = JobConfig.model_validate({"controller": {"regions": [4, 3], "tiles": [4, 1]}})
+    reason = Admission().refusal(forced, queued=0, workers=4)
+    assert "controller.tiles [4, 1]" in reason and "15 columns wide" in reason
     halo = build_control_model(forced).halo.x_minus
-    assert f"halo of {halo}" in reason and "at most tx = 1 fits" in reason
-    whole = JobConfig.model_validate({"controller": {"regions": [3, 3], "tiles": [1, 1]}})
-    assert Admission().refusal(whole, queued=0, workers=3) == ""
+    assert f"halo of {halo}" in reason and "at most tx = 2 fits" in reason
+    whole = JobConfig.model_validate({"controller": {"regions": [4, 3], "tiles": [2, 1]}})
+    assert Admission().refusal(whole, queued=0, workers=4) == ""

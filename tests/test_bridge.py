@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from helpers import wait_until
+from helpers import SMALL_JOB, job_config, wait_until
 from inkjet.bridge import BridgePlant, Waiting, make_plant, stem
 from inkjet.cli import app
 from inkjet.closed_loop import run_job
@@ -32,16 +32,7 @@ def job(directory: Path | None = None, **changes) -> JobConfig:
     plant = {"printer": LEVELS}
     if directory is not None:
         plant |= {"kind": "bridge", "bridge": {"dir": str(directory), **changes}}
-    return parse_job(
-        {
-            "name": "bridged",
-            "seed": 5,
-            "grid": {"nx": 12, "ny": 10},
-            "part": {"shape": "square", "layers": 3},
-            "controller": {"regions": [2, 2], "horizon": 2},
-            "plant": plant,
-        }
-    )
+    return job_config(SMALL_JOB, name="bridged", seed=5, grid={"ny": 10}, plant=plant)
 
 
 def test_inkjet_print_on_a_bridge_with_the_test_printer_equals_the_emulators_print(

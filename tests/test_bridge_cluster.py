@@ -12,7 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from helpers import LocalCluster, StartCluster, assert_same_maps, layers_of, wait_until
+from helpers import (
+    SMALL_JOB,
+    LocalCluster,
+    StartCluster,
+    assert_same_maps,
+    job_document,
+    layers_of,
+    wait_until,
+)
 from inkjet.bridge import stem
 from inkjet.cli import app
 from inkjet.closed_loop import run_job
@@ -35,15 +43,7 @@ def job(directory: Path | None, **changes) -> dict:
     plant: dict = {"printer": {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}}}
     if directory is not None:
         plant |= {"kind": "bridge", "bridge": {"dir": str(directory), "timeout_s": 600}}
-    config = {
-        "name": "bridged",
-        "seed": 7,
-        "grid": {"nx": 12, "ny": 10},
-        "part": {"shape": "square", "layers": 3},
-        "controller": {"regions": [2, 2], "horizon": 2},
-        "plant": plant,
-    }
-    return JobConfig.model_validate(config | changes).model_dump(mode="json")
+    return job_document(SMALL_JOB, name="bridged", seed=7, grid={"ny": 10}, plant=plant, **changes)
 
 
 def start_test_printer(directory: Path, config: dict) -> subprocess.Popen:

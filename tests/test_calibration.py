@@ -9,6 +9,7 @@ import logging
 import numpy as np
 import pytest
 import yaml
+from helpers import job_config
 from inkjet.assembly import build_control_model, build_library
 from inkjet.calibration import (
     WIDTH_RANGE,
@@ -32,14 +33,10 @@ UNLIKE_JOB = {  # the stand-in of the issue: 40 × 40 T-shape, N = 5, 6 × 156.2
 }
 
 
-def job(**sections: object) -> JobConfig:
-    return JobConfig.model_validate(sections)
-
-
 def test_a_fit_to_the_models_own_predictions_recovers_its_parameters_per_axis() -> None:
     """Scans made by ĥ(θ) itself, on a grid whose pitches differ: the fit from another
     start finds θ, each axis's K and width apart, to the solver's tolerance."""
-    config = job(grid={"nx": 30, "ny": 24, "pitch_mm": [0.1, 0.16]}, part={"layers": 3})
+    config = job_config(grid={"nx": 30, "ny": 24, "pitch_mm": [0.1, 0.16]}, part={"layers": 3})
     model = build_control_model(config)
     predictor = LayerPredictor.of_model(model)
     truth = Parameters((0.03, 0.12), 0.9, (0.6, 0.45))
@@ -59,14 +56,14 @@ def test_a_fit_to_the_models_own_predictions_recovers_its_parameters_per_axis() 
 
 def test_the_predictor_is_the_control_model_with_the_fitted_settings() -> None:
     """ĥ(θ) of the fit is what a job with those model settings predicts: one model."""
-    model = build_control_model(job(grid={"nx": 20, "ny": 20}, part={"layers": 2}))
+    model = build_control_model(job_config(grid={"nx": 20, "ny": 20}, part={"layers": 2}))
     parameters = Parameters(0.07, 0.93, 0.55)
     h = np.random.default_rng(0).uniform(0, 0.03, model.grid.n)
     u = model.open_loop_pattern(1)
     evidence = LayerEvidence(h, u, h)
     from_fit = LayerPredictor.of_model(model).predict(parameters, [evidence])[:, 0]
     np.testing.assert_allclose(refitted(model, parameters).predict(h, u), from_fit, rtol=1e-13)
-    rebuilt = build_control_model(job(grid={"nx": 20, "ny": 20}, part={"layers": 2},
+    rebuilt = build_control_model(job_config(grid={"nx": 20, "ny": 20}, part={"layers": 2},
                                       model=parameters.as_settings()))  # fmt: skip
     np.testing.assert_allclose(rebuilt.predict(h, u), from_fit, rtol=1e-13)
 
@@ -75,7 +72,7 @@ def test_the_emulators_parameters_are_recovered_within_five_per_cent() -> None:
     """The emulator's K is the model's × flowability_factor, its gain the library's mean
     volume factor; the width the scans see is the droplets' (volume-weighted RMS σ) with
     the placement error and the scanner's averaging over a cell (1/12 node²) added."""
-    config = job(grid={"nx": 100, "ny": 100}, plant={"printer": {"flowability_factor": 0.7}})
+    config = job_config(grid={"nx": 100, "ny": 100}, plant={"printer": {"flowability_factor": 0.7}})
     library = build_library(config)
     fitted = calibrate(config, layers=3).fit.parameters
     factors, widths = library.volume_factors, library.widths
@@ -149,7 +146,9 @@ def test_a_uniform_layer_on_a_flat_bed_is_not_identified_and_nothing_is_written(
     mask = tmp_path / "bed.png"
     Image.new("L", (30, 30), 0).save(mask)  # dark everywhere: the whole bed printed
     noisy = {"scanner": {"noise_sigma_um": 15.0}}
-    config = job(grid={"nx": 30, "ny": 30}, part={"shape": str(mask), "layers": 2}, plant=noisy)
+    config = job_config(
+        grid={"nx": 30, "ny": 30}, part={"shape": str(mask), "layers": 2}, plant=noisy
+    )
     calibration = calibrate(config, layers=1, variation=0.0)
     lines = calibration.fit.unidentified()
     assert [line.split(":")[0] for line in lines] == ["flowability", "droplet width"], lines
@@ -157,12 +156,12 @@ def test_a_uniform_layer_on_a_flat_bed_is_not_identified_and_nothing_is_written(
     with pytest.raises(CalibrationError, match="no job was written"):
         write(calibration, out, tmp_path / "report")
     assert not out.exists() and (tmp_path / "report" / "calibration.json").exists()
-    with_edges = job(grid={"nx": 60, "ny": 60}, part={"layers": 3}, plant=noisy)
+    with_edges = job_config(grid={"nx": 60, "ny": 60}, part={"layers": 3}, plant=noisy)
     assert calibrate(with_edges, layers=3, variation=0.5).fit.unidentified() == []
 
 
 def test_scans_too_noisy_are_said_to_be() -> None:
-    config = job(grid={"nx": 30, "ny": 30}, part={"layers": 1},
+    config = job_config(grid={"nx": 30, "ny": 30}, part={"layers": 1},
                  plant={"scanner": {"noise_sigma_um": 60.0}})  # fmt: skip
     lines = calibrate(config, layers=1).fit.unidentified()
     assert lines and all("not identified" in line for line in lines), lines
@@ -176,13 +175,13 @@ def test_scans_too_noisy_are_said_to_be() -> None:
 )  # fmt: skip
 def test_bad_calibration_settings_are_refused(layers: int, variation: float, message: str) -> None:
     with pytest.raises(CalibrationError, match=message):
-        calibrate(job(), layers=layers, variation=variation)
+        calibrate(job_config(), layers=layers, variation=variation)
 
 
 def test_the_calibrated_job_keeps_the_emulated_printer(tmp_path) -> None:
     """The written job loads, holds the fit, and its emulator's K (model × factor) is the
     old one's: calibrating changes the model, not the printer."""
-    config = job(grid={"nx": 30, "ny": 30}, part={"layers": 3})
+    config = job_config(grid={"nx": 30, "ny": 30}, part={"layers": 3})
     calibration = calibrate(config, layers=2)
     out = tmp_path / "calibrated.yaml"
     write(calibration, out, tmp_path / "report")

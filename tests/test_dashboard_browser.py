@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 import playwright.sync_api as playwright
 import pytest
-from helpers import LocalCluster, StartCluster, layers_of, wait_until
-from inkjet.config import JobConfig
+from helpers import LocalCluster, StartCluster, job_document, layers_of, wait_until
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
 
@@ -44,16 +43,10 @@ pytestmark = [pytest.mark.browser, pytest.mark.cluster]
 
 
 def job(name: str, layers: int, open_loop: bool = False) -> dict:
-    return JobConfig.model_validate(
-        {
-            "name": name,
-            "seed": 3,
-            "grid": {"nx": 48, "ny": 48},
-            "part": {"shape": "t-shape", "layers": layers},
-            "controller": {"regions": [3, 3], "horizon": 3},
-            "compare_open_loop": open_loop,
-        }
-    ).model_dump(mode="json")
+    return job_document(
+        name=name, seed=3, grid={"nx": 48, "ny": 48}, part={"layers": layers},
+        controller={"regions": [3, 3], "horizon": 3}, compare_open_loop=open_loop,
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")

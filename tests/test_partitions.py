@@ -19,7 +19,7 @@ from functools import cache
 
 import pytest
 import zenoh
-from helpers import assert_same_maps, layers_of, wait_until
+from helpers import SMALL_JOB, assert_same_maps, job_document, layers_of, wait_until
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import JobConfig
 from inkjet.runtime.keys import decode_job_sample
@@ -63,16 +63,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[NetnsCluster]:
 
 def job(layers: int) -> dict:
     """A small DMPC job of ``layers`` layers, 0.1–0.3 s each on this cluster."""
-    return JobConfig.model_validate(
-        {
-            "name": "hosts",
-            "seed": 3,
-            "grid": {"nx": 12, "ny": 12},
-            "part": {"shape": "square", "layers": layers},
-            "controller": {"regions": [2, 2], "horizon": 2},
-            "compare_open_loop": False,
-        }
-    ).model_dump(mode="json")
+    return job_document(SMALL_JOB, name="hosts", part={"layers": layers}, compare_open_loop=False)
 
 
 @cache

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import StartCluster, assert_same_maps, layers_of, wait_until
+from helpers import SMALL_JOB, StartCluster, assert_same_maps, job_document, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
@@ -34,14 +34,7 @@ def running(start_cluster: StartCluster) -> Iterator[tuple[Path, cluster.Cluster
 
 
 def job(**changes) -> dict:
-    base = {
-        "name": "svc",
-        "seed": 3,
-        "grid": {"nx": 12, "ny": 12},
-        "part": {"shape": "square", "layers": 3},
-        "controller": {"regions": [2, 2], "horizon": 2},
-    }
-    return JobConfig.model_validate({**base, **changes}).model_dump(mode="json")
+    return job_document(SMALL_JOB, {"name": "svc"}, changes)
 
 
 def finished(client: Client, job_id: str) -> dict:

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from helpers import wait_until
+from helpers import job_config, wait_until
 from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
 from inkjet.halo import HALO_TOLERANCE
@@ -85,13 +85,10 @@ def pool(network):
 
 
 def job(px: int, py: int, nx: int = 12, ny: int = 12) -> JobConfig:
-    return JobConfig.model_validate(
-        {
-            "grid": {"nx": nx, "ny": ny},
-            "part": {"shape": "square", "layers": 3},
-            "controller": {"regions": [px, py], "horizon": 3, "tolerance": 1e-5},
-        }
-    )
+    return job_config(
+        grid={"nx": nx, "ny": ny}, part={"shape": "square", "layers": 3},
+        controller={"regions": [px, py], "horizon": 3, "tolerance": 1e-5},
+    )  # fmt: skip
 
 
 def solve_layers(network, config: JobConfig, use: list[str], events=None, layers: int = 2):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import StartCluster, assert_same_maps, layers_of, wait_until
+from helpers import SMALL_JOB, StartCluster, assert_same_maps, job_document, layers_of, wait_until
 from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
 from inkjet.runtime import cluster
@@ -60,15 +60,9 @@ def session_as(state, role: str) -> Iterator[zenoh.Session]:
 
 
 def job(**changes) -> dict:
-    base = {
-        "name": "sec",
-        "seed": 5,
-        "grid": {"nx": 16, "ny": 16},
-        "part": {"shape": "square", "layers": 12},
-        "controller": {"regions": [2, 2], "horizon": 2},
-        "compare_open_loop": False,
-    }
-    return JobConfig.model_validate({**base, **changes}).model_dump(mode="json")
+    twelve_layers = {"name": "sec", "seed": 5, "grid": {"nx": 16, "ny": 16},
+                     "part": {"layers": 12}, "compare_open_loop": False}  # fmt: skip
+    return job_document(SMALL_JOB, twelve_layers, changes)
 
 
 def test_the_router_listens_on_tls_only(secure) -> None:
