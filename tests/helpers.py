@@ -133,18 +133,22 @@ def synthetic_library(seed: int = 0, **config: Any) -> DropletLibrary:
 HEIGHTS_ACROSS_TILINGS_MM = 1e-8
 """How far a cluster's heights may be from one process's: tiles see the grid through halos
 cut at HALO_TOLERANCE (docs/model.md, "How far a halo reaches")."""
+PATTERN_ACROSS_TILINGS_PL = 1e-6 * 937.5
+"""And its droplet commands, 1e-6 of the largest volume: a layer's solve moves its command
+by ~20 τ, and the Barzilai–Borwein step ratios of the layers after it amplify what that
+moves in their scans (measured: 2e-7 of the largest volume by the third layer, 60², N = 5;
+the heights stay within 1e-10 mm)."""
 
 
 def assert_same_maps(
     layer: dict[str, np.ndarray],
     record: Any,
     names: tuple[str, ...] = ("pattern", "heights", "scan"),
-    v_max: float = 937.5,
 ) -> None:
     """A cluster's stored layer against the same layer printed in one process: heights and
-    scan within HEIGHTS_ACROSS_TILINGS_MM, the pattern within 10 τ of the largest volume."""
+    scan within HEIGHTS_ACROSS_TILINGS_MM, the pattern within PATTERN_ACROSS_TILINGS_PL."""
     tolerances = {"heights": HEIGHTS_ACROSS_TILINGS_MM, "scan": HEIGHTS_ACROSS_TILINGS_MM,
-                  "pattern": 10 * HALO_TOLERANCE * v_max}  # fmt: skip
+                  "pattern": PATTERN_ACROSS_TILINGS_PL}  # fmt: skip
     for name in names:
         atol = tolerances[name]
         np.testing.assert_allclose(

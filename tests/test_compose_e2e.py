@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from helpers import wait_until
+from helpers import HEIGHTS_ACROSS_TILINGS_MM, PATTERN_ACROSS_TILINGS_PL, wait_until
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.runtime.certs import create_cluster, hand_over
@@ -57,11 +57,14 @@ NAMESPACE = "inkjet"
 CONTAINER_USER = "10001"  # the image's user, who must read its key
 IMAGE = os.environ.get("INKJET_IMAGE", "inkjet-dmpc:latest")  # what `make images` builds
 WORKERS = 3
-# Containers run their own BLAS build, and a worker's sweeps cover its band, which changes
-# with the assignment: equal to rounding, not to the last bit. The DMPC's Barzilai–Borwein
-# step ratios amplify rounding in the pattern to ~1e-8 relative, which moves heights by
-# ~1e-10 mm: heights and scans are held to 1e-9 mm, patterns (pL) to 1e-8 of their scale.
-ATOL = {"heights": 1e-9, "scan": 1e-9, "pattern": 1e-8 * 1000.0}
+# A worker's sweeps cover its tile and a halo cut at HALO_TOLERANCE, and the tiles change
+# with the assignment: the print equals one process's to the tolerances that follow from
+# the halo (docs/model.md, "How far a halo reaches"), not to the last bit.
+ATOL = {
+    "heights": HEIGHTS_ACROSS_TILINGS_MM,
+    "scan": HEIGHTS_ACROSS_TILINGS_MM,
+    "pattern": PATTERN_ACROSS_TILINGS_PL,
+}
 FAULT_LAYERS = 40
 """Layers of a fault job: at about a second a layer, long enough that a container killed,
 cut off or started after two layers acts while the job runs."""
