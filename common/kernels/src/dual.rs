@@ -1,4 +1,5 @@
-//! Algorithm 1's vector work on a share's tile: lines 6, 8–10 in single passes.
+//! Algorithm 1's vector work on a share's tile: lines 6, 8–10 in single passes, for the
+//! paper's step and the scaled and Nesterov steps (`inkjet.mpc.price_step`).
 //!
 //! Two-dimensional arrays are (tile nodes, N) read by their strides, so a view into the
 //! sweeps' lane storage needs no copy.
@@ -121,6 +122,217 @@ pub unsafe fn gradient_and_sums(
         *sums.at2(region, 1) = dg_dg;
         *sums.at2(region, 2) = grad_sq;
         *sums.at2(region, 3) = price_sq;
+    }
+}
+
+/// The most horizon steps a node's lane block takes (the job allows N ≤ 50).
+pub const MAX_LANES: usize = 64;
+
+/// The scaled steps' metric: a node's lane block, or the identity (the unscaled BB step).
+pub struct Metric {
+    /// None: the identity. Some: (ℬℬᵀ1)_k per own row, the node's curvature from its inputs.
+    pub curvature: Option<*const f64>,
+    /// W_j, the error weight of lane j (Q, …, Q, P).
+    pub weights: *const f64,
+    pub r: f64,
+    /// ρ, the share of 𝒜 and of ℬℬᵀ the lane block keeps.
+    pub rho: f64,
+    pub lower: f64,
+    pub upper: f64,
+}
+
+/// Solves node k's lane block P_k x = b for two right-hand sides in place (Thomas).
+///
+/// P_k = ½ (T W⁻¹ Tᵀ + (ρ b_k / R) M_k), T lower bidiagonal with 1 and −ρ, M_k the lanes
+/// whose input is strictly inside the box: the dual Hessian's block of node k for a mode
+/// that 𝒜 and ℬℬᵀ pass by the factor ρ. Tridiagonal, symmetric, positive definite.
+#[inline(always)]
+unsafe fn solve_node_block(
+    metric: &Metric,
+    curvature: f64,
+    inputs: &Array,
+    row: isize,
+    lanes: usize,
+    first: &mut [f64; MAX_LANES],
+    second: &mut [f64; MAX_LANES],
+) {
+    let (rho, w) = (metric.rho, metric.weights);
+    let free = 0.5 * rho * curvature / metric.r;
+    let mut pivot = [0.0f64; MAX_LANES];
+    let mut off = [0.0f64; MAX_LANES]; // off[j]: the entry between lanes j − 1 and j
+    for j in 0..lanes {
+        let input = *inputs.at2(row, j as isize);
+        let mut diagonal = 0.5 / *w.add(j);
+        if j > 0 {
+            diagonal += 0.5 * rho * rho / *w.add(j - 1);
+            off[j] = -0.5 * rho / *w.add(j - 1);
+        }
+        if metric.lower < input && input < metric.upper {
+            diagonal += free;
+        }
+        if j == 0 {
+            pivot[0] = diagonal;
+        } else {
+            let l = off[j] / pivot[j - 1];
+            pivot[j] = diagonal - l * off[j];
+            first[j] -= l * first[j - 1];
+            second[j] -= l * second[j - 1];
+        }
+    }
+    first[lanes - 1] /= pivot[lanes - 1];
+    second[lanes - 1] /= pivot[lanes - 1];
+    for j in (0..lanes - 1).rev() {
+        first[j] = (first[j] - off[j + 1] * first[j + 1]) / pivot[j];
+        second[j] = (second[j] - off[j + 1] * second[j + 1]) / pivot[j];
+    }
+}
+
+/// Line 8 on the own rows, the scaled step's direction and its partial sums, in one pass.
+///
+/// ∇g = (e − predicted) − z into `gradient` (own rows in region order, as `z`) and
+/// d = P_k⁻¹ ∇g into `direction`'s tile `rows` (`metric`: P_k node k's lane block, or the
+/// identity). Per region into `sums`: (Δgᵀ Δλ, Δgᵀ P⁻¹ Δg, ‖d‖², ‖λ‖², ∇gᵀ d, g_j(λ),
+/// ‖∇g‖²), with Δg = ∇g − `base_gradient`, Δλ = `base_step` · `base_direction` and g_j(λ)
+/// the region's terms of the dual function, W e² + R u² + c_u u + λ ∇g (its constant left
+/// out). `first`: no base yet, Δ = 0.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn scaled_gradient_and_sums(
+    errors: &Array,
+    predicted: &Array,
+    z: &Array,
+    prices: &Array,
+    inputs: &Array,
+    c_u: &Array,
+    rows: *const i64,
+    starts: *const i64,
+    regions: isize,
+    metric: &Metric,
+    base_gradient: &Array,
+    base_direction: &Array,
+    base_step: f64,
+    first: bool,
+    gradient: &Array,
+    direction: &Array,
+    sums: &Array,
+) {
+    let lanes = gradient.shape[1] as usize;
+    let (w, r) = (metric.weights, metric.r);
+    let (mut g, mut d) = ([0.0f64; MAX_LANES], [0.0f64; MAX_LANES]);
+    let (mut dg, mut h) = ([0.0f64; MAX_LANES], [0.0f64; MAX_LANES]);
+    for region in 0..regions {
+        let mut total = [0.0f64; 7];
+        for k in *starts.offset(region) as isize..*starts.offset(region + 1) as isize {
+            let row = *rows.offset(k) as isize;
+            for j in 0..lanes {
+                let jj = j as isize;
+                g[j] = (*errors.at2(row, jj) - *predicted.at2(row, jj)) - *z.at2(k, jj);
+                dg[j] = if first {
+                    0.0
+                } else {
+                    g[j] - *base_gradient.at2(k, jj)
+                };
+                d[j] = g[j];
+                h[j] = dg[j];
+            }
+            if let Some(curvature) = metric.curvature {
+                solve_node_block(
+                    metric,
+                    *curvature.offset(k),
+                    inputs,
+                    row,
+                    lanes,
+                    &mut d,
+                    &mut h,
+                );
+            }
+            for j in 0..lanes {
+                let jj = j as isize;
+                let (lam, e, u) = (
+                    *prices.at2(row, jj),
+                    *errors.at2(row, jj),
+                    *inputs.at2(row, jj),
+                );
+                let dlam = if first {
+                    0.0
+                } else {
+                    base_step * *base_direction.at2(row, jj)
+                };
+                *gradient.at2(k, jj) = g[j];
+                *direction.at2(row, jj) = d[j];
+                total[0] += dg[j] * dlam;
+                total[1] += dg[j] * h[j];
+                total[2] += d[j] * d[j];
+                total[3] += lam * lam;
+                total[4] += g[j] * d[j];
+                total[5] += *w.add(j) * e * e + r * u * u + *c_u.at2(row, jj) * u + lam * g[j];
+                total[6] += g[j] * g[j];
+            }
+        }
+        for (column, value) in total.iter().enumerate() {
+            *sums.at2(region, column as isize) = *value;
+        }
+    }
+}
+
+/// Line 8 on the own rows with Nesterov's direction and partial sums, in one pass.
+///
+/// ∇g at the extrapolated prices y = `prices`, d = `scale` · ∇g (scale = D⁻¹ per own row in
+/// region order) into `direction`'s tile `rows`, and per region (‖v‖², ∇gᵀ v, ‖λ‖², ‖∇g‖²)
+/// into `sums`, with v = y + d − λ = λ^{s+1} − λ^s and λ = `iterate`.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn nesterov_gradient_and_sums(
+    errors: &Array,
+    predicted: &Array,
+    z: &Array,
+    prices: &Array,
+    iterate: &Array,
+    scale: &Array,
+    rows: *const i64,
+    starts: *const i64,
+    regions: isize,
+    direction: &Array,
+    sums: &Array,
+) {
+    for region in 0..regions {
+        let mut total = [0.0f64; 4];
+        for k in *starts.offset(region) as isize..*starts.offset(region + 1) as isize {
+            let row = *rows.offset(k) as isize;
+            for j in 0..direction.shape[1] {
+                let g = (*errors.at2(row, j) - *predicted.at2(row, j)) - *z.at2(k, j);
+                let d = *scale.at2(k, j) * g;
+                let lam = *iterate.at2(row, j);
+                let change = (*prices.at2(row, j) + d) - lam;
+                *direction.at2(row, j) = d;
+                total[0] += change * change;
+                total[1] += g * change;
+                total[2] += lam * lam;
+                total[3] += g * g;
+            }
+        }
+        for (column, value) in total.iter().enumerate() {
+            *sums.at2(region, column as isize) = *value;
+        }
+    }
+}
+
+/// Nesterov's update on the tile: λ⁺ = y + γ d, y ← λ⁺ + β (λ⁺ − λ), λ ← λ⁺, and the new y
+/// into `staged` (the adjoint's lanes), as `ascend` does.
+pub unsafe fn extrapolate(
+    prices: &Array,
+    iterate: &Array,
+    direction: &Array,
+    step: f64,
+    momentum: f64,
+    staged: &Array,
+) {
+    for i in 0..prices.shape[0] {
+        for j in 0..prices.shape[1] {
+            let next = *prices.at2(i, j) + step * *direction.at2(i, j);
+            let price = next + momentum * (next - *iterate.at2(i, j));
+            *iterate.at2(i, j) = next;
+            *prices.at2(i, j) = price;
+            *staged.at2(i, j) = price;
+        }
     }
 }
 

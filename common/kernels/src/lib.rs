@@ -305,29 +305,231 @@ unsafe extern "C" fn py_gradient_and_sums(
             z.shape[0] == rows.len() && z.shape[1] == shape[1],
             "z must have a row per own row",
         )?;
-        let (starts_at, rows_at) = (starts.i64(), rows.i64());
-        let mut last = 0;
-        for region in 0..=regions {
-            let start = *starts_at.offset(region);
-            a.require(
-                start >= last && start <= rows.len() as i64,
-                "starts must rise within the rows",
-            )?;
-            last = start;
-        }
-        for k in 0..rows.len() {
-            let row = *rows_at.offset(k);
-            a.require(
-                0 <= row && (row as isize) < shape[0],
-                "rows must be rows of the tile",
-            )?;
-        }
+        regions_in(&a, &rows, &starts, shape[0])?;
         without_gil(|| {
             dual::gradient_and_sums(
-                &errors, &predicted, &z, &prices, rows_at, starts_at, regions, &previous, step,
-                first, &gradient, &sums,
+                &errors,
+                &predicted,
+                &z,
+                &prices,
+                rows.i64(),
+                starts.i64(),
+                regions,
+                &previous,
+                step,
+                first,
+                &gradient,
+                &sums,
             )
         });
+        Ok(())
+    })())
+}
+
+/// Checks that `rows` index rows below `bound` and `starts` rise within them.
+unsafe fn regions_in(
+    a: &Args,
+    rows: &args::Array,
+    starts: &args::Array,
+    bound: isize,
+) -> Result<()> {
+    let (starts_at, rows_at) = (starts.i64(), rows.i64());
+    let mut last = 0;
+    for region in 0..starts.len() {
+        let start = *starts_at.offset(region);
+        a.require(
+            start >= last && start <= rows.len() as i64,
+            "starts must rise within the rows",
+        )?;
+        last = start;
+    }
+    for k in 0..rows.len() {
+        let row = *rows_at.offset(k);
+        a.require(
+            0 <= row && (row as isize) < bound,
+            "rows must be rows of the tile",
+        )?;
+    }
+    Ok(())
+}
+
+/// scaled_gradient_and_sums(errors, predicted, z, prices, inputs, c_u, rows, starts, node,
+/// curvature, weights, r, rho, lower, upper, base_gradient, base_direction, base_step,
+/// first, gradient, direction, sums)
+unsafe extern "C" fn py_scaled_gradient_and_sums(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("scaled_gradient_and_sums", items, count, 22)?;
+        let tile = |at: isize, name: &str, writes: bool| a.array(at, name, 2, F64, false, writes);
+        let (errors, predicted) = (tile(0, "errors", false)?, tile(1, "predicted", false)?);
+        let z = tile(2, "z", false)?;
+        let (prices, inputs, c_u) = (
+            tile(3, "prices", false)?,
+            tile(4, "inputs", false)?,
+            tile(5, "c_u", false)?,
+        );
+        let rows = a.array(6, "rows", 1, I64, true, false)?;
+        let starts = a.array(7, "starts", 1, I64, true, false)?;
+        let node = a.flag(8, "node")?;
+        let curvature = a.array(9, "curvature", 1, F64, true, false)?;
+        let weights = a.array(10, "weights", 1, F64, true, false)?;
+        let (r, rho) = (a.float(11, "r")?, a.float(12, "rho")?);
+        let (lower, upper) = (a.float(13, "lower")?, a.float(14, "upper")?);
+        let base_gradient = tile(15, "base_gradient", false)?;
+        let base_direction = tile(16, "base_direction", false)?;
+        let base_step = a.float(17, "base_step")?;
+        let first = a.flag(18, "first")?;
+        let gradient = tile(19, "gradient", true)?;
+        let direction = tile(20, "direction", true)?;
+        let sums = a.array(21, "sums", 2, F64, true, true)?;
+        let regions = starts.len() - 1;
+        a.require(
+            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 7,
+            "sums must be (regions, 7)",
+        )?;
+        let shape = &direction.shape[..2];
+        a.require(
+            [&errors, &predicted, &prices, &inputs, &c_u, &base_direction]
+                .iter()
+                .all(|t| &t.shape[..2] == shape),
+            "errors, predicted, prices, inputs, c_u, base_direction and direction must have one shape",
+        )?;
+        a.require(
+            [&z, &base_gradient, &gradient]
+                .iter()
+                .all(|t| t.shape[0] == rows.len() && t.shape[1] == shape[1]),
+            "z, base_gradient and gradient must have a row per own row",
+        )?;
+        a.require(
+            shape[1] >= 1 && shape[1] as usize <= dual::MAX_LANES && weights.len() == shape[1],
+            "weights must have one entry per horizon step, at most 64",
+        )?;
+        a.require(
+            !node || curvature.len() == rows.len(),
+            "curvature must have one entry per own row",
+        )?;
+        a.require(r > 0.0 && rho >= 0.0, "r must be > 0 and rho ≥ 0")?;
+        regions_in(&a, &rows, &starts, shape[0])?;
+        let metric = dual::Metric {
+            curvature: if node {
+                Some(curvature.f64() as *const f64)
+            } else {
+                None
+            },
+            weights: weights.f64(),
+            r,
+            rho,
+            lower,
+            upper,
+        };
+        without_gil(|| {
+            dual::scaled_gradient_and_sums(
+                &errors,
+                &predicted,
+                &z,
+                &prices,
+                &inputs,
+                &c_u,
+                rows.i64(),
+                starts.i64(),
+                regions,
+                &metric,
+                &base_gradient,
+                &base_direction,
+                base_step,
+                first,
+                &gradient,
+                &direction,
+                &sums,
+            )
+        });
+        Ok(())
+    })())
+}
+
+/// nesterov_gradient_and_sums(errors, predicted, z, prices, iterate, scale, rows, starts,
+/// direction, sums)
+unsafe extern "C" fn py_nesterov_gradient_and_sums(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("nesterov_gradient_and_sums", items, count, 10)?;
+        let tile = |at: isize, name: &str, writes: bool| a.array(at, name, 2, F64, false, writes);
+        let (errors, predicted) = (tile(0, "errors", false)?, tile(1, "predicted", false)?);
+        let z = tile(2, "z", false)?;
+        let (prices, iterate, scale) = (
+            tile(3, "prices", false)?,
+            tile(4, "iterate", false)?,
+            tile(5, "scale", false)?,
+        );
+        let rows = a.array(6, "rows", 1, I64, true, false)?;
+        let starts = a.array(7, "starts", 1, I64, true, false)?;
+        let direction = tile(8, "direction", true)?;
+        let sums = a.array(9, "sums", 2, F64, true, true)?;
+        let regions = starts.len() - 1;
+        a.require(
+            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 4,
+            "sums must be (regions, 4)",
+        )?;
+        let shape = &direction.shape[..2];
+        a.require(
+            [&errors, &predicted, &prices, &iterate]
+                .iter()
+                .all(|t| &t.shape[..2] == shape),
+            "errors, predicted, prices, iterate and direction must have one shape",
+        )?;
+        a.require(
+            [&z, &scale]
+                .iter()
+                .all(|t| t.shape[0] == rows.len() && t.shape[1] == shape[1]),
+            "z and scale must have a row per own row",
+        )?;
+        regions_in(&a, &rows, &starts, shape[0])?;
+        without_gil(|| {
+            dual::nesterov_gradient_and_sums(
+                &errors,
+                &predicted,
+                &z,
+                &prices,
+                &iterate,
+                &scale,
+                rows.i64(),
+                starts.i64(),
+                regions,
+                &direction,
+                &sums,
+            )
+        });
+        Ok(())
+    })())
+}
+
+/// extrapolate(prices, iterate, direction, step, momentum, staged)
+unsafe extern "C" fn py_extrapolate(
+    _: *mut PyObject,
+    items: *mut *mut PyObject,
+    count: Py_ssize_t,
+) -> *mut PyObject {
+    finish((|| {
+        let a = Args::new("extrapolate", items, count, 6)?;
+        let prices = a.array(0, "prices", 2, F64, false, true)?;
+        let iterate = a.array(1, "iterate", 2, F64, false, true)?;
+        let direction = a.array(2, "direction", 2, F64, false, false)?;
+        let (step, momentum) = (a.float(3, "step")?, a.float(4, "momentum")?);
+        let staged = a.array(5, "staged", 2, F64, false, true)?;
+        let shape = &prices.shape[..2];
+        a.require(
+            [&iterate, &direction, &staged]
+                .iter()
+                .all(|t| &t.shape[..2] == shape),
+            "prices, iterate, direction and staged must have one shape",
+        )?;
+        without_gil(|| dual::extrapolate(&prices, &iterate, &direction, step, momentum, &staged));
         Ok(())
     })())
 }
@@ -440,12 +642,15 @@ macro_rules! method {
     };
 }
 
-static mut METHODS: [PyMethodDef; 10] = [
+static mut METHODS: [PyMethodDef; 13] = [
     method!("sweep", py_sweep, "Forward: storage <- A storage + B volumes. Backward: out += B^T storage, storage <- A^T storage."),
     method!("droplet_weights", py_droplet_weights, "Each step's stencil weight, renormalised on the grid, into out."),
     method!("ascend", py_ascend, "prices += step * gradient, the new prices also into staged."),
     method!("clipped_stationary_point", py_clipped_stationary_point, "Algorithm 1 line 6 in closed form."),
     method!("gradient_and_sums", py_gradient_and_sums, "Algorithm 1 line 8 on the own rows and each region's partial sums."),
+    method!("scaled_gradient_and_sums", py_scaled_gradient_and_sums, "Line 8 on the own rows, the scaled step's direction and each region's partial sums."),
+    method!("nesterov_gradient_and_sums", py_nesterov_gradient_and_sums, "Line 8 on the own rows, Nesterov's direction and each region's partial sums."),
+    method!("extrapolate", py_extrapolate, "Nesterov's update: prices and iterate moved, the new prices also into staged."),
     method!("column_sums", py_column_sums, "Column sums of rows, added row after row, into total."),
     method!("put_rows", py_put_rows, "target[positions] = source[picks], row by row."),
     method!("take_rows", py_take_rows, "out = source[rows], row by row."),
