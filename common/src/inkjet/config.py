@@ -34,6 +34,8 @@ from inkjet.scanner import ScannerConfig
 from inkjet.tiling import Tiling, count_refusal
 
 ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
+DualStep = Literal["bb", "nonmonotone-bb", "nesterov", "scaled-bb"]
+"""How DMPC moves its prices (lines 9–10 of Algorithm 1; :mod:`inkjet.mpc.price_step`)."""
 CLASS_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 """``module:Class``, the module by its dotted import name."""
 BUILTIN_SHAPES = ("t-shape", "square")
@@ -180,6 +182,13 @@ class ControllerConfig(_Section):
         "minima, marked not converged; a printer does not wait for the controller",
     )
     local_solver: Literal["closed_form", "piqp"] = "closed_form"
+    dual_step: DualStep = Field(
+        "scaled-bb",
+        description="DMPC's price step: `scaled-bb`, Barzilai–Borwein in each node's lane "
+        "metric with a non-monotone safeguard (the fewest iterations); `bb`, the paper's eq. "
+        "(19); `nonmonotone-bb`, eq. (19) with the safeguard; `nesterov`, the fast gradient "
+        "with adaptive restart (docs/benchmarks.md)",
+    )
     cmpc_solver: Literal["piqp", "clarabel"] | None = Field(
         None,
         description="CMPC's QP solver; default: piqp for N = 1, Clarabel for N > 1 (the "

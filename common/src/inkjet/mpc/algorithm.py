@@ -7,16 +7,21 @@ line  what                                                   where
 ====  =====================================================  ==========================
 3     λ^0 = the previous layer's prices                     :class:`PriceRun` (starts)
 6     x_j^{s+1} = argmin L_j(x_j, λ^s), box-bounded         :meth:`Share.local_minimum`
-8     ∇g^s = F x^s − z, the share's block (and the sums)    :meth:`Share.gradient`
-9     γ^s by Barzilai–Borwein (eq. 19), from partial sums   :meth:`PriceStep.next_step`
-10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's tile          :meth:`Share.ascend`
-11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :meth:`PriceStep.converged`
+8     ∇g^s = F x^s − z, the share's block (and the sums)    :meth:`Iterates.sums`
+9     γ^s from the partial sums (eq. 19, or another rule)   :meth:`StepRule.decide`
+10    λ^{s+1} = λ^s + γ^s ∇g^s on the share's tile          :meth:`Iterates.move`
+11    ‖λ^{s+1} − λ^s‖ / ‖λ^s‖ ≤ Λ                            :func:`line_11`
 13    u_L = clip(u_0 · v_nominal) from the last iterate     :class:`PriceRun` (finish)
 ====  =====================================================  ==========================
 
 * :class:`ShareRun` — a share's side of one solve: from its regions' starts (scan and
   warm-start λ) to z and c, then per iteration lines 6, 8 and 10.
 * :class:`PriceRun` — the coordinator's side: the starts, lines 9 and 11, the final pattern.
+
+``controller.dual_step`` picks the step of lines 9–10: the paper's BB along ∇g, or a rule
+of :mod:`inkjet.mpc.price_step` that moves along a direction scaled by a metric, with
+momentum, or refuses a trial point; the share's arrays for each are
+:mod:`inkjet.mpc.iterates`, and every one of them is these same two halves and messages.
 
 Each half is advanced by its owner as far as the messages that have arrived allow
 (``advance`` returns False when it must wait), through a link: :class:`ShareLink` and
@@ -35,7 +40,8 @@ from typing import Literal, Protocol
 import numpy as np
 
 from inkjet.mpc.exchange import ShareExchange, lead, share_nodes, take_rows
-from inkjet.mpc.price_step import PriceStep, add_by_region
+from inkjet.mpc.iterates import iterates_for
+from inkjet.mpc.price_step import Step, add_by_region, line_11, step_rule
 from inkjet.mpc.problem import LayerQP
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
@@ -57,8 +63,8 @@ class ShareLink(Protocol):
         """The region's exported ∇g^s (exported nodes, N), once it is here."""
         ...
 
-    def step(self, iteration: int) -> tuple[float, bool] | None:
-        """(γ^s, stop) for ``iteration``, once the coordinator has sent it."""
+    def step(self, iteration: int) -> tuple[Step, bool] | None:
+        """(the step, stop) for ``iteration``, once the coordinator has sent it."""
         ...
 
     def send_gradient(self, region: int, iteration: int, values: np.ndarray) -> None: ...
@@ -74,10 +80,10 @@ class PriceLink(Protocol):
     def send_start(self, region: int, scan: np.ndarray, prices: np.ndarray) -> None: ...
 
     def sums(self, lead: int, iteration: int) -> np.ndarray | None:
-        """The share's per-region partial sums (regions, 4) at ``iteration``."""
+        """The share's per-region partial sums (regions, the rule's columns) at ``iteration``."""
         ...
 
-    def send_step(self, iteration: int, gamma: float, stop: bool) -> None: ...
+    def send_step(self, iteration: int, step: Step, stop: bool) -> None: ...
 
     def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The share's u_0 (nodes,) and λ (nodes, N) after the last iteration."""
@@ -95,10 +101,11 @@ class ShareRun:
     """One share's side of one solve; arrays are (nodes, N), one lane per horizon step.
 
     The share keeps λ on its whole tile: the starts bring it, and every iteration moves
-    it by λ += γ ∇g with its own ∇g on its nodes and its neighbours' on the halo — the
-    same arithmetic on the same values as the neighbours', so the tile's λ is theirs to
-    the last bit. An iteration thus waits for two messages in turn: the sums going out
-    (with the gradient exports beside them), and the step coming back.
+    it by λ += γ ∇g (or γ times the direction of its dual step) with its own values on
+    its nodes and its neighbours' on the halo — the same arithmetic on the same values as
+    the neighbours', so the tile's λ is theirs to the last bit. An iteration thus waits for
+    two messages in turn: the sums going out (with the exports beside them), and the step
+    coming back.
 
     ``references`` are r_0 … r_N and ``u_ref`` ū on the share's tile (mm, pL).
     """
@@ -116,12 +123,11 @@ class ShareRun:
         self.phase = Phase.STARTS
         self.iteration = 1
         big_n, tile = share.qp.horizon, share.tile.n
-        self.prices = np.zeros((tile, big_n))  # λ^s on the tile
-        self.gradient = np.zeros((tile, big_n))  # ∇g^s on the tile: own, then imported
-        self.previous = np.zeros((tile, big_n))  # ∇g^{s−1}: the two swap every iteration
+        self.prices = np.zeros((tile, big_n))  # λ^s on the tile, where line 6 runs
+        self.iterates = iterates_for(share)
         # the tile rows of each own region's exported nodes
         self.exports = {j: share.own_rows[rows] for j, rows in exchange.exports.items()}
-        self.step_size = 0.0
+        self.step = Step(0.0)
 
     def advance(self, link: ShareLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""
@@ -157,13 +163,12 @@ class ShareRun:
 
         ``staged``: line 10 has left λ^s where line 6's adjoint sweep runs.
         """
-        share, s = self.share, self.iteration
-        share.local_minimum(self.prices, staged)  # line 6
-        previous = self.previous if s > 1 else None
-        # line 8, and line 9's partial sums
-        sums = share.gradient(self.prices, self.gradient, previous, self.step_size)
+        s = self.iteration
+        self.share.local_minimum(self.prices, staged)  # line 6
+        sums = self.iterates.sums(self.prices, first=s == 1)  # line 8, and line 9's sums
+        exported = self.iterates.exported
         for region, rows in self.exports.items():
-            link.send_gradient(region, s, take_rows(self.gradient, rows))
+            link.send_gradient(region, s, take_rows(exported, rows))
         link.send_sums(self.lead, s, sums)
         self.phase = Phase.STEP
 
@@ -171,10 +176,10 @@ class ShareRun:
         step = link.step(self.iteration)
         if step is None:
             return False
-        self.step_size, stop = step
+        self.step, stop = step
         if stop:  # line 10 on the own nodes is all the final values need
             own = self.share.own
-            prices = self.prices[own] + self.step_size * self.gradient[own]
+            prices = self.prices[own] + self.step.gamma * self.iterates.exported[own]
             u0 = self.share.inputs[own, 0]
             link.send_final(self.lead, self.iteration, u0, prices)
             self.phase = Phase.DONE
@@ -183,23 +188,22 @@ class ShareRun:
         return True
 
     def _on_gradients(self, link: ShareLink) -> bool:
-        """With the halo's ∇g^s here: λ^{s+1} = λ^s + γ^s ∇g^s on the tile (line 10)."""
+        """With the halo's exports here: λ^{s+1} = λ^s + γ^s ∇g^s on the tile (line 10)."""
         s = self.iteration
         received = [link.gradient(p, s) for p in self.exchange.sources]
         if any(values is None for values in received):
             return False
         for p, values in zip(self.exchange.sources, received, strict=True):
             place = self.exchange.imports[p]
-            place.put(values, self.gradient)  # type: ignore[arg-type]
-        self.share.ascend(self.prices, self.step_size, self.gradient)  # line 10
+            place.put(values, self.iterates.exported)  # type: ignore[arg-type]
+        self.iterates.move(self.prices, self.step)  # line 10
         self.iteration = s + 1
-        self.gradient, self.previous = self.previous, self.gradient
         self._iterate(link, staged=True)
         return True
 
 
 class PriceRun:
-    """The coordinator's side of one solve: starts, BB steps, the stop test, the result.
+    """The coordinator's side of one solve: starts, steps, the stop test, the result.
 
     ``shares`` are the regions of each share (sorted, ordered by first region);
     ``prices`` λ by node (n, N) from the previous layer; ``deadline`` a perf_counter time
@@ -221,7 +225,8 @@ class PriceRun:
         self.qp, self.regions, self.shares = qp, regions, shares
         self.scan, self.prices = scan, prices
         self.max_iterations, self.deadline = settings.max_iterations, deadline
-        self.price_step = PriceStep(safe_step, settings.tolerance)
+        self.tolerance = settings.tolerance
+        self.rule = step_rule(settings.dual_step, safe_step, settings.tolerance)
         self.share_nodes = [share_nodes(regions, s) for s in shares]
         self.iteration = 1
         self.residuals: list[float] = []
@@ -257,15 +262,15 @@ class PriceRun:
         received = [link.sums(lead, s) for lead in self.leads]
         if any(sums is None for sums in received):
             return False
-        by_region = np.empty((len(self.regions), 4))
+        by_region = np.empty((len(self.regions), self.rule.columns))
         for share, sums in zip(self.shares, received, strict=True):
             by_region[share] = sums
-        sums = add_by_region(by_region)
-        gamma = self.price_step.next_step(sums, first=s == 1)  # eq. 19
-        self.residuals.append(float(np.sqrt(sums.grad_sq)))
-        self.price_changes.append(gamma * self.residuals[-1])
-        self.stop = self._stop_reason(s > 1 and bool(self.price_step.converged(gamma, sums)))
-        link.send_step(s, gamma, self.stop is not None)
+        decision = self.rule.decide(add_by_region(by_region), first=s == 1)  # line 9
+        self.residuals.append(decision.residual)
+        self.price_changes.append(decision.change)
+        converged = decision.accepted and line_11(decision.change, decision.norm, self.tolerance)
+        self.stop = self._stop_reason(s > 1 and converged)
+        link.send_step(s, decision.step, self.stop is not None)
         if self.stop is None:
             self.iteration = s + 1
         return True

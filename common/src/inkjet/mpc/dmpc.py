@@ -66,7 +66,13 @@ class DistributedMPC:
         plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo)
         self.plan = plan
         self.shares = [
-            Share(qp, [regions[j] for j in held], operator_for(tile), self.settings.local_solver)
+            Share(
+                qp,
+                [regions[j] for j in held],
+                operator_for(tile),
+                self.settings.local_solver,
+                self.settings.dual_step,
+            )
             for held, tile in zip(plan.shares, plan.tiles, strict=True)
         ]
         self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]

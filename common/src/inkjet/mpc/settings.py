@@ -9,23 +9,25 @@ from typing import TYPE_CHECKING
 from inkjet.mpc.share import LocalSolver
 
 if TYPE_CHECKING:
-    from inkjet.config import ControllerConfig
+    from inkjet.config import ControllerConfig, DualStep
 
 
 @dataclass(frozen=True)
 class DMPCSettings:
-    """When Algorithm 1 stops (line 11, s_max, the deadline) and how shares take line 6."""
+    """When Algorithm 1 stops (line 11, s_max, the deadline), how shares take line 6 and
+    how the prices move (lines 9–10)."""
 
     tolerance: float = 1e-4  # Λ: the relative price change that counts as converged
     max_iterations: int = 500  # s_max
     max_seconds: float | None = None  # a layer's deadline: a printer does not wait
     local_solver: LocalSolver = "closed_form"
+    dual_step: DualStep = "scaled-bb"
 
     @classmethod
     def of(cls, controller: ControllerConfig) -> DMPCSettings:
         """The settings of a job's ``controller`` section."""
         c = controller
-        return cls(c.tolerance, c.max_iterations, c.max_seconds, c.local_solver)
+        return cls(c.tolerance, c.max_iterations, c.max_seconds, c.local_solver, c.dual_step)
 
     def deadline(self) -> float | None:
         """The perf_counter time by which a layer's solve begun now must stop, if any."""

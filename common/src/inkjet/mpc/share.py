@@ -1,12 +1,12 @@
 """A share of Algorithm 1: the regions one process holds, and its lines 6 and 8 (paper §IV-C).
 
 :class:`Share` computes the local minima of L_j (line 6), its block of the dual gradient
-∇g = F x − z (line 8) and the partial sums from which the coordinator's
-:class:`~inkjet.mpc.price_step.PriceStep` forms γ^s (line 9) and the stop test (line 11).
-The price update itself (line 10) is where the step arrives: in
-:class:`~inkjet.mpc.algorithm.ShareRun`. F is never stored: 𝒜 and ℬ are applied once per
-iteration for all N horizon steps by sweeps of the step model over the share's tile: its
-regions' rectangle and a halo (:mod:`inkjet.sweep`).
+∇g = F x − z (line 8), the direction its dual step moves along, and the partial sums from
+which the coordinator's rule (:mod:`inkjet.mpc.price_step`) forms γ^s (line 9) and the stop
+test (line 11). The price update itself (line 10) is where the step arrives: in
+:class:`~inkjet.mpc.algorithm.ShareRun`, through :mod:`inkjet.mpc.iterates`. F is never
+stored: 𝒜 and ℬ are applied once per iteration for all N horizon steps by sweeps of the
+step model over the share's tile: its regions' rectangle and a halo (:mod:`inkjet.sweep`).
 
 H is diagonal and the box acts node by node, so the local minima, and with them every
 iterate, do not depend on how the grid is split: shares only distribute the work.
@@ -14,7 +14,8 @@ iterate, do not depend on how the grid is split: shares only distribute the work
 
 from __future__ import annotations
 
-from typing import Literal, Protocol
+from functools import cached_property
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import piqp
@@ -26,7 +27,20 @@ from inkjet.regions import Region
 from inkjet.sweep import lane_storage
 from inkjet.tiles import Tile
 
+if TYPE_CHECKING:
+    from inkjet.config import DualStep
+
 LocalSolver = Literal["closed_form", "piqp"]
+
+NODE_BLOCK_FACTOR = 0.4
+"""ρ: the part of 𝒜 and of ℬℬᵀ/(ℬℬᵀ1) a node's lane block keeps (:meth:`Share.scaled_gradient`).
+
+Both are smoothing: they pass a smooth mode whole and damp the grid's finest (𝒜 keeps 0.006
+of a checkerboard at the tray's pitch). A block that takes them as ρ for every mode is exact
+for none; over modes passed by any factor α ∈ [0, 1], the ratio of the largest to the
+smallest ratio of the true curvature to the block's is least at ρ = 0.375–0.475 for
+N = 3 … 10 with Q = P and R/Q from 0.01 to 1 (it is 14 at N = 5, R/Q = 0.1, against 169
+for ρ = 1 and 46 for ρ = 0); at N = 1 every ρ gives the same. docs/benchmarks.md."""
 
 
 class LayerOperator(Protocol):
@@ -71,11 +85,13 @@ class Share:
         regions: list[Region],
         operator: LayerOperator,
         solver: LocalSolver = "closed_form",
+        dual_step: DualStep = "scaled-bb",
     ) -> None:
         if not regions:
             raise ValueError("a share holds at least one region")
         regions = sorted(regions, key=lambda r: r.index)
         self.qp, self.regions, self.operator, self.solver = qp, regions, operator, solver
+        self.dual_step = dual_step
         tile = operator.tile
         self.tile = tile
         self.nodes = np.sort(np.concatenate([r.nodes for r in regions]))
@@ -202,6 +218,94 @@ class Share:
             self._region_starts, out if first else previous, step, first, out, sums,
         )  # fmt: skip
         return sums
+
+    def scaled_gradient(
+        self,
+        prices: np.ndarray,
+        gradient: np.ndarray,
+        direction: np.ndarray,
+        base_gradient: np.ndarray,
+        base_direction: np.ndarray,
+        base_step: float,
+        first: bool,
+        node: bool,
+    ) -> np.ndarray:
+        """Line 8 with the scaled step's direction d = P⁻¹ ∇g and the partial sums of its
+        rule (:class:`~inkjet.mpc.price_step.SafeguardedStep`), one row per region.
+
+        ∇g goes to ``gradient`` (own nodes in the sums' row order) and d to the own rows of
+        ``direction`` (the tile's). ``node``: P is each own node's lane block, its share of
+        the dual Hessian ½ F H_A⁻¹ Fᵀ over the N horizon steps, from the horizon's coupling
+        e_i − 𝒜 e_{i−1} (𝒜 taken as ρ = :data:`NODE_BLOCK_FACTOR` times its row sums, which
+        are 1: flow keeps the liquid), the weights, and ℬℬᵀ/R (as ρ (ℬℬᵀ1)_k / R) where the
+        local minimum leaves u_i inside the box; else P = I. Where an input is clipped the
+        dual's curvature is the horizon's coupling alone, small for prices smooth along the
+        horizon (its least eigenvalue at N = 5 is a fortieth of the free nodes'), which is
+        what slows the unscaled step. The base is the last accepted prices: their gradient
+        (``base_gradient``), direction and step; ``first``: none yet.
+        """
+        predicted = self.operator.forward(self._previous_errors, self.inputs, overwrite=True)
+        sums = np.empty((self._region_starts.size - 1, 7))
+        curvature = self._node_curvature if node else np.empty(0)
+        _kernels.scaled_gradient_and_sums(
+            self.errors, predicted, self._z_by_region, prices, self.inputs, self.c_u,
+            self._tile_rows, self._region_starts, node, curvature, self.error_weight,
+            self.qp.weights.r, NODE_BLOCK_FACTOR, self.lower, self.upper, base_gradient,
+            base_direction, base_step, first, gradient, direction, sums,
+        )  # fmt: skip
+        return sums
+
+    def nesterov_gradient(
+        self, prices: np.ndarray, iterate: np.ndarray, direction: np.ndarray
+    ) -> np.ndarray:
+        """Line 8 at Nesterov's extrapolated prices y (``prices``): d = D⁻¹ ∇g into the own
+        rows of ``direction`` and the partial sums of :class:`~inkjet.mpc.price_step.NesterovStep`
+        against the iterate λ (``iterate``), one row per region."""
+        predicted = self.operator.forward(self._previous_errors, self.inputs, overwrite=True)
+        sums = np.empty((self._region_starts.size - 1, 4))
+        _kernels.nesterov_gradient_and_sums(
+            self.errors, predicted, self._z_by_region, prices, iterate, self._nesterov_scale,
+            self._tile_rows, self._region_starts, direction, sums,
+        )  # fmt: skip
+        return sums
+
+    def extrapolate(
+        self, prices: np.ndarray, iterate: np.ndarray, step: float, momentum: float,
+        direction: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Nesterov's line 10 on the tile: λ ← y + γ d, y ← λ + β (λ − λ_before), in place,
+        and the new y where the next :meth:`local_minimum` (with ``staged``) sweeps it."""
+        _kernels.extrapolate(prices, iterate, direction, step, momentum, self._moved)
+
+    @cached_property
+    def _node_curvature(self) -> np.ndarray:
+        """(ℬℬᵀ1)_k on the own nodes in the sums' row order (an adjoint and a forward sweep):
+        the input part of node k's dual curvature, per unit of 1/R, where its inputs are free."""
+        ones = np.ones((self.tile.n, 1))
+        _, pushed = self.operator.adjoint(ones)
+        curvature = self.operator.forward(np.zeros_like(ones), pushed)
+        return np.ascontiguousarray(curvature[self._tile_rows, 0])
+
+    @cached_property
+    def _nesterov_scale(self) -> np.ndarray:
+        """D⁻¹ on the own nodes (sums' row order, N lanes), Giselsson et al.'s diagonal metric
+        D = ½ diag(|F| H⁻¹ |F|ᵀ 1).
+
+        The absolute row sums of ½ F H⁻¹ Fᵀ, which no entry's signs cancel in (𝒜 and ℬ are
+        non-negative); a symmetric matrix lies below the diagonal of its absolute row sums,
+        and fewer free inputs only lower the dual Hessian ½ F H_A⁻¹ Fᵀ, so a unit step in D
+        never overshoots. |F|ᵀ 1 is 1 + 𝒜ᵀ1 for e_1 … e_{N−1}, 1 for e_N and ℬᵀ1 for the
+        inputs: one adjoint sweep; |F| of it scaled by H⁻¹ one forward sweep.
+        """
+        big_n = self.qp.horizon
+        moved, pushed = self.operator.adjoint(np.ones((self.tile.n, big_n)))
+        errors = np.ones((self.tile.n, big_n))
+        errors[:, :-1] += moved[:, 1:]  # e_i sits in row i (I) and row i + 1 (−𝒜)
+        errors /= self.error_weight
+        previous = np.zeros_like(errors)
+        previous[:, 1:] = errors[:, :-1]
+        rows = errors + self.operator.forward(previous, pushed / self.qp.weights.r)
+        return np.ascontiguousarray(2.0 / rows[self._tile_rows])
 
     def ascend(self, prices: np.ndarray, step: float, gradient: np.ndarray) -> None:
         """λ ← λ + γ ∇g in place on the tile (Alg. 1 line 10), no temporary.

@@ -22,6 +22,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel
 
+from inkjet.mpc.price_step import Step
 from inkjet.runtime.inbox import SolveId
 from inkjet.runtime.messages import SPECS, Empty, Kind, StartBody, StepBody
 from inkjet.runtime.wire import Message, decode, encode
@@ -109,13 +110,13 @@ class MessageShareLink:
         message = self.mailbox.get(Kind.GRADIENT, region, iteration)
         return None if message is None else unpack(message)[0]
 
-    def step(self, iteration: int) -> tuple[float, bool] | None:
+    def step(self, iteration: int) -> tuple[Step, bool] | None:
         message = self.mailbox.get(Kind.STEP, -1, iteration)
         if message is None:
             return None
         body = message.body
         assert isinstance(body, StepBody)  # the protocol's table fixes each kind's body
-        return body.gamma, body.stop
+        return Step(body.gamma, body.momentum, body.retry), body.stop
 
     def send_gradient(self, region: int, iteration: int, values: np.ndarray) -> None:
         self.outbox.send(Kind.GRADIENT, region, iteration, values)
@@ -143,8 +144,9 @@ class MessagePriceLink:
         message = self.mailbox.get(Kind.SUMS, lead, iteration)
         return None if message is None else unpack(message)[0]
 
-    def send_step(self, iteration: int, gamma: float, stop: bool) -> None:
-        self.outbox.send(Kind.STEP, -1, iteration, body=StepBody(gamma=gamma, stop=stop))
+    def send_step(self, iteration: int, step: Step, stop: bool) -> None:
+        body = StepBody(gamma=step.gamma, stop=stop, momentum=step.momentum, retry=step.retry)
+        self.outbox.send(Kind.STEP, -1, iteration, body=body)
         # every share has read the values before this iteration's, or it sent no sums
         self.mailbox.advance(iteration)
 

@@ -80,6 +80,15 @@ class StartBody(Body):
 class StepBody(Body):
     gamma: float = Field(description="the step γ^s of the price update")
     stop: bool = Field(description="the solve is over: send `final` instead of the next prices")
+    momentum: float = Field(
+        0.0,
+        description="`nesterov`: β of the next prices y = λ^{s+1} + β (λ^{s+1} − λ^s); else 0",
+    )
+    retry: bool = Field(
+        False,
+        description="`nonmonotone-bb`, `scaled-bb`: the prices just tried are refused; the "
+        "next are the last accepted prices plus `gamma` times their direction",
+    )
 
 
 Action = Literal["submit", "jobs", "status", "result", "cancel", "workers", "preview"]
@@ -209,7 +218,7 @@ SPECS: dict[Kind, KindSpec] = {
         "a share's partial sums at iteration s",
     ),
     Kind.STEP: KindSpec(
-        StepBody, (), LAYER_KEY, "coordinator → workers", "γ^s and whether to stop"
+        StepBody, (), LAYER_KEY, "coordinator → workers", "γ^s, how to move, whether to stop"
     ),
     Kind.FINAL: KindSpec(
         Empty,

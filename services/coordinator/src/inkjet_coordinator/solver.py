@@ -29,7 +29,7 @@ from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
 from inkjet.mpc.algorithm import PriceRun
 from inkjet.mpc.exchange import lead, share_nodes
-from inkjet.mpc.price_step import PriceStep
+from inkjet.mpc.price_step import SUMS_COLUMNS, PriceStep
 from inkjet.mpc.problem import by_node
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
@@ -315,7 +315,7 @@ class DistributedSolver:
             return f"sender {message.sender} does not hold region {j}"
         share = self._share(j)
         if message.kind is Kind.SUMS:
-            return shape_error(message, (len(share), 4))
+            return shape_error(message, (len(share), SUMS_COLUMNS[self.settings.dual_step]))
         if message.kind is Kind.FINAL:
             m = share_nodes(self.model.regions, share).size
             return shape_error(message, (m,), (m, self.model.qp.horizon))

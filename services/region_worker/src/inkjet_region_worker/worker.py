@@ -354,11 +354,13 @@ class RegionWorker:
             *tile.x_range,
             tile.n,
         )
+        settings = DMPCSettings.of(loaded.config.controller)
         return Share(
             model.qp,
             [model.regions[j] for j in regions],
             model.operator(tile),
-            DMPCSettings.of(loaded.config.controller).local_solver,
+            settings.local_solver,
+            settings.dual_step,
         )
 
     def _subscribe(self, held: HeldJob) -> None:
