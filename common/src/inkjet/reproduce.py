@@ -5,7 +5,8 @@ and horizon, in its own spawned process, so a cell that exceeds the time budget 
 and marked instead of hanging the whole reproduction; its first layers' times, reported as
 they finish, still give its time per layer. ``jobs`` cells run at a time (one per core).
 All cells of one size share the seed, hence the same printer and scanner draws. DMPC uses
-about 20 × 20 nodes per region.
+about 20 × 20 nodes per region and the paper's Barzilai–Borwein step (eq. 19,
+``controller.dual_step: bb``), so its iterations are the paper's algorithm's.
 """
 
 from __future__ import annotations
@@ -66,7 +67,12 @@ def cell_job(size: int, kind: str, horizon: int | None, seed: int) -> JobConfig:
             "seed": seed,
             "compare_open_loop": False,
             "grid": {"nx": size, "ny": size},
-            "controller": {"kind": kind, "horizon": horizon or 1, "regions": [side, side]},
+            "controller": {
+                "kind": kind,
+                "horizon": horizon or 1,
+                "regions": [side, side],
+                "dual_step": "bb",
+            },
         }
     )
 
