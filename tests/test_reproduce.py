@@ -1,12 +1,12 @@
 """The reproduction's bookkeeping: tables from tiny cells run two at a time, partial cells,
-and the fitted growth exponent."""
+the fitted growth exponent, and DMPC cells on the paper's BB step."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
-from inkjet.reproduce import Cell, Reproduction, fitted_exponent
+from inkjet.reproduce import Cell, Reproduction, cell_job, fitted_exponent
 
 
 def test_a_tiny_reproduction_writes_its_tables_and_plot(tmp_path: Path) -> None:
@@ -15,6 +15,10 @@ def test_a_tiny_reproduction_writes_its_tables_and_plot(tmp_path: Path) -> None:
     assert (tmp_path / "timing.png").stat().st_size > 0
     assert "| 8 |" in tables and "| 10 |" in tables and "CMPC/DMPC N=2" in tables
     assert "nodes^" in tables and "failed" not in tables and "budget of 120 s" in tables
+
+
+def test_the_tables_dmpc_is_the_paper_s_bb_step_whatever_the_default() -> None:
+    assert cell_job(40, "dmpc", 5, seed=0).controller.dual_step == "bb"
 
 
 def test_a_cell_over_budget_keeps_the_time_of_its_layers_done() -> None:

@@ -139,6 +139,18 @@ def test_workers_reproduce_in_process_dmpc(network, pool, count, regions) -> Non
         assert ours.restarts == 0
 
 
+@pytest.mark.parametrize("dual_step", ["bb", "nonmonotone-bb", "nesterov"])
+def test_every_dual_step_on_workers_reproduces_in_process_dmpc(network, pool, dual_step) -> None:
+    """The other price steps (the default's is above) through the same messages: momentum
+    and refusals travel in the step message, the rule's sums in the sums message."""
+    config = job(3, 3).model_copy(deep=True)
+    config.controller.dual_step = dual_step
+    for ours, theirs in solve_layers(network, config, list(pool)[:2]):
+        assert ours.iterations == theirs.iterations and ours.converged
+        assert_same(ours, theirs)
+        np.testing.assert_allclose(ours.price_changes, theirs.price_changes, rtol=1e-6)
+
+
 def test_workers_on_bands_of_a_tall_grid_reproduce_in_process_dmpc(network, pool) -> None:
     """Each share sees only its rows and the halo; the solve is the whole grid's."""
     config = job(2, 4, nx=10, ny=120)
