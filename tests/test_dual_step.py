@@ -204,14 +204,17 @@ def test_shares_that_see_only_their_tiles_and_the_halo_give_the_same_solve(
 
 def thomas(diagonal: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Every node's tridiagonal solve (nodes, N), in the kernel's order of operations."""
-    rhs, pivot = rhs.copy(), diagonal.copy()
-    for j in range(1, rhs.shape[1]):
-        ratio = off[:, j] / pivot[:, j - 1]
-        pivot[:, j] = diagonal[:, j] - ratio * off[:, j]
-        rhs[:, j] -= ratio * rhs[:, j - 1]
-    rhs[:, -1] /= pivot[:, -1]
+    rhs, inverse = rhs.copy(), np.empty_like(diagonal)
+    for j in range(rhs.shape[1]):
+        pivot = diagonal[:, j].copy()
+        if j:
+            ratio = off[:, j] * inverse[:, j - 1]
+            pivot -= ratio * off[:, j]
+            rhs[:, j] -= ratio * rhs[:, j - 1]
+        inverse[:, j] = 1.0 / pivot
+    rhs[:, -1] *= inverse[:, -1]
     for j in range(rhs.shape[1] - 2, -1, -1):
-        rhs[:, j] = (rhs[:, j] - off[:, j + 1] * rhs[:, j + 1]) / pivot[:, j]
+        rhs[:, j] = (rhs[:, j] - off[:, j + 1] * rhs[:, j + 1]) * inverse[:, j]
     return rhs
 
 
@@ -274,7 +277,7 @@ def test_the_scaled_step_s_kernel_is_the_array_expressions(node: bool) -> None:
             free = (share.lower < u) & (u < share.upper)
             diagonal = np.tile(0.5 / w, (own, 1))
             diagonal[:, 1:] += 0.5 * rho * rho / w[:-1]
-            diagonal += np.where(free, (0.5 * rho * share._node_curvature / r)[:, None], 0.0)
+            diagonal += np.where(free, (0.5 * rho / r * share._node_curvature)[:, None], 0.0)
             off = np.zeros((own, big_n))
             off[:, 1:] = -0.5 * rho / w[:-1]
             d, h = thomas(diagonal, off, g), thomas(diagonal, off, dg)

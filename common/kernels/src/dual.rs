@@ -131,70 +131,115 @@ pub const MAX_LANES: usize = 64;
 /// The scaled steps' metric: a node's lane block, or the identity (the unscaled BB step).
 pub struct Metric {
     /// None: the identity. Some: (ℬℬᵀ1)_k per own row, the node's curvature from its inputs.
-    pub curvature: Option<*const f64>,
-    /// W_j, the error weight of lane j (Q, …, Q, P).
-    pub weights: *const f64,
-    pub r: f64,
-    /// ρ, the share of 𝒜 and of ℬℬᵀ the lane block keeps.
-    pub rho: f64,
-    pub lower: f64,
-    pub upper: f64,
+    curvature: Option<*const f64>,
+    /// ½ ρ / R: the free inputs' term of a diagonal entry is this times (ℬℬᵀ1)_k.
+    free: f64,
+    lower: f64,
+    upper: f64,
+    /// The lane block's diagonal without the inputs' term, ½ (1/W_j + ρ²/W_{j−1}), and the
+    /// entry between lanes j − 1 and j, −½ ρ / W_{j−1}: the same for every node.
+    diagonal: [f64; MAX_LANES],
+    off: [f64; MAX_LANES],
 }
 
-/// Solves node k's lane block P_k x = b for two right-hand sides in place (Thomas).
+impl Metric {
+    /// The lane blocks for error weights W_j (Q, …, Q, P), input weight R and ρ; `curvature`
+    /// None for the identity.
+    pub fn new(
+        curvature: Option<*const f64>,
+        weights: &[f64],
+        r: f64,
+        rho: f64,
+        lower: f64,
+        upper: f64,
+    ) -> Metric {
+        let (mut diagonal, mut off) = ([0.0f64; MAX_LANES], [0.0f64; MAX_LANES]);
+        for (j, w) in weights.iter().enumerate() {
+            diagonal[j] = 0.5 / w;
+            if j > 0 {
+                diagonal[j] += 0.5 * rho * rho / weights[j - 1];
+                off[j] = -0.5 * rho / weights[j - 1];
+            }
+        }
+        Metric {
+            curvature,
+            free: 0.5 * rho / r,
+            lower,
+            upper,
+            diagonal,
+            off,
+        }
+    }
+}
+
+/// Nodes whose lane blocks are solved side by side (one AVX2 register of float64 each).
+const GROUP: usize = 4;
+
+/// Lane j of up to [`GROUP`] nodes: `[lane][node]`, so a lane's arithmetic is one vector.
+type Group = [[f64; GROUP]; MAX_LANES];
+
+/// Solves the lane blocks P_k x = b of a group of nodes for two right-hand sides in place.
 ///
 /// P_k = ½ (T W⁻¹ Tᵀ + (ρ b_k / R) M_k), T lower bidiagonal with 1 and −ρ, M_k the lanes
 /// whose input is strictly inside the box: the dual Hessian's block of node k for a mode
-/// that 𝒜 and ℬℬᵀ pass by the factor ρ. Tridiagonal, symmetric, positive definite.
+/// that 𝒜 and ℬℬᵀ pass by the factor ρ. Tridiagonal, symmetric, positive definite: Thomas'
+/// elimination, each pivot inverted once. `free` holds each node's and lane's inputs' term
+/// (½ ρ b_k / R or 0). The nodes' chains are independent, so they run side by side.
 #[inline(always)]
-unsafe fn solve_node_block(
+fn solve_node_blocks(
     metric: &Metric,
-    curvature: f64,
-    inputs: &Array,
-    row: isize,
     lanes: usize,
-    first: &mut [f64; MAX_LANES],
-    second: &mut [f64; MAX_LANES],
+    free: &Group,
+    first: &mut Group,
+    second: &mut Group,
 ) {
-    let (rho, w) = (metric.rho, metric.weights);
-    let free = 0.5 * rho * curvature / metric.r;
-    let mut pivot = [0.0f64; MAX_LANES];
-    let mut off = [0.0f64; MAX_LANES]; // off[j]: the entry between lanes j − 1 and j
+    let off = &metric.off;
+    let mut inverse = [[0.0f64; GROUP]; MAX_LANES]; // 1 / pivot
     for j in 0..lanes {
-        let input = *inputs.at2(row, j as isize);
-        let mut diagonal = 0.5 / *w.add(j);
-        if j > 0 {
-            diagonal += 0.5 * rho * rho / *w.add(j - 1);
-            off[j] = -0.5 * rho / *w.add(j - 1);
-        }
-        if metric.lower < input && input < metric.upper {
-            diagonal += free;
-        }
-        if j == 0 {
-            pivot[0] = diagonal;
-        } else {
-            let l = off[j] / pivot[j - 1];
-            pivot[j] = diagonal - l * off[j];
-            first[j] -= l * first[j - 1];
-            second[j] -= l * second[j - 1];
+        for n in 0..GROUP {
+            let mut pivot = metric.diagonal[j] + free[j][n];
+            if j > 0 {
+                let l = off[j] * inverse[j - 1][n];
+                pivot -= l * off[j];
+                first[j][n] -= l * first[j - 1][n];
+                second[j][n] -= l * second[j - 1][n];
+            }
+            inverse[j][n] = 1.0 / pivot;
         }
     }
-    first[lanes - 1] /= pivot[lanes - 1];
-    second[lanes - 1] /= pivot[lanes - 1];
+    for n in 0..GROUP {
+        first[lanes - 1][n] *= inverse[lanes - 1][n];
+        second[lanes - 1][n] *= inverse[lanes - 1][n];
+    }
     for j in (0..lanes - 1).rev() {
-        first[j] = (first[j] - off[j + 1] * first[j + 1]) / pivot[j];
-        second[j] = (second[j] - off[j + 1] * second[j + 1]) / pivot[j];
+        for n in 0..GROUP {
+            first[j][n] = (first[j][n] - off[j + 1] * first[j + 1][n]) * inverse[j][n];
+            second[j][n] = (second[j][n] - off[j + 1] * second[j + 1][n]) * inverse[j][n];
+        }
     }
 }
 
-/// Line 8 on the own rows, the scaled step's direction and its partial sums, in one pass.
+/// Row `i` of a 2-D array whose lanes have unit stride, as a slice of `lanes`.
+#[inline(always)]
+unsafe fn row<'a>(array: &Array, i: isize, lanes: usize) -> &'a [f64] {
+    std::slice::from_raw_parts(array.at2(i, 0) as *const f64, lanes)
+}
+
+/// The same, to write.
+#[inline(always)]
+unsafe fn row_mut<'a>(array: &Array, i: isize, lanes: usize) -> &'a mut [f64] {
+    std::slice::from_raw_parts_mut(array.at2(i, 0), lanes)
+}
+
+/// Line 8 on the own rows, the scaled step's direction and its partial sums, a group of
+/// nodes at a time (their lane blocks solved side by side).
 ///
 /// ∇g = (e − predicted) − z into `gradient` (own rows in region order, as `z`) and
 /// d = P_k⁻¹ ∇g into `direction`'s tile `rows` (`metric`: P_k node k's lane block, or the
 /// identity). Per region into `sums`: (Δgᵀ Δλ, Δgᵀ P⁻¹ Δg, ‖d‖², ‖λ‖², ∇gᵀ d, g_j(λ),
 /// ‖∇g‖²), with Δg = ∇g − `base_gradient`, Δλ = `base_step` · `base_direction` and g_j(λ)
 /// the region's terms of the dual function, W e² + R u² + c_u u + λ ∇g (its constant left
-/// out). `first`: no base yet, Δ = 0.
+/// out). `first`: no base yet, Δ = 0. Every array's lanes have unit stride.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn scaled_gradient_and_sums(
     errors: &Array,
@@ -207,6 +252,8 @@ pub unsafe fn scaled_gradient_and_sums(
     starts: *const i64,
     regions: isize,
     metric: &Metric,
+    weights: &[f64],
+    r: f64,
     base_gradient: &Array,
     base_direction: &Array,
     base_step: f64,
@@ -216,57 +263,77 @@ pub unsafe fn scaled_gradient_and_sums(
     sums: &Array,
 ) {
     let lanes = gradient.shape[1] as usize;
-    let (w, r) = (metric.weights, metric.r);
-    let (mut g, mut d) = ([0.0f64; MAX_LANES], [0.0f64; MAX_LANES]);
-    let (mut dg, mut h) = ([0.0f64; MAX_LANES], [0.0f64; MAX_LANES]);
+    let step = if first { 0.0 } else { base_step };
+    let (mut d, mut h, mut free): (Group, Group, Group) = (
+        [[0.0; GROUP]; MAX_LANES],
+        [[0.0; GROUP]; MAX_LANES],
+        [[0.0; GROUP]; MAX_LANES],
+    );
     for region in 0..regions {
         let mut total = [0.0f64; 7];
-        for k in *starts.offset(region) as isize..*starts.offset(region + 1) as isize {
-            let row = *rows.offset(k) as isize;
-            for j in 0..lanes {
-                let jj = j as isize;
-                g[j] = (*errors.at2(row, jj) - *predicted.at2(row, jj)) - *z.at2(k, jj);
-                dg[j] = if first {
-                    0.0
-                } else {
-                    g[j] - *base_gradient.at2(k, jj)
-                };
-                d[j] = g[j];
-                h[j] = dg[j];
+        let (begin, end) = (
+            *starts.offset(region) as isize,
+            *starts.offset(region + 1) as isize,
+        );
+        let mut k = begin;
+        while k < end {
+            // a group of the region's nodes: ∇g and Δg, then their directions side by side
+            let count = (end - k).min(GROUP as isize) as usize;
+            for lane in 0..lanes {
+                for n in count..GROUP {
+                    (d[lane][n], h[lane][n], free[lane][n]) = (0.0, 0.0, 0.0); // padding
+                }
             }
-            if let Some(curvature) = metric.curvature {
-                solve_node_block(
-                    metric,
-                    *curvature.offset(k),
-                    inputs,
-                    row,
-                    lanes,
-                    &mut d,
-                    &mut h,
+            for n in 0..count {
+                let (at, kn) = (*rows.offset(k + n as isize) as isize, k + n as isize);
+                let (e, p, zk) = (
+                    row(errors, at, lanes),
+                    row(predicted, at, lanes),
+                    row(z, kn, lanes),
                 );
+                let (u, g) = (row(inputs, at, lanes), row_mut(gradient, kn, lanes));
+                let base = row(base_gradient, kn, lanes);
+                let curvature = metric
+                    .curvature
+                    .map_or(0.0, |c| metric.free * *c.offset(kn));
+                for j in 0..lanes {
+                    g[j] = (e[j] - p[j]) - zk[j];
+                    d[j][n] = g[j];
+                    h[j][n] = if first { 0.0 } else { g[j] - base[j] };
+                    let inside = metric.lower < u[j] && u[j] < metric.upper;
+                    free[j][n] = if inside { curvature } else { 0.0 };
+                }
             }
-            for j in 0..lanes {
-                let jj = j as isize;
-                let (lam, e, u) = (
-                    *prices.at2(row, jj),
-                    *errors.at2(row, jj),
-                    *inputs.at2(row, jj),
+            if metric.curvature.is_some() {
+                solve_node_blocks(metric, lanes, &free, &mut d, &mut h);
+            }
+            for n in 0..count {
+                let (at, kn) = (*rows.offset(k + n as isize) as isize, k + n as isize);
+                let (e, lam, u, c) = (
+                    row(errors, at, lanes),
+                    row(prices, at, lanes),
+                    row(inputs, at, lanes),
+                    row(c_u, at, lanes),
                 );
-                let dlam = if first {
-                    0.0
-                } else {
-                    base_step * *base_direction.at2(row, jj)
-                };
-                *gradient.at2(k, jj) = g[j];
-                *direction.at2(row, jj) = d[j];
-                total[0] += dg[j] * dlam;
-                total[1] += dg[j] * h[j];
-                total[2] += d[j] * d[j];
-                total[3] += lam * lam;
-                total[4] += g[j] * d[j];
-                total[5] += *w.add(j) * e * e + r * u * u + *c_u.at2(row, jj) * u + lam * g[j];
-                total[6] += g[j] * g[j];
+                let (g, base) = (row(gradient, kn, lanes), row(base_gradient, kn, lanes));
+                let (out, moved) = (
+                    row_mut(direction, at, lanes),
+                    row(base_direction, at, lanes),
+                );
+                for j in 0..lanes {
+                    let dg = if first { 0.0 } else { g[j] - base[j] };
+                    out[j] = d[j][n];
+                    total[0] += dg * (step * moved[j]);
+                    total[1] += dg * h[j][n];
+                    total[2] += d[j][n] * d[j][n];
+                    total[3] += lam[j] * lam[j];
+                    total[4] += g[j] * d[j][n];
+                    total[5] +=
+                        weights[j] * e[j] * e[j] + r * u[j] * u[j] + c[j] * u[j] + lam[j] * g[j];
+                    total[6] += g[j] * g[j];
+                }
             }
+            k += count as isize;
         }
         for (column, value) in total.iter().enumerate() {
             *sums.at2(region, column as isize) = *value;

@@ -408,23 +408,36 @@ unsafe extern "C" fn py_scaled_gradient_and_sums(
             "weights must have one entry per horizon step, at most 64",
         )?;
         a.require(
+            [
+                &errors,
+                &predicted,
+                &z,
+                &prices,
+                &inputs,
+                &c_u,
+                &base_gradient,
+                &base_direction,
+                &gradient,
+                &direction,
+            ]
+            .iter()
+            .all(|t| t.strides[1] == 1 || t.shape[1] == 1),
+            "every array's lanes must have unit stride",
+        )?;
+        a.require(
             !node || curvature.len() == rows.len(),
             "curvature must have one entry per own row",
         )?;
         a.require(r > 0.0 && rho >= 0.0, "r must be > 0 and rho ≥ 0")?;
         regions_in(&a, &rows, &starts, shape[0])?;
-        let metric = dual::Metric {
-            curvature: if node {
-                Some(curvature.f64() as *const f64)
-            } else {
-                None
-            },
-            weights: weights.f64(),
-            r,
-            rho,
-            lower,
-            upper,
+        let weights =
+            std::slice::from_raw_parts(weights.f64() as *const f64, weights.len() as usize);
+        let curvature = if node {
+            Some(curvature.f64() as *const f64)
+        } else {
+            None
         };
+        let metric = dual::Metric::new(curvature, weights, r, rho, lower, upper);
         without_gil(|| {
             dual::scaled_gradient_and_sums(
                 &errors,
@@ -437,6 +450,8 @@ unsafe extern "C" fn py_scaled_gradient_and_sums(
                 starts.i64(),
                 regions,
                 &metric,
+                weights,
+                r,
                 &base_gradient,
                 &base_direction,
                 base_step,
