@@ -101,6 +101,15 @@ def test_every_dual_step_meets_the_kkt_conditions_of_the_dual(
     assert (upper - lower) / optimum <= 1e-9
 
 
+def test_at_n_1_the_scaled_step_is_the_safeguarded_bb_step() -> None:
+    """No horizon to couple: the lane metric is left out, and the iterates are the same."""
+    c = case(1)
+    methods: tuple[DualStep, ...] = ("scaled-bb", "nonmonotone-bb")
+    scaled, plain = (c.dmpc((3, 2), dual_step=m).solve(c.inputs) for m in methods)
+    assert scaled.iterations == plain.iterations
+    np.testing.assert_array_equal(scaled.prices, plain.prices)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_the_split_into_shares_does_not_change_a_bit(method: DualStep) -> None:
     """γ, momentum and refusals come from sums added in region order, and every array moves

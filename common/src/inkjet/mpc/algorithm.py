@@ -178,9 +178,8 @@ class ShareRun:
             return False
         self.step, stop = step
         if stop:  # line 10 on the own nodes is all the final values need
-            own = self.share.own
-            prices = self.prices[own] + self.step.gamma * self.iterates.exported[own]
-            u0 = self.share.inputs[own, 0]
+            prices = self.iterates.final(self.prices, self.step)
+            u0 = self.share.inputs[self.share.own, 0]
             link.send_final(self.lead, self.iteration, u0, prices)
             self.phase = Phase.DONE
         else:
@@ -226,7 +225,7 @@ class PriceRun:
         self.scan, self.prices = scan, prices
         self.max_iterations, self.deadline = settings.max_iterations, deadline
         self.tolerance = settings.tolerance
-        self.rule = step_rule(settings.dual_step, safe_step, settings.tolerance)
+        self.rule = step_rule(settings.dual_step, safe_step, settings.tolerance, qp.horizon)
         self.share_nodes = [share_nodes(regions, s) for s in shares]
         self.iteration = 1
         self.residuals: list[float] = []

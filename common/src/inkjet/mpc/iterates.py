@@ -4,10 +4,10 @@
 runs line 6 at the tile's prices, asks its iterates for line 8 and the partial sums of the
 coordinator's rule (:mod:`inkjet.mpc.price_step`), exports their ``exported`` array to the
 shares whose tiles hold its nodes and imports theirs into it, and hands the coordinator's
-:class:`~inkjet.mpc.price_step.Step` to :meth:`move` (line 10). Every array is moved by the
-same arithmetic on the same values in every share that holds a node, so a tile's prices
-are its neighbours' to the last bit; and ``prices + γ exported`` on the own nodes is always
-λ^{s+1}, which the final values carry.
+:class:`~inkjet.mpc.price_step.Step` to :meth:`move` (line 10), or, after the last
+iteration, to :meth:`final` for λ^{s+1} on the own nodes. Every array is moved by the same
+arithmetic on the same values in every share that holds a node, so a tile's prices are its
+neighbours' to the last bit.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from inkjet.mpc.price_step import Step
+from inkjet.mpc.price_step import Step, lane_metric
 from inkjet.mpc.share import Share
 
 
@@ -31,6 +31,10 @@ class Iterates(Protocol):
 
     def move(self, prices: np.ndarray, step: Step) -> None:
         """Line 10 on the tile, once the halo of ``exported`` is in; the new prices staged."""
+        ...
+
+    def final(self, prices: np.ndarray, step: Step) -> np.ndarray:
+        """Line 10 on the own nodes only: λ^{s+1} after the last step, for the final values."""
         ...
 
 
@@ -52,6 +56,10 @@ class GradientIterates:
         self.share.ascend(prices, step.gamma, self.exported)
         self.step = step.gamma
         self.exported, self.previous = self.previous, self.exported
+
+    def final(self, prices: np.ndarray, step: Step) -> np.ndarray:
+        own = self.share.own
+        return prices[own] + step.gamma * self.exported[own]
 
 
 class ScaledIterates:
@@ -86,6 +94,12 @@ class ScaledIterates:
             self.gradient, self.base_gradient = self.base_gradient, self.gradient
         self.base_step = step.gamma
 
+    def final(self, prices: np.ndarray, step: Step) -> np.ndarray:
+        own = self.share.own
+        if step.retry:  # the solve ends on a refused point: the next trial, from the base
+            return prices[own] + (step.gamma - self.base_step) * self.base_direction[own]
+        return prices[own] + step.gamma * self.exported[own]
+
 
 class NesterovIterates:
     """Nesterov's (``nesterov``): the tile's prices are the extrapolated y^s where line 6
@@ -105,6 +119,10 @@ class NesterovIterates:
     def move(self, prices: np.ndarray, step: Step) -> None:
         self.share.extrapolate(prices, self.iterate, step.gamma, step.momentum, self.exported)
 
+    def final(self, prices: np.ndarray, step: Step) -> np.ndarray:
+        own = self.share.own  # λ^{s+1} = y^s + γ d^s
+        return prices[own] + step.gamma * self.exported[own]
+
 
 def iterates_for(share: Share) -> Iterates:
     """The iterates of the share's ``dual_step``."""
@@ -112,4 +130,4 @@ def iterates_for(share: Share) -> Iterates:
         return GradientIterates(share)
     if share.dual_step == "nesterov":
         return NesterovIterates(share)
-    return ScaledIterates(share, node=share.dual_step == "scaled-bb")
+    return ScaledIterates(share, node=lane_metric(share.dual_step, share.qp.horizon))

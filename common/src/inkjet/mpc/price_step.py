@@ -15,7 +15,7 @@ it keeps and sums, is :mod:`inkjet.mpc.iterates`.
   d = P⁻¹ ∇g with P the dual Hessian's block of each node over its N horizon steps
   (:meth:`inkjet.mpc.share.Share.scaled_gradient`), the BB ratio and the safeguard in that
   metric — the scaled gradient method of Bonettini, Zanella and Zanni (Inverse Problems
-  25, 2009).
+  25, 2009). At N = 1 there is no horizon to couple, and it is ``nonmonotone-bb``.
 * ``nesterov`` — :class:`NesterovStep`: the fast dual gradient method of Giselsson, Doan,
   Keviczky, De Schutter and Rantzer (Automatica 49, 2013) in their diagonal metric, with
   the adaptive restart of O'Donoghue and Candès (Found. Comput. Math. 15, 2015).
@@ -241,12 +241,18 @@ SUMS_COLUMNS: dict[DualStep, int] = {
 """Partial sums per region each rule reads: the width of a share's sums message."""
 
 
-def step_rule(dual_step: DualStep, safe_step: float, tolerance: float) -> StepRule:
-    """The coordinator's rule for ``controller.dual_step``."""
+def lane_metric(dual_step: DualStep, horizon: int) -> bool:
+    """Whether the shares scale ∇g by each node's lane block: ``scaled-bb`` with N > 1.
+
+    At N = 1 a node has no horizon to couple, and ``scaled-bb`` is ``nonmonotone-bb``.
+    """
+    return dual_step == "scaled-bb" and horizon > 1
+
+
+def step_rule(dual_step: DualStep, safe_step: float, tolerance: float, horizon: int) -> StepRule:
+    """The coordinator's rule for ``controller.dual_step`` at horizon N."""
     if dual_step == "bb":
         return PriceStep(safe_step, tolerance)
-    if dual_step == "nonmonotone-bb":
-        return SafeguardedStep(safe_step)
-    if dual_step == "scaled-bb":
-        return SafeguardedStep(1.0)
-    return NesterovStep()
+    if dual_step == "nesterov":
+        return NesterovStep()
+    return SafeguardedStep(1.0 if lane_metric(dual_step, horizon) else safe_step)

@@ -37,10 +37,12 @@ NODE_BLOCK_FACTOR = 0.4
 
 Both are smoothing: they pass a smooth mode whole and damp the grid's finest (𝒜 keeps 0.006
 of a checkerboard at the tray's pitch). A block that takes them as ρ for every mode is exact
-for none; over modes passed by any factor α ∈ [0, 1], the ratio of the largest to the
-smallest ratio of the true curvature to the block's is least at ρ = 0.375–0.475 for
-N = 3 … 10 with Q = P and R/Q from 0.01 to 1 (it is 14 at N = 5, R/Q = 0.1, against 169
-for ρ = 1 and 46 for ρ = 0); at N = 1 every ρ gives the same. docs/benchmarks.md."""
+for none; over modes that both pass by one factor α ∈ [0, 1], the spread (largest over
+smallest) of the true curvature's ratio to the block's is least at ρ = 0.375–0.475 for
+N = 3 … 10 with Q = P and R/Q from 0.01 to 1: 14 at N = 5, R/Q = 0.1, against 169 for
+ρ = 0 or 1. At N = 1 there is no horizon to couple and every ρ gives the same bound; the
+blocks then cost iterations (19–23 per layer against the unscaled step's 18), so ``scaled-bb``
+takes no metric at N = 1 (:func:`inkjet.mpc.price_step.lane_metric`). docs/benchmarks.md."""
 
 
 class LayerOperator(Protocol):
@@ -240,7 +242,7 @@ class Share:
         are 1: flow keeps the liquid), the weights, and ℬℬᵀ/R (as ρ (ℬℬᵀ1)_k / R) where the
         local minimum leaves u_i inside the box; else P = I. Where an input is clipped the
         dual's curvature is the horizon's coupling alone, small for prices smooth along the
-        horizon (its least eigenvalue at N = 5 is a fortieth of the free nodes'), which is
+        horizon (0.04 at N = 5 on the T-shape, where the free nodes' reaches 6.8), which is
         what slows the unscaled step. The base is the last accepted prices: their gradient
         (``base_gradient``), direction and step; ``first``: none yet.
         """
@@ -250,8 +252,8 @@ class Share:
         _kernels.scaled_gradient_and_sums(
             self.errors, predicted, self._z_by_region, prices, self.inputs, self.c_u,
             self._tile_rows, self._region_starts, node, curvature, self.error_weight,
-            self.qp.weights.r, NODE_BLOCK_FACTOR, self.lower, self.upper, base_gradient,
-            base_direction, base_step, first, gradient, direction, sums,
+            self.qp.weights.r, NODE_BLOCK_FACTOR, self.lower, self.upper,
+            base_gradient, base_direction, base_step, first, gradient, direction, sums,
         )  # fmt: skip
         return sums
 
