@@ -162,9 +162,9 @@ class SafeguardedStep:
     Lampariello and Lucidi; maximising the concave dual); else γ shrinks by ``shrink`` and
     the shares try again from λ, until γ reaches its floor. After an accepted point the
     step is the BB ratio in the metric, −Δgᵀ Δλ / (Δgᵀ P⁻¹ Δg) (Bonettini et al.'s scaled
-    BB), clamped to [first · min_factor, first · max_factor], or the last one if unusable.
-    ``first`` is the first step: the safe step for P = I, 1 in the lane metric (the node's
-    own curvature).
+    BB), clamped to [first_step · min_factor, first_step · max_factor], or the last one if
+    unusable. ``first_step``: the safe step for P = I, 1 in the lane metric (whose blocks
+    are the nodes' own curvature).
     """
 
     first_step: float
