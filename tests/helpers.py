@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 from inkjet.config import JobConfig
-from inkjet.halo import HALO_TOLERANCE
 from inkjet.library import DropletLibrary, DropletLibraryConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import create_cluster, issue

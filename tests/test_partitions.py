@@ -47,8 +47,8 @@ pytestmark = [
 
 LEASE_MS = 1000
 CUT_SECONDS = 3 * LEASE_MS / 1000  # longer than the lease: the far side gives the link up
-FLAP_LAYERS = 600  # 300 took under 20 s here: at 0.04 s a layer this still outlasts 5 flaps
-REPLAY_LAYERS = 150  # outlasts a cut, a rejoin and two replays
+FLAP_LAYERS = 1500  # 600 took about 20 s with the scaled step: this outlasts 5 flaps (20 s)
+REPLAY_LAYERS = 400  # outlasts a cut, a rejoin and two replays at 0.015 s a layer
 VICTIM = "worker-1"
 
 

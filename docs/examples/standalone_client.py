@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 import zenoh
 
-VERSION = 3
+VERSION = 4
 MAGIC = b"INKJ"
 PREFIX = struct.Struct("<4sI")  # magic, header length (little-endian)
 DTYPES = {"float64": "<f8", "int64": "<i8", "int32": "<i4", "uint8": "u1", "bool": "?"}

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from inkjet.runtime.messages import SPECS, Body, Empty, Kind
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 MAGIC = b"INKJ"
 _PREFIX = struct.Struct("<4sI")
 
