@@ -4,6 +4,7 @@ a seeded synthetic droplet library."""
 from __future__ import annotations
 
 import io
+import re
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager, contextmanager
@@ -114,9 +115,16 @@ def local_cluster(
         cluster.down(root)
 
 
+def layer_number(name: str) -> int:
+    """The layer of a layer file's name: past layer 999 the names sort wrongly as text."""
+    return int(name.rsplit("_", 1)[1].split(".")[0])
+
+
 def layers_of(files: dict[str, np.ndarray], controller: str) -> list[dict[str, np.ndarray]]:
     """The arrays of ``controller``'s layers, in order, from a job's result files."""
-    names = sorted(n for n in files if n.startswith(f"{controller}/layer_") and n.endswith(".npz"))
+    names = sorted(
+        (n for n in files if re.fullmatch(rf"{controller}/layer_\d+\.npz", n)), key=layer_number
+    )
     return [dict(np.load(io.BytesIO(files[n].tobytes()))) for n in names]
 
 

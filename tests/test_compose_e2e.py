@@ -36,7 +36,12 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from helpers import HEIGHTS_ACROSS_TILINGS_MM, PATTERN_ACROSS_TILINGS_PL, wait_until
+from helpers import (
+    HEIGHTS_ACROSS_TILINGS_MM,
+    PATTERN_ACROSS_TILINGS_PL,
+    layer_number,
+    wait_until,
+)
 from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.runtime.certs import create_cluster, hand_over
@@ -420,7 +425,10 @@ def assert_same_print(
     """Every layer's pattern, heights and scan as in ``runs``; a bridged print knows no true
     heights, so its heights are its scans (docs/printers.md)."""
     for controller, run_ in runs.items():
-        names = sorted(n for n in files if re.fullmatch(rf"{controller}/layer_\d+\.npz", n))
+        names = sorted(
+            (n for n in files if re.fullmatch(rf"{controller}/layer_\d+\.npz", n)),
+            key=layer_number,
+        )
         assert len(names) == len(run_.layers), (controller, names)
         for name, record in zip(names, run_.layers, strict=True):
             with np.load(io.BytesIO(files[name])) as layer:
