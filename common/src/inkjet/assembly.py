@@ -14,8 +14,8 @@ import numpy as np
 
 from inkjet.bitmaps import LevelBitmap
 from inkjet.config import JobConfig
-from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
-from inkjet.grid import Grid, nodes_per_mean_pitch, per_axis
+from inkjet.droplet import PICOLITRE_MM3, Footprints, place, spot_stencil
+from inkjet.grid import Grid
 from inkjet.halo import measure_halos
 from inkjet.library import DropletLibrary
 from inkjet.model import FlowModel, LiftedModel, lift, link_flowability
@@ -217,9 +217,7 @@ def model_stencil(job: JobConfig, library: DropletLibrary | None) -> np.ndarray:
     width = job.model.droplet_width
     if width is None:
         return (library or build_library(job)).mean_stencil()
-    across, down = nodes_per_mean_pitch(job.grid.pitch_xy)
-    width_x, width_y = per_axis(width)
-    return gaussian_stencil((width_x * across, width_y * down), job.plant.library.stencil_radius)
+    return spot_stencil(width, job.grid.pitch_xy, job.plant.library.stencil_radius)
 
 
 @dataclass

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
+from inkjet.droplet import PICOLITRE_MM3, spot_stencil
 from inkjet.grid import AxisValue, Grid, nodes_per_mean_pitch, per_axis
 from inkjet.model import busiest_degree, link_flowability
 from inkjet.sweep import Droplets, Sweep
@@ -86,9 +86,8 @@ class Parameters:
         k, width = model.job.model.flowability, model.job.model.droplet_width
         if width is None:
             width = stencil_width(model.stencil, model.grid)
-        if model.grid.pitch_x != model.grid.pitch_y:
-            return cls(per_axis(k), model.volume_factor, per_axis(width))
-        if isinstance(k, tuple) or isinstance(width, tuple):  # a pair on a square grid
+        paired = isinstance(k, tuple) or isinstance(width, tuple)  # given per axis
+        if paired or model.grid.pitch_x != model.grid.pitch_y:
             return cls(per_axis(k), model.volume_factor, per_axis(width))
         return cls(k, model.volume_factor, width)
 
@@ -198,9 +197,7 @@ class LayerPredictor:
         return cls(model.grid, model.path, model.job.model.flow_radius, model.stencil.shape[0] // 2)
 
     def sweep(self, parameters: Parameters) -> Sweep:
-        across, down = nodes_per_mean_pitch(self.grid.pitch_mm)
-        width_x, width_y = per_axis(parameters.droplet_width)
-        stencil = gaussian_stencil((width_x * across, width_y * down), self.stencil_radius)
+        stencil = spot_stencil(parameters.droplet_width, self.grid.pitch_mm, self.stencil_radius)
         droplets = Droplets.uniform(stencil, self.path, parameters.volume_gain)
         k = link_flowability(self.grid, parameters.flowability)
         scale = PICOLITRE_MM3 / self.grid.cell_area

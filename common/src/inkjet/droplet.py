@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inkjet.grid import Grid, per_axis
+from inkjet.grid import Grid, PitchMM, nodes_per_mean_pitch, per_axis
 
 PICOLITRE_MM3 = 1e-6
 """Droplet volumes are in picolitres; heights are in mm; 1 pL = 1e-6 mm³."""
@@ -37,6 +37,14 @@ def gaussian_stencil(
 
     stencil = np.outer(cell_mass(offset[1], sigma_y), cell_mass(offset[0], sigma_x))
     return stencil / stencil.sum()
+
+
+def spot_stencil(width: float | tuple[float, float], pitch: PitchMM, radius: int) -> np.ndarray:
+    """:func:`gaussian_stencil` of a spot ``width`` mean pitches wide (one σ, or (x, y)) on
+    a grid of ``pitch``: round in mm, so it covers more nodes along the finer axis."""
+    width_x, width_y = per_axis(width)
+    across, down = nodes_per_mean_pitch(pitch)
+    return gaussian_stencil((width_x * across, width_y * down), radius)
 
 
 @dataclass(frozen=True)
