@@ -217,7 +217,7 @@ class Share:
         sums = np.empty((self._region_starts.size - 1, 4))
         _kernels.gradient_and_sums(
             self.errors, predicted, self._z_by_region, prices, self._tile_rows,
-            self._region_starts, out if first else previous, step, first, out, sums,
+            self._region_starts, out if previous is None else previous, step, first, out, sums,
         )  # fmt: skip
         return sums
 
