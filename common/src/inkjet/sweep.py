@@ -169,6 +169,7 @@ class Sweep:
         heights: np.ndarray,
         volumes: np.ndarray,
         overwrite: bool = False,
+        *,
         general: bool = False,
     ) -> np.ndarray:
         """𝒜 h + ℬ u for lanes stacked as columns: (tile nodes, lanes) each.
@@ -186,15 +187,16 @@ class Sweep:
         prices: np.ndarray,
         overwrite: bool = False,
         out: np.ndarray | None = None,
-        general: bool = False,
         accumulate: bool = False,
+        *,
+        general: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(𝒜ᵀ λ, ℬᵀ λ) for lanes stacked as columns.
 
         ``overwrite`` lets the sweep run in ``prices`` itself (as :meth:`forward`);
         ``out`` (tile nodes, lanes) receives ℬᵀ λ instead of a new array, or with
         ``accumulate`` has it added (a caller that zeroes ``out`` as it reads it saves
-        the sweep a pass over it).
+        the sweep a pass over it). ``general``: the general path only.
         """
         lanes = prices.shape[1]
         if out is None:

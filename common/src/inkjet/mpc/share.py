@@ -49,6 +49,7 @@ class LayerOperator(Protocol):
     """𝒜 and ℬ on one tile, in the QP's scaled units, for lanes stacked as columns.
 
     :class:`inkjet.sweep.Sweep` is the one the controllers use; the whole grid's is exact.
+    (Its keyword-only ``general``, for tests of its paths, is no part of this protocol.)
     """
 
     tile: Tile
