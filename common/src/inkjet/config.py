@@ -36,6 +36,10 @@ from inkjet.tiling import Tiling, count_refusal
 ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
 DualStep = Literal["bb", "nonmonotone-bb", "nesterov", "scaled-bb"]
 """How DMPC moves its prices (lines 9–10 of Algorithm 1; :mod:`inkjet.mpc.price_step`)."""
+LocalSolver = Literal["closed_form", "piqp"]
+"""How DMPC's shares take line 6 of Algorithm 1 (:class:`inkjet.mpc.share.Share`)."""
+CMPCSolver = Literal["piqp", "clarabel"]
+"""CMPC's QP solver (:mod:`inkjet.mpc.cmpc`)."""
 CLASS_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 """``module:Class``, the module by its dotted import name."""
 BUILTIN_SHAPES = ("t-shape", "square")
@@ -181,7 +185,7 @@ class ControllerConfig(_Section):
         description="DMPC layer deadline (s): past it the solve stops with the last local "
         "minima, marked not converged; a printer does not wait for the controller",
     )
-    local_solver: Literal["closed_form", "piqp"] = "closed_form"
+    local_solver: LocalSolver = "closed_form"
     dual_step: DualStep = Field(
         "scaled-bb",
         description="DMPC's price step: `scaled-bb`, Barzilai–Borwein in each node's lane "
@@ -189,7 +193,7 @@ class ControllerConfig(_Section):
         "(19); `nonmonotone-bb`, eq. (19) with the safeguard; `nesterov`, the fast gradient "
         "with adaptive restart (docs/benchmarks.md)",
     )
-    cmpc_solver: Literal["piqp", "clarabel"] | None = Field(
+    cmpc_solver: CMPCSolver | None = Field(
         None,
         description="CMPC's QP solver; default: piqp for N = 1, Clarabel for N > 1 (the "
         "faster one here, docs/reproduction.md)",

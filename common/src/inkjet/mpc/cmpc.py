@@ -30,7 +30,8 @@ slow with piqp: ~1 min at 40², N = 3 and ~20 min with ~10 GB at 60², N = 5.
 from __future__ import annotations
 
 import time
-from typing import Literal, NamedTuple, Protocol
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import clarabel
 import numpy as np
@@ -40,7 +41,8 @@ import scipy.sparse as sp
 from inkjet.mpc.problem import LayerData, LayerInputs, MPCProblem
 from inkjet.mpc.result import MPCResult
 
-CMPCSolver = Literal["piqp", "clarabel"]
+if TYPE_CHECKING:
+    from inkjet.config import CMPCSolver
 
 
 class SolverError(RuntimeError):
@@ -114,7 +116,10 @@ class CentralizedMPC:
     ) -> None:
         self.problem = problem
         self.solver_name: CMPCSolver = solver or default_solver(problem.horizon)
-        backends = {"piqp": PiqpBackend, "clarabel": ClarabelBackend}
+        backends: dict[CMPCSolver, Callable[[MPCProblem, float, int], Backend]] = {
+            "piqp": PiqpBackend,
+            "clarabel": ClarabelBackend,
+        }
         self.backend: Backend = backends[self.solver_name](problem, tolerance, max_iter)
 
     def solve(self, inputs: LayerInputs) -> MPCResult:

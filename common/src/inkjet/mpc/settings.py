@@ -6,10 +6,8 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from inkjet.mpc.share import LocalSolver
-
 if TYPE_CHECKING:
-    from inkjet.config import ControllerConfig, DualStep
+    from inkjet.config import ControllerConfig, DualStep, LocalSolver
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ iterate, do not depend on how the grid is split: shares only distribute the work
 from __future__ import annotations
 
 from functools import cached_property
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import piqp
@@ -28,9 +28,7 @@ from inkjet.sweep import lane_storage
 from inkjet.tiles import Tile
 
 if TYPE_CHECKING:
-    from inkjet.config import DualStep
-
-LocalSolver = Literal["closed_form", "piqp"]
+    from inkjet.config import DualStep, LocalSolver
 
 NODE_BLOCK_FACTOR = 0.4
 """ρ: the part of 𝒜 and of ℬℬᵀ/(ℬℬᵀ1) a node's lane block keeps (:meth:`Share.scaled_gradient`).
