@@ -85,7 +85,7 @@ def timing_figure(
     horizons: Sequence[int],
     over_budget_at: float,
     path: Path,
-    partial: Collection[tuple[str, int, int]] = (),
+    partial: Collection[tuple[str, int | None, int]] = (),
 ) -> None:
     """Per-layer solve time against grid size, one line per controller and horizon (Fig. 7).
 

@@ -19,7 +19,7 @@ import platform
 import queue
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import date
@@ -288,7 +288,7 @@ class Reproduction:
         return "\n".join(lines) + "\n"
 
 
-def fitted_exponent(points: list[tuple[float, float]]) -> float:
+def fitted_exponent(points: Sequence[tuple[float, float]]) -> float:
     """b of the least-squares line log t = log a + b log nodes through ``points``."""
     xs = [math.log(n) for n, _ in points]
     ys = [math.log(t) for _, t in points]

@@ -121,7 +121,9 @@ def map_png(values: np.ndarray, scale: Scale) -> bytes:
     image = Image.fromarray(scale.colour(values[::-1]))
     factor = max(1, MAP_PIXELS // max(values.shape))
     if factor > 1:
-        image = image.resize((image.width * factor, image.height * factor), Image.NEAREST)
+        image = image.resize(
+            (image.width * factor, image.height * factor), Image.Resampling.NEAREST
+        )
     width = max(image.width, BAR_WIDTH)
     out = Image.new("RGB", (width, image.height + BAR_HEIGHT), "white")
     out.paste(image, (0, 0))

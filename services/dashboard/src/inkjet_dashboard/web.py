@@ -30,7 +30,7 @@ from inkjet.config import parse_job
 from inkjet.model_check import MISMATCH
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
-from inkjet.runtime.messages import NAME_PATTERN, TERMINAL, Action
+from inkjet.runtime.messages import NAME_PATTERN, TERMINAL, Action, JobStatus
 from inkjet.runtime.roles import SERVICES
 
 from inkjet_dashboard import render
@@ -73,7 +73,7 @@ class Preview:
     """One job's page as last drawn, and what it was drawn from."""
 
     owner: str
-    version: tuple[Any, ...]
+    version: tuple[int, JobStatus, int] | None  # layers done, status, worker changes
     data: dict[str, Any]
     pictures: dict[str, bytes]
 
@@ -313,9 +313,9 @@ async def preview_of(request: web.Request, job_id: str, fresh: bool) -> Preview:
             (seen.latest.layers_done, seen.latest.status, feed.workers_changed) if seen else None
         )
         cached = previews.get(job_id)
-        mine = cached is not None and user in (cached.owner, ADMIN)
-        if mine and (not fresh or cached.version == version):  # type: ignore[union-attr]
-            return cached  # type: ignore[return-value]
+        mine = cached if cached is not None and user in (cached.owner, ADMIN) else None
+        if mine is not None and (not fresh or mine.version == version):
+            return mine
         began = time.perf_counter()
         data, arrays = await asked(feed, user, "preview", job_id)
         asked_at = time.perf_counter()
