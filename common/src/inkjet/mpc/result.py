@@ -7,8 +7,12 @@ about a solve (its convergence least of all) is made up on the way to the record
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
+
+StopReason = Literal["converged", "iteration limit", "deadline"]
+"""Why Algorithm 1 stopped: line 11's test, s_max, or the layer's deadline."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,6 +32,7 @@ class MPCResult:
 class DMPCResult(MPCResult):
     """Algorithm 1's solve, with what the next layer and the logs need from it."""
 
+    status: StopReason  # why Algorithm 1 stopped
     prices: np.ndarray  # λ by node and horizon step (n, N): the next layer's warm start
     residuals: list[float]  # ‖∇g^s‖ per iteration
     price_changes: list[float] = field(default_factory=list)
