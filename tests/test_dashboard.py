@@ -109,17 +109,59 @@ def test_a_map_s_colour_bar_runs_over_its_range_in_its_unit() -> None:
     assert tall.shape[1] == render.BAR_WIDTH
 
 
+def coloured(image: np.ndarray, colour: str) -> np.ndarray:
+    """Where ``image`` is exactly ``colour`` (``#rrggbb``): a series' own pixels."""
+    return np.all(image == tuple(bytes.fromhex(colour[1:])), axis=2)
+
+
+def trace(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The columns a drawn curve covers and its mean row in each (rows grow downwards)."""
+    columns = np.flatnonzero(mask.any(axis=0))
+    assert columns.size > 10, "no curve drawn"
+    return columns, np.array([np.flatnonzero(mask[:, k]).mean() for k in columns])
+
+
+def straightness(columns: np.ndarray, rows: np.ndarray) -> tuple[float, float]:
+    """The slope of the least-squares line through a trace, and the trace's largest
+    distance from it (pixels)."""
+    slope, offset = np.polyfit(columns, rows, 1)
+    return float(slope), float(np.abs(rows - (slope * columns + offset)).max())
+
+
 def test_the_convergence_and_bed_pictures_show_their_data() -> None:
-    history = [{"iterations": 20 + i, "seconds": 0.5 + 0.1 * i} for i in range(5)]
+    counts = [20, 21, 22, 23, 24]
+    history = [{"iterations": k, "seconds": 0.5 + 0.1 * i} for i, k in enumerate(counts)]
     changes = {i + 1: list(np.logspace(0, -4, 15 + i)) for i in range(5)}
     plot = pixels(render.convergence_png(history, changes))
-    assert (plot != 255).any(axis=2).mean() > 0.03
+    width, box_height = render.PANEL[0], render.PANEL[1] - render.MARGIN[1] - render.MARGIN[3]
+    bars, times, prices = (plot[:, k * width : (k + 1) * width] for k in range(3))
+    # A bar per layer, as tall as its iterations (the bars stand on zero).
+    blue = coloured(bars, "#4c72b0")
+    columns = np.flatnonzero(blue.any(axis=0))
+    runs = np.split(columns, np.flatnonzero(np.diff(columns) > 1) + 1)
+    assert len(runs) == len(counts), "one bar per layer"
+    bottom = np.flatnonzero(blue.any(axis=1))[-1]
+    tall = np.array([bottom - np.flatnonzero(blue[:, run].any(axis=1))[0] for run in runs])
+    np.testing.assert_allclose(tall / tall[-1], np.array(counts) / counts[-1], atol=0.01)
+    # The planning time rises in a straight line (0.1 s a layer) over the chart's height.
+    columns, rows = trace(coloured(times, "#dd8452"))
+    slope, off = straightness(columns, rows)
+    assert slope < 0 and off <= 2.5 and np.ptp(rows) > 0.8 * box_height, (slope, off)
+    # The newest layer's price change falls straight on the log axis (geometric), drawn
+    # strong (left of its label, top right); the older layers' in grey.
+    green = coloured(prices, "#55a868")
+    columns, rows = trace(green[:, : 3 * width // 4])
+    slope, off = straightness(columns, rows)
+    assert slope > 0 and off <= 2.5 and np.ptp(rows) > 0.6 * box_height, (slope, off)
+    assert coloured(prices, "#bbbbbb").sum() > 300, "the older layers' curves"
+    axes_only = pixels(render.convergence_png([], {}))  # before the first layer
+    for colour in ("#4c72b0", "#dd8452", "#55a868"):
+        assert not coloured(axes_only, colour).any(), "no data, no series drawn"
     open_loop = [{"controller": "ol", "iterations": 0, "seconds": 0.0}] * 5
     dmpc = [{"controller": "dmpc", **h} for h in history]
     mixed = pixels(render.convergence_png(open_loop + dmpc, changes))
     np.testing.assert_array_equal(mixed, plot)  # open loop's layers plan nothing: left out
-    empty = pixels(render.convergence_png([], {}))  # before the first layer
-    assert empty.shape == plot.shape
+    assert axes_only.shape == plot.shape
     errors = [  # DMPC's half open loop's: the lines apart, neither hiding the other
         {"controller": c, "layer": i, "rms_error_mm": k * i / 100, "max_abs_error_mm": k * i / 50}
         for c, k in (("ol", 1.0), ("dmpc", 0.5))
