@@ -6,9 +6,10 @@
 * DMPC reaches CMPC's cost for several partitions and horizons, with the same iterates for
   any split into shares (also when each share sees only its rows and the halo, or only its
   tile and the halo on all four sides, reading up to eight neighbours); its local
-  step's closed form is the piqp solve and the KKT point of its local Lagrangian; its
-  pattern stays in the box even when stopped early; the BB step's safeguards hold; and
-  warm-started prices make an identical second layer cheaper.
+  step's closed form is the piqp solve and the KKT point of its local Lagrangian; stopped
+  early (by s_max or a passed deadline) it prints the Lagrangian's minimum over the box at
+  its prices, where the box binds; the BB step's safeguards hold; and warm-started prices
+  make an identical second layer cheaper.
 * DMPC = CMPC, and bands widened by the halo = the whole grid, on a grid with a pitch per
   axis as well.
 """
@@ -31,7 +32,15 @@ from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.price_step import PartialSums, PriceStep
-from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, MPCProblem, Weights, by_node
+from inkjet.mpc.problem import (
+    LayerData,
+    LayerInputs,
+    LayerQP,
+    MPCProblem,
+    Weights,
+    by_node,
+    stacked,
+)
 from inkjet.mpc.result import MPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
@@ -219,7 +228,6 @@ def test_cmpc_matches_an_independent_bounded_least_squares_solve(horizon: int, s
     reference = c.problem.cost_of_inputs(inputs, c.data)
     assert result.objective == pytest.approx(reference, rel=1e-8)
     np.testing.assert_allclose(c.problem.inputs(result.x), inputs.reshape(horizon, -1), atol=1e-5)
-    assert np.all((result.u >= 0.0) & (result.u <= 2 * V0))
     np.testing.assert_allclose(result.u, inputs[: c.problem.n] * V0, atol=1e-5 * V0)
 
 
@@ -505,26 +513,53 @@ def test_closed_form_local_minimum_is_the_piqp_solve(horizon: int) -> None:
             assert np.all((u >= closed.lower) & (u <= closed.upper))
 
 
+def box_minimum_pattern(c: Case, prices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """u_0 (pL) of the Lagrangian's minimum over the box at ``prices`` (n, N), from the
+    explicit F, and the same u_0 of its stationary point, unclipped.
+
+    L = xᵀ H x + cᵀ x + λᵀ (F x − z) is separable with H diagonal, so its minimum over the
+    box is its stationary point clipped, entry by entry.
+    """
+    p = c.problem
+    stationary = -(c.data.c + p.F.T @ stacked(prices)) / (2.0 * p.h_diag)
+    u0 = p.u_index(0)
+    clipped = np.clip(stationary[u0], p.lower[u0], p.upper[u0])
+    return clipped * p.v_nominal, stationary[u0] * p.v_nominal
+
+
+def bad_warm_start(dmpc: DistributedMPC) -> np.ndarray:
+    """Prices far from the layer's, which drive the local minima into both bounds."""
+    dmpc.prices = 30.0 * np.random.default_rng(5).standard_normal(dmpc.prices.shape)
+    return dmpc.prices.copy()
+
+
 @pytest.mark.parametrize("solver", ["closed_form", "piqp"])
-def test_dmpc_pattern_stays_in_the_box_when_stopped_early(solver: str) -> None:
+def test_dmpc_stopped_early_prints_the_box_minimum_at_its_prices(solver: str) -> None:
+    """Stopped by s_max after line 6 at the warm-start prices, DMPC prints that local
+    minimum: the Lagrangian's minimum over the box (from the explicit F), whose
+    unconstrained stationary point leaves the box on both sides."""
     c = case(3, v_min=0.2 * V0)
     p = c.problem
-    dmpc = c.dmpc((2, 2), max_iterations=2, local_solver=solver)
-    rng = np.random.default_rng(5)
-    for prices in (None, 30.0 * rng.standard_normal(dmpc.prices.shape)):
-        if prices is not None:
-            dmpc.prices = prices  # a bad warm start drives the local minima into the bounds
-        result = dmpc.solve(c.inputs)
-        assert result.iterations == 2 and not result.converged
-        assert np.all((result.u >= p.v_min) & (result.u <= p.v_max))
-    assert np.isclose(result.u, p.v_min).any() and np.isclose(result.u, p.v_max).any()
-
-
-def test_a_passed_deadline_stops_the_solve_with_a_pattern_in_the_box() -> None:
-    c = case(3, v_min=0.2 * V0)
-    result = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9).solve(c.inputs)
+    dmpc = c.dmpc((2, 2), max_iterations=1, local_solver=solver)
+    prices = bad_warm_start(dmpc)
+    result = dmpc.solve(c.inputs)
     assert result.iterations == 1 and not result.converged
-    assert np.all((result.u >= c.problem.v_min) & (result.u <= c.problem.v_max))
+    assert result.status == "iteration limit"
+    pattern, unclipped = box_minimum_pattern(c, prices)
+    assert (unclipped < p.v_min).any() and (unclipped > p.v_max).any(), "the box binds"
+    assert ((pattern > p.v_min) & (pattern < p.v_max)).any(), "and some nodes are free"
+    tolerance = 1e-9 if solver == "closed_form" else 1e-4  # piqp: its interior-point accuracy
+    np.testing.assert_allclose(result.u, pattern, rtol=0, atol=tolerance * V0)
+
+
+def test_a_passed_deadline_stops_the_solve_with_its_first_local_minimum() -> None:
+    c = case(3, v_min=0.2 * V0)
+    dmpc = c.dmpc((2, 2), tolerance=1e-9, max_seconds=1e-9)
+    prices = bad_warm_start(dmpc)
+    result = dmpc.solve(c.inputs)
+    assert result.iterations == 1 and not result.converged and result.status == "deadline"
+    pattern, _ = box_minimum_pattern(c, prices)
+    np.testing.assert_allclose(result.u, pattern, rtol=0, atol=1e-9 * V0)
     unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.inputs)
     assert unhurried.iterations == 40
 
