@@ -24,6 +24,7 @@ import pytest
 import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from inkjet.config import ControllerConfig
 from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
 from inkjet.grid import Grid
 from inkjet.halo import HALO_TOLERANCE, measure_halos
@@ -562,6 +563,11 @@ def test_a_passed_deadline_stops_the_solve_with_its_first_local_minimum() -> Non
     np.testing.assert_allclose(result.u, pattern, rtol=0, atol=1e-9 * V0)
     unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.inputs)
     assert unhurried.iterations == 40
+
+
+def test_dmpc_settings_default_to_a_job_s() -> None:
+    """DMPCSettings() runs as a job's default controller section does (its defaults)."""
+    assert DMPCSettings() == DMPCSettings.of(ControllerConfig())
 
 
 def test_first_price_step_is_the_safe_step() -> None:

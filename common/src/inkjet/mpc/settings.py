@@ -6,20 +6,27 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from inkjet.config import ControllerConfig
+
 if TYPE_CHECKING:
-    from inkjet.config import ControllerConfig, DualStep, LocalSolver
+    from inkjet.config import DualStep, LocalSolver
+
+_DEFAULT = ControllerConfig()
+"""The controller section's defaults, which are DMPCSettings' too."""
 
 
 @dataclass(frozen=True)
 class DMPCSettings:
     """When Algorithm 1 stops (line 11, s_max, the deadline), how shares take line 6 and
-    how the prices move (lines 9–10)."""
+    how the prices move (lines 9–10). The defaults are those of
+    :class:`~inkjet.config.ControllerConfig`, so ``DMPCSettings()`` runs as a job would.
+    """
 
-    tolerance: float = 1e-4  # Λ: the relative price change that counts as converged
-    max_iterations: int = 500  # s_max
-    max_seconds: float | None = None  # a layer's deadline: a printer does not wait
-    local_solver: LocalSolver = "closed_form"
-    dual_step: DualStep = "scaled-bb"
+    tolerance: float = _DEFAULT.tolerance  # Λ: the relative price change counted as converged
+    max_iterations: int = _DEFAULT.max_iterations  # s_max
+    max_seconds: float | None = _DEFAULT.max_seconds  # a layer's deadline: printers do not wait
+    local_solver: LocalSolver = _DEFAULT.local_solver
+    dual_step: DualStep = _DEFAULT.dual_step
 
     @classmethod
     def of(cls, controller: ControllerConfig) -> DMPCSettings:
