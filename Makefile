@@ -37,9 +37,10 @@ bed: setup  ## a 1000 × 1000 bed (T-shape, N = 5, 10 × 10 regions) end to end 
 reproduce-quick: setup
 	$(UV) run inkjet reproduce --quick --out results/reproduction-quick
 
-lint: setup
+lint: setup  ## ruff's checks and formatting, and mypy ([tool.mypy] in pyproject.toml)
 	$(UV) run ruff check .
 	$(UV) run ruff format --check .
+	$(UV) run mypy
 
 format: setup
 	$(UV) run ruff format .
