@@ -178,6 +178,23 @@ def test_workers_on_tiles_reproduce_in_process_dmpc(network, pool) -> None:
         assert_same(ours, theirs)
 
 
+def test_a_worker_on_threads_beside_one_without_reproduces_in_process_dmpc(network) -> None:
+    """One worker runs its share as two members on threads, its neighbour as one: the
+    neighbour reads the team's exports as a share's, and the solve is the whole grid's."""
+    config = job(4, 4, nx=120, ny=120).model_copy(deep=True)
+    config.controller.tiles = (2, 1)
+    logs = network[4]
+    with (
+        workers(network, ["t2"], INKJET_THREADS="2", INKJET_THREAD_NODES="1"),
+        workers(network, ["t1"], INKJET_THREADS="1"),
+    ):
+        for ours, theirs in solve_layers(network, config, ["t1", "t2"], layers=2):
+            assert ours.iterations == theirs.iterations
+            assert_same(ours, theirs)
+    assert "on 2 thread(s)" in (logs / "t2.log").read_text()
+    assert "on 1 thread(s)" in (logs / "t1.log").read_text()
+
+
 def test_peer_mode_workers_reproduce_in_process_dmpc(network) -> None:
     with workers(network, ["p0", "p1"], mode="peer"):
         for ours, theirs in solve_layers(network, job(2, 2), ["p0", "p1"]):

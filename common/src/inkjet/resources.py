@@ -1,4 +1,5 @@
-"""Memory estimates: a DMPC share's, and whether a job fits this machine in one process.
+"""What this machine has for a job: its cores, and memory estimates — a DMPC share's, and
+whether a job fits this machine in one process.
 
 A cluster refuses a job its workers cannot hold at admission (the coordinator's estimate per
 worker, from :func:`share_bytes`); a print in one process holds the whole grid, so ``inkjet
@@ -23,6 +24,11 @@ PRINT_BYTES_PER_NODE = 1100
 plant (its droplets' stencils and sweep), the models, the records and the result maps.
 Measured at 300² and 600², N = 5, with open loop beside DMPC (1.79 and 1.85 kB per node in
 all, VmHWM), rounded up."""
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity, which a container's limit sets)."""
+    return len(os.sched_getaffinity(0))
 
 
 def share_bytes(tile_nodes: int, horizon: int) -> int:

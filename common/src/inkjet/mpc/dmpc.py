@@ -9,20 +9,23 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from typing import Protocol
 
 import numpy as np
 
 from inkjet.config import JobConfig
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import PriceRun, ShareRun
+from inkjet.mpc.algorithm import PriceRun
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, stacked
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import LayerOperator, Share
+from inkjet.mpc.team import MIN_MEMBER_NODES, Team, TeamRun
 from inkjet.regions import Region
+from inkjet.resources import available_cores
 from inkjet.runtime.links import MemoryTransport
 from inkjet.tiles import Halo, Tile
 
@@ -47,7 +50,9 @@ class DistributedMPC:
     tile, its regions' rectangle widened by ``halo``, and it reads its neighbours' exports,
     exactly as on a cluster. Prices are warm-started from layer to layer. ``wire``: every
     message goes through the wire format (encoded and decoded), as it would between
-    processes.
+    processes. ``threads``: each share runs as a :class:`~inkjet.mpc.team.Team` of up to
+    this many members on threads, as a region worker runs its share (default: the cores),
+    none with fewer than ``thread_nodes`` own nodes.
     """
 
     def __init__(
@@ -60,35 +65,40 @@ class DistributedMPC:
         settings: DMPCSettings | None = None,
         shares: list[list[int]] | None = None,
         wire: bool = False,
+        threads: int | None = None,
+        thread_nodes: int = MIN_MEMBER_NODES,
     ) -> None:
         self.qp, self.regions = qp, regions
-        self.settings = settings or DMPCSettings()
+        self.settings = settings = settings or DMPCSettings()
         plan = ExchangePlan.build(grid, regions, shares or [[r.index for r in regions]], halo)
         self.plan = plan
-        self.shares = [
-            Share(
-                qp,
-                [regions[j] for j in held],
-                operator_for(tile),
-                self.settings.local_solver,
-                self.settings.dual_step,
-            )
-            for held, tile in zip(plan.shares, plan.tiles, strict=True)
+
+        def make_share(held: list[Region], tile: Tile) -> Share:
+            return Share(qp, held, operator_for(tile), settings.local_solver, settings.dual_step)
+
+        threads = available_cores() if threads is None else threads
+        self.teams = [
+            Team(grid, plan, k, halo, threads, make_share, thread_nodes)
+            for k in range(len(plan.shares))
         ]
-        self.exchanges = [plan.view(k, share.nodes) for k, share in enumerate(self.shares)]
-        self.safe_step = PriceStep.safe_step_from([s.lipschitz_factors() for s in self.shares])
+        self.shares = [member.share for team in self.teams for member in team.members]
+        self.safe_step = PriceStep.safe_step_from([t.lipschitz_factors() for t in self.teams])
         self.prices = np.zeros((grid.n, qp.horizon))
         self.wire = wire
 
     @classmethod
     def from_model(
-        cls, model: JobModel, shares: list[list[int]] | None = None, wire: bool = False
+        cls,
+        model: JobModel,
+        shares: list[list[int]] | None = None,
+        wire: bool = False,
+        threads: int | None = None,
     ) -> DistributedMPC:
         """The job's DMPC: its QP, regions, sweeps, halo and settings; the rest as above."""
         settings = DMPCSettings.of(model.job.controller)
         return cls(
             model.qp, model.grid, model.regions, model.operator, model.halo, settings,
-            shares, wire,
+            shares, wire, threads,
         )  # fmt: skip
 
     def layer_data(self, inputs: LayerInputs) -> LayerData:
@@ -97,7 +107,7 @@ class DistributedMPC:
         z, c_u = np.empty((n, big_n)), np.empty((n, big_n))
         for share in self.shares:
             z[share.where], tile_c_u = share.layer_data(
-                inputs.scan[share.tile.nodes], *self._on_share(share, inputs)
+                inputs.scan[share.tile.nodes], *_on_tile(share.tile, inputs)
             )
             c_u[share.where] = tile_c_u[share.own]
         c = np.concatenate([np.zeros(big_n * n), stacked(c_u)])
@@ -106,12 +116,6 @@ class DistributedMPC:
             z=stacked(z), c=c, constant=self.qp.weights.r * float(np.vdot(u_bar, u_bar))
         )
 
-    @staticmethod
-    def _on_share(share: Share, inputs: LayerInputs) -> tuple[np.ndarray, np.ndarray]:
-        """r_0 … r_N and ū on the share's tile: what its ShareRun reads."""
-        nodes = share.tile.nodes
-        return inputs.references[:, nodes], inputs.u_ref[:, nodes]
-
     def solve(self, inputs: LayerInputs) -> DMPCResult:
         """One layer: Algorithm 1 from the scan, references and ū, prices warm-started."""
         price_run = PriceRun(
@@ -119,10 +123,7 @@ class DistributedMPC:
             np.asarray(inputs.scan, dtype=float), self.prices, self.settings,
             self.settings.deadline(),
         )  # fmt: skip
-        runs = [
-            ShareRun(share, exchange, *self._on_share(share, inputs))
-            for share, exchange in zip(self.shares, self.exchanges, strict=True)
-        ]
+        runs = [TeamRun(team, partial(_on_tile, inputs=inputs)) for team in self.teams]
         share_link, price_link = MemoryTransport(self.wire).links()
         while not price_run.done:
             moved = price_run.advance(price_link)
@@ -136,7 +137,11 @@ class DistributedMPC:
         self.prices = result.prices
         big_n, n = self.qp.horizon, self.prices.shape[0]
         e, u = np.empty((n, big_n)), np.empty((n, big_n))
-        for run in runs:
-            share = run.share
+        for share in self.shares:
             e[share.where], u[share.where] = share.errors[share.own], share.inputs[share.own]
         return replace(result, x=np.concatenate([stacked(e), stacked(u)]))
+
+
+def _on_tile(tile: Tile, inputs: LayerInputs) -> tuple[np.ndarray, np.ndarray]:
+    """r_0 … r_N and ū on a tile: what a share's run reads."""
+    return inputs.references[:, tile.nodes], inputs.u_ref[:, tile.nodes]

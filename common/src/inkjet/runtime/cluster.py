@@ -22,6 +22,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
+from inkjet.resources import available_cores
 from inkjet.runtime.certs import ensure_cluster, users_in
 from inkjet.runtime.keys import ADMIN
 from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
@@ -159,7 +160,11 @@ def up(
     logs = root / "logs"
     worker_names = [f"worker-{i + 1}" for i in range(workers)]
     names = ["router", "coordinator", "plant", *worker_names]
-    own = {n: {"INKJET_WORKER_ID": n, "INKJET_MODE": worker_mode} for n in worker_names}
+    threads = str(max(1, available_cores() // max(1, workers)))  # the cores, shared out
+    own = {
+        n: {"INKJET_WORKER_ID": n, "INKJET_MODE": worker_mode, "INKJET_THREADS": threads}
+        for n in worker_names
+    }
     if dashboard_port is not None:
         names.append("dashboard")
         own["dashboard"] = {

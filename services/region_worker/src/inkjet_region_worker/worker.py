@@ -4,7 +4,8 @@ A worker builds only its share: the sweeps over the share's tile and the halo, n
 whole grid's model. The algorithm is :class:`inkjet.mpc.algorithm.ShareRun`, the same one
 ``inkjet print`` runs in one process, and its link calls become the messages of
 :mod:`inkjet.runtime.links`: the worker reads them from its inbox and publishes what the
-run sends.
+run sends. A worker runs its share as a :class:`~inkjet.mpc.team.Team`: its regions
+split into up to ``threads`` members, one a core, whose halos stay in memory.
 
 A worker is event driven: one thread takes decoded messages off a queue and advances the
 share as far as the messages allow.
@@ -22,21 +23,26 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import ClassVar
 
+import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
-from inkjet.mpc.algorithm import Phase, ShareRun
+from inkjet.mpc.algorithm import Phase
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
+from inkjet.mpc.team import MIN_MEMBER_NODES, Team, TeamRun
+from inkjet.regions import Region
+from inkjet.resources import available_cores
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessageShareLink, Outbox, shape_error
 from inkjet.runtime.messages import NAME_PATTERN, AssignBody, Kind, ReadyBody, StartBody
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode
-from pydantic import Field
+from inkjet.tiles import Tile
+from pydantic import Field, field_validator
 
 log = logging.getLogger("inkjet.worker")
 
@@ -57,6 +63,27 @@ class WorkerSettings(SessionSettings):
         description="In peer mode: after this long without halo values from the "
         "neighbours, go through the router instead (env INKJET_PEER_FALLBACK_SECONDS)",
     )
+    threads: int = Field(
+        default_factory=available_cores,
+        ge=1,
+        description="Threads the worker runs its share on, each a part of its regions "
+        "(env INKJET_THREADS; default: the cores this process may use)",
+    )
+
+    thread_nodes: int = Field(
+        MIN_MEMBER_NODES,
+        ge=1,
+        description="The fewest own nodes a thread takes: a smaller share runs on fewer "
+        "threads, as their hand-offs would cost more than they save (env INKJET_THREAD_NODES)",
+    )
+
+    @field_validator("threads")
+    @classmethod
+    def _within_the_cores(cls, threads: int) -> int:
+        cores = available_cores()
+        if threads > cores:
+            raise ValueError(f"{threads} threads is more than the {cores} cores this worker has")
+        return threads
 
 
 @dataclass(frozen=True)
@@ -74,7 +101,7 @@ class Solve:
     """The solve attempt this worker is in, and its share's run of Algorithm 1."""
 
     id: SolveId
-    run: ShareRun
+    run: TeamRun
 
 
 @dataclass
@@ -85,7 +112,7 @@ class HeldJob:
     epoch: int
     plan: ExchangePlan
     index: int  # of our share in plan.shares
-    share: Share
+    team: Team
     exchange: ShareExchange  # our part of the plan
     solve: Solve | None = None
     inbox: Inbox = field(init=False)
@@ -108,14 +135,14 @@ class HeldJob:
 
     def begin(self, solve: SolveId) -> None:
         """Start a new run of our share for ``solve``, forgetting older solves' messages."""
-        share, model = self.share, self.model
-        run = ShareRun(
-            share,
-            self.exchange,
-            model.references(solve.layer, share.tile),
-            model.input_references(solve.layer, share.tile.nodes),
-        )
-        self.solve = Solve(solve, run)
+        model = self.model
+
+        def on_tile(tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+            return model.references(solve.layer, tile), model.input_references(
+                solve.layer, tile.nodes
+            )
+
+        self.solve = Solve(solve, TeamRun(self.team, on_tile))
         self.inbox.begin(solve)
 
     def _check(self, message: Message) -> str | None:
@@ -142,11 +169,16 @@ class RegionWorker:
         limits: Limits = DEFAULT_LIMITS,
         via_router: Callable[[], zenoh.Session] | None = None,
         fallback_seconds: float = 10.0,
+        threads: int = 1,
+        thread_nodes: int = MIN_MEMBER_NODES,
     ) -> None:
         """``via_router`` opens a client session: given to a peer, which falls back to it
-        when no halo value has come from its neighbours for ``fallback_seconds``."""
+        when no halo value has come from its neighbours for ``fallback_seconds``.
+        ``threads``: the most members the worker splits its share into, none with fewer
+        than ``thread_nodes`` own nodes."""
         self.session, self.keys, self.id, self.limits = session, keys, worker_id, limits
         self.via_router, self.fallback_seconds = via_router, fallback_seconds
+        self.threads, self.thread_nodes = threads, thread_nodes
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.held: HeldJob | None = None
         self._declared: list = []  # the assignment subscriber and the liveliness token
@@ -317,31 +349,30 @@ class RegionWorker:
                 f"regions {body.regions} are not one of the shares {body.shares}",
             )
             return
-        share = self._share_for(loaded, plan, index)
-        held = HeldJob(loaded, body.epoch, plan, index, share, plan.view(index, share.nodes))
+        team = self._team_for(loaded, plan, index)
+        held = HeldJob(loaded, body.epoch, plan, index, team, plan.view(index, team.nodes))
         self.held = held
         self._subscribe(held)
-        self._send_ready(held.job, held.lead, held.epoch, share.lipschitz_factors())
+        self._send_ready(held.job, held.lead, held.epoch, team.lipschitz_factors())
         log.info(
-            "job %s epoch %d: holding %d regions (%d … %d)",
+            "job %s epoch %d: holding %d regions (%d … %d) on %d thread(s)",
             held.job,
             held.epoch,
             len(body.regions),
             min(body.regions),
             max(body.regions),
+            team.threads,
         )
 
-    def _share_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Share:
-        """The share of ``plan``'s ``index``: the one held already if its regions and tile
-        are the same, else built (its sweeps are most of a worker's set-up)."""
+    def _team_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Team:
+        """The team of ``plan``'s share ``index``: the one held already if its regions and
+        tile are the same, else built (its sweeps are most of a worker's set-up)."""
         held = self.held
         regions, tile = plan.shares[index], plan.tiles[index]
-        if (
-            held is not None
-            and held.plan.shares[held.index] == regions
-            and (held.plan.tiles[held.index] == tile)
-        ):
-            return held.share
+        if held is not None:
+            if held.plan.shares[held.index] == regions and held.plan.tiles[held.index] == tile:
+                return held.team
+            held.team.close()
         model = loaded.model
         log.info(
             "job %s: building the share of %d regions (%d … %d), tile rows %d–%d × columns "
@@ -355,12 +386,14 @@ class RegionWorker:
             tile.n,
         )
         settings = DMPCSettings.of(loaded.config.controller)
-        return Share(
-            model.qp,
-            [model.regions[j] for j in regions],
-            model.operator(tile),
-            settings.local_solver,
-            settings.dual_step,
+
+        def make_share(held: list[Region], tile: Tile) -> Share:
+            return Share(
+                model.qp, held, model.operator(tile), settings.local_solver, settings.dual_step
+            )
+
+        return Team(
+            model.grid, plan, index, model.halo, self.threads, make_share, self.thread_nodes
         )
 
     def _subscribe(self, held: HeldJob) -> None:
@@ -383,6 +416,8 @@ class RegionWorker:
 
     def _release(self) -> None:
         self._unsubscribe()
+        if self.held is not None:
+            self.held.team.close()
         self.held = None
 
     # -- solving ----------------------------------------------------------------------------
@@ -444,6 +479,8 @@ def serve(settings: WorkerSettings, stop: threading.Event) -> None:
         settings.limits,
         via_router,
         settings.peer_fallback_seconds,
+        settings.threads,
+        settings.thread_nodes,
     )
     try:
         worker.run(stop)
