@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from enum import Enum
-from typing import Literal, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -43,13 +43,10 @@ from inkjet.mpc.exchange import ShareExchange, lead, share_nodes, take_rows
 from inkjet.mpc.iterates import iterates_for
 from inkjet.mpc.price_step import Step, add_by_region, line_11, step_rule
 from inkjet.mpc.problem import LayerQP
-from inkjet.mpc.result import DMPCResult
+from inkjet.mpc.result import DMPCResult, StopReason
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
 from inkjet.regions import Region
-
-StopReason = Literal["converged", "iteration limit", "deadline"]
-"""Why Algorithm 1 stopped: line 11's test, s_max, or the layer's deadline."""
 
 
 class ShareLink(Protocol):
@@ -286,16 +283,19 @@ class PriceRun:
 
     def _finish(self, link: PriceLink) -> bool:
         """u = clip(u_0 · v_nominal) and λ, gathered from the shares, which cover the grid."""
+        stop = self.stop
+        assert stop is not None, "a solve finishes once it has stopped"
         finals = [link.final(lead, self.iteration) for lead in self.leads]
-        if any(final is None for final in finals):
+        ready = [final for final in finals if final is not None]
+        if len(ready) < len(finals):
             return False
         qp, n = self.qp, self.scan.size
         u0, prices = np.empty(n), np.empty((n, qp.horizon))
-        for nodes, (share_u0, share_prices) in zip(self.share_nodes, finals, strict=True):  # type: ignore[misc]
+        for nodes, (share_u0, share_prices) in zip(self.share_nodes, ready, strict=True):
             u0[nodes], prices[nodes] = share_u0, share_prices
         self.result = DMPCResult(
             u=np.clip(u0 * qp.v_nominal, qp.v_min, qp.v_max),
-            status=self.stop,
+            status=stop,
             converged=self.stop == "converged",
             iterations=self.iteration,
             seconds=time.perf_counter() - self._began,

@@ -37,7 +37,9 @@ class JobModel(Protocol):
     qp: LayerQP
     grid: Grid
     regions: list[Region]
-    halo: Halo
+
+    @property
+    def halo(self) -> Halo: ...
 
     def operator(self, tile: Tile) -> LayerOperator: ...
 
