@@ -4,8 +4,9 @@ Each implementation runs in its own child process, alternating: the baseline in 
 of its revision with its own locked environment (``uv sync`` there, which builds its
 compiled kernels, or keeps numba for a revision from before them). It prints medians: ns
 per band node and iteration of the two sweeps alone (N = 5 lanes) and of a whole DMPC
-iteration in one process (sweeps, vector work and the driver), at each size; the
-one-process s/layer at 100² (closed loop, N = 5); and the plant's layer emulation (printer
+iteration in one process on one thread (sweeps, vector work and the driver), at each size;
+the one-process s/layer at 100² and at the largest size, on all the cores (closed loop,
+N = 5; a baseline from before threads has one); and the plant's layer emulation (printer
 and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
@@ -18,6 +19,7 @@ The baseline must have this tree's controller API (``DistributedMPC.from_model``
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import statistics
@@ -26,6 +28,7 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -58,17 +61,26 @@ def sweeps_ns(size: int, repeats: int) -> float:
     return statistics.median(times) / model.grid.n * 1e9
 
 
-def iteration_ns(size: int, iterations: int) -> float:
+def dmpc_on(model: Any, threads: int) -> Any:
+    """The job's DMPC on ``threads`` threads (0: the cores); a baseline from before a share
+    could run on threads has one."""
+    from inkjet.mpc.dmpc import DistributedMPC
+
+    if "threads" in inspect.signature(DistributedMPC.from_model).parameters:
+        return DistributedMPC.from_model(model, threads=threads or None)
+    return DistributedMPC.from_model(model)
+
+
+def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
     """ns per node and DMPC iteration over one layer's solve, stopped after ``iterations``."""
     import numpy as np
     from inkjet.assembly import build_control_model, build_library
-    from inkjet.mpc.dmpc import DistributedMPC
 
     from common import job_at
 
     job = job_at(size, 5)
     model = build_control_model(job, build_library(job))
-    dmpc = DistributedMPC.from_model(model)
+    dmpc = dmpc_on(model, threads)
     dmpc.settings = replace(dmpc.settings, max_iterations=iterations, tolerance=0.0)
     inputs = model.layer_inputs(np.zeros(model.grid.n), 0)
     dmpc.solve(inputs)  # compiles, and warms the prices as a closed loop would
@@ -76,17 +88,16 @@ def iteration_ns(size: int, iterations: int) -> float:
     return result.seconds / result.iterations / model.grid.n * 1e9
 
 
-def layers(size: int, count: int) -> dict:
+def layers(size: int, count: int, threads: int = 0) -> dict:
     """Closed loop: median solve s/layer, and the plant's printer and scanner s/layer."""
     from inkjet.assembly import Plant, build_control_model, build_library
-    from inkjet.mpc.dmpc import DistributedMPC
 
     from common import job_at
 
     job = job_at(size, 5)
     library = build_library(job)
     model = build_control_model(job, library)
-    dmpc = DistributedMPC.from_model(model)
+    dmpc = dmpc_on(model, threads)
     plant = Plant.from_job(job, library)
     measured = plant.heights.copy()
     solve, printer, scanner, pattern = [], [], [], []
@@ -132,6 +143,9 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--rounds", type=int, default=3, help="alternating runs per figure")
     parser.add_argument("--layers", type=int, default=5, help="closed-loop layers at 100²")
+    parser.add_argument(
+        "--big-layers", type=int, default=3, help="closed-loop layers at the largest size"
+    )
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -175,17 +189,22 @@ def compare(args: argparse.Namespace, sources: dict[str, Path]) -> None:
         )
     for size in args.sizes:
         iterations = 40 if size < 500 else 6
-        side_by_side(f"DMPC iteration, {size}²", "iteration", size, iterations, unit="ns/node")
+        side_by_side(
+            f"DMPC iteration, {size}², one thread", "iteration", size, iterations, unit="ns/node"
+        )
     loops = side_by_side(
         "solve s/layer, 100², N = 5, closed loop", "layers", 100, args.layers, key="solve"
     )
     patterns = {json.dumps(r["pattern"]) for runs in loops.values() for r in runs}
     print(f"closed-loop patterns {'identical' if len(patterns) == 1 else 'DIFFERENT'}")
     big = max(args.sizes)
-    figures = run(sources["this tree"], "layers", big, 1)
+    loops = side_by_side(
+        f"solve s/layer, {big}², N = 5, closed loop", "layers", big, args.big_layers, key="solve"
+    )
+    figures = loops["this tree"][-1]
     print(
-        f"this tree at {big}², one layer: solve {figures['solve']:.2f} s, printer "
-        f"{figures['printer']:.2f} s, scanner {figures['scanner']:.2f} s"
+        f"this tree at {big}², a layer: printer {figures['printer']:.2f} s, scanner "
+        f"{figures['scanner']:.2f} s"
     )
 
 
