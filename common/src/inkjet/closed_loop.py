@@ -137,10 +137,7 @@ def run_job(
     run = run or f"{job.name}-{datetime.now(UTC):%Y%m%dT%H%M%S}"
     library = build_library(job)
     model = build_control_model(job, library)
-    kinds: list[ControllerKind] = [job.controller.kind]
-    if job.compare_open_loop and job.controller.kind != "ol":
-        kinds.insert(0, "ol")
     return {
         kind: print_part(model, make_plant(job, f"{run}_{kind}", library), kind, on_layer)
-        for kind in kinds
+        for kind in job.controllers
     }

@@ -336,6 +336,12 @@ class JobConfig(_Section):
         return self
 
     @property
+    def controllers(self) -> tuple[ControllerKind, ...]:
+        """The controllers a print of the job runs, in order: open loop first if compared."""
+        kind = self.controller.kind
+        return ("ol", kind) if self.compare_open_loop and kind != "ol" else (kind,)
+
+    @property
     def nominal_volume_pl(self) -> float:
         """Open-loop droplet volume: the configured one, or one layer height over a cell."""
         if self.controller.nominal_volume_pl is not None:

@@ -83,12 +83,6 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(temporary, path)
 
 
-def controllers_of(job: JobConfig) -> list[str]:
-    """What the cluster prints for a job: its controller, after open loop if compared."""
-    kind = job.controller.kind
-    return ["ol", kind] if job.compare_open_loop and kind != "ol" else [kind]
-
-
 class JobStore:
     """All jobs under ``root``; every method is safe to call from any thread."""
 
@@ -123,7 +117,7 @@ class JobStore:
                 name=job.name,
                 seq=seq,
                 layers=job.part.layers,
-                controllers=controllers_of(job),
+                controllers=list(job.controllers),
                 submitted=now(),
                 owner=owner,
                 status=status,
