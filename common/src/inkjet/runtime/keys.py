@@ -71,6 +71,10 @@ class Keys:
         values = {name: ids.get(name, "*") for name in placeholders(kind)}
         return f"{self.ns}/" + key_shape(kind).format(**values)
 
+    def of_message(self, message: Message) -> str:
+        """The key ``message`` travels on: its kind's, with the ids of its header."""
+        return self.of(message.kind, **message.ids())
+
     def coordinator_api(self, user: str, action: str) -> str:
         """A client's API key: its user name (its certificate's common name), then the action.
 

@@ -296,6 +296,11 @@ def publish(session: zenoh.Session, key: str, message: Message) -> None:
     session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
 
 
+def publish_message(session: zenoh.Session, keys: Keys, message: Message) -> None:
+    """:func:`publish` ``message`` on its own key (:meth:`Keys.of_message`)."""
+    publish(session, keys.of_message(message), message)
+
+
 def close(session: zenoh.Session, role: str) -> None:
     """Close explicitly, so peers see tokens vanish now rather than after the lease."""
     if not session.is_closed():

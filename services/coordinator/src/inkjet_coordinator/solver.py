@@ -22,6 +22,7 @@ import queue
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 import zenoh
@@ -37,7 +38,7 @@ from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessagePriceLink, Outbox, shape_error
 from inkjet.runtime.messages import AssignBody, Kind, ReadyBody
-from inkjet.runtime.session import publish
+from inkjet.runtime.session import publish, publish_message
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError
 
 from inkjet_coordinator.assign import balance, regions_of
@@ -184,9 +185,8 @@ class DistributedSolver:
             self.settings,
             deadline,
         )
-        link = MessagePriceLink(
-            Outbox(self._publish, self.job, solve, COORDINATOR), self.inbox, self.epoch
-        )
+        send = partial(publish_message, self.session, self.keys)
+        link = MessagePriceLink(Outbox(send, self.job, solve, COORDINATOR), self.inbox, self.epoch)
 
         def moved_on() -> bool:
             while run.advance(link):
@@ -203,9 +203,6 @@ class DistributedSolver:
 
     def _share(self, named: int) -> list[int]:
         return next(share for share in self.shares if lead(share) == named)
-
-    def _publish(self, message: Message) -> None:
-        publish(self.session, self.keys.of(message.kind, **message.ids()), message)
 
     # -- assignment -------------------------------------------------------------------------
 

@@ -39,7 +39,7 @@ from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.links import MessageShareLink, Outbox, shape_error
 from inkjet.runtime.messages import NAME_PATTERN, AssignBody, Kind, ReadyBody, StartBody
-from inkjet.runtime.session import SessionSettings, close, open_session, publish
+from inkjet.runtime.session import SessionSettings, close, open_session, publish_message
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError, decode
 from inkjet.tiles import Tile
 from pydantic import Field, field_validator
@@ -325,7 +325,7 @@ class RegionWorker:
             sender=self.id,
             body=ReadyBody(epoch=epoch, factors=factors, error=error),
         )
-        self._publish(message)
+        publish_message(self.session, self.keys, message)
 
     def _load(self, job: str, body: AssignBody) -> LoadedJob | None:
         """Read the job: grid, path, part, regions and model droplet (cheap at any size)."""
@@ -448,7 +448,8 @@ class RegionWorker:
         if held.solve is None:
             return
         run = held.solve.run
-        outbox = Outbox(self._publish, held.job, held.solve.id, self.id)
+        send = partial(publish_message, self.session, self.keys)
+        outbox = Outbox(send, held.job, held.solve.id, self.id)
         link, was_done = MessageShareLink(outbox, held.inbox), run.done
         while run.advance(link):
             self._moved = time.monotonic()
@@ -460,9 +461,6 @@ class RegionWorker:
                 run.iteration,
             )
         held.inbox.advance(run.iteration)
-
-    def _publish(self, message: Message) -> None:
-        publish(self.session, self.keys.of(message.kind, **message.ids()), message)
 
 
 def serve(settings: WorkerSettings, stop: threading.Event) -> None:
