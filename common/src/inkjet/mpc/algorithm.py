@@ -39,7 +39,7 @@ from typing import Protocol
 
 import numpy as np
 
-from inkjet.mpc.exchange import ShareExchange, lead, share_nodes, take_rows
+from inkjet.mpc.exchange import ShareExchange, lead, leads_of, share_nodes, take_rows
 from inkjet.mpc.iterates import iterates_for
 from inkjet.mpc.price_step import Step, add_by_region, line_11, step_rule
 from inkjet.mpc.problem import LayerQP
@@ -234,7 +234,7 @@ class PriceRun:
 
     @property
     def leads(self) -> list[int]:
-        return [lead(share) for share in self.shares]
+        return leads_of(self.shares)
 
     def advance(self, link: PriceLink) -> bool:
         """Take the next step if its messages are here; False if it must wait."""

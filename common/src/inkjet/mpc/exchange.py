@@ -127,6 +127,11 @@ def lead(share: Sequence[int]) -> int:
     return min(share)
 
 
+def leads_of(shares: Sequence[Sequence[int]]) -> list[int]:
+    """The lead (:func:`lead`) of each share, in the shares' order."""
+    return [lead(share) for share in shares]
+
+
 def share_nodes(regions: list[Region], share: Sequence[int]) -> np.ndarray:
     """The nodes a share owns (sorted): its vectors' rows, in every process."""
     return np.sort(np.concatenate([regions[j].nodes for j in share]))

@@ -29,7 +29,7 @@ import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
 from inkjet.mpc.algorithm import PriceRun
-from inkjet.mpc.exchange import lead, share_nodes
+from inkjet.mpc.exchange import lead, leads_of, share_nodes
 from inkjet.mpc.price_step import SUMS_COLUMNS, PriceStep
 from inkjet.mpc.problem import by_node
 from inkjet.mpc.result import DMPCResult
@@ -179,7 +179,7 @@ class DistributedSolver:
             self.model.qp,
             self.model.regions,
             self.shares,
-            PriceStep.safe_step_from([self.factors[lead] for lead in self.leads]),
+            PriceStep.safe_step_from([self.factors[lead] for lead in leads_of(self.shares)]),
             scan,
             self.prices,
             self.settings,
@@ -196,10 +196,6 @@ class DistributedSolver:
         self._wait(moved_on, "the shares' sums and final values")
         assert run.result is not None
         return run.result
-
-    @property
-    def leads(self) -> list[int]:
-        return [lead(share) for share in self.shares]
 
     def _share(self, named: int) -> list[int]:
         return next(share for share in self.shares if lead(share) == named)
@@ -291,7 +287,7 @@ class DistributedSolver:
         assert isinstance(body, ReadyBody)
         if (
             body.epoch != self.epoch
-            or message.region not in self.leads
+            or message.region not in leads_of(self.shares)
             or self.assignment.get(message.region) != message.sender
         ):
             log.warning(
@@ -306,7 +302,7 @@ class DistributedSolver:
     def _check(self, message: Message) -> str | None:
         """Sums and finals must come from the owner of the share they name, sized to it."""
         j = message.region
-        if j not in self.leads:
+        if j not in leads_of(self.shares):
             return f"region {j} does not name a share"
         if self.assignment.get(j) != message.sender:
             return f"sender {message.sender} does not hold region {j}"
