@@ -24,18 +24,18 @@ momentum, or refuses a trial point; the share's arrays for each are
 :mod:`inkjet.mpc.iterates`, and every one of them is these same two halves and messages.
 
 Each half is advanced by its owner as far as the messages that have arrived allow
-(``advance`` returns False when it must wait), through a link: :class:`ShareLink` and
-:class:`PriceLink`. Their calls become the same messages everywhere
-(:mod:`inkjet.runtime.links`): on Zenoh between the region workers and the coordinator, in
-memory in :class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``), so the tests in one
-process run the distributed code path.
+(``advance`` returns False when it must wait; :func:`advance_all` loops to there), through
+a link: :class:`ShareLink` and :class:`PriceLink`. Their calls become the same messages
+everywhere (:mod:`inkjet.runtime.links`): on Zenoh between the region workers and the
+coordinator, in memory in :class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``), so
+the tests in one process run the distributed code path.
 """
 
 from __future__ import annotations
 
 import time
 from enum import Enum
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -85,6 +85,25 @@ class PriceLink(Protocol):
     def final(self, lead: int, iteration: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The share's u_0 (nodes,) and λ (nodes, N) after the last iteration."""
         ...
+
+
+LinkT = TypeVar("LinkT", contravariant=True)
+
+
+class Advancing(Protocol[LinkT]):
+    """Either half of a solve (or a team of shares): it moves on through a link."""
+
+    def advance(self, link: LinkT) -> bool:
+        """Take the next step if its messages are here; False if it must wait."""
+        ...
+
+
+def advance_all(run: Advancing[LinkT], link: LinkT) -> bool:
+    """Advance ``run`` as far as the messages that are here allow; True if it moved."""
+    moved = False
+    while run.advance(link):
+        moved = True
+    return moved
 
 
 class Phase(Enum):

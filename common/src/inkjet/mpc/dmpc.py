@@ -16,7 +16,7 @@ import numpy as np
 
 from inkjet.config import JobConfig
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import PriceRun
+from inkjet.mpc.algorithm import PriceRun, advance_all
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, stacked
@@ -128,11 +128,8 @@ class DistributedMPC:
         runs = [TeamRun(team, partial(_on_tile, inputs=inputs)) for team in self.teams]
         share_link, price_link = MemoryTransport(self.wire).links()
         while not price_run.done:
-            moved = price_run.advance(price_link)
-            for run in runs:
-                while run.advance(share_link):
-                    moved = True
-            if not moved:
+            moves = [price_run.advance(price_link)] + [advance_all(r, share_link) for r in runs]
+            if not any(moves):
                 raise RuntimeError("Algorithm 1 stalled in one process: a share misses a message")
         result = price_run.result
         assert result is not None

@@ -28,7 +28,7 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
-from inkjet.mpc.algorithm import PriceRun
+from inkjet.mpc.algorithm import PriceRun, advance_all
 from inkjet.mpc.exchange import lead, leads_of, share_nodes
 from inkjet.mpc.price_step import SUMS_COLUMNS, PriceStep
 from inkjet.mpc.problem import by_node
@@ -189,8 +189,7 @@ class DistributedSolver:
         link = MessagePriceLink(Outbox(send, self.job, solve, COORDINATOR), self.inbox, self.epoch)
 
         def moved_on() -> bool:
-            while run.advance(link):
-                pass
+            advance_all(run, link)
             return run.done
 
         self._wait(moved_on, "the shares' sums and final values")

@@ -28,7 +28,7 @@ import zenoh
 from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.library import DropletLibraryError
-from inkjet.mpc.algorithm import Phase
+from inkjet.mpc.algorithm import Phase, advance_all
 from inkjet.mpc.exchange import ExchangePlan, ShareExchange
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
@@ -451,7 +451,7 @@ class RegionWorker:
         send = partial(publish_message, self.session, self.keys)
         outbox = Outbox(send, held.job, held.solve.id, self.id)
         link, was_done = MessageShareLink(outbox, held.inbox), run.done
-        while run.advance(link):
+        if advance_all(run, link):
             self._moved = time.monotonic()
         if run.done and not was_done:
             log.info(
