@@ -530,8 +530,9 @@ def box_minimum_pattern(c: Case, prices: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def bad_warm_start(dmpc: DistributedMPC) -> np.ndarray:
     """Prices far from the layer's, which drive the local minima into both bounds."""
-    dmpc.prices = 30.0 * np.random.default_rng(5).standard_normal(dmpc.prices.shape)
-    return dmpc.prices.copy()
+    prices = 30.0 * np.random.default_rng(5).standard_normal(dmpc.prices.shape)
+    dmpc.warm_start(prices)
+    return prices
 
 
 @pytest.mark.parametrize("solver", ["closed_form", "piqp"])
@@ -563,6 +564,23 @@ def test_a_passed_deadline_stops_the_solve_with_its_first_local_minimum() -> Non
     np.testing.assert_allclose(result.u, pattern, rtol=0, atol=1e-9 * V0)
     unhurried = c.dmpc((2, 2), tolerance=1e-9, max_iterations=40).solve(c.inputs)
     assert unhurried.iterations == 40
+
+
+def test_warm_start_takes_prices_by_node_or_stacked_and_keeps_its_own_copy() -> None:
+    c = case(3)
+    dmpc = c.dmpc((2, 2))
+    assert not dmpc.prices.any(), "zero before the first layer"
+    prices = np.random.default_rng(3).standard_normal(dmpc.prices.shape)
+    dmpc.warm_start(stacked(prices))  # as older jobs stored them
+    np.testing.assert_array_equal(dmpc.prices, prices)
+    dmpc.warm_start(prices)
+    kept = prices.copy()
+    prices += 1.0
+    np.testing.assert_array_equal(dmpc.prices, kept)
+    with pytest.raises(ValueError, match="do not fit"):
+        dmpc.warm_start(prices[1:])
+    dmpc.warm_start(None)
+    assert not dmpc.prices.any()
 
 
 def test_dmpc_settings_default_to_a_job_s() -> None:

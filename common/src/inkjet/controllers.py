@@ -99,7 +99,7 @@ def remodelled(controller: Controller, kind: ControllerKind, model: ControlModel
     fresh = make_controller(kind, model)
     old, new = getattr(controller, "mpc", None), getattr(fresh, "mpc", None)
     if isinstance(old, DistributedMPC) and isinstance(new, DistributedMPC):
-        new.prices = old.prices
+        new.warm_start(old.prices)
     return fresh
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from inkjet.mpc.exchange import ShareExchange, lead, leads_of, share_nodes, take_rows
 from inkjet.mpc.iterates import iterates_for
 from inkjet.mpc.price_step import Step, add_by_region, line_11, step_rule
-from inkjet.mpc.problem import LayerQP
+from inkjet.mpc.problem import LayerQP, by_node
 from inkjet.mpc.result import DMPCResult, StopReason
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
@@ -215,6 +215,23 @@ class ShareRun:
         self.iteration = s + 1
         self._iterate(link, staged=True)
         return True
+
+
+def warm_start_prices(prices: np.ndarray | None, n: int, horizon: int) -> np.ndarray:
+    """λ^0 of a layer's solve (line 3) by node, (n, N): the previous layer's λ.
+
+    Zero before a print's first layer (``prices`` None); else ``prices`` by node (n, N), or
+    stacked by horizon step (n·N,) as older jobs stored them. Always a new array: a solve
+    never writes into the λ it starts from, and the caller's may change afterwards.
+    """
+    if prices is None:
+        return np.zeros((n, horizon))
+    start = by_node(prices, horizon) if prices.ndim == 1 else np.array(prices, dtype=float)
+    if start.shape != (n, horizon):
+        raise ValueError(
+            f"warm-start prices of shape {prices.shape} do not fit {n} nodes × horizon {horizon}"
+        )
+    return start
 
 
 class PriceRun:

@@ -16,7 +16,7 @@ import numpy as np
 
 from inkjet.config import JobConfig
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import PriceRun, advance_all
+from inkjet.mpc.algorithm import PriceRun, advance_all, warm_start_prices
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, stacked
@@ -50,11 +50,11 @@ class DistributedMPC:
     ``shares`` lists the regions of each share (default: one share of all regions, whose
     operator covers the whole grid and is exact); each share's operator is made for its
     tile, its regions' rectangle widened by ``halo``, and it reads its neighbours' exports,
-    exactly as on a cluster. Prices are warm-started from layer to layer. ``wire``: every
-    message goes through the wire format (encoded and decoded), as it would between
-    processes. ``threads``: each share runs as a :class:`~inkjet.mpc.team.Team` of up to
-    this many members on threads, as a region worker runs its share (default: the cores),
-    none with fewer than ``thread_nodes`` own nodes.
+    exactly as on a cluster. Prices are warm-started from layer to layer (:attr:`prices`,
+    :meth:`warm_start`). ``wire``: every message goes through the wire format (encoded and
+    decoded), as it would between processes. ``threads``: each share runs as a
+    :class:`~inkjet.mpc.team.Team` of up to this many members on threads, as a region worker
+    runs its share (default: the cores), none with fewer than ``thread_nodes`` own nodes.
     """
 
     def __init__(
@@ -85,7 +85,7 @@ class DistributedMPC:
         ]
         self.shares = [member.share for team in self.teams for member in team.members]
         self.safe_step = PriceStep.safe_step_from([t.lipschitz_factors() for t in self.teams])
-        self.prices = np.zeros((grid.n, qp.horizon))
+        self._prices = warm_start_prices(None, grid.n, qp.horizon)
         self.wire = wire
 
     @classmethod
@@ -102,6 +102,17 @@ class DistributedMPC:
             model.qp, model.grid, model.regions, model.operator, model.halo, settings,
             shares, wire, threads,
         )  # fmt: skip
+
+    @property
+    def prices(self) -> np.ndarray:
+        """λ by node (n, N) the next layer starts from: the last layer's, zero before the
+        first unless :meth:`warm_start` set it. Read-only: the next solve starts from it."""
+        return self._prices
+
+    def warm_start(self, prices: np.ndarray | None) -> None:
+        """Start the next layer from ``prices`` (λ by node, (n, N); None: zero), as a
+        remodelled controller goes on from the last one's (a copy is kept)."""
+        self._prices = warm_start_prices(prices, *self._prices.shape)
 
     def layer_data(self, inputs: LayerInputs) -> LayerData:
         """z and c as the shares compute them, for costs and comparisons with CMPC."""
@@ -133,7 +144,7 @@ class DistributedMPC:
                 raise RuntimeError("Algorithm 1 stalled in one process: a share misses a message")
         result = price_run.result
         assert result is not None
-        self.prices = result.prices
+        self._prices = result.prices
         big_n, n = self.qp.horizon, self.prices.shape[0]
         e, u = np.empty((n, big_n)), np.empty((n, big_n))
         for share in self.shares:

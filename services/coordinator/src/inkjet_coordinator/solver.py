@@ -28,10 +28,9 @@ import numpy as np
 import zenoh
 from inkjet.assembly import ControlModel
 from inkjet.controllers import LayerPlan
-from inkjet.mpc.algorithm import PriceRun, advance_all
+from inkjet.mpc.algorithm import PriceRun, advance_all, warm_start_prices
 from inkjet.mpc.exchange import lead, leads_of, share_nodes
 from inkjet.mpc.price_step import SUMS_COLUMNS, PriceStep
-from inkjet.mpc.problem import by_node
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.runtime.inbox import Inbox, SolveId
@@ -100,11 +99,7 @@ class DistributedSolver:
         self.model, self.live, self.events, self.cancelled = model, live, events, cancelled
         self.stall_seconds, self.limits = stall_seconds, limits
         self.settings = DMPCSettings.of(model.job.controller)
-        big_n, n = model.qp.horizon, model.grid.n
-        if prices is None:
-            self.prices = np.zeros((n, big_n))
-        else:  # λ by node and horizon step; older jobs stored it stacked by step
-            self.prices = by_node(prices, big_n) if prices.ndim == 1 else prices.copy()
+        self._prices = warm_start_prices(prices, model.grid.n, model.qp.horizon)
         self.assignment: dict[int, str] = {}
         self.shares: list[list[int]] = []  # each worker's regions, ordered by first region
         self.factors: dict[int, tuple[float, float, float]] = {}  # by a share's first region
@@ -120,6 +115,12 @@ class DistributedSolver:
                 keys.layer_key(Kind.FINAL, job),
             )
         ]
+
+    @property
+    def prices(self) -> np.ndarray:
+        """λ by node (n, N) the next layer starts from: the last layer's (or the ``prices``
+        it was built with, a resumed print's), stored with each layer. Read-only."""
+        return self._prices
 
     def remodel(self, model: ControlModel) -> None:
         """Plan the next layers on ``model`` (refitted, ``model.adapt``): the workers are
@@ -163,7 +164,7 @@ class DistributedSolver:
                     restarts,
                 )
                 self.factors = {}
-        self.prices = result.prices  # the warm start, read-only from here on
+        self._prices = result.prices  # the next layer's warm start
         self.last = replace(result, restarts=restarts)
         return self.last
 
