@@ -397,7 +397,7 @@ def run_tile(
         frame = encode(message)
         sent[message.iteration] += len(frame)
         session.put(
-            keys.of(message.kind, **message.ids()),
+            keys.of_message(message),
             frame,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from inkjet.grid import Grid
-from inkjet.mpc.algorithm import Phase, ShareLink, ShareRun
+from inkjet.mpc.algorithm import Phase, ShareLink, ShareRun, advance_all
 from inkjet.mpc.exchange import ExchangePlan, Placement, ShareExchange, lead, take_rows
 from inkjet.mpc.price_step import Step
 from inkjet.mpc.share import Share
@@ -210,11 +210,7 @@ class TeamRun:
         """Every member as far as its messages allow, then the team's sums or final out."""
 
         def drive(k: int) -> bool:
-            run, moved = self.runs[k], False
-            member_link = MemberLink(self, k, link)
-            while run.advance(member_link):
-                moved = True
-            return moved
+            return advance_all(self.runs[k], MemberLink(self, k, link))
 
         moved = any(self.team.map(drive))
         self._gather(link)
