@@ -1,7 +1,7 @@
 """The printer bridge against the plant-sim's emulator: seconds per layer at 1000 × 1000.
 
 Both print the same layers of the same job (drop levels, open-loop pattern): the plant-sim
-column is the emulator's print and scan (:meth:`inkjet.assembly.Plant.print_layer`, what
+column is the emulator's print and scan (:meth:`inkjet.plant.emulated.Plant.print_layer`, what
 one plant-sim query computes); the bridge column is a bridged layer with the test printer
 in a thread of the same process — bitmap and sidecar to the outbox, the test printer's read,
 the same emulator print and scan, its CSV export to the inbox, the bridge's read and check.
@@ -26,12 +26,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from inkjet.assembly import Plant, build_control_model, build_library
-from inkjet.bitmaps import volumes
-from inkjet.bridge import BridgePlant, make_plant
 from inkjet.config import JobConfig, parse_job
-from inkjet.scans import Scan, from_grid, on_grid, read, write_array, write_csv
-from inkjet.testprinter import TestPrinter
+from inkjet.job import build_library
+from inkjet.mpc.job_model import build_control_model
+from inkjet.plant.bitmaps import volumes
+from inkjet.plant.bridge import BridgePlant, make_plant
+from inkjet.plant.emulated import Plant
+from inkjet.plant.scans import Scan, from_grid, on_grid, read, write_array, write_csv
+from inkjet.plant.testprinter import TestPrinter
 
 from common import job_at, machine_line
 

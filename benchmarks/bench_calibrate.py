@@ -15,10 +15,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from inkjet.assembly import build_control_model, build_library
-from inkjet.calibration_run import calibrate
-from inkjet.closed_loop import print_part
 from inkjet.config import JobConfig
+from inkjet.job import build_library
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.calibrate import calibrate
+from inkjet.printing.closed_loop import print_part
 
 from common import machine_line
 

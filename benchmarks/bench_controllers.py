@@ -18,9 +18,10 @@ import time
 import numpy as np
 import scipy.sparse as sp
 from bench_kernel import closed_loop
-from inkjet.assembly import ControlModel, build_control_model, build_library
+from inkjet.job import build_library
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.job_model import ControlModel, build_control_model
 from inkjet.mpc.problem import LayerData, LayerInputs
 
 from common import job_at, machine_line, within_budget

@@ -32,13 +32,15 @@ import typing
 from pathlib import Path
 
 from bench_tray import TRAY
-from inkjet.assembly import Plant, build_control_model, build_library
 from inkjet.config import DualStep, JobConfig
+from inkjet.job import build_library
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.job_model import build_control_model
 from inkjet.mpc.problem import LayerInputs
 from inkjet.mpc.settings import DMPCSettings
-from inkjet.reproduce import NODES_PER_REGION_SIDE
+from inkjet.plant.emulated import Plant
+from inkjet.printing.reproduce import NODES_PER_REGION_SIDE
 
 from common import machine_line
 

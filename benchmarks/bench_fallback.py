@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_runtime import Bench, job, scans
-from inkjet.assembly import build_control_model
+from inkjet.mpc.job_model import build_control_model
 from inkjet_coordinator.solver import DistributedSolver
 
 CASES = {

@@ -2,7 +2,7 @@
 
 Closed loop on the T-shape job (N = 5) with the emulated printer; the solver is the
 in-process DMPC over one share of the whole grid, i.e. the sweeps of the step model
-(:mod:`inkjet.sweep`) and the vector work around them. Targets: median ≤ 0.5 s per layer at
+(:mod:`inkjet.model.sweep`) and the vector work around them. Targets: median ≤ 0.5 s per layer at
 100 × 100, and time per node flat (± 30 %) from 100² to 1000²::
 
     uv run python benchmarks/bench_kernel.py
@@ -15,8 +15,10 @@ import argparse
 import statistics
 import time
 
-from inkjet.assembly import Plant, build_control_model, build_library
+from inkjet.job import build_library
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.job_model import build_control_model
+from inkjet.plant.emulated import Plant
 
 from common import job_at, machine_line
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import statistics
 import time
 
-from inkjet.assembly import build_control_model, build_library
+from inkjet.job import build_library
+from inkjet.mpc.job_model import build_control_model
 
 from common import job_at, machine_line
 

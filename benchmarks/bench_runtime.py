@@ -21,15 +21,15 @@ from pathlib import Path
 
 import numpy as np
 from delay_relay import DelayRelay
-from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.job_model import ControlModel, build_control_model
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.session import close, open_session
 from inkjet_coordinator.membership import Membership
-from inkjet_coordinator.runner import CoordinatorSettings
+from inkjet_coordinator.service import CoordinatorSettings
 from inkjet_coordinator.solver import DistributedSolver, Event
-from inkjet_router.router import RouterSettings, open_router
+from inkjet_router.service import RouterSettings, open_router
 
 
 def job(size: int, horizon: int, regions: tuple[int, int], tolerance: float) -> JobConfig:

@@ -1,7 +1,7 @@
 """The emulated scanner: how long one layer's scan takes, from 100 × 100 to 1000 × 1000.
 
 A scan samples the heights along every profile, adds the noise, quantisation and dropouts
-of the default :class:`~inkjet.scanner.ScannerConfig`, and fills the nodes no point fell
+of the default :class:`~inkjet.plant.scanner.ScannerConfig`, and fills the nodes no point fell
 on. Each size is scanned once to warm up, then timed over ``--runs`` layers (median)::
 
     uv run python benchmarks/bench_scanner.py
@@ -15,8 +15,9 @@ import statistics
 import time
 
 import numpy as np
-from inkjet.grid import Grid
-from inkjet.scanner import Scanner, ScannerConfig
+from inkjet.config import ScannerConfig
+from inkjet.model.grid import Grid
+from inkjet.plant.scanner import Scanner
 
 from common import machine_line
 

@@ -33,8 +33,8 @@ from bench_runtime import Bench, job
 from inkjet.runtime.certs import create_cluster
 from inkjet.runtime.local import free_port
 from inkjet.runtime.session import close, open_session, zenoh_config
-from inkjet_coordinator.runner import CoordinatorSettings
-from inkjet_router.router import RouterSettings, open_router
+from inkjet_coordinator.service import CoordinatorSettings
+from inkjet_router.service import RouterSettings, open_router
 
 CONFIGURATIONS = {
     "tcp, shared memory": {"certs": False, "shared_memory": True},

@@ -22,7 +22,7 @@ from pathlib import Path
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet_coordinator.membership import Membership
-from inkjet_router.router import RouterSettings, open_router
+from inkjet_router.service import RouterSettings, open_router
 
 from common import machine_line
 

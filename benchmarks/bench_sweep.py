@@ -37,8 +37,9 @@ ROOT = HERE.parent
 def sweeps_ns(size: int, repeats: int) -> float:
     """Median ns per node of one adjoint and one forward sweep, 5 lanes, in place."""
     import numpy as np
-    from inkjet import sweep as module
-    from inkjet.assembly import build_control_model, build_library
+    from inkjet.job import build_library
+    from inkjet.model import sweep as module
+    from inkjet.mpc.job_model import build_control_model
 
     from common import job_at
 
@@ -74,7 +75,8 @@ def dmpc_on(model: Any, threads: int) -> Any:
 def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
     """ns per node and DMPC iteration over one layer's solve, stopped after ``iterations``."""
     import numpy as np
-    from inkjet.assembly import build_control_model, build_library
+    from inkjet.job import build_library
+    from inkjet.mpc.job_model import build_control_model
 
     from common import job_at
 
@@ -90,7 +92,9 @@ def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
 
 def layers(size: int, count: int, threads: int = 0) -> dict:
     """Closed loop: median solve s/layer, and the plant's printer and scanner s/layer."""
-    from inkjet.assembly import Plant, build_control_model, build_library
+    from inkjet.job import build_library
+    from inkjet.mpc.job_model import build_control_model
+    from inkjet.plant.emulated import Plant
 
     from common import job_at
 

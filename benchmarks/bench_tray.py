@@ -84,7 +84,7 @@ def tile_worker(stats_path: str) -> None:
     from inkjet.runtime.lifecycle import install_stop_handlers, setup_logging
     from inkjet.runtime.messages import Kind
     from inkjet.runtime.session import close, open_session
-    from inkjet_region_worker.worker import RegionWorker, WorkerSettings
+    from inkjet_region_worker.service import RegionWorker, WorkerSettings
 
     setup_logging()
     clock = time.perf_counter
@@ -316,16 +316,16 @@ def run_tile(
     import zenoh
     from delay_relay import DelayRelay
     from inkjet.mpc.exchange import ExchangePlan
+    from inkjet.mpc.links import Outbox, array_names
     from inkjet.mpc.price_step import PriceStep
     from inkjet.runtime.inbox import SolveId
     from inkjet.runtime.keys import Keys, decode_job_sample
-    from inkjet.runtime.links import Outbox, array_names
     from inkjet.runtime.local import free_port
     from inkjet.runtime.messages import AssignBody, Kind, ReadyBody, StartBody, StepBody
     from inkjet.runtime.session import SessionSettings, close, open_session, publish
     from inkjet.runtime.wire import Message, encode
     from inkjet_coordinator.membership import Membership
-    from inkjet_router.router import RouterSettings, open_router
+    from inkjet_router.service import RouterSettings, open_router
 
     keys, job, big_n, layer = Keys(NAMESPACE), "tray", model.qp.horizon, 2
     plan = ExchangePlan.build(model.grid, model.regions, p.shares, model.halo)
@@ -557,9 +557,9 @@ def show_tile(run: TileRun, p: Planned) -> None:
 
 
 def iterations_at(size: int, layers: int) -> dict:
-    from inkjet.closed_loop import run_job
     from inkjet.config import JobConfig
-    from inkjet.reproduce import NODES_PER_REGION_SIDE
+    from inkjet.printing.closed_loop import run_job
+    from inkjet.printing.reproduce import NODES_PER_REGION_SIDE
 
     side = max(1, round(size / NODES_PER_REGION_SIDE))
     job = JobConfig.model_validate(
@@ -710,9 +710,9 @@ def main() -> None:
         tile_worker(args.tile_worker)
         return
     sys.path.insert(0, str(HERE))
-    from inkjet.assembly import build_control_model
     from inkjet.config import JobConfig
     from inkjet.mpc.exchange import ExchangePlan
+    from inkjet.mpc.job_model import build_control_model
 
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
     config = JobConfig.model_validate(tray_job(tuple(args.regions))).model_dump(mode="json")

@@ -11,7 +11,7 @@ from datetime import date
 from typing import Any
 
 from inkjet.config import JobConfig
-from inkjet.reproduce import cell_job
+from inkjet.printing.reproduce import cell_job
 
 
 def job_at(size: int, horizon: int = 5) -> JobConfig:

@@ -16,10 +16,10 @@ import tempfile
 from pathlib import Path
 
 import trimesh
-from inkjet.assembly import build_control_model
-from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
-from inkjet.plots import layer_profiles_figure
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.closed_loop import run_job
+from inkjet.printing.plots import layer_profiles_figure
 
 LEVEL_SETS = {
     "continuous": None,

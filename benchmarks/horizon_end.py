@@ -11,9 +11,9 @@ the difference at the end is the horizon reaching past the part::
 from __future__ import annotations
 
 import numpy as np
-from inkjet.assembly import build_control_model
-from inkjet.closed_loop import run_job
-from inkjet.reproduce import cell_job
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.closed_loop import run_job
+from inkjet.printing.reproduce import cell_job
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 from inkjet.config import JobConfig
-from inkjet.library import DropletLibrary, DropletLibraryConfig
+from inkjet.model.library import DropletLibrary, DropletLibraryConfig
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import create_cluster, issue
 from inkjet.runtime.client import Client

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import pytest
 from helpers import job_config
-from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
+from inkjet.model.tiling import Tiling
+from inkjet.mpc.job_model import build_control_model
 from inkjet.resources import share_bytes
-from inkjet.tiling import Tiling
 from inkjet_coordinator.api import PROCESS_BASE_GB, Admission, worker_memory_gb
 
 

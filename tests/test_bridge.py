@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import yaml
 from helpers import SMALL_JOB, job_config, wait_until
-from inkjet.bridge import BridgePlant, Waiting, make_plant, stem
 from inkjet.cli import app
-from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
-from inkjet.grid import Grid
-from inkjet.results import read_layer
-from inkjet.scans import Scan, from_grid, write_array, write_csv
-from inkjet.testprinter import TestPrinter
+from inkjet.model.grid import Grid
+from inkjet.plant.bridge import BridgePlant, Waiting, make_plant, stem
+from inkjet.plant.scans import Scan, from_grid, write_array, write_csv
+from inkjet.plant.testprinter import TestPrinter
+from inkjet.printing.closed_loop import run_job
+from inkjet.printing.results import read_layer
 from typer.testing import CliRunner
 
 LEVELS = {"drop_levels_pl": {"volume_pl": 78.125, "max_drops": 12}}

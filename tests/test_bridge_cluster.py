@@ -21,11 +21,11 @@ from helpers import (
     layers_of,
     wait_until,
 )
-from inkjet.bridge import stem
 from inkjet.cli import app
-from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
-from inkjet.scans import Scan, write_csv
+from inkjet.plant.bridge import stem
+from inkjet.plant.scans import Scan, write_csv
+from inkjet.printing.closed_loop import run_job
 from typer.testing import CliRunner
 
 pytestmark = pytest.mark.cluster

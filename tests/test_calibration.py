@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import yaml
 from helpers import job_config
-from inkjet.assembly import build_control_model, build_library
-from inkjet.calibration import (
+from inkjet.calibration.fit import (
     WIDTH_RANGE,
     LayerEvidence,
     LayerPredictor,
@@ -19,9 +18,11 @@ from inkjet.calibration import (
     fit,
     refitted,
 )
-from inkjet.calibration_run import CalibrationError, calibrate, write
-from inkjet.closed_loop import print_part
 from inkjet.config import JobConfig, load_job, scaled
+from inkjet.job import build_library
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.calibrate import CalibrationError, calibrate, write
+from inkjet.printing.closed_loop import print_part
 from unlike_printer import UnlikePrinter
 
 LEVELS = {"drop_levels_pl": {"volume_pl": 156.25, "max_drops": 6}}
@@ -92,7 +93,7 @@ def closed_loop(settings: dict, kind: str, seed: int = 0, **printer: object) -> 
 
 @pytest.fixture(autouse=True)
 def _quiet_model_warnings(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.ERROR, logger="inkjet.model")
+    caplog.set_level(logging.ERROR, logger="inkjet.model.flow")
 
 
 def test_after_calibration_dmpc_beats_open_loop_on_a_printer_unlike_the_model() -> None:

@@ -5,12 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from inkjet.assembly import job_grid
 from inkjet.cli import app
 from inkjet.cli.local import controller_overrides
-from inkjet.closed_loop import run_job
 from inkjet.config import parse_job
-from inkjet.results import read_layer, write_results
+from inkjet.job import job_grid
+from inkjet.printing.closed_loop import run_job
+from inkjet.printing.results import read_layer, write_results
 from typer.testing import CliRunner
 
 SMALL = {
@@ -44,7 +44,7 @@ def test_dmpc_tracks_like_cmpc(small_runs: dict) -> None:
 
 def test_printed_volume_matches_the_droplets_sent() -> None:
     """The plant keeps mass: printed volume = Σ pattern × the drawn droplets' volume factors."""
-    from inkjet.assembly import Plant
+    from inkjet.plant.emulated import Plant
 
     job = parse_job(SMALL)
     plant = Plant.from_job(job)

@@ -5,7 +5,7 @@ A session fixture runs ``make images`` (which reuses whatever is up to date) and
 (containers, networks, the job-store volume, a second project) is removed at the end.
 The host talks to the cluster only through the router's published port, exactly as a
 user's ``inkjet submit --endpoint`` does. Each print is compared, layer by layer, with the
-same job printed in this process by :func:`inkjet.closed_loop.run_job`.
+same job printed in this process by :func:`inkjet.printing.closed_loop.run_job`.
 
 Needs a Docker engine, a compose tool (``docker compose`` or ``docker-compose``) and, for
 the first run, network access to Debian's mirror and PyPI (for the images). Every test is
@@ -42,8 +42,8 @@ from helpers import (
     layer_number,
     wait_until,
 )
-from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
+from inkjet.printing.closed_loop import PrintRun, run_job
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.client import Client, Refused
 from inkjet.runtime.local import free_port

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from inkjet.cli import app
-from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, parse_job
-from inkjet.controllers import custom_class
-from inkjet.results import read_layer
+from inkjet.printing.closed_loop import run_job
+from inkjet.printing.controllers import custom_class
+from inkjet.printing.results import read_layer
 from typer.testing import CliRunner
 
 DOCS = Path(__file__).parents[1] / "docs"
@@ -107,7 +107,7 @@ def test_print_says_what_is_wrong_without_a_traceback(tmp_path: Path) -> None:
 def test_a_pattern_outside_the_box_stops_the_print(tmp_path: Path, monkeypatch) -> None:
     (tmp_path / "greedy.py").write_text(
         "import numpy as np\n"
-        "from inkjet.controllers import LayerPlan\n\n"
+        "from inkjet.printing.controllers import LayerPlan\n\n"
         "class Greedy:\n"
         "    def __init__(self, model):\n"
         "        self.n = model.grid.n\n\n"

@@ -16,10 +16,10 @@ import pytest
 from aiohttp.test_utils import TestClient, TestServer
 from cryptography.hazmat.primitives.serialization import Encoding, pkcs12
 from cryptography.x509.oid import NameOID
-from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig
-from inkjet.grid import Grid
-from inkjet.previews import downsample
+from inkjet.model.grid import Grid
+from inkjet.printing.closed_loop import LayerRecord, PrintRun
+from inkjet.printing.previews import downsample
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import (
     CertificateError,

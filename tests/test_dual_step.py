@@ -20,13 +20,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import job_config
-from inkjet.assembly import build_control_model
-from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, ControllerConfig, DualStep, load_job
-from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import Grid
-from inkjet.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.droplet import PICOLITRE_MM3
+from inkjet.model.grid import Grid
+from inkjet.model.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.regions import partition
+from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc.dmpc import DistributedMPC
+from inkjet.mpc.job_model import build_control_model
 from inkjet.mpc.price_step import Decision, NesterovStep, SafeguardedStep, Step, line_11
 from inkjet.mpc.problem import (
     LayerData,
@@ -39,8 +40,7 @@ from inkjet.mpc.problem import (
 )
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import NODE_BLOCK_FACTOR, Share
-from inkjet.regions import partition
-from inkjet.tiling import RegionGrid, Tiling
+from inkjet.printing.closed_loop import run_job
 from test_mpc import LAYER, SOLVERS, SQUARE, TRAY, V0, case, cmpc, everything, operator
 
 METHODS: tuple[DualStep, ...] = typing.get_args(DualStep)

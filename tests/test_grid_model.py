@@ -4,8 +4,8 @@
 * Every step matrix A_k = I − D K_k Dᵀ (eqs. 3–4) and the lifted 𝒜 (eq. 6) conserve mass,
   1ᵀA = 1ᵀ, and ℬ's columns hold exactly one droplet's volume; truncation keeps both.
 * The lifted model is the step model run along the path: exactly without truncation, and
-  within the error :class:`~inkjet.model.LiftedModel` documents with it.
-* Flowabilities outside (0, K_max] are refused with :class:`~inkjet.model.UnstableFlowError`.
+  within the error :class:`~inkjet.model.flow.LiftedModel` documents with it.
+* Flowabilities outside (0, K_max] are refused with :class:`~inkjet.model.flow.UnstableFlowError`.
 * All of it holds on a grid with a pitch per axis too, where a link carries K · p_⊥ / p_∥.
 """
 
@@ -18,9 +18,8 @@ import pytest
 import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
-from inkjet.grid import Grid
-from inkjet.model import (
+from inkjet.model.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
+from inkjet.model.flow import (
     FlowModel,
     LiftedModel,
     UnstableFlowError,
@@ -28,7 +27,8 @@ from inkjet.model import (
     link_flowability,
     max_stable_flowability,
 )
-from inkjet.path import printing_path
+from inkjet.model.grid import Grid
+from inkjet.model.path import printing_path
 
 K = 0.1
 RADIUS = 1

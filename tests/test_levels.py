@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from inkjet.assembly import Plant
 from inkjet.config import ConfigError, JobConfig, parse_job
-from inkjet.grid import Grid
-from inkjet.levels import DropSizes, diffuse
-from inkjet.path import printing_path
+from inkjet.model.grid import Grid
+from inkjet.model.levels import DropSizes, diffuse
+from inkjet.model.path import printing_path
+from inkjet.plant.emulated import Plant
 
 COARSE = DropSizes(volume_pl=156.25, max_drops=6).levels
 
@@ -77,9 +77,9 @@ def test_bad_drop_levels_are_refused_naming_the_field(levels, message) -> None:
 
 def test_printer_ready_bitmaps_round_trip(tmp_path) -> None:
     """The PNG's level indices, read back with the sidecar, give what the plant printed."""
-    from inkjet import bitmaps
-    from inkjet.closed_loop import run_job
-    from inkjet.results import write_results
+    from inkjet.plant import bitmaps
+    from inkjet.printing.closed_loop import run_job
+    from inkjet.printing.results import write_results
 
     job = JobConfig.model_validate(
         {

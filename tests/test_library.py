@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import synthetic_library
-from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil
-from inkjet.library import DropletLibrary, DropletLibraryConfig, DropletLibraryError
+from inkjet.model.droplet import PICOLITRE_MM3, gaussian_stencil
+from inkjet.model.library import DropletLibrary, DropletLibraryConfig, DropletLibraryError
 from pydantic import ValidationError
 
 PITCH = 0.125

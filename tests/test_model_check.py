@@ -7,10 +7,10 @@ import logging
 
 import numpy as np
 import pytest
-from inkjet.assembly import build_control_model
-from inkjet.closed_loop import run_job
+from inkjet.calibration.check import MISMATCH, layer_fit
 from inkjet.config import JobConfig
-from inkjet.model_check import MISMATCH, layer_fit
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.closed_loop import run_job
 
 BASE = {
     "grid": {"nx": 30, "ny": 30},
@@ -49,10 +49,10 @@ def test_a_printer_that_is_the_model_is_predicted_exactly() -> None:
 def test_the_emulator_stays_below_the_mismatch_and_a_far_printer_is_warned_of(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    with caplog.at_level(logging.WARNING, logger="inkjet.model"):
+    with caplog.at_level(logging.WARNING, logger="inkjet.model.flow"):
         near = fits()
     assert max(near) < MISMATCH and not caplog.records, near
-    with caplog.at_level(logging.WARNING, logger="inkjet.model"):
+    with caplog.at_level(logging.WARNING, logger="inkjet.model.flow"):
         far = fits(printer={"flowability_factor": 0.1})  # it flows ten times less
     assert max(far) > MISMATCH and min(far) > min(near), far
     warned = [r.getMessage() for r in caplog.records]

@@ -25,10 +25,15 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from inkjet.config import ControllerConfig
-from inkjet.droplet import PICOLITRE_MM3, gaussian_stencil, place
-from inkjet.grid import Grid
-from inkjet.halo import HALO_TOLERANCE, measure_halos
-from inkjet.model import FlowModel, lift, link_flowability
+from inkjet.model.droplet import PICOLITRE_MM3, gaussian_stencil, place
+from inkjet.model.flow import FlowModel, lift, link_flowability
+from inkjet.model.grid import Grid
+from inkjet.model.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.path import printing_path
+from inkjet.model.regions import partition
+from inkjet.model.sweep import Droplets, Sweep
+from inkjet.model.tiles import Halo, Tile
+from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc import cmpc as cmpc_module
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
@@ -45,11 +50,6 @@ from inkjet.mpc.problem import (
 from inkjet.mpc.result import MPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
-from inkjet.path import printing_path
-from inkjet.regions import partition
-from inkjet.sweep import Droplets, Sweep
-from inkjet.tiles import Halo, Tile
-from inkjet.tiling import RegionGrid, Tiling
 from scipy.optimize import lsq_linear
 
 LAYER = 0.03  # mm

@@ -20,14 +20,14 @@ from functools import cache
 import pytest
 import zenoh
 from helpers import SMALL_JOB, assert_same_maps, job_document, layers_of, wait_until
-from inkjet.closed_loop import PrintRun, run_job
 from inkjet.config import JobConfig
+from inkjet.printing.closed_loop import PrintRun, run_job
 from inkjet.runtime.keys import decode_job_sample
 from inkjet.runtime.messages import Kind
 from inkjet.runtime.session import SessionSettings, close, open_session, publish
 from inkjet.runtime.wire import Message
-from inkjet_coordinator.runner import CoordinatorSettings
-from inkjet_region_worker.worker import WorkerSettings
+from inkjet_coordinator.service import CoordinatorSettings
+from inkjet_region_worker.service import WorkerSettings
 from netns import (
     CUTS,
     Cut,

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from inkjet.assembly import build_control_model
-from inkjet.closed_loop import run_job
 from inkjet.config import ConfigError, JobConfig, parse_job
-from inkjet.grid import Grid
-from inkjet.parts import SHAPES, MaskError, load_part
-from inkjet.tiles import Tile
+from inkjet.model.grid import Grid
+from inkjet.model.parts import SHAPES, MaskError, load_part
+from inkjet.model.tiles import Tile
+from inkjet.mpc.job_model import build_control_model
+from inkjet.printing.closed_loop import run_job
 from matplotlib import image
 
 GRID = Grid(40, 40, 0.125)  # a 5 × 5 mm bed

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from helpers import synthetic_library
-from inkjet.droplet import PICOLITRE_MM3, place
-from inkjet.grid import Grid
-from inkjet.library import DropletLibrary, DropletLibraryConfig
-from inkjet.model import FlowModel, UnstableFlowError, link_flowability
-from inkjet.path import printing_path
-from inkjet.printer import Printer, PrinterConfig
+from inkjet.config import PrinterConfig
+from inkjet.model.droplet import PICOLITRE_MM3, place
+from inkjet.model.flow import FlowModel, UnstableFlowError, link_flowability
+from inkjet.model.grid import Grid
+from inkjet.model.library import DropletLibrary, DropletLibraryConfig
+from inkjet.model.path import printing_path
+from inkjet.plant.printer import Printer
 from pydantic import ValidationError
 
 GRID = Grid(9, 7)

@@ -1,6 +1,6 @@
 """docs/protocol.md follows the code: its generated tables are current, its lists complete.
 
-Regenerate with ``uv run python -m inkjet.runtime.protocol_tables docs/protocol.md``.
+Regenerate with ``uv run python docs/protocol_tables.py docs/protocol.md``.
 """
 
 from __future__ import annotations
@@ -12,16 +12,17 @@ import typing
 from pathlib import Path
 
 import numpy as np
-from inkjet.closed_loop import LayerRecord, PrintRun
-from inkjet.results import write_metrics
+from inkjet.printing.closed_loop import LayerRecord, PrintRun
+from inkjet.printing.results import write_metrics
 from inkjet.runtime.keys import JOB_KINDS, Keys, placeholders
 from inkjet.runtime.messages import Action
-from inkjet.runtime.protocol_tables import EXAMPLE, main, refresh
 from inkjet.runtime.wire import PROTOCOL_VERSION
 from inkjet_coordinator.jobstore import JobState
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 PAGE = DOCS / "protocol.md"
+sys.path.insert(0, str(DOCS))  # the page's generator lives beside it, not in the library
+from protocol_tables import EXAMPLE, main, refresh  # noqa: E402
 
 
 def first_column(heading: str) -> set[str]:
@@ -35,8 +36,7 @@ def first_column(heading: str) -> set[str]:
 def test_the_generated_tables_are_those_the_code_renders() -> None:
     page = PAGE.read_text()
     assert refresh(page, DOCS) == page, (
-        "docs/protocol.md is out of date: uv run python -m inkjet.runtime.protocol_tables "
-        "docs/protocol.md"
+        "docs/protocol.md is out of date: uv run python docs/protocol_tables.py docs/protocol.md"
     )
     assert main([str(PAGE), "--check"]) == 0
     assert f"The protocol version is **{PROTOCOL_VERSION}**" in page

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from inkjet.reproduce import Cell, Reproduction, cell_job, fitted_exponent
+from inkjet.printing.reproduce import Cell, Reproduction, cell_job, fitted_exponent
 
 
 def test_a_tiny_reproduction_writes_its_tables_and_plot(tmp_path: Path) -> None:

@@ -8,9 +8,11 @@ import struct
 
 import numpy as np
 import pytest
-from inkjet.grid import Grid
+from inkjet.model.grid import Grid
+from inkjet.model.regions import partition
+from inkjet.model.tiles import Halo
+from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc.exchange import ExchangePlan
-from inkjet.regions import partition
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
 from inkjet.runtime.messages import Empty, Kind, StartBody, StepBody
@@ -24,8 +26,6 @@ from inkjet.runtime.wire import (
     decode,
     encode,
 )
-from inkjet.tiles import Halo
-from inkjet.tiling import RegionGrid, Tiling
 from inkjet_coordinator.assign import balance, regions_of
 
 KEYS = Keys("inkjet")

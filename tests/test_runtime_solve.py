@@ -19,19 +19,19 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 from helpers import job_config, wait_until
-from inkjet.assembly import build_control_model
 from inkjet.config import JobConfig
-from inkjet.halo import HALO_TOLERANCE
+from inkjet.model.halo import HALO_TOLERANCE
+from inkjet.model.tiling import Tiling
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.exchange import ExchangePlan
+from inkjet.mpc.job_model import build_control_model
 from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.messages import Kind, StepBody
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.wire import Message, encode
-from inkjet.tiling import Tiling
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.solver import DistributedSolver, Event
-from inkjet_router.router import RouterSettings, open_router
+from inkjet_router.service import RouterSettings, open_router
 
 pytestmark = pytest.mark.cluster
 LEASE_MS = 1000

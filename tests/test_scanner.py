@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from inkjet.grid import Grid
-from inkjet.scanner import Scanner, ScannerConfig, fill_dropouts
+from inkjet.config import ScannerConfig
+from inkjet.model.grid import Grid
+from inkjet.plant.scanner import Scanner, fill_dropouts
 from pydantic import ValidationError
 
 GRID = Grid(40, 30)

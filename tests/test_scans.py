@@ -9,8 +9,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from inkjet.grid import Grid
-from inkjet.scans import FORMAT, Scan, ScanError, from_grid, on_grid, read, write_array, write_csv
+from inkjet.model.grid import Grid
+from inkjet.plant.scans import (
+    FORMAT,
+    Scan,
+    ScanError,
+    from_grid,
+    on_grid,
+    read,
+    write_array,
+    write_csv,
+)
 from PIL import Image
 
 GRID = Grid(20, 16, 0.125, 0.1)

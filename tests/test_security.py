@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 import zenoh
 from helpers import SMALL_JOB, StartCluster, assert_same_maps, job_document, layers_of, wait_until
-from inkjet.closed_loop import run_job
 from inkjet.config import JobConfig
+from inkjet.printing.closed_loop import run_job
 from inkjet.runtime import cluster
 from inkjet.runtime.certs import Identity, create_ca, issue
 from inkjet.runtime.client import Client, NoCoordinator, Refused

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 from helpers import wait_until
-from inkjet.closed_loop import PrintRun
+from inkjet.printing.closed_loop import PrintRun
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.local import free_port
 from inkjet.runtime.session import close

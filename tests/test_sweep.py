@@ -1,4 +1,4 @@
-"""Matrix-free layer operators (:mod:`inkjet.sweep`): what the controllers' speed rests on.
+"""Matrix-free layer operators (:mod:`inkjet.model.sweep`): what the controllers' speed rests on.
 
 * A forward sweep is 𝒜 h + ℬ u of the exactly lifted model, the adjoint sweep is
   (𝒜ᵀ λ, ℬᵀ λ), on non-square grids, both path types and several flow radii.
@@ -20,14 +20,14 @@ from functools import cache
 
 import numpy as np
 import pytest
-from inkjet import sweep as sweep_module
-from inkjet.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
-from inkjet.grid import Grid
-from inkjet.halo import HALO_TOLERANCE, measure_halos
-from inkjet.model import FlowModel, LiftedModel, lift
-from inkjet.path import printing_path
-from inkjet.sweep import ALIGNMENT, LANE_WIDTH, Droplets, Sweep, lane_storage
-from inkjet.tiles import Halo, Tile
+from inkjet.model import sweep as sweep_module
+from inkjet.model.droplet import PICOLITRE_MM3, Footprints, gaussian_stencil, place
+from inkjet.model.flow import FlowModel, LiftedModel, lift
+from inkjet.model.grid import Grid
+from inkjet.model.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.path import printing_path
+from inkjet.model.sweep import ALIGNMENT, LANE_WIDTH, Droplets, Sweep, lane_storage
+from inkjet.model.tiles import Halo, Tile
 
 K = 0.1
 STENCIL = gaussian_stencil(0.45, 2)
@@ -240,7 +240,7 @@ def test_edge_steps_are_the_general_path_bit_for_bit(
     """Steps within 2 of the tile's border clip the held stencil and 3 × 3 window: both
     directions give the general path's bits, signed zeros included, with a K per link of
     an anisotropic grid (a wrong link shows), in one block of lanes and in two."""
-    from inkjet.model import link_flowability
+    from inkjet.model.flow import link_flowability
 
     grid = Grid(12, 14, 0.0423, 0.0847)
     tile = Tile(grid, *box)
@@ -367,7 +367,7 @@ def test_a_tiles_steps_are_found_chunk_by_chunk_as_in_one_pass(kind: str) -> Non
 
 
 def test_link_flowability_weights_each_axis_by_the_pitches() -> None:
-    from inkjet.model import link_flowability
+    from inkjet.model.flow import link_flowability
 
     grid = Grid(5, 4, 0.0423, 0.0847)
     k = link_flowability(grid, 0.1)

@@ -13,21 +13,21 @@ from functools import partial
 
 import numpy as np
 import pytest
-from inkjet.grid import Grid
-from inkjet.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.grid import Grid
+from inkjet.model.halo import HALO_TOLERANCE, measure_halos
+from inkjet.model.regions import partition
+from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.exchange import ExchangePlan
+from inkjet.mpc.links import MemoryTransport, unpack
 from inkjet.mpc.problem import LayerInputs, LayerQP, Weights
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.team import members_of
-from inkjet.regions import partition
 from inkjet.resources import available_cores
 from inkjet.runtime.lifecycle import run_service
-from inkjet.runtime.links import MemoryTransport, unpack
 from inkjet.runtime.messages import Kind
 from inkjet.runtime.wire import Message
-from inkjet.tiling import RegionGrid, Tiling
-from inkjet_region_worker.worker import WorkerSettings
+from inkjet_region_worker.service import WorkerSettings
 from test_mpc import LAYER, V0, operator
 
 GRID, HORIZON = Grid(150, 140), 3

@@ -1,4 +1,4 @@
-"""The tiling of the regions into one rectangle per worker (:mod:`inkjet.tiling`).
+"""The tiling of the regions into one rectangle per worker (:mod:`inkjet.model.tiling`).
 
 * The picker's tiling has the smallest largest tile with its halo of every tiling that fits
   the workers and the region grid, checked against the tiles the exchange plan builds;
@@ -10,11 +10,11 @@
 from __future__ import annotations
 
 import pytest
-from inkjet.grid import Grid
+from inkjet.model.grid import Grid
+from inkjet.model.regions import partition
+from inkjet.model.tiles import Halo
+from inkjet.model.tiling import RegionGrid, Tiling, count_refusal, deal, pick_tiling, tiling_refusal
 from inkjet.mpc.exchange import share_tile
-from inkjet.regions import partition
-from inkjet.tiles import Halo
-from inkjet.tiling import RegionGrid, Tiling, count_refusal, deal, pick_tiling, tiling_refusal
 
 HALO = Halo(31, 31, 22, 22)  # the union of both sweeps' at K = 0.1, raster
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from inkjet.bitmaps import LevelBitmap
-from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import Grid
+from inkjet.model.droplet import PICOLITRE_MM3
+from inkjet.model.grid import Grid
+from inkjet.plant.bitmaps import LevelBitmap
 
 STREAM = 0x5EED
 

@@ -1,8 +1,8 @@
 """A proportional controller: the open-loop pattern plus a gain times the scan's shortfall."""
 
 import numpy as np
-from inkjet.assembly import ControlModel
-from inkjet.controllers import LayerPlan
+from inkjet.mpc.job_model import ControlModel
+from inkjet.printing.controllers import LayerPlan
 
 
 class Proportional:

@@ -1,7 +1,7 @@
 //! `inkjet._kernels`: the compiled kernels of inkjet-dmpc, built ahead of time at install.
 //!
 //! Each function takes numpy arrays and scalars positionally, checks them, and runs without
-//! the GIL. The Python side (`inkjet/sweep.py`, `inkjet/mpc/*`, `inkjet/levels.py`) builds
+//! the GIL. The Python side (`inkjet/model/sweep.py`, `inkjet/mpc/*`, `inkjet/model/levels.py`) builds
 //! the arrays; these functions only compute.
 
 mod args;

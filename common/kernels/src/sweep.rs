@@ -3,7 +3,7 @@
 //! Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then state ← 𝒜ᵀ state
 //! (the path run backwards: at step k first B_kᵀ μ, then μ ← A_k μ). One body serves both
 //! directions, compiled once for each with the direction a constant, so they stay each
-//! other's exact transpose. See `inkjet/sweep.py` for the storage and the step kinds.
+//! other's exact transpose. See `inkjet/model/sweep.py` for the storage and the step kinds.
 //!
 //! Each step takes one of three paths. *Inner*: flow radius 1 and a 5 × 5 stencil centred
 //! on the nozzle, wholly in the tile; the 3 × 3 window around the nozzle is loaded once,

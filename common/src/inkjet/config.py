@@ -23,15 +23,13 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from inkjet.droplet import PICOLITRE_MM3
-from inkjet.grid import AxisValue, axis_value, per_axis
-from inkjet.levels import as_array
-from inkjet.library import DropletLibraryConfig
-from inkjet.path import PATHS
-from inkjet.printer import PrinterConfig
-from inkjet.problems import describe
-from inkjet.scanner import ScannerConfig
-from inkjet.tiling import Tiling, count_refusal
+from inkjet.errors import describe
+from inkjet.model.droplet import PICOLITRE_MM3
+from inkjet.model.grid import AxisValue, axis_value, per_axis
+from inkjet.model.levels import Levels, as_array, check_levels
+from inkjet.model.library import DropletLibraryConfig
+from inkjet.model.path import PATHS
+from inkjet.model.tiling import Tiling, count_refusal
 
 ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
 DualStep = Literal["bb", "nonmonotone-bb", "nesterov", "scaled-bb"]
@@ -223,6 +221,74 @@ class ControllerConfig(_Section):
         return self
 
 
+class PrinterConfig(BaseModel):
+    """How the plant differs from the controller's model beyond the droplet library."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    flowability_factor: float | tuple[float, float] = Field(
+        1.2,
+        description="the printer's K over the model's: one factor, or a pair [x, y] for the "
+        "links along each axis",
+    )
+    drop_levels_pl: Levels | None = Field(
+        None,
+        description="the volumes a node can receive per layer, a list from 0 pL up, or "
+        "{volume_pl, max_drops}; default: any volume",
+    )
+
+    @field_validator("flowability_factor", mode="before")
+    @classmethod
+    def _factor(cls, v: Any) -> float | tuple[float, float]:
+        return axis_value(v, "flowability_factor", 0.0, 10.0)
+
+    @field_validator("drop_levels_pl")
+    @classmethod
+    def _levels(cls, v: Levels | None) -> Levels | None:
+        return check_levels(v) if isinstance(v, list) else v
+
+
+class ScannerConfig(BaseModel):
+    """The scanner's sampling, noise, resolution and dropouts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    points_per_profile: int = 800
+    profile_width_mm: float = 10.0
+    profile_spacing_mm: float | None = None
+    noise_sigma_um: float = 1.0
+    quantisation_um: float = 0.2
+    dropout_probability: float = 0.01
+
+    @field_validator("points_per_profile")
+    @classmethod
+    def _points(cls, v: int) -> int:
+        if not 1 <= v <= 100_000:
+            raise ValueError(f"points_per_profile must be between 1 and 100000, got {v}")
+        return v
+
+    @field_validator("profile_width_mm", "profile_spacing_mm")
+    @classmethod
+    def _positive(cls, v: float | None, info: ValidationInfo) -> float | None:
+        if v is not None and not v > 0:
+            raise ValueError(f"{info.field_name} must be > 0 mm, got {v}")
+        return v
+
+    @field_validator("noise_sigma_um", "quantisation_um")
+    @classmethod
+    def _non_negative(cls, v: float, info: ValidationInfo) -> float:
+        if not v >= 0:
+            raise ValueError(f"{info.field_name} must be ≥ 0 µm (0 switches it off), got {v}")
+        return v
+
+    @field_validator("dropout_probability")
+    @classmethod
+    def _dropout(cls, v: float) -> float:
+        if not 0.0 <= v < 1.0:
+            raise ValueError(f"dropout_probability must be ≥ 0 and < 1, got {v}")
+        return v
+
+
 class BridgeConfig(_Section):
     """Where a real printer and scanner meet the job: an outbox and an inbox (docs/printers.md)."""
 
@@ -316,8 +382,8 @@ class JobConfig(_Section):
         if refusal:
             raise ValueError(f"plant.printer.flowability_factor: {refusal}")
         if self.part.shape not in BUILTIN_SHAPES:
-            from inkjet.grid import Grid
-            from inkjet.parts import load_part  # reads the files: a bad part fails here
+            from inkjet.model.grid import Grid
+            from inkjet.model.parts import load_part  # reads the files: a bad part fails here
 
             grid = Grid(nx, ny, *self.grid.pitch_xy)
             load_part(self.part.shape, grid, self.part.layers, self.part.layer_height_mm)
@@ -360,9 +426,9 @@ def scaled(value: AxisValue, factor: AxisValue) -> AxisValue:
 
 def stability_refusal(grid: GridConfig, flowability: AxisValue, what: str) -> str:
     """Why ``flowability`` makes the step model unstable on the job's grid; "" if it does not
-    (see :func:`inkjet.model.max_stable_flowability`)."""
-    from inkjet.grid import Grid
-    from inkjet.model import busiest_degree, max_stable_flowability
+    (see :func:`inkjet.model.flow.max_stable_flowability`)."""
+    from inkjet.model.flow import busiest_degree, max_stable_flowability
+    from inkjet.model.grid import Grid
 
     shape = Grid(grid.nx, grid.ny, *grid.pitch_xy)
     if busiest_degree(shape, flowability) <= 1.0 + 1e-12:

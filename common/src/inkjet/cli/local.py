@@ -102,10 +102,10 @@ def print_command(
     ] = None,
 ) -> None:
     """Print a part closed loop in this process and write the results to OUT."""
-    from inkjet.assembly import job_grid
-    from inkjet.closed_loop import run_job
+    from inkjet.job import job_grid
+    from inkjet.printing.closed_loop import run_job
+    from inkjet.printing.results import write_results
     from inkjet.resources import memory_refusal
-    from inkjet.results import write_results
 
     with reported():
         job = job_with_overrides(
@@ -125,7 +125,7 @@ def print_command(
     if refusal:
         raise fail(refusal)
     if job.plant.kind == "bridge":  # say what each layer waits for, not only what went wrong
-        logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
+        logging.getLogger("inkjet.plant.bridge").setLevel(logging.INFO)
     console.print(
         f"printing {job.name}: {job.grid.nx}×{job.grid.ny} nodes, {job.part.layers} "
         f"layers, {job.controller.kind.upper()} N={job.controller.horizon}"
@@ -186,9 +186,9 @@ def test_printer(
     import threading
 
     from inkjet.config import load_job
-    from inkjet.testprinter import FORMATS, TestPrinter
+    from inkjet.plant.testprinter import FORMATS, TestPrinter
 
-    logging.getLogger("inkjet.testprinter").setLevel(logging.INFO)  # say what it printed
+    logging.getLogger("inkjet.plant.testprinter").setLevel(logging.INFO)  # say what it printed
 
     if scan_format not in FORMATS:
         raise typer.BadParameter(f"{scan_format!r} is not one of {', '.join(FORMATS)}")
@@ -237,13 +237,13 @@ def calibrate(
     """Print a short calibration run on the job's printer, fit the model to its scans
     (flowability, per axis where the pitches differ; volume gain; droplet width) and write
     the job with the fitted model to OUT. Prints on a fresh bed: the run is scrap."""
-    from inkjet.calibration_run import calibrate, write
     from inkjet.config import load_job
+    from inkjet.printing.calibrate import calibrate, write
 
     with reported(prefix=f"{job_file} is not a valid job:\n"):
         job = load_job(job_file)
     if job.plant.kind == "bridge":
-        logging.getLogger("inkjet.bridge").setLevel(logging.INFO)
+        logging.getLogger("inkjet.plant.bridge").setLevel(logging.INFO)
     report_dir = report_dir or out.with_name(f"{out.stem}_calibration")
     console.print(f"calibrating {job.name}: {layers} layers on the {job.plant.kind} plant")
     with progress_bar() as progress, reported():
@@ -269,8 +269,8 @@ def validate(job_file: Annotated[Path, typer.Argument(help="Job YAML file to che
     Opens the droplet library file the job names, as `print` does, so a file that would
     fail there fails here (a synthetic library is made from settings already checked).
     """
-    from inkjet.assembly import build_library
     from inkjet.config import load_job
+    from inkjet.job import build_library
     from inkjet.resources import memory_refusal
 
     with reported(prefix=f"{job_file} is not a valid job:\n"):
@@ -327,7 +327,7 @@ def reproduce(
     ] = 1,
 ) -> None:
     """Reproduce the paper's Tables I and II (tracking and time) and a Fig. 7 timing plot."""
-    from inkjet.reproduce import QUICK, Reproduction
+    from inkjet.printing.reproduce import QUICK, Reproduction
 
     base = QUICK if quick else Reproduction()
     plan = Reproduction(

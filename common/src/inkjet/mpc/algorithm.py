@@ -26,7 +26,7 @@ momentum, or refuses a trial point; the share's arrays for each are
 Each half is advanced by its owner as far as the messages that have arrived allow
 (``advance`` returns False when it must wait; :func:`advance_all` loops to there), through
 a link: :class:`ShareLink` and :class:`PriceLink`. Their calls become the same messages
-everywhere (:mod:`inkjet.runtime.links`): on Zenoh between the region workers and the
+everywhere (:mod:`inkjet.mpc.links`): on Zenoh between the region workers and the
 coordinator, in memory in :class:`inkjet.mpc.dmpc.DistributedMPC` (``inkjet print``), so
 the tests in one process run the distributed code path.
 """
@@ -39,6 +39,7 @@ from typing import Protocol, TypeVar
 
 import numpy as np
 
+from inkjet.model.regions import Region
 from inkjet.mpc.exchange import ShareExchange, lead, leads_of, share_nodes, take_rows
 from inkjet.mpc.iterates import iterates_for
 from inkjet.mpc.price_step import Step, add_by_region, line_11, step_rule
@@ -46,7 +47,6 @@ from inkjet.mpc.problem import LayerQP, by_node
 from inkjet.mpc.result import DMPCResult, StopReason
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import Share
-from inkjet.regions import Region
 
 
 class ShareLink(Protocol):

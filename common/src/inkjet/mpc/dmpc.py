@@ -2,7 +2,7 @@
 
 The shares and the coordinator's side are the same :class:`~inkjet.mpc.algorithm.ShareRun`
 and :class:`~inkjet.mpc.algorithm.PriceRun` a cluster runs, and their link calls become the
-same messages (:mod:`inkjet.runtime.links`); only the transport differs.
+same messages (:mod:`inkjet.mpc.links`); only the transport differs.
 """
 
 from __future__ import annotations
@@ -15,23 +15,23 @@ from typing import Protocol
 import numpy as np
 
 from inkjet.config import JobConfig
-from inkjet.grid import Grid
+from inkjet.model.grid import Grid
+from inkjet.model.regions import Region
+from inkjet.model.tiles import Halo, Tile
 from inkjet.mpc.algorithm import PriceRun, advance_all, warm_start_prices
 from inkjet.mpc.exchange import ExchangePlan
+from inkjet.mpc.links import MemoryTransport
 from inkjet.mpc.price_step import PriceStep
 from inkjet.mpc.problem import LayerData, LayerInputs, LayerQP, stacked
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
 from inkjet.mpc.share import LayerOperator, Share
 from inkjet.mpc.team import MIN_MEMBER_NODES, Team, TeamRun
-from inkjet.regions import Region
 from inkjet.resources import available_cores
-from inkjet.runtime.links import MemoryTransport
-from inkjet.tiles import Halo, Tile
 
 
 class JobModel(Protocol):
-    """What a DMPC is built from: a job's model (:class:`inkjet.assembly.ControlModel`)."""
+    """What a DMPC is built from: a job's model (:class:`inkjet.mpc.job_model.ControlModel`)."""
 
     job: JobConfig
     qp: LayerQP

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from inkjet import _kernels
-from inkjet.grid import Grid
-from inkjet.regions import Region
-from inkjet.tiles import Halo, Tile
+from inkjet.model.grid import Grid
+from inkjet.model.regions import Region
+from inkjet.model.tiles import Halo, Tile
 
 
 @dataclass(frozen=True)

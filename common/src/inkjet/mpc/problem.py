@@ -29,7 +29,7 @@ import numpy as np
 if TYPE_CHECKING:  # scipy is loaded where a matrix is built, not by every command
     import scipy.sparse as sp
 
-from inkjet.model import LiftedModel
+from inkjet.model.flow import LiftedModel
 
 
 @dataclass(frozen=True)

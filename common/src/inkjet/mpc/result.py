@@ -1,6 +1,6 @@
 """What one layer's MPC solve returns: one type for CMPC and DMPC, in one process or not.
 
-A controller's :class:`~inkjet.controllers.LayerPlan` is read off it unchanged, so nothing
+A controller's :class:`~inkjet.printing.controllers.LayerPlan` is read off it unchanged, so nothing
 about a solve (its convergence least of all) is made up on the way to the records.
 """
 

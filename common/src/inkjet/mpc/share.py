@@ -6,7 +6,7 @@ which the coordinator's rule (:mod:`inkjet.mpc.price_step`) forms γ^s (line 9) 
 test (line 11). The price update itself (line 10) is where the step arrives: in
 :class:`~inkjet.mpc.algorithm.ShareRun`, through :mod:`inkjet.mpc.iterates`. F is never
 stored: 𝒜 and ℬ are applied once per iteration for all N horizon steps by sweeps of the
-step model over the share's tile: its regions' rectangle and a halo (:mod:`inkjet.sweep`).
+step model over the share's tile: its regions' rectangle and a halo (:mod:`inkjet.model.sweep`).
 
 H is diagonal and the box acts node by node, so the local minima, and with them every
 iterate, do not depend on how the grid is split: shares only distribute the work.
@@ -22,10 +22,10 @@ import piqp
 import scipy.sparse as sp
 
 from inkjet import _kernels
+from inkjet.model.regions import Region
+from inkjet.model.sweep import lane_storage
+from inkjet.model.tiles import Tile
 from inkjet.mpc.problem import LayerQP
-from inkjet.regions import Region
-from inkjet.sweep import lane_storage
-from inkjet.tiles import Tile
 
 if TYPE_CHECKING:
     from inkjet.config import DualStep, LocalSolver
@@ -46,7 +46,7 @@ takes no metric at N = 1 (:func:`inkjet.mpc.price_step.lane_metric`). docs/bench
 class LayerOperator(Protocol):
     """𝒜 and ℬ on one tile, in the QP's scaled units, for lanes stacked as columns.
 
-    :class:`inkjet.sweep.Sweep` is the one the controllers use; the whole grid's is exact.
+    :class:`inkjet.model.sweep.Sweep` is the one the controllers use; the whole grid's is exact.
     (Its keyword-only ``general``, for tests of its paths, is no part of this protocol.)
     """
 
@@ -70,7 +70,7 @@ class Share:
 
     The share owns the nodes of its regions; its operator covers the rectangle of those
     nodes widened on each side by the forward sweep's reach and then the adjoint's
-    (:meth:`inkjet.tiles.Halos.chained`): the local minimum (e, u) is then exact on the own
+    (:meth:`inkjet.model.tiles.Halos.chained`): the local minimum (e, u) is then exact on the own
     nodes and the forward reach around them, which is what the forward sweep of the
     gradient needs to be exact on the own nodes. So a share needs λ on its tile, never its
     neighbours' primal values; vectors are (nodes, N), one lane per horizon step, on the

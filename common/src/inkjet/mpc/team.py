@@ -21,14 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inkjet.grid import Grid
+from inkjet.model.grid import Grid
+from inkjet.model.regions import Region
+from inkjet.model.tiles import Halo, Tile
+from inkjet.model.tiling import RegionGrid, deal, pick_tiling
 from inkjet.mpc.algorithm import Phase, ShareLink, ShareRun, advance_all
 from inkjet.mpc.exchange import ExchangePlan, Placement, ShareExchange, lead, take_rows
 from inkjet.mpc.price_step import Step
 from inkjet.mpc.share import Share
-from inkjet.regions import Region
-from inkjet.tiles import Halo, Tile
-from inkjet.tiling import RegionGrid, deal, pick_tiling
 
 MIN_MEMBER_NODES = 100_000
 """The fewest own nodes a member gets. Two members on two cores took 1.1× less time per

@@ -12,7 +12,7 @@ from typing import TypeVar
 
 from pydantic import ValidationError
 
-from inkjet.problems import describe
+from inkjet.errors import describe
 
 Settings = TypeVar("Settings")
 

@@ -2,7 +2,7 @@
 
 :data:`SPECS` is the single source the frame codec (:mod:`inkjet.runtime.wire`), the key
 expressions (:mod:`inkjet.runtime.keys`) and the message tables of docs/protocol.md
-(:mod:`inkjet.runtime.protocol_tables`) read, so adding a kind, a body field or an array is
+(``docs/protocol_tables.py``) read, so adding a kind, a body field or an array is
 one edit here.
 """
 

@@ -24,17 +24,17 @@ from typing import Any, Protocol
 
 import numpy as np
 import zenoh
-from inkjet.assembly import ControlModel, build_control_model
 from inkjet.config import ConfigError, ControllerConfig, JobConfig, parse_job
+from inkjet.model.regions import cuts
+from inkjet.model.tiling import Tiling, deal, tiling_refusal
 from inkjet.mpc.exchange import share_tile
-from inkjet.previews import downsample
-from inkjet.regions import cuts
+from inkjet.mpc.job_model import ControlModel, build_control_model
+from inkjet.printing.previews import downsample
 from inkjet.resources import share_bytes
 from inkjet.runtime.keys import ADMIN, DEFAULT_USER
 from inkjet.runtime.messages import TERMINAL, JobStatus, Kind, ReplyBody, RequestBody
 from inkjet.runtime.session import SessionSettings
 from inkjet.runtime.wire import Message, ProtocolError, decode, encode
-from inkjet.tiling import Tiling, deal, tiling_refusal
 
 from inkjet_coordinator.assign import regions_of
 from inkjet_coordinator.jobstore import JobState, JobStore, now

@@ -2,7 +2,7 @@
 
 A worker's regions are its share, and its sweeps cover their bounding rectangle plus the
 halo on every side, so the regions go out as the tiles of the job's tiling
-(:meth:`inkjet.assembly.ControlModel.tiles`), one per worker; the halo is then paid once
+(:meth:`inkjet.mpc.job_model.ControlModel.tiles`), one per worker; the halo is then paid once
 per tile, not once per region. With fewer workers than tiles, each worker takes a run of
 consecutive tiles. A share is cheap to build, so a worker joining or leaving may move
 every tile; the tiles keep their previous owners where that is still fair.
@@ -10,7 +10,7 @@ every tile; the tiles keep their previous owners where that is still fair.
 
 from __future__ import annotations
 
-from inkjet.tiling import deal
+from inkjet.model.tiling import deal
 
 
 def balance(

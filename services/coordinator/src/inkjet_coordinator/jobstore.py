@@ -6,14 +6,14 @@ Layout under the state directory (one directory per job, the same result layout 
     jobs/<job-id>/state.json              status (queued, running, done, failed, cancelled),
                                           queue position, timestamps, failure reason, what
                                           a bridged layer waits for
-    jobs/<job-id>/job.yaml                the validated job (inkjet.results.write_job)
+    jobs/<job-id>/job.yaml                the validated job (inkjet.printing.results.write_job)
     jobs/<job-id>/<controller>/layer_NNN.npz
                                           heights (true), scan, pattern (pL), reference,
                                           seconds, iterations, converged — one per layer,
                                           written when the layer is printed
     jobs/<job-id>/dmpc/prices_NNN.npy     λ after the newest layer NNN (nodes × N): the warm
                                           start of the next; not part of the result
-    jobs/<job-id>/metrics.json            when done (inkjet.results.write_metrics)
+    jobs/<job-id>/metrics.json            when done (inkjet.printing.results.write_metrics)
     jobs/<job-id>/final_profile.png       when done
 
 A layer counts as done once its layer file exists; a job that was running when the
@@ -33,11 +33,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from inkjet.bitmaps import LevelBitmap
-from inkjet.closed_loop import LayerRecord, PrintRun
 from inkjet.config import JobConfig, load_job
-from inkjet.grid import Grid
-from inkjet.results import (
+from inkjet.model.grid import Grid
+from inkjet.plant.bitmaps import LevelBitmap
+from inkjet.printing.closed_loop import LayerRecord, PrintRun
+from inkjet.printing.results import (
     fit_fields,
     layer_file,
     read_layer,
@@ -273,7 +273,7 @@ class JobStore:
         self, job_id: str, runs: dict[str, PrintRun], grid: Grid
     ) -> dict[str, dict[str, Any]]:
         """Metrics and the final profile plot, as ``inkjet print`` writes them."""
-        from inkjet.plots import final_profile_figure
+        from inkjet.printing.plots import final_profile_figure
 
         directory = self.directory(job_id)
         final_profile_figure(runs, grid, directory / "final_profile.png")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from inkjet.runtime.lifecycle import run_service
 
-from inkjet_coordinator.runner import CoordinatorSettings, serve
+from inkjet_coordinator.service import CoordinatorSettings, serve
 
 
 def main(argv: list[str] | None = None) -> None:

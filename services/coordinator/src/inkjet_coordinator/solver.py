@@ -1,7 +1,7 @@
 """The coordinator's share of Algorithm 1 across processes, for one job.
 
 The algorithm is :class:`inkjet.mpc.algorithm.PriceRun`, the same as in one process, and its
-messages are those of :mod:`inkjet.runtime.links`; this module publishes them, checks what
+messages are those of :mod:`inkjet.mpc.links`; this module publishes them, checks what
 arrives and keeps the solve going when workers come and go. Per iteration the coordinator
 receives four numbers per region (their partial sums, one message per share) and
 broadcasts γ^s with the stop decision — O(regions) traffic whatever the grid size. It never
@@ -26,16 +26,16 @@ from functools import partial
 
 import numpy as np
 import zenoh
-from inkjet.assembly import ControlModel
-from inkjet.controllers import LayerPlan
 from inkjet.mpc.algorithm import PriceRun, advance_all, warm_start_prices
 from inkjet.mpc.exchange import lead, leads_of, share_nodes
+from inkjet.mpc.job_model import ControlModel
+from inkjet.mpc.links import MessagePriceLink, Outbox, shape_error
 from inkjet.mpc.price_step import SUMS_COLUMNS, PriceStep
 from inkjet.mpc.result import DMPCResult
 from inkjet.mpc.settings import DMPCSettings
+from inkjet.printing.controllers import LayerPlan
 from inkjet.runtime.inbox import Inbox, SolveId
 from inkjet.runtime.keys import Keys, decode_job_sample
-from inkjet.runtime.links import MessagePriceLink, Outbox, shape_error
 from inkjet.runtime.messages import AssignBody, Kind, ReadyBody
 from inkjet.runtime.session import publish, publish_message
 from inkjet.runtime.wire import DEFAULT_LIMITS, Limits, Message, ProtocolError
@@ -169,7 +169,7 @@ class DistributedSolver:
         return self.last
 
     def plan(self, measured: np.ndarray, layer: int) -> LayerPlan:
-        """The controller interface of :mod:`inkjet.controllers`, on the cluster."""
+        """The controller interface of :mod:`inkjet.printing.controllers`, on the cluster."""
         return LayerPlan.of(self.solve(measured, layer))
 
     def _attempt(self, scan: np.ndarray, layer: int, deadline: float | None) -> DMPCResult:

@@ -1,7 +1,7 @@
 """The pictures of a job's page, drawn on the server as PNG: no script library in the
 browser, and a bed of any size arrives as a few hundred kB.
 
-Maps come downsampled by the coordinator (:mod:`inkjet.previews`) and are coloured by
+Maps come downsampled by the coordinator (:mod:`inkjet.printing.previews`) and are coloured by
 matplotlib's colour maps; everything is drawn with Pillow, which takes milliseconds where a
 matplotlib figure takes a fifth of a second, and the page is drawn again every layer.
 """

@@ -26,8 +26,8 @@ from typing import Any
 
 import yaml
 from aiohttp import web
+from inkjet.calibration.check import MISMATCH
 from inkjet.config import parse_job
-from inkjet.model_check import MISMATCH
 from inkjet.runtime.client import NoCoordinator, Refused
 from inkjet.runtime.keys import ADMIN
 from inkjet.runtime.messages import NAME_PATTERN, TERMINAL, Action, JobStatus

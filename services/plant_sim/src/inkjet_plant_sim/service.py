@@ -7,7 +7,7 @@ a repeated request (after a coordinator restart) prints exactly the same layer a
 the plant-sim itself can be restarted at any time.
 
 A job with ``plant.kind: bridge`` is printed by a real printer instead
-(:mod:`inkjet.bridge`): the query sends the layer to its outbox and waits up to
+(:mod:`inkjet.plant.bridge`): the query sends the layer to its outbox and waits up to
 ``PATIENCE`` seconds for the scan; without one the reply says what the layer waits for and
 the coordinator asks again. The bridge keeps its state in its folder, so the plant-sim stays
 restartable, and a cancelled job simply stops being asked for.
@@ -23,9 +23,9 @@ from collections import OrderedDict
 from typing import ClassVar
 
 import zenoh
-from inkjet.assembly import Plant
-from inkjet.bridge import BridgePlant, Waiting, make_plant
 from inkjet.config import ConfigError, parse_job
+from inkjet.plant.bridge import BridgePlant, Waiting, make_plant
+from inkjet.plant.emulated import Plant
 from inkjet.runtime.keys import Keys
 from inkjet.runtime.messages import ArrayName, Kind, PlantPrintBody, ReplyBody
 from inkjet.runtime.session import SessionSettings, close, open_session

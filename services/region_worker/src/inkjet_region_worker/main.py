@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from inkjet.runtime.lifecycle import run_service
 
-from inkjet_region_worker.worker import WorkerSettings, serve
+from inkjet_region_worker.service import WorkerSettings, serve
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from inkjet.runtime.lifecycle import run_service
 
-from inkjet_router.router import RouterSettings, run_router
+from inkjet_router.service import RouterSettings, run_router
 
 
 def main(argv: list[str] | None = None) -> None:
