@@ -31,10 +31,12 @@ from inkjet.mpc.price_step import Step
 from inkjet.mpc.share import Share
 
 MIN_MEMBER_NODES = 100_000
-"""The fewest own nodes a member gets. Two members on two cores took 1.1× less time per
-iteration than one at 450² (about this many nodes each), 1.4× at 600², 1.6× at 1000², and
-more time below 300²: the members' Python (their drivers, the kernels' calls) takes turns
-on the GIL, and a round costs two hand-offs to the threads (docs/benchmarks.md)."""
+"""The fewest own nodes a member gets. Two members on two cores took 1.2× less time per
+iteration than one at 450² (about this many nodes each), 1.35× at 1000², as long at 300²
+and 1.6× longer at 100²: the members' Python (their drivers, the kernels' calls) takes
+turns on the GIL, a round costs two hand-offs to the threads, and two members share the
+memory bandwidth (``benchmarks/bench_threads.py``, docs/benchmarks.md)."""
+
 
 MakeShare = Callable[[list[Region], Tile], Share]
 """Builds a member's share: its regions and the tile its operator covers."""
