@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import statistics
 import tempfile
 import typing
@@ -137,7 +138,7 @@ def show_summary(counts: dict, args: argparse.Namespace) -> None:
 def show_gaps(args: argparse.Namespace, folder: Path) -> None:
     print(
         "\n2. Accuracy: (J_DMPC − J_CMPC) / J_CMPC on the same layer QPs, exact lifted model "
-        "(model.lift_tolerance 0), the default's closed loop"
+        "(model.lift_tolerance 0), the default's closed loop, at each Λ of --gap-tolerances"
     )
     for size in args.gap_sizes:
         for shape in SHAPES:
@@ -151,9 +152,9 @@ def show_gaps(args: argparse.Namespace, folder: Path) -> None:
                 cmpc = CentralizedMPC(problem, config.controller.cmpc_solver)
                 optima = [cmpc.solve(layer).objective for layer in inputs]
                 print(f"  {shape}, {size}², N = {horizon}, {args.gap_layers} layers:", flush=True)
-                for method in args.methods:
+                for method, tolerance in itertools.product(args.methods, args.gap_tolerances):
                     settings = dataclasses.replace(
-                        DMPCSettings.of(config.controller), dual_step=method
+                        DMPCSettings.of(config.controller), dual_step=method, tolerance=tolerance
                     )
                     dmpc = DistributedMPC(
                         model.qp, model.grid, model.regions, model.operator, model.halo, settings
@@ -167,7 +168,8 @@ def show_gaps(args: argparse.Namespace, folder: Path) -> None:
                         gaps.append((cost - optimum) / optimum)
                         iterations.append(result.iterations)
                     print(
-                        f"    {method:>15}: gap max {max(gaps):9.2e}, min {min(gaps):9.2e}; "
+                        f"    {method:>15}, Λ = {tolerance:g}: gap max {max(gaps):9.2e}, "
+                        f"min {min(gaps):9.2e}; "
                         f"iterations {', '.join(map(str, iterations))}",
                         flush=True,
                     )
@@ -182,6 +184,7 @@ def main() -> None:
     parser.add_argument("--large-layers", type=int, default=3, help="layers at 1000² and up")
     parser.add_argument("--gap-sizes", type=int, nargs="*", default=[30])
     parser.add_argument("--gap-layers", type=int, default=3)
+    parser.add_argument("--gap-tolerances", type=float, nargs="+", default=[1e-4])
     args = parser.parse_args()
     print(f"bench_dual: {machine_line()}; methods {', '.join(args.methods)}")
     with tempfile.TemporaryDirectory(prefix="bench-dual-") as folder:

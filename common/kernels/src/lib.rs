@@ -1,8 +1,8 @@
 //! `inkjet._kernels`: the compiled kernels of inkjet-dmpc, built ahead of time at install.
 //!
 //! Each function takes numpy arrays and scalars positionally, checks them, and runs without
-//! the GIL. The Python side (`inkjet/model/sweep.py`, `inkjet/mpc/*`, `inkjet/model/levels.py`) builds
-//! the arrays; these functions only compute.
+//! the GIL. The Python side (`inkjet/model/sweep.py`, `inkjet/mpc/*`,
+//! `inkjet/model/levels.py`) builds the arrays; these functions only compute.
 
 mod args;
 mod dual;
@@ -10,7 +10,7 @@ mod lanes;
 mod levels;
 mod sweep;
 
-use args::{without_gil, Args, Dtype, Fail, NDARRAY};
+use args::{without_gil, Args, Array, Dtype, Fail, NDARRAY};
 use pyo3_ffi::*;
 use std::ffi::c_char;
 use std::ptr;
@@ -31,194 +31,187 @@ unsafe fn finish(result: Result<()>) -> *mut PyObject {
     }
 }
 
+/// A kernel as Python calls it: `name` takes `count` positional arguments, which `body`
+/// reads and checks through `a` (`?` on a failed check returns NULL with the Python error
+/// `Args` set) before it computes; it returns None.
+macro_rules! kernel {
+    ($function:ident, $name:literal, $count:literal, |$a:ident| $body:block) => {
+        unsafe extern "C" fn $function(
+            _: *mut PyObject,
+            items: *mut *mut PyObject,
+            count: Py_ssize_t,
+        ) -> *mut PyObject {
+            finish((|| {
+                let $a = Args::new($name, items, count, $count)?;
+                $body
+                Ok(())
+            })())
+        }
+    };
+}
+
 const F64: Dtype = Dtype::F64;
 const I64: Dtype = Dtype::I64;
 
-/// sweep(storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
-/// nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
-/// corner)
-unsafe extern "C" fn py_sweep(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("sweep", items, count, 22)?;
-        let storage = a.array(0, "storage", 2, F64, true, true)?;
-        let backward = a.flag(3, "backward")?;
-        let general = a.flag(4, "general")?;
-        let rhs = if backward {
-            a.array(1, "out", 2, F64, false, true)?
-        } else {
-            a.array(2, "volumes", 2, F64, false, false)?
-        };
-        let (row0, rows, col0, cols) = (
-            a.int(5, "row0")?,
-            a.int(6, "rows")?,
-            a.int(7, "col0")?,
-            a.int(8, "cols")?,
-        );
-        let radius = a.int(9, "radius")?;
-        let int = |at: isize, name: &str| a.array(at, name, 1, I64, true, false);
-        let (nozzle_x, nozzle_y, commanded) = (
-            int(10, "nozzle_x")?,
-            int(11, "nozzle_y")?,
-            int(12, "commanded")?,
-        );
-        let (centre_x, centre_y, stencil_of) = (
-            int(13, "centre_x")?,
-            int(14, "centre_y")?,
-            int(15, "stencil_of")?,
-        );
-        let stencils = a.array(16, "stencils", 3, F64, true, false)?;
-        let weights = a.array(17, "weights", 1, F64, true, false)?;
-        let kh = a.array(18, "kh", 1, F64, true, false)?;
-        let kv = a.array(19, "kv", 1, F64, true, false)?;
-        let kind = a.array(20, "kind", 1, Dtype::I8, true, false)?;
-        let corner = int(21, "corner")?;
-        let steps = nozzle_x.len();
-        let nodes = rows * cols;
+// sweep(storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
+// nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
+// corner)
+kernel!(py_sweep, "sweep", 22, |a| {
+    let storage = a.array(0, "storage", 2, F64, true, true)?;
+    let backward = a.flag(3, "backward")?;
+    let general = a.flag(4, "general")?;
+    let rhs = if backward {
+        a.array(1, "out", 2, F64, false, true)?
+    } else {
+        a.array(2, "volumes", 2, F64, false, false)?
+    };
+    let (row0, rows, col0, cols) = (
+        a.int(5, "row0")?,
+        a.int(6, "rows")?,
+        a.int(7, "col0")?,
+        a.int(8, "cols")?,
+    );
+    let radius = a.int(9, "radius")?;
+    let int = |at: isize, name: &str| a.array(at, name, 1, I64, true, false);
+    let (nozzle_x, nozzle_y, commanded) = (
+        int(10, "nozzle_x")?,
+        int(11, "nozzle_y")?,
+        int(12, "commanded")?,
+    );
+    let (centre_x, centre_y, stencil_of) = (
+        int(13, "centre_x")?,
+        int(14, "centre_y")?,
+        int(15, "stencil_of")?,
+    );
+    let stencils = a.array(16, "stencils", 3, F64, true, false)?;
+    let weights = a.array(17, "weights", 1, F64, true, false)?;
+    let kh = a.array(18, "kh", 1, F64, true, false)?;
+    let kv = a.array(19, "kv", 1, F64, true, false)?;
+    let kind = a.array(20, "kind", 1, Dtype::I8, true, false)?;
+    let corner = int(21, "corner")?;
+    let steps = nozzle_x.len();
+    let nodes = rows * cols;
+    a.require(
+        storage.shape[1] % lanes::W as isize == 0,
+        "storage rows must be whole blocks of 8 lanes",
+    )?;
+    a.require(
+        storage.shape[0] == nodes && rhs.shape[1] <= storage.shape[1],
+        "storage must hold the tile's nodes and lanes",
+    )?;
+    a.require(
+        rhs.shape[1] == 0 || rhs.shape[0] == nodes,
+        "out or volumes must have a row per tile node",
+    )?;
+    a.require(
+        kh.len() == nodes && kv.len() == nodes,
+        "kh and kv must have one link per tile node",
+    )?;
+    a.require(
+        stencils.shape[1] == stencils.shape[2],
+        "stencils must be square",
+    )?;
+    for (array, name) in [
+        (&nozzle_y, "nozzle_y"),
+        (&commanded, "commanded"),
+        (&centre_x, "centre_x"),
+        (&centre_y, "centre_y"),
+        (&stencil_of, "stencil_of"),
+        (&weights, "weights"),
+        (&kind, "kind"),
+        (&corner, "corner"),
+    ] {
         a.require(
-            storage.shape[1] % lanes::W as isize == 0,
-            "storage rows must be whole blocks of 8 lanes",
+            array.len() == steps,
+            &format!("{name} must have one entry per step"),
         )?;
-        a.require(
-            storage.shape[0] == nodes && rhs.shape[1] <= storage.shape[1],
-            "storage must hold the tile's nodes and lanes",
-        )?;
-        a.require(
-            rhs.shape[1] == 0 || rhs.shape[0] == nodes,
-            "out or volumes must have a row per tile node",
-        )?;
-        a.require(
-            kh.len() == nodes && kv.len() == nodes,
-            "kh and kv must have one link per tile node",
-        )?;
-        a.require(
-            stencils.shape[1] == stencils.shape[2],
-            "stencils must be square",
-        )?;
-        for (array, name) in [
-            (&nozzle_y, "nozzle_y"),
-            (&commanded, "commanded"),
-            (&centre_x, "centre_x"),
-            (&centre_y, "centre_y"),
-            (&stencil_of, "stencil_of"),
-            (&weights, "weights"),
-            (&kind, "kind"),
-            (&corner, "corner"),
-        ] {
-            a.require(
-                array.len() == steps,
-                &format!("{name} must have one entry per step"),
-            )?;
-        }
-        let steps_of = sweep::Steps {
-            row0,
-            rows,
-            col0,
-            cols,
-            radius,
-            count: steps,
-            nozzle_x: nozzle_x.i64(),
-            nozzle_y: nozzle_y.i64(),
-            commanded: commanded.i64(),
-            centre_x: centre_x.i64(),
-            centre_y: centre_y.i64(),
-            stencil_of: stencil_of.i64(),
-            stencils: stencils.f64(),
-            size: stencils.shape[1],
-            weights: weights.f64(),
-            kh: kh.f64(),
-            kv: kv.f64(),
-            kind: kind.data as *const i8,
-            corner: corner.i64(),
-        };
-        let lanes_of = sweep::Lanes {
-            state: storage.f64(),
-            step: storage.shape[1],
-            rows: rhs.f64(),
-            row_stride: rhs.strides[0],
-            lane_stride: rhs.strides[1],
-            lanes: rhs.shape[1],
-        };
-        without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
-        Ok(())
-    })())
-}
+    }
+    let steps_of = sweep::Steps {
+        row0,
+        rows,
+        col0,
+        cols,
+        radius,
+        count: steps,
+        nozzle_x: nozzle_x.i64(),
+        nozzle_y: nozzle_y.i64(),
+        commanded: commanded.i64(),
+        centre_x: centre_x.i64(),
+        centre_y: centre_y.i64(),
+        stencil_of: stencil_of.i64(),
+        stencils: stencils.f64(),
+        size: stencils.shape[1],
+        weights: weights.f64(),
+        kh: kh.f64(),
+        kv: kv.f64(),
+        kind: kind.data as *const i8,
+        corner: corner.i64(),
+    };
+    let lanes_of = sweep::Lanes {
+        state: storage.f64(),
+        step: storage.shape[1],
+        rows: rhs.f64(),
+        row_stride: rhs.strides[0],
+        lane_stride: rhs.strides[1],
+        lanes: rhs.shape[1],
+    };
+    without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
+});
 
-/// droplet_weights(centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale, out)
-unsafe extern "C" fn py_droplet_weights(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("droplet_weights", items, count, 9)?;
-        let centre_x = a.array(0, "centre_x", 1, I64, true, false)?;
-        let centre_y = a.array(1, "centre_y", 1, I64, true, false)?;
-        let stencil_of = a.array(2, "stencil_of", 1, I64, true, false)?;
-        let stencils = a.array(3, "stencils", 3, F64, true, false)?;
-        let factors = a.array(4, "factors", 1, F64, true, false)?;
-        let (nx, ny, scale) = (a.int(5, "nx")?, a.int(6, "ny")?, a.float(7, "scale")?);
-        let out = a.array(8, "out", 1, F64, true, true)?;
-        let steps = centre_x.len();
-        for array in [&centre_y, &stencil_of, &factors, &out] {
-            a.require(
-                array.len() == steps,
-                "every array must have one entry per step",
-            )?;
-        }
-        let size = stencils.shape[1];
-        without_gil(|| {
-            sweep::droplet_weights(
-                centre_x.i64(),
-                centre_y.i64(),
-                stencil_of.i64(),
-                stencils.f64(),
-                size,
-                factors.f64(),
-                nx,
-                ny,
-                scale,
-                out.f64(),
-                steps,
-            )
-        });
-        Ok(())
-    })())
-}
-
-/// ascend(prices, step, gradient, staged)
-unsafe extern "C" fn py_ascend(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("ascend", items, count, 4)?;
-        let prices = a.array(0, "prices", 2, F64, false, true)?;
-        let step = a.float(1, "step")?;
-        let gradient = a.array(2, "gradient", 2, F64, false, false)?;
-        let staged = a.array(3, "staged", 2, F64, false, true)?;
+// droplet_weights(centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale, out)
+kernel!(py_droplet_weights, "droplet_weights", 9, |a| {
+    let centre_x = a.array(0, "centre_x", 1, I64, true, false)?;
+    let centre_y = a.array(1, "centre_y", 1, I64, true, false)?;
+    let stencil_of = a.array(2, "stencil_of", 1, I64, true, false)?;
+    let stencils = a.array(3, "stencils", 3, F64, true, false)?;
+    let factors = a.array(4, "factors", 1, F64, true, false)?;
+    let (nx, ny, scale) = (a.int(5, "nx")?, a.int(6, "ny")?, a.float(7, "scale")?);
+    let out = a.array(8, "out", 1, F64, true, true)?;
+    let steps = centre_x.len();
+    for array in [&centre_y, &stencil_of, &factors, &out] {
         a.require(
-            gradient.shape[..2] == prices.shape[..2] && staged.shape[..2] == prices.shape[..2],
-            "prices, gradient and staged must have one shape",
+            array.len() == steps,
+            "every array must have one entry per step",
         )?;
-        without_gil(|| dual::ascend(&prices, step, &gradient, &staged));
-        Ok(())
-    })())
-}
+    }
+    let size = stencils.shape[1];
+    without_gil(|| {
+        sweep::droplet_weights(
+            centre_x.i64(),
+            centre_y.i64(),
+            stencil_of.i64(),
+            stencils.f64(),
+            size,
+            factors.f64(),
+            nx,
+            ny,
+            scale,
+            out.f64(),
+            steps,
+        )
+    });
+});
 
-/// clipped_stationary_point(prices, moved, e_factor, pushed, c_u, u_scale, lower, upper,
-/// errors, inputs, previous)
-unsafe extern "C" fn py_clipped_stationary_point(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("clipped_stationary_point", items, count, 11)?;
+// ascend(prices, step, gradient, staged)
+kernel!(py_ascend, "ascend", 4, |a| {
+    let prices = a.array(0, "prices", 2, F64, false, true)?;
+    let step = a.float(1, "step")?;
+    let gradient = a.array(2, "gradient", 2, F64, false, false)?;
+    let staged = a.array(3, "staged", 2, F64, false, true)?;
+    a.require(
+        gradient.shape[..2] == prices.shape[..2] && staged.shape[..2] == prices.shape[..2],
+        "prices, gradient and staged must have one shape",
+    )?;
+    without_gil(|| dual::ascend(&prices, step, &gradient, &staged));
+});
+
+// clipped_stationary_point(prices, moved, e_factor, pushed, c_u, u_scale, lower, upper,
+// errors, inputs, previous)
+kernel!(
+    py_clipped_stationary_point,
+    "clipped_stationary_point",
+    11,
+    |a| {
         let prices = a.array(0, "prices", 2, F64, false, false)?;
         let moved = a.array(1, "moved", 2, F64, false, false)?;
         let e_factor = a.array(2, "e_factor", 1, F64, true, false)?;
@@ -264,66 +257,73 @@ unsafe extern "C" fn py_clipped_stationary_point(
                 &previous,
             )
         });
-        Ok(())
-    })())
+    }
+);
+
+// gradient_and_sums(errors, predicted, z, prices, rows, starts, previous, step, first,
+// gradient, sums)
+kernel!(py_gradient_and_sums, "gradient_and_sums", 11, |a| {
+    let (errors, predicted, z, prices, rows, starts) = line_8(&a, 4)?;
+    let previous = a.array(6, "previous", 2, F64, false, false)?;
+    let step = a.float(7, "step")?;
+    let first = a.flag(8, "first")?;
+    let gradient = a.array(9, "gradient", 2, F64, false, true)?;
+    let (sums, regions) = sums_of(&a, 10, 4, &starts)?;
+    let shape = &gradient.shape[..2];
+    a.require(
+        &errors.shape[..2] == shape
+            && &predicted.shape[..2] == shape
+            && &prices.shape[..2] == shape
+            && &previous.shape[..2] == shape,
+        "errors, predicted, prices, previous and gradient must have one shape",
+    )?;
+    a.require(
+        z.shape[0] == rows.len() && z.shape[1] == shape[1],
+        "z must have a row per own row",
+    )?;
+    regions_in(&a, &rows, &starts, shape[0])?;
+    without_gil(|| {
+        dual::gradient_and_sums(
+            &errors,
+            &predicted,
+            &z,
+            &prices,
+            rows.i64(),
+            starts.i64(),
+            regions,
+            &previous,
+            step,
+            first,
+            &gradient,
+            &sums,
+        )
+    });
+});
+
+/// What every line-8 kernel reads first: errors, predicted, z and prices (arguments 0–3),
+/// and the own rows and each region's start among them (at `rows_at` and after it).
+unsafe fn line_8(a: &Args, rows_at: isize) -> Result<(Array, Array, Array, Array, Array, Array)> {
+    let tile = |at: isize, name: &str| a.array(at, name, 2, F64, false, false);
+    Ok((
+        tile(0, "errors")?,
+        tile(1, "predicted")?,
+        tile(2, "z")?,
+        tile(3, "prices")?,
+        a.array(rows_at, "rows", 1, I64, true, false)?,
+        a.array(rows_at + 1, "starts", 1, I64, true, false)?,
+    ))
 }
 
-/// gradient_and_sums(errors, predicted, z, prices, rows, starts, previous, step, first,
-/// gradient, sums)
-unsafe extern "C" fn py_gradient_and_sums(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("gradient_and_sums", items, count, 11)?;
-        let errors = a.array(0, "errors", 2, F64, false, false)?;
-        let predicted = a.array(1, "predicted", 2, F64, false, false)?;
-        let z = a.array(2, "z", 2, F64, false, false)?;
-        let prices = a.array(3, "prices", 2, F64, false, false)?;
-        let rows = a.array(4, "rows", 1, I64, true, false)?;
-        let starts = a.array(5, "starts", 1, I64, true, false)?;
-        let previous = a.array(6, "previous", 2, F64, false, false)?;
-        let step = a.float(7, "step")?;
-        let first = a.flag(8, "first")?;
-        let gradient = a.array(9, "gradient", 2, F64, false, true)?;
-        let sums = a.array(10, "sums", 2, F64, true, true)?;
-        let regions = starts.len() - 1;
-        a.require(
-            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 4,
-            "sums must be (regions, 4)",
-        )?;
-        let shape = &gradient.shape[..2];
-        a.require(
-            &errors.shape[..2] == shape
-                && &predicted.shape[..2] == shape
-                && &prices.shape[..2] == shape
-                && &previous.shape[..2] == shape,
-            "errors, predicted, prices, previous and gradient must have one shape",
-        )?;
-        a.require(
-            z.shape[0] == rows.len() && z.shape[1] == shape[1],
-            "z must have a row per own row",
-        )?;
-        regions_in(&a, &rows, &starts, shape[0])?;
-        without_gil(|| {
-            dual::gradient_and_sums(
-                &errors,
-                &predicted,
-                &z,
-                &prices,
-                rows.i64(),
-                starts.i64(),
-                regions,
-                &previous,
-                step,
-                first,
-                &gradient,
-                &sums,
-            )
-        });
-        Ok(())
-    })())
+/// The partial sums (argument `at`, written): a row of `columns` per region of `starts`;
+/// and how many regions there are.
+unsafe fn sums_of(a: &Args, at: isize, columns: isize, starts: &Array) -> Result<(Array, isize)> {
+    let sums = a.array(at, "sums", 2, F64, true, true)?;
+    let regions = starts.len() - 1;
+    a.require(
+        regions >= 0 && sums.shape[0] == regions && sums.shape[1] == columns,
+        &format!("sums must be (regions, {columns})"),
+    )?;
+    Ok((sums, regions))
 }
 
 /// Checks that `rows` index rows below `bound` and `starts` rise within them.
@@ -353,26 +353,17 @@ unsafe fn regions_in(
     Ok(())
 }
 
-/// scaled_gradient_and_sums(errors, predicted, z, prices, inputs, c_u, rows, starts, node,
-/// curvature, weights, r, rho, lower, upper, base_gradient, base_direction, base_step,
-/// first, gradient, direction, sums)
-unsafe extern "C" fn py_scaled_gradient_and_sums(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("scaled_gradient_and_sums", items, count, 22)?;
+// scaled_gradient_and_sums(errors, predicted, z, prices, inputs, c_u, rows, starts, node,
+// curvature, weights, r, rho, lower, upper, base_gradient, base_direction, base_step,
+// first, gradient, direction, sums)
+kernel!(
+    py_scaled_gradient_and_sums,
+    "scaled_gradient_and_sums",
+    22,
+    |a| {
         let tile = |at: isize, name: &str, writes: bool| a.array(at, name, 2, F64, false, writes);
-        let (errors, predicted) = (tile(0, "errors", false)?, tile(1, "predicted", false)?);
-        let z = tile(2, "z", false)?;
-        let (prices, inputs, c_u) = (
-            tile(3, "prices", false)?,
-            tile(4, "inputs", false)?,
-            tile(5, "c_u", false)?,
-        );
-        let rows = a.array(6, "rows", 1, I64, true, false)?;
-        let starts = a.array(7, "starts", 1, I64, true, false)?;
+        let (errors, predicted, z, prices, rows, starts) = line_8(&a, 6)?;
+        let (inputs, c_u) = (tile(4, "inputs", false)?, tile(5, "c_u", false)?);
         let node = a.flag(8, "node")?;
         let curvature = a.array(9, "curvature", 1, F64, true, false)?;
         let weights = a.array(10, "weights", 1, F64, true, false)?;
@@ -384,19 +375,14 @@ unsafe extern "C" fn py_scaled_gradient_and_sums(
         let first = a.flag(18, "first")?;
         let gradient = tile(19, "gradient", true)?;
         let direction = tile(20, "direction", true)?;
-        let sums = a.array(21, "sums", 2, F64, true, true)?;
-        let regions = starts.len() - 1;
-        a.require(
-            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 7,
-            "sums must be (regions, 7)",
-        )?;
+        let (sums, regions) = sums_of(&a, 21, 7, &starts)?;
         let shape = &direction.shape[..2];
         a.require(
-            [&errors, &predicted, &prices, &inputs, &c_u, &base_direction]
-                .iter()
-                .all(|t| &t.shape[..2] == shape),
-            "errors, predicted, prices, inputs, c_u, base_direction and direction must have one shape",
-        )?;
+        [&errors, &predicted, &prices, &inputs, &c_u, &base_direction]
+            .iter()
+            .all(|t| &t.shape[..2] == shape),
+        "errors, predicted, prices, inputs, c_u, base_direction and direction must have one shape",
+    )?;
         a.require(
             [&z, &base_gradient, &gradient]
                 .iter()
@@ -461,36 +447,21 @@ unsafe extern "C" fn py_scaled_gradient_and_sums(
                 &sums,
             )
         });
-        Ok(())
-    })())
-}
+    }
+);
 
-/// nesterov_gradient_and_sums(errors, predicted, z, prices, iterate, scale, rows, starts,
-/// direction, sums)
-unsafe extern "C" fn py_nesterov_gradient_and_sums(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("nesterov_gradient_and_sums", items, count, 10)?;
+// nesterov_gradient_and_sums(errors, predicted, z, prices, iterate, scale, rows, starts,
+// direction, sums)
+kernel!(
+    py_nesterov_gradient_and_sums,
+    "nesterov_gradient_and_sums",
+    10,
+    |a| {
         let tile = |at: isize, name: &str, writes: bool| a.array(at, name, 2, F64, false, writes);
-        let (errors, predicted) = (tile(0, "errors", false)?, tile(1, "predicted", false)?);
-        let z = tile(2, "z", false)?;
-        let (prices, iterate, scale) = (
-            tile(3, "prices", false)?,
-            tile(4, "iterate", false)?,
-            tile(5, "scale", false)?,
-        );
-        let rows = a.array(6, "rows", 1, I64, true, false)?;
-        let starts = a.array(7, "starts", 1, I64, true, false)?;
+        let (errors, predicted, z, prices, rows, starts) = line_8(&a, 6)?;
+        let (iterate, scale) = (tile(4, "iterate", false)?, tile(5, "scale", false)?);
         let direction = tile(8, "direction", true)?;
-        let sums = a.array(9, "sums", 2, F64, true, true)?;
-        let regions = starts.len() - 1;
-        a.require(
-            regions >= 0 && sums.shape[0] == regions && sums.shape[1] == 4,
-            "sums must be (regions, 4)",
-        )?;
+        let (sums, regions) = sums_of(&a, 9, 4, &starts)?;
         let shape = &direction.shape[..2];
         a.require(
             [&errors, &predicted, &prices, &iterate]
@@ -520,53 +491,36 @@ unsafe extern "C" fn py_nesterov_gradient_and_sums(
                 &sums,
             )
         });
-        Ok(())
-    })())
-}
+    }
+);
 
-/// extrapolate(prices, iterate, direction, step, momentum, staged)
-unsafe extern "C" fn py_extrapolate(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("extrapolate", items, count, 6)?;
-        let prices = a.array(0, "prices", 2, F64, false, true)?;
-        let iterate = a.array(1, "iterate", 2, F64, false, true)?;
-        let direction = a.array(2, "direction", 2, F64, false, false)?;
-        let (step, momentum) = (a.float(3, "step")?, a.float(4, "momentum")?);
-        let staged = a.array(5, "staged", 2, F64, false, true)?;
-        let shape = &prices.shape[..2];
-        a.require(
-            [&iterate, &direction, &staged]
-                .iter()
-                .all(|t| &t.shape[..2] == shape),
-            "prices, iterate, direction and staged must have one shape",
-        )?;
-        without_gil(|| dual::extrapolate(&prices, &iterate, &direction, step, momentum, &staged));
-        Ok(())
-    })())
-}
+// extrapolate(prices, iterate, direction, step, momentum, staged)
+kernel!(py_extrapolate, "extrapolate", 6, |a| {
+    let prices = a.array(0, "prices", 2, F64, false, true)?;
+    let iterate = a.array(1, "iterate", 2, F64, false, true)?;
+    let direction = a.array(2, "direction", 2, F64, false, false)?;
+    let (step, momentum) = (a.float(3, "step")?, a.float(4, "momentum")?);
+    let staged = a.array(5, "staged", 2, F64, false, true)?;
+    let shape = &prices.shape[..2];
+    a.require(
+        [&iterate, &direction, &staged]
+            .iter()
+            .all(|t| &t.shape[..2] == shape),
+        "prices, iterate, direction and staged must have one shape",
+    )?;
+    without_gil(|| dual::extrapolate(&prices, &iterate, &direction, step, momentum, &staged));
+});
 
-/// column_sums(rows, total)
-unsafe extern "C" fn py_column_sums(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("column_sums", items, count, 2)?;
-        let rows = a.array(0, "rows", 2, F64, false, false)?;
-        let total = a.array(1, "total", 1, F64, true, true)?;
-        a.require(
-            total.len() == rows.shape[1],
-            "total must have one entry per column",
-        )?;
-        without_gil(|| dual::column_sums(&rows, total.f64()));
-        Ok(())
-    })())
-}
+// column_sums(rows, total)
+kernel!(py_column_sums, "column_sums", 2, |a| {
+    let rows = a.array(0, "rows", 2, F64, false, false)?;
+    let total = a.array(1, "total", 1, F64, true, true)?;
+    a.require(
+        total.len() == rows.shape[1],
+        "total must have one entry per column",
+    )?;
+    without_gil(|| dual::column_sums(&rows, total.f64()));
+});
 
 unsafe fn rows_in(a: &Args, indices: &args::Array, bound: isize, name: &str) -> Result<()> {
     for i in 0..indices.len() {
@@ -579,70 +533,46 @@ unsafe fn rows_in(a: &Args, indices: &args::Array, bound: isize, name: &str) -> 
     Ok(())
 }
 
-/// put_rows(source, picks, target, positions)
-unsafe extern "C" fn py_put_rows(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("put_rows", items, count, 4)?;
-        let source = a.array(0, "source", 2, F64, false, false)?;
-        let picks = a.array(1, "picks", 1, I64, true, false)?;
-        let target = a.array(2, "target", 2, F64, false, true)?;
-        let positions = a.array(3, "positions", 1, I64, true, false)?;
-        a.require(
-            picks.len() == positions.len() && source.shape[1] >= target.shape[1],
-            "picks and positions must pair up",
-        )?;
-        rows_in(&a, &picks, source.shape[0], "picks")?;
-        rows_in(&a, &positions, target.shape[0], "positions")?;
-        without_gil(|| dual::put_rows(&source, picks.i64(), &target, positions.i64(), picks.len()));
-        Ok(())
-    })())
-}
+// put_rows(source, picks, target, positions)
+kernel!(py_put_rows, "put_rows", 4, |a| {
+    let source = a.array(0, "source", 2, F64, false, false)?;
+    let picks = a.array(1, "picks", 1, I64, true, false)?;
+    let target = a.array(2, "target", 2, F64, false, true)?;
+    let positions = a.array(3, "positions", 1, I64, true, false)?;
+    a.require(
+        picks.len() == positions.len() && source.shape[1] >= target.shape[1],
+        "picks and positions must pair up",
+    )?;
+    rows_in(&a, &picks, source.shape[0], "picks")?;
+    rows_in(&a, &positions, target.shape[0], "positions")?;
+    without_gil(|| dual::put_rows(&source, picks.i64(), &target, positions.i64(), picks.len()));
+});
 
-/// take_rows(source, rows, out)
-unsafe extern "C" fn py_take_rows(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("take_rows", items, count, 3)?;
-        let source = a.array(0, "source", 2, F64, false, false)?;
-        let rows = a.array(1, "rows", 1, I64, true, false)?;
-        let out = a.array(2, "out", 2, F64, false, true)?;
-        a.require(
-            out.shape[0] == rows.len() && out.shape[1] <= source.shape[1],
-            "out must have a row per index",
-        )?;
-        rows_in(&a, &rows, source.shape[0], "rows")?;
-        without_gil(|| dual::take_rows(&source, rows.i64(), &out));
-        Ok(())
-    })())
-}
+// take_rows(source, rows, out)
+kernel!(py_take_rows, "take_rows", 3, |a| {
+    let source = a.array(0, "source", 2, F64, false, false)?;
+    let rows = a.array(1, "rows", 1, I64, true, false)?;
+    let out = a.array(2, "out", 2, F64, false, true)?;
+    a.require(
+        out.shape[0] == rows.len() && out.shape[1] <= source.shape[1],
+        "out must have a row per index",
+    )?;
+    rows_in(&a, &rows, source.shape[0], "rows")?;
+    without_gil(|| dual::take_rows(&source, rows.i64(), &out));
+});
 
-/// diffuse(pattern, levels, path, out)
-unsafe extern "C" fn py_diffuse(
-    _: *mut PyObject,
-    items: *mut *mut PyObject,
-    count: Py_ssize_t,
-) -> *mut PyObject {
-    finish((|| {
-        let a = Args::new("diffuse", items, count, 4)?;
-        let pattern = a.array(0, "pattern", 1, F64, true, false)?;
-        let levels = a.array(1, "levels", 1, F64, true, false)?;
-        let path = a.array(2, "path", 1, I64, true, false)?;
-        let out = a.array(3, "out", 1, F64, true, true)?;
-        a.require(levels.len() >= 1, "levels must not be empty")?;
-        a.require(out.len() == pattern.len(), "out must be as long as pattern")?;
-        rows_in(&a, &path, pattern.len(), "path")?;
-        let levels = std::slice::from_raw_parts(levels.f64(), levels.len() as usize);
-        without_gil(|| levels::diffuse(pattern.f64(), levels, path.i64(), path.len(), out.f64()));
-        Ok(())
-    })())
-}
+// diffuse(pattern, levels, path, out)
+kernel!(py_diffuse, "diffuse", 4, |a| {
+    let pattern = a.array(0, "pattern", 1, F64, true, false)?;
+    let levels = a.array(1, "levels", 1, F64, true, false)?;
+    let path = a.array(2, "path", 1, I64, true, false)?;
+    let out = a.array(3, "out", 1, F64, true, true)?;
+    a.require(levels.len() >= 1, "levels must not be empty")?;
+    a.require(out.len() == pattern.len(), "out must be as long as pattern")?;
+    rows_in(&a, &path, pattern.len(), "path")?;
+    let levels = std::slice::from_raw_parts(levels.f64(), levels.len() as usize);
+    without_gil(|| levels::diffuse(pattern.f64(), levels, path.i64(), path.len(), out.f64()));
+});
 
 macro_rules! method {
     ($name:literal, $function:ident, $doc:literal) => {

@@ -25,7 +25,7 @@ covariance, so its cost per layer does not grow with the layers printed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -92,7 +92,7 @@ class Parameters:
         return cls(k, model.volume_factor, width)
 
     @classmethod
-    def of_settings(cls, settings: dict) -> Parameters:
+    def of_settings(cls, settings: dict[str, Any]) -> Parameters:
         """The parameters of :meth:`as_settings`' dictionary (a stored layer's)."""
 
         def axis(value: float | list[float]) -> AxisValue:

@@ -19,6 +19,9 @@ import typer
 
 from inkjet.cli.common import LOCAL_CLUSTER, fail, reported
 
+if TYPE_CHECKING:
+    import numpy as np
+
 if TYPE_CHECKING:  # loaded when a command connects, not for --help
     import zenoh
 
@@ -144,13 +147,17 @@ class Connection:
             "`inkjet cluster down && inkjet cluster up` (its ports stay the same)"
         )
 
-    def request(self, action: Action, **kwargs: Any) -> tuple[dict, dict]:
+    def request(
+        self, action: Action, **kwargs: Any
+    ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """One API call in a session of its own, for the commands that need no more."""
         with self.api() as (_, client, _settings):
             return call(client, action, **kwargs)
 
 
-def call(client: Client, action: Action, **kwargs: Any) -> tuple[dict, dict]:
+def call(
+    client: Client, action: Action, **kwargs: Any
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """One API call; the coordinator's refusal or absence is the user's error message."""
     from inkjet.runtime.client import NoCoordinator, Refused
 

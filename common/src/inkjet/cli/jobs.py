@@ -124,7 +124,9 @@ def _admitted(client: Client, config: dict[str, Any], request_id: str) -> dict[s
             time.sleep(1.0)
 
 
-def _follow(client: Client, job_id: str, layers: int, updates: queue.Queue[ProgressBody]) -> dict:
+def _follow(
+    client: Client, job_id: str, layers: int, updates: queue.Queue[ProgressBody]
+) -> dict[str, Any]:
     """Progress bar from PROGRESS messages, and a status poll now and then as a backstop."""
     from inkjet.runtime.messages import TERMINAL
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -156,7 +157,7 @@ class Sweep:
         kind = np.where(held, np.where(whole, INNER, EDGE), GENERAL).astype(np.int8)
         return kind, sy * t.cols + sx
 
-    def _args(self) -> tuple:
+    def _args(self) -> tuple[Any, ...]:
         t = self.tile
         return (
             t.row0, t.rows, t.col0, t.cols, self.radius, self.nozzle_x, self.nozzle_y,

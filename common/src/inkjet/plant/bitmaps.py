@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -73,7 +74,7 @@ class LevelBitmap:
         png.with_suffix(".json").write_text(json.dumps(sidecar, indent=2))
 
 
-def read(png: Path) -> tuple[np.ndarray, dict]:
+def read(png: Path) -> tuple[np.ndarray, dict[str, Any]]:
     """(level index map (ny, nx), sidecar) of a written bitmap."""
     sidecar = json.loads(png.with_suffix(".json").read_text())
     if sidecar.get("format") != FORMAT:

@@ -22,6 +22,7 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -67,7 +68,7 @@ def from_grid(heights: np.ndarray, grid: Grid, units: str = "mm") -> Scan:
     return Scan(grid.to_map(heights) / UNITS[units], (grid.pitch_x, grid.pitch_y), units)
 
 
-def _meta(where: Path, meta: dict, z: np.ndarray) -> Scan:
+def _meta(where: Path, meta: dict[str, Any], z: np.ndarray) -> Scan:
     """A :class:`Scan` of ``z`` from its header or sidecar, each key checked."""
     units = str(meta.get("units", ""))
     if units not in UNITS:

@@ -24,8 +24,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import date
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from inkjet.config import JobConfig
+
+if TYPE_CHECKING:
+    from inkjet.printing.closed_loop import LayerRecord
 
 NODES_PER_REGION_SIDE = 20
 LAYERS = JobConfig().part.layers
@@ -77,11 +81,11 @@ def cell_job(size: int, kind: str, horizon: int | None, seed: int) -> JobConfig:
     )
 
 
-def _run_cell(job_data: dict, results: multiprocessing.Queue) -> None:
+def _run_cell(job_data: dict[str, Any], results: multiprocessing.Queue[Any]) -> None:
     """Child process: print the cell's job, reporting each layer's time, then its figures."""
     from inkjet.printing.closed_loop import run_job
 
-    def on_layer(kind: str, record) -> None:
+    def on_layer(kind: str, record: LayerRecord) -> None:
         results.put({"layer_seconds": record.seconds})
 
     try:
@@ -101,7 +105,7 @@ def _run_cell(job_data: dict, results: multiprocessing.Queue) -> None:
 
 def run_cell(cell: Cell, seed: int, budget_seconds: float) -> Cell:
     context = multiprocessing.get_context("spawn")
-    results: multiprocessing.Queue = context.Queue()
+    results: multiprocessing.Queue[Any] = context.Queue()
     job = cell_job(cell.size, cell.kind, cell.horizon, seed)
     process = context.Process(target=_run_cell, args=(job.model_dump(mode="json"), results))
     process.start()

@@ -37,7 +37,7 @@ def spawn(
     *args: str,
     detach: bool = False,
     netns: str | None = None,
-) -> subprocess.Popen:
+) -> subprocess.Popen[bytes]:
     """Start ``service`` with INKJET_* settings in ``env``, output appended to ``log_file``.
 
     ``detach`` puts it in its own session, so it outlives the command that started it;

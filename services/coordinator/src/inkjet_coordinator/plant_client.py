@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -41,7 +42,7 @@ class PlantClient:
     def print_layer(
         self,
         job: str,
-        config: dict,
+        config: dict[str, Any],
         controller: str,
         layer: int,
         pattern: np.ndarray,

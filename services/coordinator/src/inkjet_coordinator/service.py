@@ -13,7 +13,7 @@ import logging
 import queue
 import threading
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import zenoh
@@ -161,7 +161,7 @@ class JobRunner:
         self.progress(state, status, reason)
 
     def _print(
-        self, state: JobState, config: dict, model: ControlModel, controller: str
+        self, state: JobState, config: dict[str, Any], model: ControlModel, controller: str
     ) -> PrintRun:
         """All layers of one controller, from the first one not on disk."""
         layers, n = state.layers, model.grid.n

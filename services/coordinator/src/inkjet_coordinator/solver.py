@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from functools import partial
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -86,7 +87,7 @@ class DistributedSolver:
         session: zenoh.Session,
         keys: Keys,
         job: str,
-        config: dict,
+        config: dict[str, Any],
         model: ControlModel,
         live: Callable[[], list[str]],
         events: queue.Queue[Event],

@@ -20,7 +20,7 @@ import logging
 import queue
 import threading
 from collections import OrderedDict
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import zenoh
 from inkjet.config import ConfigError, parse_job
@@ -130,7 +130,7 @@ class PlantSim:
             arrays={ArrayName.HEIGHTS: plant.heights, ArrayName.SCAN: scan},
         )
 
-    def _plant(self, job: str, config: dict, controller: str) -> Plant | BridgePlant:
+    def _plant(self, job: str, config: dict[str, Any], controller: str) -> Plant | BridgePlant:
         key = (job, controller, json.dumps(config, sort_keys=True))
         if key not in self.plants:
             log.info("building the plant of job %s %s", job, controller)

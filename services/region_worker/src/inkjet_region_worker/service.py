@@ -21,7 +21,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import zenoh
@@ -91,7 +91,7 @@ class LoadedJob:
     """A job's config and cheap model (grid, path, part, regions): kept across reassignments."""
 
     job: str
-    raw: dict  # the config as assigned, to notice a different job under the same id
+    raw: dict[str, Any]  # the config as assigned, to notice a different job under the same id
     config: JobConfig
     model: ControlModel
 
@@ -181,8 +181,9 @@ class RegionWorker:
         self.threads, self.thread_nodes = threads, thread_nodes
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.held: HeldJob | None = None
-        self._declared: list = []  # the assignment subscriber and the liveliness token
-        self._subscribed: dict[str, zenoh.Subscriber] = {}  # the held job's keys
+        # the assignment subscriber and the liveliness token
+        self._declared: list[zenoh.Subscriber[None] | zenoh.LivelinessToken] = []
+        self._subscribed: dict[str, zenoh.Subscriber[None]] = {}  # the held job's keys
         self._moved = time.monotonic()  # when the held share last advanced
 
     def _enqueue(self, sample: zenoh.Sample) -> None:
