@@ -40,6 +40,15 @@ def error_of(data: dict) -> str:
         ({"plant": {"library": {"source": "/nonexistent.npz"}}}, "no droplet library file"),
         ({"part": {"shape": "/nonexistent.png"}}, "part.shape: no mask file at /nonexistent.png"),
         ({"plant": {"scanner": {"dropout_probability": 1.5}}}, "dropout_probability must be"),
+        (
+            {"controller": {"tolerance": 1e-3}},
+            "controller.tolerance: Input should be less than or equal to 0.0002",
+        ),
+        (
+            {"controller": {"dual_step": "newton"}},
+            "controller.dual_step: Input should be 'bb', 'nonmonotone-bb', 'nesterov' or "
+            "'scaled-bb'",
+        ),
     ],
 )
 def test_bad_values_are_named(data: dict, expected: str) -> None:

@@ -147,6 +147,13 @@ class PartConfig(_Section):
     layer_height_mm: float = Field(0.03, gt=0, le=10)
 
 
+MAX_TOLERANCE = 2e-4
+"""The loosest Λ that keeps DMPC within 1e-5 of CMPC's cost: at Λ = 1e-4 the relative gap
+was at most 2.3e-6 over the T-shape and the cone, N = 1, 3, 5, every dual step, and it grows
+as Λ² (1e-3: up to 1.7e-4), so 2e-4 stays below 1e-5 (``benchmarks/bench_dual.py
+--gap-tolerances``, docs/benchmarks.md)."""
+
+
 class ControllerConfig(_Section):
     """Which controller picks the droplet volumes, and its MPC settings (paper §IV)."""
 
@@ -175,7 +182,13 @@ class ControllerConfig(_Section):
         "regions, one per worker; default: the tiling whose largest tile with its halo is "
         "smallest for the live workers",
     )
-    tolerance: float = Field(1e-4, gt=0, lt=1, description="DMPC stop: relative price change Λ")
+    tolerance: float = Field(
+        1e-4,
+        gt=0,
+        le=MAX_TOLERANCE,
+        description="DMPC stop: relative price change Λ, at most 2e-4 (a looser stop leaves "
+        "the solve more than 1e-5 of its optimal cost, docs/controllers.md)",
+    )
     max_iterations: int = Field(500, ge=1, le=100_000, description="DMPC s_max")
     max_seconds: float | None = Field(
         None,
