@@ -20,7 +20,7 @@ from inkjet.job import build_library
 from inkjet.mpc.job_model import ControlModel, build_control_model
 from inkjet.plant.bridge import BridgePlant, make_plant
 from inkjet.plant.emulated import Plant
-from inkjet.printing.controllers import make_controller, remodelled
+from inkjet.printing.controllers import LayerPlan, make_controller, remodelled
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,35 @@ class PrintRun:
 LayerCallback = Callable[[str, LayerRecord], None]
 
 
+def scanned(
+    model: ControlModel,
+    adaptation: Adaptation | None,
+    layer: int,
+    plan: LayerPlan,
+    before: np.ndarray,
+    heights: np.ndarray,
+    measured: np.ndarray,
+) -> tuple[LayerRecord, ControlModel]:
+    """What a printed layer's scan leaves, in one process and on a cluster alike: its record
+    (with the model's fit to the scan) and the model the next layer plans on — refitted to
+    the scan by ``adaptation``, if the print adapts, else ``model``.
+
+    ``before`` is the scan layer ``layer`` was planned on, ``heights`` the plant's heights
+    after it as the plant reports them, ``measured`` the new scan.
+    """
+    fit = checked_fit(model, before, plan.pattern, measured, layer)
+    adapted = None
+    if adaptation is not None:
+        evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
+        model = refitted(model, adaptation.update(evidence))
+        adapted = adaptation.parameters.as_settings()
+    record = LayerRecord(
+        layer, plan.pattern, heights, measured, plan.seconds, plan.iterations,
+        plan.converged, fit, adapted,
+    )  # fmt: skip
+    return record, model
+
+
 def print_part(
     model: ControlModel,
     plant: Plant | BridgePlant,
@@ -104,24 +133,10 @@ def print_part(
     for layer in range(model.job.part.layers):
         plan = controller.plan(measured, layer)
         before, measured = measured, plant.print_layer(plan.pattern, layer)
-        fit = checked_fit(model, before, plan.pattern, measured, layer)
-        adapted = None
+        heights = plant.heights.copy()
+        record, model = scanned(model, adaptation, layer, plan, before, heights, measured)
         if adaptation is not None:
-            evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
-            model = refitted(model, adaptation.update(evidence))
             controller = remodelled(controller, kind, model)
-            adapted = adaptation.parameters.as_settings()
-        record = LayerRecord(
-            layer,
-            plan.pattern,
-            plant.heights.copy(),
-            measured,
-            plan.seconds,
-            plan.iterations,
-            plan.converged,
-            fit,
-            adapted,
-        )
         records.append(record)
         if on_layer:
             on_layer(kind, record)

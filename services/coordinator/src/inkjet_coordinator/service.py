@@ -17,11 +17,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 import zenoh
-from inkjet.calibration.check import checked_fit
-from inkjet.calibration.fit import Adaptation, LayerEvidence, Parameters, refitted
+from inkjet.calibration.fit import Adaptation, Parameters, refitted
 from inkjet.mpc.job_model import ControlModel, build_control_model
 from inkjet.plant.bitmaps import LevelBitmap
-from inkjet.printing.closed_loop import LayerRecord, PrintRun
+from inkjet.printing.closed_loop import PrintRun, scanned
 from inkjet.printing.controllers import OpenLoop
 from inkjet.runtime.keys import Keys
 from inkjet.runtime.messages import JobStatus, Kind, ProgressBody
@@ -209,24 +208,10 @@ class JobRunner:
                 self._waiting(state, "")
                 if heights.shape != (n,) or measured.shape != (n,):
                     raise PlantError(f"the plant replied with maps of shape {heights.shape}")
-                fit = checked_fit(model, before, plan.pattern, measured, layer)
-                adapted = None
-                if adaptation is not None and self.solver is not None:
-                    evidence = LayerEvidence(before, model.jetted(plan.pattern), measured)
-                    model = refitted(model, adaptation.update(evidence))
+                adapting = adaptation if self.solver is not None else None
+                record, model = scanned(model, adapting, layer, plan, before, heights, measured)
+                if adapting is not None and self.solver is not None:
                     self.solver.remodel(model)
-                    adapted = adaptation.parameters.as_settings()
-                record = LayerRecord(
-                    layer,
-                    plan.pattern,
-                    heights,
-                    measured,
-                    plan.seconds,
-                    plan.iterations,
-                    plan.converged,
-                    fit,
-                    adapted,
-                )
                 self.store.save_layer(
                     state.id,
                     controller,
