@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from helpers import wait_until
 from inkjet.config import JobConfig
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster as cluster
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
 

@@ -24,7 +24,7 @@ from delay_relay import DelayRelay
 from inkjet.config import JobConfig
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.job_model import ControlModel, build_control_model
-from inkjet.runtime.local import free_port, spawn
+from inkjet.runtime.processes import free_port, spawn
 from inkjet.runtime.session import close, open_session
 from inkjet_coordinator.membership import Membership
 from inkjet_coordinator.service import CoordinatorSettings

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 from bench_runtime import Bench, job
 from inkjet.runtime.certs import create_cluster
-from inkjet.runtime.local import free_port
+from inkjet.runtime.processes import free_port
 from inkjet.runtime.session import close, open_session, zenoh_config
 from inkjet_coordinator.service import CoordinatorSettings
 from inkjet_router.service import RouterSettings, open_router

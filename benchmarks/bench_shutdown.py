@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from inkjet.runtime.local import free_port, spawn
+from inkjet.runtime.processes import free_port, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet_coordinator.membership import Membership
 from inkjet_router.service import RouterSettings, open_router

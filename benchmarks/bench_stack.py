@@ -29,7 +29,7 @@ from typing import Any
 from inkjet.config import JobConfig
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.client import Client, Refused
-from inkjet.runtime.local import free_port
+from inkjet.runtime.processes import free_port
 from inkjet.runtime.session import SessionSettings, close, open_session
 
 from common import machine_line

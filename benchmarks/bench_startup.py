@@ -107,7 +107,7 @@ def jobs_during_admission(clone: Path) -> float:
 
     from inkjet.config import JobConfig
     from inkjet.runtime.client import Client, Refused
-    from inkjet.runtime.cluster import read_state
+    from inkjet.runtime.local_cluster import read_state
     from inkjet.runtime.session import SessionSettings, close, open_session
 
     inkjet = [str(clone / ".venv" / "bin" / "inkjet")]

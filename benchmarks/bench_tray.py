@@ -320,8 +320,8 @@ def run_tile(
     from inkjet.mpc.price_step import PriceStep
     from inkjet.runtime.inbox import SolveId
     from inkjet.runtime.keys import Keys, decode_job_sample
-    from inkjet.runtime.local import free_port
     from inkjet.runtime.messages import AssignBody, Kind, ReadyBody, StartBody, StepBody
+    from inkjet.runtime.processes import free_port
     from inkjet.runtime.session import SessionSettings, close, open_session, publish
     from inkjet.runtime.wire import Message, encode
     from inkjet_coordinator.membership import Membership

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from inkjet.config import JobConfig
 from inkjet.model.library import DropletLibrary, DropletLibraryConfig
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster as launcher
 from inkjet.runtime.certs import create_cluster, issue
 from inkjet.runtime.client import Client
 from inkjet.runtime.session import SessionSettings, close, open_session
@@ -72,7 +72,7 @@ class LocalCluster:
     """A cluster of service processes on loopback, and an API client connected to it."""
 
     root: Path
-    state: cluster.ClusterState
+    state: launcher.ClusterState
     client: Client
 
 
@@ -94,7 +94,7 @@ def local_cluster(
         create_cluster(root / "certs")
         for user in users:
             issue(root / "certs", user)
-    state = cluster.up(
+    state = launcher.up(
         root,
         workers=2,
         port=None,
@@ -112,7 +112,7 @@ def local_cluster(
         yield LocalCluster(root, state, client)
     finally:
         close(session, "test client")
-        cluster.down(root)
+        launcher.down(root)
 
 
 def layer_number(name: str) -> int:

@@ -36,7 +36,7 @@ from typing import Literal
 
 from helpers import wait_until
 from inkjet.runtime.client import Client
-from inkjet.runtime.local import alive, spawn
+from inkjet.runtime.processes import alive, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))

@@ -46,8 +46,8 @@ from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.printing.closed_loop import PrintRun, run_job
 from inkjet.runtime.certs import create_cluster, hand_over
 from inkjet.runtime.client import Client, Refused
-from inkjet.runtime.local import free_port
 from inkjet.runtime.messages import Kind, ProgressBody
+from inkjet.runtime.processes import free_port
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.wire import DEFAULT_LIMITS, ProtocolError, decode
 

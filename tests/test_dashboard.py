@@ -20,7 +20,7 @@ from inkjet.config import JobConfig
 from inkjet.model.grid import Grid
 from inkjet.printing.closed_loop import LayerRecord, PrintRun
 from inkjet.printing.previews import downsample
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster
 from inkjet.runtime.certs import (
     CertificateError,
     create_ca,
@@ -180,7 +180,7 @@ def test_the_dashboard_needs_the_cluster_s_certificates() -> None:
     with pytest.raises(ValidationError, match="needs the cluster's certificates"):
         DashboardSettings()
     with pytest.raises(RuntimeError, match="needs a secure cluster"):
-        cluster.up(Path("/nonexistent"), 1, None, "x", 3000, secure=False, dashboard_port=0)
+        local_cluster.up(Path("/nonexistent"), 1, None, "x", 3000, secure=False, dashboard_port=0)
 
 
 def test_a_browser_s_certificate_is_the_user_s_own_in_pkcs12(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 from inkjet.cli import app
-from inkjet.runtime.local import free_port
+from inkjet.runtime.processes import free_port
 from typer.core import TyperGroup, TyperOption
 from typer.main import get_command
 from typer.testing import CliRunner

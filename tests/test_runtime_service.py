@@ -19,16 +19,18 @@ import pytest
 from helpers import SMALL_JOB, StartCluster, assert_same_maps, job_document, layers_of, wait_until
 from inkjet.config import JobConfig
 from inkjet.printing.closed_loop import run_job
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster
 from inkjet.runtime.client import Client, Refused
-from inkjet.runtime.local import spawn
+from inkjet.runtime.processes import spawn
 from inkjet.runtime.wire import decode
 
 pytestmark = pytest.mark.cluster
 
 
 @pytest.fixture(scope="module")
-def running(start_cluster: StartCluster) -> Iterator[tuple[Path, cluster.ClusterState, Client]]:
+def running(
+    start_cluster: StartCluster,
+) -> Iterator[tuple[Path, local_cluster.ClusterState, Client]]:
     with start_cluster("servicetest") as started:
         yield started.root, started.state, started.client
 
@@ -130,7 +132,7 @@ def test_jobs_are_validated_again_and_refused_with_a_reason(running) -> None:
     assert not [j for j in client.call("jobs")[0]["jobs"] if j["name"] == "huge"]
 
 
-def coordinator_pid(state: cluster.ClusterState) -> int:
+def coordinator_pid(state: local_cluster.ClusterState) -> int:
     return state.processes["coordinator"]
 
 
@@ -145,7 +147,7 @@ def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(runni
     )
     pid = coordinator_pid(state)
     os.kill(pid, signal.SIGTERM)
-    wait_until(lambda: not cluster._is_service(pid, "coordinator"), "the coordinator to stop")
+    wait_until(lambda: not local_cluster._is_service(pid, "coordinator"), "the coordinator to stop")
     jobs_dir = root / "coordinator" / "jobs"
     assert '"status": "running"' in (jobs_dir / first / "state.json").read_text()
     assert '"status": "queued"' in (jobs_dir / second / "state.json").read_text()
@@ -157,7 +159,7 @@ def test_queued_jobs_stay_queued_and_a_running_job_resumes_after_a_restart(runni
     }
     restarted = spawn("coordinator", env, root / "logs" / "coordinator.log", detach=True)
     state.processes["coordinator"] = restarted.pid
-    cluster.state_file(root).write_text(state.model_dump_json())
+    local_cluster.state_file(root).write_text(state.model_dump_json())
     wait_until(client.coordinator_alive, "the restarted coordinator")
     assert finished(client, first)["status"] == "done"
     assert finished(client, second)["status"] == "done"

@@ -8,7 +8,7 @@ import threading
 import pytest
 import zenoh
 from helpers import wait_until
-from inkjet.runtime.local import free_port, spawn
+from inkjet.runtime.processes import free_port, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet_coordinator.membership import Membership
 from inkjet_router.service import RouterSettings, open_router

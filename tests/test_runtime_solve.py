@@ -25,8 +25,8 @@ from inkjet.model.tiling import Tiling
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.job_model import build_control_model
-from inkjet.runtime.local import free_port, spawn
 from inkjet.runtime.messages import Kind, StepBody
+from inkjet.runtime.processes import free_port, spawn
 from inkjet.runtime.session import SessionSettings, close, open_session
 from inkjet.runtime.wire import Message, encode
 from inkjet_coordinator.membership import Membership

@@ -21,7 +21,7 @@ import zenoh
 from helpers import SMALL_JOB, StartCluster, assert_same_maps, job_document, layers_of, wait_until
 from inkjet.config import JobConfig
 from inkjet.printing.closed_loop import run_job
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster
 from inkjet.runtime.certs import Identity, create_ca, issue
 from inkjet.runtime.client import Client, NoCoordinator, Refused
 from inkjet.runtime.keys import Keys
@@ -38,7 +38,7 @@ USERS = ("alice", "bob", "admin")
 
 
 @pytest.fixture(scope="module")
-def secure(start_cluster: StartCluster) -> Iterator[tuple[cluster.ClusterState, Client]]:
+def secure(start_cluster: StartCluster) -> Iterator[tuple[local_cluster.ClusterState, Client]]:
     with start_cluster(NAMESPACE, users=USERS) as running:
         yield running.state, running.client
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 from helpers import StartCluster
-from inkjet.runtime import cluster
+from inkjet.runtime import local_cluster
 
 pytestmark = pytest.mark.cluster
 
@@ -25,7 +25,7 @@ NAMESPACE = "standalone"
 
 
 @pytest.fixture(scope="module")
-def secure(start_cluster: StartCluster) -> Iterator[cluster.ClusterState]:
+def secure(start_cluster: StartCluster) -> Iterator[local_cluster.ClusterState]:
     with start_cluster(NAMESPACE) as running:
         yield running.state
 

@@ -29,7 +29,7 @@ import pytest
 from helpers import wait_until
 from inkjet.printing.closed_loop import PrintRun
 from inkjet.runtime.certs import create_cluster, hand_over
-from inkjet.runtime.local import free_port
+from inkjet.runtime.processes import free_port
 from inkjet.runtime.session import close
 from test_compose_e2e import (
     CONTAINER_USER,

@@ -81,7 +81,7 @@ def cluster_up(
     Secure by default: mutual TLS on every link with certificates from .inkjet/certs
     (made on first use), and the router grants each role only what it needs.
     """
-    from inkjet.runtime import cluster as local_cluster
+    from inkjet.runtime import local_cluster
     from inkjet.runtime.session import SessionSettings, close, open_session
 
     with reported(RuntimeError, ValueError):
@@ -172,7 +172,7 @@ def cluster_down(
     ] = 20.0,
 ) -> None:
     """Stop the processes `inkjet cluster up` started (recorded in .inkjet/cluster.json)."""
-    from inkjet.runtime import cluster as local_cluster
+    from inkjet.runtime import local_cluster
 
     with console.status("stopping the cluster …") as shown:
         began = time.monotonic()
@@ -286,7 +286,7 @@ def cluster_certs(
 def _note_restart(directory: Path, user: str) -> None:
     """Say so when the local cluster running on ``directory``'s certificates cannot admit
     ``user`` yet: its router admits the users it found at start."""
-    from inkjet.runtime import cluster as local_cluster
+    from inkjet.runtime import local_cluster
 
     state = local_cluster.read_state(LOCAL_CLUSTER)
     if (

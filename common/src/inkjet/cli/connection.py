@@ -82,8 +82,8 @@ class Connection:
 
     def settings(self) -> SessionSettings:
         """Explicit option or env first, then the local cluster's record, then the defaults."""
-        from inkjet.runtime.cluster import read_state
         from inkjet.runtime.keys import DEFAULT_USER
+        from inkjet.runtime.local_cluster import read_state
         from inkjet.runtime.session import DEFAULT_ENDPOINT, SessionSettings
 
         recorded = read_state(LOCAL_CLUSTER)
@@ -129,7 +129,7 @@ class Connection:
         The router admits the users whose certificates it found when it started; a user
         made later sees nothing at all, which looks like a stopped cluster.
         """
-        from inkjet.runtime.cluster import read_state, running
+        from inkjet.runtime.local_cluster import read_state, running
 
         recorded = read_state(LOCAL_CLUSTER)
         if (

@@ -25,7 +25,7 @@ from pydantic import BaseModel
 from inkjet.resources import available_cores
 from inkjet.runtime.certs import ensure_cluster, users_in
 from inkjet.runtime.keys import ADMIN
-from inkjet.runtime.local import SERVICES, alive, free_port, spawn, terminate
+from inkjet.runtime.processes import SERVICES, alive, free_port, spawn, terminate
 
 
 class ClusterState(BaseModel):
