@@ -22,7 +22,8 @@ from inkjet.mpc.exchange import ExchangePlan
 from inkjet.mpc.links import MemoryTransport, unpack
 from inkjet.mpc.problem import LayerInputs, LayerQP, Weights
 from inkjet.mpc.settings import DMPCSettings
-from inkjet.mpc.team import members_of
+from inkjet.mpc.share import Share
+from inkjet.mpc.team import Team, members_of
 from inkjet.resources import available_cores
 from inkjet.runtime.lifecycle import run_service
 from inkjet.runtime.messages import Kind
@@ -145,3 +146,34 @@ def test_a_worker_refuses_more_threads_than_its_cores(caplog: pytest.LogCaptureF
         f"{cores} cores this worker has"
     ]
     assert WorkerSettings(threads=cores).threads == cores
+
+
+def test_a_new_assignment_replans_the_team_and_keeps_its_sweeps() -> None:
+    """The same regions under a plan whose other shares changed: the members' shares (their
+    sweeps) are kept, and what they export outward is the new plan's — here all their nodes,
+    as a share of two tiles around the corner now holds them in its rectangle."""
+    regions = partition(GRID, 6, 6)
+    halo = measure_halos(operator, GRID).union
+    qp, _ = layer()
+    built: list[tuple[int, ...]] = []
+
+    def make_share(held, tile):
+        built.append(tuple(r.index for r in held))
+        return Share(qp, held, partial(operator, GRID)(tile))
+
+    before = ExchangePlan.build(GRID, regions, TILES, halo)
+    corner = sorted(TILES[5] + TILES[7])
+    after = ExchangePlan.build(GRID, regions, [*TILES[:5], TILES[6], corner, TILES[8]], halo)
+    mine = TILES[8]
+    first = Team(GRID, before, before.shares.index(mine), halo, 2, make_share, 1)
+    count = len(built)
+    second = Team(GRID, after, after.shares.index(mine), halo, 2, make_share, 1, reuse=first)
+    assert len(built) == count == len(first.members) == 2, "no share built again"
+    changed = False
+    for member in second.members:
+        for j, rows in member.outward.items():
+            inner = member.share.nodes[member.exchange.exports[j]]
+            sent = inner if rows is None else inner[rows]
+            np.testing.assert_array_equal(sent, after.exports[j])
+            changed |= not np.array_equal(after.exports[j], before.exports[j])
+    assert changed, "the new plan's exports differ from the old one's"

@@ -93,12 +93,20 @@ class Member:
     rows: np.ndarray  # the member's regions' rows among the team's regions
     nodes: np.ndarray  # the member's own nodes' rows among the team's
 
+    @property
+    def key(self) -> tuple[tuple[int, ...], Tile]:
+        """What the member's share is built from: its regions and its tile."""
+        return tuple(r.index for r in self.share.regions), self.share.tile
+
 
 class Team:
     """A share held by one process, run as members on threads (one member: the share itself).
 
     ``plan`` is the assignment's exchange plan and ``index`` the team's share in it;
-    ``threads`` and ``min_nodes`` bound the members as :func:`members_of` does.
+    ``threads`` and ``min_nodes`` bound the members as :func:`members_of` does. What a member
+    sends and reads depends on the whole plan, so a new assignment makes a new team; its
+    members' shares (their sweeps, most of the set-up) are taken from ``reuse``, the team of
+    the last assignment, where a member holds the same regions on the same tile.
     """
 
     def __init__(
@@ -110,6 +118,7 @@ class Team:
         threads: int,
         make_share: MakeShare,
         min_nodes: int = MIN_MEMBER_NODES,
+        reuse: Team | None = None,
     ) -> None:
         held = plan.shares[index]
         groups = members_of(grid, plan.regions, held, halo, threads, min_nodes)
@@ -121,11 +130,16 @@ class Team:
             others = [s for k, s in enumerate(plan.shares) if k != index]
             inner = ExchangePlan.build(grid, plan.regions, others + groups, halo)
             at = [inner.shares.index(group) for group in groups]
+        built: dict[tuple[tuple[int, ...], Tile], Share] = {}
+        if reuse is not None:
+            built = {member.key: member.share for member in reuse.members}
         shares = [
-            make_share([plan.regions[j] for j in inner.shares[k]], inner.tiles[k]) for k in at
+            built.get((tuple(inner.shares[k]), inner.tiles[k]))
+            or make_share([plan.regions[j] for j in inner.shares[k]], inner.tiles[k])
+            for k in at
         ]
         self.nodes = np.sort(np.concatenate([share.nodes for share in shares]))
-        self.members = [
+        self.members: list[Member] = [
             self._member(plan, inner, k, share) for k, share in zip(at, shares, strict=True)
         ]
         self._pool = ThreadPoolExecutor(len(self.members)) if len(self.members) > 1 else None

@@ -366,36 +366,36 @@ class RegionWorker:
         )
 
     def _team_for(self, loaded: LoadedJob, plan: ExchangePlan, index: int) -> Team:
-        """The team of ``plan``'s share ``index``: the one held already if its regions and
-        tile are the same, else built (its sweeps are most of a worker's set-up)."""
-        held = self.held
-        regions, tile = plan.shares[index], plan.tiles[index]
-        if held is not None:
-            if held.plan.shares[held.index] == regions and held.plan.tiles[held.index] == tile:
-                return held.team
-            held.team.close()
+        """The team of ``plan``'s share ``index``: its members' shares are taken from the
+        team held already where their regions and tiles are the same (their sweeps are most
+        of a worker's set-up), else built."""
         model = loaded.model
-        log.info(
-            "job %s: building the share of %d regions (%d … %d), tile rows %d–%d × columns "
-            "%d–%d (%d nodes)",
-            loaded.job,
-            len(regions),
-            regions[0],
-            regions[-1],
-            *tile.y_range,
-            *tile.x_range,
-            tile.n,
-        )
         settings = DMPCSettings.of(loaded.config.controller)
 
-        def make_share(held: list[Region], tile: Tile) -> Share:
+        def make_share(regions: list[Region], tile: Tile) -> Share:
+            log.info(
+                "job %s: building the share of %d regions (%d … %d), tile rows %d–%d × "
+                "columns %d–%d (%d nodes)",
+                loaded.job,
+                len(regions),
+                regions[0].index,
+                regions[-1].index,
+                *tile.y_range,
+                *tile.x_range,
+                tile.n,
+            )
             return Share(
-                model.qp, held, model.operator(tile), settings.local_solver, settings.dual_step
+                model.qp, regions, model.operator(tile), settings.local_solver, settings.dual_step
             )
 
-        return Team(
-            model.grid, plan, index, model.halo, self.threads, make_share, self.thread_nodes
-        )
+        held = self.held
+        team = Team(
+            model.grid, plan, index, model.halo, self.threads, make_share, self.thread_nodes,
+            reuse=held.team if held is not None else None,
+        )  # fmt: skip
+        if held is not None:
+            held.team.close()
+        return team
 
     def _subscribe(self, held: HeldJob) -> None:
         """Listen to the steps and to the starts and exports of every region the tile reaches."""
