@@ -47,7 +47,7 @@ pytestmark = [
 
 LEASE_MS = 1000
 CUT_SECONDS = 3 * LEASE_MS / 1000  # longer than the lease: the far side gives the link up
-FLAP_LAYERS = 1500  # 600 took about 20 s with the scaled step: this outlasts 5 flaps (20 s)
+FLAP_LAYERS = 1000  # outlasts 5 flaps (20 s) where a layer takes 0.03 s (the fastest machine seen)
 REPLAY_LAYERS = 400  # outlasts a cut, a rejoin and two replays at 0.015 s a layer
 VICTIM = "worker-1"
 

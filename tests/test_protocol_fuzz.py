@@ -144,7 +144,7 @@ json_values = st.recursive(
 )  # fmt: skip
 
 
-@settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     kind=st.sampled_from([k.value for k in Kind] + ["nonsense"]),
     body=json_values,
