@@ -84,12 +84,14 @@ class Member:
 
     ``outward``: for each of its regions that shares outside the team read, the rows of the
     team's export (what those shares expect) within the member's export (which also holds
-    the nodes its sibling members read); None where the two are the same.
+    the nodes its sibling members read); None where the two are the same. ``inward``: its
+    regions whose exports a sibling reads, kept in memory.
     """
 
     share: Share
     exchange: ShareExchange
     outward: dict[int, np.ndarray | None]
+    inward: frozenset[int]
     rows: np.ndarray  # the member's regions' rows among the team's regions
     nodes: np.ndarray  # the member's own nodes' rows among the team's
 
@@ -140,12 +142,16 @@ class Team:
         ]
         self.nodes = np.sort(np.concatenate([share.nodes for share in shares]))
         self.members: list[Member] = [
-            self._member(plan, inner, k, share) for k, share in zip(at, shares, strict=True)
+            self._member(plan, inner, k, share, set(at) - {k})
+            for k, share in zip(at, shares, strict=True)
         ]
         self._pool = ThreadPoolExecutor(len(self.members)) if len(self.members) > 1 else None
 
-    def _member(self, plan: ExchangePlan, inner: ExchangePlan, k: int, share: Share) -> Member:
-        """Member ``k`` of ``inner``: its sources outside the team send the team's exports."""
+    def _member(
+        self, plan: ExchangePlan, inner: ExchangePlan, k: int, share: Share, siblings: set[int]
+    ) -> Member:
+        """Member ``k`` of ``inner`` (its ``siblings`` the team's other members there): its
+        sources outside the team send the team's exports."""
         view = inner.view(k, share.nodes)
         imports = {
             p: place if p in self.held else Placement.of(share.tile, plan.exports[p])
@@ -157,10 +163,12 @@ class Team:
                 rows = np.searchsorted(inner.exports[j], plan.exports[j])
                 outward[j] = None if rows.size == inner.exports[j].size else rows
         regions = np.searchsorted(self.regions, inner.shares[k])
+        inward = frozenset(j for j in inner.shares[k] if inner.readers[j] & siblings)
         return Member(
             share,
             ShareExchange(view.sources, view.starts, imports, view.exports),
             outward,
+            inward,
             regions,
             np.searchsorted(self.nodes, share.nodes),
         )
@@ -230,8 +238,9 @@ class TeamRun:
 
         moved = any(self.team.map(drive))
         self._gather(link)
-        floor = self.iteration
-        self.halos = {slot: v for slot, v in self.halos.items() if slot[1] >= floor}
+        if self.halos:
+            floor = self.iteration
+            self.halos = {slot: v for slot, v in self.halos.items() if slot[1] >= floor}
         return moved
 
     def _gather(self, link: ShareLink) -> None:
@@ -255,13 +264,6 @@ class TeamRun:
             link.send_final(self.team.lead, self.iteration, u0, prices)
             self.finals = {}
 
-    def own_values(self) -> list[tuple[Share, np.ndarray, np.ndarray]]:
-        """Each member's share and its last local minimum (e, u) on its own nodes."""
-        return [
-            (m.share, m.share.errors[m.share.own], m.share.inputs[m.share.own])
-            for m in self.team.members
-        ]
-
 
 class MemberLink:
     """A member's link: the team's messages through the process's link, siblings in memory."""
@@ -282,7 +284,8 @@ class MemberLink:
         return self.link.step(iteration)
 
     def send_gradient(self, region: int, iteration: int, values: np.ndarray) -> None:
-        self.run.halos[(region, iteration)] = values
+        if region in self.member.inward:
+            self.run.halos[(region, iteration)] = values
         if region in self.member.outward:
             rows = self.member.outward[region]
             self.link.send_gradient(
