@@ -144,17 +144,33 @@ class Stack(ClusterApi):
     def live_count(self, count: int, what: str) -> None:
         wait_until(lambda: len(self.live_workers()) == count, what, 180, pause=0.5)
 
+    def remove_networks(self, label: str) -> bool:
+        """Removes the stack's networks that are left; whether none is left."""
+        networks = run("docker", "network", "ls", "-q", "--filter", label).stdout.split()
+        if networks:
+            run("docker", "network", "rm", *networks, check=False)
+        return not run("docker", "network", "ls", "-q", "--filter", label).stdout.split()
+
     def remove(self) -> None:
         """The stack, then (once its containers are gone) its volumes and secrets."""
         run("docker", "stack", "rm", self.name, check=False)
         label = f"label=com.docker.stack.namespace={self.name}"
-        for what, listing in (("containers", "ps -a"), ("networks", "network ls")):
+        wait_until(
+            lambda: not run("docker", "ps", "-a", "-q", "--filter", label).stdout,
+            f"the containers of {self.name} to go",
+            120,
+            pause=1.0,
+        )
+        # `docker stack rm` tries a network once: one still in use by a leaving container
+        # stays for good (moby/moby#30064), so what is left is removed here, now that nothing
+        # uses it; a network the engine still will not let go is reported, not failed on: the
+        # prints were checked, and leaving a swarm this module made removes its networks
+        try:
             wait_until(
-                lambda ls=listing: not run("docker", *ls.split(), "-q", "--filter", label).stdout,
-                f"the {what} of {self.name} to go",
-                120,
-                pause=1.0,
+                lambda: self.remove_networks(label), f"the networks of {self.name} to go", 120, 1.0
             )
+        except AssertionError as stuck:
+            print(f"\n{stuck}: left to the engine", file=sys.stderr)
         volumes = run("docker", "volume", "ls", "-q", "--filter", label).stdout.split()
         if volumes:  # the job store
             run("docker", "volume", "rm", *volumes, check=False)
