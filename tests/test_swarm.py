@@ -55,6 +55,8 @@ LAYERS = 90
 take to start and join on a busy node (over a minute here)."""
 REFERENCE = ThreadPoolExecutor(max_workers=1)
 """Prints the in-process reference while the stack prints the job."""
+GW_BRIDGE = "docker_gwbridge"
+"""The bridge network a swarm's first task makes on a node, which leaving the swarm keeps."""
 DONE = ("Failed", "Shutdown", "Complete", "Rejected", "Orphaned", "Remove")
 """The states `docker service ps` shows for a task that will not run again."""
 
@@ -73,14 +75,15 @@ def swarm_state() -> tuple[str, bool]:
 def swarm(images: None) -> Iterator[str]:  # noqa: F811 (the fixture imported above)
     """A swarm this engine manages, its node labelled as the printer's host; the node's id.
 
-    Only what this fixture changed is undone: the label if it added it, the swarm if it
-    created it."""
+    Only what this fixture changed is undone: the label if it added it, the swarm (and its
+    gateway bridge) if it created it."""
     state, manager = swarm_state()
     if state not in ("inactive", "active"):
         pytest.skip(f"this engine's swarm is {state}: the stack needs a working swarm")
     if state == "active" and not manager:
         pytest.skip("this engine is a swarm worker: a stack is deployed from a manager")
     initialised = state == "inactive"
+    bridged = bool(run("docker", "network", "ls", "-q", "--filter", f"name=^{GW_BRIDGE}$").stdout)
     if initialised:
         run("docker", "swarm", "init", "--advertise-addr", "127.0.0.1")
     labelled = False
@@ -96,6 +99,8 @@ def swarm(images: None) -> Iterator[str]:  # noqa: F811 (the fixture imported ab
             run("docker", "node", "update", "--label-rm", PRINTER_LABEL, node, check=False)
         if initialised:
             run("docker", "swarm", "leave", "--force", check=False)
+            if not bridged:  # made by the swarm's first task, left behind by leaving it
+                run("docker", "network", "rm", GW_BRIDGE, check=False)
 
 
 @dataclass
