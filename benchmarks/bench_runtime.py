@@ -6,6 +6,7 @@ processes. Both sides solve the same scans, so their iteration counts are equal 
 times compare like for like::
 
     uv run python benchmarks/bench_runtime.py                        # 2 workers, 200², 4 × 4
+    uv run python benchmarks/bench_runtime.py --codec                # encode, decode: µs a message
     uv run python benchmarks/bench_runtime.py --workers 4 --size 100 --regions 2
     INKJET_MODE=peer uv run python benchmarks/bench_runtime.py       # workers as Zenoh peers
 """
@@ -169,6 +170,39 @@ def overhead(bench: Bench, workers: int) -> None:
     )
 
 
+def codec() -> None:
+    """Encoding and decoding one message of the 12² job's iteration, with no transport."""
+    from inkjet.runtime.messages import Kind, StepBody
+    from inkjet.runtime.wire import Message, decode, encode
+
+    ids = {"job": "bench1", "layer": 2, "attempt": 1, "iteration": 5, "sender": "b0"}
+    messages = {
+        "gradient (24 × 2)": Message(
+            Kind.GRADIENT, **ids, region=0, arrays={"values": np.ones((24, 2))}
+        ),
+        "step": Message(Kind.STEP, **ids, body=StepBody(gamma=0.1, stop=False)),
+    }
+    print("\nper message, median of 7 rounds of 2,000 (µs): build + encode, decode")
+    for name, message in messages.items():
+
+        def build_and_encode(message: Message = message) -> bytes:
+            return encode(Message(message.kind, **message.ids(), body=message.body,
+                                  arrays=message.arrays))  # fmt: skip
+
+        frame = encode(message)
+        rounds = {"encode": build_and_encode, "decode": lambda frame=frame: decode(frame)}
+        figures = []
+        for work in rounds.values():
+            times = []
+            for _ in range(7):
+                began = time.perf_counter()
+                for _ in range(2000):
+                    work()
+                times.append((time.perf_counter() - began) / 2000)
+            figures.append(f"{np.median(times) * 1e6:6.1f}")
+        print(f"  {name:<20} {'  '.join(figures)}")
+
+
 def large(bench: Bench, size: int, horizon: int, regions: int, count: int, workers: int) -> None:
     start = time.perf_counter()
     config = job(size, horizon, (regions, regions), 1e-4)
@@ -207,8 +241,14 @@ def main() -> None:
         default=0.0,
         help="delay added each way on the workers' link to the router (a TCP relay)",
     )
+    parser.add_argument(
+        "--codec", action="store_true", help="only time encoding and decoding one message"
+    )
     args = parser.parse_args()
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
+    if args.codec:
+        codec()
+        return
     bench = Bench(args.workers, args.latency_ms)
     if args.latency_ms:
         print(f"workers reach the router through a relay adding {args.latency_ms:g} ms each way")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import struct
@@ -22,6 +23,7 @@ from inkjet.runtime.wire import (
     PROTOCOL_VERSION,
     Limits,
     Message,
+    MessageIds,
     ProtocolError,
     decode,
     encode,
@@ -180,6 +182,24 @@ def test_encode_refuses_unsupported_arrays_and_wrong_bodies() -> None:
         encode(price(values=np.array(["a"])))
     with pytest.raises(ProtocolError, match="StepBody"):
         encode(Message(Kind.STEP, body=Empty()))
+
+
+def test_encode_refuses_ids_the_header_schema_does_not_allow() -> None:
+    """A message the receiver would drop is refused where it is made, naming the field."""
+    with pytest.raises(ProtocolError, match="layer"):
+        encode(Message(Kind.STEP, layer=-2, body=StepBody(gamma=0.1, stop=False)))
+    with pytest.raises(ProtocolError, match="job"):
+        encode(Message(Kind.STEP, job="j" * 65, body=StepBody(gamma=0.1, stop=False)))
+
+
+def test_a_message_has_the_header_s_ids_with_their_defaults() -> None:
+    """Message mirrors MessageIds (the header's schema and the docs' table): same names,
+    same order, same defaults."""
+    fields = {f.name: f for f in dataclasses.fields(Message)}
+    assert list(fields)[: len(MessageIds.model_fields)] == list(MessageIds.model_fields)
+    for name, schema in MessageIds.model_fields.items():
+        if name != "kind":
+            assert fields[name].default == schema.default, name
 
 
 def test_keys_parse_back_and_headers_must_match_their_key() -> None:

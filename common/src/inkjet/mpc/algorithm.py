@@ -175,17 +175,18 @@ class ShareRun:
         return True
 
     def _iterate(self, link: ShareLink, staged: bool) -> None:
-        """Lines 6 and 8 on the tile, then the sums out and the gradient exports beside.
+        """Lines 6 and 8 on the tile, then the sums out and the gradient exports after them:
+        the step waits for the sums, the exports are read only once the step is here.
 
         ``staged``: line 10 has left λ^s where line 6's adjoint sweep runs.
         """
         s = self.iteration
         self.share.local_minimum(self.prices, staged)  # line 6
         sums = self.iterates.sums(self.prices, first=s == 1)  # line 8, and line 9's sums
+        link.send_sums(self.lead, s, sums)
         exported = self.iterates.exported
         for region, rows in self.exports.items():
             link.send_gradient(region, s, take_rows(exported, rows))
-        link.send_sums(self.lead, s, sums)
         self.phase = Phase.STEP
 
     def _on_step(self, link: ShareLink) -> bool:

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from pydantic import BaseModel
 
 from inkjet.mpc.price_step import Step
 from inkjet.runtime.inbox import SolveId
-from inkjet.runtime.messages import SPECS, Empty, Kind, StartBody, StepBody
+from inkjet.runtime.messages import SPECS, Body, Empty, Kind, StartBody, StepBody
 from inkjet.runtime.wire import Message, decode, encode
 
 
@@ -65,7 +64,7 @@ class Outbox:
         region: int,
         iteration: int,
         *arrays: np.ndarray,
-        body: BaseModel | None = None,
+        body: Body | None = None,
     ) -> None:
         self.post(
             Message(

@@ -199,9 +199,9 @@ class TeamRun:
     """The team's side of one solve: a :class:`ShareRun` per member, advanced side by side.
 
     It has a ShareRun's face (``advance``, ``phase``, ``iteration``, ``done``) and sends
-    what the team's share would: the members' sums and finals are gathered into one of
-    each, their exports go out as the share's, and what one member exports to another
-    stays in memory.
+    what the team's share would, in its order: the members' sums and finals are gathered
+    into one of each, their exports go out as the share's after the sums, and what one
+    member exports to another stays in memory.
     """
 
     def __init__(self, team: Team, on_tile: OnTile) -> None:
@@ -215,6 +215,8 @@ class TeamRun:
         self.halos: dict[tuple[int, int], np.ndarray] = {}
         self.sums: dict[int, dict[int, np.ndarray]] = {}
         self.finals: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # the members' exports to other shares, sent after the team's sums (region, s, values)
+        self.outgoing: list[tuple[int, int, np.ndarray]] = []
 
     @property
     def phase(self) -> Phase:
@@ -238,6 +240,9 @@ class TeamRun:
 
         moved = any(self.team.map(drive))
         self._gather(link)
+        for region, iteration, values in self.outgoing:
+            link.send_gradient(region, iteration, values)
+        self.outgoing = []
         if self.halos:
             floor = self.iteration
             self.halos = {slot: v for slot, v in self.halos.items() if slot[1] >= floor}
@@ -288,8 +293,8 @@ class MemberLink:
             self.run.halos[(region, iteration)] = values
         if region in self.member.outward:
             rows = self.member.outward[region]
-            self.link.send_gradient(
-                region, iteration, values if rows is None else take_rows(values, rows)
+            self.run.outgoing.append(
+                (region, iteration, values if rows is None else take_rows(values, rows))
             )
 
     def send_sums(self, lead: int, iteration: int, sums: np.ndarray) -> None:

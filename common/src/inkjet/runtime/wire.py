@@ -4,12 +4,16 @@ A message is one frame::
 
     b"INKJ" | u32 little-endian header length | header (JSON) | array bytes
 
-The header is a versioned pydantic model: the message's ids (:class:`MessageIds`), a
-kind-specific body and the dtype and shape of each array. The arrays follow as raw
-little-endian bytes in header order — never pickle, so decoding a hostile frame can only
-fail, not run code. :func:`decode` checks sizes before allocating and raises
+The header's schema is a versioned pydantic model (:class:`Header`): the message's ids
+(:class:`MessageIds`), a kind-specific body and the dtype and shape of each array. The arrays
+follow as raw little-endian bytes in header order — never pickle, so decoding a hostile frame
+can only fail, not run code. :func:`decode` checks sizes before allocating and raises
 :class:`ProtocolError` for anything malformed; receivers log and drop those. What each kind
 carries is :data:`inkjet.runtime.messages.SPECS`.
+
+A :class:`Message` itself is a plain dataclass: a solve sends several a worker and iteration,
+and building pydantic models for them cost more than the schema's checks, which both
+:func:`encode` and :func:`decode` run once on the header as a dictionary (pydantic-core).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -98,16 +102,20 @@ class Header(MessageIds, _Versioned):
     )
 
 
-class Message(MessageIds):
-    """A decoded (or to-be-encoded) message: ids, a validated body and named arrays."""
+@dataclass(frozen=True, slots=True)
+class Message:
+    """A decoded (or to-be-encoded) message: the ids of :class:`MessageIds` (same names and
+    defaults), a body of its kind and named arrays. Checked where it crosses the wire."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
-
-    body: Body = Field(default_factory=Empty)
-    arrays: dict[str, np.ndarray] = Field(default_factory=dict)
-
-    def __init__(self, kind: Kind, /, **fields: Any) -> None:
-        super().__init__(kind=kind, **fields)
+    kind: Kind
+    job: str = ""
+    layer: int = -1
+    attempt: int = 0
+    iteration: int = 0
+    region: int = -1
+    sender: str = ""
+    body: Body = field(default_factory=Empty)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
     def ids(self) -> dict[str, Any]:
         """The header's id fields, by name."""
@@ -141,8 +149,14 @@ def check_array_names(kind: Kind, names: Iterable[str]) -> None:
         )
 
 
+_DTYPE_NAMES = {dtype: name for name, dtype in DTYPES.items()}
+
+
 def encode(message: Message) -> bytes:
-    """The frame of ``message``; arrays are converted to little-endian C order."""
+    """The frame of ``message``; arrays are converted to little-endian C order.
+
+    Raises :class:`ProtocolError` for a body of another kind, arrays not the kind's, or ids
+    outside the header's schema — a message this side could not decode is never sent."""
     body_model = SPECS[message.kind].body
     if not isinstance(message.body, body_model):
         raise ProtocolError(f"{message.kind} needs a {body_model.__name__} body")
@@ -150,22 +164,24 @@ def encode(message: Message) -> bytes:
     layouts, chunks = [], []
     for name, value in message.arrays.items():
         array = np.asarray(value)
-        little = array.dtype.newbyteorder("<")
-        dtype_name = next((k for k, d in DTYPES.items() if d == little), None)
+        dtype_name = _DTYPE_NAMES.get(array.dtype.newbyteorder("<"))
         if dtype_name is None:
             raise ProtocolError(
                 f"array {name!r}: dtype {array.dtype} is not one of {sorted(DTYPES)}"
             )
-        chunks.append(np.ascontiguousarray(array, dtype=DTYPES[dtype_name]).tobytes())
-        layouts.append(ArrayLayout(name=name, dtype=dtype_name, shape=array.shape))
-    header = Header(
-        version=PROTOCOL_VERSION,
-        kind=message.kind,
+        chunks.append(np.ascontiguousarray(array, dtype=DTYPES[dtype_name]).data)
+        layouts.append({"name": name, "dtype": dtype_name, "shape": array.shape})
+    fields = {
+        "version": PROTOCOL_VERSION,
+        "kind": message.kind,
         **message.ids(),
-        body=message.body.model_dump(mode="json"),
-        arrays=layouts,
-    )
-    head = header.model_dump_json().encode()
+        "body": message.body.model_dump(mode="json"),
+        "arrays": layouts,
+    }
+    try:
+        head = Header.model_validate(fields).model_dump_json().encode()
+    except ValidationError as err:
+        raise ProtocolError(f"cannot send {message.describe()}: {_first_error(err)}") from None
     return b"".join([_PREFIX.pack(MAGIC, len(head)), head, *chunks])
 
 
