@@ -42,6 +42,7 @@ from helpers import (
     layer_number,
     wait_until,
 )
+from images import BUILD, LOG_DIR, compose_tool, docker_unavailable
 from inkjet.config import ConfigError, JobConfig, parse_job
 from inkjet.printing.closed_loop import PrintRun, run_job
 from inkjet.runtime.certs import create_cluster, hand_over
@@ -56,7 +57,6 @@ pytestmark = pytest.mark.docker
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = REPO / "compose.yaml"
 REMOTE_FILE = REPO / "docker" / "compose.remote.yaml"
-LOG_DIR = REPO / "build" / "logs"
 INKJET = str(Path(sys.executable).with_name("inkjet"))
 NAMESPACE = "inkjet"
 CONTAINER_USER = "10001"  # the image's user, who must read its key
@@ -98,45 +98,6 @@ def run(
             f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
         )
     return result
-
-
-@cache
-def compose_tool() -> tuple[str, ...] | None:
-    """``docker compose`` (v2) if the CLI has it, else the standalone ``docker-compose``."""
-    for tool in (("docker", "compose"), ("docker-compose",)):
-        if shutil.which(tool[0]) is None:
-            continue
-        probe = subprocess.run(
-            [*tool, "version"], capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL
-        )
-        if probe.returncode == 0:
-            return tool
-    return None
-
-
-@cache
-def docker_unavailable() -> str | None:
-    """Why the compose tests cannot run here, or None if they can."""
-    if shutil.which("docker") is None:
-        return "the docker CLI is not installed"
-    try:
-        info = subprocess.run(
-            ["docker", "info", "--format", "{{.ServerVersion}}"],
-            capture_output=True,
-            text=True,
-            timeout=30,
-            stdin=subprocess.DEVNULL,
-        )
-    except subprocess.TimeoutExpired:
-        return "the Docker engine did not answer `docker info` within 30 s"
-    if info.returncode != 0 or not info.stdout.strip():
-        detail = (info.stderr.strip().splitlines() or ["no output"])[-1]
-        return f"the Docker engine is unavailable ({detail})"
-    if compose_tool() is None:
-        return "neither `docker compose` nor `docker-compose` is installed"
-    if shutil.which("make") is None:
-        return "make is not installed (the images are built by `make images`)"
-    return None
 
 
 def host_gateway() -> str | None:
@@ -325,26 +286,15 @@ class Project(ClusterApi):
 
 @pytest.fixture(scope="session")
 def images() -> None:
-    """`make images`: from nothing the first time, REUSED afterwards."""
+    """`make images` (:mod:`images`: started when the suite was collected, in the
+    background): from nothing the first time, REUSED afterwards."""
     reason = docker_unavailable()
     if reason:
         pytest.skip(f"Docker end-to-end tests skipped: {reason}")
-    LOG_DIR.mkdir(parents=True, exist_ok=True)
-    start = time.monotonic()
-    result = subprocess.run(
-        ["make", "images"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=1500,
-        stdin=subprocess.DEVNULL,
-    )
-    (LOG_DIR / "e2e-make-images.log").write_text(result.stdout + result.stderr)
-    if result.returncode != 0:
-        pytest.fail(
-            f"`make images` failed (log build/logs/e2e-make-images.log):\n{result.stderr[-4000:]}"
-        )
-    print(f"\nmake images: {time.monotonic() - start:.0f} s", file=sys.stderr)
+    failure, seconds = BUILD.wait()
+    if failure:
+        pytest.fail(failure)
+    print(f"\nmake images: {seconds:.0f} s from its start", file=sys.stderr)
 
 
 @pytest.fixture(scope="session")
