@@ -11,7 +11,7 @@ can only fail, not run code. :func:`decode` checks sizes before allocating and r
 :class:`ProtocolError` for anything malformed; receivers log and drop those. What each kind
 carries is :data:`inkjet.runtime.messages.SPECS`.
 
-A :class:`Message` itself is a plain dataclass: a solve sends several a worker and iteration,
+A :class:`Message` itself is a plain dataclass: a solve sends several per worker and iteration,
 and building pydantic models for them cost more than the schema's checks, which both
 :func:`encode` and :func:`decode` run once on the header as a dictionary (pydantic-core).
 """
