@@ -11,6 +11,7 @@ from inkjet.model.flow import FlowModel, UnstableFlowError, link_flowability
 from inkjet.model.grid import Grid
 from inkjet.model.library import DropletLibrary, DropletLibraryConfig
 from inkjet.model.path import printing_path
+from inkjet.plant import printer as printer_module
 from inkjet.plant.printer import Printer
 from pydantic import ValidationError
 
@@ -106,6 +107,20 @@ def test_mass_is_conserved(measured: bool, grid: Grid) -> None:
     expected = (u[PATH] * factors).sum() * PICOLITRE_MM3
     assert deposited == pytest.approx(expected, rel=1e-9)
     assert np.any(factors != 1.0) and h1.min() >= 0
+
+
+def test_a_layer_printed_part_by_part_of_its_path_is_the_same_bits(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The emulation builds droplets and sweeps a part of the path at a time (memory); the
+    path is one recursion, so the parts, run one after another, give the whole's bits."""
+    p = printer(sigma=0.9)
+    h0 = np.random.default_rng(0).uniform(0.0, 0.05, GRID.n)
+    whole = p.print_layer(h0, volumes(3), 2)
+    monkeypatch.setattr(printer_module, "STEPS_AT_ONCE", 5)  # 63 steps: 13 parts, the last short
+    parts = p.print_layer(h0, volumes(3), 2)
+    np.testing.assert_array_equal(parts, whole)
+    assert not np.array_equal(whole, h0)
 
 
 @pytest.mark.parametrize("grid", [GRID, TRAY], ids=["square", "tray"])

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from inkjet.config import ScannerConfig
 from inkjet.model.grid import Grid
+from inkjet.plant import scanner as scanner_module
 from inkjet.plant.scanner import Scanner, fill_dropouts
 from pydantic import ValidationError
 
@@ -105,8 +106,27 @@ def test_noise_statistics() -> None:
     assert error.std() == pytest.approx(2e-3, rel=0.03)
     assert abs(error.mean()) < 3 * 2e-3 / np.sqrt(error.size)
     # Ten points per cell: the grid estimate is √10 less noisy.
-    cell_error = s.resample(raw) - h
+    cell_error = s.resample([raw]) - h
     assert cell_error.std() == pytest.approx(2e-3 / np.sqrt(10), rel=0.1)
+
+
+def test_a_scan_in_blocks_counts_every_point_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Blocks of profile lines (memory) end on a grid row's last profile and are resampled
+    into bands of rows: with three profiles a row and four lines a block, a block takes
+    two rows, and the sums are the whole array's, bit for bit."""
+    s = scanner(seed=3, profile_spacing_mm=GRID.pitch_y / 3, dropout_probability=0.2)
+    x, lines = s.point_positions()
+    monkeypatch.setattr(scanner_module, "POINTS_AT_ONCE", 4 * x.size)
+    h = block(GRID)
+    blocks = list(s.profile_blocks(h, 2))
+    assert [b.y.size for b in blocks] == [6] * (lines.size // 6) + [lines.size % 6] * (
+        lines.size % 6 > 0
+    )
+    np.testing.assert_array_equal(np.concatenate([b.y for b in blocks]), lines)
+    np.testing.assert_array_equal(s.scan(h, 2), s.resample([s.profiles(h, 2)]))
+    error = np.concatenate([b.z for b in blocks]) - s.true_surface(h, x, lines)
+    assert np.nanstd(error) == pytest.approx(1e-3, rel=0.05)  # every block drew its noise
+    assert np.isnan(error).mean() == pytest.approx(0.2, abs=0.02)
 
 
 def test_quantisation_step_is_visible() -> None:

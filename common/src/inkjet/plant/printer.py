@@ -21,8 +21,16 @@ from inkjet.model.flow import UnstableFlowError, along_axes, check_stable
 from inkjet.model.grid import AxisValue, Grid, nodes_per_mean_pitch
 from inkjet.model.levels import as_array, diffuse
 from inkjet.model.library import DropletLibrary
-from inkjet.model.sweep import Droplets, Sweep
+from inkjet.model.sweep import Droplets, Sweep, lane_storage
 from inkjet.model.tiles import Tile
+
+STEPS_AT_ONCE = 1 << 16
+"""Time steps a layer's emulation builds its droplets and sweep for at a time.
+
+The path is one recursion, so running it a part after another on the same heights gives
+the same bits; a step's stencil and sweep arguments take about 300 bytes, 1.8 GB for every
+step of a 3000 × 2000 bed at once.
+"""
 
 
 @dataclass(frozen=True)
@@ -113,26 +121,31 @@ class Printer:
         n = self.grid.n
         droplets = rng.integers(self.library.count, size=n)
         sigma = self.placement_sigma * np.array(nodes_per_mean_pitch(self.grid.pitch_mm))
-        offsets = rng.normal(0.0, 1.0, size=(n, 2)) * sigma
+        offsets = rng.normal(0.0, 1.0, size=(n, 2))
+        offsets *= sigma  # in place: a bed's offsets are a few hundred MB
         return LayerDraws(droplets=droplets, offsets=offsets)
 
-    def droplets(self, layer: int) -> Droplets:
-        """The droplets of ``layer`` in time-step order: stencil, landing node, volume factor.
+    def droplets(self, layer: int, steps: slice = slice(None)) -> Droplets:
+        """The droplets of ``layer``'s time steps ``steps``, in order: stencil, landing node,
+        volume factor.
 
         The rounded placement error moves the centre node (clipped to the grid); the
         remaining sub-pitch part shifts the stencil.
         """
-        d = self.draws(layer)
-        whole = np.rint(d.offsets)
-        stencils = self.library.shifted_stencils(d.droplets, d.offsets - whole)
-        ix, iy = self.grid.coords(self.path)
+        return self._droplets(self.draws(layer), steps)
+
+    def _droplets(self, draws: LayerDraws, steps: slice) -> Droplets:
+        chosen, offsets = draws.droplets[steps], draws.offsets[steps]
+        whole = np.rint(offsets)
+        stencils = self.library.shifted_stencils(chosen, offsets - whole)
+        ix, iy = self.grid.coords(self.path[steps])
         cx = np.clip(ix + whole[:, 0].astype(np.int64), 0, self.grid.nx - 1)
         cy = np.clip(iy + whole[:, 1].astype(np.int64), 0, self.grid.ny - 1)
         return Droplets(
             stencils=stencils,
-            stencil_of=np.arange(self.grid.n),
+            stencil_of=np.arange(chosen.size),
             centres=self.grid.node(cx, cy),
-            factors=self.library.volume_factors[d.droplets],
+            factors=self.library.volume_factors[chosen],
         )
 
     def print_layer(self, h: np.ndarray, u_by_node: np.ndarray, layer: int) -> np.ndarray:
@@ -149,12 +162,18 @@ class Printer:
         if not (np.isfinite(h).all() and np.isfinite(u).all()):
             raise ValueError("h and u_by_node must be finite")
         u = self.printed_volumes(u)
-        sweep = Sweep(
-            Tile.whole(self.grid),
-            self.path,
-            self.plant_flowability,
-            self.flow_radius,
-            self.droplets(layer),
-            PICOLITRE_MM3 / self.grid.cell_area,
-        )
-        return sweep.forward(h[:, None], u[:, None])[:, 0]
+        draws, scale = self.draws(layer), PICOLITRE_MM3 / self.grid.cell_area
+        state = lane_storage(n, 1)
+        state[:, 0] = h
+        for first in range(0, self.path.size, STEPS_AT_ONCE):
+            steps = slice(first, first + STEPS_AT_ONCE)
+            sweep = Sweep(
+                Tile.whole(self.grid),
+                self.path[steps],
+                self.plant_flowability,
+                self.flow_radius,
+                self._droplets(draws, steps),
+                scale,
+            )
+            sweep.forward(state, u[:, None], overwrite=True)
+        return state[:, 0].copy()

@@ -21,6 +21,7 @@ never filled with zeros.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,10 @@ UM = 1e-3
 
 SCANNER_STREAM = 0x5CA
 """Third seed word, so the scanner's noise never repeats the printer's (seed, layer) draws."""
+
+
+POINTS_AT_ONCE = 1 << 22
+"""Scan points a scan draws and resamples at a time (:meth:`Scanner.profile_blocks`)."""
 
 
 @dataclass(frozen=True)
@@ -77,40 +82,76 @@ class Scanner:
         rows = h[iy] * (1.0 - fy)[:, None] + h[iy + 1] * fy[:, None]
         return rows[:, ix] * (1.0 - fx) + rows[:, ix + 1] * fx
 
-    def profiles(self, heights_by_node: np.ndarray, layer: int) -> ScanProfiles:
-        """The raw points of one scan: true surface + noise, quantised, with dropouts."""
+    def profile_blocks(self, heights_by_node: np.ndarray, layer: int) -> Iterator[ScanProfiles]:
+        """The raw points of one scan, a block of profile lines at a time: true surface +
+        noise, quantised, with dropouts.
+
+        A block holds about :data:`POINTS_AT_ONCE` points, so a scan's temporaries stay
+        block-sized (a bed takes ten points a node), and ends with a grid row's last
+        profile, so each cell's points are summed in one block, in the order one array
+        would. Each block draws its noise, then its dropouts; a scan of one block draws
+        exactly as one array would.
+        """
         if layer < 0:
             raise ValueError(f"layer must be ≥ 0, got {layer}")
         c = self.config
         rng = np.random.default_rng([self.seed, layer, SCANNER_STREAM])
         x, y = self.point_positions()
-        z = self.true_surface(heights_by_node, x, y)
-        z = z + rng.normal(0.0, 1.0, z.shape) * (c.noise_sigma_um * UM)
-        if c.quantisation_um > 0:
-            q = c.quantisation_um * UM
-            z = np.round(z / q) * q
-        z[rng.random(z.shape) < c.dropout_probability] = np.nan
-        return ScanProfiles(x=x, y=y, z=z)
+        rows, lines = self._rows_of(y), max(1, POINTS_AT_ONCE // max(x.size, 1))
+        first = 0
+        while first < y.size:
+            end = int(np.searchsorted(rows, rows[min(first + lines, y.size) - 1], side="right"))
+            block, first = y[first:end], end
+            z = self.true_surface(heights_by_node, x, block)
+            z += rng.normal(0.0, 1.0, z.shape) * (c.noise_sigma_um * UM)
+            if c.quantisation_um > 0:
+                q = c.quantisation_um * UM
+                z = np.round(z / q) * q
+            z[rng.random(z.shape) < c.dropout_probability] = np.nan
+            yield ScanProfiles(x=x, y=block, z=z)
 
-    def resample(self, scan: ScanProfiles) -> np.ndarray:
-        """Grid heights by node: mean of the valid points per cell, empty cells filled."""
+    def profiles(self, heights_by_node: np.ndarray, layer: int) -> ScanProfiles:
+        """The raw points of one scan as one array (:meth:`profile_blocks` joined)."""
+        blocks = list(self.profile_blocks(heights_by_node, layer))
+        return ScanProfiles(
+            x=blocks[0].x,
+            y=np.concatenate([b.y for b in blocks]),
+            z=np.concatenate([b.z for b in blocks]),
+        )
+
+    def resample(self, blocks: Iterable[ScanProfiles]) -> np.ndarray:
+        """Grid heights by node: mean of the valid points per cell, empty cells filled.
+
+        A block's profile lines lie on a band of grid rows, so its points are counted into
+        that band of the sums only.
+        """
         g = self.grid
-        ix = np.minimum((scan.x / g.pitch_x).astype(np.int64), g.nx - 1)
-        iy = np.minimum((scan.y / g.pitch_y).astype(np.int64), g.ny - 1)
-        cell = (iy[:, None] * g.nx + ix[None, :]).ravel()
-        z = scan.z.ravel()
-        valid = np.isfinite(z)
-        count = np.bincount(cell[valid], minlength=g.n).astype(float)
-        total = np.bincount(cell[valid], z[valid], minlength=g.n)
+        count, total = np.zeros(g.n), np.zeros(g.n)
+        for scan in blocks:
+            ix = np.minimum((scan.x / g.pitch_x).astype(np.int64), g.nx - 1)
+            iy = self._rows_of(scan.y)
+            if iy.size == 0:
+                continue
+            first, rows = iy.min(), iy.max() - iy.min() + 1
+            cell = ((iy - first)[:, None] * g.nx + ix[None, :]).ravel()
+            z = scan.z.ravel()
+            valid = np.isfinite(z)
+            band = slice(first * g.nx, (first + rows) * g.nx)
+            count[band] += np.bincount(cell[valid], minlength=rows * g.nx)
+            total[band] += np.bincount(cell[valid], z[valid], minlength=rows * g.nx)
         mean = np.divide(total, count, out=np.full(g.n, np.nan), where=count > 0)
         return fill_dropouts(g.to_map(mean)).ravel()
+
+    def _rows_of(self, y: np.ndarray) -> np.ndarray:
+        """The grid row of each profile line at ``y`` (mm)."""
+        return np.minimum((y / self.grid.pitch_y).astype(np.int64), self.grid.ny - 1)
 
     def scan(self, heights_by_node: np.ndarray, layer: int) -> np.ndarray:
         """Measured heights (mm) by node of the true height map after printing ``layer``."""
         heights = np.asarray(heights_by_node, dtype=float)
         if heights.shape != (self.grid.n,):
             raise ValueError(f"heights must have shape ({self.grid.n},), got {heights.shape}")
-        return self.resample(self.profiles(heights, layer))
+        return self.resample(self.profile_blocks(heights, layer))
 
 
 def _cell(pos: np.ndarray, pitch: float, n: int) -> tuple[np.ndarray, np.ndarray]:
