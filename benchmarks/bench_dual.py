@@ -13,13 +13,15 @@ region, Λ = 1e-4, prices warm-started from layer to layer:
 2. **accuracy**: on grids small enough for CMPC (Clarabel, N > 1; piqp, N = 1), on the
    exact lifted model, each method solves the QPs of one closed loop's layers (the
    default's scans, each method warm-started by its own previous layer) and its pattern's
-   cost, errors by the model, is set against CMPC's optimum: (J_DMPC − J_CMPC) / J_CMPC.
+   cost, errors by the model, is set against CMPC's optimum: (J_DMPC − J_CMPC) / J_CMPC;
+   with each ``controller.sweep_precision`` of ``--precisions``.
 
 ::
 
     uv run python benchmarks/bench_dual.py                      # everything, about half an hour
     uv run python benchmarks/bench_dual.py --sizes 200 --horizons 5 --methods bb scaled-bb
     uv run python benchmarks/bench_dual.py --sizes --gap-sizes 30   # the accuracy only
+    uv run python benchmarks/bench_dual.py --sizes --gap-sizes 30 60 --precisions float64 float32
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import typing
 from pathlib import Path
 
 from bench_tray import TRAY
-from inkjet.config import DualStep, JobConfig
+from inkjet.config import DualStep, JobConfig, SweepPrecision
 from inkjet.job import build_library
 from inkjet.mpc.cmpc import CentralizedMPC
 from inkjet.mpc.dmpc import DistributedMPC
@@ -46,6 +48,7 @@ from inkjet.printing.reproduce import NODES_PER_REGION_SIDE
 from common import machine_line
 
 METHODS: tuple[DualStep, ...] = typing.get_args(DualStep)
+PRECISIONS: tuple[SweepPrecision, ...] = typing.get_args(SweepPrecision)
 SHAPES = ("T-shape", "cone")
 LAYER_MM = 0.03
 
@@ -152,12 +155,18 @@ def show_gaps(args: argparse.Namespace, folder: Path) -> None:
                 cmpc = CentralizedMPC(problem, config.controller.cmpc_solver)
                 optima = [cmpc.solve(layer).objective for layer in inputs]
                 print(f"  {shape}, {size}², N = {horizon}, {args.gap_layers} layers:", flush=True)
-                for method, tolerance in itertools.product(args.methods, args.gap_tolerances):
+                for method, tolerance, precision in itertools.product(
+                    args.methods, args.gap_tolerances, args.precisions
+                ):
                     settings = dataclasses.replace(
                         DMPCSettings.of(config.controller), dual_step=method, tolerance=tolerance
                     )
+                    controller = config.controller.model_copy(update={"sweep_precision": precision})
+                    swept = build_control_model(
+                        config.model_copy(update={"controller": controller})
+                    )
                     dmpc = DistributedMPC(
-                        model.qp, model.grid, model.regions, model.operator, model.halo, settings
+                        swept.qp, swept.grid, swept.regions, swept.operator, swept.halo, settings
                     )
                     gaps, iterations = [], []
                     for layer, optimum in zip(inputs, optima, strict=True):
@@ -168,7 +177,8 @@ def show_gaps(args: argparse.Namespace, folder: Path) -> None:
                         gaps.append((cost - optimum) / optimum)
                         iterations.append(result.iterations)
                     print(
-                        f"    {method:>15}, Λ = {tolerance:g}: gap max {max(gaps):9.2e}, "
+                        f"    {method:>15}, Λ = {tolerance:g}, {precision}: "
+                        f"gap max {max(gaps):9.2e}, "
                         f"min {min(gaps):9.2e}; "
                         f"iterations {', '.join(map(str, iterations))}",
                         flush=True,
@@ -185,6 +195,10 @@ def main() -> None:
     parser.add_argument("--gap-sizes", type=int, nargs="*", default=[30])
     parser.add_argument("--gap-layers", type=int, default=3)
     parser.add_argument("--gap-tolerances", type=float, nargs="+", default=[1e-4])
+    parser.add_argument(
+        "--precisions", nargs="+", default=["float64"], choices=PRECISIONS,
+        help="the DMPC's sweep precisions the gaps are measured in",
+    )  # fmt: skip
     args = parser.parse_args()
     print(f"bench_dual: {machine_line()}; methods {', '.join(args.methods)}")
     with tempfile.TemporaryDirectory(prefix="bench-dual-") as folder:

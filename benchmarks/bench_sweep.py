@@ -11,6 +11,9 @@ and scanner) at the largest size beside the solve's::
 
     uv run python benchmarks/bench_sweep.py
     uv run python benchmarks/bench_sweep.py --baseline 3b4589c --sizes 100 1000 --rounds 3
+    uv run python benchmarks/bench_sweep.py --baseline HEAD --precision float32  # this tree's
+
+``--precision`` is this tree's ``controller.sweep_precision``; the baseline's is float64.
 
 The baseline must have this tree's controller API (``DistributedMPC.from_model``,
 ``DMPCSettings``, ``solve(LayerInputs)``): 51e98a9 or later.
@@ -34,7 +37,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
-def sweeps_ns(size: int, repeats: int) -> float:
+def sweeps_ns(size: int, repeats: int, precision: str = "float64") -> float:
     """Median ns per node of one adjoint and one forward sweep, 5 lanes, in place."""
     import numpy as np
     from inkjet.job import build_library
@@ -43,7 +46,7 @@ def sweeps_ns(size: int, repeats: int) -> float:
 
     from common import job_at
 
-    job = job_at(size, 5)
+    job = job_at(size, 5, precision)
     model = build_control_model(job, build_library(job))
     if hasattr(module, "Tile"):
         sweep = model.operator(module.Tile.whole(model.grid))
@@ -51,7 +54,8 @@ def sweeps_ns(size: int, repeats: int) -> float:
         sweep = model.operator(module.Band(model.grid, 0, model.grid.ny))
     rng = np.random.default_rng(0)
     start, volumes = rng.random((model.grid.n, 5)), rng.random((model.grid.n, 5))
-    state = module.lane_storage(model.grid.n, 5)
+    dtype = [sweep.dtype] if precision != "float64" else []  # a baseline has float64 only
+    state = module.lane_storage(model.grid.n, 5, *dtype)
     times = []
     for _ in range(repeats):
         state[:] = start
@@ -72,7 +76,7 @@ def dmpc_on(model: Any, threads: int) -> Any:
     return DistributedMPC.from_model(model)
 
 
-def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
+def iteration_ns(size: int, iterations: int, threads: int = 1, precision: str = "float64") -> float:
     """ns per node and DMPC iteration over one layer's solve, stopped after ``iterations``."""
     import numpy as np
     from inkjet.job import build_library
@@ -80,7 +84,7 @@ def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
 
     from common import job_at
 
-    job = job_at(size, 5)
+    job = job_at(size, 5, precision)
     model = build_control_model(job, build_library(job))
     dmpc = dmpc_on(model, threads)
     dmpc.settings = replace(dmpc.settings, max_iterations=iterations, tolerance=0.0)
@@ -90,7 +94,7 @@ def iteration_ns(size: int, iterations: int, threads: int = 1) -> float:
     return result.seconds / result.iterations / model.grid.n * 1e9
 
 
-def layers(size: int, count: int, threads: int = 0) -> dict:
+def layers(size: int, count: int, threads: int = 0, precision: str = "float64") -> dict:
     """Closed loop: median solve s/layer, and the plant's printer and scanner s/layer."""
     from inkjet.job import build_library
     from inkjet.mpc.job_model import build_control_model
@@ -98,7 +102,7 @@ def layers(size: int, count: int, threads: int = 0) -> dict:
 
     from common import job_at
 
-    job = job_at(size, 5)
+    job = job_at(size, 5, precision)
     library = build_library(job)
     model = build_control_model(job, library)
     dmpc = dmpc_on(model, threads)
@@ -123,16 +127,17 @@ def layers(size: int, count: int, threads: int = 0) -> dict:
     }
 
 
-def child(task: str, args: list[int]) -> None:
+def child(task: str, args: list[int], precision: str) -> None:
     functions = {"sweeps": sweeps_ns, "iteration": iteration_ns, "layers": layers}
-    print(json.dumps(functions[task](*args)))
+    extra = {"precision": precision} if precision != "float64" else {}
+    print(json.dumps(functions[task](*args, **extra)))
 
 
-def run(tree: Path, task: str, *args: int) -> object:
+def run(tree: Path, task: str, *args: int, precision: str = "float64") -> object:
     """``task`` in a child process with the environment and package of checkout ``tree``."""
     env = dict(os.environ, PYTHONPATH=f"{tree / 'common' / 'src'}{os.pathsep}{HERE}")
     python = tree / ".venv" / "bin" / "python"
-    command = [str(python), __file__, "--child", task, *map(str, args)]
+    command = [str(python), __file__, "--child", task, *map(str, args), "--precision", precision]
     out = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.splitlines()[-1])
 
@@ -150,10 +155,14 @@ def main() -> None:
     parser.add_argument(
         "--big-layers", type=int, default=3, help="closed-loop layers at the largest size"
     )
+    parser.add_argument(
+        "--precision", default="float64", choices=["float64", "float32"],
+        help="this tree's controller.sweep_precision (the baseline's is float64)",
+    )  # fmt: skip
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.child[0], [int(a) for a in args.child[1:]])
+        child(args.child[0], [int(a) for a in args.child[1:]], args.precision)
         return
     with tempfile.TemporaryDirectory() as tmp:
         baseline = Path(tmp) / "baseline"
@@ -172,7 +181,7 @@ def compare(args: argparse.Namespace, sources: dict[str, Path]) -> None:
     """The figures of each checkout in ``sources``, side by side."""
     from common import machine_line
 
-    print(f"baseline {args.baseline} against this tree, {machine_line()}")
+    print(f"baseline {args.baseline} against this tree ({args.precision} sweeps), {machine_line()}")
 
     def side_by_side(
         label: str, task: str, *task_args: int, unit: str = "", key: str = ""
@@ -181,7 +190,8 @@ def compare(args: argparse.Namespace, sources: dict[str, Path]) -> None:
         runs: dict[str, list] = {name: [] for name in sources}
         for _ in range(args.rounds):
             for name, source in sources.items():
-                runs[name].append(run(source, task, *task_args))
+                precision = args.precision if name == "this tree" else "float64"
+                runs[name].append(run(source, task, *task_args, precision=precision))
         old, new = (statistics.median(r[key] if key else r for r in runs[name]) for name in sources)
         print(f"{label:<44} {old:10.3f} {new:10.3f} {old / new:7.2f}× {unit}", flush=True)
         return runs

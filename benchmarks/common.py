@@ -14,9 +14,15 @@ from inkjet.config import JobConfig
 from inkjet.printing.reproduce import cell_job
 
 
-def job_at(size: int, horizon: int = 5) -> JobConfig:
-    """The paper's T-shape job on size × size nodes with DMPC, as the reproduction runs it."""
-    return cell_job(size, "dmpc", horizon, seed=0)
+def job_at(size: int, horizon: int = 5, precision: str = "float64") -> JobConfig:
+    """The paper's T-shape job on size × size nodes with DMPC, as the reproduction runs it,
+    its sweeps in ``precision`` (``controller.sweep_precision``, left out at float64: a
+    revision from before the setting builds the same job)."""
+    job = cell_job(size, "dmpc", horizon, seed=0)
+    if precision == "float64":
+        return job
+    controller = job.controller.model_copy(update={"sweep_precision": precision})
+    return job.model_copy(update={"controller": controller})
 
 
 def machine_line() -> str:

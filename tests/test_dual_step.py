@@ -25,6 +25,7 @@ from inkjet.model.droplet import PICOLITRE_MM3
 from inkjet.model.grid import Grid
 from inkjet.model.halo import HALO_TOLERANCE, measure_halos
 from inkjet.model.regions import partition
+from inkjet.model.sweep import PRECISIONS
 from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc.dmpc import DistributedMPC
 from inkjet.mpc.job_model import build_control_model
@@ -63,15 +64,19 @@ def test_the_default_is_the_scaled_step_and_the_paper_s_step_stays() -> None:
     assert set(METHODS) == {"bb", "nonmonotone-bb", "nesterov", "scaled-bb"}
 
 
+@pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("pitch", [SQUARE, TRAY])
 @pytest.mark.parametrize("horizon", [1, 3])
 @pytest.mark.parametrize("method", METHODS)
 def test_every_dual_step_reaches_the_cmpc_optimum(
-    method: DualStep, horizon: int, pitch: tuple[float, float]
+    method: DualStep, horizon: int, pitch: tuple[float, float], precision: str
 ) -> None:
+    """At the default Λ = 1e-4, with float64 sweeps and with float32 ones (whose 𝒜ᵀλ, ℬᵀλ
+    and F x err by about 1e-7 of their size: docs/model.md), against CMPC on the exact
+    lifted model in float64."""
     c = case(horizon, pitch=pitch)
     p = c.problem
-    result = c.dmpc((3, 2), dual_step=method).solve(c.inputs)  # Λ = 1e-4, the default
+    result = c.dmpc((3, 2), dual_step=method, precision=precision).solve(c.inputs)
     assert result.converged
     cost = p.cost_of_inputs(p.inputs(result.x), c.data)  # its pattern, errors by the model
     for solver in SOLVERS:
@@ -110,16 +115,19 @@ def test_at_n_1_the_scaled_step_is_the_safeguarded_bb_step() -> None:
     np.testing.assert_array_equal(scaled.prices, plain.prices)
 
 
+@pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("method", METHODS)
-def test_the_split_into_shares_does_not_change_a_bit(method: DualStep) -> None:
+def test_the_split_into_shares_does_not_change_a_bit(method: DualStep, precision: str) -> None:
     """γ, momentum and refusals come from sums added in region order, and every array moves
-    node by node, so any grouping of the regions gives the same bits, on the wire too."""
+    node by node, so any grouping of the regions gives the same bits, on the wire too, in
+    either sweep precision."""
     c = case(3)
     parts = partition(c.grid, 3, 2)
     settings = DMPCSettings(dual_step=method)
+    sweeps = partial(operator, c.grid, v0=c.v0, precision=precision)
     runs = [
         DistributedMPC(
-            c.problem.qp, c.grid, parts, c.operator, everything(c.grid), settings, shares, wire
+            c.problem.qp, c.grid, parts, sweeps, everything(c.grid), settings, shares, wire
         )
         for shares, wire in [
             (None, False),

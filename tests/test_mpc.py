@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from functools import cache, partial
+from typing import Any
 
 import numpy as np
 import pytest
@@ -31,7 +32,7 @@ from inkjet.model.grid import Grid
 from inkjet.model.halo import HALO_TOLERANCE, measure_halos
 from inkjet.model.path import printing_path
 from inkjet.model.regions import partition
-from inkjet.model.sweep import Droplets, Sweep
+from inkjet.model.sweep import PRECISIONS, Droplets, Sweep
 from inkjet.model.tiles import Halo, Tile
 from inkjet.model.tiling import RegionGrid, Tiling
 from inkjet.mpc import cmpc as cmpc_module
@@ -80,23 +81,30 @@ class Case:
         """The sweeps of the same model, in the QP's units."""
         return operator(self.grid, tile, self.v0)
 
-    def dmpc(self, regions: tuple[int, int], split: bool = True, **options) -> DistributedMPC:
-        """DMPC with one share per region (or one share), each seeing the whole grid."""
+    def dmpc(
+        self,
+        regions: tuple[int, int],
+        split: bool = True,
+        precision: str = "float64",
+        **options: Any,
+    ) -> DistributedMPC:
+        """DMPC with one share per region (or one share), each seeing the whole grid, its
+        sweeps in ``precision``."""
         parts = partition(self.grid, *regions)
         shares = [[r.index] for r in parts] if split else None
         qp, settings = self.problem.qp, DMPCSettings(**options)
-        return DistributedMPC(
-            qp, self.grid, parts, self.operator, everything(self.grid), settings, shares
-        )
+        sweeps = partial(operator, self.grid, v0=self.v0, precision=precision)
+        return DistributedMPC(qp, self.grid, parts, sweeps, everything(self.grid), settings, shares)
 
 
-def operator(grid: Grid, tile: Tile, v0: float = V0) -> Sweep:
+def operator(grid: Grid, tile: Tile, v0: float = V0, precision: str = "float64") -> Sweep:
     """The sweeps of the cases' model on ``grid``, in the QP's units (``v0``: one layer
-    height on one cell, pL)."""
+    height on one cell, pL), in ``precision`` (``controller.sweep_precision``)."""
     path = printing_path("raster", grid)
     droplets = Droplets.uniform(STENCIL, path)
     scale = PICOLITRE_MM3 / grid.cell_area * v0 / LAYER
-    return Sweep(tile, path, link_flowability(grid, K), 1, droplets, scale)
+    k = link_flowability(grid, K)
+    return Sweep(tile, path, k, 1, droplets, scale, PRECISIONS[precision])
 
 
 def everything(grid: Grid) -> Halo:

@@ -35,6 +35,8 @@ from inkjet_router.service import RouterSettings, open_router
 
 pytestmark = pytest.mark.cluster
 LEASE_MS = 1000
+FLOAT32_AGREEMENT = 2e-6  # prices (of order 1) with float32 sweeps, cluster against one process
+FLOAT32_HEIGHTS = 2e-8  # mm: the heights those prices print (docs/model.md, "float32 sweeps")
 _jobs = itertools.count()
 
 
@@ -149,6 +151,25 @@ def test_every_dual_step_on_workers_reproduces_in_process_dmpc(network, pool, du
         assert ours.iterations == theirs.iterations and ours.converged
         assert_same(ours, theirs)
         np.testing.assert_allclose(ours.price_changes, theirs.price_changes, rtol=1e-6)
+
+
+def test_float32_sweeps_on_workers_reproduce_in_process_dmpc(network, pool) -> None:
+    """Each worker's bands swept in float32 (``controller.sweep_precision``) against one
+    process's whole grid in float32. A band's own nodes differ from the grid's by the
+    halo's tolerance, far below float32's rounding, yet enough to round some of its terms
+    the other way: the two agree to float32's precision, the printed heights within 2e-8
+    mm (docs/model.md, "float32 sweeps"), not to float64's."""
+    config = job(2, 4, nx=10, ny=120).model_copy(deep=True)
+    config.controller.sweep_precision = "float32"
+    model = build_control_model(config)
+    differences = []
+    for ours, theirs in solve_layers(network, config, list(pool)[:2]):
+        assert ours.converged and abs(ours.iterations - theirs.iterations) <= 1
+        heights = model.predict(np.zeros(model.grid.n), ours.u - theirs.u)  # ℬ Δu, mm
+        differences.append(float(np.abs(heights).max()))
+        np.testing.assert_allclose(ours.prices, theirs.prices, rtol=0, atol=FLOAT32_AGREEMENT)
+    assert max(differences) <= FLOAT32_HEIGHTS
+    assert max(differences) > 0.0  # float32's rounding did differ between the two
 
 
 def test_workers_on_bands_of_a_tall_grid_reproduce_in_process_dmpc(network, pool) -> None:

@@ -11,7 +11,8 @@
 * The vectorised interior path gives the general path's bits for any lane count, and so
   do the edge steps (clipped stencil and window) on tiles of any size; lane
   storage is aligned and swept in place, volumes and ℬᵀλ of any memory layout move alike,
-  and the kernels take the storage's column origin and width apart from the grid's.
+  and the kernels take the storage's column origin and width apart from the grid's; all of
+  it in float32 as in float64, and float32 sweeps are float64's to single precision.
 """
 
 from __future__ import annotations
@@ -26,7 +27,14 @@ from inkjet.model.flow import FlowModel, LiftedModel, lift
 from inkjet.model.grid import Grid
 from inkjet.model.halo import HALO_TOLERANCE, measure_halos
 from inkjet.model.path import printing_path
-from inkjet.model.sweep import ALIGNMENT, LANE_WIDTH, Droplets, Sweep, lane_storage
+from inkjet.model.sweep import (
+    ALIGNMENT,
+    LANE_WIDTH,
+    PRECISIONS,
+    Droplets,
+    Sweep,
+    lane_storage,
+)
 from inkjet.model.tiles import Halo, Tile
 
 K = 0.1
@@ -36,10 +44,11 @@ SHAPES = [(9, 6), (6, 11), (13, 13)]
 PATHS = ["raster", "serpentine"]
 
 
-def sweep_on(kind: str, k: float = K, radius: int = 1, factor: float = 1.0):
+def sweep_on(kind: str, k: float = K, radius: int = 1, factor: float = 1.0, dtype: str = "float64"):
     def make(grid: Grid, tile: Tile) -> Sweep:
         path = printing_path(kind, grid)
-        return Sweep(tile, path, k, radius, Droplets.uniform(STENCIL, path, factor), SCALE)
+        droplets = Droplets.uniform(STENCIL, path, factor)
+        return Sweep(tile, path, k, radius, droplets, SCALE, PRECISIONS[dtype])
 
     return make
 
@@ -195,16 +204,17 @@ def test_a_tile_with_the_halo_answers_for_its_nodes(kind: str, k: float) -> None
             assert bool(max(errors) <= 10 * HALO_TOLERANCE) is close, (sweep, errors)
 
 
+@pytest.mark.parametrize("dtype", PRECISIONS)
 @pytest.mark.parametrize("box", [(3, 8, 0, 12), (3, 8, 2, 7)])
 @pytest.mark.parametrize("count", range(1, 10))
 def test_the_fast_path_is_the_general_path_bit_for_bit(
-    count: int, box: tuple[int, int, int, int]
+    count: int, box: tuple[int, int, int, int], dtype: str
 ) -> None:
     """Interior steps skip bounds checks and unroll the 3 × 3 flow; any lane count, in blocks;
     on a band (edges above and below and at the grid's border) and on a tile (four edges)."""
     grid = Grid(12, 14)
     tile = Tile(grid, *box)
-    sweep = sweep_on("serpentine", factor=1.07)(grid, tile)
+    sweep = sweep_on("serpentine", factor=1.07, dtype=dtype)(grid, tile)
     rng = np.random.default_rng(count)
     h, u, prices = (rng.standard_normal((tile.n, count)) for _ in range(3))
     np.testing.assert_array_equal(sweep.forward(h, u), sweep.forward(h, u, general=True))
@@ -214,7 +224,12 @@ def test_the_fast_path_is_the_general_path_bit_for_bit(
         np.testing.assert_array_equal(fast, general)
     a, b = sweep.adjoint(prices)
     left = np.sum(sweep.forward(h, u) * prices, axis=0)
-    np.testing.assert_allclose(left, np.sum(h * a + u * b, axis=0), rtol=1e-12)
+    right = np.sum(h * a + u * b, axis=0)
+    if dtype == "float64":
+        np.testing.assert_allclose(left, right, rtol=1e-12)
+    else:  # to single precision of the terms' size (the sums cancel)
+        size = np.sum(np.abs(h * a) + np.abs(u * b), axis=0)
+        np.testing.assert_allclose(left, right, rtol=0, atol=float(1e-5 * size.max()))
 
 
 def bits(values: np.ndarray) -> np.ndarray:
@@ -222,6 +237,7 @@ def bits(values: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(values).view(np.uint64)
 
 
+@pytest.mark.parametrize("dtype", PRECISIONS)
 @pytest.mark.parametrize("kind", PATHS)
 @pytest.mark.parametrize(
     "box",
@@ -235,7 +251,7 @@ def bits(values: np.ndarray) -> np.ndarray:
     ],
 )
 def test_edge_steps_are_the_general_path_bit_for_bit(
-    kind: str, box: tuple[int, int, int, int]
+    kind: str, box: tuple[int, int, int, int], dtype: str
 ) -> None:
     """Steps within 2 of the tile's border clip the held stencil and 3 × 3 window: both
     directions give the general path's bits, signed zeros included, with a K per link of
@@ -247,7 +263,8 @@ def test_edge_steps_are_the_general_path_bit_for_bit(
     path = printing_path(kind, grid)
     rng = np.random.default_rng(sum(box))
     k = link_flowability(grid, rng.uniform(0.02, 0.12, grid.n_links))
-    sweep = Sweep(tile, path, k, 1, Droplets.uniform(STENCIL, path, 1.07), SCALE)
+    droplets = Droplets.uniform(STENCIL, path, 1.07)
+    sweep = Sweep(tile, path, k, 1, droplets, SCALE, PRECISIONS[dtype])
     kinds = set(sweep.kind.tolist())
     assert sweep_module.EDGE in kinds and sweep_module.GENERAL not in kinds
     assert (sweep_module.INNER in kinds) is (min(tile.rows, tile.cols) >= 5)
@@ -284,14 +301,17 @@ def test_moved_droplets_take_the_general_paths_bits() -> None:
         np.testing.assert_array_equal(fast, general)
 
 
+@pytest.mark.parametrize("dtype", PRECISIONS)
 @pytest.mark.parametrize("count", [1, 5, 7, 8, 9])
-def test_lane_storage_is_swept_in_place(count: int) -> None:
-    """Lanes from lane_storage are overwritten without a copy, with the same values."""
+def test_lane_storage_is_swept_in_place(count: int, dtype: str) -> None:
+    """Lanes from lane_storage of the sweep's dtype are overwritten without a copy, with the
+    values a sweep into a new array gives (float64 either way)."""
     grid = Grid(9, 10)
-    sweep = sweep_on("raster")(grid, Tile.whole(grid))
+    sweep = sweep_on("raster", dtype=dtype)(grid, Tile.whole(grid))
     h, u = lanes(grid, 8, count)
     expected_forward, (expected_a, expected_b) = sweep.forward(h, u), sweep.adjoint(h)
-    state = lane_storage(grid.n, count)
+    assert expected_forward.dtype == expected_a.dtype == expected_b.dtype == np.float64
+    state = lane_storage(grid.n, count, PRECISIONS[dtype])
     state[:] = h
     assert sweep.forward(state, u, overwrite=True) is state
     np.testing.assert_array_equal(state, expected_forward)
@@ -304,6 +324,12 @@ def test_lane_storage_is_swept_in_place(count: int) -> None:
     plain = h.copy()  # not lane storage: copied in and back
     assert sweep.forward(plain, u, overwrite=True) is plain
     np.testing.assert_array_equal(plain, expected_forward)
+    other = "float32" if dtype == "float64" else "float64"
+    foreign = lane_storage(grid.n, count, PRECISIONS[other])  # another dtype's: copied too
+    foreign[:] = h
+    start = foreign.astype(np.float64)
+    assert sweep.forward(foreign, u, overwrite=True) is foreign
+    np.testing.assert_array_equal(foreign, sweep.forward(start, u).astype(other))
 
 
 @pytest.mark.parametrize("count", [1, 5, 9])
@@ -320,13 +346,15 @@ def test_volumes_and_adjoint_rows_of_any_layout(count: int) -> None:
     assert np.isnan(wide[:, [0, -1]]).all()
 
 
+@pytest.mark.parametrize("dtype", PRECISIONS)
 @pytest.mark.parametrize("count", [1, 5, 9])
-def test_lane_storage_is_aligned_and_recognised(count: int) -> None:
+def test_lane_storage_is_aligned_and_recognised(count: int, dtype: str) -> None:
     """Blocks start at cache lines; a look-alike slice of a plain array is copied, not swept."""
-    state = lane_storage(11, count)
-    assert state.ctypes.data % ALIGNMENT == 0 and state.strides[1] == 8
-    assert state.strides[0] == -(-count // LANE_WIDTH) * LANE_WIDTH * 8
-    plain = np.zeros((11, state.strides[0] // 8))[:, :count]
+    state = lane_storage(11, count, PRECISIONS[dtype])
+    item = PRECISIONS[dtype].itemsize
+    assert state.ctypes.data % ALIGNMENT == 0 and state.strides[1] == item
+    assert state.strides[0] == -(-count // LANE_WIDTH) * LANE_WIDTH * item
+    plain = np.zeros((11, state.strides[0] // item), dtype=dtype)[:, :count]
     assert sweep_module._storage_of(state) is not None
     assert sweep_module._storage_of(plain) is None
 
@@ -379,3 +407,45 @@ def test_link_flowability_weights_each_axis_by_the_pitches() -> None:
         link_flowability(grid, per_link),
         per_link * np.where(along_x, grid.pitch_y / grid.pitch_x, grid.pitch_x / grid.pitch_y),
     )
+
+
+@pytest.mark.parametrize("kind", PATHS)
+@pytest.mark.parametrize("box", [(0, 13, 0, 11), (3, 6, 2, 7)])
+def test_float32_sweeps_are_the_float64_ones_to_single_precision(
+    kind: str, box: tuple[int, int, int, int]
+) -> None:
+    """A float32 sweep rounds each of a node's few dozen updates to 24 bits: its lanes stay
+    within a few units of 2⁻²⁴ of the float64 sweep's (relative to the largest), its adjoint
+    is its transpose to the same, and it keeps the droplets' mass as closely."""
+    grid = Grid(11, 13)
+    tile = Tile(grid, *box)
+    single = sweep_on(kind, factor=1.07, dtype="float32")(grid, tile)
+    double = sweep_on(kind, factor=1.07)(grid, tile)
+    assert single.stencils.dtype == single.kh.dtype == np.float32
+    h, u = lanes(Grid(tile.cols, tile.rows), 3, 5)
+    unit = 2.0**-24
+    forward = double.forward(h, u)
+    np.testing.assert_allclose(
+        single.forward(h, u), forward, rtol=0, atol=64 * unit * np.abs(forward).max()
+    )
+    for one, other in zip(single.adjoint(h), double.adjoint(h), strict=True):
+        np.testing.assert_allclose(one, other, rtol=0, atol=64 * unit * np.abs(other).max())
+    error = np.abs(single.forward(h, u) - forward).max() / np.abs(forward).max()
+    assert error > unit / 4  # it did run in float32
+    if box == (0, 13, 0, 11):  # the whole grid keeps every droplet's volume
+        gained = (single.forward(h, u) - h).sum(axis=0) * grid.cell_area
+        expected = u.sum(axis=0) * 1.07 * PICOLITRE_MM3
+        np.testing.assert_allclose(gained, expected, rtol=64 * unit * h.size)
+
+
+def test_a_sweeps_coefficients_must_be_of_its_storages_dtype() -> None:
+    """The kernel reads float32 storage with float32 coefficients only, and says which
+    argument is of the wrong dtype."""
+    from inkjet import _kernels
+
+    grid = Grid(9, 10)
+    sweep = sweep_on("raster")(grid, Tile.whole(grid))  # float64 coefficients
+    storage = lane_storage(grid.n, 8, PRECISIONS["float32"])
+    volumes = np.zeros((grid.n, 5))
+    with pytest.raises(TypeError, match="stencils must be of dtype float32"):
+        _kernels.sweep(storage, storage[:0], volumes, False, False, *sweep._args())

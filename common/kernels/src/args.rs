@@ -40,18 +40,26 @@ const C_CONTIGUOUS: c_int = 0x0001;
 const ALIGNED: c_int = 0x0100;
 const WRITEABLE: c_int = 0x0400;
 
-/// numpy type numbers: float64, and the int64 and int8 that index arrays use.
+/// numpy type numbers: float64, float32, either of them (`Real`: a sweep's lane storage),
+/// and the int64 and int8 that index arrays use.
 #[derive(Clone, Copy, PartialEq)]
 pub enum Dtype {
     F64,
+    F32,
+    Real,
     I64,
     I8,
 }
 
+const FLOAT32: c_int = 11;
+const FLOAT64: c_int = 12;
+
 impl Dtype {
     fn accepts(self, type_num: c_int) -> bool {
         match self {
-            Dtype::F64 => type_num == 12,
+            Dtype::F64 => type_num == FLOAT64,
+            Dtype::F32 => type_num == FLOAT32,
+            Dtype::Real => type_num == FLOAT64 || type_num == FLOAT32,
             Dtype::I64 => type_num == 7 || type_num == 9,
             Dtype::I8 => type_num == 1,
         }
@@ -60,8 +68,19 @@ impl Dtype {
     fn name(self) -> &'static str {
         match self {
             Dtype::F64 => "float64",
+            Dtype::F32 => "float32",
+            Dtype::Real => "float64 or float32",
             Dtype::I64 => "int64",
             Dtype::I8 => "int8",
+        }
+    }
+
+    /// The dtype of a float array's elements: float32 or float64.
+    pub fn of_floats(float32: bool) -> Dtype {
+        if float32 {
+            Dtype::F32
+        } else {
+            Dtype::F64
         }
     }
 }
@@ -79,6 +98,8 @@ pub struct Array {
     pub data: *mut u8,
     pub shape: [isize; 3],
     pub strides: [isize; 3],
+    /// Its elements are float32 (a `Real` array may be either).
+    pub float32: bool,
 }
 
 impl Array {
@@ -101,6 +122,12 @@ impl Array {
     #[inline(always)]
     pub unsafe fn at2(&self, i: isize, j: isize) -> *mut f64 {
         self.f64().offset(i * self.strides[0] + j * self.strides[1])
+    }
+
+    /// Element (i, j) of a 2-D array of `T` (a lane storage's float32 or float64).
+    #[inline(always)]
+    pub unsafe fn at2_of<T>(&self, i: isize, j: isize) -> *mut T {
+        (self.data as *mut T).offset(i * self.strides[0] + j * self.strides[1])
     }
 }
 
@@ -177,14 +204,24 @@ impl Args {
                 format!("{function}(): {name} must be {what}"),
             ));
         }
+        let float32 = type_num == FLOAT32;
         let item = match dtype {
             Dtype::F64 | Dtype::I64 => 8,
+            Dtype::F32 => 4,
+            Dtype::Real => {
+                if float32 {
+                    4
+                } else {
+                    8
+                }
+            }
             Dtype::I8 => 1,
         };
         let mut view = Array {
             data: fields.data,
             shape: [1; 3],
             strides: [0; 3],
+            float32,
         };
         for d in 0..ndim as usize {
             view.shape[d] = *fields.dimensions.add(d);

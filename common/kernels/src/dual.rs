@@ -2,12 +2,15 @@
 //! paper's step and the scaled and Nesterov steps (`inkjet.mpc.price_step`).
 //!
 //! Two-dimensional arrays are (tile nodes, N) read by their strides, so a view into the
-//! sweeps' lane storage needs no copy.
+//! sweeps' lane storage needs no copy. The lane storage's elements are `S` (float64, or
+//! float32 for float32 sweeps: `inkjet.model.sweep`); the arithmetic is float64 throughout,
+//! each storage element widened as it is read and rounded as it is written.
 
 use crate::args::Array;
+use crate::lanes::Real;
 
 /// Line 10, λ ← λ + γ ∇g, and the new λ into `staged` (the adjoint's lanes).
-pub unsafe fn ascend(prices: &Array, step: f64, gradient: &Array, staged: &Array) {
+pub unsafe fn ascend<S: Real>(prices: &Array, step: f64, gradient: &Array, staged: &Array) {
     let (rows, cols) = (prices.shape[0], prices.shape[1] as usize);
     let apart = prices.data != staged.data && prices.data != gradient.data;
     if apart && [prices, gradient, staged].iter().all(|a| a.strides[1] == 1) {
@@ -15,11 +18,11 @@ pub unsafe fn ascend(prices: &Array, step: f64, gradient: &Array, staged: &Array
         for i in 0..rows {
             let p = std::slice::from_raw_parts_mut(prices.at2(i, 0), cols);
             let g = std::slice::from_raw_parts(gradient.at2(i, 0) as *const f64, cols);
-            let s = std::slice::from_raw_parts_mut(staged.at2(i, 0), cols);
+            let s = std::slice::from_raw_parts_mut(staged.at2_of::<S>(i, 0), cols);
             for j in 0..cols {
                 let price = p[j] + step * g[j];
                 p[j] = price;
-                s[j] = price;
+                s[j] = S::of(price);
             }
         }
         return;
@@ -28,7 +31,7 @@ pub unsafe fn ascend(prices: &Array, step: f64, gradient: &Array, staged: &Array
         for j in 0..cols as isize {
             let price = *prices.at2(i, j) + step * *gradient.at2(i, j);
             *prices.at2(i, j) = price;
-            *staged.at2(i, j) = price;
+            *staged.at2_of::<S>(i, j) = S::of(price);
         }
     }
 }
@@ -50,7 +53,7 @@ fn clip(x: f64, lower: f64, upper: f64) -> f64 {
 /// · `e_factor`_i with e_factor = 1 / (−2 W_i), and previous_i = e_{i−1}, previous_0 = 0.
 /// `pushed` is zeroed as it is read, ready for the next adjoint sweep to add ℬᵀλ into.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn clipped_stationary_point(
+pub unsafe fn clipped_stationary_point<S: Real>(
     prices: &Array,
     moved: &Array,
     e_factor: *const f64,
@@ -70,11 +73,12 @@ pub unsafe fn clipped_stationary_point(
     }
     let last = errors.shape[1] - 1;
     for i in 0..errors.shape[0] {
-        *previous.at2(i, 0) = 0.0;
+        *previous.at2_of::<S>(i, 0) = S::ZERO;
         for j in 0..last {
-            let error = (*prices.at2(i, j) - *moved.at2(i, j + 1)) * *e_factor.offset(j);
+            let moved_next = (*moved.at2_of::<S>(i, j + 1)).wide();
+            let error = (*prices.at2(i, j) - moved_next) * *e_factor.offset(j);
             *errors.at2(i, j) = error;
-            *previous.at2(i, j + 1) = error;
+            *previous.at2_of::<S>(i, j + 1) = S::of(error);
         }
         *errors.at2(i, last) = *prices.at2(i, last) * *e_factor.offset(last);
     }
@@ -87,7 +91,7 @@ pub unsafe fn clipped_stationary_point(
 /// ‖Δg‖², ‖g‖², ‖λ‖²) into `sums`, with Δg = ∇g − `previous` and Δλ = `step` · `previous`.
 /// `first`: no previous values, Δ = 0.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn gradient_and_sums(
+pub unsafe fn gradient_and_sums<S: Real>(
     errors: &Array,
     predicted: &Array,
     z: &Array,
@@ -106,7 +110,8 @@ pub unsafe fn gradient_and_sums(
         for k in *starts.offset(region) as isize..*starts.offset(region + 1) as isize {
             let row = *rows.offset(k) as isize;
             for j in 0..gradient.shape[1] {
-                let g = (*errors.at2(row, j) - *predicted.at2(row, j)) - *z.at2(k, j);
+                let forecast = (*predicted.at2_of::<S>(row, j)).wide();
+                let g = (*errors.at2(row, j) - forecast) - *z.at2(k, j);
                 let lam = *prices.at2(row, j);
                 let before = if first { g } else { *previous.at2(row, j) };
                 *gradient.at2(row, j) = g;
@@ -219,10 +224,10 @@ fn solve_node_blocks(
     }
 }
 
-/// Row `i` of a 2-D array whose lanes have unit stride, as a slice of `lanes`.
+/// Row `i` of a 2-D array of `T` whose lanes have unit stride, as a slice of `lanes`.
 #[inline(always)]
-unsafe fn row<'a>(array: &Array, i: isize, lanes: usize) -> &'a [f64] {
-    std::slice::from_raw_parts(array.at2(i, 0) as *const f64, lanes)
+unsafe fn row<'a, T>(array: &Array, i: isize, lanes: usize) -> &'a [T] {
+    std::slice::from_raw_parts(array.at2_of::<T>(i, 0) as *const T, lanes)
 }
 
 /// The same, to write.
@@ -241,7 +246,7 @@ unsafe fn row_mut<'a>(array: &Array, i: isize, lanes: usize) -> &'a mut [f64] {
 /// the region's terms of the dual function, W e² + R u² + c_u u + λ ∇g (its constant left
 /// out). `first`: no base yet, Δ = 0. Every array's lanes have unit stride.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn scaled_gradient_and_sums(
+pub unsafe fn scaled_gradient_and_sums<S: Real>(
     errors: &Array,
     predicted: &Array,
     z: &Array,
@@ -286,18 +291,18 @@ pub unsafe fn scaled_gradient_and_sums(
             }
             for n in 0..count {
                 let (at, kn) = (*rows.offset(k + n as isize) as isize, k + n as isize);
-                let (e, p, zk) = (
+                let (e, p, zk): (&[f64], &[S], &[f64]) = (
                     row(errors, at, lanes),
                     row(predicted, at, lanes),
                     row(z, kn, lanes),
                 );
-                let (u, g) = (row(inputs, at, lanes), row_mut(gradient, kn, lanes));
-                let base = row(base_gradient, kn, lanes);
+                let (u, g): (&[f64], _) = (row(inputs, at, lanes), row_mut(gradient, kn, lanes));
+                let base: &[f64] = row(base_gradient, kn, lanes);
                 let curvature = metric
                     .curvature
                     .map_or(0.0, |c| metric.free * *c.offset(kn));
                 for j in 0..lanes {
-                    g[j] = (e[j] - p[j]) - zk[j];
+                    g[j] = (e[j] - p[j].wide()) - zk[j];
                     d[j][n] = g[j];
                     h[j][n] = if first { 0.0 } else { g[j] - base[j] };
                     let inside = metric.lower < u[j] && u[j] < metric.upper;
@@ -309,14 +314,15 @@ pub unsafe fn scaled_gradient_and_sums(
             }
             for n in 0..count {
                 let (at, kn) = (*rows.offset(k + n as isize) as isize, k + n as isize);
-                let (e, lam, u, c) = (
+                let (e, lam, u, c): (&[f64], &[f64], &[f64], &[f64]) = (
                     row(errors, at, lanes),
                     row(prices, at, lanes),
                     row(inputs, at, lanes),
                     row(c_u, at, lanes),
                 );
-                let (g, base) = (row(gradient, kn, lanes), row(base_gradient, kn, lanes));
-                let (out, moved) = (
+                let (g, base): (&[f64], &[f64]) =
+                    (row(gradient, kn, lanes), row(base_gradient, kn, lanes));
+                let (out, moved): (_, &[f64]) = (
                     row_mut(direction, at, lanes),
                     row(base_direction, at, lanes),
                 );
@@ -347,7 +353,7 @@ pub unsafe fn scaled_gradient_and_sums(
 /// region order) into `direction`'s tile `rows`, and per region (‖v‖², ∇gᵀ v, ‖λ‖², ‖∇g‖²)
 /// into `sums`, with v = y + d − λ = λ^{s+1} − λ^s and λ = `iterate`.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn nesterov_gradient_and_sums(
+pub unsafe fn nesterov_gradient_and_sums<S: Real>(
     errors: &Array,
     predicted: &Array,
     z: &Array,
@@ -365,7 +371,8 @@ pub unsafe fn nesterov_gradient_and_sums(
         for k in *starts.offset(region) as isize..*starts.offset(region + 1) as isize {
             let row = *rows.offset(k) as isize;
             for j in 0..direction.shape[1] {
-                let g = (*errors.at2(row, j) - *predicted.at2(row, j)) - *z.at2(k, j);
+                let forecast = (*predicted.at2_of::<S>(row, j)).wide();
+                let g = (*errors.at2(row, j) - forecast) - *z.at2(k, j);
                 let d = *scale.at2(k, j) * g;
                 let lam = *iterate.at2(row, j);
                 let change = (*prices.at2(row, j) + d) - lam;
@@ -384,7 +391,7 @@ pub unsafe fn nesterov_gradient_and_sums(
 
 /// Nesterov's update on the tile: λ⁺ = y + γ d, y ← λ⁺ + β (λ⁺ − λ), λ ← λ⁺, and the new y
 /// into `staged` (the adjoint's lanes), as `ascend` does.
-pub unsafe fn extrapolate(
+pub unsafe fn extrapolate<S: Real>(
     prices: &Array,
     iterate: &Array,
     direction: &Array,
@@ -398,7 +405,7 @@ pub unsafe fn extrapolate(
             let price = next + momentum * (next - *iterate.at2(i, j));
             *iterate.at2(i, j) = next;
             *prices.at2(i, j) = price;
-            *staged.at2(i, j) = price;
+            *staged.at2_of::<S>(i, j) = S::of(price);
         }
     }
 }

@@ -50,14 +50,28 @@ macro_rules! kernel {
     };
 }
 
+/// Runs `$call` with `$S` the element type of lane storage `$storage`: float32 or float64.
+macro_rules! on_storage {
+    ($storage:expr, $S:ident => $call:expr) => {
+        if $storage.float32 {
+            type $S = f32;
+            $call
+        } else {
+            type $S = f64;
+            $call
+        }
+    };
+}
+
 const F64: Dtype = Dtype::F64;
 const I64: Dtype = Dtype::I64;
 
 // sweep(storage, out, volumes, backward, general, row0, rows, col0, cols, radius, nozzle_x,
 // nozzle_y, commanded, centre_x, centre_y, stencil_of, stencils, weights, kh, kv, kind,
-// corner)
+// corner): storage and the coefficients (stencils, weights, kh, kv) of one float dtype,
+// out and volumes float64
 kernel!(py_sweep, "sweep", 22, |a| {
-    let storage = a.array(0, "storage", 2, F64, true, true)?;
+    let storage = a.array(0, "storage", 2, Dtype::Real, true, true)?;
     let backward = a.flag(3, "backward")?;
     let general = a.flag(4, "general")?;
     let rhs = if backward {
@@ -83,10 +97,11 @@ kernel!(py_sweep, "sweep", 22, |a| {
         int(14, "centre_y")?,
         int(15, "stencil_of")?,
     );
-    let stencils = a.array(16, "stencils", 3, F64, true, false)?;
-    let weights = a.array(17, "weights", 1, F64, true, false)?;
-    let kh = a.array(18, "kh", 1, F64, true, false)?;
-    let kv = a.array(19, "kv", 1, F64, true, false)?;
+    let real = Dtype::of_floats(storage.float32); // the coefficients' dtype is the storage's
+    let stencils = a.array(16, "stencils", 3, real, true, false)?;
+    let weights = a.array(17, "weights", 1, real, true, false)?;
+    let kh = a.array(18, "kh", 1, real, true, false)?;
+    let kv = a.array(19, "kv", 1, real, true, false)?;
     let kind = a.array(20, "kind", 1, Dtype::I8, true, false)?;
     let corner = int(21, "corner")?;
     let steps = nozzle_x.len();
@@ -126,37 +141,74 @@ kernel!(py_sweep, "sweep", 22, |a| {
             &format!("{name} must have one entry per step"),
         )?;
     }
-    let steps_of = sweep::Steps {
+    let tile = [row0, rows, col0, cols, radius];
+    let at = [
+        &nozzle_x,
+        &nozzle_y,
+        &commanded,
+        &centre_x,
+        &centre_y,
+        &stencil_of,
+        &corner,
+    ];
+    let coefficients = [&stencils, &weights, &kh, &kv];
+    if storage.float32 {
+        let steps_of = steps_of::<f32>(tile, at, coefficients, &kind);
+        let lanes_of = lanes_of::<f32>(&storage, &rhs);
+        without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
+    } else {
+        let steps_of = steps_of::<f64>(tile, at, coefficients, &kind);
+        let lanes_of = lanes_of::<f64>(&storage, &rhs);
+        without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
+    }
+});
+
+/// A tile's steps as the sweep reads them: the tile (row0, rows, col0, cols, radius), the
+/// steps' indices (nozzle x and y, commanded, centre x and y, stencil_of, corner), their
+/// coefficients of element type T (stencils, weights, kh, kv) and kinds.
+unsafe fn steps_of<T>(
+    tile: [isize; 5],
+    at: [&Array; 7],
+    coefficients: [&Array; 4],
+    kind: &Array,
+) -> sweep::Steps<T> {
+    let [row0, rows, col0, cols, radius] = tile;
+    let [nozzle_x, nozzle_y, commanded, centre_x, centre_y, stencil_of, corner] = at;
+    let [stencils, weights, kh, kv] = coefficients;
+    sweep::Steps {
         row0,
         rows,
         col0,
         cols,
         radius,
-        count: steps,
+        count: nozzle_x.len(),
         nozzle_x: nozzle_x.i64(),
         nozzle_y: nozzle_y.i64(),
         commanded: commanded.i64(),
         centre_x: centre_x.i64(),
         centre_y: centre_y.i64(),
         stencil_of: stencil_of.i64(),
-        stencils: stencils.f64(),
+        stencils: stencils.data as *const T,
         size: stencils.shape[1],
-        weights: weights.f64(),
-        kh: kh.f64(),
-        kv: kv.f64(),
+        weights: weights.data as *const T,
+        kh: kh.data as *const T,
+        kv: kv.data as *const T,
         kind: kind.data as *const i8,
         corner: corner.i64(),
-    };
-    let lanes_of = sweep::Lanes {
-        state: storage.f64(),
+    }
+}
+
+/// The lane storage of element type T a sweep runs in, and its float64 right-hand sides.
+unsafe fn lanes_of<T>(storage: &Array, rhs: &Array) -> sweep::Lanes<T> {
+    sweep::Lanes {
+        state: storage.data as *mut T,
         step: storage.shape[1],
         rows: rhs.f64(),
         row_stride: rhs.strides[0],
         lane_stride: rhs.strides[1],
         lanes: rhs.shape[1],
-    };
-    without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
-});
+    }
+}
 
 // droplet_weights(centre_x, centre_y, stencil_of, stencils, factors, nx, ny, scale, out)
 kernel!(py_droplet_weights, "droplet_weights", 9, |a| {
@@ -197,12 +249,12 @@ kernel!(py_ascend, "ascend", 4, |a| {
     let prices = a.array(0, "prices", 2, F64, false, true)?;
     let step = a.float(1, "step")?;
     let gradient = a.array(2, "gradient", 2, F64, false, false)?;
-    let staged = a.array(3, "staged", 2, F64, false, true)?;
+    let staged = a.array(3, "staged", 2, Dtype::Real, false, true)?;
     a.require(
         gradient.shape[..2] == prices.shape[..2] && staged.shape[..2] == prices.shape[..2],
         "prices, gradient and staged must have one shape",
     )?;
-    without_gil(|| dual::ascend(&prices, step, &gradient, &staged));
+    on_storage!(staged, S => without_gil(|| dual::ascend::<S>(&prices, step, &gradient, &staged)));
 });
 
 // clipped_stationary_point(prices, moved, e_factor, pushed, c_u, u_scale, lower, upper,
@@ -213,7 +265,7 @@ kernel!(
     11,
     |a| {
         let prices = a.array(0, "prices", 2, F64, false, false)?;
-        let moved = a.array(1, "moved", 2, F64, false, false)?;
+        let moved = a.array(1, "moved", 2, Dtype::Real, false, false)?;
         let e_factor = a.array(2, "e_factor", 1, F64, true, false)?;
         let pushed = a.array(3, "pushed", 1, F64, true, true)?;
         let c_u = a.array(4, "c_u", 1, F64, true, false)?;
@@ -224,7 +276,14 @@ kernel!(
         );
         let errors = a.array(8, "errors", 2, F64, false, true)?;
         let inputs = a.array(9, "inputs", 1, F64, true, true)?;
-        let previous = a.array(10, "previous", 2, F64, false, true)?;
+        let previous = a.array(
+            10,
+            "previous",
+            2,
+            Dtype::of_floats(moved.float32),
+            false,
+            true,
+        )?;
         let shape = &errors.shape[..2];
         a.require(
             shape[1] >= 1
@@ -241,8 +300,8 @@ kernel!(
             pushed.len() == inputs.len() && c_u.len() == inputs.len(),
             "pushed, c_u and inputs must have one length",
         )?;
-        without_gil(|| {
-            dual::clipped_stationary_point(
+        on_storage!(moved, S => without_gil(|| {
+            dual::clipped_stationary_point::<S>(
                 &prices,
                 &moved,
                 e_factor.f64(),
@@ -256,7 +315,7 @@ kernel!(
                 inputs.len(),
                 &previous,
             )
-        });
+        }));
     }
 );
 
@@ -282,8 +341,8 @@ kernel!(py_gradient_and_sums, "gradient_and_sums", 11, |a| {
         "z must have a row per own row",
     )?;
     regions_in(&a, &rows, &starts, shape[0])?;
-    without_gil(|| {
-        dual::gradient_and_sums(
+    on_storage!(predicted, S => without_gil(|| {
+        dual::gradient_and_sums::<S>(
             &errors,
             &predicted,
             &z,
@@ -297,16 +356,17 @@ kernel!(py_gradient_and_sums, "gradient_and_sums", 11, |a| {
             &gradient,
             &sums,
         )
-    });
+    }));
 });
 
-/// What every line-8 kernel reads first: errors, predicted, z and prices (arguments 0–3),
-/// and the own rows and each region's start among them (at `rows_at` and after it).
+/// What every line-8 kernel reads first: errors, predicted (the forward sweep's lane
+/// storage, float32 or float64), z and prices (arguments 0–3), and the own rows and each
+/// region's start among them (at `rows_at` and after it).
 unsafe fn line_8(a: &Args, rows_at: isize) -> Result<(Array, Array, Array, Array, Array, Array)> {
     let tile = |at: isize, name: &str| a.array(at, name, 2, F64, false, false);
     Ok((
         tile(0, "errors")?,
-        tile(1, "predicted")?,
+        a.array(1, "predicted", 2, Dtype::Real, false, false)?,
         tile(2, "z")?,
         tile(3, "prices")?,
         a.array(rows_at, "rows", 1, I64, true, false)?,
@@ -424,8 +484,8 @@ kernel!(
             None
         };
         let metric = dual::Metric::new(curvature, weights, r, rho, lower, upper);
-        without_gil(|| {
-            dual::scaled_gradient_and_sums(
+        on_storage!(predicted, S => without_gil(|| {
+            dual::scaled_gradient_and_sums::<S>(
                 &errors,
                 &predicted,
                 &z,
@@ -446,7 +506,7 @@ kernel!(
                 &direction,
                 &sums,
             )
-        });
+        }));
     }
 );
 
@@ -476,8 +536,8 @@ kernel!(
             "z and scale must have a row per own row",
         )?;
         regions_in(&a, &rows, &starts, shape[0])?;
-        without_gil(|| {
-            dual::nesterov_gradient_and_sums(
+        on_storage!(predicted, S => without_gil(|| {
+            dual::nesterov_gradient_and_sums::<S>(
                 &errors,
                 &predicted,
                 &z,
@@ -490,7 +550,7 @@ kernel!(
                 &direction,
                 &sums,
             )
-        });
+        }));
     }
 );
 
@@ -500,7 +560,7 @@ kernel!(py_extrapolate, "extrapolate", 6, |a| {
     let iterate = a.array(1, "iterate", 2, F64, false, true)?;
     let direction = a.array(2, "direction", 2, F64, false, false)?;
     let (step, momentum) = (a.float(3, "step")?, a.float(4, "momentum")?);
-    let staged = a.array(5, "staged", 2, F64, false, true)?;
+    let staged = a.array(5, "staged", 2, Dtype::Real, false, true)?;
     let shape = &prices.shape[..2];
     a.require(
         [&iterate, &direction, &staged]
@@ -508,7 +568,9 @@ kernel!(py_extrapolate, "extrapolate", 6, |a| {
             .all(|t| &t.shape[..2] == shape),
         "prices, iterate, direction and staged must have one shape",
     )?;
-    without_gil(|| dual::extrapolate(&prices, &iterate, &direction, step, momentum, &staged));
+    on_storage!(staged, S => without_gil(|| {
+        dual::extrapolate::<S>(&prices, &iterate, &direction, step, momentum, &staged)
+    }));
 });
 
 // column_sums(rows, total)

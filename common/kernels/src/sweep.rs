@@ -12,7 +12,7 @@
 //! checked, the flow on a window of any radius. All three add the same terms in the same
 //! order, so they give the same bits.
 
-use crate::lanes::{V, W};
+use crate::lanes::{Real, V, W};
 
 pub const INNER: i8 = 1;
 pub const EDGE: i8 = 2;
@@ -21,7 +21,7 @@ pub const EDGE: i8 = 2;
 const COMMON: isize = 5;
 
 /// One tile's steps and storage, as the kernels read them (tile-local node numbers).
-pub struct Steps {
+pub struct Steps<T> {
     pub row0: isize,
     pub rows: isize,
     pub col0: isize,
@@ -34,19 +34,19 @@ pub struct Steps {
     pub centre_x: *const i64,
     pub centre_y: *const i64,
     pub stencil_of: *const i64,
-    pub stencils: *const f64,
+    pub stencils: *const T,
     pub size: isize,
-    pub weights: *const f64,
-    pub kh: *const f64,
-    pub kv: *const f64,
+    pub weights: *const T,
+    pub kh: *const T,
+    pub kv: *const T,
     pub kind: *const i8,
     pub corner: *const i64,
 }
 
 /// The storage and the lanes a sweep reads and writes.
-pub struct Lanes {
+pub struct Lanes<T> {
     /// Flat storage: node n's lanes are elements [n · step, n · step + lanes).
-    pub state: *mut f64,
+    pub state: *mut T,
     /// Elements per node in the storage (whole blocks of W).
     pub step: isize,
     /// Right-hand sides: (nodes, lanes) by strides, volumes (forward) or out (backward).
@@ -56,78 +56,86 @@ pub struct Lanes {
     pub lanes: isize,
 }
 
-impl Lanes {
+impl<T: Real> Lanes<T> {
     /// Row `row`'s lanes [offset, offset + used) as a block, +0.0 past `used`.
     #[inline(always)]
-    unsafe fn get(&self, row: isize, offset: isize, used: isize) -> V {
+    unsafe fn get(&self, row: isize, offset: isize, used: isize) -> V<T> {
         let mut v = V::zero();
         let first = self
             .rows
             .offset(row * self.row_stride + offset * self.lane_stride);
         for lane in 0..used as usize {
-            v.0[lane] = *first.offset(lane as isize * self.lane_stride);
+            v.0[lane] = T::of(*first.offset(lane as isize * self.lane_stride));
         }
         v
     }
 
     #[inline(always)]
-    unsafe fn put(&self, row: isize, offset: isize, used: isize, value: V) {
+    unsafe fn put(&self, row: isize, offset: isize, used: isize, value: V<T>) {
         let first = self
             .rows
             .offset(row * self.row_stride + offset * self.lane_stride);
         for lane in 0..used as usize {
-            *first.offset(lane as isize * self.lane_stride) = value.0[lane];
+            *first.offset(lane as isize * self.lane_stride) = value.0[lane].wide();
         }
     }
 }
 
 /// Runs the sweep; `general` sends every step down the general path.
-pub unsafe fn sweep(steps: &Steps, lanes: &Lanes, backward: bool, general: bool) {
+pub unsafe fn sweep<T: Real>(steps: &Steps<T>, lanes: &Lanes<T>, backward: bool, general: bool) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
             return if backward {
-                sweep_avx512::<true>(steps, lanes, general)
+                sweep_avx512::<T, true>(steps, lanes, general)
             } else {
-                sweep_avx512::<false>(steps, lanes, general)
+                sweep_avx512::<T, false>(steps, lanes, general)
             };
         }
         if std::is_x86_feature_detected!("avx2") {
             return if backward {
-                sweep_avx2::<true>(steps, lanes, general)
+                sweep_avx2::<T, true>(steps, lanes, general)
             } else {
-                sweep_avx2::<false>(steps, lanes, general)
+                sweep_avx2::<T, false>(steps, lanes, general)
             };
         }
     }
     if backward {
-        run::<true>(steps, lanes, general)
+        run::<T, true>(steps, lanes, general)
     } else {
-        run::<false>(steps, lanes, general)
+        run::<T, false>(steps, lanes, general)
     }
 }
 
 /// Eight float64 lanes in one zmm register: a block is one vector value.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn sweep_avx512<const BACKWARD: bool>(steps: &Steps, lanes: &Lanes, general: bool) {
-    run::<BACKWARD>(steps, lanes, general)
+unsafe fn sweep_avx512<T: Real, const BACKWARD: bool>(
+    steps: &Steps<T>,
+    lanes: &Lanes<T>,
+    general: bool,
+) {
+    run::<T, BACKWARD>(steps, lanes, general)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn sweep_avx2<const BACKWARD: bool>(steps: &Steps, lanes: &Lanes, general: bool) {
-    run::<BACKWARD>(steps, lanes, general)
+unsafe fn sweep_avx2<T: Real, const BACKWARD: bool>(
+    steps: &Steps<T>,
+    lanes: &Lanes<T>,
+    general: bool,
+) {
+    run::<T, BACKWARD>(steps, lanes, general)
 }
 
 #[inline(always)]
-unsafe fn run<const BACKWARD: bool>(s: &Steps, lanes: &Lanes, general: bool) {
+unsafe fn run<T: Real, const BACKWARD: bool>(s: &Steps<T>, lanes: &Lanes<T>, general: bool) {
     let step = lanes.step;
     let line = s.cols * step; // to the next row's block
     let (row1, col1) = (s.row0 + s.rows - 1, s.col0 + s.cols - 1);
     let size = s.size;
     let r = s.radius;
-    let mut flux = vec![V::zero(); (2 * (2 * r + 1) * (2 * r) + 1) as usize];
+    let mut flux = vec![V::<T>::zero(); (2 * (2 * r + 1) * (2 * r) + 1) as usize];
     let state = lanes.state;
     let mut offset = 0;
     while offset < lanes.lanes {
@@ -160,9 +168,9 @@ unsafe fn run<const BACKWARD: bool>(s: &Steps, lanes: &Lanes, general: bool) {
                 step,
             };
             let pushed = if kind == INNER {
-                held_step::<BACKWARD, true>(s, state, droplet, st, corner, &place)
+                held_step::<T, BACKWARD, true>(s, state, droplet, st, corner, &place)
             } else if kind == EDGE {
-                held_step::<BACKWARD, false>(s, state, droplet, st, corner, &place)
+                held_step::<T, BACKWARD, false>(s, state, droplet, st, corner, &place)
             } else {
                 let whole = !general
                     && s.row0 <= y0
@@ -171,7 +179,7 @@ unsafe fn run<const BACKWARD: bool>(s: &Steps, lanes: &Lanes, general: bool) {
                     && x0 + size <= col1 + 1;
                 let mut pushed = droplet;
                 if BACKWARD {
-                    pushed = droplet_step::<true>(s, state, V::zero(), whole, st, &place);
+                    pushed = droplet_step::<T, true>(s, state, V::zero(), whole, st, &place);
                 }
                 let (cx, cy) = (
                     *s.nozzle_x.offset(k) as isize,
@@ -186,7 +194,7 @@ unsafe fn run<const BACKWARD: bool>(s: &Steps, lanes: &Lanes, general: bool) {
                     flow(s, state, &mut flux, left, right, top, bottom, step, offset);
                 }
                 if !BACKWARD {
-                    pushed = droplet_step::<false>(s, state, droplet, whole, st, &place);
+                    pushed = droplet_step::<T, false>(s, state, droplet, whole, st, &place);
                 }
                 pushed
             };
@@ -217,21 +225,21 @@ struct Place {
 /// Forward: state += stencil ⊗ droplet (B_k u_k). Backward: stencilᵀ state (B_kᵀ μ).
 /// A whole stencil of the common size runs with its size a constant.
 #[inline(always)]
-unsafe fn droplet_step<const BACKWARD: bool>(
-    s: &Steps,
-    state: *mut f64,
-    droplet: V,
+unsafe fn droplet_step<T: Real, const BACKWARD: bool>(
+    s: &Steps<T>,
+    state: *mut T,
+    droplet: V<T>,
     whole: bool,
     st: i64,
     p: &Place,
-) -> V {
-    let held = [V::zero(); 9];
+) -> V<T> {
+    let held = [V::<T>::zero(); 9];
     if whole && s.size == COMMON {
-        stencil::<BACKWARD, true, false>(s, state, droplet, st, COMMON, p, &held)
+        stencil::<T, BACKWARD, true, false>(s, state, droplet, st, COMMON, p, &held)
     } else if whole {
-        stencil::<BACKWARD, true, false>(s, state, droplet, st, s.size, p, &held)
+        stencil::<T, BACKWARD, true, false>(s, state, droplet, st, s.size, p, &held)
     } else {
-        stencil::<BACKWARD, false, false>(s, state, droplet, st, s.size, p, &held)
+        stencil::<T, BACKWARD, false, false>(s, state, droplet, st, s.size, p, &held)
     }
 }
 
@@ -243,21 +251,21 @@ unsafe fn droplet_step<const BACKWARD: bool>(
 /// without the range tests. `CENTRED`: the 3 × 3 blocks around the centre are `held`, not
 /// loaded (the same values).
 #[inline(always)]
-unsafe fn stencil<const BACKWARD: bool, const WHOLE: bool, const CENTRED: bool>(
-    s: &Steps,
-    state: *mut f64,
-    droplet: V,
+unsafe fn stencil<T: Real, const BACKWARD: bool, const WHOLE: bool, const CENTRED: bool>(
+    s: &Steps<T>,
+    state: *mut T,
+    droplet: V<T>,
     st: i64,
     size: isize,
     p: &Place,
-    held: &[V; 9],
-) -> V {
+    held: &[V<T>; 9],
+) -> V<T> {
     let half = size / 2;
     let weights = s.stencils.offset(st as isize * s.size * s.size);
-    let mut even = V::splat(-0.0); // −0.0 + x is x for every x: the sums start there
-    let mut odd = V::splat(-0.0);
+    let mut even = V::splat(T::NEGATIVE_ZERO); // −0.0 + x is x for every x: the sums start there
+    let mut odd = V::splat(T::NEGATIVE_ZERO);
     for dy in 0..size {
-        let mut row = V::splat(-0.0);
+        let mut row = V::splat(T::NEGATIVE_ZERO);
         if WHOLE || (p.row0 <= p.y0 + dy && p.y0 + dy <= p.row1) {
             for dx in 0..size {
                 if WHOLE || (p.col0 <= p.x0 + dx && p.x0 + dx <= p.col1) {
@@ -295,14 +303,14 @@ unsafe fn stencil<const BACKWARD: bool, const WHOLE: bool, const CENTRED: bool>(
 /// `corner` is the stencil's first node (tile-local), whose block `p.first` is; an inner
 /// step reads only `first`, `line` and `step` of its place `p`.
 #[inline(always)]
-unsafe fn held_step<const BACKWARD: bool, const WHOLE: bool>(
-    s: &Steps,
-    state: *mut f64,
-    droplet: V,
+unsafe fn held_step<T: Real, const BACKWARD: bool, const WHOLE: bool>(
+    s: &Steps<T>,
+    state: *mut T,
+    droplet: V<T>,
     st: i64,
     corner: isize,
     p: &Place,
-) -> V {
+) -> V<T> {
     let half = COMMON / 2;
     let sides = Sides {
         top: WHOLE || p.row0 < p.y0 + half,
@@ -315,13 +323,13 @@ unsafe fn held_step<const BACKWARD: bool, const WHOLE: bool>(
     let held = window(state, centre, line, step, &sides);
     let node = corner + (half - 1) * (s.cols + 1); // the window's first node
     if BACKWARD {
-        let pushed = stencil::<true, WHOLE, true>(s, state, droplet, st, COMMON, p, &held);
+        let pushed = stencil::<T, true, WHOLE, true>(s, state, droplet, st, COMMON, p, &held);
         let flowed = flowed(s, &held, node, &sides);
         put_window(state, centre, line, step, &flowed, &sides);
         return pushed;
     }
     let flowed = flowed(s, &held, node, &sides);
-    stencil::<false, WHOLE, true>(s, state, droplet, st, COMMON, p, &flowed)
+    stencil::<T, false, WHOLE, true>(s, state, droplet, st, COMMON, p, &flowed)
 }
 
 /// Which sides of a 3 × 3 window lie in the tile.
@@ -335,13 +343,13 @@ struct Sides {
 /// The 3 × 3 blocks around the block at element `centre`, row by row; a side outside the
 /// tile loads the centre's row or column again (in the storage, and never used).
 #[inline(always)]
-unsafe fn window(
-    state: *mut f64,
+unsafe fn window<T: Real>(
+    state: *mut T,
     centre: isize,
     line: isize,
     step: isize,
     sides: &Sides,
-) -> [V; 9] {
+) -> [V<T>; 9] {
     let up = if sides.top { line } else { 0 };
     let down = if sides.bottom { line } else { 0 };
     let back = if sides.left { step } else { 0 };
@@ -362,12 +370,12 @@ unsafe fn window(
 
 /// Stores what [`window`] loads, the blocks in the tile only.
 #[inline(always)]
-unsafe fn put_window(
-    state: *mut f64,
+unsafe fn put_window<T: Real>(
+    state: *mut T,
     centre: isize,
     line: isize,
     step: isize,
-    blocks: &[V; 9],
+    blocks: &[V<T>; 9],
     sides: &Sides,
 ) {
     for i in 0..3 {
@@ -384,16 +392,16 @@ unsafe fn put_window(
 
 /// K of the link at element `at`, read only if it is `inside` the tile.
 #[inline(always)]
-unsafe fn link(k: *const f64, at: isize, inside: bool) -> f64 {
+unsafe fn link<T: Real>(k: *const T, at: isize, inside: bool) -> T {
     if inside {
         *k.offset(at)
     } else {
-        0.0
+        T::ZERO
     }
 }
 
 #[inline(always)]
-fn plus(value: V, term: V, inside: bool) -> V {
+fn plus<T: Real>(value: V<T>, term: V<T>, inside: bool) -> V<T> {
     if inside {
         value + term
     } else {
@@ -402,7 +410,7 @@ fn plus(value: V, term: V, inside: bool) -> V {
 }
 
 #[inline(always)]
-fn minus(value: V, term: V, inside: bool) -> V {
+fn minus<T: Real>(value: V<T>, term: V<T>, inside: bool) -> V<T> {
     if inside {
         value - term
     } else {
@@ -414,7 +422,12 @@ fn minus(value: V, term: V, inside: bool) -> V {
 /// takes its links out of every sum and leaves the other terms in their order, which is
 /// [`flow`] on the window clipped to the tile.
 #[inline(always)]
-unsafe fn flowed(s: &Steps, window: &[V; 9], node: isize, sides: &Sides) -> [V; 9] {
+unsafe fn flowed<T: Real>(
+    s: &Steps<T>,
+    window: &[V<T>; 9],
+    node: isize,
+    sides: &Sides,
+) -> [V<T>; 9] {
     let (top, bottom, left, right) = (sides.top, sides.bottom, sides.left, sides.right);
     let cols = s.cols;
     let (kh, kv) = (s.kh, s.kv);
@@ -458,7 +471,7 @@ unsafe fn flowed(s: &Steps, window: &[V; 9], node: isize, sides: &Sides) -> [V; 
 /// One block ← A_k block on an interior 3 × 3 window (flow radius 1), in registers; the
 /// same sums in the same order as [`flow`].
 #[inline(always)]
-unsafe fn flow_3x3(s: &Steps, state: *mut f64, node: isize, step: isize, offset: isize) {
+unsafe fn flow_3x3<T: Real>(s: &Steps<T>, state: *mut T, node: isize, step: isize, offset: isize) {
     let sides = Sides {
         top: true,
         bottom: true,
@@ -477,10 +490,10 @@ unsafe fn flow_3x3(s: &Steps, state: *mut f64, node: isize, step: isize, offset:
 /// applied link by link in the same order.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn flow(
-    s: &Steps,
-    state: *mut f64,
-    flux: &mut [V],
+unsafe fn flow<T: Real>(
+    s: &Steps<T>,
+    state: *mut T,
+    flux: &mut [V<T>],
     x0: isize,
     x1: isize,
     y0: isize,
@@ -526,7 +539,7 @@ unsafe fn flow(
 
 /// The flux leaves the node whose block is at `a` for the one `apart` further on.
 #[inline(always)]
-unsafe fn exchange(state: *mut f64, a: isize, apart: isize, flux: V) {
+unsafe fn exchange<T: Real>(state: *mut T, a: isize, apart: isize, flux: V<T>) {
     (V::load(state, a) - flux).store(state, a);
     (V::load(state, a + apart) + flux).store(state, a + apart);
 }

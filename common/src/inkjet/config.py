@@ -35,6 +35,7 @@ ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
 DualStep = Literal["bb", "nonmonotone-bb", "nesterov", "scaled-bb"]
 """How DMPC moves its prices (lines 9–10 of Algorithm 1; :mod:`inkjet.mpc.price_step`)."""
 LocalSolver = Literal["closed_form", "piqp"]
+SweepPrecision = Literal["float64", "float32"]
 """How DMPC's shares take line 6 of Algorithm 1 (:class:`inkjet.mpc.share.Share`)."""
 CMPCSolver = Literal["piqp", "clarabel"]
 """CMPC's QP solver (:mod:`inkjet.mpc.cmpc`)."""
@@ -203,6 +204,12 @@ class ControllerConfig(_Section):
         "metric with a non-monotone safeguard (the fewest iterations); `bb`, the paper's eq. "
         "(19); `nonmonotone-bb`, eq. (19) with the safeguard; `nesterov`, the fast gradient "
         "with adaptive restart (docs/benchmarks.md)",
+    )
+    sweep_precision: SweepPrecision = Field(
+        "float64",
+        description="DMPC's sweeps of the layer model: `float32` holds the swept lanes in "
+        "single precision, twice the lanes per vector instruction, within the accuracy "
+        "targets (docs/model.md, 'float32 sweeps'); `float64` throughout",
     )
     cmpc_solver: CMPCSolver | None = Field(
         None,

@@ -50,8 +50,15 @@ Forward: state ← 𝒜 state + ℬ volumes. Backward: out += ℬᵀ state, then
 The state is the first ``out.shape[1]`` (backward) or ``volumes.shape[1]`` (forward) lanes
 of ``storage``, whose rows are the tile's nodes, row-major, each in whole blocks of
 LANE_WIDTH lanes. ``general`` sends every step down the general path (bounds checked,
-windowed flow), which the inner and edge paths match bit for bit.
+windowed flow), which the inner and edge paths match bit for bit. The storage and the
+coefficients are of the sweep's dtype (float64 or float32); out and volumes are float64.
 """
+
+PRECISIONS: dict[str, np.dtype[Any]] = {
+    "float64": np.dtype(np.float64),
+    "float32": np.dtype(np.float32),
+}
+"""The dtypes a sweep's state may take (``controller.sweep_precision``)."""
 
 
 def _droplet_weights(
@@ -106,6 +113,9 @@ class Sweep:
 
     ``flowability`` is K, a scalar or one value per link of the whole grid; ``scale``
     turns the droplets' volume units into the state's height units (mm per pL by default).
+    ``dtype`` is the state's and the coefficients' (:data:`PRECISIONS`): float32 sweeps
+    run twice the lanes per vector instruction; the right-hand sides and every result
+    handed back (but a caller's own :func:`lane_storage` of this dtype) are float64.
     """
 
     def __init__(
@@ -116,9 +126,11 @@ class Sweep:
         flow_radius: int,
         droplets: Droplets,
         scale: float,
+        dtype: np.dtype[Any] = PRECISIONS["float64"],
     ) -> None:
         grid = tile.grid
         self.tile, self.radius, self.scale = tile, int(flow_radius), float(scale)
+        self.dtype = np.dtype(dtype)
         path = np.asarray(path, dtype=np.int64)
         steps = _steps_in(tile, path)
         nodes = path[steps]
@@ -127,13 +139,17 @@ class Sweep:
         centres = droplets.centres[steps]
         self.centre_x, self.centre_y = (np.ascontiguousarray(c) for c in grid.coords(centres))
         self.stencil_of = np.ascontiguousarray(droplets.stencil_of[steps])
-        self.stencils = np.ascontiguousarray(droplets.stencils, dtype=float)
-        self.weights = _droplet_weights(
-            self.centre_x, self.centre_y, self.stencil_of, self.stencils,
+        stencils = np.ascontiguousarray(droplets.stencils, dtype=float)
+        weights = _droplet_weights(
+            self.centre_x, self.centre_y, self.stencil_of, stencils,
             np.ascontiguousarray(droplets.factors[steps], dtype=float), grid.nx, grid.ny,
             self.scale,
         )  # fmt: skip
-        self.kh, self.kv = _tile_links(tile, flowability)
+        self.stencils = stencils.astype(self.dtype, copy=False)
+        self.weights = weights.astype(self.dtype, copy=False)
+        self.kh, self.kv = (
+            k.astype(self.dtype, copy=False) for k in _tile_links(tile, flowability)
+        )
         self.kind, self.corner = self._step_kinds()
         self._storages = _RecentStorages()
 
@@ -214,13 +230,15 @@ class Sweep:
     ) -> np.ndarray:
         """Run ``sweep_in`` on padded storage holding ``lanes`` (tile nodes, m); the result.
 
-        With ``overwrite`` the result is ``lanes`` (no copy if they are lane storage).
+        With ``overwrite`` the result is ``lanes`` (no copy if they are lane storage of the
+        sweep's dtype); else a new float64 array.
         """
         storage = self._storages.of(lanes) if overwrite else None
-        if storage is not None:
+        if storage is not None and storage.dtype == self.dtype:
             sweep_in(storage)
             return lanes
-        storage = lane_storage(*np.shape(lanes))
+        nodes, count = np.shape(lanes)
+        storage = lane_storage(nodes, count, self.dtype)
         storage[:] = lanes
         padded = _storage_of(storage)
         assert padded is not None, "lane_storage's own layout"
@@ -228,7 +246,7 @@ class Sweep:
         if overwrite:
             lanes[...] = storage
             return lanes
-        return storage
+        return storage if self.dtype == np.float64 else storage.astype(np.float64)
 
 
 def _steps_in(tile: Tile, path: np.ndarray, chunk: int = 1 << 22) -> np.ndarray:
@@ -245,20 +263,24 @@ def _steps_in(tile: Tile, path: np.ndarray, chunk: int = 1 << 22) -> np.ndarray:
 
 
 ALIGNMENT = 64
-"""Bytes a lane storage's first block is aligned to: a cache line, which a block of 8 lanes
-fills, so no block straddles two lines (a vector load or store across lines is split, and a
-split store is not forwarded to the next step's load of the same block)."""
+"""Bytes a lane storage's first block is aligned to: a cache line, which a block of 8
+float64 lanes fills (two of float32), so no block straddles two lines (a vector load or
+store across lines is split, and a split store is not forwarded to the next step's load of
+the same block)."""
 
 
-def lane_storage(nodes: int, lanes: int) -> np.ndarray:
-    """Zeroed (nodes, lanes) float64 lanes that a sweep with ``overwrite`` runs in directly.
+def lane_storage(
+    nodes: int, lanes: int, dtype: np.dtype[Any] = PRECISIONS["float64"]
+) -> np.ndarray:
+    """Zeroed (nodes, lanes) lanes that a sweep of ``dtype`` with ``overwrite`` runs in
+    directly.
 
     They are the first ``lanes`` columns of rows padded to whole blocks of LANE_WIDTH, in a
     buffer of their own that starts at an :data:`ALIGNMENT` boundary.
     """
-    width = _padded(lanes)
-    buffer = np.zeros(nodes * width + ALIGNMENT // 8)
-    first = -buffer.ctypes.data % ALIGNMENT // 8
+    width, item = _padded(lanes), np.dtype(dtype).itemsize
+    buffer = np.zeros(nodes * width + ALIGNMENT // item, dtype=dtype)
+    first = -buffer.ctypes.data % ALIGNMENT // item
     return buffer[first : first + nodes * width].reshape(nodes, width)[:, :lanes]
 
 
@@ -271,18 +293,19 @@ def _storage_of(lanes: np.ndarray) -> np.ndarray | None:
     buffer = lanes.base if isinstance(lanes, np.ndarray) else None
     if buffer is None or buffer.ndim != 1 or lanes.ndim != 2:
         return None
-    nodes, width = lanes.shape[0], _padded(lanes.shape[1])
+    nodes, width, item = lanes.shape[0], _padded(lanes.shape[1]), buffer.itemsize
     start = lanes.ctypes.data - buffer.ctypes.data
     if (
-        buffer.dtype != np.float64
+        buffer.dtype not in PRECISIONS.values()
         or not buffer.flags.c_contiguous
-        or buffer.size != nodes * width + ALIGNMENT // 8
-        or lanes.strides != (width * 8, 8)
+        or buffer.size != nodes * width + ALIGNMENT // item
+        or lanes.strides != (width * item, item)
         or lanes.ctypes.data % ALIGNMENT
         or not 0 <= start < ALIGNMENT
     ):
         return None
-    return buffer[start // 8 : start // 8 + nodes * width].reshape(nodes, width)
+    first = start // item
+    return buffer[first : first + nodes * width].reshape(nodes, width)
 
 
 class _RecentStorages:

@@ -17,7 +17,7 @@ from inkjet.model.library import DropletLibrary
 from inkjet.model.parts import Part, load_part
 from inkjet.model.path import printing_path
 from inkjet.model.regions import Region, partition
-from inkjet.model.sweep import Droplets, Sweep
+from inkjet.model.sweep import PRECISIONS, Droplets, Sweep
 from inkjet.model.tiles import Halo, Halos, Tile
 from inkjet.model.tiling import RegionGrid, Tiling, pick_tiling
 from inkjet.mpc.problem import LayerInputs, LayerQP, MPCProblem, Weights
@@ -86,10 +86,14 @@ class ControlModel:
         return link_flowability(self.grid, self.job.model.flowability)
 
     def operator(self, tile: Tile) -> Sweep:
-        """𝒜 and ℬ on ``tile`` in the QP's scaled units (layer heights, nominal volumes)."""
+        """𝒜 and ℬ on ``tile`` in the QP's scaled units (layer heights, nominal volumes), in
+        the controller's sweep precision."""
         m = self.job.model
         scale = PICOLITRE_MM3 / self.grid.cell_area * self.qp.volume_scale
-        return Sweep(tile, self.path, self.flowability, m.flow_radius, self.droplets(), scale)
+        dtype = PRECISIONS[self.job.controller.sweep_precision]
+        return Sweep(
+            tile, self.path, self.flowability, m.flow_radius, self.droplets(), scale, dtype
+        )
 
     @cached_property
     def _one_layer(self) -> Sweep:

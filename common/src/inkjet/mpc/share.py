@@ -15,7 +15,7 @@ iterate, do not depend on how the grid is split: shares only distribute the work
 from __future__ import annotations
 
 from functools import cached_property
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import piqp
@@ -51,6 +51,8 @@ class LayerOperator(Protocol):
     """
 
     tile: Tile
+    dtype: np.dtype[Any]
+    """The sweeps' state: the share's lane storage is made of it."""
 
     def forward(
         self, heights: np.ndarray, volumes: np.ndarray, overwrite: bool = False
@@ -116,9 +118,10 @@ class Share:
         # Buffers reused every iteration (fresh tile-sized arrays cost page faults):
         # e and u of the last local minimum, apart: the forward sweep reads u, ∇g reads e
         self.errors, self.inputs = np.zeros((tile.n, big_n)), np.zeros((tile.n, big_n))
-        self._moved = lane_storage(tile.n, big_n)  # the adjoint sweep runs in it: 𝒜ᵀ λ
+        precision = operator.dtype
+        self._moved = lane_storage(tile.n, big_n, precision)  # the adjoint runs in it: 𝒜ᵀ λ
         self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ, zeroed again as it is read
-        self._previous_errors = lane_storage(tile.n, big_n)  # the forward sweep runs in it
+        self._previous_errors = lane_storage(tile.n, big_n, precision)  # the forward's
         self._z_by_region = np.zeros((own_count, big_n))  # z in the sums' row order
 
     @property
