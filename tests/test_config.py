@@ -49,6 +49,10 @@ def error_of(data: dict) -> str:
             "controller.dual_step: Input should be 'bb', 'nonmonotone-bb', 'nesterov' or "
             "'scaled-bb'",
         ),
+        (
+            {"controller": {"sweep_precision": "float16"}},
+            "controller.sweep_precision: Input should be 'float64' or 'float32'",
+        ),
     ],
 )
 def test_bad_values_are_named(data: dict, expected: str) -> None:
