@@ -35,8 +35,9 @@ ControllerKind = Literal["ol", "cmpc", "dmpc", "custom"]
 DualStep = Literal["bb", "nonmonotone-bb", "nesterov", "scaled-bb"]
 """How DMPC moves its prices (lines 9–10 of Algorithm 1; :mod:`inkjet.mpc.price_step`)."""
 LocalSolver = Literal["closed_form", "piqp"]
-SweepPrecision = Literal["float64", "float32"]
 """How DMPC's shares take line 6 of Algorithm 1 (:class:`inkjet.mpc.share.Share`)."""
+SweepPrecision = Literal["float64", "float32"]
+"""The element type DMPC's sweeps hold their lanes in (:class:`inkjet.model.sweep.Sweep`)."""
 CMPCSolver = Literal["piqp", "clarabel"]
 """CMPC's QP solver (:mod:`inkjet.mpc.cmpc`)."""
 CLASS_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
@@ -207,9 +208,10 @@ class ControllerConfig(_Section):
     )
     sweep_precision: SweepPrecision = Field(
         "float64",
-        description="DMPC's sweeps of the layer model: `float32` holds the swept lanes in "
-        "single precision, twice the lanes per vector instruction, within the accuracy "
-        "targets (docs/model.md, 'float32 sweeps'); `float64` throughout",
+        description="DMPC's sweeps of the layer model: `float64`; or `float32`, the swept "
+        "lanes in single precision, twice the lanes per vector instruction, DMPC still within "
+        "1e-5 of CMPC's optimum but a cluster's heights within about 2e-8 mm of one "
+        "process's instead of 1e-9 (docs/model.md, 'float32 sweeps')",
     )
     cmpc_solver: CMPCSolver | None = Field(
         None,

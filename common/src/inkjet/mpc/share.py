@@ -119,9 +119,9 @@ class Share:
         # e and u of the last local minimum, apart: the forward sweep reads u, ∇g reads e
         self.errors, self.inputs = np.zeros((tile.n, big_n)), np.zeros((tile.n, big_n))
         precision = operator.dtype
-        self._moved = lane_storage(tile.n, big_n, precision)  # the adjoint runs in it: 𝒜ᵀ λ
+        self._moved = lane_storage(tile.n, big_n, precision)  # the adjoint sweep's: 𝒜ᵀ λ
         self._pushed = np.zeros((tile.n, big_n))  # ℬᵀ λ, zeroed again as it is read
-        self._previous_errors = lane_storage(tile.n, big_n, precision)  # the forward's
+        self._previous_errors = lane_storage(tile.n, big_n, precision)  # the forward sweep's
         self._z_by_region = np.zeros((own_count, big_n))  # z in the sums' row order
 
     @property
