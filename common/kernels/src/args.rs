@@ -121,7 +121,7 @@ impl Array {
     /// Element (i, j) of a 2-D float64 array, by its strides.
     #[inline(always)]
     pub unsafe fn at2(&self, i: isize, j: isize) -> *mut f64 {
-        self.f64().offset(i * self.strides[0] + j * self.strides[1])
+        self.at2_of::<f64>(i, j)
     }
 
     /// Element (i, j) of a 2-D array of `T` (a lane storage's float32 or float64).
@@ -206,16 +206,9 @@ impl Args {
         }
         let float32 = type_num == FLOAT32;
         let item = match dtype {
-            Dtype::F64 | Dtype::I64 => 8,
-            Dtype::F32 => 4,
-            Dtype::Real => {
-                if float32 {
-                    4
-                } else {
-                    8
-                }
-            }
             Dtype::I8 => 1,
+            _ if float32 => 4, // a float array's dtype was checked above
+            _ => 8,
         };
         let mut view = Array {
             data: fields.data,

@@ -152,15 +152,11 @@ kernel!(py_sweep, "sweep", 22, |a| {
         &corner,
     ];
     let coefficients = [&stencils, &weights, &kh, &kv];
-    if storage.float32 {
-        let steps_of = steps_of::<f32>(tile, at, coefficients, &kind);
-        let lanes_of = lanes_of::<f32>(&storage, &rhs);
+    on_storage!(storage, S => {
+        let steps_of = steps_of::<S>(tile, at, coefficients, &kind);
+        let lanes_of = lanes_of::<S>(&storage, &rhs);
         without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
-    } else {
-        let steps_of = steps_of::<f64>(tile, at, coefficients, &kind);
-        let lanes_of = lanes_of::<f64>(&storage, &rhs);
-        without_gil(|| sweep::sweep(&steps_of, &lanes_of, backward, general));
-    }
+    });
 });
 
 /// A tile's steps as the sweep reads them: the tile (row0, rows, col0, cols, radius), the

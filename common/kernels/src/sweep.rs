@@ -107,7 +107,7 @@ pub unsafe fn sweep<T: Real>(steps: &Steps<T>, lanes: &Lanes<T>, backward: bool,
     }
 }
 
-/// Eight float64 lanes in one zmm register: a block is one vector value.
+/// A block of eight lanes is one vector value: a zmm register of float64, a ymm of float32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn sweep_avx512<T: Real, const BACKWARD: bool>(

@@ -111,7 +111,8 @@ class Droplets:
 class Sweep:
     """𝒜, ℬ and their transposes on one tile, by sweeps of the step model.
 
-    ``flowability`` is K, a scalar or one value per link of the whole grid; ``scale``
+    ``flowability`` is K, a scalar or one value per link of the whole grid, or the tile's
+    :class:`TileLinks` already taken from it; ``scale``
     turns the droplets' volume units into the state's height units (mm per pL by default).
     ``dtype`` is the state's and the coefficients' (:data:`PRECISIONS`): float32 sweeps
     run twice the lanes per vector instruction; the right-hand sides and every result
@@ -122,7 +123,7 @@ class Sweep:
         self,
         tile: Tile,
         path: np.ndarray,
-        flowability: float | np.ndarray,
+        flowability: float | np.ndarray | TileLinks,
         flow_radius: int,
         droplets: Droplets,
         scale: float,
@@ -147,9 +148,8 @@ class Sweep:
         )  # fmt: skip
         self.stencils = stencils.astype(self.dtype, copy=False)
         self.weights = weights.astype(self.dtype, copy=False)
-        self.kh, self.kv = (
-            k.astype(self.dtype, copy=False) for k in _tile_links(tile, flowability)
-        )
+        links = flowability if isinstance(flowability, TileLinks) else tile_links(tile, flowability)
+        self.kh, self.kv = (k.astype(self.dtype, copy=False) for k in (links.kh, links.kv))
         self.kind, self.corner = self._step_kinds()
         self._storages = _RecentStorages()
 
@@ -332,7 +332,17 @@ class _RecentStorages:
         return storage
 
 
-def _tile_links(tile: Tile, flowability: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class TileLinks:
+    """K of the links from each tile node to +x (``kh``) and to +y (``kv``), one per node
+    each (:func:`tile_links`): computed once by a caller that sweeps one tile a part of its
+    path at a time (the plant's layer)."""
+
+    kh: np.ndarray
+    kv: np.ndarray
+
+
+def tile_links(tile: Tile, flowability: float | np.ndarray) -> TileLinks:
     """K of the links from each tile node to +x and to +y, one per node each.
 
     A link that leaves the tile is closed, K = 0; so node n's links are element n of each.
@@ -345,4 +355,4 @@ def _tile_links(tile: Tile, flowability: float | np.ndarray) -> tuple[np.ndarray
     kh, kv = np.zeros((tile.rows, tile.cols)), np.zeros((tile.rows, tile.cols))
     kh[:, :-1] = horizontal[rows, tile.col0 : tile.col0 + tile.cols - 1]
     kv[:-1] = vertical[tile.row0 : tile.row0 + tile.rows - 1, cols]
-    return kh.reshape(tile.n), kv.reshape(tile.n)
+    return TileLinks(kh.reshape(tile.n), kv.reshape(tile.n))

@@ -21,7 +21,7 @@ from inkjet.model.flow import UnstableFlowError, along_axes, check_stable
 from inkjet.model.grid import AxisValue, Grid, nodes_per_mean_pitch
 from inkjet.model.levels import as_array, diffuse
 from inkjet.model.library import DropletLibrary
-from inkjet.model.sweep import Droplets, Sweep, lane_storage
+from inkjet.model.sweep import Droplets, Sweep, lane_storage, tile_links
 from inkjet.model.tiles import Tile
 
 STEPS_AT_ONCE = 1 << 16
@@ -163,17 +163,13 @@ class Printer:
             raise ValueError("h and u_by_node must be finite")
         u = self.printed_volumes(u)
         draws, scale = self.draws(layer), PICOLITRE_MM3 / self.grid.cell_area
+        tile = Tile.whole(self.grid)
+        links = tile_links(tile, self.plant_flowability)  # once: the parts share them
         state = lane_storage(n, 1)
         state[:, 0] = h
         for first in range(0, self.path.size, STEPS_AT_ONCE):
             steps = slice(first, first + STEPS_AT_ONCE)
-            sweep = Sweep(
-                Tile.whole(self.grid),
-                self.path[steps],
-                self.plant_flowability,
-                self.flow_radius,
-                self._droplets(draws, steps),
-                scale,
-            )
+            droplets = self._droplets(draws, steps)
+            sweep = Sweep(tile, self.path[steps], links, self.flow_radius, droplets, scale)
             sweep.forward(state, u[:, None], overwrite=True)
         return state[:, 0].copy()
