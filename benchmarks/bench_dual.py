@@ -21,7 +21,7 @@ region, Λ = 1e-4, prices warm-started from layer to layer:
     uv run python benchmarks/bench_dual.py                      # everything, about half an hour
     uv run python benchmarks/bench_dual.py --sizes 200 --horizons 5 --methods bb scaled-bb
     uv run python benchmarks/bench_dual.py --sizes --gap-sizes 30   # the accuracy only
-    uv run python benchmarks/bench_dual.py --sizes --gap-sizes 30 60 --precisions float64 float32
+    uv run python benchmarks/bench_dual.py --sizes --gap-sizes 30 --precisions float64 float32
 """
 
 from __future__ import annotations
